@@ -1,0 +1,111 @@
+"""From a configuration to components that work together, refused up front if they cannot."""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Any
+
+from .config import ExperimentConfig, validate_options
+from .errors import IncompatibleCombinationError, UnavailablePluginError
+from .registry import Registry
+
+#: the kinds that make up a combination, in the order they are named in messages
+COMBINATION_KINDS = ("plant", "surrogate", "embedding", "backend", "transcriber")
+
+
+def missing_capabilities(classes: dict[str, type]) -> dict[str, set[str]]:
+    """For each component, the capability tags it requires that no component of the combination provides."""
+    provided = set().union(*(c.PROVIDES for c in classes.values()))
+    return {kind: set(c.REQUIRES) - provided for kind, c in classes.items() if set(c.REQUIRES) - provided}
+
+
+def _unused_surrogate(classes: dict[str, type]) -> bool:
+    return "surrogate" in classes and not any("surrogate" in c.REQUIRES for c in classes.values())
+
+
+def is_compatible(classes: dict[str, type]) -> bool:
+    return not missing_capabilities(classes) and not _unused_surrogate(classes)
+
+
+def _describe(classes: dict[str, type]) -> str:
+    return ", ".join(f"{kind} {classes[kind].NAME!r}" for kind in COMBINATION_KINDS if kind in classes)
+
+
+def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
+    """Raise IncompatibleCombinationError naming what is missing and what would work instead."""
+    if is_compatible(classes):
+        return
+    problems = []
+    for kind, tags in missing_capabilities(classes).items():
+        problems.append(f"{kind} {classes[kind].NAME!r} needs {', '.join(sorted(tags))}, which nothing in the combination provides")
+    if _unused_surrogate(classes):
+        problems.append(f"embedding {classes['embedding'].NAME!r} uses no surrogate, but surrogate {classes['surrogate'].NAME!r} was given")
+    alternatives = []
+    for kind in ("embedding", "backend", "transcriber", "surrogate"):
+        options = []
+        for name in registry.names(kind):
+            trial = {**classes, kind: registry.get(kind, name).cls}
+            if is_compatible(trial):
+                options.append(name)
+        if kind == "surrogate" and "surrogate" in classes and is_compatible({k: v for k, v in classes.items() if k != "surrogate"}):
+            options.append("(none)")
+        if options and not (kind in classes and options == [classes[kind].NAME]):
+            alternatives.append(f"{kind}: {', '.join(options)}")
+    hint = f"; keeping the rest, compatible choices are — {'; '.join(alternatives)}" if alternatives else ""
+    raise IncompatibleCombinationError(f"incompatible combination ({_describe(classes)}): {'; '.join(problems)}{hint}")
+
+
+def compatible_combinations(registry: Registry, plant: str | None = None):
+    """Every valid (plant, surrogate, embedding, backend, transcriber) name tuple, surrogate None where unused."""
+    plants = [plant] if plant else registry.names("plant")
+    surrogates = [None, *registry.names("surrogate")]
+    for p, s, e, b, t in itertools.product(plants, surrogates, registry.names("embedding"), registry.names("backend"), registry.names("transcriber")):
+        classes = {"plant": registry.get("plant", p).cls, "embedding": registry.get("embedding", e).cls,
+                   "backend": registry.get("backend", b).cls, "transcriber": registry.get("transcriber", t).cls}
+        if s is not None:
+            classes["surrogate"] = registry.get("surrogate", s).cls
+        if is_compatible(classes):
+            yield p, s, e, b, t
+
+
+@dataclass
+class Experiment:
+    """Instantiated, mutually compatible components and the fully resolved configuration."""
+
+    plant: Any
+    embedding: Any
+    backend: Any
+    transcriber: Any
+    surrogate: Any
+    config: ExperimentConfig
+    resolved: dict[str, Any]
+
+
+def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
+    """Validate every component's options, check the combination and availability, instantiate."""
+    choices = {kind: getattr(config, kind) for kind in COMBINATION_KINDS if getattr(config, kind) is not None}
+    entries = {kind: registry.get(kind, choice.name) for kind, choice in choices.items()}
+    check_compatible(registry, {kind: e.cls for kind, e in entries.items()})
+    components: dict[str, Any] = {}
+    resolved: dict[str, Any] = {}
+    for kind in COMBINATION_KINDS:
+        if kind not in choices:
+            resolved[kind] = None
+            continue
+        entry = entries[kind]
+        options = validate_options(entry.cls.Config, choices[kind].options, f"{kind}.options")
+        availability = entry.availability()
+        if not availability:
+            raise UnavailablePluginError(f"{kind} {entry.name!r} is not available here: {availability.reason}")
+        components[kind] = entry.cls(options)
+        resolved[kind] = {"name": entry.name, "origin": entry.origin, "options": options.model_dump(mode="json")}
+    resolved["steps"] = config.steps or components["plant"].config.n_steps
+    resolved["fail_on_solve_error"] = config.fail_on_solve_error
+    if "surrogate" in components:
+        components["surrogate"].bind(components["plant"])
+    return Experiment(
+        plant=components["plant"], embedding=components["embedding"], backend=components["backend"],
+        transcriber=components["transcriber"], surrogate=components.get("surrogate"),
+        config=config, resolved=resolved,
+    )

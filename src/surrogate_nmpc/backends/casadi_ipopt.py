@@ -1,0 +1,138 @@
+"""CasADi modelling with the Ipopt plugin that ships inside the casadi wheel.
+
+The problem is held as SX expressions: every step of a step model is traced once into a CasADi
+Function and called per step, and `nlpsol` derives exact sparse Jacobians and Hessians.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..interfaces.backend import CompiledNLP, NLPBackend, ProblemBuilder, SolveResult, SolveStatus
+from ..interfaces.component import modules_available
+from ..physics.ops import ops_named
+from .ipopt_options import IPOPT_STATUS, IpoptConfig
+
+
+def _bounds(value, shape, default):
+    out = np.full(shape, default, dtype=float)
+    if value is not None:
+        out[...] = np.asarray(value, dtype=float)
+    return out
+
+
+class CasadiBuilder(ProblemBuilder):
+    def __init__(self):
+        import casadi
+
+        self.casadi = casadi
+        self.ops = ops_named("casadi")
+        self.variables: dict[str, dict] = {}
+        self.parameters: dict[str, dict] = {}
+        self.constraints: list = []
+        self.objective = None
+
+    def _symbols(self, name, shape):
+        n = int(np.prod(shape))
+        sym = self.casadi.SX.sym(name, n)
+        arr = np.empty(n, dtype=object)
+        arr[:] = self.casadi.vertsplit(sym) if n else []
+        return sym, arr.reshape(shape)
+
+    def variable(self, name, shape, lb=None, ub=None):
+        sym, arr = self._symbols(name, shape)
+        self.variables[name] = {"sym": sym, "shape": shape, "lb": _bounds(lb, shape, -np.inf), "ub": _bounds(ub, shape, np.inf)}
+        return arr
+
+    def parameter(self, name, shape):
+        sym, arr = self._symbols(name, shape)
+        self.parameters[name] = {"sym": sym, "shape": shape}
+        return arr
+
+    def add_equalities(self, name, residuals):
+        self.constraints.append(self.casadi.vertcat(*np.asarray(residuals, dtype=object).ravel()))
+
+    def add_step_equalities(self, name, residual, *per_step):
+        ca = self.casadi
+        step_shapes = [a.shape[1:] for a in per_step]
+        args = [self._symbols(f"{name}_arg{i}", s) for i, s in enumerate(step_shapes)]
+        out = ca.vertcat(*np.asarray(residual(*(arr for _, arr in args)), dtype=object).ravel())
+        fn = ca.Function(name, [sym for sym, _ in args], [out])
+        for k in range(per_step[0].shape[0]):
+            self.constraints.append(fn(*(ca.vertcat(*a[k].ravel()) for a in per_step)))
+
+    def set_objective(self, expression):
+        self.objective = expression
+
+
+class CasadiNLP(CompiledNLP):
+    def __init__(self, builder: CasadiBuilder, config: IpoptConfig):
+        ca = builder.casadi
+        self.casadi, self.config = ca, config
+        self.var_specs = builder.variables
+        self.par_specs = builder.parameters
+        w = ca.vertcat(*(v["sym"] for v in self.var_specs.values()))
+        p = ca.vertcat(*(v["sym"] for v in self.par_specs.values()))
+        g = ca.vertcat(*builder.constraints)
+        self.lbx = np.concatenate([v["lb"].ravel() for v in self.var_specs.values()])
+        self.ubx = np.concatenate([v["ub"].ravel() for v in self.var_specs.values()])
+        self.n_variables, self.n_constraints = int(w.numel()), int(g.numel())
+        opts = {"ipopt": config.ipopt_options(), "print_time": False}
+        self.solver = ca.nlpsol("solver", "ipopt", {"x": w, "p": p, "f": builder.objective, "g": g}, opts)
+        self.lam_g = None
+
+    def _pack(self, specs, values):
+        return np.concatenate([np.broadcast_to(np.asarray(values[name], dtype=float), s["shape"]).ravel() for name, s in specs.items()])
+
+    def _unpack(self, vector):
+        out, offset = {}, 0
+        for name, s in self.var_specs.items():
+            n = int(np.prod(s["shape"]))
+            out[name] = vector[offset : offset + n].reshape(s["shape"])
+            offset += n
+        return out
+
+    def solve(self, parameters, initial):
+        x0 = np.clip(self._pack(self.var_specs, initial), self.lbx, self.ubx)
+        p = self._pack(self.par_specs, parameters)
+        start = time.perf_counter()
+        sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
+        elapsed = time.perf_counter() - start
+        stats = self.solver.stats()
+        status_name = stats.get("return_status", "unknown")
+        status = IPOPT_STATUS.get(status_name, SolveStatus.ERROR)
+        values = self._unpack(np.asarray(sol["x"]).ravel())
+        return SolveResult(
+            status=status,
+            values=values,
+            objective=float(sol["f"]),
+            iterations=int(stats.get("iter_count", 0)),
+            solve_time_s=elapsed,
+            message=status_name,
+        )
+
+    def solver_info(self):
+        return {
+            "solver": "ipopt (casadi nlpsol)",
+            "casadi_version": self.casadi.__version__,
+            "ipopt_options": self.config.ipopt_options(),
+        }
+
+
+class CasadiIpoptBackend(NLPBackend):
+    NAME = "casadi-ipopt"
+    DESCRIPTION = "CasADi SX model, exact sparse derivatives, Ipopt from the casadi wheel"
+    Config = IpoptConfig
+    PROVIDES = frozenset({"algebraic-nlp", "casadi"})
+
+    @classmethod
+    def available(cls):
+        return modules_available("casadi", hint="pip install casadi")
+
+    def new_builder(self):
+        return CasadiBuilder()
+
+    def compile(self, builder):
+        return CasadiNLP(builder, self.config)

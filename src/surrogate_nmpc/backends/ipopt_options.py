@@ -1,0 +1,48 @@
+"""Ipopt settings shared by every Ipopt backend, so timings compare like with like."""
+
+from __future__ import annotations
+
+from typing import Literal, Union
+
+from pydantic import Field
+
+from ..interfaces.backend import SolveStatus
+from ..interfaces.component import ComponentConfig
+
+
+class IpoptConfig(ComponentConfig):
+    tol: float = Field(1e-8, gt=0, description="Ipopt `tol`")
+    acceptable_tol: float = Field(1e-6, gt=0)
+    max_iter: int = Field(3000, gt=0)
+    linear_solver: Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso", "spral"] = "mumps"
+    print_level: int = Field(0, ge=0, le=12)
+    max_wall_time: float | None = Field(None, gt=0, description="s; None = no limit")
+    options: dict[str, Union[int, float, str]] = Field(
+        default_factory=dict, description="any further Ipopt options, passed through unchanged"
+    )
+
+    def ipopt_options(self) -> dict[str, Union[int, float, str]]:
+        """The options as Ipopt names them."""
+        opts: dict[str, Union[int, float, str]] = {
+            "tol": self.tol,
+            "acceptable_tol": self.acceptable_tol,
+            "max_iter": self.max_iter,
+            "linear_solver": self.linear_solver,
+            "print_level": self.print_level,
+            "sb": "yes",
+        }
+        if self.max_wall_time is not None:
+            opts["max_wall_time"] = self.max_wall_time
+        opts.update(self.options)
+        return opts
+
+
+#: Ipopt's return-status names (as CasADi and cyipopt report them) mapped onto the library's statuses
+IPOPT_STATUS = {
+    "Solve_Succeeded": SolveStatus.OPTIMAL,
+    "Solved_To_Acceptable_Level": SolveStatus.ACCEPTABLE,
+    "Maximum_Iterations_Exceeded": SolveStatus.MAX_ITERATIONS,
+    "Maximum_CpuTime_Exceeded": SolveStatus.TIME_LIMIT,
+    "Maximum_WallTime_Exceeded": SolveStatus.TIME_LIMIT,
+    "Infeasible_Problem_Detected": SolveStatus.INFEASIBLE,
+}

@@ -1,0 +1,102 @@
+"""Experiment configuration: pydantic models that TOML files map onto one to one.
+
+    steps = 20                      # optional: fewer closed-loop steps than the benchmark's
+    [plant]
+    name = "b1"
+    [plant.options]                 # validated against the plant's own Config
+    control_horizon = 10
+    [backend]
+    name = "casadi-ipopt"
+    options = { tol = 1e-8 }
+
+A component may also be given by name alone: `embedding = "mechanistic"`.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class ComponentChoice(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+def _choice(value):
+    return {"name": value} if isinstance(value, str) else value
+
+
+class ExperimentConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    plant: ComponentChoice
+    embedding: ComponentChoice = ComponentChoice(name="mechanistic")
+    backend: ComponentChoice = ComponentChoice(name="casadi-ipopt")
+    transcriber: ComponentChoice = ComponentChoice(name="direct")
+    surrogate: ComponentChoice | None = None
+    steps: int | None = Field(None, gt=0, description="closed-loop steps; default: the benchmark's")
+    fail_on_solve_error: bool = Field(
+        False, description="stop at the first failed solve instead of falling back to the previous plan"
+    )
+
+    _coerce = field_validator("plant", "embedding", "backend", "transcriber", "surrogate", mode="before")(
+        classmethod(lambda cls, v: _choice(v))
+    )
+
+
+def describe_validation_error(error: ValidationError, prefix: str = "") -> str:
+    """One line per problem: the field's dotted path, the bad value and what is allowed."""
+    lines = []
+    for item in error.errors():
+        path = ".".join(str(p) for p in (prefix, *item["loc"]) if p != "")
+        got = item.get("input")
+        if item["type"] == "extra_forbidden":
+            lines.append(f"{path}: unknown option (value {got!r})")
+        elif item["type"] == "missing":
+            lines.append(f"{path}: required but missing")
+        else:
+            lines.append(f"{path}: {item['msg']} (got {got!r})")
+    return "; ".join(lines)
+
+
+def validate_options(config_cls, options: dict[str, Any], where: str, allowed_hint: str = ""):
+    """Validate a component's options, turning pydantic's error into a ConfigError naming `where`."""
+    try:
+        return config_cls.model_validate(options)
+    except ValidationError as exc:
+        message = describe_validation_error(exc, where)
+        if any(e["type"] == "extra_forbidden" for e in exc.errors()):
+            message += f" (allowed options: {', '.join(sorted(config_cls.model_fields)) or 'none'})"
+        raise ConfigError(message) from None
+
+
+def experiment_config(data: dict[str, Any]) -> ExperimentConfig:
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(describe_validation_error(exc)) from None
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a TOML experiment file as a dict (validated later, once CLI overrides are merged in)."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None

@@ -1,0 +1,108 @@
+"""The one closed-loop controller: every combination runs through this loop, so timings compare.
+
+Per step: measure, solve (warm-started from the previous plan shifted by one step), apply u_0 to the
+plant, advance one sampling time. A failed solve is recorded with its status and the controller
+carries on with the previous plan shifted (or holds the last input). Nothing is rebuilt in the loop.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .assembly import Experiment
+from .errors import PlantSimulationError, SolveError
+from .results import RunRecorder, StepRecord, summarize
+
+
+class ClosedLoop:
+    def __init__(self, experiment: Experiment):
+        self.experiment = experiment
+        self.plant = experiment.plant
+        start = time.perf_counter()
+        self.problem = experiment.transcriber.build(
+            experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
+        )
+        self.build_time_s = time.perf_counter() - start
+
+    def run(
+        self,
+        out_dir: str | Path,
+        n_steps: int | None = None,
+        on_step: Callable[[StepRecord], None] | None = None,
+    ) -> dict:
+        """Run the closed loop, writing records to `out_dir`; returns the summary (also on disk).
+
+        The summary is written even when the run stops early (plant failure, failed solve with
+        `fail_on_solve_error`, Ctrl-C); its `completed` field says how the run ended.
+        """
+        plant, problem = self.plant, self.problem
+        n_steps = n_steps or self.experiment.resolved["steps"]
+        fail_fast = self.experiment.resolved["fail_on_solve_error"]
+        recorder = RunRecorder(out_dir)
+        x = plant.initial_state()
+        u_prev = plant.initial_input()
+        u_lo, u_hi = plant.input_bounds()
+        guess = problem.initial_guess(x, u_prev)
+        fallback_plan = None
+        ended = "completed"
+        try:
+            for k in range(n_steps):
+                setpoint = plant.setpoint(k)
+                result, plan = problem.solve(x, setpoint, u_prev, guess)
+                fallback = None
+                if result.status.success:
+                    u = plan.u[0]
+                    guess = fallback_plan = problem.shift(plan)
+                elif fail_fast:
+                    raise SolveError(f"step {k}: solve failed with status {result.status.value} ({result.message})")
+                elif fallback_plan is not None:
+                    u, fallback = fallback_plan.u[0], "previous plan shifted"
+                    guess = fallback_plan = problem.shift(fallback_plan)
+                else:
+                    u, fallback = u_prev, "held last input"
+                    guess = problem.initial_guess(x, u_prev)
+                u = np.clip(np.asarray(u, dtype=float), u_lo, u_hi)
+                step = StepRecord(
+                    k=k, t=k * plant.config.dt, setpoint=setpoint.tolist(), x=x.tolist(),
+                    y=plant.outputs(x).tolist(), u=u.tolist(), solve_time_s=result.solve_time_s,
+                    iterations=result.iterations, status=result.status.value,
+                    objective=result.objective if np.isfinite(result.objective) else None, fallback=fallback,
+                )
+                recorder.record(step)
+                if on_step is not None:
+                    on_step(step)
+                x = plant.simulate(x, u)
+                if not np.all(np.isfinite(x)):
+                    raise PlantSimulationError(f"step {k}: the plant state became non-finite under input {u.tolist()}")
+                u_prev = u
+        except KeyboardInterrupt:
+            ended = "interrupted"
+            raise
+        except Exception as exc:
+            ended = f"failed: {exc}"
+            raise
+        finally:
+            recorder.close()
+            summary = self.summary(recorder.steps, ended)
+            recorder.write_summary(summary)
+        return summary
+
+    def summary(self, steps, ended: str) -> dict:
+        exp = self.experiment
+        return {
+            "config": exp.resolved,
+            "completed": ended,
+            "n_variables": self.problem.n_variables,
+            "n_constraints": self.problem.n_constraints,
+            "build_time_s": self.build_time_s,
+            **summarize(steps, self.plant.OUTPUTS, self.plant.config.dt),
+            "solver": self.problem.solver_info(),
+            "plant": {
+                "fields": list(self.plant.FIELDS), "inputs": list(self.plant.INPUTS),
+                "outputs": list(self.plant.OUTPUTS), "units": self.plant.UNITS,
+            },
+        }

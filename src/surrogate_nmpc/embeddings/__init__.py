@@ -1,0 +1,1 @@
+"""Built-in embeddings: how a step model enters the NLP."""

@@ -1,0 +1,37 @@
+"""The library's exceptions: one base class, so the CLI can print any of them as one line."""
+
+
+class SurrogateNMPCError(Exception):
+    """Base of every error the library raises on purpose."""
+
+
+class ConfigError(SurrogateNMPCError):
+    """A configuration value is missing, of the wrong type or out of range."""
+
+
+class UnknownPluginError(ConfigError):
+    """A component name that no registered plugin provides."""
+
+
+class UnavailablePluginError(SurrogateNMPCError):
+    """A registered component whose dependencies are missing on this machine."""
+
+
+class IncompatibleCombinationError(ConfigError):
+    """Components that cannot work together (e.g. OMLT constraints on a CasADi backend)."""
+
+
+class PluginRegistrationError(SurrogateNMPCError):
+    """Two components registered under one name, or a hook returned something that is not a component."""
+
+
+class SolveError(SurrogateNMPCError):
+    """The NLP solver failed and the controller was told not to carry on."""
+
+
+class PlantSimulationError(SurrogateNMPCError):
+    """The plant simulator failed or produced a non-finite state."""
+
+
+class ModelFileError(SurrogateNMPCError):
+    """A stored surrogate is malformed or does not match the plant."""

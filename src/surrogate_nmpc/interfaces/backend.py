@@ -1,0 +1,95 @@
+"""NLPBackend: the modelling layer that holds the transcribed problem and the solver that solves it.
+
+Transcribers and embeddings write the problem against `ProblemBuilder` with numpy object arrays of
+the backend's scalar expressions, so one transcription serves every algebraic backend; the backend
+then compiles the problem once per controller and solves it at every step with new parameters.
+"""
+
+from __future__ import annotations
+
+import enum
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from ..physics.ops import ArrayOps
+from .component import Component
+
+
+class SolveStatus(str, enum.Enum):
+    OPTIMAL = "optimal"
+    ACCEPTABLE = "acceptable"
+    MAX_ITERATIONS = "max_iterations"
+    TIME_LIMIT = "time_limit"
+    INFEASIBLE = "infeasible"
+    ERROR = "error"
+
+    @property
+    def success(self) -> bool:
+        return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE)
+
+
+@dataclass
+class SolveResult:
+    status: SolveStatus
+    values: dict[str, np.ndarray]
+    objective: float
+    iterations: int
+    solve_time_s: float
+    message: str = ""
+    multipliers: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class ProblemBuilder(ABC):
+    """Collects variables, parameters, constraints and the objective of one NLP."""
+
+    ops: ArrayOps
+
+    @abstractmethod
+    def variable(self, name: str, shape: tuple[int, ...], lb=None, ub=None) -> np.ndarray:
+        """A block of decision variables as an object array; bounds broadcast to `shape` (None = free)."""
+
+    @abstractmethod
+    def parameter(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A block of parameters, set anew at every solve without rebuilding the problem."""
+
+    @abstractmethod
+    def add_equalities(self, name: str, residuals: np.ndarray) -> None:
+        """Constrain every entry of `residuals` to zero."""
+
+    def add_step_equalities(self, name: str, residual: Callable[..., Any], *per_step: np.ndarray) -> None:
+        """Constrain residual(a[k], b[k], ...) = 0 for every step k (the leading axis of each array).
+
+        The default loops; backends override it to trace `residual` once and reuse it for all steps.
+        """
+        for k in range(per_step[0].shape[0]):
+            self.add_equalities(f"{name}[{k}]", np.asarray(residual(*(a[k] for a in per_step)), dtype=object))
+
+    @abstractmethod
+    def set_objective(self, expression: Any) -> None: ...
+
+
+class CompiledNLP(ABC):
+    """A problem compiled once; `solve` only sets parameters and the initial point."""
+
+    n_variables: int
+    n_constraints: int
+
+    @abstractmethod
+    def solve(self, parameters: dict[str, np.ndarray], initial: dict[str, np.ndarray]) -> SolveResult: ...
+
+    def solver_info(self) -> dict[str, Any]:
+        """Solver name, version and options, recorded in the run summary."""
+        return {}
+
+
+class NLPBackend(Component):
+    KIND = "backend"
+
+    @abstractmethod
+    def new_builder(self) -> ProblemBuilder: ...
+
+    @abstractmethod
+    def compile(self, builder: ProblemBuilder) -> CompiledNLP: ...

@@ -1,0 +1,125 @@
+"""Plant: the process being controlled — its discretized physics, bounds, NMPC settings and simulator."""
+
+from __future__ import annotations
+
+from abc import abstractmethod
+from typing import ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from ..physics.ops import ArrayOps, ops_for
+from .component import Component, ComponentConfig
+
+
+class PlantConfig(ComponentConfig):
+    """NMPC settings every plant has; plants add their physical constants."""
+
+    dt: float = Field(gt=0, description="sampling time")
+    prediction_horizon: int = Field(gt=0, description="P, steps predicted by the controller")
+    control_horizon: int = Field(gt=0, description="M, free input moves; inputs are held after M")
+    n_steps: int = Field(gt=0, description="closed-loop steps of the benchmark")
+
+
+class Plant(Component):
+    """A spatially discretized process with states shaped (n_fields, n_nodes).
+
+    Subclasses give the physics as `rhs` (time derivative of the accumulated quantity at every node)
+    and optionally `accumulation` (the quantity under d/dt, the state itself by default); the
+    backward-Euler step residual used by the NLP, the training loss and implicit simulators is
+    derived from them once, here.
+    """
+
+    KIND = "plant"
+    Config: ClassVar[type[PlantConfig]] = PlantConfig
+    PROVIDES = frozenset({"plant"})
+
+    #: names of the state fields, of the inputs (in order) and of the controlled outputs
+    FIELDS: ClassVar[tuple[str, ...]] = ()
+    INPUTS: ClassVar[tuple[str, ...]] = ()
+    OUTPUTS: ClassVar[tuple[str, ...]] = ()
+    #: units of fields, inputs and outputs, by name
+    UNITS: ClassVar[dict[str, str]] = {}
+    #: each output is the state at (field index, node index)
+    OUTPUT_NODES: ClassVar[tuple[tuple[int, int], ...]] = ()
+
+    config: PlantConfig
+
+    # ---- physics -------------------------------------------------------------------------
+    @abstractmethod
+    def rhs(self, x, u, ops: ArrayOps):
+        """d(accumulation)/dt at every node, shaped like `x`."""
+
+    def accumulation(self, x, u, ops: ArrayOps):
+        return x
+
+    def step_residual(self, x_next, x, u, ops: ArrayOps | None = None):
+        """Backward Euler over one sampling step; zero when x_next follows x under input u."""
+        ops = ops or ops_for(x_next)
+        return (
+            self.accumulation(x_next, u, ops) - self.accumulation(x, u, ops)
+        ) / self.config.dt - self.rhs(x_next, u, ops)
+
+    # ---- shapes, bounds, operating point ---------------------------------------------------
+    @property
+    @abstractmethod
+    def n_nodes(self) -> int: ...
+
+    @property
+    def state_shape(self) -> tuple[int, int]:
+        return (len(self.FIELDS), self.n_nodes)
+
+    @property
+    def n_states(self) -> int:
+        return len(self.FIELDS) * self.n_nodes
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.INPUTS)
+
+    @property
+    def n_outputs(self) -> int:
+        return len(self.OUTPUTS)
+
+    @abstractmethod
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper state bounds, each shaped `state_shape`."""
+
+    @abstractmethod
+    def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper input bounds, each shaped (n_inputs,)."""
+
+    @abstractmethod
+    def initial_state(self) -> np.ndarray: ...
+
+    @abstractmethod
+    def initial_input(self) -> np.ndarray:
+        """The input applied before the first step (u_previous of the first solve)."""
+
+    @abstractmethod
+    def setpoint(self, k: int) -> np.ndarray:
+        """Setpoints of the controlled outputs at closed-loop step k."""
+
+    @abstractmethod
+    def output_weights(self) -> np.ndarray:
+        """L_m of the tracking term, per output."""
+
+    @abstractmethod
+    def input_move_weights(self) -> np.ndarray:
+        """W_l of the input-move term, per input."""
+
+    def outputs(self, x):
+        """Controlled outputs of a state: an array for numpy input, a list of entries otherwise."""
+        values = [x[..., f, v] for f, v in self.OUTPUT_NODES]
+        return np.array(values) if isinstance(x, np.ndarray) else values
+
+    # ---- simulation -----------------------------------------------------------------------
+    @abstractmethod
+    def simulate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Advance the real plant by one sampling time under constant input u."""
+
+    def predict_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One step of the discrete (backward Euler) model, solved numerically; used for initial guesses."""
+        from ..plants.simulation import solve_backward_euler_step
+
+        return solve_backward_euler_step(self, x, u)

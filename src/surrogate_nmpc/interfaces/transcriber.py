@@ -1,0 +1,49 @@
+"""Transcriber: turns the optimal control problem of a plant into something a backend solves."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .backend import SolveResult
+from .component import Component
+
+
+@dataclass
+class Plan:
+    """A solution (or guess) over the horizon: inputs (M, n_inputs), predicted states (P+1, fields, nodes)."""
+
+    u: np.ndarray
+    x: np.ndarray | None = None
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class TranscribedProblem(ABC):
+    """One controller's problem, built once and solved at every closed-loop step."""
+
+    n_variables: int
+    n_constraints: int
+
+    @abstractmethod
+    def initial_guess(self, x0: np.ndarray, u_previous: np.ndarray) -> Plan:
+        """A feasible path under constant input u_previous, simulated with the step model."""
+
+    @abstractmethod
+    def solve(self, x0: np.ndarray, setpoint: np.ndarray, u_previous: np.ndarray, guess: Plan) -> tuple[SolveResult, Plan]: ...
+
+    @abstractmethod
+    def shift(self, plan: Plan) -> Plan:
+        """The plan moved one step forward: the warm start of the next solve."""
+
+    def solver_info(self) -> dict[str, Any]:
+        return {}
+
+
+class Transcriber(Component):
+    KIND = "transcriber"
+
+    @abstractmethod
+    def build(self, plant, embedding, backend, surrogate=None) -> TranscribedProblem: ...

@@ -1,0 +1,1 @@
+"""Built-in plants: the paper's three benchmarks."""

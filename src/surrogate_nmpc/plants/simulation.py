@@ -1,0 +1,40 @@
+"""Plant simulators built on a plant's `rhs`: method of lines (RK45) and one backward-Euler step."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.optimize import root
+
+from ..errors import PlantSimulationError
+from ..physics.ops import NUMPY_OPS
+
+
+def simulate_method_of_lines(plant, x: np.ndarray, u: np.ndarray, rtol: float = 1e-8, atol: float = 1e-10):
+    """Integrate d(state)/dt = rhs(state, u) over one sampling time with RK45 (states = accumulated quantity)."""
+    shape = plant.state_shape
+    u = np.asarray(u, dtype=float)
+
+    def f(_t, y):
+        return plant.rhs(y.reshape(shape), u, NUMPY_OPS).ravel()
+
+    sol = solve_ivp(f, (0.0, plant.config.dt), np.asarray(x, dtype=float).ravel(), method="RK45", rtol=rtol, atol=atol)
+    if not sol.success:
+        raise PlantSimulationError(f"plant {plant.NAME}: RK45 failed over one step: {sol.message}")
+    return sol.y[:, -1].reshape(shape)
+
+
+def solve_backward_euler_step(plant, x: np.ndarray, u: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+    """Solve step_residual(x_next, x, u) = 0 for x_next, starting from x (a square nonlinear system)."""
+    shape = plant.state_shape
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    scale = np.maximum(np.abs(x), 1e-12)
+
+    def residual(y):
+        return (plant.step_residual(y.reshape(shape), x, u, NUMPY_OPS) * plant.config.dt / scale).ravel()
+
+    sol = root(residual, x.ravel(), method="hybr", tol=tol)
+    if not sol.success or not np.all(np.isfinite(sol.x)):
+        raise PlantSimulationError(f"plant {plant.NAME}: the backward-Euler step did not converge: {sol.message}")
+    return sol.x.reshape(shape)

@@ -1,0 +1,75 @@
+"""Loading plugins: the built-in modules first, then third-party entry points (group `surrogate_nmpc`)."""
+
+from __future__ import annotations
+
+import importlib
+import os
+from importlib.metadata import entry_points
+
+import pluggy
+
+from . import hookspecs
+from .hookspecs import HOOKS, PROJECT
+from .registry import PluginFailure, Registry
+
+#: built-in plugin modules, each with `surrogate_nmpc_register_*` hook implementations
+DEFAULT_PLUGINS = (
+    "surrogate_nmpc.plants.builtin",
+    "surrogate_nmpc.embeddings.builtin",
+    "surrogate_nmpc.backends.builtin",
+    "surrogate_nmpc.transcribers.builtin",
+)
+
+DISABLE_AUTOLOAD_ENV = "SURROGATE_NMPC_DISABLE_PLUGIN_AUTOLOAD"
+
+
+def _autoload_disabled() -> bool:
+    return os.environ.get(DISABLE_AUTOLOAD_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def plugin_manager(extra_plugins=(), autoload: bool | None = None) -> tuple[pluggy.PluginManager, dict[str, str], list[PluginFailure]]:
+    """A plugin manager with the built-ins, entry points (unless disabled) and `extra_plugins` registered.
+
+    Returns it with the origin of each registered plugin name and the plugins that failed to load.
+    """
+    pm = pluggy.PluginManager(PROJECT)
+    pm.add_hookspecs(hookspecs)
+    origins: dict[str, str] = {}
+    failures: list[PluginFailure] = []
+    for module_name in DEFAULT_PLUGINS:
+        pm.register(importlib.import_module(module_name), name=module_name)
+        origins[module_name] = "builtin"
+    if autoload is None:
+        autoload = not _autoload_disabled()
+    if autoload:
+        for ep in entry_points(group=PROJECT):
+            origin = f"{ep.dist.name} {ep.dist.version}" if ep.dist else ep.value
+            if pm.has_plugin(ep.name) or pm.is_blocked(ep.name):
+                continue
+            try:
+                pm.register(ep.load(), name=ep.name)
+            except Exception as exc:  # a broken plugin is reported, never fatal
+                failures.append(PluginFailure(ep.name, origin, f"{type(exc).__name__}: {exc}"))
+                continue
+            origins[ep.name] = origin
+    for plugin in extra_plugins:
+        name = pm.register(plugin)
+        origins[name] = getattr(plugin, "__name__", name)
+    return pm, origins, failures
+
+
+def load_registry(extra_plugins=(), autoload: bool | None = None) -> Registry:
+    """Collect every component class that the registered plugins provide."""
+    pm, origins, failures = plugin_manager(extra_plugins, autoload)
+    registry = Registry(failures=failures)
+    for kind, hook_name in HOOKS.items():
+        for impl in getattr(pm.hook, hook_name).get_hookimpls():
+            origin = origins.get(impl.plugin_name, impl.plugin_name)
+            try:
+                classes = impl.function() or []
+            except Exception as exc:
+                registry.failures.append(PluginFailure(impl.plugin_name, origin, f"{hook_name} raised {type(exc).__name__}: {exc}"))
+                continue
+            for cls in classes:
+                registry.add(kind, cls, origin)
+    return registry

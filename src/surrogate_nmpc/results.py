@@ -1,0 +1,89 @@
+"""Closed-loop records: one JSON line per step, flushed as the step ends, and a summary per run."""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STEPS_FILE = "steps.jsonl"
+SUMMARY_FILE = "summary.json"
+
+
+@dataclass
+class StepRecord:
+    k: int
+    t: float
+    setpoint: list[float]
+    x: list[list[float]]  # measured state at the start of step k, (fields, nodes)
+    y: list[float]  # controlled outputs at the start of step k
+    u: list[float]  # input applied during step k, in the plant's input order
+    solve_time_s: float
+    iterations: int
+    status: str
+    objective: float | None
+    fallback: str | None = None  # how the applied input was chosen when the solve failed
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+class RunRecorder:
+    """Writes `steps.jsonl` line by line; the summary is rewritten at the end, also after an error."""
+
+    def __init__(self, out_dir: str | Path):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.steps: list[StepRecord] = []
+        self._fh = (self.out_dir / STEPS_FILE).open("w", encoding="utf-8")
+
+    def record(self, step: StepRecord) -> None:
+        self.steps.append(step)
+        self._fh.write(json.dumps(asdict(step), default=_json_default) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def write_summary(self, summary: dict[str, Any]) -> Path:
+        path = self.out_dir / SUMMARY_FILE
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
+        tmp.replace(path)
+        return path
+
+
+def read_steps(out_dir: str | Path) -> list[dict[str, Any]]:
+    with (Path(out_dir) / STEPS_FILE).open(encoding="utf-8") as fh:
+        return [json.loads(line) for line in fh if line.strip()]
+
+
+def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any]:
+    """Timing and tracking figures of a run (first solve apart: it has no warm start)."""
+    times = [s.solve_time_s for s in steps]
+    later = times[1:]
+    ise = {name: 0.0 for name in output_names}
+    for s in steps:
+        for name, y, sp in zip(output_names, s.y, s.setpoint):
+            ise[name] += (y - sp) ** 2 * dt
+    nan = math.nan
+    return {
+        "n_steps": len(steps),
+        "n_failed": sum(1 for s in steps if s.status not in ("optimal", "acceptable")),
+        "solve_time_first_s": times[0] if times else nan,
+        "solve_time_avg_s": statistics.fmean(later) if later else nan,
+        "solve_time_median_s": statistics.median(later) if later else nan,
+        "solve_time_max_s": max(times) if times else nan,
+        "iterations_avg": statistics.fmean(s.iterations for s in steps) if steps else nan,
+        "ise": ise,
+    }

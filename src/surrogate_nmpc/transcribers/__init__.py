@@ -1,0 +1,1 @@
+"""Built-in transcribers: optimal control problem -> NLP."""
