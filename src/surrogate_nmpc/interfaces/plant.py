@@ -12,6 +12,15 @@ from ..physics.ops import ArrayOps, ops_for
 from .component import Component, ComponentConfig
 
 
+def setpoint_schedule(k: int, changes: list[tuple[int, float]], initial: float) -> float:
+    """Piecewise-constant setpoint: `initial`, then each (step, value) from that step on."""
+    value = initial
+    for step, new in sorted(changes):
+        if k >= step:
+            value = new
+    return value
+
+
 class PlantConfig(ComponentConfig):
     """NMPC settings every plant has; plants add their physical constants."""
 

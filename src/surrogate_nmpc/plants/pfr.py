@@ -10,26 +10,10 @@ from pydantic import Field
 from scipy.optimize import fsolve
 
 from ..errors import PlantSimulationError
-from ..interfaces.plant import Plant, PlantConfig
+from ..interfaces.plant import PlantConfig, setpoint_schedule
 from ..physics.ops import NUMPY_OPS
 from ..physics.pfr import IsothermalPFR, NonIsothermalPFR
-from .simulation import simulate_method_of_lines
-
-
-def setpoint_schedule(k: int, changes: list[tuple[int, float]], initial: float) -> float:
-    """Piecewise-constant setpoint: `initial`, then each (step, value) from that step on."""
-    value = initial
-    for step, new in sorted(changes):
-        if k >= step:
-            value = new
-    return value
-
-
-class MethodOfLinesPlant(Plant):
-    """A plant whose real process is its own spatial discretization integrated with RK45."""
-
-    def simulate(self, x, u):
-        return simulate_method_of_lines(self, x, u)
+from .simulation import MethodOfLinesPlant
 
 
 class B1Config(PlantConfig):

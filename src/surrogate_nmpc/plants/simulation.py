@@ -7,6 +7,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import root
 
 from ..errors import PlantSimulationError
+from ..interfaces.plant import Plant
 from ..physics.ops import NUMPY_OPS
 
 
@@ -38,3 +39,10 @@ def solve_backward_euler_step(plant, x: np.ndarray, u: np.ndarray, tol: float = 
     if not sol.success or not np.all(np.isfinite(sol.x)):
         raise PlantSimulationError(f"plant {plant.NAME}: the backward-Euler step did not converge: {sol.message}")
     return sol.x.reshape(shape)
+
+
+class MethodOfLinesPlant(Plant):
+    """A plant whose real process is its own spatial discretization integrated with RK45."""
+
+    def simulate(self, x, u):
+        return simulate_method_of_lines(self, x, u)

@@ -1,0 +1,33 @@
+# Set-up and the quick-start commands. Everything installs into .venv from nothing.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.install-stamp
+
+.PHONY: install run test test-fast bench clean
+
+$(STAMP): pyproject.toml constraints.txt plugins/cstr-cascade/pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[all,test]" -e plugins/cstr-cascade
+	touch $(STAMP)
+
+install: $(STAMP)
+
+## The main job: Benchmark 1 closed loop on the default combination (mechanistic, casadi-ipopt, direct).
+run: $(STAMP)
+	$(BIN)/surrogate-nmpc run b1 --out runs/b1
+
+## The whole test suite.
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+## Without the slow closed-loop runs.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_mechanistic.py
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

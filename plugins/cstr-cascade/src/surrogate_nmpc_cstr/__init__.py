@@ -1,0 +1,1 @@
+"""A cascade of stirred tanks as a surrogate_nmpc plant (third-party plugin example)."""

@@ -1,0 +1,46 @@
+"""`surrogate-nmpc run` end to end, as a user calls it."""
+
+import json
+import subprocess
+import sys
+
+from conftest import read_jsonl
+
+
+def run_cli(*argv):
+    return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True)
+
+
+def test_run_writes_records_and_prints_a_summary(tmp_path):
+    proc = run_cli("run", "b1", "--steps", "4", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    assert "average solve (after first)" in proc.stdout and "430 / 410" in proc.stdout
+    assert "closed loop" in proc.stderr  # the progress bar
+    steps = read_jsonl(tmp_path / "steps.jsonl")
+    assert [s["k"] for s in steps] == [0, 1, 2, 3]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["n_steps"] == 4 and summary["config"]["embedding"]["name"] == "mechanistic"
+
+
+def test_run_from_a_toml_file_with_cli_overrides(tmp_path):
+    cfg = tmp_path / "exp.toml"
+    cfg.write_text('steps = 10\n[plant]\nname = "b2"\n[plant.options]\ncontrol_horizon = 4\n')
+    out = tmp_path / "out"
+    proc = run_cli("run", "--config", str(cfg), "--steps", "2", "--out", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == "" and proc.stderr == ""
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_steps"] == 2
+    assert summary["config"]["plant"]["options"]["control_horizon"] == 4
+    assert summary["n_variables"] == 41 * 20 + 4 * 4
+
+
+def test_third_party_plant_runs_in_closed_loop(tmp_path):
+    """The plugin distribution in plugins/cstr-cascade, installed by the set-up, reaches its setpoints."""
+    proc = run_cli("run", "cstr-cascade", "--out", str(tmp_path), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    steps = read_jsonl(tmp_path / "steps.jsonl")
+    y = [s["y"][0] for s in steps]
+    assert abs(y[19] - 0.5) < 0.01 and abs(y[39] - 0.7) < 0.01
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["config"]["plant"]["origin"] == "surrogate-nmpc-cstr-cascade 0.1.0"
