@@ -2,8 +2,11 @@
 
 from ..hookspecs import hookimpl
 from .casadi_ipopt import CasadiIpoptBackend
+from .pynumero import PyNumeroBackend
+from .pyomo_cyipopt import PyomoCyipoptBackend
+from .pyomo_nl import PyomoNLBackend
 
 
 @hookimpl
 def surrogate_nmpc_register_backends():
-    return [CasadiIpoptBackend]
+    return [CasadiIpoptBackend, PyomoCyipoptBackend, PyomoNLBackend, PyNumeroBackend]

@@ -13,7 +13,7 @@ class MechanisticEmbedding(Embedding):
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         ops = builder.ops
         builder.add_step_equalities(
-            "model", lambda xn, xk, uk: plant.step_residual(xn, xk, uk, ops).ravel(), x_next, x, u
+            "pde_step", lambda xn, xk, uk: plant.step_residual(xn, xk, uk, ops).ravel(), x_next, x, u
         )
 
     def predict_step(self, plant, surrogate, x, u):

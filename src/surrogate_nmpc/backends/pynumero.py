@@ -1,0 +1,74 @@
+"""Pyomo's own cyipopt solver (PyNumero), which needs the compiled `pynumero_ASL` library.
+
+Where the library is missing this backend is listed as unavailable with the command that builds
+it; the `pyomo-cyipopt` backend solves the same models without it.
+"""
+
+from __future__ import annotations
+
+import time
+
+from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
+from ..interfaces.component import Availability, modules_available
+from .ipopt_options import IPOPT_STATUS, IpoptConfig
+from .pyomo_model import PyomoBuilder
+
+
+def asl_available() -> bool:
+    try:
+        from pyomo.contrib.pynumero.asl import AmplInterface
+    except ImportError:
+        return False
+    return bool(AmplInterface.available())
+
+
+class PyNumeroNLP(CompiledNLP):
+    def __init__(self, builder: PyomoBuilder, config: IpoptConfig):
+        import pyomo.environ as pyo
+
+        self.pyo, self.builder, self.config = pyo, builder, config
+        self.solver = pyo.SolverFactory("cyipopt")
+        for key, value in config.ipopt_options().items():
+            self.solver.config.options[key] = value
+        model = builder.model
+        self.n_variables = sum(1 for v in model.component_data_objects(pyo.Var, active=True) if not v.fixed)
+        self.n_constraints = sum(1 for _ in model.component_data_objects(pyo.Constraint, active=True))
+
+    def solve(self, parameters, initial):
+        self.builder.set_parameters(parameters)
+        self.builder.set_initial(initial)
+        start = time.perf_counter()
+        results = self.solver.solve(self.builder.model, load_solutions=True)
+        elapsed = time.perf_counter() - start
+        message = str(results.solver.message)
+        status = next((s for name, s in IPOPT_STATUS.items() if name.replace("_", " ").lower() in message.lower()),
+                      SolveStatus.OPTIMAL if str(results.solver.termination_condition) == "optimal" else SolveStatus.ERROR)
+        return SolveResult(status=status, values=self.builder.read_values(),
+                           objective=float(self.pyo.value(self.builder.model.objective)),
+                           iterations=int(getattr(results.solver, "iterations", -1) or -1),
+                           solve_time_s=elapsed, message=message)
+
+    def solver_info(self):
+        return {"solver": "ipopt (Pyomo cyipopt solver, PyNumero ASL)", "ipopt_options": self.config.ipopt_options()}
+
+
+class PyNumeroBackend(NLPBackend):
+    NAME = "pynumero"
+    DESCRIPTION = "Pyomo's own cyipopt solver through PyNumero (needs pynumero_ASL)"
+    Config = IpoptConfig
+    PROVIDES = frozenset({"algebraic-nlp", "pyomo", "grey-box"})
+
+    @classmethod
+    def available(cls) -> Availability:
+        base = modules_available("pyomo", "cyipopt", hint="pip install pyomo cyipopt-wheels")
+        if not base:
+            return base
+        if not asl_available():
+            return Availability(False, "needs the pynumero_ASL library: run `pyomo build-extensions` (downloads and compiles the ASL)")
+        return Availability(True)
+
+    def new_builder(self):
+        return PyomoBuilder()
+
+    def compile(self, builder):
+        return PyNumeroNLP(builder, self.config)

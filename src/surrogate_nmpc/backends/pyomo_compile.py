@@ -1,0 +1,247 @@
+"""A Pyomo model compiled into evaluators of f, ∇f, g, ∂g/∂w and ∇²L with fixed sparsity.
+
+Algebraic constraints and the objective go through `PyomoToCasadi` (exact SX derivatives);
+PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
+constraints c(in) = 0 and outputs out − h(in) = 0, with their Jacobians and, where the model
+provides them, Hessians. Sparsity patterns of grey boxes are taken from one evaluation at compile
+time and must not change (PyNumero assumes the same).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import SurrogateNMPCError
+from .pyomo_to_casadi import PyomoToCasadi
+
+
+def _grey_box_blocks(model):
+    try:
+        from pyomo.contrib.pynumero.interfaces.external_grey_box import ExternalGreyBoxBlock
+    except ImportError:  # pragma: no cover - pynumero ships with pyomo
+        return []
+    return list(model.component_data_objects(ExternalGreyBoxBlock, active=True, descend_into=True))
+
+
+@dataclass
+class _GreyBox:
+    block: object
+    model: object
+    inputs: np.ndarray  # w indices of the inputs
+    outputs: np.ndarray  # w indices of the outputs
+    row0: int  # first row of this block in g
+    n_eq: int
+    n_out: int
+    has_hessian: bool
+    jac_eq: tuple | None = None  # (rows, cols) in block-local input numbering
+    jac_out: tuple | None = None
+    hess_eq: tuple | None = None
+    hess_out: tuple | None = None
+
+
+class CompiledPyomoModel:
+    """Built once per controller; parameters (mutable Params, fixed Vars) are re-read at every solve."""
+
+    def __init__(self, model, first_variables=()):
+        import casadi as ca
+        import pyomo.environ as pyo
+        from pyomo.core.expr.visitor import identify_mutable_parameters, identify_variables
+
+        self.ca, self.model = ca, model
+        constraints = list(model.component_data_objects(pyo.Constraint, active=True, descend_into=True))
+        objectives = list(model.component_data_objects(pyo.Objective, active=True, descend_into=True))
+        if len(objectives) != 1:
+            raise SurrogateNMPCError(f"the Pyomo model needs exactly one active objective, it has {len(objectives)}")
+        grey_boxes = _grey_box_blocks(model)
+
+        # Decision variables: the builder's first (so results unpack by slices), then every other
+        # unfixed variable met in the model; fixed variables and mutable params are parameters.
+        variables, parameters, seen = [], [], set()
+
+        def collect(expr):
+            for v in identify_variables(expr, include_fixed=True):
+                if id(v) not in seen:
+                    seen.add(id(v))
+                    (parameters if v.fixed else variables).append(v)
+            for q in identify_mutable_parameters(expr):
+                if id(q) not in seen:
+                    seen.add(id(q))
+                    parameters.append(q)
+
+        for v in first_variables:
+            seen.add(id(v))
+            variables.append(v)
+        collect(objectives[0].expr)
+        for con in constraints:
+            collect(con.body)
+            for side in (con.lower, con.upper):
+                if side is not None:
+                    collect(side)
+        for gb in grey_boxes:
+            for v in [*gb.inputs.values(), *gb.outputs.values()]:
+                if id(v) not in seen:
+                    seen.add(id(v))
+                    variables.append(v)
+        self.variables, self.parameters = variables, parameters
+        self.n = len(variables)
+        index = {id(v): i for i, v in enumerate(variables)}
+
+        tr = PyomoToCasadi(variables, parameters)
+        sense = 1.0 if objectives[0].sense == pyo.minimize else -1.0
+        f = sense * tr.translate(objectives[0].expr, objectives[0].name)
+        rows, lbg, ubg = [], [], []
+        for con in constraints:
+            body = tr.translate(con.body, con.name)
+            sides = [None if s is None else tr.translate(s, con.name) for s in (con.lower, con.upper)]
+            constant = [s is None or s.is_constant() for s in sides]
+            if all(constant):
+                rows.append(body)
+                lbg.append(-np.inf if sides[0] is None else float(sides[0]))
+                ubg.append(np.inf if sides[1] is None else float(sides[1]))
+            elif con.equality:
+                rows.append(body - sides[0])
+                lbg.append(0.0)
+                ubg.append(0.0)
+            else:
+                for side, is_lower in ((sides[0], True), (sides[1], False)):
+                    if side is not None:
+                        rows.append(body - side)
+                        lbg.append(0.0 if is_lower else -np.inf)
+                        ubg.append(np.inf if is_lower else 0.0)
+        self.n_algebraic = len(rows)
+        g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+        w, p = tr.w, tr.p
+        sigma = ca.SX.sym("sigma")
+        lam = ca.SX.sym("lam", self.n_algebraic)
+        jac = ca.jacobian(g, w)
+        hess = ca.tril(ca.hessian(sigma * f + ca.dot(lam, g), w)[0])
+        self._f = ca.Function("f", [w, p], [f])
+        self._grad = ca.Function("grad_f", [w, p], [ca.gradient(f, w)])
+        self._g = ca.Function("g", [w, p], [g])
+        self._jac = ca.Function("jac_g", [w, p], [jac])
+        self._hess = ca.Function("hess_l", [w, p, sigma, lam], [hess])
+        jr, jc = jac.sparsity().get_triplet()
+        hr, hc = hess.sparsity().get_triplet()
+
+        # Grey boxes: rows after the algebraic ones.
+        self.grey_boxes: list[_GreyBox] = []
+        row = self.n_algebraic
+        for block in grey_boxes:
+            ext = block.get_external_model()
+            if ext.has_objective():
+                raise SurrogateNMPCError(f"grey box {block.name}: grey-box objectives are not supported")
+            gb = _GreyBox(
+                block=block, model=ext,
+                inputs=np.array([index[id(v)] for v in block.inputs.values()], dtype=int),
+                outputs=np.array([index[id(v)] for v in block.outputs.values()], dtype=int),
+                row0=row, n_eq=ext.n_equality_constraints(), n_out=ext.n_outputs(),
+                has_hessian=(ext.n_equality_constraints() == 0 or hasattr(ext, "evaluate_hessian_equality_constraints"))
+                and (ext.n_outputs() == 0 or hasattr(ext, "evaluate_hessian_outputs")),
+            )
+            self._structure_of(gb)
+            row += gb.n_eq + gb.n_out
+            lbg += [0.0] * (gb.n_eq + gb.n_out)
+            ubg += [0.0] * (gb.n_eq + gb.n_out)
+            self.grey_boxes.append(gb)
+        self.m = row
+        self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        self.exact_hessian = all(gb.has_hessian for gb in self.grey_boxes)
+
+        jac_rows, jac_cols = [np.asarray(jr, dtype=int)], [np.asarray(jc, dtype=int)]
+        hess_rows, hess_cols = [np.asarray(hr, dtype=int)], [np.asarray(hc, dtype=int)]
+        for gb in self.grey_boxes:
+            if gb.n_eq:
+                jac_rows.append(gb.row0 + gb.jac_eq[0])
+                jac_cols.append(gb.inputs[gb.jac_eq[1]])
+            if gb.n_out:
+                out_rows = gb.row0 + gb.n_eq + np.arange(gb.n_out)
+                jac_rows += [out_rows, gb.row0 + gb.n_eq + gb.jac_out[0]]
+                jac_cols += [gb.outputs, gb.inputs[gb.jac_out[1]]]
+            if gb.has_hessian:
+                for pattern in (gb.hess_eq, gb.hess_out):
+                    if pattern is not None:
+                        r, c = gb.inputs[pattern[0]], gb.inputs[pattern[1]]
+                        hess_rows.append(np.maximum(r, c))
+                        hess_cols.append(np.minimum(r, c))
+        self.jacobian_structure = (np.concatenate(jac_rows), np.concatenate(jac_cols))
+        self.hessian_structure = (np.concatenate(hess_rows), np.concatenate(hess_cols))
+        self.lbx = np.array([-np.inf if v.lb is None else v.lb for v in variables], dtype=float)
+        self.ubx = np.array([np.inf if v.ub is None else v.ub for v in variables], dtype=float)
+
+    # ---- grey boxes -----------------------------------------------------------------------
+    def _structure_of(self, gb: _GreyBox) -> None:
+        gb.model.set_input_values(np.array([v.value if v.value is not None else 0.0 for v in gb.block.inputs.values()], dtype=float))
+        if gb.n_eq:
+            j = gb.model.evaluate_jacobian_equality_constraints().tocoo()
+            gb.jac_eq = (j.row.astype(int), j.col.astype(int))
+        if gb.n_out:
+            j = gb.model.evaluate_jacobian_outputs().tocoo()
+            gb.jac_out = (j.row.astype(int), j.col.astype(int))
+        if gb.has_hessian:
+            if gb.n_eq:
+                gb.model.set_equality_constraint_multipliers(np.zeros(gb.n_eq))
+                h = gb.model.evaluate_hessian_equality_constraints().tocoo()
+                gb.hess_eq = (h.row.astype(int), h.col.astype(int))
+            if gb.n_out:
+                gb.model.set_output_constraint_multipliers(np.zeros(gb.n_out))
+                h = gb.model.evaluate_hessian_outputs().tocoo()
+                gb.hess_out = (h.row.astype(int), h.col.astype(int))
+
+    @staticmethod
+    def _values_in(matrix, pattern, name):
+        coo = matrix.tocoo()
+        if coo.nnz != len(pattern[0]) or not (np.array_equal(coo.row, pattern[0]) and np.array_equal(coo.col, pattern[1])):
+            raise SurrogateNMPCError(f"grey box {name}: the sparsity pattern changed between evaluations")
+        return coo.data
+
+    # ---- evaluation -----------------------------------------------------------------------
+    def parameter_values(self) -> np.ndarray:
+        from pyomo.core.expr.numvalue import value
+
+        return np.array([value(q) for q in self.parameters], dtype=float)
+
+    def objective(self, w, p):
+        return float(self._f(w, p))
+
+    def gradient(self, w, p):
+        return np.asarray(self._grad(w, p)).ravel()
+
+    def constraints(self, w, p):
+        parts = [np.asarray(self._g(w, p)).ravel()]
+        for gb in self.grey_boxes:
+            gb.model.set_input_values(w[gb.inputs])
+            if gb.n_eq:
+                parts.append(np.asarray(gb.model.evaluate_equality_constraints(), dtype=float))
+            if gb.n_out:
+                parts.append(w[gb.outputs] - np.asarray(gb.model.evaluate_outputs(), dtype=float))
+        return np.concatenate(parts)
+
+    def jacobian(self, w, p):
+        parts = [np.asarray(self._jac(w, p).nonzeros(), dtype=float)]
+        for gb in self.grey_boxes:
+            gb.model.set_input_values(w[gb.inputs])
+            if gb.n_eq:
+                parts.append(self._values_in(gb.model.evaluate_jacobian_equality_constraints(), gb.jac_eq, gb.block.name))
+            if gb.n_out:
+                parts += [np.ones(gb.n_out), -self._values_in(gb.model.evaluate_jacobian_outputs(), gb.jac_out, gb.block.name)]
+        return np.concatenate(parts)
+
+    def hessian(self, w, p, lagrange, obj_factor):
+        parts = [np.asarray(self._hess(w, p, obj_factor, lagrange[: self.n_algebraic]).nonzeros(), dtype=float)]
+        for gb in self.grey_boxes:
+            gb.model.set_input_values(w[gb.inputs])
+            if gb.n_eq:
+                gb.model.set_equality_constraint_multipliers(lagrange[gb.row0 : gb.row0 + gb.n_eq])
+                parts.append(self._values_in(gb.model.evaluate_hessian_equality_constraints(), gb.hess_eq, gb.block.name))
+            if gb.n_out:
+                start = gb.row0 + gb.n_eq
+                gb.model.set_output_constraint_multipliers(lagrange[start : start + gb.n_out])
+                parts.append(-self._values_in(gb.model.evaluate_hessian_outputs(), gb.hess_out, gb.block.name))
+        return np.concatenate(parts)
+
+    def load_values(self, w) -> None:
+        """Write a solution back into the Pyomo variables (for users who inspect the model)."""
+        for v, value in zip(self.variables, w):
+            v.set_value(float(value), skip_validation=True)

@@ -1,0 +1,146 @@
+"""Pyomo models solved by the real Ipopt (cyipopt) with exact derivatives and no ASL.
+
+The model is compiled once (`CompiledPyomoModel`); every solve re-reads the mutable parameters,
+starts from the given point and calls Ipopt through cyipopt's problem interface.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from pydantic import Field
+
+from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
+from ..interfaces.component import Availability, modules_available
+from .ipopt_options import IPOPT_RETURN_CODES, IPOPT_STATUS, IpoptConfig
+from .pyomo_model import PyomoBuilder
+
+
+class CyipoptConfig(IpoptConfig):
+    warm_start_multipliers: bool = Field(
+        False, description="also pass the previous step's multipliers (with Ipopt's warm_start_init_point)"
+    )
+
+
+class _IpoptProblem:
+    """cyipopt's callback interface over a compiled model at fixed parameter values."""
+
+    def __init__(self, compiled, p):
+        self.c, self.p = compiled, p
+        self.iterations = 0
+
+    def objective(self, w):
+        return self.c.objective(w, self.p)
+
+    def gradient(self, w):
+        return self.c.gradient(w, self.p)
+
+    def constraints(self, w):
+        return self.c.constraints(w, self.p)
+
+    def jacobian(self, w):
+        return self.c.jacobian(w, self.p)
+
+    def jacobianstructure(self):
+        return self.c.jacobian_structure
+
+    def hessian(self, w, lagrange, obj_factor):
+        return self.c.hessian(w, self.p, np.asarray(lagrange), obj_factor)
+
+    def hessianstructure(self):
+        return self.c.hessian_structure
+
+    def intermediate(self, alg_mod, iter_count, *args):
+        self.iterations = iter_count
+        return True
+
+
+class CyipoptNLP(CompiledNLP):
+    def __init__(self, builder: PyomoBuilder, config: CyipoptConfig):
+        from .pyomo_compile import CompiledPyomoModel
+
+        self.builder, self.config = builder, config
+        self.compiled = CompiledPyomoModel(builder.model, builder.builder_variable_data())
+        self.n_variables, self.n_constraints = self.compiled.n, self.compiled.m
+        self.slices, offset = {}, 0
+        for name, (_, shape) in builder.variables.items():
+            size = int(np.prod(shape))
+            self.slices[name] = (slice(offset, offset + size), shape)
+            offset += size
+        self.last = np.array([0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float)
+        self.multipliers = None
+        self._callbacks, self._problem = self._make_problem()
+
+    def _make_problem(self):
+        """One cyipopt problem for the controller's lifetime; each solve only changes `p` and the start."""
+        import cyipopt
+
+        c = self.compiled
+        callbacks = _IpoptProblem(c, c.parameter_values())
+        problem = cyipopt.Problem(n=c.n, m=c.m, problem_obj=callbacks, lb=c.lbx, ub=c.ubx, cl=c.lbg, cu=c.ubg)
+        for key, value in self._options().items():
+            problem.add_option(key, value)
+        return callbacks, problem
+
+    def _options(self):
+        opts = dict(self.config.ipopt_options())
+        if not self.compiled.exact_hessian:
+            opts.setdefault("hessian_approximation", "limited-memory")
+        return opts
+
+    def solve(self, parameters, initial):
+        self.builder.set_parameters(parameters)
+        c = self.compiled
+        w0 = self.last.copy()
+        for name, (sl, shape) in self.slices.items():
+            if name in initial:
+                w0[sl] = np.broadcast_to(np.asarray(initial[name], dtype=float), shape).ravel()
+        w0 = np.clip(w0, c.lbx, c.ubx)
+        callbacks, problem = self._callbacks, self._problem
+        callbacks.p, callbacks.iterations = c.parameter_values(), 0
+        kwargs = {}
+        if self.config.warm_start_multipliers and self.multipliers is not None:
+            problem.add_option("warm_start_init_point", "yes")
+            kwargs = dict(zip(("lagrange", "zl", "zu"), self.multipliers))
+        start = time.perf_counter()
+        w, info = problem.solve(w0, **kwargs)
+        elapsed = time.perf_counter() - start
+        status_name = IPOPT_RETURN_CODES.get(int(info["status"]), str(info["status_msg"]))
+        status = IPOPT_STATUS.get(status_name, SolveStatus.ERROR)
+        if status.success:
+            self.last = np.asarray(w, dtype=float)
+            self.multipliers = (info["mult_g"], info["mult_x_L"], info["mult_x_U"])
+        values = {name: np.asarray(w[sl]).reshape(shape) for name, (sl, shape) in self.slices.items()}
+        return SolveResult(
+            status=status, values=values, objective=float(info["obj_val"]), iterations=callbacks.iterations,
+            solve_time_s=elapsed, message=status_name,
+        )
+
+    def solver_info(self):
+        import cyipopt
+
+        return {
+            "solver": "ipopt (cyipopt, Pyomo compiled to CasADi, no ASL)",
+            "ipopt_version": ".".join(map(str, cyipopt.IPOPT_VERSION)),
+            "cyipopt_version": cyipopt.__version__,
+            "ipopt_options": self._options(),
+            "exact_hessian": self.compiled.exact_hessian,
+        }
+
+
+class PyomoCyipoptBackend(NLPBackend):
+    NAME = "pyomo-cyipopt"
+    DESCRIPTION = "Pyomo model compiled to CasADi for exact derivatives (no ASL), solved by cyipopt's Ipopt; grey boxes supported"
+    Config = CyipoptConfig
+    PROVIDES = frozenset({"algebraic-nlp", "pyomo", "grey-box"})
+
+    @classmethod
+    def available(cls) -> Availability:
+        return modules_available("pyomo", "casadi", "cyipopt", hint="pip install pyomo casadi cyipopt-wheels")
+
+    def new_builder(self):
+        return PyomoBuilder()
+
+    def compile(self, builder):
+        return CyipoptNLP(builder, self.config)

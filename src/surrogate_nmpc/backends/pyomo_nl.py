@@ -1,0 +1,126 @@
+"""Pyomo's standard solver path: write an .nl file, run an AMPL-protocol solver, read the .sol back.
+
+`ipopt` is used where an executable is on PATH; otherwise `ripopt` (an interior-point solver in
+Rust shipped by the `pyomo-ripopt` wheel). The chosen solver and its version go into the summary.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from ..errors import UnavailablePluginError
+from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
+from ..interfaces.component import Availability, modules_available
+from .ipopt_options import IpoptConfig
+from .pyomo_model import PyomoBuilder
+
+#: options ripopt does not understand (it warns and ignores them); not passed to it
+_RIPOPT_UNKNOWN = {"acceptable_tol", "linear_solver", "sb"}
+_ITERATIONS = (re.compile(r"Number of Iterations\.*:\s*(\d+)"), re.compile(r"^iterations:\s*(\d+)", re.M))
+
+
+class PyomoNLConfig(IpoptConfig):
+    solver: Literal["auto", "ipopt", "ripopt"] = Field(
+        "auto", description="auto: ipopt if an executable is on PATH, else ripopt"
+    )
+
+
+def _ripopt_available() -> bool:
+    return modules_available("pyomo_ripopt").ok
+
+
+def resolve_solver(name: str) -> str:
+    if name == "auto":
+        if shutil.which("ipopt"):
+            return "ipopt"
+        if _ripopt_available():
+            return "ripopt"
+        raise UnavailablePluginError("backend 'pyomo-nl': no nl-file solver found: install ipopt on PATH or `pip install pyomo-ripopt`")
+    if name == "ipopt" and not shutil.which("ipopt"):
+        raise UnavailablePluginError("backend 'pyomo-nl': solver 'ipopt' requested but no ipopt executable is on PATH")
+    if name == "ripopt" and not _ripopt_available():
+        raise UnavailablePluginError("backend 'pyomo-nl': solver 'ripopt' requested but pyomo-ripopt is not installed")
+    return name
+
+
+class PyomoNLNLP(CompiledNLP):
+    def __init__(self, builder: PyomoBuilder, config: PyomoNLConfig):
+        import pyomo.environ as pyo
+
+        self.pyo, self.builder, self.config = pyo, builder, config
+        self.solver_name = resolve_solver(config.solver)
+        if self.solver_name == "ripopt":
+            import pyomo_ripopt  # noqa: F401  (registers 'ripopt' with SolverFactory)
+        self.solver = pyo.SolverFactory(self.solver_name)
+        self.options = {k: v for k, v in config.ipopt_options().items()
+                        if not (self.solver_name == "ripopt" and k in _RIPOPT_UNKNOWN)}
+        for key, value in self.options.items():
+            self.solver.options[key] = value
+        model = builder.model
+        self.n_variables = sum(1 for v in model.component_data_objects(pyo.Var, active=True) if not v.fixed)
+        self.n_constraints = sum(1 for _ in model.component_data_objects(pyo.Constraint, active=True))
+        self._log_dir = Path(tempfile.mkdtemp(prefix="surrogate-nmpc-nl-"))
+
+    def solve(self, parameters, initial):
+        pyo = self.pyo
+        self.builder.set_parameters(parameters)
+        self.builder.set_initial(initial)
+        log = self._log_dir / "solver.log"
+        start = time.perf_counter()
+        results = self.solver.solve(self.builder.model, load_solutions=False, logfile=str(log), symbolic_solver_labels=False)
+        elapsed = time.perf_counter() - start
+        tc = results.solver.termination_condition
+        status = {
+            pyo.TerminationCondition.optimal: SolveStatus.OPTIMAL,
+            pyo.TerminationCondition.locallyOptimal: SolveStatus.OPTIMAL,
+            pyo.TerminationCondition.maxIterations: SolveStatus.MAX_ITERATIONS,
+            pyo.TerminationCondition.maxTimeLimit: SolveStatus.TIME_LIMIT,
+            pyo.TerminationCondition.infeasible: SolveStatus.INFEASIBLE,
+        }.get(tc, SolveStatus.ERROR)
+        if len(results.solution) > 0:
+            self.builder.model.solutions.load_from(results)
+        text = log.read_text(errors="replace") if log.exists() else ""
+        iterations = next((int(m.group(1)) for rx in _ITERATIONS for m in [rx.search(text)] if m), -1)
+        values = self.builder.read_values()
+        objective = float(pyo.value(self.builder.model.objective)) if status.success else float("nan")
+        return SolveResult(status=status, values=values, objective=objective, iterations=iterations,
+                           solve_time_s=elapsed, message=str(results.solver.message or tc))
+
+    def solver_info(self):
+        version = self.solver.version()
+        return {
+            "solver": f"{self.solver_name} (Pyomo nl-file interface)",
+            "solver_version": ".".join(map(str, version)) if version else "unknown",
+            "ipopt_options": self.options,
+            "note": "timing includes writing the .nl file and reading the .sol file" ,
+        }
+
+
+class PyomoNLBackend(NLPBackend):
+    NAME = "pyomo-nl"
+    DESCRIPTION = "Pyomo's SolverFactory nl-file path: ipopt executable if present, else ripopt (pyomo-ripopt)"
+    Config = PyomoNLConfig
+    PROVIDES = frozenset({"algebraic-nlp", "pyomo"})
+
+    @classmethod
+    def available(cls) -> Availability:
+        base = modules_available("pyomo", hint="pip install pyomo")
+        if not base:
+            return base
+        if shutil.which("ipopt") or _ripopt_available():
+            return Availability(True)
+        return Availability(False, "needs an nl-file solver: an ipopt executable on PATH, or `pip install pyomo-ripopt`")
+
+    def new_builder(self):
+        return PyomoBuilder()
+
+    def compile(self, builder):
+        return PyomoNLNLP(builder, self.config)

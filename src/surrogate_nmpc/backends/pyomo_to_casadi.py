@@ -1,0 +1,133 @@
+"""Pyomo expression trees compiled into CasADi SX, for exact sparse derivatives without the ASL.
+
+PyNumero's `PyomoNLP` and Pyomo's own `cyipopt` solver need the compiled `pynumero_ASL` library,
+which many machines lack. Translating the model's expressions into CasADi gives the same exact
+first and second derivatives (CasADi's AD on the expression graph) with sparsity patterns.
+
+Leaves: unfixed variables become entries of the decision vector `w`; mutable parameters and fixed
+variables become entries of the parameter vector `p` (their values are read at every solve, so
+the model is compiled once); immutable parameters and constants become numbers. Named
+`Expression`s are translated once and shared, so reduced-space formulations stay linear in size.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ..errors import SurrogateNMPCError
+
+
+class UnsupportedExpressionError(SurrogateNMPCError):
+    """A Pyomo expression node the translator cannot express in CasADi."""
+
+
+def _unary_functions(ca):
+    return {
+        "exp": ca.exp, "log": ca.log, "log10": ca.log10, "sqrt": ca.sqrt,
+        "sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "asin": ca.asin, "acos": ca.acos, "atan": ca.atan,
+        "sinh": ca.sinh, "cosh": ca.cosh, "tanh": ca.tanh,
+        "asinh": ca.asinh, "acosh": ca.acosh, "atanh": ca.atanh, "abs": ca.fabs,
+    }
+
+
+class PyomoToCasadi:
+    """Translates expressions of one model; keeps the symbol tables shared across expressions."""
+
+    def __init__(self, variables, parameters):
+        """`variables` and `parameters`: ordered lists of Pyomo data objects (w and p entries)."""
+        import casadi as ca
+        from pyomo.core.expr import numeric_expr as ne
+        from pyomo.core.expr.numvalue import native_numeric_types, value
+
+        self.ca, self.ne, self.value = ca, ne, value
+        self.native = native_numeric_types
+        self.w = ca.SX.sym("w", len(variables))
+        self.p = ca.SX.sym("p", len(parameters))
+        w_entries, p_entries = ca.vertsplit(self.w), ca.vertsplit(self.p)
+        self.leaves: dict[int, Any] = {id(v): s for v, s in zip(variables, w_entries)}
+        self.leaves.update({id(q): s for q, s in zip(parameters, p_entries)})
+        self.named: dict[int, Any] = {}
+        self.unary = _unary_functions(ca)
+        self._visitor = self._make_visitor()
+
+    def _leaf(self, obj, where: str):
+        symbol = self.leaves.get(id(obj))
+        if symbol is not None:
+            return symbol
+        if obj.is_variable_type():
+            raise UnsupportedExpressionError(
+                f"{where}: variable {obj.name} is neither a decision variable nor fixed (is it on a deactivated block?)"
+            )
+        if obj.is_parameter_type() and getattr(obj.parent_component(), "mutable", False):
+            raise UnsupportedExpressionError(f"{where}: mutable parameter {obj.name} was not registered")
+        return float(self.value(obj))
+
+    def _make_visitor(self):
+        from pyomo.core.expr.visitor import StreamBasedExpressionVisitor
+
+        translator = self
+
+        class Visitor(StreamBasedExpressionVisitor):
+            where = ""
+
+            def initializeWalker(self, expr):
+                if type(expr) in translator.native:
+                    return False, float(expr)
+                if not expr.is_expression_type():
+                    return False, translator._leaf(expr, self.where)
+                if expr.is_named_expression_type() and id(expr) in translator.named:
+                    return False, translator.named[id(expr)]
+                return True, None
+
+            def beforeChild(self, node, child, child_idx):
+                if type(child) in translator.native:
+                    return False, float(child)
+                if not child.is_expression_type():
+                    return False, translator._leaf(child, self.where)
+                if child.is_named_expression_type() and id(child) in translator.named:
+                    return False, translator.named[id(child)]
+                return True, None
+
+            def exitNode(self, node, data):
+                result = translator._combine(node, data, self.where)
+                if node.is_named_expression_type():
+                    translator.named[id(node)] = result
+                return result
+
+        return Visitor()
+
+    def _combine(self, node, args, where):
+        ne, ca = self.ne, self.ca
+        if node.is_named_expression_type():
+            return args[0]
+        if isinstance(node, ne.SumExpression):  # includes LinearExpression and NPV sums
+            total = args[0] if args else 0.0
+            for a in args[1:]:
+                total = total + a
+            return total
+        if isinstance(node, ne.NegationExpression):
+            return -args[0]
+        if isinstance(node, ne.ProductExpression):  # includes MonomialTermExpression
+            return args[0] * args[1]
+        if isinstance(node, ne.DivisionExpression):
+            return args[0] / args[1]
+        if isinstance(node, ne.PowExpression):
+            return args[0] ** args[1]
+        if isinstance(node, ne.UnaryFunctionExpression):  # includes AbsExpression
+            fn = self.unary.get(node.getname())
+            if fn is None:
+                raise UnsupportedExpressionError(
+                    f"{where}: cannot translate Pyomo expression node UnaryFunctionExpression ({node.getname()}) to CasADi"
+                )
+            return fn(args[0])
+        if isinstance(node, ne.MaxExpression):
+            return ca.mmax(ca.vertcat(*args))
+        if isinstance(node, ne.MinExpression):
+            return ca.mmin(ca.vertcat(*args))
+        raise UnsupportedExpressionError(f"{where}: cannot translate Pyomo expression node {type(node).__name__} to CasADi")
+
+    def translate(self, expr, where: str = "expression"):
+        """The CasADi SX of one Pyomo expression; `where` names the component in errors."""
+        self._visitor.where = where
+        result = self._visitor.walk_expression(expr)
+        return self.ca.SX(result) if isinstance(result, float) else result

@@ -1,0 +1,91 @@
+"""Every algebraic backend solves the same mechanistic NMPC to the same closed loop."""
+
+import numpy as np
+import pytest
+
+from conftest import read_jsonl, steps_array
+from surrogate_nmpc import build
+
+#: (backend, transcriber) pairs of the agreement matrix; the meta-test below keeps it complete
+MATRIX = [
+    ("casadi-ipopt", "direct"),
+    ("pyomo-cyipopt", "direct"),
+    ("pyomo-nl", "direct"),
+    ("pynumero", "direct"),
+]
+REFERENCE = ("casadi-ipopt", "direct")
+
+
+def test_every_registered_algebraic_backend_is_in_the_matrix(registry):
+    algebraic = {n for n in registry.names("backend") if "algebraic-nlp" in registry.get("backend", n).cls.PROVIDES}
+    assert algebraic == {b for b, _ in MATRIX}
+
+
+def _run(registry, plant, backend, transcriber, steps, out):
+    entry = registry.get("backend", backend)
+    availability = entry.availability()
+    if not availability:
+        pytest.skip(f"{backend}: {availability.reason}")
+    build({"plant": plant, "backend": backend, "transcriber": transcriber, "steps": steps}, registry).run(out)
+    return read_jsonl(out / "steps.jsonl")
+
+
+def _assert_same_closed_loop(plant_name, steps, reference, registry):
+    from surrogate_nmpc.plugins import load_registry
+
+    plant = registry.get("plant", plant_name).cls()
+    u_lo, u_hi = plant.input_bounds()
+    x_lo, x_hi = plant.state_bounds()
+    y_range = np.array([x_hi[f, v] - x_lo[f, v] for f, v in plant.OUTPUT_NODES])
+    assert all(s["status"] in ("optimal", "acceptable") for s in steps)
+    assert len(steps) == len(reference)
+    du = np.abs(steps_array(steps, "u") - steps_array(reference, "u")) / (u_hi - u_lo)
+    dy = np.abs(steps_array(steps, "y") - steps_array(reference, "y")) / y_range
+    assert du.max() < 1e-4 and dy.max() < 1e-4, (du.max(), dy.max())
+
+
+@pytest.fixture(scope="module")
+def references(tmp_path_factory, registry):
+    cache = {}
+
+    def get(plant, steps):
+        if (plant, steps) not in cache:
+            cache[plant, steps] = _run(registry, plant, *REFERENCE, steps, tmp_path_factory.mktemp(f"ref-{plant}"))
+        return cache[plant, steps]
+
+    return get
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, transcriber", [m for m in MATRIX if m != REFERENCE])
+def test_benchmark_1_closed_loops_agree(backend, transcriber, registry, references, tmp_path):
+    steps = _run(registry, "b1", backend, transcriber, 100, tmp_path)
+    _assert_same_closed_loop("b1", steps, references("b1", 100), registry)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend, transcriber", [m for m in MATRIX if m != REFERENCE])
+def test_benchmark_2_closed_loops_agree(backend, transcriber, registry, references, tmp_path):
+    steps = _run(registry, "b2", backend, transcriber, 60, tmp_path)
+    _assert_same_closed_loop("b2", steps, references("b2", 60), registry)
+
+
+def test_pynumero_reports_why_it_is_unavailable(registry):
+    from surrogate_nmpc.backends.pynumero import asl_available
+
+    availability = registry.get("backend", "pynumero").availability()
+    if asl_available():
+        assert availability.ok
+    else:
+        assert not availability and "pyomo build-extensions" in availability.reason
+
+
+def test_backends_record_solver_version_and_options(registry, tmp_path):
+    for backend in ("casadi-ipopt", "pyomo-cyipopt", "pyomo-nl"):
+        if not registry.get("backend", backend).availability():
+            continue
+        loop = build({"plant": "b1", "backend": {"name": backend, "options": {"tol": 1e-7}}, "steps": 1}, registry)
+        summary = loop.run(tmp_path / backend)
+        info = summary["solver"]
+        assert info["ipopt_options"]["tol"] == 1e-7 and info["ipopt_options"]["max_iter"] == 3000
+        assert any(k.endswith("version") for k in info), info
