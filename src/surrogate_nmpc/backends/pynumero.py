@@ -6,7 +6,10 @@ it; the `pyomo-cyipopt` backend solves the same models without it.
 
 from __future__ import annotations
 
+import ctypes.util
+import os
 import time
+from pathlib import Path
 
 from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
 from ..interfaces.component import Availability, modules_available
@@ -15,11 +18,12 @@ from .pyomo_model import PyomoBuilder
 
 
 def asl_available() -> bool:
-    try:
-        from pyomo.contrib.pynumero.asl import AmplInterface
-    except ImportError:
-        return False
-    return bool(AmplInterface.available())
+    """Look for the library where Pyomo's `build-extensions` puts it, without importing Pyomo."""
+    config_dir = Path(os.environ.get("PYOMO_CONFIG_DIR", Path.home() / ".pyomo"))
+    names = ("libpynumero_ASL.so", "libpynumero_ASL.dylib", "pynumero_ASL.dll")
+    if any((config_dir / sub / name).exists() for sub in ("lib", "bin") for name in names):
+        return True
+    return ctypes.util.find_library("pynumero_ASL") is not None
 
 
 class PyNumeroNLP(CompiledNLP):
