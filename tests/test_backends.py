@@ -12,13 +12,17 @@ MATRIX = [
     ("pyomo-cyipopt", "direct"),
     ("pyomo-nl", "direct"),
     ("pynumero", "direct"),
+    ("pyomo-cyipopt", "direct-dae"),
+    ("pyomo-nl", "direct-dae"),
 ]
 REFERENCE = ("casadi-ipopt", "direct")
 
 
-def test_every_registered_algebraic_backend_is_in_the_matrix(registry):
+def test_every_registered_algebraic_backend_and_transcriber_is_in_the_matrix(registry):
     algebraic = {n for n in registry.names("backend") if "algebraic-nlp" in registry.get("backend", n).cls.PROVIDES}
+    transcribers = {n for n in registry.names("transcriber") if "algebraic-nlp" in registry.get("transcriber", n).cls.REQUIRES}
     assert algebraic == {b for b, _ in MATRIX}
+    assert transcribers == {t for _, t in MATRIX}
 
 
 def _run(registry, plant, backend, transcriber, steps, out):

@@ -14,6 +14,7 @@ from pathlib import Path
 from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
 from ..interfaces.component import Availability, modules_available
 from .ipopt_options import IPOPT_STATUS, IpoptConfig
+from .pyomo_compile import ModelContents
 from .pyomo_model import PyomoBuilder
 
 
@@ -34,9 +35,8 @@ class PyNumeroNLP(CompiledNLP):
         self.solver = pyo.SolverFactory("cyipopt")
         for key, value in config.ipopt_options().items():
             self.solver.config.options[key] = value
-        model = builder.model
-        self.n_variables = sum(1 for v in model.component_data_objects(pyo.Var, active=True) if not v.fixed)
-        self.n_constraints = sum(1 for _ in model.component_data_objects(pyo.Constraint, active=True))
+        contents = ModelContents(builder.model, builder.builder_variable_data())
+        self.n_variables, self.n_constraints = len(contents.variables), contents.n_rows
 
     def solve(self, parameters, initial):
         self.builder.set_parameters(parameters)

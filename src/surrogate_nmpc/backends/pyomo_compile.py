@@ -25,6 +25,54 @@ def _grey_box_blocks(model):
     return list(model.component_data_objects(ExternalGreyBoxBlock, active=True, descend_into=True))
 
 
+class ModelContents:
+    """What an NLP made from a Pyomo model consists of: active constraints, the objective, grey boxes,
+    the unfixed variables they use (`first_variables` first, in order) and their parameters
+    (mutable Params and fixed Vars). Variables no active component uses are not part of it."""
+
+    def __init__(self, model, first_variables=()):
+        import pyomo.environ as pyo
+        from pyomo.core.expr.visitor import identify_mutable_parameters, identify_variables
+
+        self.constraints = list(model.component_data_objects(pyo.Constraint, active=True, descend_into=True))
+        objectives = list(model.component_data_objects(pyo.Objective, active=True, descend_into=True))
+        if len(objectives) != 1:
+            raise SurrogateNMPCError(f"the Pyomo model needs exactly one active objective, it has {len(objectives)}")
+        self.objective = objectives[0]
+        self.grey_boxes = _grey_box_blocks(model)
+        variables, parameters, seen = [], [], set()
+
+        def add(v, target):
+            if id(v) not in seen:
+                seen.add(id(v))
+                target.append(v)
+
+        def collect(expr):
+            for v in identify_variables(expr, include_fixed=True):
+                add(v, parameters if v.fixed else variables)
+            for q in identify_mutable_parameters(expr):
+                add(q, parameters)
+
+        for v in first_variables:
+            add(v, variables)
+        collect(self.objective.expr)
+        for con in self.constraints:
+            collect(con.body)
+            for side in (con.lower, con.upper):
+                if side is not None:
+                    collect(side)
+        for gb in self.grey_boxes:
+            for v in [*gb.inputs.values(), *gb.outputs.values()]:
+                add(v, variables)
+        self.variables, self.parameters = variables, parameters
+
+    @property
+    def n_rows(self) -> int:
+        """Constraint rows as the solver sees them (grey boxes: equalities plus outputs)."""
+        gb_rows = sum(b.get_external_model().n_equality_constraints() + b.get_external_model().n_outputs() for b in self.grey_boxes)
+        return len(self.constraints) + gb_rows
+
+
 @dataclass
 class _GreyBox:
     block: object
@@ -47,52 +95,19 @@ class CompiledPyomoModel:
     def __init__(self, model, first_variables=()):
         import casadi as ca
         import pyomo.environ as pyo
-        from pyomo.core.expr.visitor import identify_mutable_parameters, identify_variables
 
         self.ca, self.model = ca, model
-        constraints = list(model.component_data_objects(pyo.Constraint, active=True, descend_into=True))
-        objectives = list(model.component_data_objects(pyo.Objective, active=True, descend_into=True))
-        if len(objectives) != 1:
-            raise SurrogateNMPCError(f"the Pyomo model needs exactly one active objective, it has {len(objectives)}")
-        grey_boxes = _grey_box_blocks(model)
-
-        # Decision variables: the builder's first (so results unpack by slices), then every other
-        # unfixed variable met in the model; fixed variables and mutable params are parameters.
-        variables, parameters, seen = [], [], set()
-
-        def collect(expr):
-            for v in identify_variables(expr, include_fixed=True):
-                if id(v) not in seen:
-                    seen.add(id(v))
-                    (parameters if v.fixed else variables).append(v)
-            for q in identify_mutable_parameters(expr):
-                if id(q) not in seen:
-                    seen.add(id(q))
-                    parameters.append(q)
-
-        for v in first_variables:
-            seen.add(id(v))
-            variables.append(v)
-        collect(objectives[0].expr)
-        for con in constraints:
-            collect(con.body)
-            for side in (con.lower, con.upper):
-                if side is not None:
-                    collect(side)
-        for gb in grey_boxes:
-            for v in [*gb.inputs.values(), *gb.outputs.values()]:
-                if id(v) not in seen:
-                    seen.add(id(v))
-                    variables.append(v)
-        self.variables, self.parameters = variables, parameters
+        contents = ModelContents(model, first_variables)
+        self.variables, self.parameters = variables, parameters = contents.variables, contents.parameters
         self.n = len(variables)
         index = {id(v): i for i, v in enumerate(variables)}
 
         tr = PyomoToCasadi(variables, parameters)
-        sense = 1.0 if objectives[0].sense == pyo.minimize else -1.0
-        f = sense * tr.translate(objectives[0].expr, objectives[0].name)
+        objective = contents.objective
+        sense = 1.0 if objective.sense == pyo.minimize else -1.0
+        f = sense * tr.translate(objective.expr, objective.name)
         rows, lbg, ubg = [], [], []
-        for con in constraints:
+        for con in contents.constraints:
             body = tr.translate(con.body, con.name)
             sides = [None if s is None else tr.translate(s, con.name) for s in (con.lower, con.upper)]
             constant = [s is None or s.is_constant() for s in sides]
@@ -128,7 +143,7 @@ class CompiledPyomoModel:
         # Grey boxes: rows after the algebraic ones.
         self.grey_boxes: list[_GreyBox] = []
         row = self.n_algebraic
-        for block in grey_boxes:
+        for block in contents.grey_boxes:
             ext = block.get_external_model()
             if ext.has_objective():
                 raise SurrogateNMPCError(f"grey box {block.name}: grey-box objectives are not supported")

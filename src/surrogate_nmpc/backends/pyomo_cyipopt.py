@@ -64,10 +64,9 @@ class CyipoptNLP(CompiledNLP):
         self.compiled = CompiledPyomoModel(builder.model, builder.builder_variable_data())
         self.n_variables, self.n_constraints = self.compiled.n, self.compiled.m
         self.slices, offset = {}, 0
-        for name, (_, shape) in builder.variables.items():
-            size = int(np.prod(shape))
-            self.slices[name] = (slice(offset, offset + size), shape)
-            offset += size
+        for name, entries in builder.variables.items():
+            self.slices[name] = (slice(offset, offset + entries.size), entries.shape)
+            offset += entries.size
         self.last = np.array([0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float)
         self.multipliers = None
         self._callbacks, self._problem = self._make_problem()

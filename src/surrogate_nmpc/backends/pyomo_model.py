@@ -30,8 +30,8 @@ class PyomoBuilder(ProblemBuilder):
         self.pyo = pyo
         self.ops = ops_named("pyomo")
         self.model = pyo.ConcreteModel(name="nmpc")
-        self.variables: dict[str, tuple] = {}  # name -> (Var component, shape)
-        self.parameters: dict[str, tuple] = {}  # name -> (Param component, shape)
+        self.variables: dict[str, np.ndarray] = {}  # name -> object array of VarData
+        self.parameters: dict[str, np.ndarray] = {}  # name -> object array of ParamData
 
     def variable(self, name, shape, lb=None, ub=None):
         pyo = self.pyo
@@ -40,15 +40,19 @@ class PyomoBuilder(ProblemBuilder):
         hi = np.broadcast_to(np.asarray(np.inf if ub is None else ub, dtype=float), shape).ravel()
         var = pyo.Var(range(n), bounds=lambda m, i: (_bound(lo[i]), _bound(hi[i])))
         self.model.add_component(name, var)
-        self.variables[name] = (var, tuple(shape))
-        return self._entries(var, n, shape)
+        return self.register_variable(name, self._entries(var, n, shape))
+
+    def register_variable(self, name, entries: np.ndarray) -> np.ndarray:
+        """Make variables created elsewhere on the model (e.g. pyomo.dae states) a named block."""
+        self.variables[name] = entries
+        return entries
 
     def parameter(self, name, shape):
         n = int(np.prod(shape))
         param = self.pyo.Param(range(n), mutable=True, initialize=0.0)
         self.model.add_component(name, param)
-        self.parameters[name] = (param, tuple(shape))
-        return self._entries(param, n, shape)
+        self.parameters[name] = self._entries(param, n, shape)
+        return self.parameters[name]
 
     @staticmethod
     def _entries(component, n, shape):
@@ -72,24 +76,23 @@ class PyomoBuilder(ProblemBuilder):
     # ---- helpers for the backends ----------------------------------------------------------
     def builder_variable_data(self):
         """Every entry of the builder's own variables, in declaration order."""
-        return [v[i] for v, shape in self.variables.values() for i in range(int(np.prod(shape)))]
+        return [v for entries in self.variables.values() for v in entries.ravel()]
 
     def set_parameters(self, values: dict[str, np.ndarray]) -> None:
-        for name, (param, shape) in self.parameters.items():
-            flat = np.broadcast_to(np.asarray(values[name], dtype=float), shape).ravel()
-            for i, v in enumerate(flat):
-                param[i].set_value(float(v))
+        for name, entries in self.parameters.items():
+            flat = np.broadcast_to(np.asarray(values[name], dtype=float), entries.shape).ravel()
+            for param, v in zip(entries.ravel(), flat):
+                param.set_value(float(v))
 
     def set_initial(self, values: dict[str, np.ndarray]) -> None:
-        for name, (var, shape) in self.variables.items():
+        for name, entries in self.variables.items():
             if name in values:
-                flat = np.broadcast_to(np.asarray(values[name], dtype=float), shape).ravel()
-                for i, v in enumerate(flat):
-                    var[i].set_value(float(v), skip_validation=True)
+                flat = np.broadcast_to(np.asarray(values[name], dtype=float), entries.shape).ravel()
+                for var, v in zip(entries.ravel(), flat):
+                    var.set_value(float(v), skip_validation=True)
 
     def read_values(self) -> dict[str, np.ndarray]:
-        out = {}
-        for name, (var, shape) in self.variables.items():
-            n = int(np.prod(shape))
-            out[name] = np.array([np.nan if var[i].value is None else var[i].value for i in range(n)], dtype=float).reshape(shape)
-        return out
+        return {
+            name: np.array([np.nan if v.value is None else v.value for v in entries.ravel()], dtype=float).reshape(entries.shape)
+            for name, entries in self.variables.items()
+        }

@@ -20,6 +20,7 @@ from ..errors import UnavailablePluginError
 from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
 from ..interfaces.component import Availability, modules_available
 from .ipopt_options import IpoptConfig
+from .pyomo_compile import ModelContents
 from .pyomo_model import PyomoBuilder
 
 #: options ripopt does not understand (it warns and ignores them); not passed to it
@@ -64,9 +65,8 @@ class PyomoNLNLP(CompiledNLP):
                         if not (self.solver_name == "ripopt" and k in _RIPOPT_UNKNOWN)}
         for key, value in self.options.items():
             self.solver.options[key] = value
-        model = builder.model
-        self.n_variables = sum(1 for v in model.component_data_objects(pyo.Var, active=True) if not v.fixed)
-        self.n_constraints = sum(1 for _ in model.component_data_objects(pyo.Constraint, active=True))
+        contents = ModelContents(builder.model, builder.builder_variable_data())
+        self.n_variables, self.n_constraints = len(contents.variables), contents.n_rows
         self._log_dir = Path(tempfile.mkdtemp(prefix="surrogate-nmpc-nl-"))
 
     def solve(self, parameters, initial):

@@ -8,6 +8,7 @@ from ..interfaces.embedding import Embedding
 class MechanisticEmbedding(Embedding):
     NAME = "mechanistic"
     DESCRIPTION = "the plant's discretized PDE as algebraic constraints (no surrogate)"
+    PROVIDES = frozenset({"pde-model"})
     REQUIRES = frozenset({"algebraic-nlp"})
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):

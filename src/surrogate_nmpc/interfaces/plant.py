@@ -75,6 +75,11 @@ class Plant(Component):
     def n_nodes(self) -> int: ...
 
     @property
+    def grid_spacing(self) -> float:
+        """Δz of the uniform grid: inlet at z_0 = 0, nodes at z_v = v Δz (used by pyomo.dae models)."""
+        raise NotImplementedError(f"plant {self.NAME!r} does not declare its grid spacing")
+
+    @property
     def state_shape(self) -> tuple[int, int]:
         return (len(self.FIELDS), self.n_nodes)
 

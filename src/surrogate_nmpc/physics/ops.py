@@ -21,6 +21,9 @@ class ArrayOps:
     sqrt: Callable[[Any], Any]
     concat: Callable[[Sequence[Any]], Any]  # along the last axis
     stack: Callable[[Sequence[Any]], Any]  # new axis before the last (fields axis)
+    #: the modelling layer's own spatial derivative d(field)/dz given the inlet value, when it has
+    #: one (pyomo.dae's DerivativeVar); None = the physics' own finite difference
+    ddz: Callable[[Any, Any, float], Any] | None = None
 
 
 def _elementwise(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:

@@ -14,6 +14,8 @@ from .ops import ArrayOps
 
 def upwind_difference(field, inlet, dz: float, ops: ArrayOps):
     """(f_v - f_{v-1}) / dz with f_0 = inlet; `inlet` is shaped (..., 1)."""
+    if ops.ddz is not None:
+        return ops.ddz(field, inlet, dz)
     upstream = ops.concat([inlet, field[..., :-1]])
     return (field - upstream) / dz
 

@@ -57,6 +57,10 @@ class IsothermalPFRPlant(MethodOfLinesPlant):
     def n_nodes(self):
         return self.config.n_nodes
 
+    @property
+    def grid_spacing(self):
+        return self.physics.dz
+
     def rhs(self, x, u, ops):
         return self.physics.rhs(x, u, ops)
 
@@ -144,6 +148,10 @@ class NonIsothermalPFRPlant(MethodOfLinesPlant):
     @property
     def n_nodes(self):
         return self.config.n_nodes
+
+    @property
+    def grid_spacing(self):
+        return self.physics.dz
 
     def rhs(self, x, u, ops):
         return self.physics.rhs(x, u, ops)

@@ -1,9 +1,10 @@
 """Registers the built-in transcribers."""
 
 from ..hookspecs import hookimpl
+from .dae import DaeTranscriber
 from .direct import DirectTranscriber
 
 
 @hookimpl
 def surrogate_nmpc_register_transcribers():
-    return [DirectTranscriber]
+    return [DirectTranscriber, DaeTranscriber]

@@ -48,17 +48,24 @@ class DirectProblem(TranscribedProblem):
         builder = backend.new_builder()
         lb = np.concatenate([np.full((1, *shape), -np.inf), np.broadcast_to(x_lo, (self.P, *shape))])
         ub = np.concatenate([np.full((1, *shape), np.inf), np.broadcast_to(x_hi, (self.P, *shape))])
-        x = builder.variable("x", (self.P + 1, *shape), lb, ub)
+        x = self.state_variables(builder, lb, ub)
         u = builder.variable("u", (self.M, plant.n_inputs), u_lo, u_hi)
         x0 = builder.parameter("x0", shape)
         y_sp = builder.parameter("setpoint", (plant.n_outputs,))
         u_prev = builder.parameter("u_previous", (plant.n_inputs,))
 
         builder.add_equalities("initial_state", (x[0] - x0).ravel())
-        embedding.add_step_model(builder, plant, surrogate, x[1:], x[:-1], held_inputs(u, self.P))
+        self.add_step_model(builder, x, held_inputs(u, self.P))
         builder.set_objective(tracking_objective(plant, x, u, y_sp, u_prev))
         self.nlp = backend.compile(builder)
         self.n_variables, self.n_constraints = self.nlp.n_variables, self.nlp.n_constraints
+
+    def state_variables(self, builder, lb, ub):
+        """x[0..P] as decision variables, shaped (P+1, fields, nodes)."""
+        return builder.variable("x", lb.shape, lb, ub)
+
+    def add_step_model(self, builder, x, u_steps):
+        self.embedding.add_step_model(builder, self.plant, self.surrogate, x[1:], x[:-1], u_steps)
 
     def initial_guess(self, x0, u_previous):
         u = np.tile(np.asarray(u_previous, dtype=float), (self.M, 1))

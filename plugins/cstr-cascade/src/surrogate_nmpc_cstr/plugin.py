@@ -53,6 +53,10 @@ class CSTRCascade(MethodOfLinesPlant):
     def n_nodes(self):
         return self.config.n_tanks
 
+    @property
+    def grid_spacing(self):
+        return self.config.tank_volume
+
     def rhs(self, x, u, ops):
         c = x[..., 0, :]
         c_in, flow = u[..., 0:1], u[..., 1:2]
