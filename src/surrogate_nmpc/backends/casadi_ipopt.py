@@ -6,6 +6,10 @@ Function and called per step, and `nlpsol` derives exact sparse Jacobians and He
 
 from __future__ import annotations
 
+import functools
+import os
+import re
+import tempfile
 import time
 
 import numpy as np
@@ -21,6 +25,26 @@ def _bounds(value, shape, default):
     if value is not None:
         out[...] = np.asarray(value, dtype=float)
     return out
+
+
+@functools.cache
+def bundled_ipopt_version() -> str:
+    """The version of the Ipopt inside the casadi wheel, read from its banner on a one-variable problem."""
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    solver = ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt": {"print_level": 5}, "print_time": False})
+    with tempfile.TemporaryFile(mode="w+") as capture:
+        saved = os.dup(1)
+        try:
+            os.dup2(capture.fileno(), 1)
+            solver(x0=1.0)
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        capture.seek(0)
+        match = re.search(r"Ipopt version ([\d.]+)", capture.read())
+    return match.group(1) if match else "unknown"
 
 
 class CasadiBuilder(ProblemBuilder):
@@ -117,6 +141,7 @@ class CasadiNLP(CompiledNLP):
         return {
             "solver": "ipopt (casadi nlpsol)",
             "casadi_version": self.casadi.__version__,
+            "ipopt_version": bundled_ipopt_version(),
             "ipopt_options": self.config.ipopt_options(),
         }
 
