@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from .hookspecs import hookimpl
 from .interfaces import (
-    Availability, CompiledNLP, ComponentConfig, Embedding, NLPBackend, Plan, Plant, PlantConfig,
+    AlgebraicNLPBackend, ShootingBackend, ShootingNLP, Availability, CompiledNLP, ComponentConfig, Embedding, NLPBackend, Plan, Plant, PlantConfig,
     ProblemBuilder, SolveResult, SolveStatus, Surrogate, TranscribedProblem, Transcriber,
 )
 
@@ -33,7 +33,7 @@ def run(config, out_dir, n_steps=None, registry=None) -> dict:
 
 
 __all__ = [
-    "Availability", "CompiledNLP", "ComponentConfig", "Embedding", "NLPBackend", "Plan", "Plant",
+    "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "ComponentConfig", "Embedding", "NLPBackend", "Plan", "Plant",
     "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "Surrogate", "TranscribedProblem",
     "Transcriber", "build", "hookimpl", "run", "__version__",
 ]

@@ -6,22 +6,26 @@ import itertools
 from dataclasses import dataclass
 from typing import Any
 
-from .config import ExperimentConfig, validate_options
+from .config import ComponentChoice, ExperimentConfig, validate_options
 from .errors import IncompatibleCombinationError, UnavailablePluginError
 from .registry import Registry
 
 #: the kinds that make up a combination, in the order they are named in messages
 COMBINATION_KINDS = ("plant", "surrogate", "embedding", "backend", "transcriber")
+#: backends tried, in this order, when a configuration names none
+PREFERRED_BACKENDS = ("casadi-ipopt", "pyomo-cyipopt", "scipy-slsqp")
 
 
 def missing_capabilities(classes: dict[str, type]) -> dict[str, set[str]]:
     """For each component, the capability tags it requires that no component of the combination provides."""
     provided = set().union(*(c.PROVIDES for c in classes.values()))
-    return {kind: set(c.REQUIRES) - provided for kind, c in classes.items() if set(c.REQUIRES) - provided}
+    missing = {kind: c.requirements(provided) - provided for kind, c in classes.items()}
+    return {kind: tags for kind, tags in missing.items() if tags}
 
 
 def _unused_surrogate(classes: dict[str, type]) -> bool:
-    return "surrogate" in classes and not any("surrogate" in c.REQUIRES for c in classes.values())
+    provided = set().union(*(c.PROVIDES for c in classes.values()))
+    return "surrogate" in classes and not any("surrogate" in c.requirements(provided) for c in classes.values())
 
 
 def is_compatible(classes: dict[str, type]) -> bool:
@@ -82,10 +86,25 @@ class Experiment:
     resolved: dict[str, Any]
 
 
+def default_backend(registry: Registry, entries: dict) -> str:
+    """The first available backend (preferred ones first) that makes the other choices a valid combination."""
+    names = [n for n in PREFERRED_BACKENDS if n in registry.components["backend"]]
+    names += [n for n in registry.names("backend") if n not in names]
+    classes = {kind: e.cls for kind, e in entries.items()}
+    for name in names:
+        entry = registry.get("backend", name)
+        if is_compatible({**classes, "backend": entry.cls}) and entry.availability():
+            return name
+    return names[0] if names else "casadi-ipopt"  # nothing fits: let check_compatible explain why
+
+
 def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
     """Validate every component's options, check the combination and availability, instantiate."""
     choices = {kind: getattr(config, kind) for kind in COMBINATION_KINDS if getattr(config, kind) is not None}
     entries = {kind: registry.get(kind, choice.name) for kind, choice in choices.items()}
+    if "backend" not in choices:
+        choices["backend"] = ComponentChoice(name=default_backend(registry, entries))
+        entries["backend"] = registry.get("backend", choices["backend"].name)
     check_compatible(registry, {kind: e.cls for kind, e in entries.items()})
     components: dict[str, Any] = {}
     resolved: dict[str, Any] = {}

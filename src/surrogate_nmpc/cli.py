@@ -56,10 +56,8 @@ def _experiment_dict(args) -> dict:
     return data
 
 
-def _default_out_dir(config) -> Path:
-    parts = [config.plant.name, config.embedding.name, config.backend.name, config.transcriber.name]
-    if config.surrogate is not None:
-        parts.insert(1, config.surrogate.name)
+def _default_out_dir(resolved) -> Path:
+    parts = [resolved[kind]["name"] for kind in ("plant", "surrogate", "embedding", "backend", "transcriber") if resolved[kind]]
     return Path("runs") / "-".join(parts)
 
 
@@ -71,7 +69,7 @@ def _run(args) -> int:
 
     config = experiment_config(_experiment_dict(args))
     experiment = assemble(config, load_registry())
-    out_dir = Path(args.out) if args.out else _default_out_dir(config)
+    out_dir = Path(args.out) if args.out else _default_out_dir(experiment.resolved)
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     say(f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "
         f"on {experiment.resolved['backend']['name']} for plant {experiment.plant.NAME} ...")
@@ -134,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("run", help="run one closed-loop NMPC experiment")
     rp.add_argument("plant", nargs="?", help="plant name, e.g. b1 or b2")
     rp.add_argument("--embedding", help="default: mechanistic")
-    rp.add_argument("--backend", help="default: casadi-ipopt")
+    rp.add_argument("--backend", help="default: casadi-ipopt, or the first available backend that suits the other choices")
     rp.add_argument("--transcriber", help="default: direct")
     rp.add_argument("--surrogate", help="trained surrogate (for surrogate embeddings)")
     rp.add_argument("--steps", type=int, help="closed-loop steps (default: the benchmark's)")

@@ -44,7 +44,9 @@ class ExperimentConfig(BaseModel):
 
     plant: ComponentChoice
     embedding: ComponentChoice = ComponentChoice(name="mechanistic")
-    backend: ComponentChoice = ComponentChoice(name="casadi-ipopt")
+    backend: ComponentChoice | None = Field(
+        None, description="default: casadi-ipopt, or the first available backend that suits the other choices"
+    )
     transcriber: ComponentChoice = ComponentChoice(name="direct")
     surrogate: ComponentChoice | None = None
     steps: int | None = Field(None, gt=0, description="closed-loop steps; default: the benchmark's")

@@ -5,8 +5,9 @@ from .casadi_ipopt import CasadiIpoptBackend
 from .pynumero import PyNumeroBackend
 from .pyomo_cyipopt import PyomoCyipoptBackend
 from .pyomo_nl import PyomoNLBackend
+from .scipy_slsqp import SLSQPBackend
 
 
 @hookimpl
 def surrogate_nmpc_register_backends():
-    return [CasadiIpoptBackend, PyomoCyipoptBackend, PyomoNLBackend, PyNumeroBackend]
+    return [CasadiIpoptBackend, PyomoCyipoptBackend, PyomoNLBackend, PyNumeroBackend, SLSQPBackend]

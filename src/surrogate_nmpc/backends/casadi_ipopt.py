@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from ..interfaces.backend import CompiledNLP, NLPBackend, ProblemBuilder, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, ProblemBuilder, SolveResult, SolveStatus
 from ..interfaces.component import modules_available
 from ..physics.ops import ops_named
 from .ipopt_options import IPOPT_STATUS, IpoptConfig
@@ -146,11 +146,11 @@ class CasadiNLP(CompiledNLP):
         }
 
 
-class CasadiIpoptBackend(NLPBackend):
+class CasadiIpoptBackend(AlgebraicNLPBackend):
     NAME = "casadi-ipopt"
     DESCRIPTION = "CasADi SX model, exact sparse derivatives, Ipopt from the casadi wheel"
     Config = IpoptConfig
-    PROVIDES = frozenset({"algebraic-nlp", "casadi"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"casadi"})
 
     @classmethod
     def available(cls):

@@ -11,7 +11,7 @@ import os
 import time
 from pathlib import Path
 
-from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult, SolveStatus
 from ..interfaces.component import Availability, modules_available
 from .ipopt_options import IPOPT_STATUS, IpoptConfig
 from .pyomo_compile import ModelContents
@@ -56,11 +56,11 @@ class PyNumeroNLP(CompiledNLP):
         return {"solver": "ipopt (Pyomo cyipopt solver, PyNumero ASL)", "ipopt_options": self.config.ipopt_options()}
 
 
-class PyNumeroBackend(NLPBackend):
+class PyNumeroBackend(AlgebraicNLPBackend):
     NAME = "pynumero"
     DESCRIPTION = "Pyomo's own cyipopt solver through PyNumero (needs pynumero_ASL)"
     Config = IpoptConfig
-    PROVIDES = frozenset({"algebraic-nlp", "pyomo", "grey-box"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo", "grey-box"})
 
     @classmethod
     def available(cls) -> Availability:

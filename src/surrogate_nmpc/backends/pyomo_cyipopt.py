@@ -11,7 +11,7 @@ import time
 import numpy as np
 from pydantic import Field
 
-from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult, SolveStatus
 from ..interfaces.component import Availability, modules_available
 from .ipopt_options import IPOPT_RETURN_CODES, IPOPT_STATUS, IpoptConfig
 from .pyomo_model import PyomoBuilder
@@ -128,11 +128,11 @@ class CyipoptNLP(CompiledNLP):
         }
 
 
-class PyomoCyipoptBackend(NLPBackend):
+class PyomoCyipoptBackend(AlgebraicNLPBackend):
     NAME = "pyomo-cyipopt"
     DESCRIPTION = "Pyomo model compiled to CasADi for exact derivatives (no ASL), solved by cyipopt's Ipopt; grey boxes supported"
     Config = CyipoptConfig
-    PROVIDES = frozenset({"algebraic-nlp", "pyomo", "grey-box"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo", "grey-box"})
 
     @classmethod
     def available(cls) -> Availability:

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import UnavailablePluginError
-from ..interfaces.backend import CompiledNLP, NLPBackend, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult, SolveStatus
 from ..interfaces.component import Availability, modules_available
 from .ipopt_options import IpoptConfig
 from .pyomo_compile import ModelContents
@@ -104,11 +104,11 @@ class PyomoNLNLP(CompiledNLP):
         }
 
 
-class PyomoNLBackend(NLPBackend):
+class PyomoNLBackend(AlgebraicNLPBackend):
     NAME = "pyomo-nl"
     DESCRIPTION = "Pyomo's SolverFactory nl-file path: ipopt executable if present, else ripopt (pyomo-ripopt)"
     Config = PyomoNLConfig
-    PROVIDES = frozenset({"algebraic-nlp", "pyomo"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo"})
 
     @classmethod
     def available(cls) -> Availability:

@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from ..interfaces.embedding import Embedding
+import numpy as np
+
+from ..interfaces.embedding import Embedding, RolloutModel
 
 
 class MechanisticEmbedding(Embedding):
     NAME = "mechanistic"
     DESCRIPTION = "the plant's discretized PDE as algebraic constraints (no surrogate)"
-    PROVIDES = frozenset({"pde-model"})
-    REQUIRES = frozenset({"algebraic-nlp"})
+    PROVIDES = frozenset({"step-constraints", "pde-model", "rollout-model"})
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         ops = builder.ops
@@ -19,3 +20,33 @@ class MechanisticEmbedding(Embedding):
 
     def predict_step(self, plant, surrogate, x, u):
         return plant.predict_step(x, u)
+
+    def rollout_model(self, plant, surrogate):
+        return PlantRollout(plant)
+
+
+class PlantRollout(RolloutModel):
+    """The plant's own simulator over the horizon; derivatives from its forward sensitivities."""
+
+    def __init__(self, plant):
+        self.plant = plant
+
+    def rollout(self, x0, u_steps):
+        xs = [np.asarray(x0, dtype=float)]
+        for u in u_steps:
+            xs.append(self.plant.simulate(xs[-1], u))
+        return np.stack(xs)
+
+    def rollout_jacobian(self, x0, u_steps):
+        plant = self.plant
+        steps, n, m = len(u_steps), plant.n_states, plant.n_inputs
+        xs = [np.asarray(x0, dtype=float)]
+        sens = np.zeros((n, steps, m))  # d x_k / d u_steps, carried forward
+        jac = np.zeros((steps + 1, n, steps, m))
+        for k, u in enumerate(u_steps):
+            x_next, a, b = plant.simulate_with_sensitivities(xs[-1], u)
+            sens = np.einsum("ij,jpm->ipm", a, sens)
+            sens[:, k, :] += b
+            jac[k + 1] = sens
+            xs.append(x_next)
+        return np.stack(xs), jac.reshape(steps + 1, *plant.state_shape, steps, m)

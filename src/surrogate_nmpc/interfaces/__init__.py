@@ -1,8 +1,11 @@
 """The five component interfaces."""
 
-from .backend import CompiledNLP, NLPBackend, ProblemBuilder, SolveResult, SolveStatus
+from .backend import (
+    AlgebraicNLPBackend, CompiledNLP, NLPBackend, ProblemBuilder, ShootingBackend, ShootingNLP, SolveResult,
+    SolveStatus,
+)
 from .component import Availability, Component, ComponentConfig, modules_available
-from .embedding import Embedding
+from .embedding import Embedding, RolloutModel
 from .plant import Plant, PlantConfig
 from .surrogate import Surrogate
 from .transcriber import Plan, TranscribedProblem, Transcriber
@@ -16,7 +19,7 @@ KINDS = {
 }
 
 __all__ = [
-    "Availability", "CompiledNLP", "Component", "ComponentConfig", "Embedding", "KINDS", "NLPBackend",
-    "Plan", "Plant", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "Surrogate",
+    "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "Component", "ComponentConfig", "Embedding", "KINDS", "NLPBackend",
+    "Plan", "Plant", "RolloutModel", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "Surrogate",
     "TranscribedProblem", "Transcriber", "modules_available",
 ]

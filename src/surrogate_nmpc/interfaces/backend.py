@@ -86,10 +86,43 @@ class CompiledNLP(ABC):
 
 
 class NLPBackend(Component):
+    """Base of every backend; subclass `AlgebraicNLPBackend` or `ShootingBackend`."""
+
     KIND = "backend"
+
+
+class AlgebraicNLPBackend(NLPBackend):
+    """A modelling layer that holds the whole transcribed problem and an NLP solver for it."""
+
+    PROVIDES = frozenset({"algebraic-nlp"})
 
     @abstractmethod
     def new_builder(self) -> ProblemBuilder: ...
 
     @abstractmethod
     def compile(self, builder: ProblemBuilder) -> CompiledNLP: ...
+
+
+@dataclass
+class ShootingNLP:
+    """A problem in the free inputs only: objective and inequality constraints c(v) >= 0 of a flat vector v.
+
+    `gradient` and `constraints_jacobian` are None when the solver should estimate them itself.
+    """
+
+    objective: Callable[[np.ndarray], float]
+    constraints: Callable[[np.ndarray], np.ndarray]
+    lower: np.ndarray
+    upper: np.ndarray
+    gradient: Callable[[np.ndarray], np.ndarray] | None = None
+    constraints_jacobian: Callable[[np.ndarray], np.ndarray] | None = None
+
+
+class ShootingBackend(NLPBackend):
+    """A solver for problems whose model is rolled out inside every function evaluation."""
+
+    PROVIDES = frozenset({"shooting-solver"})
+
+    @abstractmethod
+    def minimize(self, problem: ShootingNLP, initial: np.ndarray) -> SolveResult:
+        """Minimize from `initial`; `values["v"]` of the result holds the solution vector."""

@@ -40,6 +40,8 @@ class Component:
 
     `PROVIDES` and `REQUIRES` are capability tags; a combination is valid when every tag some
     component requires is provided by another one of the combination (see `assembly`).
+    `REQUIRES_WITH` adds requirements that hold only when another tag is present, e.g. an
+    embedding that needs external-function support from the backend only under direct transcription.
     """
 
     KIND: ClassVar[str] = ""
@@ -48,6 +50,13 @@ class Component:
     Config: ClassVar[type[ComponentConfig]] = ComponentConfig
     PROVIDES: ClassVar[frozenset[str]] = frozenset()
     REQUIRES: ClassVar[frozenset[str]] = frozenset()
+    REQUIRES_WITH: ClassVar[dict[str, frozenset[str]]] = {}
+
+    @classmethod
+    def requirements(cls, provided: set[str]) -> set[str]:
+        """The tags this component needs in a combination that provides `provided`."""
+        extra = [tags for when, tags in cls.REQUIRES_WITH.items() if when in provided]
+        return set(cls.REQUIRES).union(*extra)
 
     def __init__(self, config: ComponentConfig | None = None):
         self.config = config if config is not None else self.Config()

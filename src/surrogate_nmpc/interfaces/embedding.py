@@ -2,14 +2,29 @@
 
 from __future__ import annotations
 
-from abc import abstractmethod
+from abc import ABC, abstractmethod
 
 import numpy as np
 
 from .component import Component
 
 
+class RolloutModel(ABC):
+    """A step model evaluated numerically inside every function evaluation (single shooting)."""
+
+    @abstractmethod
+    def rollout(self, x0: np.ndarray, u_steps: np.ndarray) -> np.ndarray:
+        """States x_0..x_P, shaped (P+1, fields, nodes), under inputs u_steps (P, n_inputs)."""
+
+    @abstractmethod
+    def rollout_jacobian(self, x0: np.ndarray, u_steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The states and their exact derivatives d x_k / d u_steps[j], shaped (P+1, fields, nodes, P, n_inputs)."""
+
+
 class Embedding(Component):
+    """Embeddings for direct transcription provide `step-constraints` (`add_step_model`); those that can
+    drive single shooting provide `rollout-model` (`rollout_model`)."""
+
     KIND = "embedding"
 
     @abstractmethod
@@ -23,3 +38,6 @@ class Embedding(Component):
     @abstractmethod
     def predict_step(self, plant, surrogate, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The same step model evaluated numerically, for initial guesses and warm starts."""
+
+    def rollout_model(self, plant, surrogate) -> RolloutModel:
+        raise NotImplementedError(f"embedding {self.NAME!r} cannot drive single shooting")

@@ -132,6 +132,11 @@ class Plant(Component):
     def simulate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Advance the real plant by one sampling time under constant input u."""
 
+    def simulate_with_sensitivities(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`simulate` with the exact derivatives of the result: (x_next, d x_next/d x, d x_next/d u),
+        the Jacobians flattened to (n_states, n_states) and (n_states, n_inputs)."""
+        raise NotImplementedError(f"plant {self.NAME!r} gives no simulation sensitivities")
+
     def predict_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step of the discrete (backward Euler) model, solved numerically; used for initial guesses."""
         from ..plants.simulation import solve_backward_euler_step

@@ -8,7 +8,7 @@ from scipy.optimize import root
 
 from ..errors import PlantSimulationError
 from ..interfaces.plant import Plant
-from ..physics.ops import NUMPY_OPS
+from ..physics.ops import NUMPY_OPS, ops_named
 
 
 def simulate_method_of_lines(plant, x: np.ndarray, u: np.ndarray, rtol: float = 1e-8, atol: float = 1e-10):
@@ -41,8 +41,44 @@ def solve_backward_euler_step(plant, x: np.ndarray, u: np.ndarray, tol: float = 
     return sol.x.reshape(shape)
 
 
+def _sensitivity_integrator(plant, rtol: float, atol: float):
+    """CasADi's CVODES over one sampling time with forward sensitivities, built once per plant from the physics."""
+    import casadi as ca
+
+    cached = getattr(plant, "_sensitivity_integrator", None)
+    if cached is None:
+        x = ca.SX.sym("x", plant.n_states)
+        u = ca.SX.sym("u", plant.n_inputs)
+        xs = np.array(ca.vertsplit(x), dtype=object).reshape(plant.state_shape)
+        us = np.array(ca.vertsplit(u), dtype=object)
+        ode = ca.vertcat(*plant.rhs(xs, us, ops_named("casadi")).ravel())
+        integrator = ca.integrator("step", "cvodes", {"x": x, "p": u, "ode": ode}, 0.0, plant.config.dt,
+                                   {"reltol": rtol, "abstol": atol})
+        cached = integrator.factory("step_sensitivities", ["x0", "p"], ["xf", "jac:xf:x0", "jac:xf:p"])
+        plant._sensitivity_integrator = cached
+    return cached
+
+
+def simulate_method_of_lines_with_sensitivities(plant, x, u, rtol: float = 1e-10, atol: float = 1e-10):
+    """One step of the method-of-lines ODE with its exact forward sensitivities (d x_next/d x, d x_next/d u).
+
+    CVODES (in CasADi) integrates the variational equations in C; with these tolerances it agrees
+    with the RK45 plant step far below the controller's tolerances, and it is several times faster
+    than integrating the sensitivities with solve_ivp.
+    """
+    step = _sensitivity_integrator(plant, rtol, atol)
+    try:
+        x_next, a, b = step(np.asarray(x, dtype=float).ravel(), np.asarray(u, dtype=float))
+    except RuntimeError as exc:
+        raise PlantSimulationError(f"plant {plant.NAME}: CVODES with sensitivities failed over one step: {exc}") from None
+    return np.asarray(x_next).reshape(plant.state_shape), np.asarray(a), np.asarray(b)
+
+
 class MethodOfLinesPlant(Plant):
     """A plant whose real process is its own spatial discretization integrated with RK45."""
 
     def simulate(self, x, u):
         return simulate_method_of_lines(self, x, u)
+
+    def simulate_with_sensitivities(self, x, u):
+        return simulate_method_of_lines_with_sensitivities(self, x, u)

@@ -3,8 +3,9 @@
 from ..hookspecs import hookimpl
 from .dae import DaeTranscriber
 from .direct import DirectTranscriber
+from .shooting import ShootingTranscriber
 
 
 @hookimpl
 def surrogate_nmpc_register_transcribers():
-    return [DirectTranscriber, DaeTranscriber]
+    return [DirectTranscriber, DaeTranscriber, ShootingTranscriber]

@@ -98,7 +98,7 @@ class DirectTranscriber(Transcriber):
     NAME = "direct"
     DESCRIPTION = "direct transcription: all states and free inputs over the horizon are NLP variables"
     PROVIDES = frozenset({"direct-transcription"})
-    REQUIRES = frozenset({"algebraic-nlp"})
+    REQUIRES = frozenset({"algebraic-nlp", "step-constraints"})
 
     def build(self, plant, embedding, backend, surrogate=None):
         return DirectProblem(plant, embedding, backend, surrogate)

@@ -1,0 +1,129 @@
+"""Single shooting: only the M free input moves are decision variables; the model is rolled out
+inside every objective and constraint evaluation (the paper's point of comparison).
+
+Objective: paper eq. 34 on the rolled-out outputs. State bounds over the horizon become
+inequality constraints. Derivatives are either left to the solver (`finite-difference`, the
+paper's way) or exact (`exact`): the embedding's rollout model gives d x_k / d u, and the chain
+rule below turns it into the objective gradient and the constraint Jacobian.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from ..interfaces.backend import ShootingNLP
+from ..interfaces.component import ComponentConfig
+from ..interfaces.transcriber import Plan, TranscribedProblem, Transcriber
+from .direct import held_inputs, tracking_objective
+
+
+class ShootingConfig(ComponentConfig):
+    derivatives: Literal["exact", "finite-difference"] = Field(
+        "exact", description="exact: rollout sensitivities / autograd; finite-difference: the solver's own estimate"
+    )
+
+
+def to_moves(d_steps: np.ndarray, n_moves: int) -> np.ndarray:
+    """Derivatives w.r.t. the P applied inputs (last two axes) -> w.r.t. the M free moves (held after M)."""
+    d_moves = d_steps[..., :n_moves, :].copy()
+    d_moves[..., n_moves - 1, :] += d_steps[..., n_moves:, :].sum(axis=-2)
+    return d_moves
+
+
+class ShootingProblem(TranscribedProblem):
+    def __init__(self, plant, embedding, backend, surrogate, config: ShootingConfig):
+        self.plant, self.embedding, self.surrogate, self.backend = plant, embedding, surrogate, backend
+        self.exact = config.derivatives == "exact"
+        cfg = plant.config
+        self.P, self.M = cfg.prediction_horizon, min(cfg.control_horizon, cfg.prediction_horizon)
+        self.rollout = embedding.rollout_model(plant, surrogate)
+        self.u_lo, self.u_hi = plant.input_bounds()
+        x_lo, x_hi = plant.state_bounds()
+        self.x_lo = np.broadcast_to(x_lo, (self.P, *plant.state_shape)).ravel()
+        self.x_hi = np.broadcast_to(x_hi, (self.P, *plant.state_shape)).ravel()
+        self.lower_rows, self.upper_rows = np.isfinite(self.x_lo), np.isfinite(self.x_hi)
+        self.n_variables = self.M * plant.n_inputs
+        self.n_constraints = int(self.lower_rows.sum() + self.upper_rows.sum())
+
+    def _moves(self, v):
+        return v.reshape(self.M, self.plant.n_inputs)
+
+    def initial_guess(self, x0, u_previous):
+        u = np.tile(np.asarray(u_previous, dtype=float), (self.M, 1))
+        return Plan(u=u, x=self.rollout.rollout(x0, held_inputs(u, self.P)))
+
+    def _nlp(self, x0, setpoint, u_previous) -> ShootingNLP:
+        plant, cache = self.plant, {}
+        weights_y, weights_u = plant.output_weights(), plant.input_move_weights()
+        out_f = np.array([f for f, _ in plant.OUTPUT_NODES])
+        out_v = np.array([v for _, v in plant.OUTPUT_NODES])
+
+        def evaluate(v, derivatives=False):
+            """(states, d states / d moves) at v; the derivatives only when asked (line searches need none)."""
+            key = v.tobytes()
+            if cache.get("key") != key:
+                cache.clear()
+                cache.update(key=key, steps=held_inputs(self._moves(v), self.P))
+            if derivatives and "jac" not in cache:
+                cache["x"], jac = self.rollout.rollout_jacobian(x0, cache["steps"])
+                cache["jac"] = to_moves(jac, self.M)
+            if "x" not in cache:
+                cache["x"] = self.rollout.rollout(x0, cache["steps"])
+            return cache["x"], cache.get("jac")
+
+        def objective(v):
+            x, _ = evaluate(v)
+            return float(tracking_objective(plant, x, self._moves(v), setpoint, u_previous))
+
+        def constraints(v):
+            x = evaluate(v)[0][1:].ravel()
+            return np.concatenate([(x - self.x_lo)[self.lower_rows], (self.x_hi - x)[self.upper_rows]])
+
+        def gradient(v):
+            x, jac = evaluate(v, derivatives=True)
+            u = self._moves(v)
+            residual = x[:, out_f, out_v] - setpoint  # (P+1, n_outputs)
+            d_outputs = jac[:, out_f, out_v]  # (P+1, n_outputs, M, n_inputs)
+            grad = np.einsum("km,kmpj->pj", 2 * weights_y * residual, d_outputs)
+            moves = np.diff(np.vstack([u_previous, u]), axis=0) * 2 * weights_u  # (M, n_inputs)
+            grad += moves
+            grad[:-1] -= moves[1:]
+            return grad.ravel()
+
+        def constraints_jacobian(v):
+            jac = evaluate(v, derivatives=True)[1][1:].reshape(self.P * plant.n_states, -1)
+            return np.vstack([jac[self.lower_rows], -jac[self.upper_rows]])
+
+        return ShootingNLP(
+            objective=objective, constraints=constraints,
+            lower=np.tile(self.u_lo, self.M), upper=np.tile(self.u_hi, self.M),
+            gradient=gradient if self.exact else None,
+            constraints_jacobian=constraints_jacobian if self.exact else None,
+        )
+
+    def solve(self, x0, setpoint, u_previous, guess):
+        nlp = self._nlp(np.asarray(x0, dtype=float), np.asarray(setpoint, dtype=float), np.asarray(u_previous, dtype=float))
+        v0 = np.clip(guess.u.ravel(), nlp.lower, nlp.upper)
+        result = self.backend.minimize(nlp, v0)
+        u = np.clip(self._moves(result.values["v"]), self.u_lo, self.u_hi)
+        x = self.rollout.rollout(x0, held_inputs(u, self.P))
+        result.values = {"u": u, "x": x}
+        return result, Plan(u=u, x=x)
+
+    def shift(self, plan):
+        u = np.concatenate([plan.u[1:], plan.u[-1:]])
+        return Plan(u=u, x=None if plan.x is None else np.concatenate([plan.x[1:], plan.x[-1:]]))
+
+
+class ShootingTranscriber(Transcriber):
+    NAME = "shooting"
+    DESCRIPTION = "single shooting: the free input moves are the only variables; the model is rolled out per evaluation"
+    Config = ShootingConfig
+    PROVIDES = frozenset({"shooting"})
+    REQUIRES = frozenset({"shooting-solver", "rollout-model"})
+
+    def build(self, plant, embedding, backend, surrogate=None):
+        return ShootingProblem(plant, embedding, backend, surrogate, self.config)
