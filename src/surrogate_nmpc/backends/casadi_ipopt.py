@@ -56,6 +56,7 @@ class CasadiBuilder(ProblemBuilder):
         self.variables: dict[str, dict] = {}
         self.parameters: dict[str, dict] = {}
         self.constraints: list = []
+        self.externals: list = []  # (name, equations, input entries)
         self.objective = None
 
     def _symbols(self, name, shape):
@@ -90,6 +91,9 @@ class CasadiBuilder(ProblemBuilder):
     def set_objective(self, expression):
         self.objective = expression
 
+    def add_external_equations(self, name, equations, inputs):
+        self.externals.append((name, equations, np.asarray(inputs, dtype=object).ravel()))
+
 
 class CasadiNLP(CompiledNLP):
     def __init__(self, builder: CasadiBuilder, config: IpoptConfig):
@@ -104,11 +108,22 @@ class CasadiNLP(CompiledNLP):
         self.ubx = np.concatenate([v["ub"].ravel() for v in self.var_specs.values()])
         self.n_variables, self.n_constraints = int(w.numel()), int(g.numel())
         opts = {"ipopt": config.ipopt_options(), "print_time": False}
-        self.solver = ca.nlpsol("solver", "ipopt", {"x": w, "p": p, "f": builder.objective, "g": g}, opts)
-        self.lam_g = None
+        nlp = {"x": w, "p": p, "f": builder.objective, "g": g}
+        if builder.externals:
+            from .casadi_external import external_nlp_functions, make_callbacks
+
+            position = {e.element_hash(): i for i, e in enumerate(ca.vertsplit(w))}
+            externals = [(eq, np.array([position[e.element_hash()] for e in entries]), make_callbacks(eq, name))
+                         for name, eq, entries in builder.externals]
+            self._callbacks = [cb for *_, cbs in externals for cb in cbs]  # CasADi holds no Python references
+            nlp, derivative_options = external_nlp_functions(ca, w, p, builder.objective, g, externals)
+            opts.update(derivative_options)
+            self.n_constraints += sum(eq.n_equations for eq, _, _ in externals)
+        self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
 
     def _pack(self, specs, values):
-        return np.concatenate([np.broadcast_to(np.asarray(values[name], dtype=float), s["shape"]).ravel() for name, s in specs.items()])
+        parts = [np.broadcast_to(np.asarray(values[name], dtype=float), s["shape"]).ravel() for name, s in specs.items()]
+        return np.concatenate(parts) if parts else np.zeros(0)
 
     def _unpack(self, vector):
         out, offset = {}, 0
@@ -150,7 +165,7 @@ class CasadiIpoptBackend(AlgebraicNLPBackend):
     NAME = "casadi-ipopt"
     DESCRIPTION = "CasADi SX model, exact sparse derivatives, Ipopt from the casadi wheel"
     Config = IpoptConfig
-    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"casadi"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"casadi", "external-functions"})
 
     @classmethod
     def available(cls):

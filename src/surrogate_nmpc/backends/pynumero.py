@@ -60,7 +60,7 @@ class PyNumeroBackend(AlgebraicNLPBackend):
     NAME = "pynumero"
     DESCRIPTION = "Pyomo's own cyipopt solver through PyNumero (needs pynumero_ASL)"
     Config = IpoptConfig
-    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo", "grey-box"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo", "grey-box", "external-functions"})
 
     @classmethod
     def available(cls) -> Availability:

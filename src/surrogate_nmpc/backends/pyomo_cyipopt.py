@@ -132,7 +132,7 @@ class PyomoCyipoptBackend(AlgebraicNLPBackend):
     NAME = "pyomo-cyipopt"
     DESCRIPTION = "Pyomo model compiled to CasADi for exact derivatives (no ASL), solved by cyipopt's Ipopt; grey boxes supported"
     Config = CyipoptConfig
-    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo", "grey-box"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo", "grey-box", "external-functions"})
 
     @classmethod
     def available(cls) -> Availability:

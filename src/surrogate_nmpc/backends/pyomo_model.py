@@ -73,6 +73,14 @@ class PyomoBuilder(ProblemBuilder):
     def set_objective(self, expression):
         self.model.objective = self.pyo.Objective(expr=expression, sense=self.pyo.minimize)
 
+    def add_external_equations(self, name, equations, inputs):
+        """A PyNumero grey box on the builder's own variables (no copies, no linking constraints)."""
+        from pyomo.contrib.pynumero.interfaces.external_grey_box import ExternalGreyBoxBlock
+
+        block = ExternalGreyBoxBlock()
+        self.model.add_component(name, block)
+        block.set_external_model(grey_box_model(equations, name), inputs=list(np.asarray(inputs, dtype=object).ravel()))
+
     # ---- helpers for the backends ----------------------------------------------------------
     def builder_variable_data(self):
         """Every entry of the builder's own variables, in declaration order."""
@@ -96,3 +104,45 @@ class PyomoBuilder(ProblemBuilder):
             name: np.array([np.nan if v.value is None else v.value for v in entries.ravel()], dtype=float).reshape(entries.shape)
             for name, entries in self.variables.items()
         }
+
+
+def grey_box_model(equations, name: str):
+    """A PyNumero `ExternalGreyBoxModel` that evaluates `ExternalEquations` (defined here so Pyomo is
+    imported only when a grey box is built)."""
+    from pyomo.contrib.pynumero.interfaces.external_grey_box import ExternalGreyBoxModel
+    from scipy.sparse import coo_matrix
+
+    class EquationsGreyBox(ExternalGreyBoxModel):
+        def __init__(self):
+            self.y = np.zeros(equations.n_inputs)
+            self.multipliers = np.zeros(equations.n_equations)
+            self.jac_rows, self.jac_cols = equations.jacobian_structure()
+            self.hess_rows, self.hess_cols = equations.hessian_structure()
+
+        def input_names(self):
+            return [f"{name}_in[{i}]" for i in range(equations.n_inputs)]
+
+        def equality_constraint_names(self):
+            return [f"{name}[{i}]" for i in range(equations.n_equations)]
+
+        def output_names(self):
+            return []
+
+        def set_input_values(self, input_values):
+            self.y = np.asarray(input_values, dtype=float)
+
+        def set_equality_constraint_multipliers(self, eq_con_multiplier_values):
+            self.multipliers = np.asarray(eq_con_multiplier_values, dtype=float)
+
+        def evaluate_equality_constraints(self):
+            return equations.residuals(self.y)
+
+        def evaluate_jacobian_equality_constraints(self):
+            return coo_matrix((equations.jacobian(self.y), (self.jac_rows, self.jac_cols)),
+                              shape=(equations.n_equations, equations.n_inputs))
+
+        def evaluate_hessian_equality_constraints(self):
+            return coo_matrix((equations.hessian(self.y, self.multipliers), (self.hess_rows, self.hess_cols)),
+                              shape=(equations.n_inputs, equations.n_inputs))
+
+    return EquationsGreyBox()

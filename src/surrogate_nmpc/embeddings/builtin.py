@@ -1,9 +1,10 @@
 """Registers the built-in embeddings."""
 
 from ..hookspecs import hookimpl
+from .efe import EFEEmbedding
 from .mechanistic import MechanisticEmbedding
 
 
 @hookimpl
 def surrogate_nmpc_register_embeddings():
-    return [MechanisticEmbedding]
+    return [MechanisticEmbedding, EFEEmbedding]

@@ -1,7 +1,7 @@
 """The five component interfaces."""
 
 from .backend import (
-    AlgebraicNLPBackend, CompiledNLP, NLPBackend, ProblemBuilder, ShootingBackend, ShootingNLP, SolveResult,
+    AlgebraicNLPBackend, CompiledNLP, ExternalEquations, NLPBackend, ProblemBuilder, ShootingBackend, ShootingNLP, SolveResult,
     SolveStatus,
 )
 from .component import Availability, Component, ComponentConfig, modules_available
@@ -19,7 +19,7 @@ KINDS = {
 }
 
 __all__ = [
-    "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "Component", "ComponentConfig", "Embedding", "KINDS", "NLPBackend",
+    "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "Component", "ComponentConfig", "Embedding", "ExternalEquations", "KINDS", "NLPBackend",
     "Plan", "Plant", "RolloutModel", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "Surrogate",
     "TranscribedProblem", "Transcriber", "modules_available",
 ]

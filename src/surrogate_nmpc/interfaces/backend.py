@@ -42,6 +42,33 @@ class SolveResult:
     multipliers: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+class ExternalEquations(ABC):
+    """Equations r(y) = 0 evaluated outside the modelling layer (e.g. a network in torch), with exact
+    derivatives in fixed sparsity patterns: the Jacobian in COO form, the Hessian of lambda . r as
+    its lower triangle (row >= col). Backends that provide `external-functions` accept them through
+    `ProblemBuilder.add_external_equations`."""
+
+    n_inputs: int
+    n_equations: int
+
+    @abstractmethod
+    def residuals(self, y: np.ndarray) -> np.ndarray: ...
+
+    @abstractmethod
+    def jacobian_structure(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @abstractmethod
+    def jacobian(self, y: np.ndarray) -> np.ndarray:
+        """Values in the order of `jacobian_structure`."""
+
+    @abstractmethod
+    def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    @abstractmethod
+    def hessian(self, y: np.ndarray, multipliers: np.ndarray) -> np.ndarray:
+        """Values of the lower triangle of d^2 (multipliers . r) / dy^2, in the order of `hessian_structure`."""
+
+
 class ProblemBuilder(ABC):
     """Collects variables, parameters, constraints and the objective of one NLP."""
 
@@ -69,6 +96,10 @@ class ProblemBuilder(ABC):
 
     @abstractmethod
     def set_objective(self, expression: Any) -> None: ...
+
+    def add_external_equations(self, name: str, equations: ExternalEquations, inputs: np.ndarray) -> None:
+        """Constrain equations(inputs) = 0, where `inputs` are entries of this builder's variables."""
+        raise NotImplementedError(f"{type(self).__name__} takes no external equations")
 
 
 class CompiledNLP(ABC):
