@@ -39,5 +39,9 @@ class Embedding(Component):
     def predict_step(self, plant, surrogate, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The same step model evaluated numerically, for initial guesses and warm starts."""
 
+    def auxiliary_values(self, plant, surrogate, x: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+        """Initial values of the embedding's own variables (per step: x[k], u[k] -> x[k+1]), by name; {} if none."""
+        return {}
+
     def rollout_model(self, plant, surrogate) -> RolloutModel:
         raise NotImplementedError(f"embedding {self.NAME!r} cannot drive single shooting")

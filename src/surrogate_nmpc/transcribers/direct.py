@@ -72,7 +72,11 @@ class DirectProblem(TranscribedProblem):
         xs = [np.asarray(x0, dtype=float)]
         for uk in held_inputs(u, self.P):
             xs.append(self.embedding.predict_step(self.plant, self.surrogate, xs[-1], uk))
-        return Plan(u=u, x=np.stack(xs))
+        x = np.stack(xs)
+        return Plan(u=u, x=x, extra=self._auxiliary(x, u))
+
+    def _auxiliary(self, x, u):
+        return self.embedding.auxiliary_values(self.plant, self.surrogate, x[:-1], held_inputs(u, self.P))
 
     def solve(self, x0, setpoint, u_previous, guess):
         initial = {"x": guess.x.copy(), "u": guess.u}
@@ -88,6 +92,7 @@ class DirectProblem(TranscribedProblem):
         x = np.concatenate([plan.x[1:], plan.x[-1:]])
         u = np.concatenate([plan.u[1:], plan.u[-1:]])
         extra = {k: np.concatenate([v[1:], v[-1:]]) for k, v in plan.extra.items()}
+        extra.update(self._auxiliary(x, u))  # a forward pass at the shifted plan, where the embedding has one
         return Plan(u=u, x=x, extra=extra)
 
     def solver_info(self):

@@ -1,0 +1,218 @@
+"""Explicit constraint embedding (ECE): the surrogate written as algebraic constraints with OMLT.
+
+One OMLT block per step k models x_{k+1} = NN(x_k, u_k) (paper eq. 3), linked to the transcription's
+variables by equalities. Full space (`ece-fs`) gives every pre- and post-activation value its own
+variable; reduced space (`ece-rs`) nests the layers as expressions. Conv1d layers are given to OMLT
+as the dense layers they are (a no-padding convolution is a banded matrix; `dense_equivalent`), so
+the convolution bias is kept (OMLT's own ConvLayer2D drops it) and the PICNN also has a reduced
+space form (OMLT's reduced space takes dense layers only).
+
+Two things the reference study lacked:
+- a formulation check: before the first solve the built formulation is evaluated at random points
+  and compared with the torch network, layer by layer, and a mismatch stops the run naming the layer;
+- forward-pass initialization: every auxiliary variable gets its value from a forward pass at the
+  initial guess and at every warm start, instead of OMLT's zeros.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from ..errors import SurrogateNMPCError
+from ..interfaces.component import ComponentConfig, modules_available
+from ..interfaces.embedding import Embedding
+
+#: OMLT's names for our activations
+_OMLT_ACTIVATION = {"tanh": "tanh", "sigmoid": "sigmoid", "softplus": "softplus", None: "linear"}
+#: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
+#: the measured state x_0 can sit slightly outside the state bounds
+SCALED_INPUT_BOUND = 1.5
+
+
+class FormulationMismatchError(SurrogateNMPCError):
+    """An algebraic formulation does not reproduce the network it was built from."""
+
+
+class ECEConfig(ComponentConfig):
+    initialize: bool = Field(True, description="initialize auxiliary variables by a forward pass (false: OMLT's defaults, as in the paper)")
+    check_formulation: bool = Field(True, description="compare the formulation with the torch network before the first solve")
+    check_points: int = Field(3, ge=1)
+    check_tolerance: float = Field(1e-8, gt=0)
+
+
+def omlt_network(description):
+    """An OMLT NetworkDefinition of a flat, dense-only NetworkDescription, with its [-1, 1] scaling."""
+    from omlt import OffsetScaling
+    from omlt.neuralnet import NetworkDefinition
+    from omlt.neuralnet.layer import DenseLayer, InputLayer
+
+    s = description.scaling
+    lo = np.concatenate([s.x_lo.ravel(), s.u_lo])
+    hi = np.concatenate([s.x_hi.ravel(), s.u_hi])
+    out_lo, out_hi = s.x_lo.ravel(), s.x_hi.ravel()
+    scaling = OffsetScaling(
+        offset_inputs=dict(enumerate((lo + hi) / 2)), factor_inputs=dict(enumerate((hi - lo) / 2)),
+        offset_outputs=dict(enumerate((out_lo + out_hi) / 2)), factor_outputs=dict(enumerate((out_hi - out_lo) / 2)),
+    )
+    net = NetworkDefinition(scaling_object=scaling, scaled_input_bounds={i: (-SCALED_INPUT_BOUND, SCALED_INPUT_BOUND) for i in range(len(lo))})
+    previous = InputLayer([len(lo)])
+    net.add_layer(previous)
+    for layer in description.layers:
+        n_out, n_in = layer.weight.shape
+        dense = DenseLayer([n_in], [n_out], activation=_OMLT_ACTIVATION[layer.activation], weights=layer.weight.T, biases=layer.bias)
+        net.add_layer(dense)
+        net.add_edge(previous, dense)
+        previous = dense
+    return net
+
+
+class LayerValues:
+    """Every value of a forward pass, per step, in the order the formulation's variables are collected."""
+
+    def __init__(self, description):
+        self.description = description
+
+    def forward(self, x, u):
+        """(inputs, scaled inputs, [(pre-activation, activation) per layer]) for batches x, u."""
+        d = self.description
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        inputs = np.concatenate([x.reshape(len(x), -1), u], axis=1)
+        scaled = d.network_input(x, u)
+        layers, r = [], scaled
+        from ..surrogates.description import NUMPY_ACTIVATIONS
+
+        for layer in d.layers:
+            pre = r @ layer.weight.T + layer.bias
+            r = NUMPY_ACTIVATIONS[layer.activation](pre) if layer.activation else pre
+            layers.append((pre, r))
+        return inputs, scaled, layers
+
+
+class OMLTEmbedding(Embedding):
+    """Shared by the full- and reduced-space ECE embeddings; `formulation_class` picks OMLT's formulation."""
+
+    Config = ECEConfig
+    PROVIDES = frozenset({"step-constraints"})
+    REQUIRES = frozenset({"surrogate", "pyomo", "direct-transcription"})
+    FULL_SPACE: bool
+
+    config: ECEConfig
+
+    @classmethod
+    def available(cls):
+        return modules_available("omlt", "torch", hint="pip install 'surrogate-nmpc[omlt]'")
+
+    def formulation(self, net):
+        from omlt.neuralnet import FullSpaceSmoothNNFormulation, ReducedSpaceSmoothNNFormulation
+
+        return (FullSpaceSmoothNNFormulation if self.FULL_SPACE else ReducedSpaceSmoothNNFormulation)(net)
+
+    def _per_step_variables(self, block, net):
+        """The block's variables in the order of `_values` (inputs, scaled inputs, layers, outputs)."""
+        import pyomo.environ as pyo
+
+        entries = [*block.inputs.values(), *block.scaled_inputs.values()]
+        for layer in net.layers:
+            layer_block = block.layer[id(layer)]
+            for name in ("zhat", "z"):
+                component = layer_block.component(name)
+                if isinstance(component, pyo.Var):
+                    entries += list(component.values())
+        entries += [*block.scaled_outputs.values(), *block.outputs.values()]
+        return entries
+
+    def _values(self, plant, x, u):
+        inputs, scaled, layers = self.values.forward(x, u)
+        parts = [inputs, scaled]
+        if self.FULL_SPACE:
+            parts.append(scaled)  # the input layer's z
+            for pre, post in layers:
+                parts += [pre, post]
+        out = layers[-1][1]
+        parts += [out, self.description.scaling.unscale_x(out.reshape(len(out), *plant.state_shape)).reshape(len(out), -1)]
+        return np.concatenate(parts, axis=1)
+
+    def add_step_model(self, builder, plant, surrogate, x_next, x, u):
+        import pyomo.environ as pyo
+        from omlt import OmltBlock
+
+        self.description = surrogate.description().dense_equivalent()
+        self.values = LayerValues(self.description)
+        net = omlt_network(self.description)
+        if self.config.check_formulation:
+            self.check(plant, surrogate, net)
+        m, steps = builder.model, len(x)
+        m.ece = OmltBlock(range(steps))
+        aux = []
+        for k in range(steps):
+            m.ece[k].build_formulation(self.formulation(net))
+            aux.append(self._per_step_variables(m.ece[k], net))
+        r = np.concatenate([x.reshape(steps, -1), u], axis=1)
+        out = x_next.reshape(steps, -1)
+        m.ece_inputs = pyo.Constraint(range(steps), range(r.shape[1]), rule=lambda m, k, i: m.ece[k].inputs[i] == r[k, i])
+        m.ece_outputs = pyo.Constraint(range(steps), range(out.shape[1]), rule=lambda m, k, i: m.ece[k].outputs[i] == out[k, i])
+        builder.register_variable("ece_aux", np.array(aux, dtype=object))
+
+    def auxiliary_values(self, plant, surrogate, x, u):
+        if not self.config.initialize:
+            return {}
+        return {"ece_aux": self._values(plant, x, u)}
+
+    def predict_step(self, plant, surrogate, x, u):
+        return surrogate.predict(x, u)
+
+    # ---- the formulation check ------------------------------------------------------------
+    def check(self, plant, surrogate, net, seed: int = 0):
+        """Evaluate a scratch copy of the formulation at random inputs inside the training box and
+        compare it with the torch network, layer by layer."""
+        import pyomo.environ as pyo
+        from omlt import OmltBlock
+
+        s = self.description.scaling
+        rng = np.random.default_rng(seed)
+        n = self.config.check_points
+        x = rng.uniform(s.x_lo, s.x_hi, (n, *plant.state_shape))
+        u = rng.uniform(s.u_lo, s.u_hi, (n, plant.n_inputs))
+        tol = self.config.check_tolerance
+        reference = surrogate.predict(x, u)
+        described = self.description.evaluate(x, u)
+        self._raise_if(np.abs(described - reference).max(), tol, "the network description (numpy layers) against the torch network")
+        m = pyo.ConcreteModel()
+        m.block = OmltBlock()
+        m.block.build_formulation(self.formulation(net))
+        variables = self._per_step_variables(m.block, net)
+        layers = list(net.layers)[1:]
+        for i in range(n):
+            values = self._values(plant, x[i : i + 1], u[i : i + 1])[0]
+            for var, value in zip(variables, values):
+                var.set_value(float(value), skip_validation=True)
+            _, _, forward = self.values.forward(x[i : i + 1], u[i : i + 1])
+            for index, (layer, (_, post)) in enumerate(zip(layers, forward)):
+                block = m.block.layer[id(layer)]
+                if self.FULL_SPACE:
+                    gap = max((abs(pyo.value(c.body) - pyo.value(c.upper)) for c in block.component_data_objects(pyo.Constraint, active=True)), default=0.0)
+                else:
+                    gap = max(abs(pyo.value(block.z[j]) - post[0, j[0] if isinstance(j, tuple) else j]) for j in block.z)
+                self._raise_if(gap, tol, f"layer {index + 1} of {len(layers)} ({layer.input_size[0]} -> {layer.output_size[0]}, {layer.activation})")
+            gap = max(abs(pyo.value(c.body) - pyo.value(c.upper)) for c in m.block.component_data_objects(pyo.Constraint, active=True, descend_into=False))
+            self._raise_if(gap, tol, "the input/output scaling and assignment constraints")
+
+    def _raise_if(self, gap, tol, where):
+        if not gap <= tol:
+            raise FormulationMismatchError(
+                f"formulation check of {self.NAME}: {where} differs from the torch network by {gap:.3g} "
+                f"(tolerance {tol:g}) at a random input inside the training box"
+            )
+
+
+class ECEFullSpace(OMLTEmbedding):
+    NAME = "ece-fs"
+    DESCRIPTION = "the surrogate as OMLT full-space constraints (a variable for every neuron), one block per step"
+    FULL_SPACE = True
+
+
+class ECEReducedSpace(OMLTEmbedding):
+    NAME = "ece-rs"
+    DESCRIPTION = "the surrogate as OMLT reduced-space expressions (no auxiliary neuron variables), one block per step"
+    FULL_SPACE = False
