@@ -1,0 +1,170 @@
+"""Model files: weights in safetensors, everything else in a JSON file beside it (same stem).
+
+Nothing is ever unpickled: safetensors holds raw little-endian arrays behind a JSON header, and the
+metadata is JSON. A file is refused with a `ModelFileError` that says what is wrong when it is
+unreadable, when the weights are not the ones the metadata was written for (SHA-256), when its
+tensors do not have the shapes its architecture implies, or when it was trained for another
+surrogate or another plant discretization (plant name, fields, inputs, nodes, Δt).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydantic import TypeAdapter, ValidationError
+
+from .. import __version__
+from ..errors import ConfigError, ModelFileError
+from .architecture import Architecture
+from .description import Scaling
+
+FORMAT = "surrogate-nmpc-model"
+FORMAT_VERSION = 1
+WEIGHTS_SUFFIX = ".safetensors"
+METADATA_SUFFIX = ".json"
+
+_ARCHITECTURE = TypeAdapter(Architecture)
+
+
+def model_paths(path: str | Path) -> tuple[Path, Path]:
+    """(weights, metadata) for a path to either file or to their common stem."""
+    path = Path(path)
+    stem = path.with_suffix("") if path.suffix in (WEIGHTS_SUFFIX, METADATA_SUFFIX) else path
+    return stem.with_name(stem.name + WEIGHTS_SUFFIX), stem.with_name(stem.name + METADATA_SUFFIX)
+
+
+def plant_signature(plant) -> dict:
+    """What a model must agree on with the plant it is bound to."""
+    return {"name": plant.NAME, "fields": list(plant.FIELDS), "inputs": list(plant.INPUTS),
+            "n_nodes": plant.n_nodes, "dt": plant.config.dt}
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def save_model(path: str | Path, surrogate: str, network, plant, training: dict, losses: dict) -> tuple[Path, Path]:
+    """Write `network` (a SurrogateNetwork) as `<stem>.safetensors` + `<stem>.json`; returns both paths."""
+    from safetensors.numpy import save_file
+
+    weights_path, meta_path = model_paths(path)
+    weights_path.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: np.ascontiguousarray(v) for k, v in network.tensors().items()}, str(weights_path))
+    metadata = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "surrogate": surrogate,
+        "architecture": network.architecture.model_dump(),
+        "plant": {**plant_signature(plant), "config": plant.config.model_dump(mode="json")},
+        "scaling": network.scaling.to_json(),
+        "weights": {"file": weights_path.name, "sha256": _sha256(weights_path), "dtype": "float64"},
+        "training": training,
+        "losses": losses,
+        "library_version": __version__,
+    }
+    meta_path.write_text(json.dumps(metadata, indent=1) + "\n", encoding="utf-8")
+    return weights_path, meta_path
+
+
+@dataclass(frozen=True)
+class ModelFile:
+    """A model file read and checked for internal consistency (not yet against a plant)."""
+
+    path: Path
+    metadata: dict
+    architecture: object  # FNNArchitecture | CNNArchitecture
+    scaling: Scaling
+    tensors: dict[str, np.ndarray]
+
+    @property
+    def state_shape(self) -> tuple[int, int]:
+        return len(self.metadata["plant"]["fields"]), self.metadata["plant"]["n_nodes"]
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.metadata["plant"]["inputs"])
+
+    def check_matches(self, surrogate: str, plant) -> None:
+        """Refuse a model trained for another surrogate kind, plant or discretization, naming the difference."""
+        if self.metadata["surrogate"] != surrogate:
+            raise ModelFileError(f"model {self.path} is a {self.metadata['surrogate']!r} model, not {surrogate!r}")
+        stored, wanted = self.metadata["plant"], plant_signature(plant)
+        for key, value in wanted.items():
+            if stored.get(key) != value:
+                raise ModelFileError(
+                    f"model {self.path} does not match plant {plant.NAME!r}: it was trained with "
+                    f"{key} = {stored.get(key)!r}, the plant has {key} = {value!r}"
+                )
+
+    def build_network(self):
+        """The float64 torch module with the stored weights."""
+        import torch
+
+        from .network import SurrogateNetwork
+
+        network = SurrogateNetwork(self.architecture, self.state_shape, self.n_inputs, self.scaling)
+        network.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in self.tensors.items()})
+        return network.eval()
+
+
+def read_model(path: str | Path) -> ModelFile:
+    weights_path, meta_path = model_paths(path)
+    for p in (meta_path, weights_path):
+        if not p.is_file():
+            raise ModelFileError(f"model file {p} does not exist")
+    try:
+        metadata = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"model metadata {meta_path} is not valid JSON: {exc}") from None
+    if not isinstance(metadata, dict) or metadata.get("format") != FORMAT:
+        raise ModelFileError(f"{meta_path} is not a surrogate-nmpc model file (no \"format\": \"{FORMAT}\")")
+    if metadata.get("format_version") != FORMAT_VERSION:
+        raise ModelFileError(f"{meta_path} has format version {metadata.get('format_version')!r}; this library reads {FORMAT_VERSION}")
+    missing = [key for key in ("surrogate", "architecture", "plant", "scaling", "weights") if key not in metadata]
+    if missing:
+        raise ModelFileError(f"{meta_path}: missing entries {', '.join(missing)}")
+    try:
+        architecture = _ARCHITECTURE.validate_python(metadata["architecture"])
+        plant = metadata["plant"]
+        shape, n_inputs = (len(plant["fields"]), plant["n_nodes"]), len(plant["inputs"])
+        expected = architecture.parameter_shapes(*shape, n_inputs)
+        scaling = Scaling.from_json(metadata["scaling"])
+        sha256 = metadata["weights"]["sha256"]
+    except ValidationError as exc:
+        raise ModelFileError(f"{meta_path}: invalid architecture: {exc.errors()[0]['msg']}") from None
+    except ConfigError as exc:
+        raise ModelFileError(f"{meta_path}: {exc}") from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelFileError(f"{meta_path}: missing or malformed entry {exc}") from None
+    shapes_ok = all(a.shape == shape for a in (scaling.x_lo, scaling.x_hi)) and all(a.shape == (n_inputs,) for a in (scaling.u_lo, scaling.u_hi))
+    if not shapes_ok or np.any(scaling.x_hi <= scaling.x_lo) or np.any(scaling.u_hi <= scaling.u_lo):
+        raise ModelFileError(f"{meta_path}: the scaling is not a box of the plant's state and input shapes")
+    if _sha256(weights_path) != sha256:
+        raise ModelFileError(f"weights {weights_path} are not the ones {meta_path.name} was written for (SHA-256 differs)")
+    tensors = _read_tensors(weights_path)
+    wanted = {f"{name}.{part}": shape for name, w, b in expected for part, shape in (("weight", w), ("bias", b))}
+    if set(tensors) != set(wanted):
+        raise ModelFileError(
+            f"weights {weights_path} do not match the {architecture.kind} architecture in the metadata: "
+            f"missing {sorted(set(wanted) - set(tensors))}, unexpected {sorted(set(tensors) - set(wanted))}"
+        )
+    for name, needed in wanted.items():
+        if tensors[name].shape != needed or tensors[name].dtype != np.float64:
+            raise ModelFileError(
+                f"weights {weights_path}: tensor {name} is {tensors[name].dtype} {tensors[name].shape}, "
+                f"the architecture needs float64 {needed}"
+            )
+    return ModelFile(meta_path, metadata, architecture, scaling, tensors)
+
+
+def _read_tensors(weights_path: Path) -> dict[str, np.ndarray]:
+    from safetensors.numpy import load_file
+
+    try:
+        return load_file(str(weights_path))
+    except Exception as exc:  # safetensors raises its own error types for every malformed header
+        raise ModelFileError(f"weights {weights_path} are not a readable safetensors file: {exc}") from None
