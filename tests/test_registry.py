@@ -24,10 +24,9 @@ def _plugin(**hooks):
 
 def test_builtins_cover_every_hook(registry):
     for kind in HOOKS:
-        if kind == "surrogate":
-            continue  # no built-in surrogate yet (issue 4)
         assert any(e.origin == "builtin" for e in registry.components[kind].values()), kind
     assert {"b1", "b2"} <= set(registry.names("plant"))
+    assert {"pinn", "picnn"} <= set(registry.names("surrogate"))
 
 
 def test_duplicate_names_are_rejected_with_both_classes():

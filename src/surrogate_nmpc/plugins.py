@@ -15,6 +15,7 @@ from .registry import PluginFailure, Registry
 #: built-in plugin modules, each with `surrogate_nmpc_register_*` hook implementations
 DEFAULT_PLUGINS = (
     "surrogate_nmpc.plants.builtin",
+    "surrogate_nmpc.surrogates.builtin",
     "surrogate_nmpc.embeddings.builtin",
     "surrogate_nmpc.backends.builtin",
     "surrogate_nmpc.transcribers.builtin",

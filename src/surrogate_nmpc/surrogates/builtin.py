@@ -1,0 +1,9 @@
+"""Registers the built-in surrogates (torch is imported only when one is bound)."""
+
+from ..hookspecs import hookimpl
+from .neural import PICNNSurrogate, PINNSurrogate
+
+
+@hookimpl
+def surrogate_nmpc_register_surrogates():
+    return [PINNSurrogate, PICNNSurrogate]

@@ -1,0 +1,104 @@
+"""The built-in surrogates `pinn` (FNN) and `picnn` (Conv1d), both trained on the physics residual only.
+
+Binding loads a model file (the shipped one for the plant unless `model` names another) and refuses
+one made for another surrogate or plant discretization. What later code uses:
+- `predict(x, u)`: numpy in and out, batched, physical units;
+- `network`: the float64 torch module (x (B, fields, nodes), u (B, inputs)) -> x_next, scaling inside,
+  for external-function embeddings and derivatives;
+- `description()`: the same network as numpy layers, for algebraic formulations.
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from ..errors import ModelFileError
+from ..interfaces.component import ComponentConfig, modules_available
+from ..interfaces.surrogate import Surrogate
+from .architecture import CNNArchitecture, FNNArchitecture
+
+
+def shipped_model(plant_name: str, surrogate: str) -> Path:
+    """Where the package keeps its trained model for a plant (may not exist)."""
+    return Path(str(files("surrogate_nmpc") / "models" / f"{plant_name}-{surrogate}.json"))
+
+
+class NeuralSurrogateConfig(ComponentConfig):
+    model: str | None = Field(
+        None, description="model file (.json or .safetensors, or their common stem); default: the shipped model for the plant"
+    )
+
+
+class NeuralSurrogate(Surrogate):
+    Config = NeuralSurrogateConfig
+    #: pydantic model of the hyperparameters (what `surrogate-nmpc train` accepts)
+    ARCHITECTURE: ClassVar[type]
+
+    config: NeuralSurrogateConfig
+
+    def __init__(self, config=None):
+        super().__init__(config)
+        self.network = None
+        self.metadata: dict = {}
+        self.plant = None
+
+    @classmethod
+    def available(cls):
+        return modules_available("torch", "safetensors", hint="pip install 'surrogate-nmpc[torch]'")
+
+    def model_path(self, plant) -> Path:
+        return Path(self.config.model) if self.config.model else shipped_model(plant.NAME, self.NAME)
+
+    def bind(self, plant) -> None:
+        from .model_file import read_model
+
+        path = self.model_path(plant)
+        if self.config.model is None and not path.is_file():
+            raise ModelFileError(
+                f"no shipped {self.NAME} model for plant {plant.NAME!r}: train one with "
+                f"`surrogate-nmpc train {plant.NAME} --surrogate {self.NAME}` and pass its file as option `model`"
+            )
+        model = read_model(path)
+        model.check_matches(self.NAME, plant)
+        self.network, self.metadata, self.plant = model.build_network(), model.metadata, plant
+
+    def _bound(self):
+        if self.network is None:
+            raise ModelFileError(f"surrogate {self.NAME!r} is used before `bind(plant)` loaded its model")
+        return self.network
+
+    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        import torch
+
+        network = self._bound()
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        if x.shape[-2:] != network.state_shape or u.shape[-1:] != (network.n_inputs,):
+            raise ValueError(f"{self.NAME}: states must end in {network.state_shape} and inputs in ({network.n_inputs},), "
+                             f"got {x.shape} and {u.shape}")
+        batch = np.broadcast_shapes(x.shape[:-2], u.shape[:-1])
+        x = np.broadcast_to(x, batch + network.state_shape).reshape(-1, *network.state_shape)
+        u = np.broadcast_to(u, batch + (network.n_inputs,)).reshape(-1, network.n_inputs)
+        with torch.no_grad():
+            out = network(torch.tensor(x), torch.tensor(u))
+        return out.numpy().reshape(*batch, *network.state_shape)
+
+    def description(self):
+        """The bound network as plain numpy layers (see `surrogates.description`)."""
+        return self._bound().describe()
+
+
+class PINNSurrogate(NeuralSurrogate):
+    NAME = "pinn"
+    DESCRIPTION = "physics-informed FNN on the flattened states and inputs (default 6 x 24 tanh)"
+    ARCHITECTURE = FNNArchitecture
+
+
+class PICNNSurrogate(NeuralSurrogate):
+    NAME = "picnn"
+    DESCRIPTION = "physics-informed CNN: fields and broadcast inputs as channels, Conv1d layers, linear output"
+    ARCHITECTURE = CNNArchitecture
