@@ -35,3 +35,7 @@ class PlantSimulationError(SurrogateNMPCError):
 
 class ModelFileError(SurrogateNMPCError):
     """A stored surrogate is malformed or does not match the plant."""
+
+
+class TrainingError(SurrogateNMPCError):
+    """Training produced no usable model (stopped before one epoch gave a finite loss)."""

@@ -1,0 +1,36 @@
+"""The physics-informed objective (no data): the plant's backward-Euler residual at the network's output.
+
+The residual of `Plant.step_residual` has units of field per time. Multiplied by Δt it becomes a
+change of state over one step, and divided by the field's range (from `plant.state_bounds()`) it
+becomes comparable across fields: for Benchmark 2 an error of 1 K and one of 0.085 mol/L weigh the
+same (both 5 % of their range). The loss is the mean of its squares over samples, fields and nodes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+class PhysicsLoss:
+    """mean((Δt / range) * step_residual(NN(x, u), x, u))^2 for one plant, on one dtype and device."""
+
+    def __init__(self, plant, dtype=torch.float64, device="cpu"):
+        self.plant = plant
+        lo, hi = plant.state_bounds()
+        self.scale = torch.as_tensor(plant.config.dt / (np.asarray(hi) - np.asarray(lo)), dtype=dtype, device=device)
+
+    def normalized_residual(self, x_next, x, u):
+        return self.plant.step_residual(x_next, x, u) * self.scale
+
+    def __call__(self, step, x, u):
+        return self.normalized_residual(step(x, u), x, u).square().mean()
+
+
+def uniform_samples(plant, n: int, generator: torch.Generator, dtype=torch.float64, device="cpu"):
+    """n states uniform over the state box (every node independently) and n inputs over the input box."""
+    bounds = [*plant.state_bounds(), *plant.input_bounds()]
+    x_lo, x_hi, u_lo, u_hi = (torch.as_tensor(b, dtype=dtype) for b in bounds)
+    x = x_lo + (x_hi - x_lo) * torch.rand((n, *plant.state_shape), generator=generator, dtype=dtype)
+    u = u_lo + (u_hi - u_lo) * torch.rand((n, plant.n_inputs), generator=generator, dtype=dtype)
+    return x.to(device), u.to(device)

@@ -1,0 +1,161 @@
+"""Physics-informed training: Adam on the residual loss, uniform samples of the state and input boxes, no data.
+
+The best model (lowest test loss) is what is kept: at the end, after a non-finite loss, or when
+the user presses Ctrl-C, so an interrupted run still leaves a usable model file and its curves.
+Runs are reproducible for a given seed, device and thread count.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..errors import ConfigError, TrainingError
+
+
+class TrainingConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    samples: int = Field(100_000, ge=2, description="uniform samples over the state and input boxes")
+    test_fraction: float = Field(0.1, gt=0, lt=1, description="held out, never trained on; picks the best epoch")
+    epochs: int = Field(1000, ge=1)
+    batch_size: int = Field(1000, ge=1)
+    lr: float = Field(0.01, gt=0, description="initial Adam learning rate")
+    lr_decay: float = Field(0.7, gt=0, le=1, description="learning-rate factor every lr_step epochs")
+    lr_step: int = Field(100, ge=1)
+    seed: int = 0
+    device: str = "cpu"
+    dtype: Literal["float64", "float32"] = "float64"
+
+
+@dataclass
+class TrainingRun:
+    network: object  # SurrogateNetwork in float64 on the CPU, with the best weights
+    history: list[dict]  # one row per epoch (0: before training): epoch, train_loss, test_loss, lr, time_s
+    best_epoch: int
+    stop_reason: str  # "completed", "interrupted" or "non-finite loss"
+    wall_time_s: float
+
+    @property
+    def best(self) -> dict:
+        return self.history[self.best_epoch]
+
+
+def train(plant, architecture, config: TrainingConfig, progress: bool = False) -> TrainingRun:
+    import torch
+    from tqdm import tqdm
+
+    from .description import Scaling
+    from .network import SurrogateNetwork
+    from .physics_loss import PhysicsLoss, uniform_samples
+
+    if config.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {config.device!r}: this torch build has no CUDA device available")
+    dtype, device = getattr(torch, config.dtype), torch.device(config.device)
+    n_test = max(1, round(config.samples * config.test_fraction))
+    n_train = config.samples - n_test
+    if n_train < 1:
+        raise ConfigError(f"{config.samples} samples leave none for training after a test fraction of {config.test_fraction}")
+
+    torch.manual_seed(config.seed)  # weight initialisation
+    generator = torch.Generator().manual_seed(config.seed)  # samples and mini-batch order
+    x, u = uniform_samples(plant, config.samples, generator, dtype)
+    x_train, u_train = x[:n_train].to(device), u[:n_train].to(device)
+    x_test, u_test = x[n_train:].to(device), u[n_train:].to(device)
+    scaling = Scaling.from_plant(plant)
+    network = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling, dtype=dtype).to(device)
+    loss_fn = PhysicsLoss(plant, dtype, device)
+    optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
+    schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_step, gamma=config.lr_decay)
+
+    def mean_loss(xs, us):
+        with torch.no_grad():
+            parts = [(loss_fn(network, xb, ub).item(), len(xb)) for xb, ub in zip(xs.split(config.batch_size), us.split(config.batch_size))]
+        return sum(value * n for value, n in parts) / len(xs)
+
+    start = time.perf_counter()
+    history = [{"epoch": 0, "train_loss": mean_loss(x_train, u_train), "test_loss": mean_loss(x_test, u_test),
+                "lr": config.lr, "time_s": 0.0}]  # the initial network, for the curves
+    best_loss, best_state, best_epoch, stop_reason = math.inf, None, 0, "completed"
+    bar = tqdm(range(1, config.epochs + 1), desc=f"train {plant.NAME} {architecture.kind}", unit="epoch",
+               disable=not progress, dynamic_ncols=True)
+    try:
+        for epoch in bar:
+            total = 0.0
+            for batch in torch.randperm(n_train, generator=generator).to(device).split(config.batch_size):
+                optimizer.zero_grad(set_to_none=True)
+                loss = loss_fn(network, x_train[batch], u_train[batch])
+                loss.backward()
+                optimizer.step()
+                total += loss.item() * len(batch)
+            test_loss = mean_loss(x_test, u_test)
+            lr = optimizer.param_groups[0]["lr"]
+            schedule.step()
+            history.append({"epoch": epoch, "train_loss": total / n_train, "test_loss": test_loss, "lr": lr,
+                            "time_s": time.perf_counter() - start})
+            if not (math.isfinite(test_loss) and math.isfinite(total)):
+                stop_reason = "non-finite loss"
+                break
+            if test_loss < best_loss:
+                best_loss, best_epoch = test_loss, epoch
+                best_state = {k: v.detach().clone() for k, v in network.state_dict().items()}
+            bar.set_postfix_str(f"train {total / n_train:.3e} test {test_loss:.3e} best {best_loss:.3e} lr {lr:.2e}")
+    except KeyboardInterrupt:
+        stop_reason = "interrupted"
+    finally:
+        bar.close()
+    if best_state is None:
+        raise TrainingError(f"training {plant.NAME} {architecture.kind} stopped ({stop_reason}) before one epoch gave a finite loss")
+    final = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling)
+    final.load_state_dict({k: v.cpu() for k, v in best_state.items()})
+    return TrainingRun(final.eval(), history, best_epoch, stop_reason, time.perf_counter() - start)
+
+
+def save_training(run: TrainingRun, surrogate: str, plant, config: TrainingConfig, out_dir: str | Path,
+                  command: str | None = None) -> dict[str, Path]:
+    """Model files, loss curves (CSV and PNG) under `out_dir`, all named `<plant>-<surrogate>...`."""
+    import torch
+
+    from .model_file import save_model
+
+    out_dir = Path(out_dir)
+    stem = out_dir / f"{plant.NAME}-{surrogate}"
+    training = {
+        **config.model_dump(), "epochs_run": len(run.history) - 1, "best_epoch": run.best_epoch,
+        "stop_reason": run.stop_reason, "wall_time_s": round(run.wall_time_s, 1),
+        "torch_version": torch.__version__, "threads": torch.get_num_threads(), "command": command,
+    }
+    losses = {"train": run.best["train_loss"], "test": run.best["test_loss"]}
+    weights, metadata = save_model(stem, surrogate, run.network, plant, training, losses)
+    csv_path, png_path = stem.with_name(stem.name + "-losses.csv"), stem.with_name(stem.name + "-losses.png")
+    write_loss_curves(run.history, csv_path, png_path, f"{plant.NAME} {surrogate}: physics-informed loss")
+    return {"weights": weights, "metadata": metadata, "csv": csv_path, "png": png_path}
+
+
+def write_loss_curves(history: list[dict], csv_path: Path, png_path: Path, title: str) -> None:
+    with csv_path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(history[0]))
+        writer.writeheader()
+        writer.writerows(history)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(6, 4), dpi=100)
+    FigureCanvasAgg(figure)
+    ax = figure.add_subplot()
+    epochs = [row["epoch"] for row in history]
+    ax.semilogy(epochs, [row["train_loss"] for row in history], label="train")
+    ax.semilogy(epochs, [row["test_loss"] for row in history], label="test", linestyle="--")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("mean squared normalized residual")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    figure.tight_layout()
+    figure.savefig(png_path)
