@@ -1,0 +1,127 @@
+"""How closely a surrogate follows the mechanistic discrete model (backward Euler on the same grid).
+
+Two checks, every error divided by its field's range (from `plant.state_bounds()`):
+- one step, on fresh uniform samples of the state and input boxes (the training distribution):
+  the normalized residual of `physics_loss` and the error against the solved backward-Euler step;
+- open-loop rollouts of `horizon` steps, the surrogate fed its own predictions, against the
+  mechanistic model under the same inputs. Uniform random states are not profiles a reactor can
+  have (neighbouring nodes are independent), so rollouts start from reachable states: the plant's
+  initial state advanced `warmup` steps under random piecewise-constant inputs (uniform over the
+  input box, each held `hold` steps). Trajectories whose mechanistic states leave the state bounds
+  anywhere in warm-up or window are rejected, since the NMPC keeps its predictions inside them.
+"""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..errors import PlantSimulationError
+
+
+class ValidationConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    samples: int = Field(10_000, ge=1, description="fresh uniform samples for the one-step check")
+    rollouts: int = Field(100, ge=1)
+    horizon: int = Field(40, ge=1, description="steps of each open-loop rollout (the NMPC horizon P)")
+    warmup: int = Field(40, ge=0, description="steps from the initial state before a rollout starts")
+    hold: int = Field(10, ge=1, description="steps each random input is held")
+    seed: int = 12345
+
+
+def mechanistic_step(plant, x, u, tol: float = 1e-11, max_iter: int = 30):
+    """x_{k+1} of the backward-Euler model for a batch, by Newton's method with batched Jacobians (torch)."""
+    import torch
+
+    from .physics_loss import PhysicsLoss
+
+    normalized = PhysicsLoss(plant, x.dtype, x.device).normalized_residual
+    n = plant.n_states
+    jacobian = torch.func.vmap(torch.func.jacrev(lambda xn, xk, uk: normalized(xn, xk, uk).reshape(n)))
+    x_next = x.clone()
+    for _ in range(max_iter):
+        residual = normalized(x_next, x, u).reshape(-1, n)
+        if residual.abs().max() < tol:
+            return x_next
+        step = torch.linalg.solve(jacobian(x_next, x, u).reshape(-1, n, n), residual)
+        x_next = x_next - step.reshape(x.shape)
+    raise PlantSimulationError(f"plant {plant.NAME}: batched backward-Euler Newton did not converge in {max_iter} iterations")
+
+
+def _per_field(plant, values) -> dict[str, float]:
+    return {name: float(v) for name, v in zip(plant.FIELDS, values)}
+
+
+def _piecewise_constant_inputs(plant, n: int, steps: int, hold: int, generator, dtype):
+    import torch
+
+    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.input_bounds())
+    segments = -(-steps // hold)
+    values = lo + (hi - lo) * torch.rand((n, segments, plant.n_inputs), generator=generator, dtype=dtype)
+    return values.repeat_interleave(hold, dim=1)[:, :steps]
+
+
+def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int = 100):
+    """Start states (n, fields, nodes), inputs (n, horizon, n_inputs) and mechanistic states (n, horizon + 1, ...)."""
+    import torch
+
+    dtype = torch.float64
+    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.state_bounds())
+    x0 = torch.as_tensor(plant.initial_state(), dtype=dtype)
+    steps = config.warmup + config.horizon
+    kept_u, kept_x, tried = [], [], 0
+    while sum(len(k) for k in kept_x) < config.rollouts:
+        if tried >= max_tries * config.rollouts:
+            raise PlantSimulationError(
+                f"plant {plant.NAME}: only {sum(len(k) for k in kept_x)} of {tried} random input sequences kept "
+                f"the mechanistic model inside the state bounds for {steps} steps"
+            )
+        batch = 2 * config.rollouts
+        u = _piecewise_constant_inputs(plant, batch, steps, config.hold, generator, dtype)
+        states = [x0.expand(batch, *plant.state_shape)]
+        for k in range(steps):
+            states.append(mechanistic_step(plant, states[-1], u[:, k]))
+        x = torch.stack(states, dim=1)
+        inside = ((x >= lo - 1e-9) & (x <= hi + 1e-9)).flatten(1).all(dim=1)
+        kept_u.append(u[inside])
+        kept_x.append(x[inside])
+        tried += batch
+    u, x = torch.cat(kept_u)[: config.rollouts], torch.cat(kept_x)[: config.rollouts]
+    return x[:, config.warmup], u[:, config.warmup:], x[:, config.warmup:], tried
+
+
+def validate(plant, network, config: ValidationConfig | None = None) -> dict:
+    """Normalized errors of `network` (a float64 torch module x, u -> x_next) per state field."""
+    import torch
+
+    from .physics_loss import PhysicsLoss, uniform_samples
+
+    config = config or ValidationConfig()
+    generator = torch.Generator().manual_seed(config.seed)
+    lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in plant.state_bounds())
+    span = hi - lo
+
+    def rms(e, dims):
+        return e.square().mean(dim=dims).sqrt()
+
+    with torch.no_grad():
+        x, u = uniform_samples(plant, config.samples, generator)
+        predicted = network(x, u)
+        residual = PhysicsLoss(plant).normalized_residual(predicted, x, u)
+        error = (predicted - mechanistic_step(plant, x, u)) / span
+        start, inputs, reference, tried = feasible_rollouts(plant, config, generator)
+        states = [start]
+        for k in range(config.horizon):
+            states.append(network(states[-1], inputs[:, k]))
+        rollout_error = (torch.stack(states[1:], dim=1) - reference[:, 1:]) / span
+    fields = (0, 1, 3)  # all but the field axis of (rollout, step, field, node)
+    return {
+        "plant": plant.NAME,
+        "one_step_rms": _per_field(plant, rms(error, (0, 2))),
+        "one_step_max": _per_field(plant, error.abs().amax(dim=(0, 2))),
+        "one_step_residual_rms": _per_field(plant, rms(residual, (0, 2))),
+        "rollout_rms": _per_field(plant, rms(rollout_error, fields)),
+        "rollout_max": _per_field(plant, rollout_error.abs().amax(dim=fields)),
+        "rollouts_tried": tried,
+        "settings": config.model_dump(),
+    }
