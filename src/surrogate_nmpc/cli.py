@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from .errors import SurrogateNMPCError
+from .surrogates.cli import add_subcommands as add_surrogate_subcommands
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -142,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", help="TOML experiment file; command-line options override it")
     rp.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
     rp.set_defaults(func=_run)
+    add_surrogate_subcommands(sub)
     return parser
 
 

@@ -1,0 +1,158 @@
+"""Subcommands `train`, `validate-surrogate` and `export` of `surrogate-nmpc` (wired in by `cli.build_parser`)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..errors import ConfigError, UnavailablePluginError
+from ..interfaces.component import modules_available
+from .neural import NeuralSurrogate
+
+EXIT_INTERRUPTED = 130
+
+#: hyperparameter flags -> architecture fields (each surrogate accepts those its ARCHITECTURE has)
+ARCHITECTURE_FLAGS = ("hidden_layers", "width", "conv_layers", "channels", "kernel_size", "activation")
+TRAINING_FLAGS = ("samples", "test_fraction", "epochs", "batch_size", "lr", "lr_decay", "lr_step", "seed", "device", "dtype")
+
+
+def add_subcommands(sub) -> None:
+    tp = sub.add_parser("train", help="train a physics-informed surrogate (the plant's residual is the loss; no data)")
+    tp.add_argument("plant", help="plant name, e.g. b1 or b2")
+    tp.add_argument("--surrogate", required=True, help="pinn or picnn")
+    tp.add_argument("--samples", type=int, help="uniform samples of the state and input boxes (default 100000)")
+    tp.add_argument("--test-fraction", type=float, help="held-out share of the samples (default 0.1)")
+    tp.add_argument("--epochs", type=int, help="default 1000")
+    tp.add_argument("--batch-size", type=int, help="default 1000")
+    tp.add_argument("--lr", type=float, help="initial Adam learning rate (default 0.01)")
+    tp.add_argument("--lr-decay", type=float, help="learning-rate factor every --lr-step epochs (default 0.7)")
+    tp.add_argument("--lr-step", type=int, help="default 100")
+    tp.add_argument("--seed", type=int, help="default 0")
+    tp.add_argument("--device", help="cpu (default) or cuda")
+    tp.add_argument("--dtype", choices=("float64", "float32"), help="training precision (default float64; files are float64)")
+    tp.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    tp.add_argument("--hidden-layers", type=int, help="pinn: dense hidden layers (default 6)")
+    tp.add_argument("--width", type=int, help="pinn: neurons per hidden layer (default 24)")
+    tp.add_argument("--conv-layers", type=int, help="picnn: Conv1d layers (default 2)")
+    tp.add_argument("--channels", type=int, help="picnn: channels per conv layer (default 32)")
+    tp.add_argument("--kernel-size", type=int, help="picnn: kernel size (default 4)")
+    tp.add_argument("--activation", choices=("tanh", "sigmoid", "softplus"), help="default tanh")
+    tp.add_argument("--out", help="output folder (default runs/train-<plant>-<surrogate>)")
+    tp.add_argument("--quiet", action="store_true", help="no progress bar")
+    tp.set_defaults(func=_train)
+
+    vp = sub.add_parser("validate-surrogate", help="one-step and 40-step rollout errors against the mechanistic model")
+    vp.add_argument("plant")
+    vp.add_argument("--surrogate", required=True)
+    vp.add_argument("--model", help="model file (default: the shipped one)")
+    vp.add_argument("--samples", type=int, help="one-step samples (default 10000)")
+    vp.add_argument("--rollouts", type=int, help="open-loop rollouts (default 100)")
+    vp.add_argument("--seed", type=int, help="default 12345")
+    vp.add_argument("--json", action="store_true", help="print one JSON object")
+    vp.set_defaults(func=_validate)
+
+    ep = sub.add_parser("export", help="write a surrogate as an ONNX file (float64) and check it with ONNX Runtime")
+    ep.add_argument("plant")
+    ep.add_argument("--surrogate", required=True)
+    ep.add_argument("--model", help="model file (default: the shipped one)")
+    ep.add_argument("--onnx", required=True, help="output .onnx file")
+    ep.set_defaults(func=_export)
+
+
+def _given(args, names) -> dict:
+    return {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
+
+
+def _components(args):
+    """The plant (default options) and the surrogate class named on the command line, checked available."""
+    from ..plugins import load_registry
+
+    registry = load_registry()
+    plant_entry, surrogate_entry = registry.get("plant", args.plant), registry.get("surrogate", args.surrogate)
+    for kind, entry in (("plant", plant_entry), ("surrogate", surrogate_entry)):
+        availability = entry.availability()
+        if not availability:
+            raise UnavailablePluginError(f"{kind} {entry.name!r} is not available here: {availability.reason}")
+    return plant_entry.cls(), surrogate_entry.cls
+
+
+def _bound_surrogate(args):
+    from ..config import validate_options
+
+    plant, cls = _components(args)
+    surrogate = cls(validate_options(cls.Config, _given(args, ("model",)), "surrogate.options"))
+    surrogate.bind(plant)
+    return plant, surrogate
+
+
+def _train(args) -> int:
+    from ..config import validate_options
+    from .training import TrainingConfig, save_training, train
+
+    if not modules_available("matplotlib"):
+        raise UnavailablePluginError("train needs matplotlib for its loss curves: pip install 'surrogate-nmpc[train]'")
+    plant, cls = _components(args)
+    if not issubclass(cls, NeuralSurrogate):
+        raise ConfigError(f"surrogate {cls.NAME!r} is not a network this command can train")
+    architecture = validate_options(cls.ARCHITECTURE, _given(args, ARCHITECTURE_FLAGS), f"{cls.NAME} architecture")
+    config = validate_options(TrainingConfig, _given(args, TRAINING_FLAGS), "training")
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    out = Path(args.out) if args.out else Path("runs") / f"train-{plant.NAME}-{cls.NAME}"
+    flags = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
+    command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
+                        *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
+    run = train(plant, architecture, config, progress=not args.quiet)
+    paths = save_training(run, cls.NAME, plant, config, out, command=command)
+    best = run.best
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    say(f"{run.stop_reason} after {len(run.history) - 1} epochs in {run.wall_time_s:.1f} s; best epoch {run.best_epoch}: "
+        f"train loss {best['train_loss']:.3e}, test loss {best['test_loss']:.3e}")
+    say(f"wrote {paths['metadata']}, {paths['weights']}, {paths['csv']}, {paths['png']}")
+    return EXIT_INTERRUPTED if run.stop_reason == "interrupted" else 0
+
+
+def _validate(args) -> int:
+    import torch
+
+    from ..config import validate_options
+    from .validation import ValidationConfig, validate
+
+    plant, surrogate = _bound_surrogate(args)
+    config = validate_options(ValidationConfig, _given(args, ("samples", "rollouts", "seed")), "validation")
+
+    def step(x, u):  # through the public interface, so any registered surrogate can be validated
+        return torch.from_numpy(surrogate.predict(x.numpy(), u.numpy()))
+
+    report = {"surrogate": surrogate.NAME, "model": str(surrogate.model_path(plant)), **validate(plant, step, config)}
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(f"{surrogate.NAME} on plant {plant.NAME} ({report['model']}); errors divided by each field's range")
+    rows = ("one_step_rms", "one_step_max", "one_step_residual_rms", "rollout_rms", "rollout_max")
+    print("metric".ljust(22) + "".join(f.rjust(12) for f in plant.FIELDS))
+    for row in rows:
+        print(row.ljust(22) + "".join(f"{report[row][f]:12.3e}" for f in plant.FIELDS))
+    print(f"rollouts: {config.rollouts} of {report['rollouts_tried']} random input sequences that stayed inside the state bounds, "
+          f"{config.horizon} steps after {config.warmup} warm-up steps")
+    return 0
+
+
+def _export(args) -> int:
+    from .onnx_export import export_onnx, max_difference_to_torch
+
+    if not modules_available("onnx"):
+        raise UnavailablePluginError("export needs onnx: pip install 'surrogate-nmpc[onnx]'")
+    plant, surrogate = _bound_surrogate(args)
+    if not isinstance(surrogate, NeuralSurrogate):
+        raise ConfigError(f"surrogate {surrogate.NAME!r} has no layer description to export")
+    path = export_onnx(surrogate.description(), args.onnx)
+    if not modules_available("onnxruntime"):
+        print(f"wrote {path} (not checked: onnxruntime is not installed)")
+        return 0
+    difference = max_difference_to_torch(path, surrogate.network, plant)
+    print(f"wrote {path}; ONNX Runtime matches torch to {difference:.1e} (max abs, 1000 random points)")
+    return 0

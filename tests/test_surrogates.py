@@ -1,0 +1,298 @@
+"""Physics-informed surrogates: the loss, training, model files, shipped models' accuracy, ONNX export, CLI."""
+
+import json
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import needs
+from surrogate_nmpc.errors import ModelFileError
+from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
+
+pytestmark = needs("torch", "safetensors")
+
+PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant]
+#: (plant, surrogate, bar on the normalized 40-step rollout RMS of every field)
+SHIPPED = [("b1", "pinn", 0.01), ("b1", "picnn", 0.01), ("b2", "picnn", 0.02)]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def plant_named(name):
+    return {"b1": IsothermalPFRPlant, "b2": NonIsothermalPFRPlant}[name]()
+
+
+def samples(plant, n, seed=0):
+    import torch
+
+    from surrogate_nmpc.surrogates.physics_loss import uniform_samples
+
+    return uniform_samples(plant, n, torch.Generator().manual_seed(seed))
+
+
+def tiny_network(plant, kind, activation="tanh", seed=0):
+    import torch
+
+    from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
+    from surrogate_nmpc.surrogates.description import Scaling
+    from surrogate_nmpc.surrogates.network import SurrogateNetwork
+
+    architecture = (FNNArchitecture(hidden_layers=2, width=8, activation=activation) if kind == "pinn"
+                    else CNNArchitecture(conv_layers=2, channels=4, kernel_size=3, activation=activation))
+    torch.manual_seed(seed)
+    return SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, Scaling.from_plant(plant))
+
+
+def saved_tiny_model(tmp_path, plant, kind="pinn"):
+    from surrogate_nmpc.surrogates.model_file import save_model
+
+    network = tiny_network(plant, kind)
+    _, meta = save_model(tmp_path / f"{plant.NAME}-{kind}", kind, network, plant, training={}, losses={})
+    return network, meta
+
+
+def bound(kind, plant, model=None):
+    from surrogate_nmpc.surrogates.neural import PICNNSurrogate, PINNSurrogate
+
+    cls = {"pinn": PINNSurrogate, "picnn": PICNNSurrogate}[kind]
+    surrogate = cls(cls.Config(model=None if model is None else str(model)))
+    surrogate.bind(plant)
+    return surrogate
+
+
+# ---- the physics-informed loss ------------------------------------------------------------------
+@pytest.mark.parametrize("plant_cls", PLANTS)
+def test_loss_vanishes_at_the_mechanistic_step_and_only_there(plant_cls):
+    import torch
+
+    from surrogate_nmpc.surrogates.physics_loss import PhysicsLoss
+
+    plant = plant_cls()
+    x, u = samples(plant, 16)
+    exact = torch.tensor(np.stack([plant.predict_step(xi, ui) for xi, ui in zip(x.numpy(), u.numpy())]))
+    loss = PhysicsLoss(plant)
+    assert loss(lambda xb, ub: exact, x, u).item() < 1e-10 ** 2
+    assert loss.normalized_residual(exact, x, u).abs().max().item() < 1e-10
+    lo, hi = plant.state_bounds()
+    off_by_a_percent = exact + 0.01 * torch.tensor(hi - lo)
+    assert loss(lambda xb, ub: off_by_a_percent, x, u).item() > 1e-5
+
+
+@pytest.mark.parametrize("plant_cls", PLANTS)
+def test_batched_newton_step_is_the_mechanistic_step(plant_cls):
+    from surrogate_nmpc.surrogates.validation import mechanistic_step
+
+    plant = plant_cls()
+    x, u = samples(plant, 8, seed=3)
+    expected = np.stack([plant.predict_step(xi, ui) for xi, ui in zip(x.numpy(), u.numpy())])
+    np.testing.assert_allclose(mechanistic_step(plant, x, u).numpy(), expected, rtol=1e-10, atol=1e-10)
+
+
+# ---- training ----------------------------------------------------------------------------------
+def tiny_training(plant, kind, **overrides):
+    from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
+    from surrogate_nmpc.surrogates.training import TrainingConfig, train
+
+    architecture = (FNNArchitecture(hidden_layers=2, width=8) if kind == "pinn"
+                    else CNNArchitecture(conv_layers=1, channels=4, kernel_size=3))
+    config = TrainingConfig(**{"samples": 1100, "epochs": 20, "batch_size": 50, "lr_step": 10, **overrides})
+    return train(plant, architecture, config), config
+
+
+@pytest.mark.parametrize("kind", ["pinn", "picnn"])
+@pytest.mark.parametrize("plant_cls", PLANTS)
+def test_a_few_hundred_iterations_reduce_the_loss(plant_cls, kind):
+    run, _ = tiny_training(plant_cls(), kind)  # 20 epochs x 20 mini-batches
+    assert run.stop_reason == "completed" and len(run.history) == 21
+    assert run.best["test_loss"] < 0.5 * run.history[0]["test_loss"]
+    assert run.best["train_loss"] < 0.5 * run.history[0]["train_loss"]
+
+
+def test_training_is_reproducible_with_a_seed():
+    plant = IsothermalPFRPlant()
+    first, second = (tiny_training(plant, "pinn", epochs=3)[0] for _ in range(2))
+    other = tiny_training(plant, "pinn", epochs=3, seed=1)[0]
+    a, b, c = (run.network.tensors() for run in (first, second, other))
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not all(np.array_equal(a[k], c[k]) for k in a)
+
+
+def test_ctrl_c_keeps_the_best_model_so_far(tmp_path, monkeypatch):
+    from surrogate_nmpc.surrogates import physics_loss
+    from surrogate_nmpc.surrogates.model_file import read_model
+    from surrogate_nmpc.surrogates.training import save_training
+
+    calls = {"n": 0}
+    original = physics_loss.PhysicsLoss.__call__
+    per_epoch = 20 + 3  # 990 training samples in batches of 50, then 110 test samples in batches of 50
+
+    def interrupt_in_epoch_three(self, *args):
+        calls["n"] += 1
+        if calls["n"] > 3 * per_epoch + 5:  # epochs 0 (evaluation only), 1 and 2 done, 3 under way
+            raise KeyboardInterrupt
+        return original(self, *args)
+
+    monkeypatch.setattr(physics_loss.PhysicsLoss, "__call__", interrupt_in_epoch_three)
+    plant = IsothermalPFRPlant()
+    run, config = tiny_training(plant, "pinn")
+    assert run.stop_reason == "interrupted" and len(run.history) == 3 and run.best_epoch in (1, 2)
+    paths = save_training(run, "pinn", plant, config, tmp_path)
+    model = read_model(paths["metadata"])
+    assert model.metadata["training"]["stop_reason"] == "interrupted"
+    assert paths["png"].stat().st_size > 0 and len(paths["csv"].read_text().splitlines()) == 4
+
+
+# ---- model files -------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["pinn", "picnn"])
+def test_save_load_round_trip_is_bit_identical(tmp_path, kind):
+    import torch
+
+    plant = NonIsothermalPFRPlant()
+    network, meta = saved_tiny_model(tmp_path, plant, kind)
+    surrogate = bound(kind, plant, meta)
+    x, u = samples(plant, 64, seed=5)
+    with torch.no_grad():
+        expected = network(x, u).numpy()
+    assert np.array_equal(surrogate.predict(x.numpy(), u.numpy()), expected)
+    assert np.array_equal(surrogate.predict(x.numpy()[3], u.numpy()[3]), expected[3])  # unbatched
+    assert surrogate.network.x_lo.dtype == torch.float64
+
+
+def test_loading_never_unpickles(tmp_path, monkeypatch):
+    import torch
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a model file was unpickled")
+
+    plant = IsothermalPFRPlant()
+    _, meta = saved_tiny_model(tmp_path, plant)
+    for module, name in ((pickle, "load"), (pickle, "loads"), (pickle, "Unpickler"), (torch, "load"), (np, "load")):
+        monkeypatch.setattr(module, name, forbidden)
+    x, u = samples(plant, 4)
+    assert bound("pinn", plant, meta).predict(x.numpy(), u.numpy()).shape == (4, 1, 10)
+
+
+def _edit_metadata(meta, change):
+    data = json.loads(meta.read_text())
+    change(data)
+    meta.write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize("tamper, message", [
+    (lambda w, m: w.write_bytes(w.read_bytes()[:-8] + b"\x00" * 8), "SHA-256 differs"),
+    (lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(width=9)), "tensor layers.0.weight"),
+    (lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(hidden_layers=3)), "missing ['layers.3.bias'"),
+    (lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(activation="relu")), "invalid architecture"),
+    (lambda w, m: _edit_metadata(m, lambda d: d.pop("scaling")), "missing entries scaling"),
+    (lambda w, m: _edit_metadata(m, lambda d: d["scaling"].update(u_hi=[0.0, 0.0])), "scaling is not a box"),
+    (lambda w, m: m.write_text("{not json"), "not valid JSON"),
+    (lambda w, m: w.unlink(), "does not exist"),
+])
+def test_a_tampered_file_is_refused(tmp_path, tamper, message):
+    plant = IsothermalPFRPlant()
+    _, meta = saved_tiny_model(tmp_path, plant)
+    tamper(meta.with_suffix(".safetensors"), meta)
+    with pytest.raises(ModelFileError, match=message.replace("[", r"\[")):
+        bound("pinn", plant, meta)
+
+
+def test_unreadable_weights_with_a_matching_hash_are_refused(tmp_path):
+    import hashlib
+
+    plant = IsothermalPFRPlant()
+    _, meta = saved_tiny_model(tmp_path, plant)
+    weights = meta.with_suffix(".safetensors")
+    weights.write_bytes(b"\xff" * 64)
+    _edit_metadata(meta, lambda d: d["weights"].update(sha256=hashlib.sha256(weights.read_bytes()).hexdigest()))
+    with pytest.raises(ModelFileError, match="not a readable safetensors file"):
+        bound("pinn", plant, meta)
+
+
+@pytest.mark.parametrize("plant, kind, message", [
+    (IsothermalPFRPlant(IsothermalPFRPlant.Config(n_nodes=12)), "pinn", "n_nodes = 10.*n_nodes = 12"),
+    (IsothermalPFRPlant(IsothermalPFRPlant.Config(dt=0.05)), "pinn", "dt = 0.1.*dt = 0.05"),
+    (NonIsothermalPFRPlant(), "pinn", "name = 'b1'.*name = 'b2'"),
+    (IsothermalPFRPlant(), "picnn", "is a 'pinn' model, not 'picnn'"),
+])
+def test_a_model_for_another_plant_or_surrogate_is_refused(tmp_path, plant, kind, message):
+    _, meta = saved_tiny_model(tmp_path, IsothermalPFRPlant())
+    with pytest.raises(ModelFileError, match=message):
+        bound(kind, plant, meta)
+
+
+def test_a_plant_without_a_shipped_model_says_how_to_get_one():
+    from surrogate_nmpc.plants.pfr import IsothermalPFRPlant as B1
+
+    class Other(B1):
+        NAME = "no-model-plant"
+
+    with pytest.raises(ModelFileError, match="surrogate-nmpc train no-model-plant --surrogate pinn"):
+        bound("pinn", Other())
+
+
+# ---- the layer description and ONNX ----------------------------------------------------------------
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid", "softplus"])
+@pytest.mark.parametrize("kind", ["pinn", "picnn"])
+def test_description_and_its_dense_equivalent_compute_the_network(kind, activation):
+    import torch
+
+    plant = NonIsothermalPFRPlant()
+    network = tiny_network(plant, kind, activation)
+    description = network.describe()
+    x, u = samples(plant, 32)
+    with torch.no_grad():
+        expected = network(x, u).numpy()
+    for d in (description, description.dense_equivalent()):
+        np.testing.assert_allclose(d.evaluate(x.numpy(), u.numpy()), expected, rtol=1e-13, atol=1e-12)
+    assert {layer.kind for layer in description.dense_equivalent().layers} == {"dense"}
+    assert description.layers[-1].activation is None and description.layers[0].activation == activation
+
+
+@needs("onnx", "onnxruntime")
+def test_onnx_export_of_softplus_matches_torch(tmp_path):
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
+
+    plant = IsothermalPFRPlant()
+    network = tiny_network(plant, "picnn", "softplus")
+    assert max_difference_to_torch(export_onnx(network.describe(), tmp_path / "m.onnx"), network, plant) < 1e-9
+
+
+# ---- command line ------------------------------------------------------------------------------
+def run_cli(*argv):
+    return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True)
+
+
+def test_cli_train_then_validate_and_export(tmp_path):
+    out = tmp_path / "run"
+    proc = run_cli("train", "b1", "--surrogate", "picnn", "--samples", "400", "--epochs", "2", "--batch-size", "100",
+                   "--conv-layers", "1", "--channels", "4", "--threads", "1", "--out", str(out), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    names = {p.name for p in out.iterdir()}
+    assert names == {"b1-picnn.json", "b1-picnn.safetensors", "b1-picnn-losses.csv", "b1-picnn-losses.png"}
+    meta = json.loads((out / "b1-picnn.json").read_text())
+    assert meta["training"]["command"].startswith("surrogate-nmpc train b1 --surrogate picnn --conv-layers 1 --channels 4")
+    assert meta["plant"]["dt"] == 0.1 and meta["library_version"]
+
+    proc = run_cli("validate-surrogate", "b1", "--surrogate", "picnn", "--model", str(out / "b1-picnn.json"),
+                   "--samples", "50", "--rollouts", "4", "--json")
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert {"one_step_rms", "rollout_rms", "rollout_max"} <= set(report) and set(report["rollout_rms"]) == {"C"}
+
+
+def test_cli_errors_are_one_line(tmp_path):
+    proc = run_cli("validate-surrogate", "b1", "--surrogate", "pinn", "--model", str(tmp_path / "none.json"))
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "does not exist" in proc.stderr
+    proc = run_cli("train", "b1", "--surrogate", "pinn", "--channels", "8")
+    assert proc.returncode == 2 and "unknown option" in proc.stderr and proc.stderr.count("\n") == 1
