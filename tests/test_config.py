@@ -98,7 +98,7 @@ def test_bad_toml_is_a_config_error(tmp_path):
 @pytest.mark.parametrize(
     "argv, expected",
     [
-        (["run", "b1", "--embedding", "nope"], "unknown embedding 'nope'; known embeddings: efe, mechanistic"),
+        (["run", "b1", "--embedding", "nope"], "unknown embedding 'nope'; known embeddings: ece-fs, ece-rs, efe, mechanistic"),
         (["run", "b9"], "unknown plant 'b9'; known plants: b1, b2"),
         (["run", "b1", "--steps", "-1"], "steps: Input should be greater than 0 (got -1)"),
         (["run", "b1", "--config", "/nonexistent.toml"], "config file '/nonexistent.toml' does not exist"),
