@@ -25,6 +25,44 @@ def _grey_box_blocks(model):
     return list(model.component_data_objects(ExternalGreyBoxBlock, active=True, descend_into=True))
 
 
+class _LeafCollector:
+    """Variables and parameters of expressions, visiting each named Expression once across all of them.
+
+    Pyomo's `identify_variables` walks a named expression again wherever it is used, which is
+    exponential in the depth of a reduced-space network."""
+
+    def __init__(self):
+        from pyomo.core.expr.numvalue import native_types
+        from pyomo.core.expr.visitor import StreamBasedExpressionVisitor
+
+        collector = self
+        self.named_seen: set[int] = set()
+        self.found: list = []
+
+        class Visitor(StreamBasedExpressionVisitor):
+            def initializeWalker(self, expr):
+                return self.beforeChild(None, expr, 0)[0], None
+
+            def beforeChild(self, node, child, child_idx):
+                if type(child) in native_types:
+                    return False, None
+                if not child.is_expression_type():
+                    collector.found.append(child)
+                    return False, None
+                if child.is_named_expression_type():
+                    if id(child) in collector.named_seen:
+                        return False, None
+                    collector.named_seen.add(id(child))
+                return True, None
+
+        self._visitor = Visitor()
+
+    def new_leaves(self, expr):
+        self.found = []
+        self._visitor.walk_expression(expr)
+        return self.found
+
+
 class ModelContents:
     """What an NLP made from a Pyomo model consists of: active constraints, the objective, grey boxes,
     the unfixed variables they use (`first_variables` first, in order) and their parameters
@@ -32,7 +70,6 @@ class ModelContents:
 
     def __init__(self, model, first_variables=()):
         import pyomo.environ as pyo
-        from pyomo.core.expr.visitor import identify_mutable_parameters, identify_variables
 
         self.constraints = list(model.component_data_objects(pyo.Constraint, active=True, descend_into=True))
         objectives = list(model.component_data_objects(pyo.Objective, active=True, descend_into=True))
@@ -47,11 +84,14 @@ class ModelContents:
                 seen.add(id(v))
                 target.append(v)
 
+        leaves = _LeafCollector()
+
         def collect(expr):
-            for v in identify_variables(expr, include_fixed=True):
-                add(v, parameters if v.fixed else variables)
-            for q in identify_mutable_parameters(expr):
-                add(q, parameters)
+            for leaf in leaves.new_leaves(expr):
+                if leaf.is_variable_type():
+                    add(leaf, parameters if leaf.fixed else variables)
+                elif leaf.is_parameter_type() and getattr(leaf.parent_component(), "mutable", False):
+                    add(leaf, parameters)
 
         for v in first_variables:
             add(v, variables)

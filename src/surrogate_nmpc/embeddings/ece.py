@@ -89,6 +89,20 @@ class LayerValues:
         return inputs, scaled, layers
 
 
+def _evaluator(variables, expressions):
+    """Pyomo expressions as one numeric function of the variables' values.
+
+    Goes through the Pyomo -> CasADi translator, which shares named sub-expressions: Pyomo's own
+    `value()` re-evaluates them and is exponential in the depth of a reduced-space network."""
+    import casadi as ca
+
+    from ..backends.pyomo_to_casadi import PyomoToCasadi
+
+    tr = PyomoToCasadi(variables, [])
+    fn = ca.Function("formulation", [tr.w], [ca.vertcat(*(tr.translate(e, "formulation check") for e in expressions))])
+    return lambda values: np.asarray(fn(values)).ravel()
+
+
 class OMLTEmbedding(Embedding):
     """Shared by the full- and reduced-space ECE embeddings; `formulation_class` picks OMLT's formulation."""
 
@@ -183,20 +197,24 @@ class OMLTEmbedding(Embedding):
         m.block.build_formulation(self.formulation(net))
         variables = self._per_step_variables(m.block, net)
         layers = list(net.layers)[1:]
+        # what is evaluated: the block's own constraints (scaling, assignments), then per layer either
+        # its constraint residuals (full space; zero when the layer matches) or its outputs (reduced)
+        residual = lambda c: c.body - c.upper
+        groups = [[residual(c) for c in m.block.component_data_objects(pyo.Constraint, active=True, descend_into=False)]]
+        for layer in layers:
+            block = m.block.layer[id(layer)]
+            groups.append([residual(c) for c in block.component_data_objects(pyo.Constraint, active=True)]
+                          if self.FULL_SPACE else list(block.z.values()))
+        evaluate = _evaluator(variables, [e for g in groups for e in g])
+        bounds = np.cumsum([0] + [len(g) for g in groups])
         for i in range(n):
-            values = self._values(plant, x[i : i + 1], u[i : i + 1])[0]
-            for var, value in zip(variables, values):
-                var.set_value(float(value), skip_validation=True)
-            _, _, forward = self.values.forward(x[i : i + 1], u[i : i + 1])
+            values = evaluate(self._values(plant, x[i : i + 1], u[i : i + 1])[0])
+            forward = self.values.forward(x[i : i + 1], u[i : i + 1])[2]
             for index, (layer, (_, post)) in enumerate(zip(layers, forward)):
-                block = m.block.layer[id(layer)]
-                if self.FULL_SPACE:
-                    gap = max((abs(pyo.value(c.body) - pyo.value(c.upper)) for c in block.component_data_objects(pyo.Constraint, active=True)), default=0.0)
-                else:
-                    gap = max(abs(pyo.value(block.z[j]) - post[0, j[0] if isinstance(j, tuple) else j]) for j in block.z)
+                got = values[bounds[index + 1] : bounds[index + 2]]
+                gap = np.abs(got if self.FULL_SPACE else got - post[0]).max()
                 self._raise_if(gap, tol, f"layer {index + 1} of {len(layers)} ({layer.input_size[0]} -> {layer.output_size[0]}, {layer.activation})")
-            gap = max(abs(pyo.value(c.body) - pyo.value(c.upper)) for c in m.block.component_data_objects(pyo.Constraint, active=True, descend_into=False))
-            self._raise_if(gap, tol, "the input/output scaling and assignment constraints")
+            self._raise_if(np.abs(values[: bounds[1]]).max(), tol, "the input/output scaling and assignment constraints")
 
     def _raise_if(self, gap, tol, where):
         if not gap <= tol:

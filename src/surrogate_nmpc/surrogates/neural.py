@@ -32,6 +32,10 @@ class NeuralSurrogateConfig(ComponentConfig):
     model: str | None = Field(
         None, description="model file (.json or .safetensors, or their common stem); default: the shipped model for the plant"
     )
+    torch_threads: int | None = Field(
+        1, ge=1, description="torch intra-op threads while the controller runs; these networks are small, so one "
+        "thread is fastest, and more threads collapse when another process shares the cores (None: torch's default)"
+    )
 
 
 class NeuralSurrogate(Surrogate):
@@ -65,6 +69,10 @@ class NeuralSurrogate(Surrogate):
             )
         model = read_model(path)
         model.check_matches(self.NAME, plant)
+        if self.config.torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(self.config.torch_threads)
         self.network, self.metadata, self.plant = model.build_network(), model.metadata, plant
 
     def _bound(self):
