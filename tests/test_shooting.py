@@ -41,6 +41,16 @@ def test_exact_gradients_match_finite_differences_mechanistic():
     np.testing.assert_allclose(jac, fd_jac, rtol=1e-5, atol=1e-6 * np.abs(fd_jac).max())
 
 
+@needs("torch", "safetensors")
+@pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
+def test_exact_gradients_match_finite_differences_surrogates(surrogate):
+    nlp, v = nlp_at_a_random_point(shooting_loop(surrogate=surrogate, embedding="efe"))
+    fd = central_differences(nlp.objective, v)[0]
+    np.testing.assert_allclose(nlp.gradient(v), fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+    fd_jac = central_differences(nlp.constraints, v)
+    np.testing.assert_allclose(nlp.constraints_jacobian(v), fd_jac, rtol=1e-5, atol=1e-6 * np.abs(fd_jac).max())
+
+
 def test_finite_difference_mode_leaves_derivatives_to_the_solver():
     nlp, _ = nlp_at_a_random_point(shooting_loop("finite-difference"))
     assert nlp.gradient is None and nlp.constraints_jacobian is None
@@ -68,9 +78,15 @@ def test_shooting_with_an_algebraic_backend_is_refused_with_the_valid_choices():
         shooting_loop(backend="casadi-ipopt")
 
 
+def test_shooting_with_explicit_constraints_is_refused_with_the_valid_choices():
+    with pytest.raises(IncompatibleCombinationError, match=r"needs rollout-model.*embedding efe with backend scipy-slsqp"):
+        shooting_loop(surrogate="pinn", embedding="ece-fs")
+
+
 @pytest.mark.slow
-def test_benchmark_1_mechanistic_shooting_reaches_both_setpoints(tmp_path):
-    summary = shooting_loop(steps=100).run(tmp_path)
+@pytest.mark.parametrize("model", [{}, {"surrogate": "pinn", "embedding": "efe"}], ids=["mechanistic", "pinn"])
+def test_benchmark_1_shooting_reaches_both_setpoints(model, tmp_path):
+    summary = shooting_loop(steps=100, **model).run(tmp_path)
     steps = read_jsonl(tmp_path / "steps.jsonl")
     assert summary["n_failed"] == 0
     y = steps_array(steps, "y")[:, 0]

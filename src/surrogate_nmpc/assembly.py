@@ -56,6 +56,15 @@ def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
             options.append("(none)")
         if options and not (kind in classes and options == [classes[kind].NAME]):
             alternatives.append(f"{kind}: {', '.join(options)}")
+    if not alternatives:  # no single change fixes it: try changing two components together
+        pairs = []
+        for kind_a, kind_b in itertools.combinations(("embedding", "backend", "transcriber"), 2):
+            for a, b in itertools.product(registry.names(kind_a), registry.names(kind_b)):
+                trial = {**classes, kind_a: registry.get(kind_a, a).cls, kind_b: registry.get(kind_b, b).cls}
+                if is_compatible(trial):
+                    pairs.append(f"{kind_a} {a} with {kind_b} {b}")
+        if pairs:
+            alternatives.append(", ".join(pairs))
     hint = f"; keeping the rest, compatible choices are — {'; '.join(alternatives)}" if alternatives else ""
     raise IncompatibleCombinationError(f"incompatible combination ({_describe(classes)}): {'; '.join(problems)}{hint}")
 

@@ -18,6 +18,8 @@ def _list_plugins(args) -> int:
     from .plugins import load_registry
 
     registry = load_registry()
+    if args.combinations:
+        return _list_combinations(registry, args.json)
     rows = []
     for kind, entry in registry.entries():
         availability = entry.availability()
@@ -35,6 +37,28 @@ def _list_plugins(args) -> int:
     print("  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip())
     for row in table:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+    return 0
+
+
+def _list_combinations(registry, as_json: bool) -> int:
+    """Every valid combination of the registered components, and whether all its parts are available here."""
+    from .assembly import compatible_combinations
+
+    kinds = ("plant", "surrogate", "embedding", "backend", "transcriber")
+    rows = []
+    for combo in compatible_combinations(registry):
+        entries = [registry.get(kind, name) for kind, name in zip(kinds, combo) if name is not None]
+        missing = [f"{e.name}: {a.reason}" for e in entries for a in [e.availability()] if not a]
+        rows.append({**dict(zip(kinds, combo)), "available": not missing, "reason": "; ".join(missing)})
+    if as_json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    table = [[r[k] or "-" for k in kinds] + ["yes" if r["available"] else "no", r["reason"]] for r in rows]
+    headers = [*kinds, "available", "reason"]
+    widths = [max(len(h), *(len(str(row[i])) for row in table)) for i, h in enumerate(headers)]
+    print("  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip())
+    for row in table:
+        print("  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip())
     return 0
 
 
@@ -128,6 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     lp = sub.add_parser("list-plugins", help="list every registered component and whether it is available")
     lp.add_argument("--json", action="store_true", help="print a JSON list (kind, name, origin, available, reason)")
+    lp.add_argument("--combinations", action="store_true", help="list every valid combination of components instead")
     lp.set_defaults(func=_list_plugins)
 
     rp = sub.add_parser("run", help="run one closed-loop NMPC experiment")
@@ -153,6 +178,9 @@ def main(argv=None) -> int:
     except SurrogateNMPCError as exc:
         print(f"surrogate-nmpc: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

@@ -117,9 +117,10 @@ class EFEEmbedding(Embedding):
     config: EFEConfig
 
     def derivatives(self, plant, surrogate):
-        from .surrogate_derivatives import StepDerivatives
+        from .surrogate_derivatives import DenseNetwork, StepDerivatives
 
-        return StepDerivatives(surrogate.network, plant.state_shape, plant.n_inputs)
+        network = DenseNetwork(surrogate.description().dense_equivalent())
+        return StepDerivatives(network, plant.state_shape, plant.n_inputs)
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)

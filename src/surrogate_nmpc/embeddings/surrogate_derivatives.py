@@ -20,6 +20,35 @@ def _as_tensor(a):
     return torch.as_tensor(np.asarray(a, dtype=float), dtype=torch.float64)
 
 
+class DenseNetwork(torch.nn.Module):
+    """The network of a flat, dense-only `NetworkDescription` (`dense_equivalent()`), as plain matrix products.
+
+    The same function as the trained module to rounding; convolutions become banded matrices, whose
+    derivatives batch under `vmap` (the sliding-window `unfold` of a Conv1d has no batching rule for
+    its backward pass and falls back to a slow loop)."""
+
+    def __init__(self, description):
+        super().__init__()
+        from ..surrogates.network import TORCH_ACTIVATIONS
+
+        self.state_shape = tuple(description.state_shape)
+        s = description.scaling
+        self.lo = _as_tensor(np.concatenate([s.x_lo.ravel(), s.u_lo]))
+        self.hi = _as_tensor(np.concatenate([s.x_hi.ravel(), s.u_hi]))
+        self.out_lo, self.out_hi = _as_tensor(s.x_lo.ravel()), _as_tensor(s.x_hi.ravel())
+        self.weights = [_as_tensor(layer.weight) for layer in description.layers]
+        self.biases = [_as_tensor(layer.bias) for layer in description.layers]
+        self.activations = [None if layer.activation is None else TORCH_ACTIVATIONS[layer.activation] for layer in description.layers]
+
+    def forward(self, x, u):
+        r = 2 * (torch.cat([x.flatten(1), u], dim=1) - self.lo) / (self.hi - self.lo) - 1
+        for w, b, act in zip(self.weights, self.biases, self.activations):
+            r = r @ w.T + b
+            if act is not None:
+                r = act(r)
+        return (self.out_lo + (r + 1) * (self.out_hi - self.out_lo) / 2).reshape(-1, *self.state_shape)
+
+
 class StepDerivatives:
     """`network(x (B, fields, nodes), u (B, inputs)) -> x_next` in float64, differentiated per step."""
 

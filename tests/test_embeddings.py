@@ -1,0 +1,169 @@
+"""Surrogate embeddings: formulations that match the network, exact EFE derivatives, agreeing closed loops."""
+
+import numpy as np
+import pytest
+
+from conftest import needs, read_jsonl, steps_array
+from surrogate_nmpc import build
+from surrogate_nmpc.errors import IncompatibleCombinationError
+
+pytestmark = needs("torch", "safetensors", "pyomo", "casadi", "cyipopt", "omlt")
+
+
+SHORT = {"prediction_horizon": 4, "control_horizon": 2}  # a short horizon keeps OMLT builds quick
+
+
+def loop_for(plant, surrogate, embedding, backend, steps=1, plant_options=SHORT, **options):
+    return build({"plant": {"name": plant, "options": plant_options}, "surrogate": surrogate,
+                  "embedding": {"name": embedding, "options": options}, "backend": backend, "steps": steps})
+
+
+# ---- the formulation check ------------------------------------------------------------------
+def check_formulation(plant_name, surrogate_name, embedding_name):
+    """Run an embedding's formulation check on its own (the build runs it before the first solve)."""
+    from surrogate_nmpc.embeddings import ece
+    from surrogate_nmpc.plugins import load_registry
+
+    registry = load_registry()
+    plant = registry.get("plant", plant_name).cls()
+    surrogate = registry.get("surrogate", surrogate_name).cls()
+    surrogate.bind(plant)
+    embedding = registry.get("embedding", embedding_name).cls()
+    embedding.description = surrogate.description().dense_equivalent()
+    embedding.values = ece.LayerValues(embedding.description)
+    embedding.check(plant, surrogate, ece.omlt_network(embedding.description))
+
+
+@pytest.mark.parametrize("embedding", ["ece-fs", "ece-rs"])
+@pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
+def test_formulation_check_passes_for_the_shipped_models(embedding, surrogate):
+    check_formulation("b1", surrogate, embedding)  # raises FormulationMismatchError otherwise
+
+
+def test_formulation_check_catches_a_dropped_bias(monkeypatch):
+    """Build the formulation from layers whose biases went missing (what OMLT's ConvLayer2D does) and check it."""
+    from surrogate_nmpc.embeddings import ece
+
+    original = ece.omlt_network
+
+    def without_bias_in_layer_2(description):
+        from dataclasses import replace
+
+        layers = list(description.layers)
+        layers[1] = replace(layers[1], bias=np.zeros_like(layers[1].bias))
+        return original(replace(description, layers=tuple(layers)))
+
+    monkeypatch.setattr(ece, "omlt_network", without_bias_in_layer_2)
+    for embedding in ("ece-fs", "ece-rs"):
+        with pytest.raises(ece.FormulationMismatchError, match=r"layer 2 of \d+"):
+            check_formulation("b1", "pinn", embedding)
+
+
+def test_formulation_check_can_be_switched_off(monkeypatch):
+    from surrogate_nmpc.embeddings import ece
+
+    monkeypatch.setattr(ece.OMLTEmbedding, "check", lambda *a: pytest.fail("the check ran"))
+    loop_for("b1", "pinn", "ece-rs", "pyomo-cyipopt", check_formulation=False, check_points=1)
+
+
+def test_auxiliary_variables_start_at_a_forward_pass():
+    """With initialization, the first guess satisfies every OMLT constraint; without it, it does not."""
+    loop = loop_for("b1", "pinn", "ece-fs", "pyomo-cyipopt")
+    plant = loop.plant
+    guess = loop.problem.initial_guess(plant.initial_state(), plant.initial_input())
+    compiled = loop.problem.nlp.compiled
+    w = np.concatenate([guess.x.ravel(), guess.u.ravel(), guess.extra["ece_aux"].ravel()])
+    assert len(w) == compiled.n
+    builder = loop.problem.nlp.builder
+    builder.set_parameters({"x0": plant.initial_state(), "setpoint": plant.setpoint(0), "u_previous": plant.initial_input()})
+    assert np.abs(compiled.constraints(w, compiled.parameter_values())).max() < 1e-8
+    cold = loop_for("b1", "pinn", "ece-fs", "pyomo-cyipopt", initialize=False)
+    assert "ece_aux" not in cold.problem.initial_guess(plant.initial_state(), plant.initial_input()).extra
+
+
+# ---- EFE derivatives --------------------------------------------------------------------------
+@pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
+def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
+    from surrogate_nmpc.embeddings.efe import HorizonEquations
+    from surrogate_nmpc.plugins import load_registry
+
+    registry = load_registry()
+    plant = registry.get("plant", "b1").cls()
+    sur = registry.get("surrogate", surrogate).cls()
+    sur.bind(plant)
+    embedding = registry.get("embedding", "efe").cls()
+    d = embedding.derivatives(plant, sur)
+    structured, dense = HorizonEquations(d, 6, 3), HorizonEquations(d, 6, 3, dense=True)
+    rng = np.random.default_rng(0)
+    lo, hi = plant.state_bounds()
+    u_lo, u_hi = plant.input_bounds()
+    y = np.concatenate([rng.uniform(lo, hi, (7, *plant.state_shape)).ravel(), rng.uniform(u_lo, u_hi, (3, 2)).ravel()])
+    lam = rng.normal(size=structured.n_equations)
+    np.testing.assert_allclose(structured.jacobian(y), dense.jacobian(y), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(structured.hessian(y, lam), dense.hessian(y, lam), rtol=0, atol=1e-10)
+
+    rows, cols = structured.jacobian_structure()
+    jac = np.zeros((structured.n_equations, structured.n_inputs))
+    np.add.at(jac, (rows, cols), structured.jacobian(y))
+    h = 1e-6
+    fd = np.stack([(structured.residuals(y + h * e) - structured.residuals(y - h * e)) / (2 * h) for e in np.eye(len(y))], axis=1)
+    np.testing.assert_allclose(jac, fd, atol=1e-6)
+
+    def gradient(v):
+        j = np.zeros_like(jac)
+        np.add.at(j, (rows, cols), structured.jacobian(v))
+        return j.T @ lam
+
+    hess = np.zeros((len(y), len(y)))
+    np.add.at(hess, structured.hessian_structure(), structured.hessian(y, lam))
+    hess = hess + np.tril(hess, -1).T
+    fd_hess = np.stack([(gradient(y + h * e) - gradient(y - h * e)) / (2 * h) for e in np.eye(len(y))], axis=1)
+    np.testing.assert_allclose(hess, fd_hess, atol=1e-6)
+
+
+# ---- compatibility ----------------------------------------------------------------------------
+def test_ece_needs_a_pyomo_backend_and_efe_external_functions():
+    with pytest.raises(IncompatibleCombinationError, match="backend: pynumero, pyomo-cyipopt"):
+        loop_for("b1", "pinn", "ece-fs", "casadi-ipopt")
+    with pytest.raises(IncompatibleCombinationError, match="efe' needs external-functions"):
+        loop_for("b1", "pinn", "efe", "pyomo-nl")
+    with pytest.raises(IncompatibleCombinationError, match="needs surrogate"):
+        build({"plant": "b1", "embedding": "efe"})
+
+
+# ---- closed loops -----------------------------------------------------------------------------
+#: (surrogate, embedding, backend) per plant; each must reproduce the first row's closed loop
+COMBINATIONS = {
+    "pinn": [("efe", "pyomo-cyipopt"), ("efe", "casadi-ipopt"), ("ece-rs", "pyomo-cyipopt"), ("ece-fs", "pyomo-cyipopt")],
+    "picnn": [("efe", "pyomo-cyipopt"), ("efe", "casadi-ipopt"), ("ece-rs", "pyomo-cyipopt"), ("ece-fs", "pyomo-cyipopt")],
+}
+#: NLP sizes (variables, constraints) of each embedding on Benchmark 1 with the shipped architectures
+SIZES = {("pinn", "efe"): (430, 410), ("pinn", "ece-rs"): (2190, 2170), ("pinn", "ece-fs"): (14990, 14970),
+         ("picnn", "efe"): (430, 410)}
+
+
+def _closed_loop(plant, surrogate, embedding, backend, steps, out):
+    loop = build({"plant": plant, "surrogate": surrogate, "embedding": embedding,
+                  "backend": {"name": backend, "options": {"tol": 1e-10}}, "steps": steps})
+    summary = loop.run(out)
+    return summary, read_jsonl(out / "steps.jsonl")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("plant, surrogate, steps", [("b1", "pinn", 20), ("b1", "picnn", 20), ("b2", "picnn", 10)])
+def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, tmp_path):
+    from surrogate_nmpc.plugins import load_registry
+
+    p = load_registry().get("plant", plant).cls()
+    u_lo, u_hi = p.input_bounds()
+    reference = None
+    for embedding, backend in COMBINATIONS[surrogate]:
+        summary, records = _closed_loop(plant, surrogate, embedding, backend, steps, tmp_path / f"{embedding}-{backend}")
+        assert summary["n_failed"] == 0, (embedding, backend)
+        if (surrogate, embedding) in SIZES and plant == "b1":
+            assert (summary["n_variables"], summary["n_constraints"]) == SIZES[surrogate, embedding]
+        u = steps_array(records, "u")
+        if reference is None:
+            reference = u
+            continue
+        assert np.abs(u - reference).max() / (u_hi - u_lo).min() < 1e-5, (embedding, backend)
