@@ -142,28 +142,50 @@ SIZES = {("pinn", "efe"): (430, 410), ("pinn", "ece-rs"): (2190, 2170), ("pinn",
          ("picnn", "efe"): (430, 410)}
 
 
-def _closed_loop(plant, surrogate, embedding, backend, steps, out):
-    loop = build({"plant": plant, "surrogate": surrogate, "embedding": embedding,
+def _closed_loop(plant, surrogate, embedding, backend, steps, out, plant_options):
+    loop = build({"plant": {"name": plant, "options": plant_options}, "surrogate": surrogate, "embedding": embedding,
                   "backend": {"name": backend, "options": {"tol": 1e-10}}, "steps": steps})
     summary = loop.run(out)
     return summary, read_jsonl(out / "steps.jsonl")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("plant, surrogate, steps", [("b1", "pinn", 20), ("b1", "picnn", 20), ("b2", "picnn", 10)])
-def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, tmp_path):
+@pytest.mark.parametrize(
+    "plant, surrogate, steps, plant_options",
+    [("b1", "pinn", 20, {}), ("b1", "picnn", 20, {"prediction_horizon": 10}), ("b2", "picnn", 10, {"prediction_horizon": 10})],
+)
+def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, plant_options, tmp_path):
+    """The paper's Fig. 10-11 finding: the embedding does not change the trajectory. The PICNN cases use a
+    10-step horizon: their OMLT full-space builds take minutes at P = 40 on a 2-core machine."""
     from surrogate_nmpc.plugins import load_registry
 
     p = load_registry().get("plant", plant).cls()
     u_lo, u_hi = p.input_bounds()
     reference = None
     for embedding, backend in COMBINATIONS[surrogate]:
-        summary, records = _closed_loop(plant, surrogate, embedding, backend, steps, tmp_path / f"{embedding}-{backend}")
+        summary, records = _closed_loop(plant, surrogate, embedding, backend, steps, tmp_path / f"{embedding}-{backend}", plant_options)
         assert summary["n_failed"] == 0, (embedding, backend)
-        if (surrogate, embedding) in SIZES and plant == "b1":
+        if (surrogate, embedding) in SIZES and plant == "b1" and not plant_options:
             assert (summary["n_variables"], summary["n_constraints"]) == SIZES[surrogate, embedding]
         u = steps_array(records, "u")
         if reference is None:
             reference = u
             continue
         assert np.abs(u - reference).max() / (u_hi - u_lo).min() < 1e-5, (embedding, backend)
+
+
+@pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
+@pytest.mark.parametrize("embedding", ["efe", "ece-rs", "ece-fs"])
+def test_nlp_sizes(surrogate, embedding):
+    """x_0..x_P and the M moves, plus per step: nothing (efe); OMLT's inputs, scaled inputs, scaled
+    outputs and outputs (ece-rs); and also the input layer and every pre- and post-activation (ece-fs).
+    Every step's block is square, so the constraints are the variables less the free moves."""
+    backend = "casadi-ipopt" if embedding == "efe" else "pyomo-cyipopt"
+    options = {} if embedding == "efe" else {"check_formulation": False}
+    loop = loop_for("b1", surrogate, embedding, backend, **options)
+    P, M, n_x, n_u = 4, 2, 10, 2
+    widths = [layer.weight.shape[0] for layer in loop.experiment.surrogate.description().dense_equivalent().layers]
+    n_in, n_out = n_x + n_u, n_x
+    per_step = {"efe": 0, "ece-rs": 2 * n_in + 2 * n_out, "ece-fs": 3 * n_in + 2 * sum(widths) + 2 * n_out}[embedding]
+    assert loop.problem.n_variables == (P + 1) * n_x + M * n_u + P * per_step
+    assert loop.problem.n_constraints == loop.problem.n_variables - M * n_u

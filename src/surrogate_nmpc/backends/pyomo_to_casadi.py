@@ -82,6 +82,10 @@ class PyomoToCasadi:
             def beforeChild(self, node, child, child_idx):
                 if type(child) in translator.native:
                     return False, float(child)
+                if type(child) is translator.ne.LinearExpression:
+                    linear = translator._linear(child, self.where)
+                    if linear is not None:
+                        return False, linear
                 if not child.is_expression_type():
                     return False, translator._leaf(child, self.where)
                 if child.is_named_expression_type() and id(child) in translator.named:
@@ -96,15 +100,33 @@ class PyomoToCasadi:
 
         return Visitor()
 
+    def _linear(self, expr, where):
+        """A LinearExpression with numeric coefficients as one dot product, or None to walk it."""
+        ne, ca = self.ne, self.ca
+        coefs, leaves, constant = [], [], 0.0
+        for term in expr.args:
+            if type(term) in self.native:
+                constant += float(term)
+            elif type(term) is ne.MonomialTermExpression and type(term.args[0]) in self.native:
+                coefs.append(float(term.args[0]))
+                leaves.append(self._leaf(term.args[1], where))
+            elif not term.is_expression_type():
+                coefs.append(1.0)
+                leaves.append(self._leaf(term, where))
+            else:
+                return None
+        if not leaves:
+            return constant
+        return ca.dot(ca.DM(coefs), ca.vertcat(*leaves)) + constant
+
     def _combine(self, node, args, where):
         ne, ca = self.ne, self.ca
         if node.is_named_expression_type():
             return args[0]
         if isinstance(node, ne.SumExpression):  # includes LinearExpression and NPV sums
-            total = args[0] if args else 0.0
-            for a in args[1:]:
-                total = total + a
-            return total
+            if len(args) > 2:  # one CasADi call instead of a chain of Python-level additions
+                return ca.sum1(ca.vertcat(*args))
+            return args[0] + args[1] if len(args) == 2 else (args[0] if args else 0.0)
         if isinstance(node, ne.NegationExpression):
             return -args[0]
         if isinstance(node, ne.ProductExpression):  # includes MonomialTermExpression

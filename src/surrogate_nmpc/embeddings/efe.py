@@ -132,6 +132,7 @@ class EFEEmbedding(Embedding):
         return surrogate.predict(x, u)
 
     def rollout_model(self, plant, surrogate):
+        from .surrogate_derivatives import DenseNetwork
         from .surrogate_rollout import SurrogateRollout
 
-        return SurrogateRollout(surrogate.network, plant.state_shape)
+        return SurrogateRollout(DenseNetwork(surrogate.description().dense_equivalent()), plant.state_shape)
