@@ -20,12 +20,14 @@ MODELS = {"mechanistic": {}, "pinn": {"surrogate": "pinn", "embedding": "efe"}, 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
     args = parser.parse_args(argv)
     print(f"machine: {platform.machine()}, python {platform.python_version()}; {args.steps} closed-loop steps per row")
     header = f"{'model':12} {'derivatives':18} {'first s':>8} {'avg s':>8} {'median s':>9} {'iters':>6} {'paper avg':>9} {'paper first':>11}"
     print(header)
     print("-" * len(header))
-    for model, extra in MODELS.items():
+    for model in args.models:
+        extra = MODELS[model]
         averages = {}
         for mode in ("exact", "finite-difference"):
             config = {"plant": "b1", "transcriber": {"name": "shooting", "options": {"derivatives": mode}}, "steps": args.steps, **extra}
