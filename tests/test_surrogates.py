@@ -99,6 +99,23 @@ def test_batched_newton_step_is_the_mechanistic_step(plant_cls):
     np.testing.assert_allclose(mechanistic_step(plant, x, u).numpy(), expected, rtol=1e-10, atol=1e-10)
 
 
+def test_level_mix_samples_stay_in_the_box_and_reach_flat_profiles():
+    import torch
+
+    from surrogate_nmpc.surrogates.physics_loss import level_mix_samples, uniform_samples
+
+    plant = NonIsothermalPFRPlant()
+    lo, hi = (torch.tensor(b) for b in plant.state_bounds())
+    u_lo, u_hi = (torch.tensor(b) for b in plant.input_bounds())
+
+    def flat_share(x):  # profiles whose nodes all lie within 10 % of the field's range
+        return ((x.amax(-1) - x.amin(-1)) / (hi - lo)[:, 0] < 0.1).double().mean().item()
+
+    x, u = level_mix_samples(plant, 4000, torch.Generator().manual_seed(0))
+    assert bool(((x >= lo) & (x <= hi)).all()) and bool(((u >= u_lo) & (u <= u_hi)).all())
+    assert flat_share(x) > 0.05 and flat_share(uniform_samples(plant, 4000, torch.Generator().manual_seed(0))[0]) == 0
+
+
 # ---- training ----------------------------------------------------------------------------------
 def tiny_training(plant, kind, **overrides):
     from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture

@@ -14,7 +14,7 @@ EXIT_INTERRUPTED = 130
 
 #: hyperparameter flags -> architecture fields (each surrogate accepts those its ARCHITECTURE has)
 ARCHITECTURE_FLAGS = ("hidden_layers", "width", "conv_layers", "channels", "kernel_size", "activation")
-TRAINING_FLAGS = ("samples", "test_fraction", "epochs", "batch_size", "lr", "lr_decay", "lr_step", "seed", "device", "dtype")
+TRAINING_FLAGS = ("samples", "sampling", "test_fraction", "epochs", "batch_size", "lr", "lr_decay", "lr_step", "seed", "device", "dtype")
 
 
 def add_subcommands(sub) -> None:
@@ -22,6 +22,8 @@ def add_subcommands(sub) -> None:
     tp.add_argument("plant", help="plant name, e.g. b1 or b2")
     tp.add_argument("--surrogate", required=True, help="pinn or picnn")
     tp.add_argument("--samples", type=int, help="uniform samples of the state and input boxes (default 100000)")
+    tp.add_argument("--sampling", choices=("uniform", "level-mix"),
+                    help="uniform over the boxes (default, as the paper) or mixed with flat profiles")
     tp.add_argument("--test-fraction", type=float, help="held-out share of the samples (default 0.1)")
     tp.add_argument("--epochs", type=int, help="default 1000")
     tp.add_argument("--batch-size", type=int, help="default 1000")

@@ -1,4 +1,5 @@
-"""The physics-informed objective (no data): the plant's backward-Euler residual at the network's output.
+"""The physics-informed objective (no data): the plant's backward-Euler residual at the network's output,
+and the states and inputs it is evaluated at.
 
 The residual of `Plant.step_residual` has units of field per time. Multiplied by Δt it becomes a
 change of state over one step, and divided by the field's range (from `plant.state_bounds()`) it
@@ -34,3 +35,25 @@ def uniform_samples(plant, n: int, generator: torch.Generator, dtype=torch.float
     x = x_lo + (x_hi - x_lo) * torch.rand((n, *plant.state_shape), generator=generator, dtype=dtype)
     u = u_lo + (u_hi - u_lo) * torch.rand((n, plant.n_inputs), generator=generator, dtype=dtype)
     return x.to(device), u.to(device)
+
+
+def level_mix_samples(plant, n: int, generator: torch.Generator, dtype=torch.float64, device="cpu"):
+    """Uniform samples pulled towards flat profiles: per field, level + r (uniform - level), level and r in U(0, 1).
+
+    Uniform sampling never visits flat profiles (all ten nodes near 0.15 has probability ~1e-9),
+    yet reactors mostly have smooth profiles, near such diagonals of the box; r = 1 is the uniform
+    sample, r = 0 a flat one. Every sample stays inside the box (a convex combination of two points
+    of it); the inputs stay uniform.
+    """
+    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.state_bounds())
+    x, u = uniform_samples(plant, n, generator, dtype)
+    n_fields = plant.state_shape[0]
+    level = torch.rand((n, n_fields, 1), generator=generator, dtype=dtype)
+    amplitude = torch.rand((n, n_fields, 1), generator=generator, dtype=dtype)
+    unit = (x - lo) / (hi - lo)
+    x = lo + (hi - lo) * (level + amplitude * (unit - level))
+    return x.to(device), u.to(device)
+
+
+#: the sampling choices of `TrainingConfig.sampling`
+SAMPLERS = {"uniform": uniform_samples, "level-mix": level_mix_samples}

@@ -1,4 +1,4 @@
-"""Physics-informed training: Adam on the residual loss, uniform samples of the state and input boxes, no data.
+"""Physics-informed training: Adam on the residual loss over samples of the state and input boxes, no data.
 
 The best model (lowest test loss) is what is kept: at the end, after a non-finite loss, or when
 the user presses Ctrl-C, so an interrupted run still leaves a usable model file and its curves.
@@ -22,7 +22,10 @@ from ..errors import ConfigError, TrainingError
 class TrainingConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    samples: int = Field(100_000, ge=2, description="uniform samples over the state and input boxes")
+    samples: int = Field(100_000, ge=2, description="samples of the state and input boxes")
+    sampling: Literal["uniform", "level-mix"] = Field(
+        "uniform", description="uniform over the boxes (the paper's), or mixed with flat profiles (physics_loss.level_mix_samples)"
+    )
     test_fraction: float = Field(0.1, gt=0, lt=1, description="held out, never trained on; picks the best epoch")
     epochs: int = Field(1000, ge=1)
     batch_size: int = Field(1000, ge=1)
@@ -53,7 +56,7 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False) -
 
     from .description import Scaling
     from .network import SurrogateNetwork
-    from .physics_loss import PhysicsLoss, uniform_samples
+    from .physics_loss import SAMPLERS, PhysicsLoss
 
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {config.device!r}: this torch build has no CUDA device available")
@@ -65,7 +68,7 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False) -
 
     torch.manual_seed(config.seed)  # weight initialisation
     generator = torch.Generator().manual_seed(config.seed)  # samples and mini-batch order
-    x, u = uniform_samples(plant, config.samples, generator, dtype)
+    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype)
     x_train, u_train = x[:n_train].to(device), u[:n_train].to(device)
     x_test, u_test = x[n_train:].to(device), u[n_train:].to(device)
     scaling = Scaling.from_plant(plant)
