@@ -1,9 +1,8 @@
 """Physics-informed surrogates: the loss, training, model files, shipped models' accuracy, ONNX export, CLI."""
 
+import importlib.util
 import json
 import pickle
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -277,6 +276,17 @@ def test_description_and_its_dense_equivalent_compute_the_network(kind, activati
 
 
 @needs("onnx", "onnxruntime")
+@pytest.mark.parametrize("plant_name, kind", [(p, k) for p, k, _ in SHIPPED])
+def test_onnx_export_matches_torch(tmp_path, plant_name, kind):
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
+
+    plant = plant_named(plant_name)
+    surrogate = bound(kind, plant)
+    path = export_onnx(surrogate.description(), tmp_path / "model.onnx")
+    assert max_difference_to_torch(path, surrogate.network, plant) < 1e-9
+
+
+@needs("onnx", "onnxruntime")
 def test_onnx_export_of_softplus_matches_torch(tmp_path):
     from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
 
@@ -285,31 +295,53 @@ def test_onnx_export_of_softplus_matches_torch(tmp_path):
     assert max_difference_to_torch(export_onnx(network.describe(), tmp_path / "m.onnx"), network, plant) < 1e-9
 
 
+# ---- shipped models ----------------------------------------------------------------------------
+@pytest.mark.parametrize("plant_name, kind, bar", SHIPPED)
+def test_shipped_models_meet_the_accuracy_bars(plant_name, kind, bar):
+    from surrogate_nmpc.surrogates.validation import ValidationConfig, validate
+
+    plant = plant_named(plant_name)
+    surrogate = bound(kind, plant)
+    report = validate(plant, surrogate.network, ValidationConfig(samples=500, rollouts=20, seed=7))
+    assert set(report["rollout_rms"]) == set(plant.FIELDS)
+    assert all(value <= bar for value in report["rollout_rms"].values()), report["rollout_rms"]
+
+
 # ---- command line ------------------------------------------------------------------------------
-def run_cli(*argv):
-    return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True)
+def run_cli(capsys, *argv):
+    from surrogate_nmpc.cli import main
+
+    status = main(list(argv))
+    out, err = capsys.readouterr()
+    return status, out, err
 
 
-def test_cli_train_then_validate_and_export(tmp_path):
+def test_cli_train_then_validate_and_export(tmp_path, capsys):
     out = tmp_path / "run"
-    proc = run_cli("train", "b1", "--surrogate", "picnn", "--samples", "400", "--epochs", "2", "--batch-size", "100",
-                   "--conv-layers", "1", "--channels", "4", "--threads", "1", "--out", str(out), "--quiet")
-    assert proc.returncode == 0, proc.stderr
+    status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "picnn", "--samples", "400", "--epochs", "2",
+                             "--batch-size", "100", "--conv-layers", "1", "--channels", "4", "--threads", "1",
+                             "--out", str(out))
+    assert status == 0, err
+    assert "train b1 cnn" in err and "completed after 2 epochs" in err  # progress bar and summary
     names = {p.name for p in out.iterdir()}
     assert names == {"b1-picnn.json", "b1-picnn.safetensors", "b1-picnn-losses.csv", "b1-picnn-losses.png"}
     meta = json.loads((out / "b1-picnn.json").read_text())
     assert meta["training"]["command"].startswith("surrogate-nmpc train b1 --surrogate picnn --conv-layers 1 --channels 4")
     assert meta["plant"]["dt"] == 0.1 and meta["library_version"]
 
-    proc = run_cli("validate-surrogate", "b1", "--surrogate", "picnn", "--model", str(out / "b1-picnn.json"),
-                   "--samples", "50", "--rollouts", "4", "--json")
-    assert proc.returncode == 0, proc.stderr
-    report = json.loads(proc.stdout)
+    model = str(out / "b1-picnn.json")
+    status, stdout, err = run_cli(capsys, "validate-surrogate", "b1", "--surrogate", "picnn", "--model", model,
+                                  "--samples", "50", "--rollouts", "4", "--json")
+    assert status == 0, err
+    report = json.loads(stdout)
     assert {"one_step_rms", "rollout_rms", "rollout_max"} <= set(report) and set(report["rollout_rms"]) == {"C"}
+    if importlib.util.find_spec("onnxruntime") and importlib.util.find_spec("onnx"):
+        status, stdout, err = run_cli(capsys, "export", "b1", "--surrogate", "picnn", "--model", model, "--onnx", str(tmp_path / "m.onnx"))
+        assert status == 0 and "ONNX Runtime matches torch" in stdout, err
 
 
-def test_cli_errors_are_one_line(tmp_path):
-    proc = run_cli("validate-surrogate", "b1", "--surrogate", "pinn", "--model", str(tmp_path / "none.json"))
-    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "does not exist" in proc.stderr
-    proc = run_cli("train", "b1", "--surrogate", "pinn", "--channels", "8")
-    assert proc.returncode == 2 and "unknown option" in proc.stderr and proc.stderr.count("\n") == 1
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    status, _, err = run_cli(capsys, "validate-surrogate", "b1", "--surrogate", "pinn", "--model", str(tmp_path / "none.json"))
+    assert status == 2 and err.count("\n") == 1 and "does not exist" in err
+    status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "pinn", "--channels", "8")
+    assert status == 2 and err.count("\n") == 1 and "unknown option" in err
