@@ -15,7 +15,7 @@ pytestmark = needs("torch", "safetensors")
 
 PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant]
 #: (plant, surrogate, bar on the normalized 40-step rollout RMS of every field)
-SHIPPED = [("b1", "pinn", 0.01), ("b1", "picnn", 0.01), ("b2", "picnn", 0.02)]
+SHIPPED = [("b1", "pinn", 0.01), ("b1", "picnn", 0.01), ("b2", "picnn", 0.02), ("b2", "pinn", 0.02)]
 
 
 @pytest.fixture(autouse=True)
