@@ -138,8 +138,8 @@ def _validate(args) -> int:
     print("metric".ljust(22) + "".join(f.rjust(12) for f in plant.FIELDS))
     for row in rows:
         print(row.ljust(22) + "".join(f"{report[row][f]:12.3e}" for f in plant.FIELDS))
-    print(f"rollouts: {config.rollouts} of {report['rollouts_tried']} random input sequences that stayed inside the state bounds, "
-          f"{config.horizon} steps after {config.warmup} warm-up steps")
+    print(f"rollouts: {config.rollouts} of the {report['rollouts_inside_bounds']} (of {report['rollouts_drawn']}) random input "
+          f"sequences that kept the mechanistic model inside the state bounds; {config.horizon} steps after {config.warmup} warm-up steps")
     return 0
 
 

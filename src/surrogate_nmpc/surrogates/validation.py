@@ -62,18 +62,19 @@ def _piecewise_constant_inputs(plant, n: int, steps: int, hold: int, generator, 
 
 
 def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int = 100):
-    """Start states (n, fields, nodes), inputs (n, horizon, n_inputs) and mechanistic states (n, horizon + 1, ...)."""
+    """Start states (n, fields, nodes), inputs (n, horizon, n_inputs), mechanistic states (n, horizon + 1, ...),
+    and how many sequences were drawn and how many of them stayed inside the state bounds."""
     import torch
 
     dtype = torch.float64
     lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.state_bounds())
     x0 = torch.as_tensor(plant.initial_state(), dtype=dtype)
     steps = config.warmup + config.horizon
-    kept_u, kept_x, tried = [], [], 0
-    while sum(len(k) for k in kept_x) < config.rollouts:
+    kept_u, kept_x, tried, accepted = [], [], 0, 0
+    while accepted < config.rollouts:
         if tried >= max_tries * config.rollouts:
             raise PlantSimulationError(
-                f"plant {plant.NAME}: only {sum(len(k) for k in kept_x)} of {tried} random input sequences kept "
+                f"plant {plant.NAME}: only {accepted} of {tried} random input sequences kept "
                 f"the mechanistic model inside the state bounds for {steps} steps"
             )
         batch = 2 * config.rollouts
@@ -85,9 +86,9 @@ def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int
         inside = ((x >= lo - 1e-9) & (x <= hi + 1e-9)).flatten(1).all(dim=1)
         kept_u.append(u[inside])
         kept_x.append(x[inside])
-        tried += batch
+        tried, accepted = tried + batch, accepted + int(inside.sum())
     u, x = torch.cat(kept_u)[: config.rollouts], torch.cat(kept_x)[: config.rollouts]
-    return x[:, config.warmup], u[:, config.warmup:], x[:, config.warmup:], tried
+    return x[:, config.warmup], u[:, config.warmup:], x[:, config.warmup:], tried, accepted
 
 
 def validate(plant, network, config: ValidationConfig | None = None) -> dict:
@@ -109,7 +110,7 @@ def validate(plant, network, config: ValidationConfig | None = None) -> dict:
         predicted = network(x, u)
         residual = PhysicsLoss(plant).normalized_residual(predicted, x, u)
         error = (predicted - mechanistic_step(plant, x, u)) / span
-        start, inputs, reference, tried = feasible_rollouts(plant, config, generator)
+        start, inputs, reference, tried, accepted = feasible_rollouts(plant, config, generator)
         states = [start]
         for k in range(config.horizon):
             states.append(network(states[-1], inputs[:, k]))
@@ -122,6 +123,7 @@ def validate(plant, network, config: ValidationConfig | None = None) -> dict:
         "one_step_residual_rms": _per_field(plant, rms(residual, (0, 2))),
         "rollout_rms": _per_field(plant, rms(rollout_error, fields)),
         "rollout_max": _per_field(plant, rollout_error.abs().amax(dim=fields)),
-        "rollouts_tried": tried,
+        "rollouts_drawn": tried,
+        "rollouts_inside_bounds": accepted,
         "settings": config.model_dump(),
     }
