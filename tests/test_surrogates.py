@@ -135,6 +135,14 @@ def test_a_few_hundred_iterations_reduce_the_loss(plant_cls, kind):
     assert run.best["train_loss"] < 0.5 * run.history[0]["train_loss"]
 
 
+def test_float32_training_gives_a_float64_model():
+    import torch
+
+    run, _ = tiny_training(NonIsothermalPFRPlant(), "picnn", epochs=2, dtype="float32", sampling="level-mix")
+    assert run.best["test_loss"] < run.history[0]["test_loss"]
+    assert all(p.dtype == torch.float64 for p in run.network.parameters()) and run.network.x_lo.dtype == torch.float64
+
+
 def test_training_is_reproducible_with_a_seed():
     plant = IsothermalPFRPlant()
     first, second = (tiny_training(plant, "pinn", epochs=3)[0] for _ in range(2))

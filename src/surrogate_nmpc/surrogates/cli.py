@@ -21,7 +21,7 @@ def add_subcommands(sub) -> None:
     tp = sub.add_parser("train", help="train a physics-informed surrogate (the plant's residual is the loss; no data)")
     tp.add_argument("plant", help="plant name, e.g. b1 or b2")
     tp.add_argument("--surrogate", required=True, help="pinn or picnn")
-    tp.add_argument("--samples", type=int, help="uniform samples of the state and input boxes (default 100000)")
+    tp.add_argument("--samples", type=int, help="samples of the state and input boxes (default 100000)")
     tp.add_argument("--sampling", choices=("uniform", "level-mix"),
                     help="uniform over the boxes (default, as the paper) or mixed with flat profiles")
     tp.add_argument("--test-fraction", type=float, help="held-out share of the samples (default 0.1)")

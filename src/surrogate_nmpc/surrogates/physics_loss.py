@@ -10,16 +10,18 @@ same (both 5 % of their range). The loss is the mean of its squares over samples
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 
 class PhysicsLoss:
     """mean((Δt / range) * step_residual(NN(x, u), x, u))^2 for one plant, on one dtype and device."""
 
-    def __init__(self, plant, dtype=torch.float64, device="cpu"):
+    def __init__(self, plant, dtype=None, device="cpu"):
+        import torch
+
         self.plant = plant
         lo, hi = plant.state_bounds()
-        self.scale = torch.as_tensor(plant.config.dt / (np.asarray(hi) - np.asarray(lo)), dtype=dtype, device=device)
+        scale = plant.config.dt / (np.asarray(hi) - np.asarray(lo))
+        self.scale = torch.as_tensor(scale, dtype=dtype or torch.float64, device=device)
 
     def normalized_residual(self, x_next, x, u):
         return self.plant.step_residual(x_next, x, u) * self.scale
@@ -28,8 +30,11 @@ class PhysicsLoss:
         return self.normalized_residual(step(x, u), x, u).square().mean()
 
 
-def uniform_samples(plant, n: int, generator: torch.Generator, dtype=torch.float64, device="cpu"):
+def uniform_samples(plant, n: int, generator, dtype=None, device="cpu"):
     """n states uniform over the state box (every node independently) and n inputs over the input box."""
+    import torch
+
+    dtype = dtype or torch.float64
     bounds = [*plant.state_bounds(), *plant.input_bounds()]
     x_lo, x_hi, u_lo, u_hi = (torch.as_tensor(b, dtype=dtype) for b in bounds)
     x = x_lo + (x_hi - x_lo) * torch.rand((n, *plant.state_shape), generator=generator, dtype=dtype)
@@ -37,7 +42,7 @@ def uniform_samples(plant, n: int, generator: torch.Generator, dtype=torch.float
     return x.to(device), u.to(device)
 
 
-def level_mix_samples(plant, n: int, generator: torch.Generator, dtype=torch.float64, device="cpu"):
+def level_mix_samples(plant, n: int, generator, dtype=None, device="cpu"):
     """Uniform samples pulled towards flat profiles: per field, level + r (uniform - level), level and r in U(0, 1).
 
     Uniform sampling never visits flat profiles (all ten nodes near 0.15 has probability ~1e-9),
@@ -45,8 +50,11 @@ def level_mix_samples(plant, n: int, generator: torch.Generator, dtype=torch.flo
     sample, r = 0 a flat one. Every sample stays inside the box (a convex combination of two points
     of it); the inputs stay uniform.
     """
-    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.state_bounds())
+    import torch
+
     x, u = uniform_samples(plant, n, generator, dtype)
+    dtype = x.dtype
+    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.state_bounds())
     n_fields = plant.state_shape[0]
     level = torch.rand((n, n_fields, 1), generator=generator, dtype=dtype)
     amplitude = torch.rand((n, n_fields, 1), generator=generator, dtype=dtype)
