@@ -14,8 +14,8 @@ import platform
 import statistics
 import timeit
 
-#: paper §4.1: (plant, surrogate) -> surrogate seconds; plant -> PDE simulation seconds
-PAPER_SURROGATE = {("b1", "pinn"): 0.000421, ("b1", "picnn"): 0.000436, ("b2", "picnn"): 0.000253}
+#: paper §4.1: (plant, surrogate) -> surrogate seconds (None: the paper has no B2 PINN); plant -> PDE simulation seconds
+PAPER_SURROGATE = {("b1", "pinn"): 0.000421, ("b1", "picnn"): 0.000436, ("b2", "picnn"): 0.000253, ("b2", "pinn"): None}
 PAPER_PDE = {"b1": 0.000504, "b2": 0.00316}
 
 
@@ -41,7 +41,8 @@ def main(argv=None):
               f"{'paper NN s':>11} {'paper PDE s':>12} {'simulate/predict':>17}")
     print(header)
     print("-" * len(header))
-    for plant_name, surrogate_name in PAPER_SURROGATE:
+    plant_steps = {}  # plant name -> (simulate s, backward Euler s), measured once per plant
+    for (plant_name, surrogate_name), paper in PAPER_SURROGATE.items():
         plant = registry.get("plant", plant_name).cls()
         surrogate = registry.get("surrogate", surrogate_name).cls()
         surrogate.bind(plant)
@@ -52,13 +53,15 @@ def main(argv=None):
             with torch.no_grad():
                 surrogate.network(xt, ut)
 
+        if plant_name not in plant_steps:
+            steps = max(1, args.number // 10)
+            plant_steps[plant_name] = (median_time(lambda: plant.simulate(x, u), args.repeats, steps),
+                                       median_time(lambda: plant.predict_step(x, u), args.repeats, steps))
+        simulate, backward_euler = plant_steps[plant_name]
         predict = median_time(lambda: surrogate.predict(x, u), args.repeats, args.number)
         bare = median_time(forward, args.repeats, args.number)
-        steps = max(1, args.number // 10)
-        simulate = median_time(lambda: plant.simulate(x, u), args.repeats, steps)
-        backward_euler = median_time(lambda: plant.predict_step(x, u), args.repeats, steps)
         print(f"{plant_name:6} {surrogate_name:9} {predict:10.6f} {bare:10.6f} {simulate:11.6f} {backward_euler:12.6f} "
-              f"{PAPER_SURROGATE[plant_name, surrogate_name]:11.6f} {PAPER_PDE[plant_name]:12.6f} {simulate / predict:16.1f}x")
+              f"{'-' if paper is None else f'{paper:.6f}':>11} {PAPER_PDE[plant_name]:12.6f} {simulate / predict:16.1f}x")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ pytestmark = needs("torch", "safetensors")
 
 PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant]
 #: (plant, surrogate, bar on the normalized 40-step rollout RMS of every field)
-SHIPPED = [("b1", "pinn", 0.01), ("b1", "picnn", 0.01), ("b2", "picnn", 0.02)]
+SHIPPED = [("b1", "pinn", 0.01), ("b1", "picnn", 0.01), ("b2", "picnn", 0.02), ("b2", "pinn", 0.02)]
 
 
 @pytest.fixture(autouse=True)
@@ -133,6 +133,14 @@ def test_a_few_hundred_iterations_reduce_the_loss(plant_cls, kind):
     assert run.stop_reason == "completed" and len(run.history) == 21
     assert run.best["test_loss"] < 0.5 * run.history[0]["test_loss"]
     assert run.best["train_loss"] < 0.5 * run.history[0]["train_loss"]
+
+
+def test_float32_training_gives_a_float64_model():
+    import torch
+
+    run, _ = tiny_training(NonIsothermalPFRPlant(), "picnn", epochs=2, dtype="float32", sampling="level-mix")
+    assert run.best["test_loss"] < run.history[0]["test_loss"]
+    assert all(p.dtype == torch.float64 for p in run.network.parameters()) and run.network.x_lo.dtype == torch.float64
 
 
 def test_training_is_reproducible_with_a_seed():
