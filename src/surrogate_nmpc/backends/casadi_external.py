@@ -32,68 +32,35 @@ def make_callbacks(equations, name: str):
         nz[mapping] = values
         return ca.DM(sparsity, nz)
 
-    class Jacobian(ca.Callback):
-        def __init__(self):
+    class Evaluator(ca.Callback):
+        """A callback with dense vector inputs of the given sizes and one output of the given sparsity."""
+
+        def __init__(self, fname, input_sizes, output_sparsity, evaluate):
             ca.Callback.__init__(self)
-            self.construct(f"{name}_jac", {})
+            self.input_sizes, self.output_sparsity, self.evaluate = input_sizes, output_sparsity, evaluate
+            self.construct(fname, {})
 
         def get_n_in(self):
-            return 1
+            return len(self.input_sizes)
 
         def get_n_out(self):
             return 1
 
         def get_sparsity_in(self, i):
-            return ca.Sparsity.dense(n_y, 1)
+            return ca.Sparsity.dense(self.input_sizes[i], 1)
 
         def get_sparsity_out(self, i):
-            return jac_sp
+            return self.output_sparsity
 
         def eval(self, arg):
-            return [scatter(jac_sp, jac_map, equations.jacobian(np.asarray(arg[0]).ravel()))]
+            return [self.evaluate(*(np.asarray(a).ravel() for a in arg))]
 
-    class Hessian(ca.Callback):
-        def __init__(self):
-            ca.Callback.__init__(self)
-            self.construct(f"{name}_hess", {})
+    jacobian = Evaluator(f"{name}_jac", (n_y,), jac_sp, lambda y: scatter(jac_sp, jac_map, equations.jacobian(y)))
+    hessian = Evaluator(f"{name}_hess", (n_y, n_r), hess_sp,
+                        lambda y, lam: scatter(hess_sp, hess_map, equations.hessian(y, lam)))
 
-        def get_n_in(self):
-            return 2
-
-        def get_n_out(self):
-            return 1
-
-        def get_sparsity_in(self, i):
-            return ca.Sparsity.dense(n_y if i == 0 else n_r, 1)
-
-        def get_sparsity_out(self, i):
-            return hess_sp
-
-        def eval(self, arg):
-            values = equations.hessian(np.asarray(arg[0]).ravel(), np.asarray(arg[1]).ravel())
-            return [scatter(hess_sp, hess_map, values)]
-
-    jacobian = Jacobian()
-
-    class Residual(ca.Callback):
-        def __init__(self):
-            ca.Callback.__init__(self)
-            self.construct(name, {})
-
-        def get_n_in(self):
-            return 1
-
-        def get_n_out(self):
-            return 1
-
-        def get_sparsity_in(self, i):
-            return ca.Sparsity.dense(n_y, 1)
-
-        def get_sparsity_out(self, i):
-            return ca.Sparsity.dense(n_r, 1)
-
-        def eval(self, arg):
-            return [ca.DM(equations.residuals(np.asarray(arg[0]).ravel()))]
+    class Residual(Evaluator):
+        """The residuals, with first-order reverse mode (J^T adj through the Jacobian callback)."""
 
         def has_reverse(self, nadj):
             return nadj == 1
@@ -102,7 +69,8 @@ def make_callbacks(equations, name: str):
             y, out, adj = ca.MX.sym("y", n_y), ca.MX.sym("out", n_r), ca.MX.sym("adj", n_r)
             return ca.Function(fname, [y, out, adj], [ca.mtimes(jacobian(y).T, adj)], inames, onames, opts)
 
-    return Residual(), jacobian, Hessian()
+    residual = Residual(name, (n_y,), ca.Sparsity.dense(n_r, 1), lambda y: ca.DM(equations.residuals(y)))
+    return residual, jacobian, hessian
 
 
 def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
