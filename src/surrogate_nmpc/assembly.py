@@ -107,25 +107,39 @@ def default_backend(registry: Registry, entries: dict) -> str:
     return names[0] if names else "casadi-ipopt"  # nothing fits: let check_compatible explain why
 
 
-def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
-    """Validate every component's options, check the combination and availability, instantiate."""
+def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, tuple[Any, Any]]:
+    """Everything `assemble` refuses, found without instantiating anything (no model loaded, no solver
+    started): unknown names, bad options, an incompatible combination, an unavailable part.
+    Returns kind -> (registry entry, validated options)."""
     choices = {kind: getattr(config, kind) for kind in COMBINATION_KINDS if getattr(config, kind) is not None}
     entries = {kind: registry.get(kind, choice.name) for kind, choice in choices.items()}
     if "backend" not in choices:
         choices["backend"] = ComponentChoice(name=default_backend(registry, entries))
         entries["backend"] = registry.get("backend", choices["backend"].name)
     check_compatible(registry, {kind: e.cls for kind, e in entries.items()})
-    components: dict[str, Any] = {}
-    resolved: dict[str, Any] = {}
+    checked = {}
     for kind in COMBINATION_KINDS:
         if kind not in choices:
-            resolved[kind] = None
             continue
         entry = entries[kind]
         options = validate_options(entry.cls.Config, choices[kind].options, f"{kind}.options")
         availability = entry.availability()
         if not availability:
             raise UnavailablePluginError(f"{kind} {entry.name!r} is not available here: {availability.reason}")
+        checked[kind] = (entry, options)
+    return checked
+
+
+def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
+    """Validate every component's options, check the combination and availability, instantiate."""
+    checked = check_experiment(config, registry)
+    components: dict[str, Any] = {}
+    resolved: dict[str, Any] = {}
+    for kind in COMBINATION_KINDS:
+        if kind not in checked:
+            resolved[kind] = None
+            continue
+        entry, options = checked[kind]
         components[kind] = entry.cls(options)
         resolved[kind] = {"name": entry.name, "origin": entry.origin, "options": options.model_dump(mode="json")}
     resolved["steps"] = config.steps or components["plant"].config.n_steps

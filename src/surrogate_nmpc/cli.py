@@ -114,8 +114,15 @@ def _run(args) -> int:
             progress.set_postfix_str(f"{step.status} {step.solve_time_s * 1e3:.1f} ms y={[round(v, 4) for v in step.y]}")
             progress.update(1)
 
+    if args.resume:
+        from .results import read_steps
+
+        done = len(read_steps(out_dir, tolerate_truncation=True))
+        say(f"resuming after the {done} steps recorded in {out_dir}/")
+        if progress is not None:
+            progress.update(min(done, n_steps))
     try:
-        summary = loop.run(out_dir, n_steps, on_step=on_step)
+        summary = loop.run(out_dir, n_steps, on_step=on_step, resume=args.resume)
     except KeyboardInterrupt:
         if progress is not None:
             progress.close()
@@ -126,6 +133,48 @@ def _run(args) -> int:
             progress.close()
     if not args.quiet:
         _print_summary(summary, out_dir)
+    return 0
+
+
+def _bench(args) -> int:
+    from .bench.matrix import expand, load_matrix, select
+    from .bench.report import write_report
+    from .bench.runner import run_bench
+    from .plugins import load_registry
+
+    registry = load_registry()
+    matrix = load_matrix(args.matrix)
+    if args.steps is not None:
+        matrix.steps = args.steps
+    cases = select(expand(matrix, registry), args.only, args.skip)
+    out_dir = Path(args.out or Path("bench") / matrix.name)
+    if not args.quiet:
+        print(f"bench {matrix.name}: {len(cases)} combinations into {out_dir}/"
+              f"{' (resuming)' if args.resume else ''}", file=sys.stderr)
+    try:
+        outcomes = run_bench(cases, out_dir, registry, resume=args.resume, jobs=args.jobs,
+                             time_limit_s=args.time_limit, progress=not args.quiet)
+    except KeyboardInterrupt:
+        write_report(out_dir, figures=False)
+        print(f"interrupted: records so far are kept in {out_dir}/; continue with --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    written = write_report(out_dir, figures=not args.no_figures)
+    if not args.quiet:
+        print((out_dir / "table3.md").read_text(encoding="utf-8"))
+        for note in written.get("missing", []):
+            print(note, file=sys.stderr)
+        print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}", file=sys.stderr)
+    bad = [o for o in outcomes.values() if o["state"] in ("failed", "crashed")]
+    return 1 if bad else 0
+
+
+def _report(args) -> int:
+    from .bench.report import write_report
+
+    written = write_report(args.dir, figures=not args.no_figures)
+    for note in written.get("missing", []):
+        print(note, file=sys.stderr)
+    print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
     return 0
 
 
@@ -165,7 +214,26 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", help="output folder (default: runs/<combination>)")
     rp.add_argument("--config", help="TOML experiment file; command-line options override it")
     rp.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
+    rp.add_argument("--resume", action="store_true", help="continue the run recorded in --out after its last completed step")
     rp.set_defaults(func=_run)
+
+    bp = sub.add_parser("bench", help="run a benchmark matrix, each combination in its own process, and report it")
+    bp.add_argument("matrix", help="built-in benchmark (b1, b2) or a TOML matrix file (see docs/benchmarks.md)")
+    bp.add_argument("--steps", type=int, help="closed-loop steps per combination (default: the benchmark's)")
+    bp.add_argument("--only", action="append", metavar="PATTERN", help="run only combinations whose id matches (shell pattern; repeatable)")
+    bp.add_argument("--skip", action="append", metavar="PATTERN", help="leave out combinations whose id matches (repeatable)")
+    bp.add_argument("--out", help="output folder (default: bench/<matrix name>)")
+    bp.add_argument("--resume", action="store_true", help="skip finished combinations, continue interrupted ones")
+    bp.add_argument("--time-limit", type=float, metavar="SECONDS", help="per combination, build included; the steps done are kept")
+    bp.add_argument("--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)")
+    bp.add_argument("--no-figures", action="store_true", help="tables only")
+    bp.add_argument("--quiet", action="store_true", help="no progress or table output")
+    bp.set_defaults(func=_bench)
+
+    rep = sub.add_parser("report", help="rebuild a bench's tables and figures from its records")
+    rep.add_argument("dir", help="a folder written by `surrogate-nmpc bench`")
+    rep.add_argument("--no-figures", action="store_true", help="tables only")
+    rep.set_defaults(func=_report)
     add_surrogate_subcommands(sub)
     return parser
 

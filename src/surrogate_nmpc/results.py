@@ -41,11 +41,14 @@ def _json_default(value):
 class RunRecorder:
     """Writes `steps.jsonl` line by line; the summary is rewritten at the end, also after an error."""
 
-    def __init__(self, out_dir: str | Path):
+    def __init__(self, out_dir: str | Path, previous: list[StepRecord] = ()):
+        """Start `steps.jsonl` afresh with the `previous` steps (those of a run being resumed) in it."""
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.steps: list[StepRecord] = []
         self._fh = (self.out_dir / STEPS_FILE).open("w", encoding="utf-8")
+        for step in previous:
+            self.record(step)
 
     def record(self, step: StepRecord) -> None:
         self.steps.append(step)
@@ -63,9 +66,22 @@ class RunRecorder:
         return path
 
 
-def read_steps(out_dir: str | Path) -> list[dict[str, Any]]:
-    with (Path(out_dir) / STEPS_FILE).open(encoding="utf-8") as fh:
-        return [json.loads(line) for line in fh if line.strip()]
+def read_steps(out_dir: str | Path, tolerate_truncation: bool = False) -> list[dict[str, Any]]:
+    """The step records of a run. With `tolerate_truncation`, a missing file is no steps and a last
+    line cut short (a process killed while writing it) is dropped."""
+    path = Path(out_dir) / STEPS_FILE
+    if tolerate_truncation and not path.exists():
+        return []
+    lines = [line for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    steps = []
+    for i, line in enumerate(lines):
+        try:
+            steps.append(json.loads(line))
+        except json.JSONDecodeError:
+            if tolerate_truncation and i == len(lines) - 1:
+                break
+            raise
+    return steps
 
 
 def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any]:

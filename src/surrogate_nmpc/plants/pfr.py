@@ -43,7 +43,7 @@ class IsothermalPFRPlant(MethodOfLinesPlant):
     FIELDS = ("C",)
     INPUTS = ("C_in", "F")
     OUTPUTS = ("C_out",)
-    UNITS = {"C": "mol/L", "C_in": "mol/L", "F": "1/time", "C_out": "mol/L", "t": "time"}
+    UNITS = {"C": "mol/L", "C_in": "mol/L", "F": "1/time", "C_out": "mol/L", "t": "-"}
 
     config: B1Config
 

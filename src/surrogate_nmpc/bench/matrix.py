@@ -1,0 +1,216 @@
+"""Bench matrices: which combinations a bench runs, read from TOML (the built-in ones are TOML too).
+
+    name = "my-plant"
+    steps = 30                          # optional: fewer closed-loop steps than the plant's own
+    time_limit_s = 600                  # optional: per combination, build included
+
+    [[grid]]                            # every compatible combination of these lists
+    plants = ["cstr-cascade"]
+    embeddings = ["mechanistic"]
+    backends = ["casadi-ipopt", "pyomo-cyipopt"]
+    transcribers = ["direct", { name = "shooting", options = { derivatives = "exact" } }]
+
+    [[case]]                            # one combination, with its own label and the paper's figures
+    id = "b1-pinn-ece-fs-cold"
+    variant = "cold start"
+    plant = "b1"
+    surrogate = "pinn"
+    embedding = { name = "ece-fs", options = { initialize = false } }
+    backend = "pyomo-cyipopt"
+    paper = { avg_s = 1.180, first_s = 12.299, variables = 15120 }
+
+A combination is identified by its `id` (its folder in the bench output); grid cases get one made of
+their component names and options. The baseline of each plant (the row that ratios refer to) is the
+case marked `baseline = true`, else its first mechanistic direct-transcription case.
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from ..assembly import is_compatible
+from ..config import ComponentChoice, describe_validation_error, load_config_file, tomllib
+from ..errors import ConfigError
+from ..registry import Registry
+
+BUILTIN_MATRICES = ("b1", "b2")
+
+
+def _choice(value):
+    return {"name": value} if isinstance(value, str) else value
+
+
+class PaperFigures(BaseModel):
+    """The reference study's Table 3 numbers for a row (its machine, its software)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    avg_s: float
+    first_s: float
+    variables: int
+
+
+class CaseSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: str | None = None
+    variant: str = Field("", description="what sets this row apart from others of its approach and model")
+    baseline: bool = False
+    paper: PaperFigures | None = None
+    time_limit_s: float | None = Field(None, gt=0)
+    plant: ComponentChoice
+    surrogate: ComponentChoice | None = None
+    embedding: ComponentChoice = ComponentChoice(name="mechanistic")
+    backend: ComponentChoice | None = None
+    transcriber: ComponentChoice = ComponentChoice(name="direct")
+
+    _coerce = field_validator("plant", "surrogate", "embedding", "backend", "transcriber", mode="before")(
+        classmethod(lambda cls, v: _choice(v))
+    )
+
+
+class GridSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    plants: list[ComponentChoice]
+    surrogates: list[ComponentChoice | None] = [None]
+    embeddings: list[ComponentChoice] = [ComponentChoice(name="mechanistic")]
+    backends: list[ComponentChoice]
+    transcribers: list[ComponentChoice] = [ComponentChoice(name="direct")]
+
+    _coerce = field_validator("plants", "surrogates", "embeddings", "backends", "transcribers", mode="before")(
+        classmethod(lambda cls, v: [_choice(item) for item in v])
+    )
+
+
+class BenchMatrix(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str
+    description: str = ""
+    steps: int | None = Field(None, gt=0)
+    time_limit_s: float | None = Field(None, gt=0)
+    grid: list[GridSpec] = []
+    case: list[CaseSpec] = []
+
+
+class BenchCase(BaseModel):
+    """One combination to run: its experiment config and how the table labels it."""
+
+    id: str
+    plant: str
+    approach: str
+    model: str
+    variant: str
+    backend: str | None
+    experiment: dict[str, Any]
+    paper: PaperFigures | None
+    baseline: bool
+    time_limit_s: float | None
+
+
+def approach_label(embedding: str, transcriber: str) -> str:
+    """The paper's name of a solution approach: direct transcription, shooting, ECE-FS, ECE-RS, EFE."""
+    if transcriber == "shooting":
+        return "shooting"
+    if embedding == "mechanistic":
+        return "direct transcription"
+    return embedding.upper() if embedding in ("ece-fs", "ece-rs", "efe") else embedding
+
+
+def _slug(choice: ComponentChoice | None) -> str:
+    if choice is None:
+        return ""
+    options = "-".join(f"{k}={v}" for k, v in sorted(choice.options.items()))
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", "-".join(filter(None, [choice.name, options])))
+
+
+def _case(spec: CaseSpec, matrix: BenchMatrix) -> BenchCase:
+    parts = [spec.plant, spec.surrogate, spec.embedding, spec.backend, spec.transcriber]
+    experiment = {"plant": spec.plant.model_dump(), "embedding": spec.embedding.model_dump(),
+                  "transcriber": spec.transcriber.model_dump()}
+    if spec.surrogate is not None:
+        experiment["surrogate"] = spec.surrogate.model_dump()
+    if spec.backend is not None:
+        experiment["backend"] = spec.backend.model_dump()
+    if matrix.steps is not None:
+        experiment["steps"] = matrix.steps
+    return BenchCase(
+        id=spec.id or "-".join(filter(None, map(_slug, parts))),
+        plant=spec.plant.name,
+        approach=approach_label(spec.embedding.name, spec.transcriber.name),
+        model=spec.surrogate.name.upper() if spec.surrogate else "mechanistic",
+        variant=spec.variant,
+        backend=spec.backend.name if spec.backend else None,
+        experiment=experiment,
+        paper=spec.paper,
+        baseline=spec.baseline,
+        time_limit_s=spec.time_limit_s or matrix.time_limit_s,
+    )
+
+
+def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
+    """The matrix's cases in order: explicit ones as written, grid ones where the combination is compatible."""
+    specs = list(matrix.case)
+    for grid in matrix.grid:
+        for plant, surrogate, embedding, backend, transcriber in itertools.product(
+            grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers
+        ):
+            named = {"plant": plant, "embedding": embedding, "backend": backend, "transcriber": transcriber}
+            if surrogate is not None:
+                named["surrogate"] = surrogate
+            classes = {kind: registry.get(kind, choice.name).cls for kind, choice in named.items()}
+            if is_compatible(classes):
+                specs.append(CaseSpec(**named))
+    cases = [_case(spec, matrix) for spec in specs]
+    seen: dict[str, int] = {}
+    for case in cases:
+        seen[case.id] = seen.get(case.id, 0) + 1
+    duplicated = sorted(i for i, n in seen.items() if n > 1)
+    if duplicated:
+        raise ConfigError(f"bench matrix {matrix.name!r}: case ids used more than once: {', '.join(duplicated)}")
+    for plant in dict.fromkeys(c.plant for c in cases):
+        own = [c for c in cases if c.plant == plant]
+        if not any(c.baseline for c in own):
+            for c in own:
+                if c.approach == "direct transcription":
+                    c.baseline = True
+                    break
+    return cases
+
+
+def matrix_from_dict(data: dict[str, Any], where: str) -> BenchMatrix:
+    try:
+        return BenchMatrix.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"bench matrix {where}: {describe_validation_error(exc)}") from None
+
+
+def load_matrix(name_or_path: str) -> BenchMatrix:
+    """A built-in matrix by benchmark name (b1, b2) or a TOML file of the format above."""
+    if name_or_path in BUILTIN_MATRICES:
+        text = resources.files(__package__).joinpath("matrices", f"{name_or_path}.toml").read_text(encoding="utf-8")
+        return matrix_from_dict(tomllib.loads(text), name_or_path)
+    path = Path(name_or_path)
+    if path.suffix != ".toml" and not path.exists():
+        raise ConfigError(
+            f"unknown bench {name_or_path!r}: name a built-in benchmark ({', '.join(BUILTIN_MATRICES)}) or a TOML matrix file"
+        )
+    return matrix_from_dict(load_config_file(path), str(path))
+
+
+def select(cases: list[BenchCase], only: list[str] | None, skip: list[str] | None) -> list[BenchCase]:
+    """Cases whose id matches any `only` pattern (shell-style, e.g. '*picnn*') and no `skip` pattern."""
+    from fnmatch import fnmatchcase
+
+    chosen = [c for c in cases if not only or any(fnmatchcase(c.id, p) for p in only)]
+    chosen = [c for c in chosen if not skip or not any(fnmatchcase(c.id, p) for p in skip)]
+    if not chosen:
+        raise ConfigError(f"no bench case matches --only {only} / --skip {skip}; the cases are: {', '.join(c.id for c in cases)}")
+    return chosen

@@ -1,0 +1,290 @@
+"""Tables and figures of a bench, rebuilt from its records alone (`surrogate-nmpc report DIR`).
+
+Timing columns are recomputed from each combination's `steps.jsonl`, so a combination stopped by
+its time limit or killed mid-run still reports the steps it completed. Figures follow the
+reference study: solve time per step (its Fig. 9), setpoint tracking (Fig. 10), trajectory distance
+to the mechanistic run (Fig. 11, eqs 35-36) and shooting tracking (Fig. 12).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import statistics
+from pathlib import Path
+
+import numpy as np
+
+from ..results import SUMMARY_FILE, read_steps
+from .matrix import BenchCase
+from .runner import CASES_FILE, OUTCOME_FILE, read_json
+
+TABLE_COLUMNS = (
+    ("benchmark", "benchmark"), ("approach", "solution approach"), ("model", "model"), ("variant", "variant"),
+    ("backend", "backend"), ("avg_s", "avg s/solve"), ("first_s", "first solve s"), ("variables", "variables"),
+    ("iterations", "iterations/solve"), ("failed", "failed solves"), ("steps", "steps"), ("build_s", "build s"),
+    ("peak_rss_mb", "peak MB"), ("paper_avg_s", "paper avg s"), ("paper_first_s", "paper first s"),
+    ("paper_variables", "paper variables"), ("vs_baseline", "avg / mechanistic"), ("state", "state"),
+)
+
+
+#: distances below this are drawn at it on the log axis of Fig. 11 (identical runs give exactly 0)
+DISTANCE_FLOOR = 1e-16
+
+
+class BenchRecords:
+    """One combination's case, outcome, summary and steps, as found on disk."""
+
+    def __init__(self, out_dir: Path, case: dict):
+        self.case = BenchCase.model_validate(case)
+        folder = out_dir / self.case.id
+        self.outcome = read_json(folder / OUTCOME_FILE) or {"state": "not run", "message": ""}
+        self.summary = read_json(folder / SUMMARY_FILE) or {}
+        self.steps = read_steps(folder, tolerate_truncation=True)
+
+    @property
+    def solve_times(self) -> list[float]:
+        return [s["solve_time_s"] for s in self.steps]
+
+    def row(self) -> dict:
+        times, steps, summary = self.solve_times, self.steps, self.summary
+        failed = sum(1 for s in steps if s["status"] not in ("optimal", "acceptable"))
+        paper = self.case.paper
+        backend = self.case.backend or ((summary.get("config") or {}).get("backend") or {}).get("name")
+        return {
+            "benchmark": self.case.plant, "approach": self.case.approach, "model": self.case.model,
+            "variant": self.case.variant, "backend": backend or "",
+            "avg_s": statistics.fmean(times[1:]) if len(times) > 1 else math.nan,
+            "first_s": times[0] if times else math.nan,
+            "variables": summary.get("n_variables"),
+            "iterations": statistics.fmean(s["iterations"] for s in steps) if steps else math.nan,
+            "failed": failed, "steps": len(steps),
+            "build_s": summary.get("build_time_s", math.nan), "peak_rss_mb": summary.get("peak_rss_mb", math.nan),
+            "paper_avg_s": paper.avg_s if paper else None, "paper_first_s": paper.first_s if paper else None,
+            "paper_variables": paper.variables if paper else None,
+            "vs_baseline": None, "state": self.outcome["state"], "message": self.outcome.get("message", ""),
+        }
+
+
+def load_records(out_dir: str | Path) -> list[BenchRecords]:
+    out_dir = Path(out_dir)
+    cases = read_json(out_dir / CASES_FILE)
+    if cases is None:
+        from ..errors import ConfigError
+
+        raise ConfigError(f"{out_dir} holds no bench records ({CASES_FILE} is missing): run `surrogate-nmpc bench` into it first")
+    return [BenchRecords(out_dir, case) for case in cases]
+
+
+def table_rows(records: list[BenchRecords]) -> list[dict]:
+    """One row per combination; `vs_baseline` is its average solve over its plant's baseline average."""
+    rows = [r.row() for r in records]
+    for rec, row in zip(records, rows):
+        base = next((other_row for other, other_row in zip(records, rows)
+                     if other.case.baseline and other.case.plant == rec.case.plant), None)
+        if base and base["avg_s"] and not math.isnan(base["avg_s"]) and not math.isnan(row["avg_s"]):
+            row["vs_baseline"] = row["avg_s"] / base["avg_s"]
+    return rows
+
+
+def _cell(key: str, value) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    if key in ("avg_s", "first_s", "paper_avg_s", "paper_first_s"):
+        return f"{value:.4g}"
+    if key in ("build_s", "iterations"):
+        return f"{value:.1f}" if key == "iterations" else f"{value:.2f}"
+    if key == "peak_rss_mb":
+        return f"{value:.0f}"
+    if key == "vs_baseline":
+        return f"{value:.2f}x"
+    return str(value)
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = ["| " + " | ".join(title for _, title in TABLE_COLUMNS) + " |",
+             "|" + "---|" * len(TABLE_COLUMNS)]
+    for row in rows:
+        cells = [_cell(key, row[key]) for key, _ in TABLE_COLUMNS]
+        if row["state"] != "completed" and row["message"]:
+            cells[-1] = f"{row['state']}: {row['message']}".replace("|", "/")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def variant_ratios(rows: list[dict]) -> list[dict]:
+    """Rows of the same benchmark, approach, model and backend compared with the first of them
+    (structured vs dense EFE, initialized vs cold ECE, exact vs finite-difference shooting)."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        groups.setdefault((row["benchmark"], row["approach"], row["model"], row["backend"]), []).append(row)
+    ratios = []
+    for (plant, approach, model, backend), group in groups.items():
+        reference = group[0]
+        for other in group[1:]:
+            ratios.append({
+                "benchmark": plant, "approach": approach, "model": model, "backend": backend,
+                "variant": other["variant"], "reference": reference["variant"],
+                "avg_ratio": other["avg_s"] / reference["avg_s"], "first_ratio": other["first_s"] / reference["first_s"],
+            })
+    return ratios
+
+
+def markdown_ratios(ratios: list[dict]) -> str:
+    lines = ["| benchmark | approach | model | backend | variant | against | avg ratio | first-solve ratio |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in ratios:
+        lines.append(f"| {r['benchmark']} | {r['approach']} | {r['model']} | {r['backend']} | {r['variant']} | "
+                     f"{r['reference'] or '-'} | {_cell('vs_baseline', r['avg_ratio'])} | {_cell('vs_baseline', r['first_ratio'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def csv_table(rows: list[dict]) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow([key for key, _ in TABLE_COLUMNS] + ["message"])
+    for row in rows:
+        writer.writerow([_cell(key, row[key]) for key, _ in TABLE_COLUMNS] + [row["message"]])
+    return buffer.getvalue()
+
+
+def trajectory_distance(a: np.ndarray, b: np.ndarray, factor: np.ndarray) -> np.ndarray:
+    """Paper eqs 35-36 at every step: sum_i ((a_i - b_i) / factor_i)^2 over the variables of a step.
+
+    `a`, `b` are shaped (steps, ...) and compared over their common steps; `factor` broadcasts
+    against one step (we use each variable's bound range, so 1 means "a whole range apart")."""
+    n = min(len(a), len(b))
+    diff = (np.asarray(a[:n], dtype=float) - np.asarray(b[:n], dtype=float)) / np.asarray(factor, dtype=float)
+    return np.sum(diff.reshape(n, -1) ** 2, axis=1)
+
+
+def _label(rec: BenchRecords) -> str:
+    parts = [rec.case.model, rec.case.approach]
+    if rec.case.variant:
+        parts.append(rec.case.variant)
+    if rec.case.backend:
+        parts.append(rec.case.backend)
+    return " / ".join(parts)
+
+
+def _setpoint_changes(steps: list[dict]) -> list[float]:
+    return [s["t"] for prev, s in zip(steps, steps[1:]) if s["setpoint"] != prev["setpoint"]]
+
+
+def _plant_info(group: list[BenchRecords]) -> dict:
+    return next((r.summary["plant"] for r in group if r.summary.get("plant")), {})
+
+
+def write_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
+    """Figures 9-12 for every plant in the bench; skipped (with a note) when matplotlib is missing."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for plant in dict.fromkeys(r.case.plant for r in records):
+        group = [r for r in records if r.case.plant == plant and r.steps]
+        if not group:
+            continue
+        info = _plant_info(group)
+        units = info.get("units", {})
+        t_unit = units.get("t", "time")
+        base = next((r for r in group if r.case.baseline), None)
+        direct = [r for r in group if r.case.approach != "shooting"]
+        shooting = [r for r in group if r.case.approach == "shooting"]
+        changes = _setpoint_changes(max(group, key=lambda r: len(r.steps)).steps)
+
+        def mark_changes(ax):
+            for i, t in enumerate(changes):
+                ax.axvline(t, color="red", linestyle="--", linewidth=1, label="setpoint change" if i == 0 else None)
+
+        # Fig. 9: solve time per step
+        fig, ax = plt.subplots(figsize=(9, 5))
+        for rec in direct:
+            ax.semilogy([s["t"] for s in rec.steps], rec.solve_times, label=_label(rec), linewidth=1.2)
+        mark_changes(ax)
+        ax.set(xlabel=f"time [{t_unit}]", ylabel="NMPC solve wall-clock [s]", title=f"{plant}: solve time per step")
+        ax.legend(fontsize=7, loc="upper right")
+        ax.grid(True, which="both", alpha=0.3)
+        written.append(_save(fig, out_dir / f"fig9_solve_time_{plant}.png"))
+
+        # Fig. 10 and 12: tracking of the controlled outputs
+        outputs = info.get("outputs", [])
+        for name, runs in (("fig10_tracking", direct), ("fig12_shooting_tracking", shooting)):
+            if not runs or not outputs:
+                continue
+            runs = runs if base in runs or base is None else [base, *runs]
+            fig, axes = plt.subplots(len(outputs), 1, figsize=(9, 3.2 * len(outputs)), sharex=True, squeeze=False)
+            for j, output in enumerate(outputs):
+                ax = axes[j, 0]
+                ref = max(runs, key=lambda r: len(r.steps))
+                ax.step([s["t"] for s in ref.steps], [s["setpoint"][j] for s in ref.steps], where="post",
+                        color="black", linestyle=":", label="setpoint")
+                for rec in runs:
+                    ax.plot([s["t"] for s in rec.steps], [s["y"][j] for s in rec.steps], label=_label(rec), linewidth=1.2)
+                ax.set_ylabel(f"{output} [{units.get(output, '-')}]")
+                ax.grid(True, alpha=0.3)
+            axes[0, 0].set_title(f"{plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else ""))
+            axes[-1, 0].set_xlabel(f"time [{t_unit}]")
+            axes[0, 0].legend(fontsize=7)
+            written.append(_save(fig, out_dir / f"{name}_{plant}.png"))
+
+        # Fig. 11: distance of state and input trajectories to the mechanistic run
+        if base is not None and info.get("state_bounds"):
+            x_lo, x_hi = (np.asarray(b) for b in info["state_bounds"])
+            u_lo, u_hi = (np.asarray(b) for b in info["input_bounds"])
+            x_factor = np.where(x_hi > x_lo, x_hi - x_lo, 1.0)
+            u_factor = np.where(u_hi > u_lo, u_hi - u_lo, 1.0)
+            others = [r for r in group if r is not base]
+            if others:
+                fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+                base_x = np.array([s["x"] for s in base.steps])
+                base_u = np.array([s["u"] for s in base.steps])
+                for rec in others:
+                    t = [s["t"] for s in rec.steps][: len(base.steps)]
+                    dx = trajectory_distance(base_x, np.array([s["x"] for s in rec.steps]), x_factor)
+                    du = trajectory_distance(base_u, np.array([s["u"] for s in rec.steps]), u_factor)
+                    axes[0].semilogy(t, np.maximum(dx, DISTANCE_FLOOR), label=_label(rec), linewidth=1.2)
+                    axes[1].semilogy(t, np.maximum(du, DISTANCE_FLOOR), label=_label(rec), linewidth=1.2)
+                axes[0].set(ylabel="state distance (eq. 35) [-]",
+                            title=f"{plant}: distance to {_label(base)} (values below {DISTANCE_FLOOR:g} drawn at it)")
+                axes[1].set(ylabel="input distance (eq. 36) [-]", xlabel=f"time [{t_unit}]")
+                for ax in axes:
+                    ax.grid(True, which="both", alpha=0.3)
+                axes[0].legend(fontsize=7)
+                written.append(_save(fig, out_dir / f"fig11_trajectory_distance_{plant}.png"))
+    return written
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return path
+
+
+def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Path]]:
+    """Write table3.md, table3.csv and the figures into `out_dir` from the records there."""
+    out_dir = Path(out_dir)
+    records = load_records(out_dir)
+    rows = table_rows(records)
+    text = markdown_table(rows)
+    ratios = variant_ratios(rows)
+    if ratios:
+        text += "\nSame approach, model and backend, measured in this run (ratio = this variant / the other):\n\n"
+        text += markdown_ratios(ratios)
+    (out_dir / "table3.md").write_text(text, encoding="utf-8")
+    (out_dir / "table3.csv").write_text(csv_table(rows), encoding="utf-8")
+    written = {"tables": [out_dir / "table3.md", out_dir / "table3.csv"], "figures": []}
+    if figures:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            written["missing"] = ["figures need matplotlib: pip install 'surrogate-nmpc[bench]'"]
+        else:
+            written["figures"] = write_figures(records, out_dir)
+    return written

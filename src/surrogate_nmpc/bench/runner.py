@@ -1,0 +1,213 @@
+"""Run a bench: each combination in its own process, with a time limit, resumable, with progress.
+
+A crash, hang or memory blow-up of one combination cannot take the others down: each runs in
+`python -m surrogate_nmpc.bench.worker`, which writes the usual run records (`steps.jsonl`,
+`summary.json`) into the combination's folder. The runner adds `bench.json` there, saying how the
+combination ended; `--resume` relies on it to skip what is finished and continue the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from ..assembly import check_experiment
+from ..config import experiment_config
+from ..errors import ConfigError, SurrogateNMPCError
+from ..results import STEPS_FILE
+from .matrix import BenchCase
+from .worker import CASE_FILE
+
+OUTCOME_FILE = "bench.json"
+CASES_FILE = "cases.json"
+LOG_FILE = "log.txt"
+#: states after which --resume leaves a combination alone ("time limit" too, unless the limit grew)
+FINAL_STATES = ("completed", "failed")
+POLL_S = 0.5
+
+
+def read_json(path: Path):
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def count_steps(case_dir: Path) -> int:
+    try:
+        with (case_dir / STEPS_FILE).open("rb") as fh:
+            return sum(1 for line in fh if line.endswith(b"\n"))
+    except FileNotFoundError:
+        return 0
+
+
+def _log_tail(case_dir: Path, lines: int = 3) -> str:
+    try:
+        text = (case_dir / LOG_FILE).read_text(encoding="utf-8", errors="replace").strip().splitlines()
+    except FileNotFoundError:
+        return ""
+    return " | ".join(text[-lines:])
+
+
+class _Running:
+    def __init__(self, case: BenchCase, case_dir: Path, n_steps: int, time_limit_s: float | None):
+        self.case, self.case_dir, self.n_steps, self.time_limit_s = case, case_dir, n_steps, time_limit_s
+        write_json(case_dir / CASE_FILE, {**case.model_dump(mode="json"), "time_limit_s": time_limit_s, "n_steps": n_steps})
+        self.log = (case_dir / LOG_FILE).open("a", encoding="utf-8")
+        self.started = time.monotonic()
+        self.started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
+        self.steps_before = count_steps(case_dir)
+        self.killed_for_time = False
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "surrogate_nmpc.bench.worker", str(case_dir)],
+            stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+        )
+
+    def stop(self, grace_s: float) -> None:
+        """SIGINT first (the run writes its summary), SIGKILL if it does not end within `grace_s`."""
+        if self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGINT)
+            try:
+                self.process.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.process.pid, signal.SIGKILL)
+                self.process.wait()
+
+    def outcome(self, interrupted: bool = False) -> dict:
+        self.log.close()
+        code = self.process.returncode
+        summary = read_json(self.case_dir / "summary.json") or {}
+        ended = summary.get("completed", "")
+        steps = count_steps(self.case_dir)
+        if interrupted:
+            state, message = "interrupted", "the bench was interrupted"
+        elif self.killed_for_time:
+            state, message = "time limit", f"stopped after {self.time_limit_s:g} s (a solve overran the limit)"
+        elif code == 0 and ended == "time limit":
+            state, message = "time limit", f"reached its {self.time_limit_s:g} s limit between steps"
+        elif code == 0 and steps >= self.n_steps:
+            state, message = "completed", ""
+        elif code == 2 or ended.startswith("failed"):
+            state, message = "failed", ended.removeprefix("failed: ") or _log_tail(self.case_dir)
+        else:
+            reason = f"killed by signal {-code}" if code < 0 else f"exit status {code}"
+            state, message = "crashed", f"{reason}: {_log_tail(self.case_dir)}"
+        return {
+            "id": self.case.id, "state": state, "message": message, "exit_code": code, "steps": steps,
+            "n_steps": self.n_steps, "steps_this_run": steps - self.steps_before, "time_limit_s": self.time_limit_s,
+            "wall_s": round(time.monotonic() - self.started, 3), "started": self.started_at,
+        }
+
+
+def preflight(case: BenchCase, registry) -> tuple[int | None, str]:
+    """(closed-loop steps, '') when the case can run here, else (None, why not) — nothing is built."""
+    try:
+        config = experiment_config(case.experiment)
+        checked = check_experiment(config, registry)
+    except SurrogateNMPCError as exc:
+        return None, str(exc)
+    return config.steps or checked["plant"][1].n_steps, ""
+
+
+def _merge_cases(out_dir: Path, cases: list[BenchCase]) -> None:
+    """cases.json lists every case ever run into this folder (a resumed bench may select others)."""
+    known = {c["id"]: c for c in read_json(out_dir / CASES_FILE) or []}
+    for case in cases:
+        known[case.id] = case.model_dump(mode="json")
+    write_json(out_dir / CASES_FILE, list(known.values()))
+
+
+def run_bench(
+    cases: list[BenchCase],
+    out_dir: str | Path,
+    registry,
+    *,
+    resume: bool = False,
+    jobs: int = 1,
+    time_limit_s: float | None = None,
+    kill_grace_s: float = 60.0,
+    progress: bool = True,
+) -> dict[str, dict]:
+    """Run `cases` into `out_dir` (one sub-folder each); returns each case's outcome by id."""
+    out_dir = Path(out_dir)
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1 (got {jobs})")
+    if out_dir.exists() and any(out_dir.iterdir()) and not resume:
+        raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _merge_cases(out_dir, cases)
+
+    outcomes: dict[str, dict] = {}
+    pending: list[tuple[BenchCase, int, float | None]] = []
+    for case in cases:
+        case_dir = out_dir / case.id
+        case_dir.mkdir(exist_ok=True)
+        limit = time_limit_s or case.time_limit_s
+        prior = read_json(case_dir / OUTCOME_FILE) if resume else None
+        if prior and (prior["state"] in FINAL_STATES or (
+            prior["state"] == "time limit" and (limit or 0) <= (prior.get("time_limit_s") or 0)
+        )):
+            outcomes[case.id] = prior
+            continue
+        n_steps, why_not = preflight(case, registry)
+        if n_steps is None:
+            outcomes[case.id] = {"id": case.id, "state": "unavailable", "message": why_not, "steps": count_steps(case_dir)}
+            write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
+            continue
+        pending.append((case, n_steps, limit))
+
+    bar = None
+    if progress and pending:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True)
+    running: list[_Running] = []
+
+    def finish(run: _Running, interrupted: bool = False) -> None:
+        outcome = run.outcome(interrupted)
+        write_json(run.case_dir / OUTCOME_FILE, outcome)
+        outcomes[run.case.id] = outcome
+        running.remove(run)
+        if bar is not None:
+            bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
+                      f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
+            bar.update(1)
+
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                case, n_steps, limit = pending.pop(0)
+                running.append(_Running(case, out_dir / case.id, n_steps, limit))
+            time.sleep(POLL_S)
+            for run in list(running):
+                if run.process.poll() is not None:
+                    finish(run)
+                elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
+                    run.killed_for_time = True
+                    run.stop(grace_s=10.0)
+                    finish(run)
+            if bar is not None:
+                status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in running)
+                if status != bar.postfix:
+                    bar.set_postfix_str(status)
+    except KeyboardInterrupt:
+        for run in list(running):
+            run.stop(grace_s=10.0)
+            finish(run, interrupted=True)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    return outcomes
