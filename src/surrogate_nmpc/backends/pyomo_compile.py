@@ -1,7 +1,10 @@
 """A Pyomo model compiled into evaluators of f, ∇f, g, ∂g/∂w and ∇²L with fixed sparsity.
 
-Algebraic constraints and the objective go through `PyomoToCasadi` (exact SX derivatives);
-PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
+Algebraic constraints and the objective go through `PyomoToCasadi` (exact SX derivatives), except
+that the Jacobian rows of linear constraints with numeric coefficients are read off the Pyomo
+expressions: CasADi's symbolic Jacobian costs one sweep of the whole graph per colour, and the
+linear rows of a full-space network (one per neuron, as wide as the previous layer) need hundreds
+of colours where the rest need a few. PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
 constraints c(in) = 0 and outputs out − h(in) = 0, with their Jacobians and, where the model
 provides them, Hessians. Sparsity patterns of grey boxes are taken from one evaluation at compile
 time and must not change (PyNumero assumes the same).
@@ -23,6 +26,46 @@ def _grey_box_blocks(model):
     except ImportError:  # pragma: no cover - pynumero ships with pyomo
         return []
     return list(model.component_data_objects(ExternalGreyBoxBlock, active=True, descend_into=True))
+
+
+def linear_coefficients(expr, index: dict[int, int]) -> dict[int, float] | None:
+    """{variable position: coefficient} if `expr` is linear in its unfixed variables with numeric
+    coefficients (parameters and fixed variables may appear as additive terms), else None."""
+    from pyomo.core.expr import numeric_expr as ne
+    from pyomo.core.expr.numvalue import native_types
+
+    coefs: dict[int, float] = {}
+    stack = [(expr, 1.0)]
+    while stack:
+        node, scale = stack.pop()
+        if type(node) in native_types:
+            continue
+        if not node.is_expression_type():
+            if node.is_variable_type() and not node.fixed:
+                i = index[id(node)]
+                coefs[i] = coefs.get(i, 0.0) + scale
+            continue
+        if not node.is_potentially_variable():  # parameters only: an additive constant
+            continue
+        if node.is_named_expression_type():
+            stack.append((node.expr, scale))
+        elif isinstance(node, ne.SumExpression):  # includes LinearExpression
+            stack.extend((arg, scale) for arg in node.args)
+        elif isinstance(node, ne.NegationExpression):
+            stack.append((node.args[0], -scale))
+        elif isinstance(node, ne.ProductExpression):  # includes MonomialTermExpression
+            a, b = node.args
+            if type(a) in native_types:
+                stack.append((b, scale * a))
+            elif type(b) in native_types:
+                stack.append((a, scale * b))
+            else:
+                return None
+        elif isinstance(node, ne.DivisionExpression) and type(node.args[1]) in native_types:
+            stack.append((node.args[0], scale / node.args[1]))
+        else:
+            return None
+    return coefs
 
 
 class _LeafCollector:
@@ -147,10 +190,20 @@ class CompiledPyomoModel:
         sense = 1.0 if objective.sense == pyo.minimize else -1.0
         f = sense * tr.translate(objective.expr, objective.name)
         rows, lbg, ubg = [], [], []
+        linear = ([], [], [])  # (row, column, coefficient) of the rows whose Jacobian is read off Pyomo
+        nonlinear_rows = []
         for con in contents.constraints:
             body = tr.translate(con.body, con.name)
             sides = [None if s is None else tr.translate(s, con.name) for s in (con.lower, con.upper)]
             constant = [s is None or s.is_constant() for s in sides]
+            fixed_sides = all(s is None or not s.is_potentially_variable() for s in (con.lower, con.upper))
+            coefs = linear_coefficients(con.body, index) if fixed_sides and (all(constant) or con.equality) else None
+            if coefs is None:
+                nonlinear_rows.append(len(rows))
+            else:
+                linear[0].extend([len(rows)] * len(coefs))
+                linear[1].extend(coefs)
+                linear[2].extend(coefs.values())
             if all(constant):
                 rows.append(body)
                 lbg.append(-np.inf if sides[0] is None else float(sides[0]))
@@ -167,17 +220,22 @@ class CompiledPyomoModel:
                         ubg.append(np.inf if is_lower else 0.0)
         self.n_algebraic = len(rows)
         g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+        g_nonlinear = ca.vertcat(*(rows[i] for i in nonlinear_rows)) if nonlinear_rows else ca.SX(0, 1)
         w, p = tr.w, tr.p
         sigma = ca.SX.sym("sigma")
         lam = ca.SX.sym("lam", self.n_algebraic)
-        jac = ca.jacobian(g, w)
-        hess = ca.tril(ca.hessian(sigma * f + ca.dot(lam, g), w)[0])
+        jac = ca.jacobian(g_nonlinear, w)
+        lam_nonlinear = lam[nonlinear_rows] if nonlinear_rows else ca.SX(0, 1)
+        hess = ca.tril(ca.hessian(sigma * f + ca.dot(lam_nonlinear, g_nonlinear), w)[0])
         self._f = ca.Function("f", [w, p], [f])
         self._grad = ca.Function("grad_f", [w, p], [ca.gradient(f, w)])
         self._g = ca.Function("g", [w, p], [g])
         self._jac = ca.Function("jac_g", [w, p], [jac])
         self._hess = ca.Function("hess_l", [w, p, sigma, lam], [hess])
+        self._linear_jacobian = np.asarray(linear[2], dtype=float)
         jr, jc = jac.sparsity().get_triplet()
+        jr = np.concatenate([np.asarray(linear[0], dtype=int), np.asarray(nonlinear_rows, dtype=int)[np.asarray(jr, dtype=int)]])
+        jc = np.concatenate([np.asarray(linear[1], dtype=int), np.asarray(jc, dtype=int)])
         hr, hc = hess.sparsity().get_triplet()
 
         # Grey boxes: rows after the algebraic ones.
@@ -274,7 +332,7 @@ class CompiledPyomoModel:
         return np.concatenate(parts)
 
     def jacobian(self, w, p):
-        parts = [np.asarray(self._jac(w, p).nonzeros(), dtype=float)]
+        parts = [self._linear_jacobian, np.asarray(self._jac(w, p).nonzeros(), dtype=float)]
         for gb in self.grey_boxes:
             gb.model.set_input_values(w[gb.inputs])
             if gb.n_eq:

@@ -30,6 +30,24 @@ def _unary_functions(ca):
     }
 
 
+class _Scaled:
+    """A number times a translated sub-expression, not multiplied out yet: a sum of many of them
+    becomes one CasADi dot product (each scalar product through CasADi's Python bindings costs
+    tens of microseconds, and a reduced-space network has hundreds of thousands)."""
+
+    __slots__ = ("coef", "value")
+
+    def __init__(self, coef: float, value):
+        self.coef, self.value = coef, value
+
+    def materialize(self):
+        return self.coef * self.value
+
+
+def _materialized(value):
+    return value.materialize() if type(value) is _Scaled else value
+
+
 class PyomoToCasadi:
     """Translates expressions of one model; keeps the symbol tables shared across expressions."""
 
@@ -95,7 +113,7 @@ class PyomoToCasadi:
             def exitNode(self, node, data):
                 result = translator._combine(node, data, self.where)
                 if node.is_named_expression_type():
-                    translator.named[id(node)] = result
+                    result = translator.named[id(node)] = _materialized(result)
                 return result
 
         return Visitor()
@@ -124,12 +142,21 @@ class PyomoToCasadi:
         if node.is_named_expression_type():
             return args[0]
         if isinstance(node, ne.SumExpression):  # includes LinearExpression and NPV sums
+            scaled = [a for a in args if type(a) is _Scaled]
+            if len(scaled) > 2:
+                rest = [a for a in args if type(a) is not _Scaled]
+                total = ca.dot(ca.DM([a.coef for a in scaled]), ca.vertcat(*(a.value for a in scaled)))
+                return total + ca.sum1(ca.vertcat(*rest)) if rest else total
+            args = [_materialized(a) for a in args]
             if len(args) > 2:  # one CasADi call instead of a chain of Python-level additions
                 return ca.sum1(ca.vertcat(*args))
             return args[0] + args[1] if len(args) == 2 else (args[0] if args else 0.0)
+        args = [_materialized(a) for a in args]
         if isinstance(node, ne.NegationExpression):
             return -args[0]
         if isinstance(node, ne.ProductExpression):  # includes MonomialTermExpression
+            if type(args[0]) is float and type(args[1]) is not float:
+                return _Scaled(args[0], args[1])
             return args[0] * args[1]
         if isinstance(node, ne.DivisionExpression):
             return args[0] / args[1]
@@ -151,5 +178,5 @@ class PyomoToCasadi:
     def translate(self, expr, where: str = "expression"):
         """The CasADi SX of one Pyomo expression; `where` names the component in errors."""
         self._visitor.where = where
-        result = self._visitor.walk_expression(expr)
+        result = _materialized(self._visitor.walk_expression(expr))
         return self.ca.SX(result) if isinstance(result, float) else result

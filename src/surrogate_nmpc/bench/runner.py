@@ -111,6 +111,18 @@ class _Running:
         }
 
 
+def interrupt_on_signals() -> dict:
+    """Ctrl-C and SIGTERM both raise KeyboardInterrupt, so records are closed properly either way
+    (also in a process started in the background, where SIGINT may have been ignored).
+    Returns the previous handlers, for `signal.signal` to restore."""
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    return {signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
+            signal.SIGTERM: signal.signal(signal.SIGTERM, interrupt)}
+
+
 def preflight(case: BenchCase, registry) -> tuple[int | None, str]:
     """(closed-loop steps, '') when the case can run here, else (None, why not) — nothing is built."""
     try:
@@ -168,6 +180,7 @@ def run_bench(
             continue
         pending.append((case, n_steps, limit))
 
+    previous_handlers = interrupt_on_signals()
     bar = None
     if progress and pending:
         from tqdm import tqdm
@@ -210,4 +223,6 @@ def run_bench(
     finally:
         if bar is not None:
             bar.close()
+        for signum, handler in previous_handlers.items():
+            signal.signal(signum, handler)
     return outcomes

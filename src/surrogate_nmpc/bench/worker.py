@@ -25,6 +25,9 @@ def main(argv=None) -> int:
 
     from .. import build
     from ..errors import SurrogateNMPCError
+    from .runner import interrupt_on_signals
+
+    interrupt_on_signals()
 
     try:
         loop = build(case["experiment"])

@@ -118,9 +118,9 @@ class OMLTEmbedding(Embedding):
         return modules_available("omlt", "torch", hint="pip install 'surrogate-nmpc[omlt]'")
 
     def formulation(self, net):
-        from omlt.neuralnet import FullSpaceSmoothNNFormulation, ReducedSpaceSmoothNNFormulation
+        from .omlt_layers import full_space_formulation, reduced_space_formulation
 
-        return (FullSpaceSmoothNNFormulation if self.FULL_SPACE else ReducedSpaceSmoothNNFormulation)(net)
+        return (full_space_formulation if self.FULL_SPACE else reduced_space_formulation)(net)
 
     def _per_step_variables(self, block, net):
         """The block's variables in the order of `_values` (inputs, scaled inputs, layers, outputs)."""
