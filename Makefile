@@ -26,8 +26,10 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow"
 
+## Benchmarks 1 and 2 in full (tables and figures in bench/b1, bench/b2; interrupted runs resume).
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench_mechanistic.py
+	$(BIN)/surrogate-nmpc bench b1 --out bench/b1 --resume
+	$(BIN)/surrogate-nmpc bench b2 --out bench/b2 --resume
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs bench .pytest_cache

@@ -204,3 +204,18 @@ def test_trajectory_distance_is_zero_for_a_run_against_itself_and_positive_other
 def test_report_of_a_folder_without_records_says_so(tmp_path):
     with pytest.raises(ConfigError, match="holds no bench records"):
         write_report(tmp_path)
+
+
+def test_the_matrix_example_in_the_docs_expands(registry):
+    """The custom-matrix example of docs/benchmarks.md is valid and names the combinations it says."""
+    from pathlib import Path
+
+    import tomllib
+
+    text = (Path(__file__).parents[1] / "docs" / "benchmarks.md").read_text()
+    example = text.split("### Your own matrix", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    cases = {c.id: c for c in expand(matrix_from_dict(tomllib.loads(example), "docs"), registry)}
+    assert "cstr-cascade-mechanistic-casadi-ipopt-direct" in cases
+    assert "cstr-cascade-mechanistic-scipy-slsqp-shooting-derivatives=exact" in cases
+    assert cases["cascade-nl"].variant == "nl-file solver" and cases["cascade-nl"].backend == "pyomo-nl"
+    assert not any(i.endswith("scipy-slsqp-direct") for i in cases)
