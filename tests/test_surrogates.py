@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import needs
-from surrogate_nmpc.errors import ModelFileError
+from surrogate_nmpc.errors import ConfigError, ModelFileError
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
 
 pytestmark = needs("torch", "safetensors")
@@ -150,6 +150,28 @@ def test_training_is_reproducible_with_a_seed():
     a, b, c = (run.network.tensors() for run in (first, second, other))
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert not all(np.array_equal(a[k], c[k]) for k in a)
+
+
+def test_training_resumed_from_a_checkpoint_ends_as_an_uninterrupted_run(tmp_path):
+    """3 epochs, then 3 more from the checkpoint, give the weights and history of 6 epochs in one go."""
+    from surrogate_nmpc.surrogates.architecture import FNNArchitecture
+    from surrogate_nmpc.surrogates.training import TrainingConfig, train
+
+    plant = IsothermalPFRPlant()
+    architecture = FNNArchitecture(hidden_layers=2, width=8)
+    config = dict(samples=600, batch_size=50, lr_step=2)
+    whole = train(plant, architecture, TrainingConfig(epochs=6, **config))
+    checkpoint = tmp_path / "checkpoint.pt"
+    train(plant, architecture, TrainingConfig(epochs=3, **config), checkpoint=checkpoint, checkpoint_every=2)
+    resumed = train(plant, architecture, TrainingConfig(epochs=6, **config), checkpoint=checkpoint, resume=True)
+    a, b = whole.network.tensors(), resumed.network.tensors()
+    assert all(np.allclose(a[k], b[k], rtol=0, atol=1e-12) for k in a)
+    assert [row["epoch"] for row in resumed.history] == list(range(7))
+    np.testing.assert_allclose([r["test_loss"] for r in resumed.history], [r["test_loss"] for r in whole.history], rtol=1e-10)
+    with pytest.raises(ConfigError, match=r"other settings \(lr\)"):
+        train(plant, architecture, TrainingConfig(epochs=8, lr=0.5, **config), checkpoint=checkpoint, resume=True)
+    with pytest.raises(ConfigError, match="nothing to resume"):
+        train(plant, architecture, TrainingConfig(epochs=8, **config), checkpoint=tmp_path / "none.pt", resume=True)
 
 
 def test_ctrl_c_keeps_the_best_model_so_far(tmp_path, monkeypatch):
@@ -332,7 +354,13 @@ def test_cli_train_then_validate_and_export(tmp_path, capsys):
     assert status == 0, err
     assert "train b1 cnn" in err and "completed after 2 epochs" in err  # progress bar and summary
     names = {p.name for p in out.iterdir()}
-    assert names == {"b1-picnn.json", "b1-picnn.safetensors", "b1-picnn-losses.csv", "b1-picnn-losses.png"}
+    assert names == {"b1-picnn.json", "b1-picnn.safetensors", "b1-picnn-losses.csv", "b1-picnn-losses.png", "checkpoint.pt"}
+    flags = ["train", "b1", "--surrogate", "picnn", "--samples", "400", "--batch-size", "100", "--conv-layers", "1",
+             "--channels", "4", "--threads", "1", "--out", str(out), "--resume"]
+    status, _, err = run_cli(capsys, *flags, "--epochs", "3")  # one more epoch from the checkpoint
+    assert status == 0 and "completed after 3 epochs" in err, err
+    status, _, err = run_cli(capsys, *flags, "--epochs", "4", "--lr", "0.5")
+    assert status == 2 and "other settings (lr)" in err
     meta = json.loads((out / "b1-picnn.json").read_text())
     assert meta["training"]["command"].startswith("surrogate-nmpc train b1 --surrogate picnn --conv-layers 1 --channels 4")
     assert meta["plant"]["dt"] == 0.1 and meta["library_version"]

@@ -41,6 +41,9 @@ def add_subcommands(sub) -> None:
     tp.add_argument("--kernel-size", type=int, help="picnn: kernel size (default 4)")
     tp.add_argument("--activation", choices=("tanh", "sigmoid", "softplus"), help="default tanh")
     tp.add_argument("--out", help="output folder (default runs/train-<plant>-<surrogate>)")
+    tp.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint (same options; --epochs may grow)")
+    tp.add_argument("--checkpoint-every", type=int, default=10, metavar="EPOCHS",
+                    help="write <out>/checkpoint.pt this often, and when stopped (default 10)")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
     tp.set_defaults(func=_train)
 
@@ -90,7 +93,7 @@ def _bound_surrogate(args):
 
 def _train(args) -> int:
     from ..config import validate_options
-    from .training import TrainingConfig, save_training, train
+    from .training import CHECKPOINT_FILE, TrainingConfig, save_training, train
 
     if not modules_available("matplotlib"):
         raise UnavailablePluginError("train needs matplotlib for its loss curves: pip install 'surrogate-nmpc[train]'")
@@ -107,7 +110,10 @@ def _train(args) -> int:
     flags = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
     command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
                         *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
-    run = train(plant, architecture, config, progress=not args.quiet)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint = out / CHECKPOINT_FILE
+    run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
+                checkpoint_every=args.checkpoint_every)
     paths = save_training(run, cls.NAME, plant, config, out, command=command)
     best = run.best
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))

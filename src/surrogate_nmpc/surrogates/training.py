@@ -2,7 +2,10 @@
 
 The best model (lowest test loss) is what is kept: at the end, after a non-finite loss, or when
 the user presses Ctrl-C, so an interrupted run still leaves a usable model file and its curves.
-Runs are reproducible for a given seed, device and thread count.
+With a checkpoint file, the whole training state (weights, Adam moments, learning-rate schedule,
+random generator, best model, history) is saved every few epochs and at an interruption, and
+`resume` continues from it as if the run had not stopped. Runs are reproducible for a given seed,
+device and thread count.
 """
 
 from __future__ import annotations
@@ -50,7 +53,37 @@ class TrainingRun:
         return self.history[self.best_epoch]
 
 
-def train(plant, architecture, config: TrainingConfig, progress: bool = False) -> TrainingRun:
+CHECKPOINT_FILE = "checkpoint.pt"
+
+
+def _save_checkpoint(path: Path, state: dict) -> None:
+    import torch
+
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) -> dict:
+    """The saved state, refused (with the differing settings named) if it belongs to another run."""
+    import torch
+
+    if not path.is_file():
+        raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    mine = {"plant": plant.NAME, "architecture": architecture.model_dump(), **config.model_dump(exclude={"epochs"})}
+    theirs = {"plant": state["plant"], "architecture": state["architecture"], **{k: v for k, v in state["config"].items() if k != "epochs"}}
+    differing = sorted(k for k in mine if mine[k] != theirs.get(k))
+    if differing:
+        raise ConfigError(f"cannot resume from {path}: it was trained with other settings ({', '.join(differing)}); "
+                          "resume with the same options (only --epochs may change)")
+    return state
+
+
+def train(plant, architecture, config: TrainingConfig, progress: bool = False, checkpoint: str | Path | None = None,
+          resume: bool = False, checkpoint_every: int = 10) -> TrainingRun:
+    """Train from scratch, or with `resume` from `checkpoint` (which is written every
+    `checkpoint_every` epochs and when the run stops, if given)."""
     import torch
     from tqdm import tqdm
 
@@ -82,12 +115,33 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False) -
             parts = [(loss_fn(network, xb, ub).item(), len(xb)) for xb, ub in zip(xs.split(config.batch_size), us.split(config.batch_size))]
         return sum(value * n for value, n in parts) / len(xs)
 
-    start = time.perf_counter()
-    history = [{"epoch": 0, "train_loss": mean_loss(x_train, u_train), "test_loss": mean_loss(x_test, u_test),
-                "lr": config.lr, "time_s": 0.0}]  # the initial network, for the curves
-    best_loss, best_state, best_epoch, stop_reason = math.inf, None, 0, "completed"
-    bar = tqdm(range(1, config.epochs + 1), desc=f"train {plant.NAME} {architecture.kind}", unit="epoch",
-               disable=not progress, dynamic_ncols=True)
+    checkpoint = Path(checkpoint) if checkpoint is not None else None
+    best_loss, best_state, best_epoch, stop_reason, elapsed = math.inf, None, 0, "completed", 0.0
+    if resume:
+        state = _load_checkpoint(checkpoint, architecture, config, plant)
+        network.load_state_dict(state["network"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        generator.set_state(state["generator"])
+        history, best_loss, best_epoch, elapsed = state["history"], state["best_loss"], state["best_epoch"], state["elapsed_s"]
+        best_state = {k: v.to(device) for k, v in state["best_state"].items()} if state["best_state"] else None
+    else:
+        history = [{"epoch": 0, "train_loss": mean_loss(x_train, u_train), "test_loss": mean_loss(x_test, u_test),
+                    "lr": config.lr, "time_s": 0.0}]  # the initial network, for the curves
+    start = time.perf_counter() - elapsed
+
+    def save_state():
+        if checkpoint is not None:
+            _save_checkpoint(checkpoint, {
+                "plant": plant.NAME, "architecture": architecture.model_dump(), "config": config.model_dump(),
+                "network": network.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
+                "generator": generator.get_state(), "history": history, "best_loss": best_loss, "best_epoch": best_epoch,
+                "best_state": best_state, "elapsed_s": time.perf_counter() - start,
+            })
+
+    first_epoch = len(history)
+    bar = tqdm(range(first_epoch, config.epochs + 1), desc=f"train {plant.NAME} {architecture.kind}", unit="epoch",
+               disable=not progress, dynamic_ncols=True, initial=first_epoch - 1, total=config.epochs)
     try:
         for epoch in bar:
             total = 0.0
@@ -109,10 +163,14 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False) -
                 best_loss, best_epoch = test_loss, epoch
                 best_state = {k: v.detach().clone() for k, v in network.state_dict().items()}
             bar.set_postfix_str(f"train {total / n_train:.3e} test {test_loss:.3e} best {best_loss:.3e} lr {lr:.2e}")
+            if epoch % checkpoint_every == 0:
+                save_state()
     except KeyboardInterrupt:
         stop_reason = "interrupted"
     finally:
         bar.close()
+    if stop_reason != "non-finite loss":
+        save_state()
     if best_state is None:
         raise TrainingError(f"training {plant.NAME} {architecture.kind} stopped ({stop_reason}) before one epoch gave a finite loss")
     final = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling)
