@@ -88,6 +88,28 @@ def test_loss_vanishes_at_the_mechanistic_step_and_only_there(plant_cls):
     assert loss(lambda xb, ub: off_by_a_percent, x, u).item() > 1e-5
 
 
+def test_loss_projects_outputs_onto_the_state_domain_and_penalizes_the_distance(monkeypatch):
+    """Outside the domain the residual is taken at the nearest point of it, plus the normalized distance."""
+    import torch
+
+    from surrogate_nmpc.surrogates.physics_loss import PhysicsLoss
+
+    plant = IsothermalPFRPlant()
+    x, u = samples(plant, 8)
+    exact = torch.tensor(np.stack([plant.predict_step(xi, ui) for xi, ui in zip(x.numpy(), u.numpy())]))
+    monkeypatch.setattr(IsothermalPFRPlant, "state_domain", lambda self: (exact.min().item(), np.inf))
+    loss = PhysicsLoss(plant)
+    below = exact.clone()
+    below[:, 0, 0] = exact.min() - 0.09  # 10 % of the box below the domain, in one node of each sample
+    predicted = below.clone().requires_grad_(True)
+    value = loss(lambda xb, ub: predicted, x, u)
+    expected_penalty = len(x) * 0.1**2 / exact.numel()
+    residual_part = loss.normalized_residual(torch.clamp(below, min=exact.min()), x, u).square().mean()
+    assert value.item() == pytest.approx(residual_part.item() + expected_penalty, rel=1e-9)
+    value.backward()
+    assert torch.all(predicted.grad[:, 0, 0] < 0)  # descending pushes the output back up into the domain
+
+
 @pytest.mark.parametrize("plant_cls", PLANTS)
 def test_batched_newton_step_is_the_mechanistic_step(plant_cls):
     from surrogate_nmpc.surrogates.validation import mechanistic_step

@@ -99,6 +99,11 @@ class Plant(Component):
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper state bounds, each shaped `state_shape`."""
 
+    def state_domain(self) -> tuple[np.ndarray | float, np.ndarray | float]:
+        """Where the physics is defined (lower, upper; broadcast to `state_shape`), which may be wider
+        than the state bounds: the physics-informed loss never evaluates the residual outside it."""
+        return -np.inf, np.inf
+
     @abstractmethod
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Lower and upper input bounds, each shaped (n_inputs,)."""

@@ -1,33 +1,63 @@
 """The physics-informed objective (no data): the plant's backward-Euler residual at the network's output,
 and the states and inputs it is evaluated at.
 
-The residual of `Plant.step_residual` has units of field per time. Multiplied by Δt it becomes a
-change of state over one step, and divided by the field's range (from `plant.state_bounds()`) it
-becomes comparable across fields: for Benchmark 2 an error of 1 K and one of 0.085 mol/L weigh the
-same (both 5 % of their range). The loss is the mean of its squares over samples, fields and nodes.
+The residual of `Plant.step_residual` has units of accumulated quantity per time. Multiplied by Δt
+it becomes a change of that quantity over one step, and divided by the quantity's range over the
+state box it becomes comparable across fields: for Benchmark 2 an error of 1 K and one of
+0.085 mol/L weigh the same (both 5 % of their range). Where the accumulated quantity is the state
+itself (Benchmarks 1, 2) that range is the state box; otherwise (Benchmark 3 accumulates
+concentrations of flow states) it is measured on samples of the box. The loss is the mean of the
+squares over samples, fields and nodes.
+
+The residual is evaluated at the network's output projected onto the plant's `state_domain` (where
+its physics is defined: Benchmark 3's rates take fractional powers of partial pressures, so its
+flows must stay positive), and the squared distance of the output from that domain, normalized
+like a state error, is added. Outputs inside the domain — always, for Benchmarks 1 and 2, whose
+domain is unbounded — see exactly the plain residual loss.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+#: samples of the box used to measure the range of a non-trivial accumulated quantity
+RANGE_SAMPLES = 4096
+
 
 class PhysicsLoss:
-    """mean((Δt / range) * step_residual(NN(x, u), x, u))^2 for one plant, on one dtype and device."""
+    """mean(((Δt / range) * step_residual(P(NN(x, u)), x, u))^2 + ((NN - P(NN)) / box)^2), P the
+    projection onto the plant's state domain, for one plant, on one dtype and device."""
 
     def __init__(self, plant, dtype=None, device="cpu"):
         import torch
 
+        from ..interfaces.plant import Plant
+        from ..physics.ops import ops_for
+
+        dtype = dtype or torch.float64
         self.plant = plant
-        lo, hi = plant.state_bounds()
-        scale = plant.config.dt / (np.asarray(hi) - np.asarray(lo))
-        self.scale = torch.as_tensor(scale, dtype=dtype or torch.float64, device=device)
+        lo, hi = (torch.as_tensor(np.asarray(b), dtype=dtype, device=device) for b in plant.state_bounds())
+        self.box = hi - lo
+        self.domain = [torch.as_tensor(np.broadcast_to(b, plant.state_shape).copy(), dtype=dtype, device=device)
+                       for b in plant.state_domain()]
+        if type(plant).accumulation is Plant.accumulation:
+            spread = self.box
+        else:
+            x, u = uniform_samples(plant, RANGE_SAMPLES, torch.Generator().manual_seed(0), dtype)
+            accumulated = plant.accumulation(x, u, ops_for(x)).to(device)
+            spread = accumulated.amax(dim=0) - accumulated.amin(dim=0)
+        self.scale = plant.config.dt / spread
 
     def normalized_residual(self, x_next, x, u):
         return self.plant.step_residual(x_next, x, u) * self.scale
 
     def __call__(self, step, x, u):
-        return self.normalized_residual(step(x, u), x, u).square().mean()
+        import torch
+
+        predicted = step(x, u)
+        inside = torch.minimum(torch.maximum(predicted, self.domain[0]), self.domain[1])
+        outside = (predicted - inside) / self.box
+        return (self.normalized_residual(inside, x, u).square() + outside.square()).mean()
 
 
 def uniform_samples(plant, n: int, generator, dtype=None, device="cpu"):
