@@ -26,18 +26,27 @@ def simulate_method_of_lines(plant, x: np.ndarray, u: np.ndarray, rtol: float = 
 
 
 def solve_backward_euler_step(plant, x: np.ndarray, u: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-    """Solve step_residual(x_next, x, u) = 0 for x_next, starting from x (a square nonlinear system)."""
+    """Solve step_residual(x_next, x, u) = 0 for x_next, starting from x (a square nonlinear system).
+
+    Each equation is scaled to the relative change of its accumulated quantity over the step
+    (residual * dt / |accumulation|), which is dimensionless whatever the plant's units; the solve
+    is judged by that residual, since MINPACK reports "no good progress" when it stalls at round-off.
+    """
     shape = plant.state_shape
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    scale = np.maximum(np.abs(x), 1e-12)
+    scale = np.maximum(np.abs(plant.accumulation(x, u, NUMPY_OPS)), 1e-12) / plant.config.dt
 
     def residual(y):
-        return (plant.step_residual(y.reshape(shape), x, u, NUMPY_OPS) * plant.config.dt / scale).ravel()
+        return (plant.step_residual(y.reshape(shape), x, u, NUMPY_OPS) / scale).ravel()
 
     sol = root(residual, x.ravel(), method="hybr", tol=tol)
-    if not sol.success or not np.all(np.isfinite(sol.x)):
-        raise PlantSimulationError(f"plant {plant.NAME}: the backward-Euler step did not converge: {sol.message}")
+    worst = np.max(np.abs(sol.fun)) if np.all(np.isfinite(sol.fun)) else np.inf
+    if not np.all(np.isfinite(sol.x)) or not worst < 1e3 * tol:
+        raise PlantSimulationError(
+            f"plant {plant.NAME}: the backward-Euler step did not converge under input {u.tolist()} "
+            f"(largest relative residual {worst:.3g}): {sol.message}"
+        )
     return sol.x.reshape(shape)
 
 
@@ -82,3 +91,42 @@ class MethodOfLinesPlant(Plant):
 
     def simulate_with_sensitivities(self, x, u):
         return simulate_method_of_lines_with_sensitivities(self, x, u)
+
+
+def _step_jacobians(plant):
+    """CasADi function (x_next, x, u) -> (dR/dx_next, dR/dx, dR/du) of `step_residual`, built once per plant."""
+    import casadi as ca
+
+    cached = getattr(plant, "_step_jacobians", None)
+    if cached is None:
+        syms = [ca.SX.sym(name, n) for name, n in (("xn", plant.n_states), ("x", plant.n_states), ("u", plant.n_inputs))]
+        xn, x, u = (np.array(ca.vertsplit(s), dtype=object) for s in syms)
+        shape = plant.state_shape
+        r = ca.vertcat(*plant.step_residual(xn.reshape(shape), x.reshape(shape), u, ops_named("casadi")).ravel())
+        cached = ca.Function("step_jacobians", syms, [ca.jacobian(r, s) for s in syms])
+        plant._step_jacobians = cached
+    return cached
+
+
+def solve_backward_euler_step_with_sensitivities(plant, x, u):
+    """One backward-Euler step with d x_next/d x and d x_next/d u by the implicit function theorem.
+
+    R(x_next, x, u) = 0 gives R_xn dx_next + R_x dx + R_u du = 0, so dx_next/dx = -R_xn^-1 R_x and
+    dx_next/du = -R_xn^-1 R_u; the Jacobians come from the same physics, traced once in CasADi.
+    """
+    from scipy.sparse.linalg import splu
+
+    x_next = solve_backward_euler_step(plant, x, u)
+    r_xn, r_x, r_u = _step_jacobians(plant)(x_next.ravel(), np.ravel(x), np.ravel(u))
+    sens = -splu(r_xn.sparse().tocsc()).solve(np.hstack([r_x.full(), r_u.full()]))  # R_xn is banded (upwind)
+    return x_next, sens[:, : plant.n_states], sens[:, plant.n_states :]
+
+
+class BackwardEulerPlant(Plant):
+    """A plant whose real process is its own discrete model: the backward-Euler step solved each Δt."""
+
+    def simulate(self, x, u):
+        return solve_backward_euler_step(self, x, u)
+
+    def simulate_with_sensitivities(self, x, u):
+        return solve_backward_euler_step_with_sensitivities(self, x, u)
