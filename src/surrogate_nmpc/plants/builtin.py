@@ -2,8 +2,9 @@
 
 from ..hookspecs import hookimpl
 from .pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
+from .steam_reformer import SteamReformerPlant
 
 
 @hookimpl
 def surrogate_nmpc_register_plants():
-    return [IsothermalPFRPlant, NonIsothermalPFRPlant]
+    return [IsothermalPFRPlant, NonIsothermalPFRPlant, SteamReformerPlant]
