@@ -26,17 +26,18 @@ def _grey_box_blocks(model):
 
 
 class _LeafCollector:
-    """Variables and parameters of expressions, visiting each named Expression once across all of them.
+    """Variables and parameters of expressions, visiting each expression node once across all of them.
 
-    Pyomo's `identify_variables` walks a named expression again wherever it is used, which is
-    exponential in the depth of a reduced-space network."""
+    Pyomo's `identify_variables` walks a shared subexpression (a named Expression, or a node that
+    array code reuses in several constraints) again wherever it is used, which is exponential in
+    the depth of a reduced-space network."""
 
     def __init__(self):
         from pyomo.core.expr.numvalue import native_types
         from pyomo.core.expr.visitor import StreamBasedExpressionVisitor
 
         collector = self
-        self.named_seen: set[int] = set()
+        self.seen: dict[int, object] = {}  # id -> node, kept so that the id is not reused
         self.found: list = []
 
         class Visitor(StreamBasedExpressionVisitor):
@@ -49,10 +50,9 @@ class _LeafCollector:
                 if not child.is_expression_type():
                     collector.found.append(child)
                     return False, None
-                if child.is_named_expression_type():
-                    if id(child) in collector.named_seen:
-                        return False, None
-                    collector.named_seen.add(id(child))
+                if id(child) in collector.seen:
+                    return False, None
+                collector.seen[id(child)] = child
                 return True, None
 
         self._visitor = Visitor()

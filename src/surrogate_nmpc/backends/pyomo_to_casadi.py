@@ -6,8 +6,10 @@ first and second derivatives (CasADi's AD on the expression graph) with sparsity
 
 Leaves: unfixed variables become entries of the decision vector `w`; mutable parameters and fixed
 variables become entries of the parameter vector `p` (their values are read at every solve, so
-the model is compiled once); immutable parameters and constants become numbers. Named
-`Expression`s are translated once and shared, so reduced-space formulations stay linear in size.
+the model is compiled once); immutable parameters and constants become numbers. Every expression
+node is translated once and its SX shared wherever the node recurs — named `Expression`s and the
+subexpressions array code reuses (a rate in five species balances, a rate constant of an input
+temperature in every node) — so the SX graph keeps the model's sharing and stays linear in size.
 """
 
 from __future__ import annotations
@@ -46,7 +48,8 @@ class PyomoToCasadi:
         w_entries, p_entries = ca.vertsplit(self.w), ca.vertsplit(self.p)
         self.leaves: dict[int, Any] = {id(v): s for v, s in zip(variables, w_entries)}
         self.leaves.update({id(q): s for q, s in zip(parameters, p_entries)})
-        self.named: dict[int, Any] = {}
+        #: id(node) -> (node, SX); the node is kept so that its id cannot be reused while this lives
+        self.translated: dict[int, tuple[Any, Any]] = {}
         self.unary = _unary_functions(ca)
         self._visitor = self._make_visitor()
 
@@ -75,8 +78,8 @@ class PyomoToCasadi:
                     return False, float(expr)
                 if not expr.is_expression_type():
                     return False, translator._leaf(expr, self.where)
-                if expr.is_named_expression_type() and id(expr) in translator.named:
-                    return False, translator.named[id(expr)]
+                if id(expr) in translator.translated:
+                    return False, translator.translated[id(expr)][1]
                 return True, None
 
             def beforeChild(self, node, child, child_idx):
@@ -88,14 +91,13 @@ class PyomoToCasadi:
                         return False, linear
                 if not child.is_expression_type():
                     return False, translator._leaf(child, self.where)
-                if child.is_named_expression_type() and id(child) in translator.named:
-                    return False, translator.named[id(child)]
+                if id(child) in translator.translated:
+                    return False, translator.translated[id(child)][1]
                 return True, None
 
             def exitNode(self, node, data):
                 result = translator._combine(node, data, self.where)
-                if node.is_named_expression_type():
-                    translator.named[id(node)] = result
+                translator.translated[id(node)] = (node, result)
                 return result
 
         return Visitor()
