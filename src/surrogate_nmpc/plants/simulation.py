@@ -35,17 +35,18 @@ def solve_backward_euler_step(plant, x: np.ndarray, u: np.ndarray, tol: float = 
     shape = plant.state_shape
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    scale = np.maximum(np.abs(plant.accumulation(x, u, NUMPY_OPS)), 1e-12) / plant.config.dt
 
     def residual(y):
         return (plant.step_residual(y.reshape(shape), x, u, NUMPY_OPS) / scale).ravel()
 
-    sol = root(residual, x.ravel(), method="hybr", tol=tol)
+    with np.errstate(all="ignore"):  # trial points may leave the physics' domain; judged below
+        scale = np.maximum(np.abs(plant.accumulation(x, u, NUMPY_OPS)), 1e-12) / plant.config.dt
+        sol = root(residual, x.ravel(), method="hybr", tol=tol)
     worst = np.max(np.abs(sol.fun)) if np.all(np.isfinite(sol.fun)) else np.inf
     if not np.all(np.isfinite(sol.x)) or not worst < 1e3 * tol:
         raise PlantSimulationError(
             f"plant {plant.NAME}: the backward-Euler step did not converge under input {u.tolist()} "
-            f"(largest relative residual {worst:.3g}): {sol.message}"
+            f"(largest relative residual {worst:.3g}): {' '.join(sol.message.split())}"
         )
     return sol.x.reshape(shape)
 

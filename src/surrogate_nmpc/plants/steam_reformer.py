@@ -129,11 +129,12 @@ class SteamReformerPlant(BackwardEulerPlant):
                 flows = (y * scale)[:, None]
                 return self.physics.balance(flows, upstream[:, None], temp, NUMPY_OPS)[:, 0] * volume / scale
 
-            sol = root(residual, upstream / scale, method="hybr", tol=1e-12)
+            with np.errstate(all="ignore"):  # trial points may leave the physics' domain; judged below
+                sol = root(residual, upstream / scale, method="hybr", tol=1e-12)
             # judged by the residual: MINPACK reports "no good progress" when it stalls at round-off
             if not np.all(sol.x > 0) or not np.max(np.abs(sol.fun)) < 1e-10:
                 raise PlantSimulationError(
-                    f"plant b3: no steady state found at node {v + 1} for input {u.tolist()}: {sol.message}"
+                    f"plant b3: no steady state found at node {v + 1} for input {u.tolist()}: {' '.join(sol.message.split())}"
                 )
             upstream = sol.x * scale
             nodes.append(upstream)
