@@ -117,6 +117,27 @@ def test_named_expressions_are_translated_once_and_shared():
     assert ca.Function("f", [tr.w], [sx]).n_instructions() < 1000
 
 
+def test_shared_unnamed_subexpressions_are_translated_once():
+    """Array physics reuses plain expression objects (a rate in five balances): shared like named ones."""
+    import casadi as ca
+    import pyomo.environ as pyo
+
+    from surrogate_nmpc.backends.pyomo_to_casadi import PyomoToCasadi
+
+    m = pyo.ConcreteModel()
+    m.x = pyo.Var(initialize=0.3)
+    layer, expected = m.x, 0.3
+    for _ in range(40):  # every level used twice: exponential if not shared (pyo.value would never finish)
+        layer = pyo.tanh(layer) + 0.5 * layer
+        layer = layer * layer
+        expected = (np.tanh(expected) + 0.5 * expected) ** 2
+    tr = PyomoToCasadi([m.x], [])
+    first, again = tr.translate(layer), tr.translate(layer + 1)
+    f = ca.Function("f", [tr.w], [first, again])
+    assert f.n_instructions() < 1000
+    assert float(f(0.3)[1]) == pytest.approx(expected + 1, rel=1e-12)
+
+
 def test_unsupported_node_names_type_and_component():
     import pyomo.environ as pyo
 
