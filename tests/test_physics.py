@@ -1,4 +1,4 @@
-"""The array physics is one function: numpy, torch and CasADi give the same residuals; the simulator agrees with it."""
+"""The array physics is one function: numpy, torch, CasADi and Pyomo give the same residuals; the simulator agrees with it."""
 
 import numpy as np
 import pytest
@@ -6,8 +6,11 @@ import pytest
 from conftest import needs
 from surrogate_nmpc.physics.ops import NUMPY_OPS, ops_for
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
+from surrogate_nmpc.plants.steam_reformer import SteamReformerPlant
 
-PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant]
+PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant, SteamReformerPlant]
+#: plants whose real process is the method of lines integrated with RK45 (b3 is its own backward-Euler step)
+METHOD_OF_LINES_PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant]
 
 
 def random_point(plant, rng):
@@ -52,6 +55,26 @@ def test_casadi_matches_numpy(plant_cls):
     np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
 
 
+@needs("pyomo")
+@pytest.mark.parametrize("plant_cls", PLANTS)
+def test_pyomo_matches_numpy(plant_cls):
+    import pyomo.environ as pyo
+
+    plant = plant_cls()
+    rng = np.random.default_rng(2)
+    values = random_point(plant, rng)
+    m = pyo.ConcreteModel()
+    arrays = []
+    for name, a in zip(("xn", "x", "u"), values):
+        var = pyo.Var(range(a.size), initialize=dict(enumerate(a.ravel())))
+        m.add_component(name, var)
+        arrays.append(np.array([var[i] for i in range(a.size)], dtype=object).reshape(a.shape))
+    assert ops_for(arrays[0]).name == "pyomo"
+    expr = plant.step_residual(*arrays)
+    got = np.vectorize(pyo.value)(expr)
+    np.testing.assert_allclose(got, plant.step_residual(*values), rtol=1e-12, atol=1e-12)
+
+
 def test_b1_residual_by_hand():
     plant = IsothermalPFRPlant()
     x = np.linspace(0.2, 0.9, 10)[None, :]
@@ -61,7 +84,7 @@ def test_b1_residual_by_hand():
     np.testing.assert_allclose(plant.rhs(x, u, NUMPY_OPS)[0], expected, rtol=1e-14)
 
 
-@pytest.mark.parametrize("plant_cls", PLANTS)
+@pytest.mark.parametrize("plant_cls", METHOD_OF_LINES_PLANTS)
 def test_discrete_step_agrees_with_rk45_to_first_order(plant_cls):
     """Backward Euler has a local error O(dt^2): it shrinks by well over 2x (4x asymptotically) when dt halves.
 
