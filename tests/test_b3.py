@@ -125,7 +125,10 @@ def test_step_sensitivities_match_finite_differences(plant):
 def test_an_impossible_input_gives_a_plant_simulation_error(plant, u):
     with pytest.raises(PlantSimulationError, match=r"plant b3: the backward-Euler step did not converge under input"):
         plant.simulate(plant.initial_state(), np.array(u))
-    with pytest.raises(PlantSimulationError, match=r"plant b3: no steady state found at node 1"):
+
+
+def test_a_negative_feed_has_no_steady_state(plant):
+    with pytest.raises(PlantSimulationError, match=r"plant b3: no steady state found at node 1 for input \[-1.0"):
         plant.steady_state(np.array([-1.0, 9.33, 848.0]))
 
 
