@@ -39,7 +39,7 @@ from ..config import ComponentChoice, describe_validation_error, load_config_fil
 from ..errors import ConfigError
 from ..registry import Registry
 
-BUILTIN_MATRICES = ("b1", "b2")
+BUILTIN_MATRICES = ("b1", "b2", "b3")
 
 
 def _choice(value):
