@@ -1,10 +1,11 @@
 """A Pyomo model compiled into evaluators of f, ∇f, g, ∂g/∂w and ∇²L with fixed sparsity.
 
 Algebraic constraints and the objective go through `PyomoToCasadi` (exact SX derivatives), except
-that the Jacobian rows of linear constraints with numeric coefficients are read off the Pyomo
-expressions: CasADi's symbolic Jacobian costs one sweep of the whole graph per colour, and the
-linear rows of a full-space network (one per neuron, as wide as the previous layer) need hundreds
-of colours where the rest need a few. PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
+linear constraints with numeric coefficients: their coefficients are read off the Pyomo
+expressions once, giving both the SX row (one dot product) and the Jacobian row. CasADi's
+symbolic Jacobian costs one sweep of the whole graph per colour, and the linear rows of a
+full-space network (one per neuron, as wide as the previous layer) need hundreds of colours where
+the rest need a few. PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
 constraints c(in) = 0 and outputs out − h(in) = 0, with their Jacobians and, where the model
 provides them, Hessians. Sparsity patterns of grey boxes are taken from one evaluation at compile
 time and must not change (PyNumero assumes the same).
@@ -28,28 +29,39 @@ def _grey_box_blocks(model):
     return list(model.component_data_objects(ExternalGreyBoxBlock, active=True, descend_into=True))
 
 
-def linear_coefficients(expr, index: dict[int, int]) -> dict[int, float] | None:
-    """{variable position: coefficient} if `expr` is linear in its unfixed variables with numeric
-    coefficients (parameters and fixed variables may appear as additive terms), else None."""
+def linear_form(expr, index: dict[int, int]):
+    """(coefficients {variable position: coefficient}, additive terms [(factor, node)]) if `expr` is
+    linear in its unfixed variables with numeric coefficients, else None. The additive terms are
+    what holds no decision variable (numbers, parameters, fixed variables, parameter expressions)."""
     from pyomo.core.expr import numeric_expr as ne
     from pyomo.core.expr.numvalue import native_types
 
     coefs: dict[int, float] = {}
+    constants: list = []
     stack = [(expr, 1.0)]
     while stack:
         node, scale = stack.pop()
         if type(node) in native_types:
-            continue
-        if not node.is_expression_type():
+            constants.append((scale, node))
+        elif not node.is_expression_type():
             if node.is_variable_type() and not node.fixed:
                 i = index[id(node)]
                 coefs[i] = coefs.get(i, 0.0) + scale
-            continue
-        if not node.is_potentially_variable():  # parameters only: an additive constant
-            continue
-        if node.is_named_expression_type():
+            else:
+                constants.append((scale, node))
+        elif not node.is_potentially_variable():
+            constants.append((scale, node))
+        elif node.is_named_expression_type():
             stack.append((node.expr, scale))
-        elif isinstance(node, ne.SumExpression):  # includes LinearExpression
+        elif type(node) is ne.LinearExpression:  # the common wide node, term by term without the stack
+            for term in node.args:
+                if type(term) is ne.MonomialTermExpression and type(term.args[0]) in native_types \
+                        and term.args[1].is_variable_type() and not term.args[1].fixed:
+                    i = index[id(term.args[1])]
+                    coefs[i] = coefs.get(i, 0.0) + scale * term.args[0]
+                else:
+                    stack.append((term, scale))
+        elif isinstance(node, ne.SumExpression):
             stack.extend((arg, scale) for arg in node.args)
         elif isinstance(node, ne.NegationExpression):
             stack.append((node.args[0], -scale))
@@ -65,7 +77,7 @@ def linear_coefficients(expr, index: dict[int, int]) -> dict[int, float] | None:
             stack.append((node.args[0], scale / node.args[1]))
         else:
             return None
-    return coefs
+    return coefs, constants
 
 
 class _LeafCollector:
@@ -76,6 +88,7 @@ class _LeafCollector:
     the depth of a reduced-space network."""
 
     def __init__(self):
+        from pyomo.core.expr.numeric_expr import LinearExpression, MonomialTermExpression
         from pyomo.core.expr.numvalue import native_types
         from pyomo.core.expr.visitor import StreamBasedExpressionVisitor
 
@@ -93,6 +106,19 @@ class _LeafCollector:
                 if not child.is_expression_type():
                     collector.found.append(child)
                     return False, None
+                if type(child) is LinearExpression:  # the common wide node: numeric terms without the walker
+                    leaves = []
+                    for term in child.args:
+                        if type(term) is MonomialTermExpression and type(term.args[0]) in native_types:
+                            term = term.args[1]
+                        if type(term) in native_types:
+                            continue
+                        if term.is_expression_type():
+                            break  # a parameter coefficient or a nested expression: walk it the usual way
+                        leaves.append(term)
+                    else:
+                        collector.found.extend(leaves)
+                        return False, None
                 if id(child) in collector.seen:
                     return False, None
                 collector.seen[id(child)] = child
@@ -193,17 +219,22 @@ class CompiledPyomoModel:
         linear = ([], [], [])  # (row, column, coefficient) of the rows whose Jacobian is read off Pyomo
         nonlinear_rows = []
         for con in contents.constraints:
-            body = tr.translate(con.body, con.name)
             sides = [None if s is None else tr.translate(s, con.name) for s in (con.lower, con.upper)]
             constant = [s is None or s.is_constant() for s in sides]
             fixed_sides = all(s is None or not s.is_potentially_variable() for s in (con.lower, con.upper))
-            coefs = linear_coefficients(con.body, index) if fixed_sides and (all(constant) or con.equality) else None
-            if coefs is None:
+            form = linear_form(con.body, index) if fixed_sides and (all(constant) or con.equality) else None
+            if form is None:
                 nonlinear_rows.append(len(rows))
-            else:
-                linear[0].extend([len(rows)] * len(coefs))
-                linear[1].extend(coefs)
+                body = tr.translate(con.body, con.name)
+            else:  # a linear row: its SX is one dot product and its Jacobian row the coefficients
+                coefs, constants = form
+                cols = list(coefs)
+                linear[0].extend([len(rows)] * len(cols))
+                linear[1].extend(cols)
                 linear[2].extend(coefs.values())
+                body = ca.dot(ca.DM(list(coefs.values())), tr.w[cols]) if cols else ca.SX(0)
+                for factor, node in constants:
+                    body += factor * tr.translate(node, con.name)
             if all(constant):
                 rows.append(body)
                 lbg.append(-np.inf if sides[0] is None else float(sides[0]))
