@@ -44,3 +44,22 @@ def test_third_party_plant_runs_in_closed_loop(tmp_path):
     assert abs(y[19] - 0.5) < 0.01 and abs(y[39] - 0.7) < 0.01
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["config"]["plant"]["origin"] == "surrogate-nmpc-cstr-cascade 0.1.0"
+
+
+def test_sigterm_stops_a_run_cleanly_with_its_records(tmp_path):
+    """A scheduler's SIGTERM ends a run like Ctrl-C: steps kept, summary says interrupted, status 130."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "surrogate_nmpc.cli", "run", "b1", "--steps", "100000",
+                             "--out", str(tmp_path), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    steps = tmp_path / "steps.jsonl"
+    deadline = time.monotonic() + 120
+    while not (steps.exists() and len(steps.read_text().splitlines()) >= 3):
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() is not None else "slow"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"] == "interrupted" and summary["n_steps"] == len(read_jsonl(steps)) >= 3

@@ -20,6 +20,7 @@ from pathlib import Path
 from ..assembly import check_experiment
 from ..config import experiment_config
 from ..errors import ConfigError, SurrogateNMPCError
+from ..interrupts import interrupt_on_signals
 from ..results import STEPS_FILE
 from .matrix import BenchCase
 from .worker import CASE_FILE
@@ -111,18 +112,6 @@ class _Running:
         }
 
 
-def interrupt_on_signals() -> dict:
-    """Ctrl-C and SIGTERM both raise KeyboardInterrupt, so records are closed properly either way
-    (also in a process started in the background, where SIGINT may have been ignored).
-    Returns the previous handlers, for `signal.signal` to restore."""
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
-
-    return {signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
-            signal.SIGTERM: signal.signal(signal.SIGTERM, interrupt)}
-
-
 def preflight(case: BenchCase, registry) -> tuple[int | None, str]:
     """(closed-loop steps, '') when the case can run here, else (None, why not) — nothing is built."""
     try:
@@ -180,7 +169,6 @@ def run_bench(
             continue
         pending.append((case, n_steps, limit))
 
-    previous_handlers = interrupt_on_signals()
     bar = None
     if progress and pending:
         from tqdm import tqdm
@@ -198,31 +186,30 @@ def run_bench(
                       f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
             bar.update(1)
 
-    try:
-        while pending or running:
-            while pending and len(running) < jobs:
-                case, n_steps, limit = pending.pop(0)
-                running.append(_Running(case, out_dir / case.id, n_steps, limit))
-            time.sleep(POLL_S)
+    with interrupt_on_signals():
+        try:
+            while pending or running:
+                while pending and len(running) < jobs:
+                    case, n_steps, limit = pending.pop(0)
+                    running.append(_Running(case, out_dir / case.id, n_steps, limit))
+                time.sleep(POLL_S)
+                for run in list(running):
+                    if run.process.poll() is not None:
+                        finish(run)
+                    elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
+                        run.killed_for_time = True
+                        run.stop(grace_s=10.0)
+                        finish(run)
+                if bar is not None:
+                    status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in running)
+                    if status != bar.postfix:
+                        bar.set_postfix_str(status)
+        except KeyboardInterrupt:
             for run in list(running):
-                if run.process.poll() is not None:
-                    finish(run)
-                elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
-                    run.killed_for_time = True
-                    run.stop(grace_s=10.0)
-                    finish(run)
+                run.stop(grace_s=10.0)
+                finish(run, interrupted=True)
+            raise
+        finally:
             if bar is not None:
-                status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in running)
-                if status != bar.postfix:
-                    bar.set_postfix_str(status)
-    except KeyboardInterrupt:
-        for run in list(running):
-            run.stop(grace_s=10.0)
-            finish(run, interrupted=True)
-        raise
-    finally:
-        if bar is not None:
-            bar.close()
-        for signum, handler in previous_handlers.items():
-            signal.signal(signum, handler)
+                bar.close()
     return outcomes

@@ -25,14 +25,13 @@ def main(argv=None) -> int:
 
     from .. import build
     from ..errors import SurrogateNMPCError
-    from .runner import interrupt_on_signals
-
-    interrupt_on_signals()
+    from ..interrupts import interrupt_on_signals
 
     try:
-        loop = build(case["experiment"])
-        print(f"built in {loop.build_time_s:.2f} s: {loop.problem.n_variables} variables", flush=True)
-        summary = loop.run(case_dir, resume=True, deadline=deadline)
+        with interrupt_on_signals():
+            loop = build(case["experiment"])
+            print(f"built in {loop.build_time_s:.2f} s: {loop.problem.n_variables} variables", flush=True)
+            summary = loop.run(case_dir, resume=True, deadline=deadline)
     except KeyboardInterrupt:
         return 130
     except SurrogateNMPCError as exc:

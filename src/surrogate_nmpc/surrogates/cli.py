@@ -93,6 +93,7 @@ def _bound_surrogate(args):
 
 def _train(args) -> int:
     from ..config import validate_options
+    from ..interrupts import interrupt_on_signals
     from .training import CHECKPOINT_FILE, TrainingConfig, save_training, train
 
     if not modules_available("matplotlib"):
@@ -112,8 +113,9 @@ def _train(args) -> int:
                         *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_FILE
-    run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
-                checkpoint_every=args.checkpoint_every)
+    with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written
+        run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
+                    checkpoint_every=args.checkpoint_every)
     paths = save_training(run, cls.NAME, plant, config, out, command=command)
     best = run.best
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
