@@ -121,11 +121,8 @@ def _run(args) -> int:
         say(f"resuming after the {done} steps recorded in {out_dir}/")
         if progress is not None:
             progress.update(min(done, n_steps))
-    from .interrupts import interrupt_on_signals
-
     try:
-        with interrupt_on_signals():
-            summary = loop.run(out_dir, n_steps, on_step=on_step, resume=args.resume)
+        summary = loop.run(out_dir, n_steps, on_step=on_step, resume=args.resume)
     except KeyboardInterrupt:
         if progress is not None:
             progress.close()

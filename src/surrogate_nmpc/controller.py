@@ -18,6 +18,7 @@ import numpy as np
 
 from .assembly import Experiment
 from .errors import PlantSimulationError, SolveError
+from .interrupts import interrupt_on_signals, take_request
 from .results import RunRecorder, StepRecord, read_steps, summarize
 
 
@@ -70,49 +71,52 @@ class ClosedLoop:
         fallback_plan = None
         ended = "completed"
         recorder.write_summary(self.summary(recorder.steps, "running"))
-        try:
-            for k in range(len(previous), n_steps):
-                if deadline is not None and time.monotonic() >= deadline:
-                    ended = "time limit"
-                    break
-                setpoint = plant.setpoint(k)
-                result, plan = problem.solve(x, setpoint, u_prev, guess)
-                fallback = None
-                if result.status.success:
-                    u = plan.u[0]
-                    guess = fallback_plan = problem.shift(plan)
-                elif fail_fast:
-                    raise SolveError(f"step {k}: solve failed with status {result.status.value} ({result.message})")
-                elif fallback_plan is not None:
-                    u, fallback = fallback_plan.u[0], "previous plan shifted"
-                    guess = fallback_plan = problem.shift(fallback_plan)
-                else:
-                    u, fallback = u_prev, "held last input"
-                    guess = problem.initial_guess(x, u_prev)
-                u = np.clip(np.asarray(u, dtype=float), u_lo, u_hi)
-                step = StepRecord(
-                    k=k, t=k * plant.config.dt, setpoint=setpoint.tolist(), x=x.tolist(),
-                    y=plant.outputs(x).tolist(), u=u.tolist(), solve_time_s=result.solve_time_s,
-                    iterations=result.iterations, status=result.status.value,
-                    objective=result.objective if np.isfinite(result.objective) else None, fallback=fallback,
-                )
-                recorder.record(step)
-                if on_step is not None:
-                    on_step(step)
-                x = plant.simulate(x, u)
-                if not np.all(np.isfinite(x)):
-                    raise PlantSimulationError(f"step {k}: the plant state became non-finite under input {u.tolist()}")
-                u_prev = u
-        except KeyboardInterrupt:
-            ended = "interrupted"
-            raise
-        except Exception as exc:
-            ended = f"failed: {exc}"
-            raise
-        finally:
-            recorder.close()
-            summary = self.summary(recorder.steps, ended)
-            recorder.write_summary(summary)
+        with interrupt_on_signals():
+            try:
+                for k in range(len(previous), n_steps):
+                    if deadline is not None and time.monotonic() >= deadline:
+                        ended = "time limit"
+                        break
+                    setpoint = plant.setpoint(k)
+                    result, plan = problem.solve(x, setpoint, u_prev, guess)
+                    if take_request():  # the solver swallowed a Ctrl-C or SIGTERM raised in its callbacks
+                        raise KeyboardInterrupt
+                    fallback = None
+                    if result.status.success:
+                        u = plan.u[0]
+                        guess = fallback_plan = problem.shift(plan)
+                    elif fail_fast:
+                        raise SolveError(f"step {k}: solve failed with status {result.status.value} ({result.message})")
+                    elif fallback_plan is not None:
+                        u, fallback = fallback_plan.u[0], "previous plan shifted"
+                        guess = fallback_plan = problem.shift(fallback_plan)
+                    else:
+                        u, fallback = u_prev, "held last input"
+                        guess = problem.initial_guess(x, u_prev)
+                    u = np.clip(np.asarray(u, dtype=float), u_lo, u_hi)
+                    step = StepRecord(
+                        k=k, t=k * plant.config.dt, setpoint=setpoint.tolist(), x=x.tolist(),
+                        y=plant.outputs(x).tolist(), u=u.tolist(), solve_time_s=result.solve_time_s,
+                        iterations=result.iterations, status=result.status.value,
+                        objective=result.objective if np.isfinite(result.objective) else None, fallback=fallback,
+                    )
+                    recorder.record(step)
+                    if on_step is not None:
+                        on_step(step)
+                    x = plant.simulate(x, u)
+                    if not np.all(np.isfinite(x)):
+                        raise PlantSimulationError(f"step {k}: the plant state became non-finite under input {u.tolist()}")
+                    u_prev = u
+            except KeyboardInterrupt:
+                ended = "interrupted"
+                raise
+            except Exception as exc:
+                ended = f"failed: {exc}"
+                raise
+            finally:
+                recorder.close()
+                summary = self.summary(recorder.steps, ended)
+                recorder.write_summary(summary)
         return summary
 
     def summary(self, steps, ended: str) -> dict:

@@ -1,25 +1,45 @@
-"""Stopping long runs cleanly: Ctrl-C and SIGTERM both become KeyboardInterrupt.
+"""Stopping long runs cleanly: Ctrl-C and SIGTERM both become KeyboardInterrupt, and are not lost.
 
 Closed loops, benches and training runs catch KeyboardInterrupt to close their records (steps,
 summaries, checkpoints). SIGTERM (a scheduler's or `kill`'s) would otherwise end the process
-without that, and a process started in the background may have SIGINT ignored.
+without that, and a process started in the background may have SIGINT ignored. Solvers that run
+Python callbacks (CasADi's Ipopt interface, cyipopt) catch the exception raised inside them and
+return an error status instead, so the handler also records the request: `take_request()` after
+a solve tells the caller to stop.
 """
 
 from __future__ import annotations
 
 import signal
+import threading
 from contextlib import contextmanager
+
+_requested = False
 
 
 def _interrupt(signum, frame):
+    global _requested
+    _requested = True
     raise KeyboardInterrupt
+
+
+def take_request() -> bool:
+    """True once if an interrupt arrived (inside `interrupt_on_signals`) since the last call."""
+    global _requested
+    requested, _requested = _requested, False
+    return requested
 
 
 @contextmanager
 def interrupt_on_signals():
-    """Within the block, SIGINT and SIGTERM raise KeyboardInterrupt; the previous handlers return after it."""
-    previous = {signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
-                signal.SIGTERM: signal.signal(signal.SIGTERM, _interrupt)}
+    """Within the block, SIGINT and SIGTERM raise KeyboardInterrupt and are recorded; the previous
+    handlers return after it. Outside the main thread (where handlers cannot be set) it does nothing."""
+    global _requested
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    _requested = False
+    previous = {signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
