@@ -4,7 +4,7 @@ The horizon's equations w_k = x_{k+1} - F(x_k, u_k) = 0, k = 0..P-1 (paper eq. 1
 y = (x_0..x_P, u_0..u_{M-1}), are handed to the backend as `ExternalEquations`: a PyNumero grey
 box on Pyomo backends, CasADi callbacks on casadi-ipopt. `derivatives = "structured"` evaluates all
 steps in one batched torch call and fills the block-sparse Jacobian and the block-diagonal Hessian
-from per-step blocks; `"dense"` differentiates the whole residual vector over all of y, as the
+from per-step blocks, computed layer by layer (`surrogate_derivatives`); `"dense"` differentiates the whole residual vector over all of y, as the
 reference study did, and gives the same numbers slower.
 """
 
@@ -117,10 +117,9 @@ class EFEEmbedding(Embedding):
     config: EFEConfig
 
     def derivatives(self, plant, surrogate):
-        from .surrogate_derivatives import DenseNetwork, StepDerivatives
+        from .surrogate_derivatives import StepDerivatives
 
-        network = DenseNetwork(surrogate.description().dense_equivalent())
-        return StepDerivatives(network, plant.state_shape, plant.n_inputs)
+        return StepDerivatives(surrogate.description())
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)

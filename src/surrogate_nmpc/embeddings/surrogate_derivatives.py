@@ -2,9 +2,17 @@
 
 The step map F(x_k, u_k) = x_{k+1} is the same network at every step, so the Jacobian of the
 horizon's equations x_{k+1} - F(x_k, u_k) = 0 is block sparse and the Hessian of their
-multiplier-weighted sum is block diagonal over steps: one `vmap` of a per-step `jacrev` /
-`hessian` gives every block in one call. `dense_*` differentiate the whole horizon at once
-(the reference study's way) and exist as the reference the structured results are checked against.
+multiplier-weighted sum is block diagonal over steps. `StepDerivatives` computes every block at
+once, layer by layer, from the network's own layers (convolutions stay convolutions):
+- the Jacobian in forward mode: the tangents of the input are pushed through each layer's linear
+  map and scaled by the activation's slope;
+- the Hessian of lambda . F from the identity for networks of affine maps and elementwise
+  activations: H = sum over layers of T_l^T diag(g_l * act''(zhat_l)) T_l, with T_l the tangents of
+  the layer's pre-activations and g_l the adjoint of its output (one backward sweep).
+This is many times cheaper than `vmap(jacrev)` / `vmap(hessian)` of the step, whose batched
+reverse passes through a Conv1d fall back to slow loops. `dense_*` differentiate the whole
+horizon at once with `torch.func` (the reference study's way) and are the reference the
+structured results are checked against.
 
 Imports torch at module level: import this module only inside methods.
 """
@@ -13,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch.func import hessian, jacrev, vmap
+from torch.func import hessian, jacrev
 
 
 def _as_tensor(a):
@@ -49,23 +57,110 @@ class DenseNetwork(torch.nn.Module):
         return (self.out_lo + (r + 1) * (self.out_hi - self.out_lo) / 2).reshape(-1, *self.state_shape)
 
 
+#: activation -> (its slope, its curvature), as functions of the pre-activation
+def _tanh_derivatives(z):
+    t = torch.tanh(z)
+    slope = 1 - t * t
+    return slope, -2 * t * slope
+
+
+def _sigmoid_derivatives(z):
+    s = torch.sigmoid(z)
+    slope = s * (1 - s)
+    return slope, slope * (1 - 2 * s)
+
+
+def _softplus_derivatives(z):
+    s = torch.sigmoid(z)
+    return s, s * (1 - s)
+
+
+ACTIVATION_DERIVATIVES = {"tanh": _tanh_derivatives, "sigmoid": _sigmoid_derivatives, "softplus": _softplus_derivatives}
+
+
 class StepDerivatives:
-    """`network(x (B, fields, nodes), u (B, inputs)) -> x_next` in float64, differentiated per step."""
+    """F(x (B, fields, nodes), u (B, inputs)) -> x_next for a `NetworkDescription`, with its exact
+    per-step Jacobians and Hessians computed layer by layer in float64."""
 
-    def __init__(self, network, state_shape, n_inputs):
-        self.network = network
-        self.state_shape = tuple(state_shape)
-        self.n_x = int(np.prod(state_shape))
-        self.n_u = n_inputs
-        network.requires_grad_(False)
+    def __init__(self, description):
+        from ..surrogates.network import TORCH_ACTIVATIONS
 
-        def step(z):  # one sample: z = (x flat, u) -> x_next flat
-            x = z[: self.n_x].reshape(1, *self.state_shape)
-            return network(x, z[None, self.n_x :]).reshape(-1)
+        self.description = description
+        self.network = DenseNetwork(description.dense_equivalent())  # for the dense reference
+        self.state_shape = tuple(description.state_shape)
+        self.n_x = int(np.prod(self.state_shape))
+        self.n_u = description.n_inputs
+        self.n_z = self.n_x + self.n_u
+        s = description.scaling
+        self.x_lo, self.x_hi = _as_tensor(s.x_lo), _as_tensor(s.x_hi)
+        self.u_lo, self.u_hi = _as_tensor(s.u_lo), _as_tensor(s.u_hi)
+        self.out_scale = ((self.x_hi - self.x_lo) / 2).reshape(-1)
+        self.layers = [(layer.kind, _as_tensor(layer.weight), _as_tensor(layer.bias), layer.activation)
+                       for layer in description.layers]
+        self.activations = {name: TORCH_ACTIVATIONS[name] for _, _, _, name in self.layers if name}
+        self.input_tangents = self._input_tangents()
+        self._cache = (None, None)
 
-        self._step = step
-        self._jac = vmap(jacrev(step))
-        self._hess = vmap(hessian(lambda z, lam: torch.dot(lam, step(z))), in_dims=(0, 0))
+    def _input(self, x, u):
+        """The network input r0 of states (B, fields, nodes) and inputs (B, n_u)."""
+        xs = 2 * (x - self.x_lo) / (self.x_hi - self.x_lo) - 1
+        us = 2 * (u - self.u_lo) / (self.u_hi - self.u_lo) - 1
+        if self.description.layout == "flat":
+            return torch.cat([xs.flatten(1), us], dim=1)
+        return torch.cat([xs, us[:, :, None].expand(-1, -1, self.state_shape[1])], dim=1)
+
+    def _input_tangents(self):
+        """d r0 / d z for every direction of z = (x flat, u): shaped (n_z, *r0 shape)."""
+        eye = torch.eye(self.n_z, dtype=torch.float64)
+        x_dirs = eye[:, : self.n_x].reshape(self.n_z, *self.state_shape)
+        u_dirs = eye[:, self.n_x :]
+        xs = 2 * x_dirs / (self.x_hi - self.x_lo)
+        us = 2 * u_dirs / (self.u_hi - self.u_lo)
+        if self.description.layout == "flat":
+            return torch.cat([xs.flatten(1), us], dim=1)
+        return torch.cat([xs, us[:, :, None].expand(-1, -1, self.state_shape[1])], dim=1)
+
+    @staticmethod
+    def _linear(kind, weight, r):
+        """The layer's linear map (no bias) on a batch r. A convolution as sliding windows times the
+        kernel matrix: one BLAS product (torch's float64 conv1d on the CPU is several times slower)."""
+        if kind == "conv1d":
+            n_out, n_in, width = weight.shape
+            windows = r.unfold(2, width, 1).transpose(1, 2).reshape(len(r), -1, n_in * width)  # (B, L_out, C_in K)
+            return (windows @ weight.reshape(n_out, -1).T).transpose(1, 2)
+        return r.flatten(1) @ weight.T
+
+    @staticmethod
+    def _linear_transpose(kind, weight, g, input_shape):
+        if kind == "conv1d":
+            return torch.nn.functional.conv_transpose1d(g, weight)
+        return (g @ weight).reshape(-1, *input_shape)
+
+    def _forward(self, z):
+        """Pre-activations, input shapes and pre-activation tangents of every layer, for z (P, n_z);
+        the last evaluation is cached (Ipopt asks for the Jacobian and the Hessian at the same point)."""
+        key = z.numpy().tobytes()
+        if self._cache[0] == key:
+            return self._cache[1]
+        P = len(z)
+        x, u = z[:, : self.n_x].reshape(P, *self.state_shape), z[:, self.n_x :]
+        r = self._input(x, u)
+        tangents = self.input_tangents.expand(P, *self.input_tangents.shape).reshape(P * self.n_z, *self.input_tangents.shape[1:])
+        record = []
+        for kind, weight, bias, activation in self.layers:
+            shape = r.shape[1:]
+            zhat = self._linear(kind, weight, r) + (bias[:, None] if kind == "conv1d" else bias)
+            t_hat = self._linear(kind, weight, tangents)
+            record.append((zhat, shape, t_hat))
+            if activation is None:
+                r, tangents = zhat, t_hat
+            else:
+                slope = ACTIVATION_DERIVATIVES[activation](zhat)[0]
+                r = self.activations[activation](zhat)
+                tangents = t_hat * slope.repeat_interleave(self.n_z, dim=0)
+        result = (r, tangents, record)
+        self._cache = (key, result)
+        return result
 
     def stacked(self, x, u):
         """z_k = (x_k flat, u_k) for every step, as one (P, n_x + n_u) tensor."""
@@ -79,11 +174,26 @@ class StepDerivatives:
 
     def jacobians(self, x, u) -> np.ndarray:
         """d x_{k+1} / d (x_k, u_k) for every step, shaped (P, n_x, n_x + n_u)."""
-        return self._jac(self.stacked(x, u)).numpy()
+        z = self.stacked(x, u)
+        _, tangents, _ = self._forward(z)
+        jac = tangents.reshape(len(z), self.n_z, self.n_x).transpose(1, 2) * self.out_scale[:, None]
+        return jac.numpy()
 
     def hessians(self, x, u, multipliers) -> np.ndarray:
         """d^2 (lambda_k . x_{k+1}) / d (x_k, u_k)^2 for every step, shaped (P, n_z, n_z)."""
-        return self._hess(self.stacked(x, u), _as_tensor(multipliers)).numpy()
+        z = self.stacked(x, u)
+        P = len(z)
+        _, _, record = self._forward(z)
+        g = (_as_tensor(multipliers).reshape(P, -1) * self.out_scale).reshape(P, *record[-1][0].shape[1:])
+        hess = torch.zeros((P, self.n_z, self.n_z), dtype=torch.float64)
+        for (kind, weight, _, activation), (zhat, shape, t_hat) in zip(reversed(self.layers), reversed(record)):
+            if activation is not None:
+                slope, curvature = ACTIVATION_DERIVATIVES[activation](zhat)
+                t = t_hat.reshape(P, self.n_z, -1)
+                hess += (t * (g * curvature).reshape(P, 1, -1)) @ t.transpose(1, 2)
+                g = g * slope
+            g = self._linear_transpose(kind, weight, g, shape)
+        return hess.numpy()
 
     # ---- the paper's way: derivatives of the whole horizon's residual vector --------------
     def dense_jacobian(self, residual, y) -> np.ndarray:
