@@ -35,9 +35,9 @@ def check_formulation(plant_name, surrogate_name, embedding_name):
 
 
 @pytest.mark.parametrize("embedding", ["ece-fs", "ece-rs"])
-@pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
-def test_formulation_check_passes_for_the_shipped_models(embedding, surrogate):
-    check_formulation("b1", surrogate, embedding)  # raises FormulationMismatchError otherwise
+@pytest.mark.parametrize("plant, surrogate", [("b1", "pinn"), ("b1", "picnn"), ("b3", "picnn")])
+def test_formulation_check_passes_for_the_shipped_models(plant, surrogate, embedding):
+    check_formulation(plant, surrogate, embedding)  # raises FormulationMismatchError otherwise
 
 
 def test_formulation_check_catches_a_dropped_bias(monkeypatch):
@@ -119,6 +119,27 @@ def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
     hess = hess + np.tril(hess, -1).T
     fd_hess = np.stack([(gradient(y + h * e) - gradient(y - h * e)) / (2 * h) for e in np.eye(len(y))], axis=1)
     np.testing.assert_allclose(hess, fd_hess, atol=1e-6)
+
+
+def test_structured_derivatives_equal_dense_on_the_benchmark_3_picnn():
+    """The largest network (8 channels, 3 conv layers, 50 nodes): layer-by-layer blocks = torch.func over all of y."""
+    from surrogate_nmpc.embeddings.efe import HorizonEquations
+    from surrogate_nmpc.plugins import load_registry
+
+    registry = load_registry()
+    plant = registry.get("plant", "b3").cls()
+    sur = registry.get("surrogate", "picnn").cls()
+    sur.bind(plant)
+    d = registry.get("embedding", "efe").cls().derivatives(plant, sur)
+    structured, dense = HorizonEquations(d, 2, 1), HorizonEquations(d, 2, 1, dense=True)
+    rng = np.random.default_rng(1)
+    lo, hi = plant.state_bounds()
+    u_lo, u_hi = plant.input_bounds()
+    for _ in range(2):
+        y = np.concatenate([rng.uniform(lo, hi, (3, *plant.state_shape)).ravel(), rng.uniform(u_lo, u_hi)])
+        lam = rng.normal(size=structured.n_equations)
+        np.testing.assert_allclose(structured.jacobian(y), dense.jacobian(y), rtol=0, atol=1e-10)
+        np.testing.assert_allclose(structured.hessian(y, lam), dense.hessian(y, lam), rtol=0, atol=1e-10)
 
 
 # ---- compatibility ----------------------------------------------------------------------------

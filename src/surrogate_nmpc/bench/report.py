@@ -168,6 +168,22 @@ def _label(rec: BenchRecords) -> str:
     return " / ".join(parts)
 
 
+#: line style per model, so that runs of the same model read as one family
+_MODEL_STYLES = {"mechanistic": "-", "PINN": "--", "PICNN": ":"}
+
+
+def _style(index: int, rec: BenchRecords) -> dict:
+    """A distinct colour per run (20 of them) and a line style per model."""
+    import matplotlib.pyplot as plt
+
+    return {"color": plt.cm.tab20(index % 20), "linestyle": _MODEL_STYLES.get(rec.case.model, "-."),
+            "label": _label(rec), "linewidth": 1.4}
+
+
+def _legend(ax) -> None:
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
 def _setpoint_changes(steps: list[dict]) -> list[float]:
     return [s["t"] for prev, s in zip(steps, steps[1:]) if s["setpoint"] != prev["setpoint"]]
 
@@ -201,12 +217,12 @@ def write_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
                 ax.axvline(t, color="red", linestyle="--", linewidth=1, label="setpoint change" if i == 0 else None)
 
         # Fig. 9: solve time per step
-        fig, ax = plt.subplots(figsize=(9, 5))
-        for rec in direct:
-            ax.semilogy([s["t"] for s in rec.steps], rec.solve_times, label=_label(rec), linewidth=1.2)
+        fig, ax = plt.subplots(figsize=(12, 5))
+        for i, rec in enumerate(direct):
+            ax.semilogy([s["t"] for s in rec.steps], rec.solve_times, **_style(i, rec))
         mark_changes(ax)
         ax.set(xlabel=f"time [{t_unit}]", ylabel="NMPC solve wall-clock [s]", title=f"{plant}: solve time per step")
-        ax.legend(fontsize=7, loc="upper right")
+        _legend(ax)
         ax.grid(True, which="both", alpha=0.3)
         written.append(_save(fig, out_dir / f"fig9_solve_time_{plant}.png"))
 
@@ -216,19 +232,19 @@ def write_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
             if not runs or not outputs:
                 continue
             runs = runs if base in runs or base is None else [base, *runs]
-            fig, axes = plt.subplots(len(outputs), 1, figsize=(9, 3.2 * len(outputs)), sharex=True, squeeze=False)
+            fig, axes = plt.subplots(len(outputs), 1, figsize=(12, 3.2 * len(outputs)), sharex=True, squeeze=False)
             for j, output in enumerate(outputs):
                 ax = axes[j, 0]
                 ref = max(runs, key=lambda r: len(r.steps))
                 ax.step([s["t"] for s in ref.steps], [s["setpoint"][j] for s in ref.steps], where="post",
                         color="black", linestyle=":", label="setpoint")
-                for rec in runs:
-                    ax.plot([s["t"] for s in rec.steps], [s["y"][j] for s in rec.steps], label=_label(rec), linewidth=1.2)
+                for i, rec in enumerate(runs):
+                    ax.plot([s["t"] for s in rec.steps], [s["y"][j] for s in rec.steps], **_style(i, rec))
                 ax.set_ylabel(f"{output} [{units.get(output, '-')}]")
                 ax.grid(True, alpha=0.3)
             axes[0, 0].set_title(f"{plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else ""))
             axes[-1, 0].set_xlabel(f"time [{t_unit}]")
-            axes[0, 0].legend(fontsize=7)
+            _legend(axes[0, 0])
             written.append(_save(fig, out_dir / f"{name}_{plant}.png"))
 
         # Fig. 11: distance of state and input trajectories to the mechanistic run
@@ -239,21 +255,21 @@ def write_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
             u_factor = np.where(u_hi > u_lo, u_hi - u_lo, 1.0)
             others = [r for r in group if r is not base]
             if others:
-                fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+                fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
                 base_x = np.array([s["x"] for s in base.steps])
                 base_u = np.array([s["u"] for s in base.steps])
-                for rec in others:
+                for i, rec in enumerate(others):
                     t = [s["t"] for s in rec.steps][: len(base.steps)]
                     dx = trajectory_distance(base_x, np.array([s["x"] for s in rec.steps]), x_factor)
                     du = trajectory_distance(base_u, np.array([s["u"] for s in rec.steps]), u_factor)
-                    axes[0].semilogy(t, np.maximum(dx, DISTANCE_FLOOR), label=_label(rec), linewidth=1.2)
-                    axes[1].semilogy(t, np.maximum(du, DISTANCE_FLOOR), label=_label(rec), linewidth=1.2)
+                    axes[0].semilogy(t, np.maximum(dx, DISTANCE_FLOOR), **_style(i, rec))
+                    axes[1].semilogy(t, np.maximum(du, DISTANCE_FLOOR), **_style(i, rec))
                 axes[0].set(ylabel="state distance (eq. 35) [-]",
                             title=f"{plant}: distance to {_label(base)} (values below {DISTANCE_FLOOR:g} drawn at it)")
                 axes[1].set(ylabel="input distance (eq. 36) [-]", xlabel=f"time [{t_unit}]")
                 for ax in axes:
                     ax.grid(True, which="both", alpha=0.3)
-                axes[0].legend(fontsize=7)
+                _legend(axes[0])
                 written.append(_save(fig, out_dir / f"fig11_trajectory_distance_{plant}.png"))
     return written
 

@@ -29,8 +29,23 @@ class ValidationConfig(BaseModel):
     seed: int = 12345
 
 
+#: entries of the batched Newton Jacobians held at once (2^25 doubles = 256 MB): larger batches go in chunks
+JACOBIAN_ENTRIES = 2**25
+
+
 def mechanistic_step(plant, x, u, tol: float = 1e-11, max_iter: int = 30):
-    """x_{k+1} of the backward-Euler model for a batch, by Newton's method with batched Jacobians (torch)."""
+    """x_{k+1} of the backward-Euler model for a batch, by Newton's method with batched Jacobians (torch),
+    in chunks small enough that the Jacobians fit in memory (Benchmark 3: 250 x 250 per sample)."""
+    import torch
+
+    chunk = max(1, JACOBIAN_ENTRIES // plant.n_states**2)
+    if len(x) > chunk:
+        return torch.cat([_newton_step(plant, x[i : i + chunk], u[i : i + chunk], tol, max_iter)
+                          for i in range(0, len(x), chunk)])
+    return _newton_step(plant, x, u, tol, max_iter)
+
+
+def _newton_step(plant, x, u, tol, max_iter):
     import torch
 
     from .physics_loss import PhysicsLoss
