@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import SurrogateNMPCError
-from .pyomo_to_casadi import PyomoToCasadi
+from .pyomo_to_casadi import PyomoToCasadi, numeric_linear_terms
 
 
 def _grey_box_blocks(model):
@@ -53,15 +53,16 @@ def linear_form(expr, index: dict[int, int]):
             constants.append((scale, node))
         elif node.is_named_expression_type():
             stack.append((node.expr, scale))
-        elif type(node) is ne.LinearExpression:  # the common wide node, term by term without the stack
-            for term in node.args:
-                if type(term) is ne.MonomialTermExpression and type(term.args[0]) in native_types \
-                        and term.args[1].is_variable_type() and not term.args[1].fixed:
-                    i = index[id(term.args[1])]
-                    coefs[i] = coefs.get(i, 0.0) + scale * term.args[0]
+        elif type(node) is ne.LinearExpression and (terms := numeric_linear_terms(node)) is not None:
+            factors, leaves, constant = terms  # the common wide node, term by term without the stack
+            for factor, leaf in zip(factors, leaves):
+                if leaf.is_variable_type() and not leaf.fixed:
+                    i = index[id(leaf)]
+                    coefs[i] = coefs.get(i, 0.0) + scale * factor
                 else:
-                    stack.append((term, scale))
-        elif isinstance(node, ne.SumExpression):
+                    constants.append((scale * factor, leaf))
+            constants.append((scale, constant))
+        elif isinstance(node, ne.SumExpression):  # includes the other LinearExpressions
             stack.extend((arg, scale) for arg in node.args)
         elif isinstance(node, ne.NegationExpression):
             stack.append((node.args[0], -scale))
@@ -88,7 +89,7 @@ class _LeafCollector:
     the depth of a reduced-space network."""
 
     def __init__(self):
-        from pyomo.core.expr.numeric_expr import LinearExpression, MonomialTermExpression
+        from pyomo.core.expr.numeric_expr import LinearExpression
         from pyomo.core.expr.numvalue import native_types
         from pyomo.core.expr.visitor import StreamBasedExpressionVisitor
 
@@ -107,17 +108,9 @@ class _LeafCollector:
                     collector.found.append(child)
                     return False, None
                 if type(child) is LinearExpression:  # the common wide node: numeric terms without the walker
-                    leaves = []
-                    for term in child.args:
-                        if type(term) is MonomialTermExpression and type(term.args[0]) in native_types:
-                            term = term.args[1]
-                        if type(term) in native_types:
-                            continue
-                        if term.is_expression_type():
-                            break  # a parameter coefficient or a nested expression: walk it the usual way
-                        leaves.append(term)
-                    else:
-                        collector.found.extend(leaves)
+                    terms = numeric_linear_terms(child)
+                    if terms is not None:  # else a parameter coefficient or a nested expression: walk it
+                        collector.found.extend(terms[1])
                         return False, None
                 if id(child) in collector.seen:
                     return False, None

@@ -32,6 +32,28 @@ def _unary_functions(ca):
     }
 
 
+def numeric_linear_terms(expr):
+    """(coefficients, leaves, constant) of a Pyomo LinearExpression whose terms are numbers, leaves
+    (variables, parameters) and number-times-variable monomials; None when a term or a coefficient
+    is an expression of its own. The wide nodes of transcriptions and networks read in one loop."""
+    from pyomo.core.expr.numeric_expr import MonomialTermExpression
+    from pyomo.core.expr.numvalue import native_numeric_types
+
+    coefs, leaves, constant = [], [], 0.0
+    for term in expr.args:
+        coef = 1.0
+        if type(term) is MonomialTermExpression and type(term.args[0]) in native_numeric_types:
+            coef, term = term.args
+        if type(term) in native_numeric_types:
+            constant += float(term)
+        elif term.is_expression_type():
+            return None
+        else:
+            coefs.append(float(coef))
+            leaves.append(term)
+    return coefs, leaves, constant
+
+
 class _Scaled:
     """A number times a translated sub-expression, not multiplied out yet: a sum of many of them
     becomes one CasADi dot product (each scalar product through CasADi's Python bindings costs
@@ -124,22 +146,14 @@ class PyomoToCasadi:
 
     def _linear(self, expr, where):
         """A LinearExpression with numeric coefficients as one dot product, or None to walk it."""
-        ne, ca = self.ne, self.ca
-        coefs, leaves, constant = [], [], 0.0
-        for term in expr.args:
-            if type(term) in self.native:
-                constant += float(term)
-            elif type(term) is ne.MonomialTermExpression and type(term.args[0]) in self.native:
-                coefs.append(float(term.args[0]))
-                leaves.append(self._leaf(term.args[1], where))
-            elif not term.is_expression_type():
-                coefs.append(1.0)
-                leaves.append(self._leaf(term, where))
-            else:
-                return None
+        terms = numeric_linear_terms(expr)
+        if terms is None:
+            return None
+        coefs, leaves, constant = terms
         if not leaves:
             return constant
-        return ca.dot(ca.DM(coefs), ca.vertcat(*leaves)) + constant
+        ca = self.ca
+        return ca.dot(ca.DM(coefs), ca.vertcat(*(self._leaf(leaf, where) for leaf in leaves))) + constant
 
     def _combine(self, node, args, where):
         ne, ca = self.ne, self.ca
