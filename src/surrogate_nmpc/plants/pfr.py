@@ -13,6 +13,7 @@ from ..errors import PlantSimulationError
 from ..interfaces.plant import PlantConfig, setpoint_schedule
 from ..physics.ops import NUMPY_OPS
 from ..physics.pfr import IsothermalPFR, NonIsothermalPFR
+from .grid import GridPhysicsPlant, SteadyStartPlant
 from .simulation import MethodOfLinesPlant
 
 
@@ -36,7 +37,7 @@ class B1Config(PlantConfig):
     weight_flow: float = Field(1.0, ge=0)
 
 
-class IsothermalPFRPlant(MethodOfLinesPlant):
+class IsothermalPFRPlant(GridPhysicsPlant, MethodOfLinesPlant):
     NAME = "b1"
     DESCRIPTION = "Benchmark 1: isothermal PFR, second-order reaction (10 nodes, inputs C_in and F)"
     Config = B1Config
@@ -53,17 +54,6 @@ class IsothermalPFRPlant(MethodOfLinesPlant):
         self.physics = IsothermalPFR(dz=c.length / c.n_nodes, k=c.k)
         self.OUTPUT_NODES = ((0, c.n_nodes - 1),)
 
-    @property
-    def n_nodes(self):
-        return self.config.n_nodes
-
-    @property
-    def grid_spacing(self):
-        return self.physics.dz
-
-    def rhs(self, x, u, ops):
-        return self.physics.rhs(x, u, ops)
-
     def state_bounds(self):
         lo, hi = self.config.c_bounds
         return np.full(self.state_shape, lo), np.full(self.state_shape, hi)
@@ -74,9 +64,6 @@ class IsothermalPFRPlant(MethodOfLinesPlant):
 
     def initial_state(self):
         return np.full(self.state_shape, self.config.c_initial)
-
-    def initial_input(self):
-        return np.array(self.config.u_initial, dtype=float)
 
     def setpoint(self, k):
         c = self.config
@@ -121,7 +108,7 @@ class B2Config(PlantConfig):
     weight_t_in: float = 1 / 20.0**2
 
 
-class NonIsothermalPFRPlant(MethodOfLinesPlant):
+class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
     NAME = "b2"
     DESCRIPTION = "Benchmark 2: non-isothermal PFR with heat exchange (butane isomerization; C and T on 10 nodes)"
     Config = B2Config
@@ -143,18 +130,6 @@ class NonIsothermalPFRPlant(MethodOfLinesPlant):
             activation_energy=c.activation_energy, gas_constant=c.gas_constant,
         )
         self.OUTPUT_NODES = ((0, c.n_nodes - 1), (1, c.n_nodes - 1))
-        self._initial_state = None
-
-    @property
-    def n_nodes(self):
-        return self.config.n_nodes
-
-    @property
-    def grid_spacing(self):
-        return self.physics.dz
-
-    def rhs(self, x, u, ops):
-        return self.physics.rhs(x, u, ops)
 
     def state_bounds(self):
         c = self.config
@@ -181,21 +156,6 @@ class NonIsothermalPFRPlant(MethodOfLinesPlant):
         if ok != 1:
             raise PlantSimulationError(f"plant b2: no steady state found for input {u.tolist()}: {msg}")
         return y.reshape(shape) * scale
-
-    def initial_state(self):
-        if self._initial_state is None:
-            x = self.steady_state(self.initial_input())
-            lo, hi = self.state_bounds()
-            if np.any(x < lo) or np.any(x > hi):
-                raise PlantSimulationError(
-                    f"plant b2: the steady state at the initial input {list(self.config.u_initial)} "
-                    "lies outside the state bounds"
-                )
-            self._initial_state = x
-        return self._initial_state.copy()
-
-    def initial_input(self):
-        return np.array(self.config.u_initial, dtype=float)
 
     def setpoint(self, k):
         c = self.config

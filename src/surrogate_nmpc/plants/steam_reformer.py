@@ -16,6 +16,7 @@ from ..interfaces.component import ComponentConfig
 from ..interfaces.plant import PlantConfig, setpoint_schedule
 from ..physics.ops import NUMPY_OPS
 from ..physics.steam_reformer import SPECIES, XU_FROMENT_KINETICS, CH4, CO, H2, EquilibriumRoute, SteamReformerPFR
+from .grid import SteadyStartPlant
 from .simulation import BackwardEulerPlant
 
 
@@ -68,7 +69,7 @@ class B3Config(PlantConfig):
     )
 
 
-class SteamReformerPlant(BackwardEulerPlant):
+class SteamReformerPlant(SteadyStartPlant, BackwardEulerPlant):
     NAME = "b3"
     DESCRIPTION = "Benchmark 3: methane steam reforming PFR, Xu–Froment kinetics (5 molar flows on 50 nodes)"
     Config = B3Config
@@ -92,19 +93,7 @@ class SteamReformerPlant(BackwardEulerPlant):
         )
         last = c.n_nodes - 1
         self.OUTPUT_NODES = ((CH4, last), (H2, last), (CO, last))
-        self._initial_state = None
         self._state_bounds = None
-
-    @property
-    def n_nodes(self):
-        return self.config.n_nodes
-
-    @property
-    def grid_spacing(self):
-        return self.physics.dz
-
-    def rhs(self, x, u, ops):
-        return self.physics.rhs(x, u, ops)
 
     def accumulation(self, x, u, ops):
         return self.physics.accumulation(x, u, ops)
@@ -158,21 +147,6 @@ class SteamReformerPlant(BackwardEulerPlant):
             self._state_bounds = (np.maximum(lo - margin, c.bounds_min_fraction * lo), hi + margin)
         lo, hi = self._state_bounds
         return lo.copy(), hi.copy()
-
-    def initial_state(self):
-        if self._initial_state is None:
-            x = self.steady_state(self.initial_input())
-            lo, hi = self.state_bounds()
-            if np.any(x < lo) or np.any(x > hi):
-                raise PlantSimulationError(
-                    f"plant b3: the steady state at the initial input {list(self.config.u_initial)} "
-                    "lies outside the state bounds"
-                )
-            self._initial_state = x
-        return self._initial_state.copy()
-
-    def initial_input(self):
-        return np.array(self.config.u_initial, dtype=float)
 
     def setpoint(self, k):
         c = self.config
