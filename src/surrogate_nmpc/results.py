@@ -60,10 +60,23 @@ class RunRecorder:
 
     def write_summary(self, summary: dict[str, Any]) -> Path:
         path = self.out_dir / SUMMARY_FILE
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(summary, indent=2, default=_json_default) + "\n", encoding="utf-8")
-        tmp.replace(path)
+        write_json(path, summary)
         return path
+
+
+def write_json(path: Path, data) -> None:
+    """Write a JSON file whole or not at all (a reader never sees half of it, a kill leaves the old one)."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def read_json(path: Path):
+    """A JSON file's contents, or None when it is missing or unreadable."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
 
 
 def read_steps(out_dir: str | Path, tolerate_truncation: bool = False) -> list[dict[str, Any]]:

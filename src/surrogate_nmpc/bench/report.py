@@ -11,14 +11,13 @@ from __future__ import annotations
 import csv
 import io
 import math
-import statistics
 from pathlib import Path
 
 import numpy as np
 
-from ..results import SUMMARY_FILE, read_steps
+from ..results import SUMMARY_FILE, StepRecord, read_json, read_steps, summarize
 from .matrix import BenchCase
-from .runner import CASES_FILE, OUTCOME_FILE, read_json
+from .runner import CASES_FILE, OUTCOME_FILE
 
 TABLE_COLUMNS = (
     ("benchmark", "benchmark"), ("approach", "solution approach"), ("model", "model"), ("variant", "variant"),
@@ -48,18 +47,15 @@ class BenchRecords:
         return [s["solve_time_s"] for s in self.steps]
 
     def row(self) -> dict:
-        times, steps, summary = self.solve_times, self.steps, self.summary
-        failed = sum(1 for s in steps if s["status"] not in ("optimal", "acceptable"))
-        paper = self.case.paper
+        summary, paper = self.summary, self.case.paper
+        stats = summarize([StepRecord(**step) for step in self.steps], (), 1.0)  # the run's own figures, from its steps
         backend = self.case.backend or ((summary.get("config") or {}).get("backend") or {}).get("name")
         return {
             "benchmark": self.case.plant, "approach": self.case.approach, "model": self.case.model,
             "variant": self.case.variant, "backend": backend or "",
-            "avg_s": statistics.fmean(times[1:]) if len(times) > 1 else math.nan,
-            "first_s": times[0] if times else math.nan,
-            "variables": summary.get("n_variables"),
-            "iterations": statistics.fmean(s["iterations"] for s in steps) if steps else math.nan,
-            "failed": failed, "steps": len(steps),
+            "avg_s": stats["solve_time_avg_s"], "first_s": stats["solve_time_first_s"],
+            "variables": summary.get("n_variables"), "iterations": stats["iterations_avg"],
+            "failed": stats["n_failed"], "steps": stats["n_steps"],
             "build_s": summary.get("build_time_s", math.nan), "peak_rss_mb": summary.get("peak_rss_mb", math.nan),
             "paper_avg_s": paper.avg_s if paper else None, "paper_first_s": paper.first_s if paper else None,
             "paper_variables": paper.variables if paper else None,

@@ -8,7 +8,6 @@ combination ended; `--resume` relies on it to skip what is finished and continue
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -21,7 +20,7 @@ from ..assembly import check_experiment
 from ..config import experiment_config
 from ..errors import ConfigError, SurrogateNMPCError
 from ..interrupts import interrupt_on_signals
-from ..results import STEPS_FILE
+from ..results import STEPS_FILE, SUMMARY_FILE, read_json, write_json
 from .matrix import BenchCase
 from .worker import CASE_FILE
 
@@ -31,19 +30,6 @@ LOG_FILE = "log.txt"
 #: states after which --resume leaves a combination alone ("time limit" too, unless the limit grew)
 FINAL_STATES = ("completed", "failed")
 POLL_S = 0.5
-
-
-def read_json(path: Path):
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (FileNotFoundError, json.JSONDecodeError):
-        return None
-
-
-def write_json(path: Path, data) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-    tmp.replace(path)
 
 
 def count_steps(case_dir: Path) -> int:
@@ -89,7 +75,7 @@ class _Running:
     def outcome(self, interrupted: bool = False) -> dict:
         self.log.close()
         code = self.process.returncode
-        summary = read_json(self.case_dir / "summary.json") or {}
+        summary = read_json(self.case_dir / SUMMARY_FILE) or {}
         ended = summary.get("completed", "")
         steps = count_steps(self.case_dir)
         if interrupted:
