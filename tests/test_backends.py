@@ -93,3 +93,20 @@ def test_backends_record_solver_version_and_options(registry, tmp_path):
         info = summary["solver"]
         assert info["ipopt_options"]["tol"] == 1e-7 and info["ipopt_options"]["max_iter"] == 3000
         assert any(k.endswith("version") for k in info), info
+
+
+@pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])
+def test_mumps_ordering_reaches_ipopt_and_gives_the_same_solution(registry, backend):
+    """A named MUMPS ordering becomes Ipopt's mumps_pivot_order; it changes the factorization, not the optimum."""
+    plans = {}
+    for ordering in ("auto", "qamd"):
+        loop = build({"plant": "b1", "backend": {"name": backend, "options": {"mumps_ordering": ordering}}, "steps": 1}, registry)
+        options = loop.problem.solver_info()["ipopt_options"]
+        assert options.get("mumps_pivot_order") == (None if ordering == "auto" else 6)
+        x0, u0 = loop.plant.initial_state(), loop.plant.initial_input()
+        result, plan = loop.problem.solve(x0, loop.plant.setpoint(60), u0, loop.problem.initial_guess(x0, u0))
+        assert result.status.success and result.iterations > 3
+        plans[ordering] = plan.u
+    np.testing.assert_allclose(plans["qamd"], plans["auto"], rtol=1e-6, atol=1e-8)
+    with pytest.raises(Exception, match="mumps_ordering"):
+        build({"plant": "b1", "backend": {"name": backend, "options": {"mumps_ordering": "fastest"}}}, registry)

@@ -10,11 +10,19 @@ from ..interfaces.backend import SolveStatus
 from ..interfaces.component import ComponentConfig
 
 
+#: MUMPS ICNTL(7) codes by name
+MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6, "auto": 7}
+
+
 class IpoptConfig(ComponentConfig):
     tol: float = Field(1e-8, gt=0, description="Ipopt `tol`")
     acceptable_tol: float = Field(1e-6, gt=0)
     max_iter: int = Field(3000, gt=0)
     linear_solver: Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso", "spral"] = "mumps"
+    mumps_ordering: Literal["auto", "amd", "amf", "scotch", "pord", "metis", "qamd"] = Field(
+        "auto", description="MUMPS fill-reducing ordering (Ipopt `mumps_pivot_order`); qamd suits the dense "
+        "per-step blocks of EFE, auto the sparse mechanistic problems"
+    )
     print_level: int = Field(0, ge=0, le=12)
     max_wall_time: float | None = Field(None, gt=0, description="s; None = no limit")
     options: dict[str, Union[int, float, str]] = Field(
@@ -31,6 +39,8 @@ class IpoptConfig(ComponentConfig):
             "print_level": self.print_level,
             "sb": "yes",
         }
+        if self.mumps_ordering != "auto":
+            opts["mumps_pivot_order"] = MUMPS_ORDERINGS[self.mumps_ordering]
         if self.max_wall_time is not None:
             opts["max_wall_time"] = self.max_wall_time
         opts.update(self.options)

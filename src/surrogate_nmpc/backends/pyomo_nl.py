@@ -24,7 +24,7 @@ from .pyomo_compile import ModelContents
 from .pyomo_model import PyomoBuilder
 
 #: options ripopt does not understand (it warns and ignores them); not passed to it
-_RIPOPT_UNKNOWN = {"acceptable_tol", "linear_solver", "sb"}
+_RIPOPT_UNKNOWN = {"acceptable_tol", "linear_solver", "mumps_pivot_order", "sb"}
 _ITERATIONS = (re.compile(r"Number of Iterations\.*:\s*(\d+)"), re.compile(r"^iterations:\s*(\d+)", re.M))
 
 

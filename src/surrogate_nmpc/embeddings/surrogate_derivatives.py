@@ -8,7 +8,11 @@ once, layer by layer, from the network's own layers (convolutions stay convoluti
   map and scaled by the activation's slope;
 - the Hessian of lambda . F from the identity for networks of affine maps and elementwise
   activations: H = sum over layers of T_l^T diag(g_l * act''(zhat_l)) T_l, with T_l the tangents of
-  the layer's pre-activations and g_l the adjoint of its output (one backward sweep).
+  the layer's pre-activations and g_l the adjoint of its output (one backward sweep);
+- through the leading convolutions a state direction moves only the nodes of its receptive field,
+  so directions far apart share one tangent (a column colouring, `Compression`): the B3 PICNN
+  pushes 53 instead of 253 directions through its conv layers, and their Hessian terms are summed
+  node by node, then scattered back to the pairs of directions.
 This is many times cheaper than `vmap(jacrev)` / `vmap(hessian)` of the step, whose batched
 reverse passes through a Conv1d fall back to slow loops. `dense_*` differentiate the whole
 horizon at once with `torch.func` (the reference study's way) and are the reference the
@@ -78,6 +82,85 @@ def _softplus_derivatives(z):
 ACTIVATION_DERIVATIVES = {"tanh": _tanh_derivatives, "sigmoid": _sigmoid_derivatives, "softplus": _softplus_derivatives}
 
 
+def _greedy_colouring(conflicts: np.ndarray) -> np.ndarray:
+    """The smallest colour for each column in turn that none of its conflicting columns has."""
+    colours = np.full(len(conflicts), -1)
+    for d in range(len(conflicts)):
+        taken = set(colours[conflicts[d] & (colours >= 0)].tolist())
+        colours[d] = next(c for c in range(len(conflicts)) if c not in taken)
+    return colours
+
+
+class Compression:
+    """Which input directions share a tangent through the leading layers, and how to undo it.
+
+    `patterns[l]` (n_z, rows of layer l) says which pre-activations of layer l a direction can move.
+    Two directions share a colour only if they move no common pre-activation in any compressed
+    layer, so every entry of a compressed tangent belongs to one direction. Compression stops at
+    the first layer where it would keep more than half of the directions (a dense layer keeps all)."""
+
+    def __init__(self, patterns: list[np.ndarray]):
+        n_z = len(patterns[0])
+        self.colours, self.n_layers = np.arange(n_z), 0
+        conflicts = np.zeros((n_z, n_z), dtype=bool)
+        for pattern in patterns:
+            p = pattern.astype(float)
+            conflicts |= (p @ p.T) > 0
+            colours = _greedy_colouring(conflicts)
+            if colours.max() + 1 > n_z // 2:
+                break
+            self.colours, self.n_layers = colours, self.n_layers + 1
+        self.n_colours = int(self.colours.max()) + 1
+        self.seed = torch.zeros((n_z, self.n_colours), dtype=torch.float64)
+        self.seed[np.arange(n_z), self.colours] = 1.0
+        self.blocks = [self._blocks(pattern) for pattern in patterns[: self.n_layers]]
+        self.hessian_pairs = [self._pairs(sets) for _, sets in self.blocks]
+        if self.n_layers:
+            self.mask = torch.as_tensor(patterns[self.n_layers - 1], dtype=torch.float64)
+
+    @staticmethod
+    def _blocks(pattern):
+        """The rows of one layer grouped by the set of directions that move them (for a conv layer:
+        the channels of one node), padded to one size with an extra zero row; and those sets."""
+        n_rows = pattern.shape[1]
+        sets, group = np.unique(pattern.T, axis=0, return_inverse=True)
+        members = [np.flatnonzero(group.ravel() == b) for b in range(len(sets))]
+        rows = np.full((len(sets), max(len(m) for m in members)), n_rows)
+        for b, m in enumerate(members):
+            rows[b, : len(m)] = m
+        return torch.as_tensor(rows), sets
+
+    def _pairs(self, sets):
+        """Where each block's (colour, colour) product goes in the (direction, direction) Hessian."""
+        n_z, nc, src, dst = sets.shape[1], self.n_colours, [], []
+        for b, directions in enumerate(sets):
+            d = np.flatnonzero(directions)
+            c = self.colours[d]
+            src.append(((b * nc + c[:, None]) * nc + c[None, :]).ravel())
+            dst.append((d[:, None] * n_z + d[None, :]).ravel())
+        return torch.as_tensor(np.concatenate(src)), torch.as_tensor(np.concatenate(dst))
+
+    def _by_block(self, layer, values):
+        """values (P, n, rows) -> (P, blocks, n, block size), the padding row zero."""
+        rows = self.blocks[layer][0]
+        padded = torch.cat([values, values.new_zeros(*values.shape[:2], 1)], dim=2)
+        return padded[:, :, rows].transpose(1, 2)
+
+    def expand(self, tangents, P):
+        """The last compressed layer's output tangents, (P n_colours, ...) -> (P n_z, ...)."""
+        t = tangents.reshape(P, self.n_colours, -1)[:, self.colours] * self.mask
+        return t.reshape(P * len(self.colours), *tangents.shape[1:])
+
+    def add_hessian_term(self, layer, t_hat, weights, hess):
+        """hess (P, n_z, n_z) += T^T diag(weights) T, from compressed tangents t_hat (P, n_colours, rows)."""
+        P = len(weights)
+        t = self._by_block(layer, t_hat)
+        w = self._by_block(layer, weights[:, None, :])
+        products = (t * w) @ t.transpose(2, 3)  # (P, blocks, n_colours, n_colours)
+        src, dst = self.hessian_pairs[layer]
+        hess.view(P, -1).index_add_(1, dst, products.reshape(P, -1)[:, src])
+
+
 class StepDerivatives:
     """F(x (B, fields, nodes), u (B, inputs)) -> x_next for a `NetworkDescription`, with its exact
     per-step Jacobians and Hessians computed layer by layer in float64."""
@@ -99,6 +182,9 @@ class StepDerivatives:
                        for layer in description.layers]
         self.activations = {name: TORCH_ACTIVATIONS[name] for _, _, _, name in self.layers if name}
         self.input_tangents = self._input_tangents()
+        self.compression = Compression(self._patterns())
+        seed = self.compression.seed.T @ self.input_tangents.reshape(self.n_z, -1)
+        self.seed_tangents = seed.reshape(-1, *self.input_tangents.shape[1:])
         self._cache = (None, None)
 
     def _input(self, x, u):
@@ -119,6 +205,15 @@ class StepDerivatives:
         if self.description.layout == "flat":
             return torch.cat([xs.flatten(1), us], dim=1)
         return torch.cat([xs, us[:, :, None].expand(-1, -1, self.state_shape[1])], dim=1)
+
+    def _patterns(self):
+        """Which pre-activations of each layer every input direction can move: the tangents'
+        structure, propagated with the weights' magnitudes so that no terms cancel."""
+        pattern, patterns = (self.input_tangents != 0).double(), []
+        for kind, weight, _, _ in self.layers:
+            pattern = (self._linear(kind, weight.abs(), pattern) > 0).double()
+            patterns.append(pattern.reshape(self.n_z, -1).numpy().astype(bool))
+        return patterns
 
     @staticmethod
     def _linear(kind, weight, r):
@@ -142,14 +237,17 @@ class StepDerivatives:
         key = z.numpy().tobytes()
         if self._cache[0] == key:
             return self._cache[1]
-        P = len(z)
+        P, compression = len(z), self.compression
         x, u = z[:, : self.n_x].reshape(P, *self.state_shape), z[:, self.n_x :]
         r = self._input(x, u)
-        tangents = self.input_tangents.expand(P, *self.input_tangents.shape).reshape(P * self.n_z, *self.input_tangents.shape[1:])
+        n_dirs = compression.n_colours
+        tangents = self.seed_tangents.expand(P, *self.seed_tangents.shape).reshape(P * n_dirs, *self.seed_tangents.shape[1:])
         record = []
-        for kind, weight, bias, activation in self.layers:
+        for i, (kind, weight, bias, activation) in enumerate(self.layers):
             shape = r.shape[1:]
             zhat = self._linear(kind, weight, r) + (bias[:, None] if kind == "conv1d" else bias)
+            if i == compression.n_layers and n_dirs != self.n_z:
+                tangents, n_dirs = compression.expand(tangents, P), self.n_z
             t_hat = self._linear(kind, weight, tangents)
             record.append((zhat, shape, t_hat))
             if activation is None:
@@ -157,7 +255,9 @@ class StepDerivatives:
             else:
                 slope = ACTIVATION_DERIVATIVES[activation](zhat)[0]
                 r = self.activations[activation](zhat)
-                tangents = t_hat * slope.repeat_interleave(self.n_z, dim=0)
+                tangents = (t_hat.reshape(P, n_dirs, -1) * slope.reshape(P, 1, -1)).reshape(t_hat.shape)
+        if n_dirs != self.n_z:
+            tangents = compression.expand(tangents, P)
         result = (r, tangents, record)
         self._cache = (key, result)
         return result
@@ -186,11 +286,17 @@ class StepDerivatives:
         _, _, record = self._forward(z)
         g = (_as_tensor(multipliers).reshape(P, -1) * self.out_scale).reshape(P, *record[-1][0].shape[1:])
         hess = torch.zeros((P, self.n_z, self.n_z), dtype=torch.float64)
-        for (kind, weight, _, activation), (zhat, shape, t_hat) in zip(reversed(self.layers), reversed(record)):
+        compression = self.compression
+        for i in reversed(range(len(self.layers))):
+            (kind, weight, _, activation), (zhat, shape, t_hat) = self.layers[i], record[i]
             if activation is not None:
                 slope, curvature = ACTIVATION_DERIVATIVES[activation](zhat)
-                t = t_hat.reshape(P, self.n_z, -1)
-                hess += (t * (g * curvature).reshape(P, 1, -1)) @ t.transpose(1, 2)
+                weights = (g * curvature).reshape(P, -1)
+                if i < compression.n_layers:
+                    compression.add_hessian_term(i, t_hat.reshape(P, compression.n_colours, -1), weights, hess)
+                else:
+                    t = t_hat.reshape(P, self.n_z, -1)
+                    hess += (t * weights[:, None, :]) @ t.transpose(1, 2)
                 g = g * slope
             g = self._linear_transpose(kind, weight, g, shape)
         return hess.numpy()
