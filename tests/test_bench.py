@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -136,6 +137,16 @@ def test_failing_and_time_limited_combinations_are_recorded_and_the_others_compl
     assert outcomes["fine"]["state"] == "completed" and outcomes["fine"]["steps"] == 4
     rows = {r.case.id: r.row() for r in load_records(tmp_path / "out")}
     assert rows["slow"]["steps"] == outcomes["slow"]["steps"] and rows["fine"]["state"] == "completed"
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="resident memory is read from /proc")
+def test_a_combination_past_the_memory_limit_is_stopped_and_recorded(tmp_path, registry):
+    matrix = matrix_from_dict({"name": "memory", "case": [{"id": "big", "plant": "b1", "backend": "casadi-ipopt"}]}, "test")
+    cases = [c.model_copy(update={"experiment": {**c.experiment, "steps": 100_000}}) for c in expand(matrix, registry)]
+    outcome = run_bench(cases, tmp_path / "out", registry, memory_limit_mb=60, progress=False)["big"]
+    assert outcome["state"] == "memory limit" and "limit 60 MB" in outcome["message"]
+    assert outcome["steps"] < 100_000
+    assert json.loads((tmp_path / "out" / "big" / "bench.json").read_text())["state"] == "memory limit"
 
 
 def test_resume_reruns_nothing_finished_and_completes_the_interrupted_combination(tmp_path):

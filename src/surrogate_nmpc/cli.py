@@ -153,7 +153,7 @@ def _bench(args) -> int:
               f"{' (resuming)' if args.resume else ''}", file=sys.stderr)
     try:
         outcomes = run_bench(cases, out_dir, registry, resume=args.resume, jobs=args.jobs,
-                             time_limit_s=args.time_limit, progress=not args.quiet)
+                             time_limit_s=args.time_limit, memory_limit_mb=args.memory_limit, progress=not args.quiet)
     except KeyboardInterrupt:
         write_report(out_dir, figures=False)
         print(f"interrupted: records so far are kept in {out_dir}/; continue with --resume", file=sys.stderr)
@@ -218,13 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_run)
 
     bp = sub.add_parser("bench", help="run a benchmark matrix, each combination in its own process, and report it")
-    bp.add_argument("matrix", help="built-in benchmark (b1, b2) or a TOML matrix file (see docs/benchmarks.md)")
+    bp.add_argument("matrix", help="built-in benchmark (b1, b2, b3) or a TOML matrix file (see docs/benchmarks.md)")
     bp.add_argument("--steps", type=int, help="closed-loop steps per combination (default: the benchmark's)")
     bp.add_argument("--only", action="append", metavar="PATTERN", help="run only combinations whose id matches (shell pattern; repeatable)")
     bp.add_argument("--skip", action="append", metavar="PATTERN", help="leave out combinations whose id matches (repeatable)")
     bp.add_argument("--out", help="output folder (default: bench/<matrix name>)")
     bp.add_argument("--resume", action="store_true", help="skip finished combinations, continue interrupted ones")
     bp.add_argument("--time-limit", type=float, metavar="SECONDS", help="per combination, build included; the steps done are kept")
+    bp.add_argument("--memory-limit", type=float, metavar="MB",
+                    help="stop a combination whose resident memory passes this (default: 85%% of the machine's)")
     bp.add_argument("--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)")
     bp.add_argument("--no-figures", action="store_true", help="tables only")
     bp.add_argument("--quiet", action="store_true", help="no progress or table output")

@@ -2,7 +2,9 @@
 
 A crash, hang or memory blow-up of one combination cannot take the others down: each runs in
 `python -m surrogate_nmpc.bench.worker`, which writes the usual run records (`steps.jsonl`,
-`summary.json`) into the combination's folder. The runner adds `bench.json` there, saying how the
+`summary.json`) into the combination's folder, and is stopped when it overruns its time limit or
+its resident memory passes the memory limit (by default 85 % of the machine's, before the
+operating system starts killing processes at random). The runner adds `bench.json` there, saying how the
 combination ended; `--resume` relies on it to skip what is finished and continue the rest.
 """
 
@@ -28,8 +30,28 @@ OUTCOME_FILE = "bench.json"
 CASES_FILE = "cases.json"
 LOG_FILE = "log.txt"
 #: states after which --resume leaves a combination alone ("time limit" too, unless the limit grew)
-FINAL_STATES = ("completed", "failed")
+FINAL_STATES = ("completed", "failed", "memory limit")
 POLL_S = 0.5
+
+
+def default_memory_limit_mb() -> float | None:
+    """85 % of physical memory, or None where the platform does not say."""
+    try:
+        return 0.85 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def resident_mb(pid: int) -> float | None:
+    """A process's resident memory from /proc (None where there is no /proc, or it has ended)."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        return None
+    return None
 
 
 def count_steps(case_dir: Path) -> int:
@@ -49,14 +71,16 @@ def _log_tail(case_dir: Path, lines: int = 3) -> str:
 
 
 class _Running:
-    def __init__(self, case: BenchCase, case_dir: Path, n_steps: int, time_limit_s: float | None):
+    def __init__(self, case: BenchCase, case_dir: Path, n_steps: int, time_limit_s: float | None, memory_limit_mb: float | None):
         self.case, self.case_dir, self.n_steps, self.time_limit_s = case, case_dir, n_steps, time_limit_s
+        self.memory_limit_mb = memory_limit_mb
         write_json(case_dir / CASE_FILE, {**case.model_dump(mode="json"), "time_limit_s": time_limit_s, "n_steps": n_steps})
         self.log = (case_dir / LOG_FILE).open("a", encoding="utf-8")
         self.started = time.monotonic()
         self.started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
         self.steps_before = count_steps(case_dir)
         self.killed_for_time = False
+        self.killed_at_mb: float | None = None
         self.process = subprocess.Popen(
             [sys.executable, "-m", "surrogate_nmpc.bench.worker", str(case_dir)],
             stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
@@ -80,6 +104,8 @@ class _Running:
         steps = count_steps(self.case_dir)
         if interrupted:
             state, message = "interrupted", "the bench was interrupted"
+        elif self.killed_at_mb is not None:
+            state, message = "memory limit", f"stopped at {self.killed_at_mb:.0f} MB resident (limit {self.memory_limit_mb:.0f} MB)"
         elif self.killed_for_time:
             state, message = "time limit", f"stopped after {self.time_limit_s:g} s (a solve overran the limit)"
         elif code == 0 and ended == "time limit":
@@ -94,6 +120,7 @@ class _Running:
         return {
             "id": self.case.id, "state": state, "message": message, "exit_code": code, "steps": steps,
             "n_steps": self.n_steps, "steps_this_run": steps - self.steps_before, "time_limit_s": self.time_limit_s,
+            "memory_limit_mb": self.memory_limit_mb,
             "wall_s": round(time.monotonic() - self.started, 3), "started": self.started_at,
         }
 
@@ -125,10 +152,13 @@ def run_bench(
     jobs: int = 1,
     time_limit_s: float | None = None,
     kill_grace_s: float = 60.0,
+    memory_limit_mb: float | None = None,
     progress: bool = True,
 ) -> dict[str, dict]:
-    """Run `cases` into `out_dir` (one sub-folder each); returns each case's outcome by id."""
+    """Run `cases` into `out_dir` (one sub-folder each); returns each case's outcome by id.
+    `memory_limit_mb` (default `default_memory_limit_mb()`) applies to each combination's process."""
     out_dir = Path(out_dir)
+    memory_limit_mb = memory_limit_mb or default_memory_limit_mb()
     if jobs < 1:
         raise ConfigError(f"--jobs must be at least 1 (got {jobs})")
     if out_dir.exists() and any(out_dir.iterdir()) and not resume:
@@ -177,7 +207,7 @@ def run_bench(
             while pending or running:
                 while pending and len(running) < jobs:
                     case, n_steps, limit = pending.pop(0)
-                    running.append(_Running(case, out_dir / case.id, n_steps, limit))
+                    running.append(_Running(case, out_dir / case.id, n_steps, limit, memory_limit_mb))
                 time.sleep(POLL_S)
                 for run in list(running):
                     if run.process.poll() is not None:
@@ -185,6 +215,10 @@ def run_bench(
                     elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
                         run.killed_for_time = True
                         run.stop(grace_s=10.0)
+                        finish(run)
+                    elif memory_limit_mb and (resident_mb(run.process.pid) or 0) > memory_limit_mb:
+                        run.killed_at_mb = resident_mb(run.process.pid)
+                        run.stop(grace_s=0.0)
                         finish(run)
                 if bar is not None:
                     status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in running)
