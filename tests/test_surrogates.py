@@ -10,6 +10,7 @@ import pytest
 from conftest import needs
 from surrogate_nmpc.errors import ConfigError, ModelFileError
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
+from surrogate_nmpc.plants.steam_reformer import SteamReformerPlant
 
 pytestmark = needs("torch", "safetensors")
 
@@ -29,7 +30,7 @@ def _one_thread():
 
 
 def plant_named(name):
-    return {"b1": IsothermalPFRPlant, "b2": NonIsothermalPFRPlant}[name]()
+    return {"b1": IsothermalPFRPlant, "b2": NonIsothermalPFRPlant, "b3": SteamReformerPlant}[name]()
 
 
 def samples(plant, n, seed=0):
@@ -357,6 +358,18 @@ def test_shipped_models_meet_the_accuracy_bars(plant_name, kind, bar):
     report = validate(plant, surrogate.network, ValidationConfig(samples=500, rollouts=20, seed=7))
     assert set(report["rollout_rms"]) == set(plant.FIELDS)
     assert all(value <= bar for value in report["rollout_rms"].values()), report["rollout_rms"]
+
+
+def test_shipped_benchmark_3_model_is_as_accurate_as_its_documented_validation():
+    """A short validation (200 one-step samples, 4 rollouts; the documented one takes over 13 minutes):
+    one-step RMS 0.017-0.025 there, so 0.03 catches a wrong or damaged model; rollouts of so few
+    draws scatter, hence the looser rollout bound."""
+    from surrogate_nmpc.surrogates.validation import ValidationConfig, validate
+
+    plant = plant_named("b3")
+    report = validate(plant, bound("picnn", plant).network, ValidationConfig(samples=200, rollouts=4, seed=12345))
+    assert all(value <= 0.03 for value in report["one_step_rms"].values()), report["one_step_rms"]
+    assert all(value <= 0.08 for value in report["rollout_rms"].values()), report["rollout_rms"]
 
 
 # ---- command line ------------------------------------------------------------------------------
