@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch.func import hessian, jacrev
+from torch.func import grad, jacrev, jvp, vmap
 
 
 def _as_tensor(a):
@@ -302,10 +302,23 @@ class StepDerivatives:
         return hess.numpy()
 
     # ---- the paper's way: derivatives of the whole horizon's residual vector --------------
+    #: directions per vectorized pass: bounds the reference's memory (Benchmark 3 at P = 30 would
+    #: otherwise hold some 19 GB of intermediate values at once) without changing what it computes
+    DENSE_CHUNK = 512
+
     def dense_jacobian(self, residual, y) -> np.ndarray:
         """jacrev of residual(y) over the full variable vector y."""
-        return jacrev(residual)(_as_tensor(y)).numpy()
+        return jacrev(residual, chunk_size=self.DENSE_CHUNK)(_as_tensor(y)).numpy()
 
     def dense_hessian(self, residual, y, multipliers) -> np.ndarray:
-        lam = _as_tensor(multipliers)
-        return hessian(lambda v: torch.dot(lam, residual(v)))(_as_tensor(y)).numpy()
+        """The Hessian of lambda . residual over all of y, a chunk of rows at a time (forward over reverse)."""
+        lam, y = _as_tensor(multipliers), _as_tensor(y)
+        gradient = grad(lambda v: torch.dot(lam, residual(v)))
+        rows = vmap(lambda direction: jvp(gradient, (y,), (direction,))[1])
+        n, chunks = len(y), []
+        for start in range(0, n, self.DENSE_CHUNK):
+            index = torch.arange(start, min(start + self.DENSE_CHUNK, n))
+            directions = torch.zeros((len(index), n), dtype=torch.float64)
+            directions[torch.arange(len(index)), index] = 1.0
+            chunks.append(rows(directions))
+        return torch.cat(chunks).numpy()
