@@ -197,6 +197,27 @@ def test_training_resumed_from_a_checkpoint_ends_as_an_uninterrupted_run(tmp_pat
         train(plant, architecture, TrainingConfig(epochs=8, **config), checkpoint=tmp_path / "none.pt", resume=True)
 
 
+def test_a_warm_restart_starts_from_the_model_weights_with_a_new_schedule(tmp_path):
+    from surrogate_nmpc.surrogates.architecture import FNNArchitecture
+    from surrogate_nmpc.surrogates.model_file import read_model
+    from surrogate_nmpc.surrogates.training import TrainingConfig, save_training, train
+
+    plant = IsothermalPFRPlant()
+    architecture = FNNArchitecture(hidden_layers=2, width=8)
+    config = dict(samples=600, batch_size=50)
+    first = train(plant, architecture, TrainingConfig(epochs=4, **config))
+    save_training(first, "pinn", plant, TrainingConfig(epochs=4, **config), tmp_path)
+    initial = read_model(tmp_path / "b1-pinn.json")
+    warm = train(plant, architecture, TrainingConfig(epochs=2, lr=1e-3, **config), initial=initial)
+    # epoch 0 evaluates the loaded weights on the same samples: the first run's best test loss, not a random network's
+    assert warm.history[0]["test_loss"] == pytest.approx(first.best["test_loss"], rel=1e-10)
+    assert warm.history[1]["lr"] == 1e-3  # a schedule of its own
+    cold = train(plant, architecture, TrainingConfig(epochs=1, **config))
+    assert cold.history[0]["test_loss"] > 2 * warm.history[0]["test_loss"]
+    with pytest.raises(ConfigError, match="architecture"):
+        train(plant, FNNArchitecture(hidden_layers=3, width=8), TrainingConfig(epochs=1, **config), initial=initial)
+
+
 def test_ctrl_c_keeps_the_best_model_so_far(tmp_path, monkeypatch):
     from surrogate_nmpc.surrogates import physics_loss
     from surrogate_nmpc.surrogates.model_file import read_model

@@ -42,6 +42,8 @@ def add_subcommands(sub) -> None:
     tp.add_argument("--activation", choices=("tanh", "sigmoid", "softplus"), help="default tanh")
     tp.add_argument("--out", help="output folder (default runs/train-<plant>-<surrogate>)")
     tp.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint (same options; --epochs may grow)")
+    tp.add_argument("--init-from", metavar="MODEL",
+                    help="start from this model's weights (same architecture and plant) with a new schedule: a warm restart")
     tp.add_argument("--checkpoint-every", type=int, default=10, metavar="EPOCHS",
                     help="write <out>/checkpoint.pt this often, and when stopped (default 10)")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -109,13 +111,20 @@ def _train(args) -> int:
         torch.set_num_threads(args.threads)
     out = Path(args.out) if args.out else Path("runs") / f"train-{plant.NAME}-{cls.NAME}"
     flags = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
+    initial = None
+    if args.init_from:
+        from .model_file import read_model
+
+        initial = read_model(args.init_from)
+        initial.check_matches(cls.NAME, plant)
+        flags["init_from"] = args.init_from
     command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
                         *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_FILE
     with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written
         run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
-                    checkpoint_every=args.checkpoint_every)
+                    checkpoint_every=args.checkpoint_every, initial=initial)
     paths = save_training(run, cls.NAME, plant, config, out, command=command)
     best = run.best
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))

@@ -4,8 +4,10 @@ The best model (lowest test loss) is what is kept: at the end, after a non-finit
 the user presses Ctrl-C, so an interrupted run still leaves a usable model file and its curves.
 With a checkpoint file, the whole training state (weights, Adam moments, learning-rate schedule,
 random generator, best model, history) is saved every few epochs and at an interruption, and
-`resume` continues from it as if the run had not stopped. Runs are reproducible for a given seed,
-device and thread count.
+`resume` continues from it as if the run had not stopped. `initial` starts a new run (fresh Adam
+state and learning-rate schedule) from a trained model's weights instead of a random draw: a warm
+restart, for when a finished run's schedule has decayed too far. Runs are reproducible for a given
+seed, device and thread count.
 """
 
 from __future__ import annotations
@@ -81,9 +83,10 @@ def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) ->
 
 
 def train(plant, architecture, config: TrainingConfig, progress: bool = False, checkpoint: str | Path | None = None,
-          resume: bool = False, checkpoint_every: int = 10) -> TrainingRun:
-    """Train from scratch, or with `resume` from `checkpoint` (which is written every
-    `checkpoint_every` epochs and when the run stops, if given)."""
+          resume: bool = False, checkpoint_every: int = 10, initial=None) -> TrainingRun:
+    """Train from scratch (or from the weights of `initial`, a `ModelFile` of the same architecture
+    and plant), or with `resume` from `checkpoint` (which is written every `checkpoint_every` epochs
+    and when the run stops, if given)."""
     import torch
     from tqdm import tqdm
 
@@ -106,6 +109,13 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
     x_test, u_test = x[n_train:].to(device), u[n_train:].to(device)
     scaling = Scaling.from_plant(plant)
     network = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling, dtype=dtype).to(device)
+    if initial is not None:
+        if resume:
+            raise ConfigError("a run either resumes its checkpoint or starts from a model's weights, not both")
+        if initial.architecture != architecture:
+            raise ConfigError(f"cannot start from {initial.path}: its architecture is {initial.architecture.model_dump()}, "
+                              f"this run's is {architecture.model_dump()}")
+        network.load_state_dict({k: torch.from_numpy(v.copy()).to(device, dtype) for k, v in initial.tensors.items()})
     loss_fn = PhysicsLoss(plant, dtype, device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
     schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_step, gamma=config.lr_decay)
