@@ -216,8 +216,8 @@ def run_bench(
                         run.killed_for_time = True
                         run.stop(grace_s=10.0)
                         finish(run)
-                    elif memory_limit_mb and (resident_mb(run.process.pid) or 0) > memory_limit_mb:
-                        run.killed_at_mb = resident_mb(run.process.pid)
+                    elif memory_limit_mb and (resident := resident_mb(run.process.pid) or 0) > memory_limit_mb:
+                        run.killed_at_mb = resident
                         run.stop(grace_s=0.0)
                         finish(run)
                 if bar is not None:
