@@ -121,6 +121,40 @@ def test_batched_newton_step_is_the_mechanistic_step(plant_cls):
     np.testing.assert_allclose(mechanistic_step(plant, x, u).numpy(), expected, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("plant_cls", [*PLANTS, SteamReformerPlant])
+def test_coloured_newton_jacobian_is_the_dense_jacobian(plant_cls):
+    import torch
+
+    from surrogate_nmpc.surrogates.physics_loss import PhysicsLoss
+    from surrogate_nmpc.surrogates.validation import ColouredJacobian
+
+    plant = plant_cls()
+    x, u = samples(plant, 3, seed=5)
+    x_next = x.flip(0)
+    n = plant.n_states
+    normalized = PhysicsLoss(plant).normalized_residual
+    residual = lambda xn, xk, uk: normalized(xn, xk, uk).reshape(n)
+    jacobian = ColouredJacobian(residual, x[0], u[0])
+    dense = torch.stack([torch.func.jacrev(residual)(a, b, c).reshape(n, n) for a, b, c in zip(x_next, x, u)])
+    assert int(jacobian.colours.max()) + 1 <= n // 5  # a banded pattern: far fewer tangents than columns
+    torch.testing.assert_close(jacobian(x_next, x, u), dense, rtol=1e-12, atol=1e-12)
+
+
+def test_reachable_states_are_reactor_profiles_inside_the_bounds():
+    import torch
+
+    from surrogate_nmpc.surrogates.physics_loss import uniform_samples
+    from surrogate_nmpc.surrogates.validation import reachable_states
+
+    plant = NonIsothermalPFRPlant()
+    lo, hi = (torch.tensor(b) for b in plant.state_bounds())
+    x = reachable_states(plant, 300, torch.Generator().manual_seed(1), steps=40)
+    assert x.shape == (300, *plant.state_shape) and bool(((x >= lo) & (x <= hi)).all())
+    roughness = lambda s: ((s.diff(dim=-1) / (hi - lo)[:, 1:]).square().mean()).item()  # neighbouring nodes' differences
+    assert roughness(x) < 0.05 * roughness(uniform_samples(plant, 300, torch.Generator().manual_seed(1))[0])
+    assert not torch.allclose(x[:40], x[40:80])  # the trajectories differ
+
+
 def test_level_mix_samples_stay_in_the_box_and_reach_flat_profiles():
     import torch
 

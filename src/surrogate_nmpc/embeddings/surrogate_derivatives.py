@@ -82,7 +82,7 @@ def _softplus_derivatives(z):
 ACTIVATION_DERIVATIVES = {"tanh": _tanh_derivatives, "sigmoid": _sigmoid_derivatives, "softplus": _softplus_derivatives}
 
 
-def _greedy_colouring(conflicts: np.ndarray) -> np.ndarray:
+def greedy_colouring(conflicts: np.ndarray) -> np.ndarray:
     """The smallest colour for each column in turn that none of its conflicting columns has."""
     colours = np.full(len(conflicts), -1)
     for d in range(len(conflicts)):
@@ -106,7 +106,7 @@ class Compression:
         for pattern in patterns:
             p = pattern.astype(float)
             conflicts |= (p @ p.T) > 0
-            colours = _greedy_colouring(conflicts)
+            colours = greedy_colouring(conflicts)
             if colours.max() + 1 > n_z // 2:
                 break
             self.colours, self.n_layers = colours, self.n_layers + 1

@@ -14,7 +14,7 @@ EXIT_INTERRUPTED = 130
 
 #: hyperparameter flags -> architecture fields (each surrogate accepts those its ARCHITECTURE has)
 ARCHITECTURE_FLAGS = ("hidden_layers", "width", "conv_layers", "channels", "kernel_size", "activation")
-TRAINING_FLAGS = ("samples", "sampling", "test_fraction", "epochs", "batch_size", "lr", "lr_decay", "lr_step", "seed", "device", "dtype")
+TRAINING_FLAGS = ("samples", "sampling", "trajectory_fraction", "test_fraction", "epochs", "batch_size", "lr", "lr_decay", "lr_step", "seed", "device", "dtype")
 
 
 def add_subcommands(sub) -> None:
@@ -24,6 +24,9 @@ def add_subcommands(sub) -> None:
     tp.add_argument("--samples", type=int, help="samples of the state and input boxes (default 100000)")
     tp.add_argument("--sampling", choices=("uniform", "level-mix"),
                     help="uniform over the boxes (default, as the paper) or mixed with flat profiles")
+    tp.add_argument("--trajectory-fraction", type=float,
+                    help="share of the samples whose states the mechanistic model reaches from the initial state "
+                         "under random inputs (default 0)")
     tp.add_argument("--test-fraction", type=float, help="held-out share of the samples (default 0.1)")
     tp.add_argument("--epochs", type=int, help="default 1000")
     tp.add_argument("--batch-size", type=int, help="default 1000")

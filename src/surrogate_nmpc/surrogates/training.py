@@ -31,6 +31,10 @@ class TrainingConfig(BaseModel):
     sampling: Literal["uniform", "level-mix"] = Field(
         "uniform", description="uniform over the boxes (the paper's), or mixed with flat profiles (physics_loss.level_mix_samples)"
     )
+    trajectory_fraction: float = Field(
+        0.0, ge=0, le=1, description="share of the samples whose states are instead reached by the mechanistic model "
+        "from the initial state under random inputs (validation.reachable_states); their inputs stay uniform"
+    )
     test_fraction: float = Field(0.1, gt=0, lt=1, description="held out, never trained on; picks the best epoch")
     epochs: int = Field(1000, ge=1)
     batch_size: int = Field(1000, ge=1)
@@ -74,7 +78,8 @@ def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) ->
         raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
     state = torch.load(path, map_location="cpu", weights_only=False)
     mine = {"plant": plant.NAME, "architecture": architecture.model_dump(), **config.model_dump(exclude={"epochs"})}
-    theirs = {"plant": state["plant"], "architecture": state["architecture"], **{k: v for k, v in state["config"].items() if k != "epochs"}}
+    saved = {**TrainingConfig().model_dump(), **state["config"]}  # settings added since the checkpoint take their defaults
+    theirs = {"plant": state["plant"], "architecture": state["architecture"], **{k: v for k, v in saved.items() if k != "epochs"}}
     differing = sorted(k for k in mine if mine[k] != theirs.get(k))
     if differing:
         raise ConfigError(f"cannot resume from {path}: it was trained with other settings ({', '.join(differing)}); "
@@ -93,6 +98,7 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
     from .description import Scaling
     from .network import SurrogateNetwork
     from .physics_loss import SAMPLERS, PhysicsLoss
+    from .validation import reachable_states
 
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"device {config.device!r}: this torch build has no CUDA device available")
@@ -105,6 +111,10 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
     torch.manual_seed(config.seed)  # weight initialisation
     generator = torch.Generator().manual_seed(config.seed)  # samples and mini-batch order
     x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype)
+    n_reached = round(config.samples * config.trajectory_fraction)
+    if n_reached:
+        x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
+            plant, n_reached, generator, progress=progress).to(dtype)
     x_train, u_train = x[:n_train].to(device), u[:n_train].to(device)
     x_test, u_test = x[n_train:].to(device), u[n_train:].to(device)
     scaling = Scaling.from_plant(plant)

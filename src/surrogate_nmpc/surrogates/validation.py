@@ -52,15 +52,50 @@ def _newton_step(plant, x, u, tol, max_iter):
 
     normalized = PhysicsLoss(plant, x.dtype, x.device).normalized_residual
     n = plant.n_states
-    jacobian = torch.func.vmap(torch.func.jacrev(lambda xn, xk, uk: normalized(xn, xk, uk).reshape(n)))
+    jacobian = ColouredJacobian(lambda xn, xk, uk: normalized(xn, xk, uk).reshape(n), x[0], u[0])
     x_next = x.clone()
     for _ in range(max_iter):
         residual = normalized(x_next, x, u).reshape(-1, n)
         if residual.abs().max() < tol:
             return x_next
-        step = torch.linalg.solve(jacobian(x_next, x, u).reshape(-1, n, n), residual)
+        step = torch.linalg.solve(jacobian(x_next, x, u), residual)
         x_next = x_next - step.reshape(x.shape)
     raise PlantSimulationError(f"plant {plant.NAME}: batched backward-Euler Newton did not converge in {max_iter} iterations")
+
+
+class ColouredJacobian:
+    """Batched Jacobians of r(x_next, x, u) in x_next from one forward tangent per column colour.
+
+    A discretized PDE couples each node to a few neighbours only, so columns that share no row can
+    be seeded together (Benchmark 3: 10 tangents instead of 250). The sparsity comes from one dense
+    Jacobian at a perturbed sample point; the Newton loop checks its residual, so a pattern that
+    missed an entry could only slow convergence, never change the step it converges to."""
+
+    def __init__(self, residual, x, u):
+        import torch
+
+        from ..embeddings.surrogate_derivatives import greedy_colouring
+
+        self.residual = residual
+        probe = x * (1 + 0.1 * torch.rand(x.shape, generator=torch.Generator().manual_seed(0), dtype=x.dtype))
+        self.pattern = torch.func.jacrev(residual)(probe, x, u).reshape(x.numel(), x.numel()) != 0
+        p = self.pattern.to(torch.float64)
+        self.colours = torch.as_tensor(greedy_colouring(((p.T @ p) > 0).cpu().numpy()), device=x.device)
+        n_colours = int(self.colours.max()) + 1
+        self.seed = torch.zeros((len(self.colours), n_colours), dtype=x.dtype, device=x.device)
+        self.seed[torch.arange(len(self.colours)), self.colours] = 1.0
+
+    def __call__(self, x_next, x, u):
+        import torch
+
+        shape = x_next.shape[1:]
+
+        def compressed(xn, xk, uk):  # (n, n_colours): column c sums the columns of colour c
+            tangents = self.seed.T.reshape(-1, *shape)
+            return torch.func.vmap(lambda t: torch.func.jvp(lambda y: self.residual(y, xk, uk), (xn,), (t,))[1])(tangents).T
+
+        packed = torch.func.vmap(compressed)(x_next, x, u)
+        return torch.where(self.pattern, packed[:, :, self.colours], 0.0)
 
 
 def _per_field(plant, values) -> dict[str, float]:
@@ -74,6 +109,39 @@ def _piecewise_constant_inputs(plant, n: int, steps: int, hold: int, generator, 
     segments = -(-steps // hold)
     values = lo + (hi - lo) * torch.rand((n, segments, plant.n_inputs), generator=generator, dtype=dtype)
     return values.repeat_interleave(hold, dim=1)[:, :steps]
+
+
+def mechanistic_trajectories(plant, x0, u, progress: bool = False):
+    """States (n, steps + 1, fields, nodes) of the backward-Euler model from x0 (n, ...) under inputs u (n, steps, n_inputs)."""
+    import torch
+    from tqdm import tqdm
+
+    states = [x0]
+    for k in tqdm(range(u.shape[1]), desc=f"simulate {plant.NAME}", unit="step", disable=not progress, leave=False):
+        states.append(mechanistic_step(plant, states[-1], u[:, k]))
+    return torch.stack(states, dim=1)
+
+
+def reachable_states(plant, n: int, generator, steps: int = 80, hold: int = 10, progress: bool = False):
+    """n states (float64) the mechanistic model reaches from the initial state under random piecewise-constant
+    inputs (as in the rollouts' warm-up), taken from ceil(n / steps) trajectories of `steps` steps;
+    states outside the state bounds are dropped and made up by further trajectories."""
+    import torch
+
+    dtype = torch.float64  # the Newton tolerance needs it
+    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.state_bounds())
+    x0 = torch.as_tensor(plant.initial_state(), dtype=dtype)
+    kept, count = [], 0
+    while count < n:
+        batch = -(-(n - count) // steps)
+        u = _piecewise_constant_inputs(plant, batch, steps, hold, generator, dtype)
+        x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u, progress)[:, 1:].flatten(0, 1)
+        inside = x[((x >= lo) & (x <= hi)).flatten(1).all(dim=1)]
+        if len(inside) == 0:
+            raise PlantSimulationError(f"plant {plant.NAME}: {batch} random input sequences left the state bounds at every step")
+        kept.append(inside)
+        count += len(inside)
+    return torch.cat(kept)[:n]
 
 
 def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int = 100):
@@ -94,10 +162,7 @@ def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int
             )
         batch = 2 * config.rollouts
         u = _piecewise_constant_inputs(plant, batch, steps, config.hold, generator, dtype)
-        states = [x0.expand(batch, *plant.state_shape)]
-        for k in range(steps):
-            states.append(mechanistic_step(plant, states[-1], u[:, k]))
-        x = torch.stack(states, dim=1)
+        x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u)
         inside = ((x >= lo - 1e-9) & (x <= hi + 1e-9)).flatten(1).all(dim=1)
         kept_u.append(u[inside])
         kept_x.append(x[inside])
