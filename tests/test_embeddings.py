@@ -66,6 +66,17 @@ def test_formulation_check_can_be_switched_off(monkeypatch):
     loop_for("b1", "pinn", "ece-rs", "pyomo-cyipopt", check_formulation=False, check_points=1)
 
 
+def test_reduced_space_refuses_a_network_whose_symbolic_hessian_cannot_fit():
+    """B3's PICNN at P = 30 (the measured run reached 21 GB at P = 2) stops at once with the numbers and
+    the way out; the limit is an option, and B1's PINN under a tiny one is refused too."""
+    from surrogate_nmpc.embeddings.ece import ProblemTooLargeError
+
+    with pytest.raises(ProblemTooLargeError, match=r"30 steps of 710,752 nonzero weights over 253 inputs .* 5.4e\+09 terms.* ece-fs"):
+        loop_for("b3", "picnn", "ece-rs", "pyomo-cyipopt", plant_options={})
+    with pytest.raises(ProblemTooLargeError, match="4 steps of 3,408 nonzero weights over 12 inputs"):
+        loop_for("b1", "pinn", "ece-rs", "pyomo-cyipopt", max_hessian_terms=1e4)
+
+
 def test_auxiliary_variables_start_at_a_forward_pass():
     """With initialization, the first guess satisfies every OMLT constraint; without it, it does not."""
     loop = loop_for("b1", "pinn", "ece-fs", "pyomo-cyipopt")

@@ -34,6 +34,10 @@ class FormulationMismatchError(SurrogateNMPCError):
     """An algebraic formulation does not reproduce the network it was built from."""
 
 
+class ProblemTooLargeError(SurrogateNMPCError):
+    """A formulation whose derivatives would not fit in memory, refused before it is built."""
+
+
 class ECEConfig(ComponentConfig):
     initialize: bool = Field(True, description="initialize auxiliary variables by a forward pass (false: OMLT's defaults, as in the paper)")
     check_formulation: bool = Field(True, description="compare the formulation with the torch network before the first solve")
@@ -152,6 +156,7 @@ class OMLTEmbedding(Embedding):
         from omlt import OmltBlock
 
         self.description = surrogate.description().dense_equivalent()
+        self.refuse_if_too_large(surrogate, len(x))
         self.values = LayerValues(self.description)
         net = omlt_network(self.description)
         if self.config.check_formulation:
@@ -175,6 +180,9 @@ class OMLTEmbedding(Embedding):
 
     def predict_step(self, plant, surrogate, x, u):
         return surrogate.predict(x, u)
+
+    def refuse_if_too_large(self, surrogate, steps):
+        """Full space has no size limit of its own (its rows are one neuron each)."""
 
     # ---- the formulation check ------------------------------------------------------------
     def check(self, plant, surrogate, net, seed: int = 0):
@@ -230,7 +238,36 @@ class ECEFullSpace(OMLTEmbedding):
     FULL_SPACE = True
 
 
+class ECEReducedSpaceConfig(ECEConfig):
+    max_hessian_terms: float = Field(
+        1e8, gt=0, description="refuse to build when the estimated symbolic Hessian of the nested rows is larger "
+        "(Benchmark 2's PICNN at P = 40: 2.1e7 terms, 6.3 GB and 133 s to build)"
+    )
+
+
 class ECEReducedSpace(OMLTEmbedding):
     NAME = "ece-rs"
     DESCRIPTION = "the surrogate as OMLT reduced-space expressions (no auxiliary neuron variables), one block per step"
     FULL_SPACE = False
+    Config = ECEReducedSpaceConfig
+
+    config: ECEReducedSpaceConfig
+
+    def refuse_if_too_large(self, surrogate, steps):
+        """Stop before building what cannot fit in memory.
+
+        Every output of a step is one nested expression over all its inputs, so the exact Hessian the
+        backend derives symbolically costs about one sweep of the step's expression graph (one term per
+        nonzero weight) per input direction: steps x weights x inputs terms. Memory and build time grow
+        with it (about 300 bytes a term on Benchmarks 1 and 2); the Benchmark 3 PICNN at P = 30 would
+        need 5.4e9 terms, over a terabyte."""
+        weights = sum(int(np.count_nonzero(layer.weight)) for layer in self.description.layers)
+        inputs = self.description.layers[0].weight.shape[1]
+        terms = steps * weights * inputs
+        if terms > self.config.max_hessian_terms:
+            raise ProblemTooLargeError(
+                f"{self.NAME} with surrogate {surrogate.NAME!r}: {steps} steps of {weights:,} nonzero weights over "
+                f"{inputs} inputs make a symbolic Hessian of about {terms:.2g} terms (limit max_hessian_terms = "
+                f"{self.config.max_hessian_terms:.2g}; roughly 300 bytes each, {terms * 300 / 2**30:,.0f} GiB). "
+                "Use ece-fs (a variable per neuron keeps every row small) or efe for this network, or raise the limit."
+            )
