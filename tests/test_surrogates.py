@@ -416,15 +416,15 @@ def test_shipped_models_meet_the_accuracy_bars(plant_name, kind, bar):
 
 
 def test_shipped_benchmark_3_model_is_as_accurate_as_its_documented_validation():
-    """A short validation (200 one-step samples, 4 rollouts; the documented one takes over 13 minutes):
-    one-step RMS 0.017-0.025 there, so 0.03 catches a wrong or damaged model; rollouts of so few
-    draws scatter, hence the looser rollout bound."""
+    """A short validation (200 one-step samples, 8 rollouts; the documented one takes 4.5 minutes):
+    one-step RMS 0.013-0.024 there, so 0.03 catches a wrong or damaged model; the rollouts must meet
+    the issue's bar of 0.05 (0.014-0.035 over the documented 100)."""
     from surrogate_nmpc.surrogates.validation import ValidationConfig, validate
 
     plant = plant_named("b3")
-    report = validate(plant, bound("picnn", plant).network, ValidationConfig(samples=200, rollouts=4, seed=12345))
+    report = validate(plant, bound("picnn", plant).network, ValidationConfig(samples=200, rollouts=8, seed=12345))
     assert all(value <= 0.03 for value in report["one_step_rms"].values()), report["one_step_rms"]
-    assert all(value <= 0.08 for value in report["rollout_rms"].values()), report["rollout_rms"]
+    assert all(value <= 0.05 for value in report["rollout_rms"].values()), report["rollout_rms"]
 
 
 # ---- command line ------------------------------------------------------------------------------
