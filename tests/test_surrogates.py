@@ -246,6 +246,11 @@ def test_a_warm_restart_starts_from_the_model_weights_with_a_new_schedule(tmp_pa
     # epoch 0 evaluates the loaded weights on the same samples: the first run's best test loss, not a random network's
     assert warm.history[0]["test_loss"] == pytest.approx(first.best["test_loss"], rel=1e-10)
     assert warm.history[1]["lr"] == 1e-3  # a schedule of its own
+    assert warm.init_from == str(initial.path)
+    checkpoint = tmp_path / "warm.pt"
+    train(plant, architecture, TrainingConfig(epochs=1, lr=1e-3, **config), initial=initial, checkpoint=checkpoint)
+    resumed = train(plant, architecture, TrainingConfig(epochs=2, lr=1e-3, **config), checkpoint=checkpoint, resume=True)
+    assert resumed.init_from == str(initial.path)  # so the resumed run's model file still names it
     cold = train(plant, architecture, TrainingConfig(epochs=1, **config))
     assert cold.history[0]["test_loss"] > 2 * warm.history[0]["test_loss"]
     with pytest.raises(ConfigError, match="architecture"):

@@ -120,14 +120,15 @@ def _train(args) -> int:
 
         initial = read_model(args.init_from)
         initial.check_matches(cls.NAME, plant)
-        flags["init_from"] = args.init_from
-    command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
-                        *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_FILE
     with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written
         run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
                     checkpoint_every=args.checkpoint_every, initial=initial)
+    if run.init_from:  # also when a warm restart was resumed: the model's weights came from there
+        flags["init_from"] = run.init_from
+    command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
+                        *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
     paths = save_training(run, cls.NAME, plant, config, out, command=command)
     best = run.best
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))

@@ -53,6 +53,7 @@ class TrainingRun:
     best_epoch: int
     stop_reason: str  # "completed", "interrupted" or "non-finite loss"
     wall_time_s: float
+    init_from: str | None = None  # the model file a warm restart started from (kept across resumes)
 
     @property
     def best(self) -> dict:
@@ -137,8 +138,10 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
 
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     best_loss, best_state, best_epoch, stop_reason, elapsed = math.inf, None, 0, "completed", 0.0
+    init_from = str(initial.path) if initial is not None else None
     if resume:
         state = _load_checkpoint(checkpoint, architecture, config, plant)
+        init_from = state.get("init_from")
         network.load_state_dict(state["network"])
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
@@ -156,7 +159,7 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
                 "plant": plant.NAME, "architecture": architecture.model_dump(), "config": config.model_dump(),
                 "network": network.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
                 "generator": generator.get_state(), "history": history, "best_loss": best_loss, "best_epoch": best_epoch,
-                "best_state": best_state, "elapsed_s": time.perf_counter() - start,
+                "best_state": best_state, "elapsed_s": time.perf_counter() - start, "init_from": init_from,
             })
 
     first_epoch = len(history)
@@ -195,7 +198,7 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
         raise TrainingError(f"training {plant.NAME} {architecture.kind} stopped ({stop_reason}) before one epoch gave a finite loss")
     final = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling)
     final.load_state_dict({k: v.cpu() for k, v in best_state.items()})
-    return TrainingRun(final.eval(), history, best_epoch, stop_reason, time.perf_counter() - start)
+    return TrainingRun(final.eval(), history, best_epoch, stop_reason, time.perf_counter() - start, init_from)
 
 
 def save_training(run: TrainingRun, surrogate: str, plant, config: TrainingConfig, out_dir: str | Path,
