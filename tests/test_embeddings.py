@@ -221,3 +221,20 @@ def test_nlp_sizes(surrogate, embedding):
     per_step = {"efe": 0, "ece-rs": 2 * n_in + 2 * n_out, "ece-fs": 3 * n_in + 2 * sum(widths) + 2 * n_out}[embedding]
     assert loop.problem.n_variables == (P + 1) * n_x + M * n_u + P * per_step
     assert loop.problem.n_constraints == loop.problem.n_variables - M * n_u
+
+
+def test_compiling_the_efe_grey_box_evaluates_no_derivatives(monkeypatch):
+    """The grey box declares its patterns, so a build costs no Jacobian or Hessian evaluation (the dense
+    Benchmark 3 reference spent 192 s of its build on one); the first solve then evaluates them."""
+    from surrogate_nmpc.embeddings.efe import HorizonEquations
+
+    calls = []
+    for name in ("jacobian", "hessian"):
+        original = getattr(HorizonEquations, name)
+        monkeypatch.setattr(HorizonEquations, name, lambda self, *a, _f=original, _n=name: calls.append(_n) or _f(self, *a))
+    loop = loop_for("b1", "pinn", "efe", "pyomo-cyipopt", derivatives="dense")
+    assert calls == []
+    plant = loop.plant
+    result, _ = loop.problem.solve(plant.initial_state(), plant.setpoint(0), plant.initial_input(),
+                                   loop.problem.initial_guess(plant.initial_state(), plant.initial_input()))
+    assert result.status.name in ("OPTIMAL", "ACCEPTABLE") and {"jacobian", "hessian"} <= set(calls)

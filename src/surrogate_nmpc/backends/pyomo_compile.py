@@ -7,8 +7,9 @@ symbolic Jacobian costs one sweep of the whole graph per colour, and the linear 
 full-space network (one per neuron, as wide as the previous layer) need hundreds of colours where
 the rest need a few. PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
 constraints c(in) = 0 and outputs out − h(in) = 0, with their Jacobians and, where the model
-provides them, Hessians. Sparsity patterns of grey boxes are taken from one evaluation at compile
-time and must not change (PyNumero assumes the same).
+provides them, Hessians. Sparsity patterns of grey boxes come from their `structures()` where they
+have one (the library's own), else from one evaluation at compile time, and must not change
+(PyNumero assumes the same).
 """
 
 from __future__ import annotations
@@ -309,6 +310,12 @@ class CompiledPyomoModel:
 
     # ---- grey boxes -----------------------------------------------------------------------
     def _structure_of(self, gb: _GreyBox) -> None:
+        declared = getattr(gb.model, "structures", None)
+        if declared is not None and gb.n_out == 0:  # the library's own grey boxes say their patterns
+            jacobian, hessian = declared()
+            gb.jac_eq = tuple(np.asarray(a, dtype=int) for a in jacobian)
+            gb.hess_eq = tuple(np.asarray(a, dtype=int) for a in hessian) if gb.has_hessian else None
+            return
         gb.model.set_input_values(np.array([v.value if v.value is not None else 0.0 for v in gb.block.inputs.values()], dtype=float))
         if gb.n_eq:
             j = gb.model.evaluate_jacobian_equality_constraints().tocoo()
