@@ -46,6 +46,11 @@ def test_builtin_matrices_expand_to_runnable_cases(registry):
         assert len({c.id for c in cases}) == len(cases)
         assert sum(c.baseline for c in cases) == 1
         assert any(c.paper for c in cases)
+    b3 = expand(load_matrix("b3"), registry)
+    # issue 8: Benchmark 3's bench finishes in under two hours, every combination under its own limit
+    assert all(c.time_limit_s for c in b3) and sum(c.time_limit_s for c in b3) < 2 * 3600
+    assert sorted((c.approach, c.model) for c in b3 if c.paper) == [
+        ("ECE-FS", "PICNN"), ("EFE", "PICNN"), ("direct transcription", "mechanistic")]
     b1 = {c.id: c for c in expand(load_matrix("b1"), registry)}
     # every Table 3 row of Benchmark 1 has a case carrying the paper's figures
     assert sorted((c.approach, c.model) for c in b1.values() if c.paper) == sorted([
