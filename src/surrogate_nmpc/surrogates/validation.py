@@ -77,7 +77,9 @@ class ColouredJacobian:
         from ..embeddings.surrogate_derivatives import greedy_colouring
 
         self.residual = residual
-        probe = x * (1 + 0.1 * torch.rand(x.shape, generator=torch.Generator().manual_seed(0), dtype=x.dtype))
+        noise = torch.rand((2, *x.shape), generator=torch.Generator().manual_seed(0), dtype=x.dtype)
+        # x_next near x, nudged up so that no node sits at an exact zero where a derivative could vanish
+        probe = x * (1 + 0.1 * noise[0]) + 1e-3 * x.abs().max() * noise[1]
         self.pattern = torch.func.jacrev(residual)(probe, x, u).reshape(x.numel(), x.numel()) != 0
         p = self.pattern.to(torch.float64)
         self.colours = torch.as_tensor(greedy_colouring(((p.T @ p) > 0).cpu().numpy()), device=x.device)
