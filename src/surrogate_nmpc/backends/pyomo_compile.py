@@ -7,7 +7,7 @@ symbolic Jacobian costs one sweep of the whole graph per colour, and the linear 
 full-space network (one per neuron, as wide as the previous layer) need hundreds of colours where
 the rest need a few. PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
 constraints c(in) = 0 and outputs out − h(in) = 0, with their Jacobians and, where the model
-provides them, Hessians. Sparsity patterns of grey boxes come from their `structures()` where they
+provides them, Hessians. Sparsity patterns of grey boxes come from their `declared_structures()` where they
 have one (the library's own), else from one evaluation at compile time, and must not change
 (PyNumero assumes the same).
 """
@@ -310,8 +310,9 @@ class CompiledPyomoModel:
 
     # ---- grey boxes -----------------------------------------------------------------------
     def _structure_of(self, gb: _GreyBox) -> None:
-        declared = getattr(gb.model, "structures", None)
-        if declared is not None and gb.n_out == 0:  # the library's own grey boxes say their patterns
+        # the library's own grey boxes (pyomo_model.grey_box_model) declare their patterns
+        declared = getattr(gb.model, "declared_structures", None)
+        if declared is not None and gb.n_out == 0:
             jacobian, hessian = declared()
             gb.jac_eq = tuple(np.asarray(a, dtype=int) for a in jacobian)
             gb.hess_eq = tuple(np.asarray(a, dtype=int) for a in hessian) if gb.has_hessian else None

@@ -128,7 +128,7 @@ def grey_box_model(equations, name: str):
         def output_names(self):
             return []
 
-        def structures(self):
+        def declared_structures(self):
             """The Jacobian and Hessian patterns as the equations declare them, so that compiling needs
             no evaluation (for a dense reference one evaluation can take minutes)."""
             return (self.jac_rows, self.jac_cols), (self.hess_rows, self.hess_cols)

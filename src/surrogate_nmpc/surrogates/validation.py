@@ -68,8 +68,9 @@ class ColouredJacobian:
 
     A discretized PDE couples each node to a few neighbours only, so columns that share no row can
     be seeded together (Benchmark 3: 10 tangents instead of 250). The sparsity comes from one dense
-    Jacobian at a perturbed sample point; the Newton loop checks its residual, so a pattern that
-    missed an entry could only slow convergence, never change the step it converges to."""
+    Jacobian at a perturbed sample point. A pattern that missed an entry would corrupt the entries
+    sharing its colour, but the Newton loop checks its residual, so that could only end in a
+    convergence error, never in a wrong step."""
 
     def __init__(self, residual, x, u):
         import torch
@@ -77,7 +78,7 @@ class ColouredJacobian:
         from ..embeddings.surrogate_derivatives import greedy_colouring
 
         self.residual = residual
-        noise = torch.rand((2, *x.shape), generator=torch.Generator().manual_seed(0), dtype=x.dtype)
+        noise = torch.rand((2, *x.shape), generator=torch.Generator().manual_seed(0), dtype=x.dtype).to(x.device)
         # x_next near x, nudged up so that no node sits at an exact zero where a derivative could vanish
         probe = x * (1 + 0.1 * noise[0]) + 1e-3 * x.abs().max() * noise[1]
         self.pattern = torch.func.jacrev(residual)(probe, x, u).reshape(x.numel(), x.numel()) != 0
@@ -124,6 +125,10 @@ def mechanistic_trajectories(plant, x0, u, progress: bool = False):
     return torch.stack(states, dim=1)
 
 
+#: trajectories drawn at least per round of `reachable_states`, so that a last round is not one unlucky draw
+MIN_TRAJECTORIES = 16
+
+
 def reachable_states(plant, n: int, generator, steps: int = 80, hold: int = 10, progress: bool = False):
     """n states (float64) the mechanistic model reaches from the initial state under random piecewise-constant
     inputs (as in the rollouts' warm-up), taken from ceil(n / steps) trajectories of `steps` steps;
@@ -135,10 +140,10 @@ def reachable_states(plant, n: int, generator, steps: int = 80, hold: int = 10, 
     x0 = torch.as_tensor(plant.initial_state(), dtype=dtype)
     kept, count = [], 0
     while count < n:
-        batch = -(-(n - count) // steps)
+        batch = max(-(-(n - count) // steps), MIN_TRAJECTORIES)
         u = _piecewise_constant_inputs(plant, batch, steps, hold, generator, dtype)
         x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u, progress)[:, 1:].flatten(0, 1)
-        inside = x[((x >= lo) & (x <= hi)).flatten(1).all(dim=1)]
+        inside = x[((x >= lo - 1e-9) & (x <= hi + 1e-9)).flatten(1).all(dim=1)]
         if len(inside) == 0:
             raise PlantSimulationError(f"plant {plant.NAME}: {batch} random input sequences left the state bounds at every step")
         kept.append(inside)
