@@ -34,33 +34,46 @@ JACOBIAN_ENTRIES = 2**25
 
 
 def mechanistic_step(plant, x, u, tol: float = 1e-11, max_iter: int = 30):
-    """x_{k+1} of the backward-Euler model for a batch, by Newton's method with batched Jacobians (torch),
-    in chunks small enough that the Jacobians fit in memory (Benchmark 3: 250 x 250 per sample)."""
-    import torch
-
-    chunk = max(1, JACOBIAN_ENTRIES // plant.n_states**2)
-    if len(x) > chunk:
-        return torch.cat([_newton_step(plant, x[i : i + chunk], u[i : i + chunk], tol, max_iter)
-                          for i in range(0, len(x), chunk)])
-    return _newton_step(plant, x, u, tol, max_iter)
+    """x_{k+1} of the backward-Euler model for a batch (one call; a loop over steps keeps one `BackwardEulerNewton`)."""
+    return BackwardEulerNewton(plant, tol, max_iter)(x, u)
 
 
-def _newton_step(plant, x, u, tol, max_iter):
-    import torch
+class BackwardEulerNewton:
+    """x_{k+1} of the backward-Euler model for batches, by Newton's method with batched Jacobians (torch),
+    in chunks small enough that the Jacobians fit in memory (Benchmark 3: 250 x 250 per sample).
 
-    from .physics_loss import PhysicsLoss
+    The residual scaling and the Jacobian's colouring depend on the plant only, so they are made at
+    the first call and kept for every later step."""
 
-    normalized = PhysicsLoss(plant, x.dtype, x.device).normalized_residual
-    n = plant.n_states
-    jacobian = ColouredJacobian(lambda xn, xk, uk: normalized(xn, xk, uk).reshape(n), x[0], u[0])
-    x_next = x.clone()
-    for _ in range(max_iter):
-        residual = normalized(x_next, x, u).reshape(-1, n)
-        if residual.abs().max() < tol:
-            return x_next
-        step = torch.linalg.solve(jacobian(x_next, x, u), residual)
-        x_next = x_next - step.reshape(x.shape)
-    raise PlantSimulationError(f"plant {plant.NAME}: batched backward-Euler Newton did not converge in {max_iter} iterations")
+    def __init__(self, plant, tol: float = 1e-11, max_iter: int = 30):
+        self.plant, self.tol, self.max_iter = plant, tol, max_iter
+        self.chunk = max(1, JACOBIAN_ENTRIES // plant.n_states**2)
+        self.normalized = self.jacobian = None
+
+    def __call__(self, x, u):
+        import torch
+
+        from .physics_loss import PhysicsLoss
+
+        if self.jacobian is None:
+            n = self.plant.n_states
+            self.normalized = normalized = PhysicsLoss(self.plant, x.dtype, x.device).normalized_residual
+            self.jacobian = ColouredJacobian(lambda xn, xk, uk: normalized(xn, xk, uk).reshape(n), x[0], u[0])
+        return torch.cat([self._solve(x[i : i + self.chunk], u[i : i + self.chunk]) for i in range(0, len(x), self.chunk)])
+
+    def _solve(self, x, u):
+        import torch
+
+        n = self.plant.n_states
+        x_next = x.clone()
+        for _ in range(self.max_iter):
+            residual = self.normalized(x_next, x, u).reshape(-1, n)
+            if residual.abs().max() < self.tol:
+                return x_next
+            step = torch.linalg.solve(self.jacobian(x_next, x, u), residual)
+            x_next = x_next - step.reshape(x.shape)
+        raise PlantSimulationError(
+            f"plant {self.plant.NAME}: batched backward-Euler Newton did not converge in {self.max_iter} iterations")
 
 
 class ColouredJacobian:
@@ -119,10 +132,15 @@ def mechanistic_trajectories(plant, x0, u, progress: bool = False):
     import torch
     from tqdm import tqdm
 
-    states = [x0]
+    step, states = BackwardEulerNewton(plant), [x0]
     for k in tqdm(range(u.shape[1]), desc=f"simulate {plant.NAME}", unit="step", disable=not progress, leave=False):
-        states.append(mechanistic_step(plant, states[-1], u[:, k]))
+        states.append(step(states[-1], u[:, k]))
     return torch.stack(states, dim=1)
+
+
+def _within_bounds(x, lo, hi):
+    """Per leading index: every state in it within the state bounds (1e-9 of slack for Newton's last digits)."""
+    return ((x >= lo - 1e-9) & (x <= hi + 1e-9)).flatten(1).all(dim=1)
 
 
 #: trajectories drawn at least per round of `reachable_states`, so that a last round is not one unlucky draw
@@ -131,8 +149,8 @@ MIN_TRAJECTORIES = 16
 
 def reachable_states(plant, n: int, generator, steps: int = 80, hold: int = 10, progress: bool = False):
     """n states (float64) the mechanistic model reaches from the initial state under random piecewise-constant
-    inputs (as in the rollouts' warm-up), taken from ceil(n / steps) trajectories of `steps` steps;
-    states outside the state bounds are dropped and made up by further trajectories."""
+    inputs (as in the rollouts' warm-up), taken from ceil(n / steps) trajectories of `steps` steps (at
+    least MIN_TRAJECTORIES); states outside the state bounds are dropped and made up by further rounds."""
     import torch
 
     dtype = torch.float64  # the Newton tolerance needs it
@@ -143,7 +161,7 @@ def reachable_states(plant, n: int, generator, steps: int = 80, hold: int = 10, 
         batch = max(-(-(n - count) // steps), MIN_TRAJECTORIES)
         u = _piecewise_constant_inputs(plant, batch, steps, hold, generator, dtype)
         x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u, progress)[:, 1:].flatten(0, 1)
-        inside = x[((x >= lo - 1e-9) & (x <= hi + 1e-9)).flatten(1).all(dim=1)]
+        inside = x[_within_bounds(x, lo, hi)]
         if len(inside) == 0:
             raise PlantSimulationError(f"plant {plant.NAME}: {batch} random input sequences left the state bounds at every step")
         kept.append(inside)
@@ -170,7 +188,7 @@ def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int
         batch = 2 * config.rollouts
         u = _piecewise_constant_inputs(plant, batch, steps, config.hold, generator, dtype)
         x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u)
-        inside = ((x >= lo - 1e-9) & (x <= hi + 1e-9)).flatten(1).all(dim=1)
+        inside = _within_bounds(x, lo, hi)
         kept_u.append(u[inside])
         kept_x.append(x[inside])
         tried, accepted = tried + batch, accepted + int(inside.sum())
