@@ -39,3 +39,7 @@ class ModelFileError(SurrogateNMPCError):
 
 class TrainingError(SurrogateNMPCError):
     """Training produced no usable model (stopped before one epoch gave a finite loss)."""
+
+
+class OutputInUseError(SurrogateNMPCError):
+    """Another process is writing into the same output folder (it holds the folder's lock)."""
