@@ -69,7 +69,7 @@ def test_formulation_check_can_be_switched_off(monkeypatch):
 def test_reduced_space_refuses_a_network_whose_symbolic_hessian_cannot_fit():
     """B3's PICNN at P = 30 (the measured run reached 21 GB at P = 2) stops at once with the numbers and
     the way out; the limit is an option, and B1's PINN under a tiny one is refused too."""
-    from surrogate_nmpc.embeddings.ece import ProblemTooLargeError
+    from surrogate_nmpc.errors import ProblemTooLargeError
 
     with pytest.raises(ProblemTooLargeError, match=r"30 steps of 710,752 nonzero weights over 253 inputs .* 5.4e\+09 terms.* ece-fs"):
         loop_for("b3", "picnn", "ece-rs", "pyomo-cyipopt", plant_options={})

@@ -7,9 +7,7 @@ Function and called per step, and `nlpsol` derives exact sparse Jacobians and He
 from __future__ import annotations
 
 import functools
-import os
 import re
-import tempfile
 import time
 
 import numpy as np
@@ -17,7 +15,7 @@ import numpy as np
 from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, ProblemBuilder, SolveResult, SolveStatus
 from ..interfaces.component import modules_available
 from ..physics.ops import ops_named
-from .ipopt_options import IPOPT_STATUS, IpoptConfig
+from .ipopt_options import IPOPT_STATUS, IpoptConfig, captured_stdout, check_ipopt_options, reported_iterations
 
 
 def _bounds(value, shape, default):
@@ -34,17 +32,30 @@ def bundled_ipopt_version() -> str:
 
     x = ca.SX.sym("x")
     solver = ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt": {"print_level": 5}, "print_time": False})
-    with tempfile.TemporaryFile(mode="w+") as capture:
-        saved = os.dup(1)
-        try:
-            os.dup2(capture.fileno(), 1)
-            solver(x0=1.0)
-        finally:
-            os.dup2(saved, 1)
-            os.close(saved)
-        capture.seek(0)
-        match = re.search(r"Ipopt version ([\d.]+)", capture.read())
+    with captured_stdout() as capture:
+        solver(x0=1.0)
+    match = re.search(r"Ipopt version ([\d.]+)", capture.text)
     return match.group(1) if match else "unknown"
+
+
+@functools.cache
+def _probe(items: tuple) -> str | None:
+    import casadi as ca
+
+    x = ca.SX.sym("x")
+    options = {**dict(items), "print_level": 0, "sb": "yes"}
+    try:
+        solver = ca.nlpsol("options_probe", "ipopt", {"x": x, "f": (x - 1) ** 2}, {"ipopt": options, "print_time": False})
+    except RuntimeError as exc:  # an unknown option or a value of the wrong type
+        return str(exc).strip().splitlines()[-1].split(": ", 1)[-1]
+    solver(x0=0.0)
+    status = solver.stats().get("return_status")
+    return status if status == "Invalid_Option" else None
+
+
+def probe_casadi_ipopt(options: dict) -> str | None:
+    """What the casadi wheel's Ipopt says of `options` on a one-variable problem (None: it takes them)."""
+    return _probe(tuple(sorted(options.items())))
 
 
 class CasadiBuilder(ProblemBuilder):
@@ -147,7 +158,7 @@ class CasadiNLP(CompiledNLP):
             status=status,
             values=values,
             objective=float(sol["f"]),
-            iterations=int(stats.get("iter_count", 0)),
+            iterations=reported_iterations(status_name, stats.get("iter_count")),
             solve_time_s=elapsed,
             message=status_name,
         )
@@ -170,6 +181,10 @@ class CasadiIpoptBackend(AlgebraicNLPBackend):
     @classmethod
     def available(cls):
         return modules_available("casadi", hint="pip install casadi")
+
+    def __init__(self, config=None):
+        super().__init__(config)
+        check_ipopt_options(self.config.ipopt_options(), f"{__name__}:probe_casadi_ipopt", self.NAME)
 
     def new_builder(self):
         return CasadiBuilder()

@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Literal, Union
+import importlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from contextlib import contextmanager
+from types import SimpleNamespace
+from typing import Literal, Union, get_args
 
 from pydantic import Field
 
+from ..errors import ConfigError
 from ..interfaces.backend import SolveStatus
 from ..interfaces.component import ComponentConfig
 
@@ -14,11 +23,14 @@ from ..interfaces.component import ComponentConfig
 MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6, "auto": 7}
 
 
+LinearSolver = Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso", "spral"]
+
+
 class IpoptConfig(ComponentConfig):
     tol: float = Field(1e-8, gt=0, description="Ipopt `tol`")
     acceptable_tol: float = Field(1e-6, gt=0)
     max_iter: int = Field(3000, gt=0)
-    linear_solver: Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso", "spral"] = "mumps"
+    linear_solver: LinearSolver = Field("mumps", description="checked at build against those this Ipopt has")
     mumps_ordering: Literal["auto", "amd", "amf", "scotch", "pord", "metis", "qamd"] = Field(
         "auto", description="MUMPS fill-reducing ordering (Ipopt `mumps_pivot_order`); qamd suits the dense "
         "per-step blocks of EFE, auto the sparse mechanistic problems"
@@ -68,3 +80,93 @@ IPOPT_RETURN_CODES = {
     -13: "Invalid_Number_Detected", -100: "Unrecoverable_Exception", -101: "NonIpopt_Exception_Thrown",
     -102: "Insufficient_Memory", -199: "Internal_Error",
 }
+
+
+#: statuses with which Ipopt stops before its first iteration: it reported no iteration count
+NOT_STARTED = {"Invalid_Option", "Invalid_Problem_Definition", "Not_Enough_Degrees_Of_Freedom",
+               "Unrecoverable_Exception", "NonIpopt_Exception_Thrown", "Insufficient_Memory", "Internal_Error"}
+
+
+def reported_iterations(status_name: str, count: int | None) -> int | None:
+    """The iteration count to record: None where Ipopt never started iterating (its counter is then
+    whatever the memory held, e.g. 1383643824) or where none was reported."""
+    if status_name in NOT_STARTED or count is None or count < 0:
+        return None
+    return int(count)
+
+
+@contextmanager
+def captured_stdout():
+    """Ipopt writes to the process's file descriptor 1, past Python's sys.stdout: catch it there.
+    Yields a namespace whose `text` is what was written, once the block has ended."""
+    captured = SimpleNamespace(text="")
+    with tempfile.TemporaryFile(mode="w+") as capture:
+        sys.stdout.flush()
+        saved = os.dup(1)
+        try:
+            os.dup2(capture.fileno(), 1)
+            yield captured
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+            capture.seek(0)
+            captured.text = capture.read()
+
+
+#: linear solvers that Ipopt loads from its own build; the others (HSL, Pardiso) are loaded at run time,
+#: and a missing HSL can crash the process (MA97 does with these wheels), so those are probed apart
+BUILT_IN_LINEAR_SOLVERS = ("mumps",)
+
+_PROBE_SCRIPT = """
+import importlib, json, sys
+module, function = sys.argv[1].split(":")
+probe = getattr(importlib.import_module(module), function)
+for options in json.loads(sys.argv[2]):
+    print("PROBE", json.dumps(probe(options)), flush=True)
+"""
+
+
+def _probe_apart(probe: str, trials: list[dict]) -> list[str | None]:
+    """`probe` ("module:function") of each option set, in child processes: one that crashes counts as
+    refused, and the rest are tried in a new child."""
+    results: list[str | None] = []
+    while len(results) < len(trials):
+        rest = trials[len(results):]
+        proc = subprocess.run([sys.executable, "-c", _PROBE_SCRIPT, probe, json.dumps(rest)],
+                              capture_output=True, text=True, stdin=subprocess.DEVNULL)
+        results += [json.loads(line[6:]) for line in proc.stdout.splitlines() if line.startswith("PROBE ")][:len(rest)]
+        if proc.returncode != 0 and len(results) < len(trials):
+            results.append(f"Ipopt crashed trying it (exit status {proc.returncode})")
+    return results
+
+
+def _probe(probe: str, options: dict) -> str | None:
+    if options.get("linear_solver", "mumps") in BUILT_IN_LINEAR_SOLVERS:
+        module, function = probe.split(":")
+        with captured_stdout():  # Ipopt prints its complaints; the error says them in one line
+            return getattr(importlib.import_module(module), function)(options)
+    return _probe_apart(probe, [options])[0]
+
+
+def available_linear_solvers(probe: str) -> list[str]:
+    """The linear solvers this Ipopt can load, by trying each on a one-variable problem."""
+    names = get_args(LinearSolver)
+    return [name for name, problem in zip(names, _probe_apart(probe, [{"linear_solver": n} for n in names])) if problem is None]
+
+
+def check_ipopt_options(options: dict, probe: str, backend: str) -> None:
+    """Refuse, before anything is built, options that this Ipopt will not take.
+
+    `probe` ("module:function") solves a one-variable problem with the options and returns Ipopt's
+    complaint (an error message, or Invalid_Option) or None. A linear solver this Ipopt cannot load
+    (HSL's MA27/57/77/86/97 without the licensed library, say) is named with those it can.
+    """
+    problem = _probe(probe, options)
+    if problem is None:
+        return
+    wanted = options.get("linear_solver", "mumps")
+    have = available_linear_solvers(probe)
+    if wanted not in have:
+        raise ConfigError(f"backend {backend!r}: linear_solver {wanted!r} is not available in this Ipopt; "
+                          f"available: {', '.join(have) or 'none'}")
+    raise ConfigError(f"backend {backend!r}: Ipopt refused the options: {problem}")

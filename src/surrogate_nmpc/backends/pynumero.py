@@ -49,7 +49,7 @@ class PyNumeroNLP(CompiledNLP):
                       SolveStatus.OPTIMAL if str(results.solver.termination_condition) == "optimal" else SolveStatus.ERROR)
         return SolveResult(status=status, values=self.builder.read_values(),
                            objective=float(self.pyo.value(self.builder.model.objective)),
-                           iterations=int(getattr(results.solver, "iterations", -1) or -1),
+                           iterations=count if isinstance(count := getattr(results.solver, "iterations", None), int) else None,
                            solve_time_s=elapsed, message=message)
 
     def solver_info(self):

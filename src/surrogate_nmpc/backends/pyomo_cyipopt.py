@@ -6,6 +6,7 @@ starts from the given point and calls Ipopt through cyipopt's problem interface.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -13,7 +14,7 @@ from pydantic import Field
 
 from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult, SolveStatus
 from ..interfaces.component import Availability, modules_available
-from .ipopt_options import IPOPT_RETURN_CODES, IPOPT_STATUS, IpoptConfig
+from .ipopt_options import IPOPT_RETURN_CODES, IPOPT_STATUS, IpoptConfig, check_ipopt_options, reported_iterations
 from .pyomo_model import PyomoBuilder
 
 
@@ -21,6 +22,41 @@ class CyipoptConfig(IpoptConfig):
     warm_start_multipliers: bool = Field(
         False, description="also pass the previous step's multipliers (with Ipopt's warm_start_init_point)"
     )
+
+
+class _ProbeProblem:
+    """min (w - 1)^2: enough for Ipopt to say whether it takes a set of options."""
+
+    def objective(self, w):
+        return (w[0] - 1.0) ** 2
+
+    def gradient(self, w):
+        return np.array([2.0 * (w[0] - 1.0)])
+
+    def constraints(self, w):
+        return np.zeros(0)
+
+    def jacobian(self, w):
+        return np.zeros(0)
+
+
+@functools.cache
+def _probe(items: tuple) -> str | None:
+    import cyipopt
+
+    problem = cyipopt.Problem(n=1, m=0, problem_obj=_ProbeProblem(), lb=[-10.0], ub=[10.0])
+    for key, value in (*items, ("print_level", 0), ("sb", "yes")):
+        try:
+            problem.add_option(key, value)
+        except TypeError:  # cyipopt's word for an unknown option or a value of the wrong type
+            return f"{key} = {value!r} is not an option of this type (see Ipopt's option list)"
+    _, info = problem.solve(np.array([0.0]))
+    return "Invalid_Option" if info["status"] == -12 else None
+
+
+def probe_cyipopt(options: dict) -> str | None:
+    """What cyipopt's Ipopt says of `options` on a one-variable problem (None: it takes them)."""
+    return _probe(tuple(sorted(options.items())))
 
 
 class _IpoptProblem:
@@ -97,7 +133,7 @@ class CyipoptNLP(CompiledNLP):
                 w0[sl] = np.broadcast_to(np.asarray(initial[name], dtype=float), shape).ravel()
         w0 = np.clip(w0, c.lbx, c.ubx)
         callbacks, problem = self._callbacks, self._problem
-        callbacks.p, callbacks.iterations = c.parameter_values(), 0
+        callbacks.p, callbacks.iterations = c.parameter_values(), None
         kwargs = {}
         if self.config.warm_start_multipliers and self.multipliers is not None:
             problem.add_option("warm_start_init_point", "yes")
@@ -112,7 +148,7 @@ class CyipoptNLP(CompiledNLP):
             self.multipliers = (info["mult_g"], info["mult_x_L"], info["mult_x_U"])
         values = {name: np.asarray(w[sl]).reshape(shape) for name, (sl, shape) in self.slices.items()}
         return SolveResult(
-            status=status, values=values, objective=float(info["obj_val"]), iterations=callbacks.iterations,
+            status=status, values=values, objective=float(info["obj_val"]), iterations=reported_iterations(status_name, callbacks.iterations),
             solve_time_s=elapsed, message=status_name,
         )
 
@@ -137,6 +173,10 @@ class PyomoCyipoptBackend(AlgebraicNLPBackend):
     @classmethod
     def available(cls) -> Availability:
         return modules_available("pyomo", "casadi", "cyipopt", hint="pip install pyomo casadi cyipopt-wheels")
+
+    def __init__(self, config=None):
+        super().__init__(config)
+        check_ipopt_options(self.config.ipopt_options(), f"{__name__}:probe_cyipopt", self.NAME)
 
     def new_builder(self):
         return PyomoBuilder()

@@ -88,7 +88,7 @@ class PyomoNLNLP(CompiledNLP):
         if len(results.solution) > 0:
             self.builder.model.solutions.load_from(results)
         text = log.read_text(errors="replace") if log.exists() else ""
-        iterations = next((int(m.group(1)) for rx in _ITERATIONS for m in [rx.search(text)] if m), -1)
+        iterations = next((int(m.group(1)) for rx in _ITERATIONS for m in [rx.search(text)] if m), None)
         values = self.builder.read_values()
         objective = float(pyo.value(self.builder.model.objective)) if status.success else float("nan")
         return SolveResult(status=status, values=values, objective=objective, iterations=iterations,

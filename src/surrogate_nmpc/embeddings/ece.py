@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from ..errors import SurrogateNMPCError
+from ..errors import ProblemTooLargeError, SurrogateNMPCError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.embedding import Embedding
 
@@ -32,10 +32,6 @@ SCALED_INPUT_BOUND = 1.5
 
 class FormulationMismatchError(SurrogateNMPCError):
     """An algebraic formulation does not reproduce the network it was built from."""
-
-
-class ProblemTooLargeError(SurrogateNMPCError):
-    """A formulation whose derivatives would not fit in memory, refused before it is built."""
 
 
 class ECEConfig(ComponentConfig):

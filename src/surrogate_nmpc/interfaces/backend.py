@@ -36,7 +36,7 @@ class SolveResult:
     status: SolveStatus
     values: dict[str, np.ndarray]
     objective: float
-    iterations: int
+    iterations: int | None  # None where the solver reported no count
     solve_time_s: float
     message: str = ""
     multipliers: dict[str, np.ndarray] = field(default_factory=dict)
