@@ -21,6 +21,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import ConfigError
+from .interfaces.component import refuse_booleans_as_numbers
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -57,6 +58,7 @@ class ExperimentConfig(BaseModel):
     _coerce = field_validator("plant", "embedding", "backend", "transcriber", "surrogate", mode="before")(
         classmethod(lambda cls, v: _choice(v))
     )
+    _no_booleans = field_validator("steps", mode="before")(classmethod(refuse_booleans_as_numbers))
 
 
 def describe_validation_error(error: ValidationError, prefix: str = "") -> str:

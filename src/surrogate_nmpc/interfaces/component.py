@@ -3,16 +3,45 @@
 from __future__ import annotations
 
 import importlib.util
+import typing
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+
+
+def _takes_booleans(annotation) -> bool:
+    """Whether a field's type admits true/false (or anything) somewhere in it."""
+    if annotation is bool or annotation is Any:
+        return True
+    return any(_takes_booleans(arg) for arg in typing.get_args(annotation))
+
+
+def _holds_boolean(value) -> bool:
+    if isinstance(value, bool):
+        return True
+    if isinstance(value, (list, tuple)):
+        return any(_holds_boolean(item) for item in value)
+    if isinstance(value, dict):
+        return any(_holds_boolean(item) for item in value.values())
+    return False
+
+
+def refuse_booleans_as_numbers(cls, value, info: ValidationInfo):
+    """pydantic reads `true` as 1 for a number; a boolean where a number belongs is a mistake, refused."""
+    field = cls.model_fields.get(info.field_name)
+    if field is not None and not _takes_booleans(field.annotation) and _holds_boolean(value):
+        raise ValueError("a boolean is not a number here")
+    return value
 
 
 class ComponentConfig(BaseModel):
-    """Base of every component's options: unknown keys are errors, not silently ignored."""
+    """Base of every component's options: unknown keys are errors, not silently ignored, and neither
+    is a boolean given for a number."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    _no_booleans = field_validator("*", mode="before")(classmethod(refuse_booleans_as_numbers))
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ from abc import abstractmethod
 from typing import ClassVar
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ..physics.ops import ArrayOps, ops_for
 from .component import Component, ComponentConfig
@@ -28,6 +28,18 @@ class PlantConfig(ComponentConfig):
     prediction_horizon: int = Field(gt=0, description="P, steps predicted by the controller")
     control_horizon: int = Field(gt=0, description="M, free input moves; inputs are held after M")
     n_steps: int = Field(gt=0, description="closed-loop steps of the benchmark")
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        """A control horizon past the prediction horizon, or a (low, high) pair the wrong way round, is
+        refused: the controller would otherwise quietly use other values than the ones recorded."""
+        if self.control_horizon > self.prediction_horizon:
+            raise ValueError(f"control_horizon ({self.control_horizon}) cannot exceed prediction_horizon "
+                             f"({self.prediction_horizon}): inputs are only free within the prediction")
+        for name, value in self:
+            if name.endswith("_bounds") and isinstance(value, tuple) and len(value) == 2 and value[0] > value[1]:
+                raise ValueError(f"{name}: the lower bound {value[0]!r} is above the upper bound {value[1]!r}")
+        return self
 
 
 class Plant(Component):

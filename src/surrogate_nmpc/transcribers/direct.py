@@ -39,7 +39,7 @@ class DirectProblem(TranscribedProblem):
     def __init__(self, plant, embedding, backend, surrogate):
         self.plant, self.embedding, self.surrogate = plant, embedding, surrogate
         cfg = plant.config
-        self.P, self.M = cfg.prediction_horizon, min(cfg.control_horizon, cfg.prediction_horizon)
+        self.P, self.M = cfg.prediction_horizon, cfg.control_horizon  # M <= P: PlantConfig checks it
         shape = plant.state_shape
         x_lo, x_hi = plant.state_bounds()
         u_lo, u_hi = plant.input_bounds()

@@ -38,7 +38,7 @@ class ShootingProblem(TranscribedProblem):
         self.plant, self.embedding, self.surrogate, self.backend = plant, embedding, surrogate, backend
         self.exact = config.derivatives == "exact"
         cfg = plant.config
-        self.P, self.M = cfg.prediction_horizon, min(cfg.control_horizon, cfg.prediction_horizon)
+        self.P, self.M = cfg.prediction_horizon, cfg.control_horizon  # M <= P: PlantConfig checks it
         self.rollout = embedding.rollout_model(plant, surrogate)
         self.u_lo, self.u_hi = plant.input_bounds()
         x_lo, x_hi = plant.state_bounds()
