@@ -90,47 +90,49 @@ def _run(args) -> int:
     from .assembly import assemble
     from .config import experiment_config
     from .controller import ClosedLoop
+    from .output_lock import OutputLock
+    from .paths import check_writable_dir
     from .plugins import load_registry
+    from .results import prepare_run_folder
 
     config = experiment_config(_experiment_dict(args))
     experiment = assemble(config, load_registry())
-    out_dir = Path(args.out) if args.out else _default_out_dir(experiment.resolved)
+    out_dir = check_writable_dir(args.out or _default_out_dir(experiment.resolved), "--out")
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
-    say(f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "
-        f"on {experiment.resolved['backend']['name']} for plant {experiment.plant.NAME} ...")
-    loop = ClosedLoop(experiment)
-    n_steps = experiment.resolved["steps"]
-    say(f"built in {loop.build_time_s:.3f} s: {loop.problem.n_variables} variables, "
-        f"{loop.problem.n_constraints} constraints; writing {out_dir}/")
+    with OutputLock(out_dir, "run folder"):  # held from these checks to the last record
+        done = len(prepare_run_folder(out_dir, experiment.resolved, resume=args.resume, overwrite=args.overwrite))
+        say(f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "
+            f"on {experiment.resolved['backend']['name']} for plant {experiment.plant.NAME} ...")
+        loop = ClosedLoop(experiment)
+        n_steps = experiment.resolved["steps"]
+        say(f"built in {loop.build_time_s:.3f} s: {loop.problem.n_variables} variables, "
+            f"{loop.problem.n_constraints} constraints; writing {out_dir}/")
 
-    progress = None
-    if not args.quiet:
-        from tqdm import tqdm
+        progress = None
+        if not args.quiet:
+            from tqdm import tqdm
 
-        progress = tqdm(total=n_steps, unit="step", desc="closed loop", file=sys.stderr, dynamic_ncols=True)
+            progress = tqdm(total=n_steps, unit="step", desc="closed loop", file=sys.stderr, dynamic_ncols=True)
 
-    def on_step(step):
-        if progress is not None:
-            progress.set_postfix_str(f"{step.status} {step.solve_time_s * 1e3:.1f} ms y={[round(v, 4) for v in step.y]}")
-            progress.update(1)
+        def on_step(step):
+            if progress is not None:
+                progress.set_postfix_str(f"{step.status} {step.solve_time_s * 1e3:.1f} ms y={[round(v, 4) for v in step.y]}")
+                progress.update(1)
 
-    if args.resume:
-        from .results import read_steps
-
-        done = len(read_steps(out_dir, tolerate_truncation=True))
-        say(f"resuming after the {done} steps recorded in {out_dir}/")
-        if progress is not None:
-            progress.update(min(done, n_steps))
-    try:
-        summary = loop.run(out_dir, n_steps, on_step=on_step, resume=args.resume)
-    except KeyboardInterrupt:
-        if progress is not None:
-            progress.close()
-        print(f"interrupted: the steps so far are kept in {out_dir}/", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    finally:
-        if progress is not None:
-            progress.close()
+        if done:
+            say(f"resuming after the {done} steps recorded in {out_dir}/")
+            if progress is not None:
+                progress.update(min(done, n_steps))
+        try:
+            summary = loop.run(out_dir, n_steps, on_step=on_step, resume=args.resume, overwrite=args.overwrite)
+        except KeyboardInterrupt:
+            if progress is not None:
+                progress.close()
+            print(f"interrupted: the steps so far are kept in {out_dir}/", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        finally:
+            if progress is not None:
+                progress.close()
     if not args.quiet:
         _print_summary(summary, out_dir)
     return 0
@@ -214,7 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", help="output folder (default: runs/<combination>)")
     rp.add_argument("--config", help="TOML experiment file; command-line options override it")
     rp.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
-    rp.add_argument("--resume", action="store_true", help="continue the run recorded in --out after its last completed step")
+    rp.add_argument("--resume", action="store_true",
+                    help="continue the run recorded in --out after its last completed step (same configuration only)")
+    rp.add_argument("--overwrite", action="store_true",
+                    help="replace the run recorded in --out (it is kept until the new run records its first step)")
     rp.set_defaults(func=_run)
 
     bp = sub.add_parser("bench", help="run a benchmark matrix, each combination in its own process, and report it")
@@ -247,6 +252,13 @@ def main(argv=None) -> int:
         return args.func(args)
     except SurrogateNMPCError as exc:
         print(f"surrogate-nmpc: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:  # Ctrl-C before a command's own handling starts (during a build, say)
+        print("surrogate-nmpc: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except MemoryError:
+        print(f"surrogate-nmpc: error: ran out of memory in `{args.command}`; try a smaller problem "
+              "(shorter horizon, fewer nodes or samples) or a machine with more memory", file=sys.stderr)
         return EXIT_ERROR
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()

@@ -17,9 +17,10 @@ from typing import Callable
 import numpy as np
 
 from .assembly import Experiment
-from .errors import PlantSimulationError, SolveError
+from .errors import PlantSimulationError, ProblemTooLargeError, SolveError
 from .interrupts import interrupt_on_signals, take_request
-from .results import RunRecorder, StepRecord, read_steps, summarize
+from .output_lock import OutputLock
+from .results import RunRecorder, StepRecord, prepare_run_folder, summarize
 
 
 def peak_rss_mb() -> float:
@@ -33,9 +34,12 @@ class ClosedLoop:
         self.experiment = experiment
         self.plant = experiment.plant
         start = time.perf_counter()
-        self.problem = experiment.transcriber.build(
-            experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
-        )
+        try:
+            self.problem = experiment.transcriber.build(
+                experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
+            )
+        except MemoryError:
+            raise ProblemTooLargeError(out_of_memory_message(experiment)) from None
         self.build_time_s = time.perf_counter() - start
 
     def run(
@@ -45,21 +49,26 @@ class ClosedLoop:
         on_step: Callable[[StepRecord], None] | None = None,
         resume: bool = False,
         deadline: float | None = None,
+        overwrite: bool = False,
     ) -> dict:
         """Run the closed loop, writing records to `out_dir`; returns the summary (also on disk).
 
         The summary is written when the run starts and again however it ends (plant failure, failed
         solve with `fail_on_solve_error`, Ctrl-C, `deadline` reached); its `completed` field says how.
-        `resume=True` keeps the steps already recorded in `out_dir` and continues after the last one:
-        the plant is advanced from that step's state and input, and the first new solve starts from
-        the initial guess (the shifted plan of the interrupted run is not on disk). `deadline` is a
-        `time.monotonic()` value checked between steps.
+        A folder that already holds a run is refused unless `resume` (keep its steps and continue
+        after the last one, only with the configuration it was recorded with: the plant is advanced
+        from that step's state and input, and the first new solve starts from the initial guess) or
+        `overwrite` (replace it, once the first new step is recorded). The folder is locked while the
+        run writes. `deadline` is a `time.monotonic()` value checked between steps.
         """
+        with OutputLock(out_dir, "run folder"):
+            previous = prepare_run_folder(out_dir, self.experiment.resolved, resume=resume, overwrite=overwrite)
+            recorder = RunRecorder(out_dir, self.summary, previous, replace=overwrite)
+            return self._run(recorder, previous, n_steps or self.experiment.resolved["steps"], on_step, deadline)
+
+    def _run(self, recorder: RunRecorder, previous: list[StepRecord], n_steps: int, on_step, deadline) -> dict:
         plant, problem = self.plant, self.problem
-        n_steps = n_steps or self.experiment.resolved["steps"]
         fail_fast = self.experiment.resolved["fail_on_solve_error"]
-        previous = [StepRecord(**step) for step in read_steps(out_dir, tolerate_truncation=True)] if resume else []
-        recorder = RunRecorder(out_dir, previous)
         u_lo, u_hi = plant.input_bounds()
         if previous:
             last = previous[-1]
@@ -70,7 +79,6 @@ class ClosedLoop:
         guess = problem.initial_guess(x, u_prev)
         fallback_plan = None
         ended = "completed"
-        recorder.write_summary(self.summary(recorder.steps, "running"))
         with interrupt_on_signals():
             try:
                 for k in range(len(previous), n_steps):
@@ -99,6 +107,7 @@ class ClosedLoop:
                         y=plant.outputs(x).tolist(), u=u.tolist(), solve_time_s=result.solve_time_s,
                         iterations=result.iterations, status=result.status.value,
                         objective=result.objective if np.isfinite(result.objective) else None, fallback=fallback,
+                        message=None if result.status.success else (result.message or result.status.value),
                     )
                     recorder.record(step)
                     if on_step is not None:
@@ -114,9 +123,7 @@ class ClosedLoop:
                 ended = f"failed: {exc}"
                 raise
             finally:
-                recorder.close()
-                summary = self.summary(recorder.steps, ended)
-                recorder.write_summary(summary)
+                summary = recorder.finish(ended)
         return summary
 
     def summary(self, steps, ended: str) -> dict:
@@ -137,3 +144,13 @@ class ClosedLoop:
                 "input_bounds": [b.tolist() for b in self.plant.input_bounds()],
             },
         }
+
+
+def out_of_memory_message(experiment: Experiment) -> str:
+    """What was being built when memory ran out, and what to try instead."""
+    plant, resolved = experiment.plant, experiment.resolved
+    names = " / ".join(resolved[k]["name"] for k in ("plant", "surrogate", "embedding", "backend", "transcriber") if resolved[k])
+    cfg = plant.config
+    return (f"ran out of memory building {names}: {cfg.prediction_horizon} prediction steps of {plant.n_states} states "
+            f"and {plant.n_inputs} inputs (peak {peak_rss_mb():.0f} MB resident); try a shorter prediction_horizon, "
+            "the efe or ece-fs embedding, or a machine with more memory")

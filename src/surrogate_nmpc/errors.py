@@ -43,3 +43,11 @@ class TrainingError(SurrogateNMPCError):
 
 class OutputInUseError(SurrogateNMPCError):
     """Another process is writing into the same output folder (it holds the folder's lock)."""
+
+
+class RecordError(SurrogateNMPCError):
+    """A run's records on disk are unreadable or inconsistent (e.g. a line altered in the middle)."""
+
+
+class ProblemTooLargeError(SurrogateNMPCError):
+    """A problem whose build would not fit in memory: refused before it is built, or when memory ran out."""

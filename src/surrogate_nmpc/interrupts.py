@@ -15,12 +15,32 @@ import threading
 from contextlib import contextmanager
 
 _requested = False
+_deferring = 0  # depth of `deferred_interrupts` blocks
+_pending = False  # an interrupt arrived inside one of them
 
 
 def _interrupt(signum, frame):
-    global _requested
+    global _requested, _pending
     _requested = True
+    if _deferring:
+        _pending = True
+        return
     raise KeyboardInterrupt
+
+
+@contextmanager
+def deferred_interrupts():
+    """Within the block an interrupt only takes note; it is raised when the block ends, so that what
+    the block writes (a record line and its count) is written whole."""
+    global _deferring, _pending, _requested
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
+    if not _deferring and _pending:
+        _pending = _requested = False
+        raise KeyboardInterrupt
 
 
 def take_request() -> bool:

@@ -1,4 +1,9 @@
-"""Closed-loop records: one JSON line per step, flushed as the step ends, and a summary per run."""
+"""Closed-loop records: one JSON line per step, flushed as the step ends, and a summary per run.
+
+Records are never lost to a second run: a folder that holds a run is continued (`resume`, only
+with the configuration it was recorded with) or replaced (`overwrite`, and only once the new run
+has recorded its first step), never written over by accident.
+"""
 
 from __future__ import annotations
 
@@ -7,9 +12,12 @@ import math
 import statistics
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
+
+from .errors import ConfigError, RecordError
+from .interrupts import deferred_interrupts
 
 STEPS_FILE = "steps.jsonl"
 SUMMARY_FILE = "summary.json"
@@ -24,10 +32,11 @@ class StepRecord:
     y: list[float]  # controlled outputs at the start of step k
     u: list[float]  # input applied during step k, in the plant's input order
     solve_time_s: float
-    iterations: int
+    iterations: int | None  # None where the solver reported none (e.g. it refused to start)
     status: str
     objective: float | None
     fallback: str | None = None  # how the applied input was chosen when the solve failed
+    message: str | None = None  # the solver's own word on a failed solve
 
 
 def _json_default(value):
@@ -39,29 +48,129 @@ def _json_default(value):
 
 
 class RunRecorder:
-    """Writes `steps.jsonl` line by line; the summary is rewritten at the end, also after an error."""
+    """Writes `steps.jsonl` line by line and `summary.json` (via `summary_of(steps, ended)`) when the
+    run starts, and again however it ends.
 
-    def __init__(self, out_dir: str | Path, previous: list[StepRecord] = ()):
-        """Start `steps.jsonl` afresh with the `previous` steps (those of a run being resumed) in it."""
+    A step is written, flushed and counted with interrupts deferred, so a SIGTERM can never leave a
+    summary and a file that disagree. With `replace`, an earlier run in the folder stays untouched
+    until the first new step is recorded (a run whose first solve fails has wiped nothing).
+    """
+
+    def __init__(self, out_dir: str | Path, summary_of: Callable[[list, str], dict], previous: list[StepRecord] = (),
+                 replace: bool = False):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.summary_of = summary_of
         self.steps: list[StepRecord] = []
+        self._previous = list(previous)
+        self._replace = replace
+        self._fh = None
+        if not replace:
+            self._open()
+
+    def _open(self) -> None:
+        """Start `steps.jsonl` afresh with the previous steps (of a run being resumed) in it."""
+        (self.out_dir / SUMMARY_FILE).unlink(missing_ok=True)  # never a summary of the old run beside new steps
         self._fh = (self.out_dir / STEPS_FILE).open("w", encoding="utf-8")
-        for step in previous:
-            self.record(step)
+        write_json(self.out_dir / SUMMARY_FILE, self.summary_of([], "running"))
+        for step in self._previous:
+            self._write(step)
+
+    def _write(self, step: StepRecord) -> None:
+        with deferred_interrupts():
+            self._fh.write(json.dumps(asdict(step), default=_json_default) + "\n")
+            self._fh.flush()
+            self.steps.append(step)
 
     def record(self, step: StepRecord) -> None:
-        self.steps.append(step)
-        self._fh.write(json.dumps(asdict(step), default=_json_default) + "\n")
-        self._fh.flush()
+        if self._fh is None:
+            self._open()
+        self._write(step)
 
-    def close(self) -> None:
-        self._fh.close()
+    def finish(self, ended: str) -> dict[str, Any]:
+        """Close the steps file and write the final summary (not when nothing replaced the earlier run)."""
+        summary = self.summary_of(self.steps, ended)
+        if self._fh is not None:
+            self._fh.close()
+            write_json(self.out_dir / SUMMARY_FILE, summary)
+        return summary
 
-    def write_summary(self, summary: dict[str, Any]) -> Path:
-        path = self.out_dir / SUMMARY_FILE
-        write_json(path, summary)
-        return path
+
+def describe_run(out_dir: str | Path) -> str | None:
+    """A one-line description of the run recorded in `out_dir` (None when it holds none)."""
+    out_dir = Path(out_dir)
+    if not ((out_dir / STEPS_FILE).exists() or (out_dir / SUMMARY_FILE).exists()):
+        return None
+    summary = read_json(out_dir / SUMMARY_FILE) or {}
+    config = summary.get("config") or {}
+    parts = [config[k]["name"] for k in ("plant", "surrogate", "embedding", "backend", "transcriber")
+             if isinstance(config.get(k), dict) and "name" in config[k]]
+    steps = count_lines(out_dir / STEPS_FILE)
+    total = f" of {config['steps']}" if isinstance(config.get("steps"), int) else ""
+    ended = summary.get("completed", "no summary")
+    return f"{' / '.join(parts) or 'unknown configuration'}, {steps}{total} steps, {ended}"
+
+
+def count_lines(path: Path) -> int:
+    """Complete lines of a file (0 when it is missing): how many steps a records file holds."""
+    try:
+        with path.open("rb") as fh:
+            return sum(1 for line in fh if line.endswith(b"\n"))
+    except FileNotFoundError:
+        return 0
+
+
+#: resolved-configuration entries a resumed run may change: how many steps it runs, a plugin's version
+RESUMABLE_CHANGES = ("steps", "origin")
+
+
+def _flatten(value, prefix: str = "") -> dict[str, Any]:
+    if isinstance(value, dict):
+        out = {}
+        for key, item in value.items():
+            if key not in RESUMABLE_CHANGES:
+                out.update(_flatten(item, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: value}
+
+
+def config_differences(recorded: dict, current: dict) -> list[str]:
+    """'field: recorded X, now Y' for each setting in which two resolved configurations differ."""
+    a, b = _flatten(json.loads(json.dumps(recorded))), _flatten(json.loads(json.dumps(current, default=_json_default)))
+    return [f"{key}: recorded {a.get(key, '(unset)')!r}, now {b.get(key, '(unset)')!r}"
+            for key in sorted(set(a) | set(b)) if a.get(key, "(unset)") != b.get(key, "(unset)")]
+
+
+def prepare_run_folder(out_dir: str | Path, resolved: dict, resume: bool = False, overwrite: bool = False) -> list[StepRecord]:
+    """The steps a run into `out_dir` continues from; refuses to write over a recorded run unless
+    told how (`resume`: continue it, only with the same configuration; `overwrite`: replace it)."""
+    if resume and overwrite:
+        raise ConfigError("--resume continues the run in the folder and --overwrite replaces it: give one of them")
+    out_dir = Path(out_dir)
+    existing = describe_run(out_dir)
+    if existing is None or overwrite:
+        return []
+    if not resume:
+        raise ConfigError(f"{out_dir} already holds a run ({existing}): pass --resume to continue it, "
+                          "--overwrite to replace it, or choose another --out")
+    summary = read_json(out_dir / SUMMARY_FILE)
+    if not isinstance(summary, dict) or not isinstance(summary.get("config"), dict):
+        raise RecordError(f"cannot resume {out_dir}: its {SUMMARY_FILE} is missing or unreadable, so the configuration "
+                          "of its steps is unknown; --overwrite replaces the run")
+    differences = config_differences(summary["config"], resolved)
+    if differences:
+        raise ConfigError(f"cannot resume {out_dir}: it was recorded with another configuration ({'; '.join(differences)}); "
+                          "resume with the same settings, or --overwrite to replace it")
+    steps = []
+    for line_no, data in read_step_lines(out_dir):
+        try:
+            step = StepRecord(**data)
+        except TypeError as exc:
+            raise RecordError(f"{out_dir / STEPS_FILE} line {line_no} is not a step record ({exc})") from None
+        if step.k != len(steps):
+            raise RecordError(f"{out_dir / STEPS_FILE} line {line_no} records step {step.k} where step {len(steps)} was expected")
+        steps.append(step)
+    return steps
 
 
 def write_json(path: Path, data) -> None:
@@ -79,22 +188,35 @@ def read_json(path: Path):
         return None
 
 
-def read_steps(out_dir: str | Path, tolerate_truncation: bool = False) -> list[dict[str, Any]]:
-    """The step records of a run. With `tolerate_truncation`, a missing file is no steps and a last
-    line cut short (a process killed while writing it) is dropped."""
+def read_step_lines(out_dir: str | Path) -> list[tuple[int, dict[str, Any]]]:
+    """(line number, record) of each step of a run; a missing file is no steps, a last line cut short
+    (a process killed while writing it) is dropped, and any other unreadable line is a RecordError."""
     path = Path(out_dir) / STEPS_FILE
-    if tolerate_truncation and not path.exists():
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except FileNotFoundError:
         return []
-    lines = [line for line in path.read_text(encoding="utf-8").splitlines() if line.strip()]
+    lines = text.split("\n")
     steps = []
-    for i, line in enumerate(lines):
+    for i, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
         try:
-            steps.append(json.loads(line))
-        except json.JSONDecodeError:
-            if tolerate_truncation and i == len(lines) - 1:
+            data = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if i == len(lines):  # no newline after it: written when the process was killed
                 break
-            raise
+            raise RecordError(f"{path} line {i} is not valid JSON ({exc.msg} at column {exc.colno}); "
+                              "the records were altered after they were written") from None
+        if not isinstance(data, dict):
+            raise RecordError(f"{path} line {i} is not a step record (a JSON {type(data).__name__})")
+        steps.append((i, data))
     return steps
+
+
+def read_steps(out_dir: str | Path) -> list[dict[str, Any]]:
+    """The step records of a run, as `read_step_lines` reads them."""
+    return [data for _, data in read_step_lines(out_dir)]
 
 
 def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any]:
@@ -113,6 +235,6 @@ def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any
         "solve_time_avg_s": statistics.fmean(later) if later else nan,
         "solve_time_median_s": statistics.median(later) if later else nan,
         "solve_time_max_s": max(times) if times else nan,
-        "iterations_avg": statistics.fmean(s.iterations for s in steps) if steps else nan,
+        "iterations_avg": statistics.fmean(counts) if (counts := [s.iterations for s in steps if s.iterations is not None]) else nan,
         "ise": ise,
     }

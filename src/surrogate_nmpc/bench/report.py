@@ -40,7 +40,7 @@ class BenchRecords:
         folder = out_dir / self.case.id
         self.outcome = read_json(folder / OUTCOME_FILE) or {"state": "not run", "message": ""}
         self.summary = read_json(folder / SUMMARY_FILE) or {}
-        self.steps = read_steps(folder, tolerate_truncation=True)
+        self.steps = read_steps(folder)
 
     @property
     def solve_times(self) -> list[float]:
