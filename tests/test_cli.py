@@ -1,14 +1,19 @@
 """`surrogate-nmpc run` end to end, as a user calls it."""
 
 import json
+import os
 import subprocess
 import sys
 
 from conftest import read_jsonl
 
 
-def run_cli(*argv):
-    return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True)
+def run_cli(*argv, pythonpath=None):
+    """The CLI in a fresh process; `pythonpath` goes in front of the inherited PYTHONPATH (e.g. fake installed plugins)."""
+    env = os.environ.copy()
+    if pythonpath is not None:
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(pythonpath), env.get("PYTHONPATH")) if p)
+    return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True, env=env)
 
 
 def test_run_writes_records_and_prints_a_summary(tmp_path):

@@ -9,10 +9,10 @@ import pytest
 
 from surrogate_nmpc import hookimpl
 from surrogate_nmpc.cli import main
-from surrogate_nmpc.errors import PluginRegistrationError
 from surrogate_nmpc.hookspecs import HOOKS
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
 from surrogate_nmpc.plugins import DISABLE_AUTOLOAD_ENV, load_registry
+from test_cli import run_cli
 
 
 def _plugin(**hooks):
@@ -29,28 +29,105 @@ def test_builtins_cover_every_hook(registry):
     assert {"pinn", "picnn"} <= set(registry.names("surrogate"))
 
 
-def test_duplicate_names_are_rejected_with_both_classes():
+def test_a_clashing_name_keeps_the_first_class_and_lists_the_second():
     class Impostor(IsothermalPFRPlant):
         pass
 
-    plugin = _plugin(surrogate_nmpc_register_plants=lambda: [Impostor])
-    with pytest.raises(PluginRegistrationError) as err:
-        load_registry(extra_plugins=[plugin], autoload=False)
-    message = str(err.value)
-    assert "'b1'" in message and "IsothermalPFRPlant" in message and "Impostor" in message
+    registry = load_registry(extra_plugins=[_plugin(surrogate_nmpc_register_plants=lambda: [Impostor])], autoload=False)
+    assert registry.get("plant", "b1").cls is IsothermalPFRPlant
+    [failure] = registry.failures
+    assert failure.name == "test_plugin" and "'b1'" in failure.error
+    assert "IsothermalPFRPlant" in failure.error and "Impostor" in failure.error
 
 
-def test_hook_returning_a_non_component_is_rejected():
-    plugin = _plugin(surrogate_nmpc_register_plants=lambda: [dict])
-    with pytest.raises(PluginRegistrationError, match="not a Plant subclass"):
-        load_registry(extra_plugins=[plugin], autoload=False)
+class _NoName(IsothermalPFRPlant):
+    NAME = ""
 
 
-def _fake_distribution(tmp_path, name, module):
+class _NoConfig(IsothermalPFRPlant):
+    NAME = "no-config"
+    Config = None
+
+
+class _Fine(IsothermalPFRPlant):
+    NAME = "fine"
+
+
+@pytest.mark.parametrize("returned, reason", [
+    ([dict, _Fine], "not a Plant subclass"),
+    ([_NoName, _Fine], "without a NAME"),
+    ([_NoConfig, _Fine], "without a Config"),
+    (_Fine, "not a list of classes"),
+])
+def test_a_hook_returning_a_non_component_is_listed_and_the_rest_registered(returned, reason):
+    registry = load_registry(extra_plugins=[_plugin(surrogate_nmpc_register_plants=lambda: returned)], autoload=False)
+    [failure] = registry.failures
+    assert failure.name == "test_plugin" and reason in failure.error and "\n" not in failure.error
+    assert "b1" in registry.names("plant")
+    assert ("fine" in registry.names("plant")) == isinstance(returned, list)
+    assert "no-config" not in registry.names("plant")
+
+
+def test_a_hook_calling_sys_exit_is_listed_not_the_end():
+    def surrogate_nmpc_register_plants():
+        sys.exit("plugin says no")
+
+    registry = load_registry(extra_plugins=[_plugin(surrogate_nmpc_register_plants=surrogate_nmpc_register_plants)], autoload=False)
+    [failure] = registry.failures
+    assert failure.error == "surrogate_nmpc_register_plants raised SystemExit: plugin says no"
+    assert "b1" in registry.names("plant")
+
+
+def test_ctrl_c_inside_a_plugin_still_interrupts():
+    def surrogate_nmpc_register_plants():
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        load_registry(extra_plugins=[_plugin(surrogate_nmpc_register_plants=surrogate_nmpc_register_plants)], autoload=False)
+
+
+def _fake_distribution(tmp_path, name, module, source=None):
+    """An installed-looking distribution `name` 9.9 whose entry point `name` loads `module` (written from `source`)."""
     dist = tmp_path / f"{name}-9.9.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 9.9\n")
     (dist / "entry_points.txt").write_text(f"[surrogate_nmpc]\n{name} = {module}\n")
+    if source is not None:
+        (tmp_path / f"{module}.py").write_text(source)
+
+
+def _broken_plugins(tmp_path):
+    """A folder with two installed plugins: one clashing with b1, one exiting at import."""
+    site = tmp_path / "site"
+    site.mkdir()
+    _fake_distribution(site, "clashing", "clashing_plugin", (
+        "from surrogate_nmpc import hookimpl\n"
+        "from surrogate_nmpc.plants.pfr import IsothermalPFRPlant\n"
+        "class Impostor(IsothermalPFRPlant):\n    pass\n"
+        "@hookimpl\ndef surrogate_nmpc_register_plants():\n    return [Impostor]\n"
+    ))
+    _fake_distribution(site, "exiting", "exiting_plugin", "import sys\nsys.exit('no thanks')\n")
+    return site
+
+
+def test_list_plugins_lists_clashing_and_exiting_plugins(tmp_path):
+    proc = run_cli("list-plugins", "--json", pythonpath=_broken_plugins(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    rows = {(r["kind"], r["name"]): r for r in json.loads(proc.stdout)}
+    assert rows[("plant", "b1")]["origin"] == "builtin"
+    assert rows[("plant", "cstr-cascade")]["available"] is True
+    clashing, exiting = rows[("plugin", "clashing")], rows[("plugin", "exiting")]
+    assert clashing["origin"] == "clashing 9.9" and not clashing["available"]
+    assert clashing["reason"].startswith("broken: two plants are named 'b1'") and "clashing_plugin.Impostor" in clashing["reason"]
+    assert not exiting["available"] and exiting["reason"] == "broken: SystemExit: no thanks"
+
+
+def test_run_works_beside_clashing_and_exiting_plugins(tmp_path):
+    out = tmp_path / "out"
+    proc = run_cli("run", "b1", "--steps", "2", "--out", str(out), "--quiet", pythonpath=_broken_plugins(tmp_path))
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_steps"] == 2 and summary["config"]["plant"]["origin"] == "builtin"
 
 
 def test_broken_plugin_is_listed_and_does_not_break_the_others(tmp_path, monkeypatch):

@@ -25,9 +25,8 @@ def _list_plugins(args) -> int:
         availability = entry.availability()
         rows.append({"kind": kind, "name": entry.name, "origin": entry.origin,
                      "available": availability.ok, "reason": availability.reason})
-    for failure in registry.failures:
-        rows.append({"kind": "plugin", "name": failure.name, "origin": failure.origin,
-                     "available": False, "reason": f"failed to load: {failure.error}"})
+    rows += [{"kind": "plugin", "name": f.name, "origin": f.origin, "available": False,
+              "reason": f"broken: {f.error}"} for f in registry.failures]
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0

@@ -9,6 +9,7 @@ from importlib.metadata import entry_points
 import pluggy
 
 from . import hookspecs
+from .errors import PluginRegistrationError
 from .hookspecs import HOOKS, PROJECT
 from .registry import PluginFailure, Registry
 
@@ -26,6 +27,22 @@ DISABLE_AUTOLOAD_ENV = "SURROGATE_NMPC_DISABLE_PLUGIN_AUTOLOAD"
 
 def _autoload_disabled() -> bool:
     return os.environ.get(DISABLE_AUTOLOAD_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _first_line(text: str) -> str:
+    return next((line.strip() for line in text.splitlines() if line.strip()), "")
+
+
+def _run_plugin_code(fn):
+    """`(fn(), None)`, or `(None, one-line reason)` for any exception, `SystemExit` included: a plugin must
+    not end the command. Ctrl-C (`KeyboardInterrupt`) still interrupts."""
+    try:
+        return fn(), None
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:
+        message = _first_line(str(exc))
+        return None, f"{type(exc).__name__}: {message}" if message else type(exc).__name__
 
 
 def plugin_manager(extra_plugins=(), autoload: bool | None = None) -> tuple[pluggy.PluginManager, dict[str, str], list[PluginFailure]]:
@@ -47,10 +64,9 @@ def plugin_manager(extra_plugins=(), autoload: bool | None = None) -> tuple[plug
             origin = f"{ep.dist.name} {ep.dist.version}" if ep.dist else ep.value
             if pm.has_plugin(ep.name) or pm.is_blocked(ep.name):
                 continue
-            try:
-                pm.register(ep.load(), name=ep.name)
-            except Exception as exc:  # a broken plugin is reported, never fatal
-                failures.append(PluginFailure(ep.name, origin, f"{type(exc).__name__}: {exc}"))
+            _, error = _run_plugin_code(lambda: pm.register(ep.load(), name=ep.name))
+            if error:
+                failures.append(PluginFailure(ep.name, origin, error))
                 continue
             origins[ep.name] = origin
     for plugin in extra_plugins:
@@ -60,17 +76,28 @@ def plugin_manager(extra_plugins=(), autoload: bool | None = None) -> tuple[plug
 
 
 def load_registry(extra_plugins=(), autoload: bool | None = None) -> Registry:
-    """Collect every component class that the registered plugins provide."""
+    """Collect every component class that the registered plugins provide.
+
+    A hook that fails, or a class that `Registry.add` refuses (name taken, no NAME or Config, not a
+    component), becomes a failure of its plugin and loading carries on: a broken plugin must not
+    stop the commands that do not need it, and of two classes with one name the first one stays.
+    """
     pm, origins, failures = plugin_manager(extra_plugins, autoload)
     registry = Registry(failures=failures)
     for kind, hook_name in HOOKS.items():
         for impl in getattr(pm.hook, hook_name).get_hookimpls():
             origin = origins.get(impl.plugin_name, impl.plugin_name)
-            try:
-                classes = impl.function() or []
-            except Exception as exc:
-                registry.failures.append(PluginFailure(impl.plugin_name, origin, f"{hook_name} raised {type(exc).__name__}: {exc}"))
+            classes, error = _run_plugin_code(impl.function)
+            if error:
+                error = f"{hook_name} raised {error}"
+            elif not isinstance(classes, (list, tuple, type(None))):
+                error = f"{hook_name} returned {_first_line(repr(classes))}, not a list of classes"
+            if error:
+                registry.failures.append(PluginFailure(impl.plugin_name, origin, error))
                 continue
-            for cls in classes:
-                registry.add(kind, cls, origin)
+            for cls in classes or ():
+                try:
+                    registry.add(kind, cls, origin)
+                except PluginRegistrationError as exc:
+                    registry.failures.append(PluginFailure(impl.plugin_name, origin, str(exc)))
     return registry

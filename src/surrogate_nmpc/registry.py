@@ -26,6 +26,8 @@ class Entry:
 
 @dataclass(frozen=True)
 class PluginFailure:
+    """A plugin (or one of its classes) that could not be used; `error` is one line."""
+
     name: str
     origin: str
     error: str
@@ -40,13 +42,17 @@ class Registry:
         base = KINDS[kind]
         if not (isinstance(cls, type) and issubclass(cls, base)):
             raise PluginRegistrationError(f"{origin} registered {cls!r} as a {kind}, but it is not a {base.__name__} subclass")
-        if not cls.NAME:
+        if not (isinstance(cls.NAME, str) and cls.NAME):
             raise PluginRegistrationError(f"{origin} registered {cls.__qualname__} as a {kind} without a NAME")
+        if not (isinstance(cls.Config, type) and issubclass(cls.Config, base.Config)):
+            raise PluginRegistrationError(
+                f"{origin} registered {cls.__qualname__} as a {kind} without a Config ({base.Config.__name__} subclass)"
+            )
         known = self.components[kind].get(cls.NAME)
         if known is not None and known.cls is not cls:
             raise PluginRegistrationError(
                 f"two {kind}s are named {cls.NAME!r}: {known.cls.__module__}.{known.cls.__qualname__} "
-                f"({known.origin}) and {cls.__module__}.{cls.__qualname__} ({origin})"
+                f"({known.origin}) and {cls.__module__}.{cls.__qualname__} ({origin}); the first is kept"
             )
         self.components[kind][cls.NAME] = Entry(cls, origin)
 
