@@ -86,6 +86,15 @@ def test_ctrl_c_inside_a_plugin_still_interrupts():
         load_registry(extra_plugins=[_plugin(surrogate_nmpc_register_plants=surrogate_nmpc_register_plants)], autoload=False)
 
 
+def test_an_unknown_hook_name_is_a_warning_and_the_known_ones_still_count():
+    plugin = _plugin(surrogate_nmpc_register_plant=lambda: [_Fine], surrogate_nmpc_register_plants=lambda: [_Fine])
+    registry = load_registry(extra_plugins=[plugin], autoload=False)
+    assert not registry.failures and "fine" in registry.names("plant")
+    [warning] = registry.warnings
+    assert warning.name == "test_plugin"
+    assert warning.error == "unknown hook 'surrogate_nmpc_register_plant' ignored; did you mean 'surrogate_nmpc_register_plants'?"
+
+
 def _fake_distribution(tmp_path, name, module, source=None):
     """An installed-looking distribution `name` 9.9 whose entry point `name` loads `module` (written from `source`)."""
     dist = tmp_path / f"{name}-9.9.dist-info"
@@ -97,7 +106,7 @@ def _fake_distribution(tmp_path, name, module, source=None):
 
 
 def _broken_plugins(tmp_path):
-    """A folder with two installed plugins: one clashing with b1, one exiting at import."""
+    """A folder with three installed plugins: one clashing with b1, one exiting at import, one with a misnamed hook."""
     site = tmp_path / "site"
     site.mkdir()
     _fake_distribution(site, "clashing", "clashing_plugin", (
@@ -107,19 +116,24 @@ def _broken_plugins(tmp_path):
         "@hookimpl\ndef surrogate_nmpc_register_plants():\n    return [Impostor]\n"
     ))
     _fake_distribution(site, "exiting", "exiting_plugin", "import sys\nsys.exit('no thanks')\n")
+    _fake_distribution(site, "misnamed", "misnamed_plugin", (
+        "from surrogate_nmpc import hookimpl\n"
+        "@hookimpl\ndef surrogate_nmpc_register_plant():\n    return []\n"
+    ))
     return site
 
 
-def test_list_plugins_lists_clashing_and_exiting_plugins(tmp_path):
+def test_list_plugins_lists_clashing_exiting_and_misnamed_plugins(tmp_path):
     proc = run_cli("list-plugins", "--json", pythonpath=_broken_plugins(tmp_path))
     assert proc.returncode == 0, proc.stderr
     rows = {(r["kind"], r["name"]): r for r in json.loads(proc.stdout)}
     assert rows[("plant", "b1")]["origin"] == "builtin"
     assert rows[("plant", "cstr-cascade")]["available"] is True
-    clashing, exiting = rows[("plugin", "clashing")], rows[("plugin", "exiting")]
+    clashing, exiting, misnamed = rows[("plugin", "clashing")], rows[("plugin", "exiting")], rows[("plugin", "misnamed")]
     assert clashing["origin"] == "clashing 9.9" and not clashing["available"]
     assert clashing["reason"].startswith("broken: two plants are named 'b1'") and "clashing_plugin.Impostor" in clashing["reason"]
     assert not exiting["available"] and exiting["reason"] == "broken: SystemExit: no thanks"
+    assert misnamed["available"] and misnamed["reason"].startswith("warning: unknown hook 'surrogate_nmpc_register_plant'")
 
 
 def test_run_works_beside_clashing_and_exiting_plugins(tmp_path):

@@ -25,8 +25,9 @@ def _list_plugins(args) -> int:
         availability = entry.availability()
         rows.append({"kind": kind, "name": entry.name, "origin": entry.origin,
                      "available": availability.ok, "reason": availability.reason})
-    rows += [{"kind": "plugin", "name": f.name, "origin": f.origin, "available": False,
-              "reason": f"broken: {f.error}"} for f in registry.failures]
+    for label, problems in (("broken", registry.failures), ("warning", registry.warnings)):
+        rows += [{"kind": "plugin", "name": p.name, "origin": p.origin, "available": label == "warning",
+                  "reason": f"{label}: {p.error}"} for p in problems]
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0

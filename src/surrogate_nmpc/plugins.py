@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import os
 from importlib.metadata import entry_points
@@ -75,6 +76,21 @@ def plugin_manager(extra_plugins=(), autoload: bool | None = None) -> tuple[plug
     return pm, origins, failures
 
 
+def _unknown_hooks(pm: pluggy.PluginManager, origins: dict[str, str]) -> list[PluginFailure]:
+    """What pluggy's `check_pending` raises at the first of: hook implementations without a hook spec (typos)."""
+    warnings = []
+    for hook_name, caller in vars(pm.hook).items():
+        if hook_name.startswith("_") or caller.has_spec():
+            continue
+        close = difflib.get_close_matches(hook_name, HOOKS.values(), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        for impl in caller.get_hookimpls():
+            if not impl.optionalhook:
+                origin = origins.get(impl.plugin_name, impl.plugin_name)
+                warnings.append(PluginFailure(impl.plugin_name, origin, f"unknown hook {hook_name!r} ignored{hint}"))
+    return warnings
+
+
 def load_registry(extra_plugins=(), autoload: bool | None = None) -> Registry:
     """Collect every component class that the registered plugins provide.
 
@@ -83,7 +99,7 @@ def load_registry(extra_plugins=(), autoload: bool | None = None) -> Registry:
     stop the commands that do not need it, and of two classes with one name the first one stays.
     """
     pm, origins, failures = plugin_manager(extra_plugins, autoload)
-    registry = Registry(failures=failures)
+    registry = Registry(failures=failures, warnings=_unknown_hooks(pm, origins))
     for kind, hook_name in HOOKS.items():
         for impl in getattr(pm.hook, hook_name).get_hookimpls():
             origin = origins.get(impl.plugin_name, impl.plugin_name)

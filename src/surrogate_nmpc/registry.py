@@ -26,7 +26,7 @@ class Entry:
 
 @dataclass(frozen=True)
 class PluginFailure:
-    """A plugin (or one of its classes) that could not be used; `error` is one line."""
+    """A plugin (or one of its classes) that could not be used, or a warning about it; `error` is one line."""
 
     name: str
     origin: str
@@ -37,6 +37,7 @@ class PluginFailure:
 class Registry:
     components: dict[str, dict[str, Entry]] = field(default_factory=lambda: {k: {} for k in KINDS})
     failures: list[PluginFailure] = field(default_factory=list)
+    warnings: list[PluginFailure] = field(default_factory=list)
 
     def add(self, kind: str, cls: type, origin: str) -> None:
         base = KINDS[kind]
