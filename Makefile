@@ -16,7 +16,7 @@ install: $(STAMP)
 
 ## The main job: Benchmark 1 closed loop on the default combination (mechanistic, casadi-ipopt, direct).
 run: $(STAMP)
-	$(BIN)/surrogate-nmpc run b1 --out runs/b1
+	$(BIN)/surrogate-nmpc run b1 --out runs/b1 --overwrite
 
 ## The whole test suite.
 test: $(STAMP)

@@ -25,3 +25,14 @@ def read_jsonl(path):
 
 def steps_array(steps, key):
     return np.array([s[key] for s in steps], dtype=float)
+
+
+def fake_distribution(site, name, module, source=None):
+    """An installed-looking distribution `name` 9.9 in folder `site` (put it on PYTHONPATH) whose entry
+    point `name` loads `module`, written from `source`: a real third-party plugin, for subprocess tests."""
+    dist = site / f"{name}-9.9.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 9.9\n")
+    (dist / "entry_points.txt").write_text(f"[surrogate_nmpc]\n{name} = {module}\n")
+    if source is not None:
+        (site / f"{module}.py").write_text(source)

@@ -115,6 +115,8 @@ def test_failed_solve_without_any_plan_holds_the_last_input(tmp_path):
     steps = read_jsonl(tmp_path / "steps.jsonl")
     assert [s["status"] for s in steps] == ["max_iterations"] * 3
     assert all(s["fallback"] == "held last input" and s["u"] == [0.5, 0.5] for s in steps)
+    # a reader of the records learns why each solve failed, and how far it got
+    assert all(s["message"] == "Maximum_Iterations_Exceeded" and s["iterations"] == 1 for s in steps)
 
 
 def test_fail_on_solve_error_stops_and_keeps_the_records(tmp_path, test_registry):

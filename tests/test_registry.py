@@ -12,6 +12,7 @@ from surrogate_nmpc.cli import main
 from surrogate_nmpc.hookspecs import HOOKS
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
 from surrogate_nmpc.plugins import DISABLE_AUTOLOAD_ENV, load_registry
+from conftest import fake_distribution
 from test_cli import run_cli
 
 
@@ -95,28 +96,18 @@ def test_an_unknown_hook_name_is_a_warning_and_the_known_ones_still_count():
     assert warning.error == "unknown hook 'surrogate_nmpc_register_plant' ignored; did you mean 'surrogate_nmpc_register_plants'?"
 
 
-def _fake_distribution(tmp_path, name, module, source=None):
-    """An installed-looking distribution `name` 9.9 whose entry point `name` loads `module` (written from `source`)."""
-    dist = tmp_path / f"{name}-9.9.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 9.9\n")
-    (dist / "entry_points.txt").write_text(f"[surrogate_nmpc]\n{name} = {module}\n")
-    if source is not None:
-        (tmp_path / f"{module}.py").write_text(source)
-
-
 def _broken_plugins(tmp_path):
     """A folder with three installed plugins: one clashing with b1, one exiting at import, one with a misnamed hook."""
     site = tmp_path / "site"
     site.mkdir()
-    _fake_distribution(site, "clashing", "clashing_plugin", (
+    fake_distribution(site, "clashing", "clashing_plugin", (
         "from surrogate_nmpc import hookimpl\n"
         "from surrogate_nmpc.plants.pfr import IsothermalPFRPlant\n"
         "class Impostor(IsothermalPFRPlant):\n    pass\n"
         "@hookimpl\ndef surrogate_nmpc_register_plants():\n    return [Impostor]\n"
     ))
-    _fake_distribution(site, "exiting", "exiting_plugin", "import sys\nsys.exit('no thanks')\n")
-    _fake_distribution(site, "misnamed", "misnamed_plugin", (
+    fake_distribution(site, "exiting", "exiting_plugin", "import sys\nsys.exit('no thanks')\n")
+    fake_distribution(site, "misnamed", "misnamed_plugin", (
         "from surrogate_nmpc import hookimpl\n"
         "@hookimpl\ndef surrogate_nmpc_register_plant():\n    return []\n"
     ))
@@ -145,7 +136,7 @@ def test_run_works_beside_clashing_and_exiting_plugins(tmp_path):
 
 
 def test_broken_plugin_is_listed_and_does_not_break_the_others(tmp_path, monkeypatch):
-    _fake_distribution(tmp_path, "broken_plugin", "module_that_does_not_exist_anywhere")
+    fake_distribution(tmp_path, "broken_plugin", "module_that_does_not_exist_anywhere")
     monkeypatch.syspath_prepend(str(tmp_path))
     registry = load_registry()
     failure = [f for f in registry.failures if f.name == "broken_plugin"]

@@ -1,0 +1,230 @@
+"""Run records nobody can lose: no overwriting, one writer per folder, consistent counts, resumes
+only of the same configuration, and one-line errors before the expensive work."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import fake_distribution, read_jsonl
+from surrogate_nmpc import build
+from surrogate_nmpc.backends.ipopt_options import reported_iterations
+from surrogate_nmpc.config import experiment_config
+from surrogate_nmpc.errors import ConfigError, OutputInUseError, ProblemTooLargeError, RecordError, SolveError
+from surrogate_nmpc.interrupts import interrupt_on_signals
+from surrogate_nmpc.output_lock import OutputLock
+from test_cli import run_cli
+
+
+def test_run_into_a_folder_holding_a_run_is_refused_unless_resumed_or_overwritten(tmp_path):
+    out = str(tmp_path / "run")
+    assert run_cli("run", "b1", "--steps", "3", "--out", out, "--quiet").returncode == 0
+    before = (tmp_path / "run" / "steps.jsonl").read_text()
+    again = run_cli("run", "b1", "--steps", "3", "--out", out, "--quiet")
+    assert again.returncode == 2 and "building" not in again.stderr
+    error = again.stderr.strip()
+    assert len(error.splitlines()) == 1
+    assert "already holds a run (b1 / mechanistic / casadi-ipopt / direct, 3 of 3 steps, completed)" in error
+    assert "--resume" in error and "--overwrite" in error
+    assert (tmp_path / "run" / "steps.jsonl").read_text() == before
+    both = run_cli("run", "b1", "--out", out, "--resume", "--overwrite")
+    assert both.returncode == 2 and "give one of them" in both.stderr
+    resumed = run_cli("run", "b1", "--steps", "5", "--out", out, "--quiet", "--resume")
+    assert resumed.returncode == 0, resumed.stderr
+    assert [s["k"] for s in read_jsonl(tmp_path / "run" / "steps.jsonl")] == [0, 1, 2, 3, 4]
+    replaced = run_cli("run", "b1", "--steps", "2", "--out", out, "--quiet", "--overwrite")
+    assert replaced.returncode == 0, replaced.stderr
+    assert [s["k"] for s in read_jsonl(tmp_path / "run" / "steps.jsonl")] == [0, 1]
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["n_steps"] == 2
+
+
+def test_an_overwriting_run_whose_first_solve_fails_leaves_the_earlier_run_intact(tmp_path):
+    build({"plant": "b1", "steps": 3}).run(tmp_path)
+    before = {name: (tmp_path / name).read_text() for name in ("steps.jsonl", "summary.json")}
+    failing = build({"plant": "b1", "steps": 3, "fail_on_solve_error": True,
+                     "backend": {"name": "casadi-ipopt", "options": {"max_iter": 1}}})
+    with pytest.raises(SolveError, match="step 0"):
+        failing.run(tmp_path, overwrite=True)
+    assert {name: (tmp_path / name).read_text() for name in before} == before
+    with pytest.raises(ConfigError, match="already holds a run"):  # the library API refuses too
+        failing.run(tmp_path)
+
+
+def test_a_second_process_is_refused_while_the_first_holds_the_folder_and_admitted_once_it_died(tmp_path):
+    out = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from surrogate_nmpc.output_lock import OutputLock; "
+         f"OutputLock({str(out)!r}).acquire(); print('held', flush=True); sys.stdin.read()"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        refused = run_cli("run", "b1", "--steps", "2", "--out", str(out), "--quiet")
+        assert refused.returncode == 2
+        assert f"is in use by another surrogate-nmpc process (pid {holder.pid})" in refused.stderr
+        with pytest.raises(OutputInUseError, match=str(holder.pid)):
+            OutputLock(out).acquire()
+    finally:
+        holder.kill()  # a SIGKILL leaves no stale lock: the kernel releases it
+        holder.wait()
+    admitted = run_cli("run", "b1", "--steps", "2", "--out", str(out), "--quiet")
+    assert admitted.returncode == 0, admitted.stderr
+    assert len(read_jsonl(out / "steps.jsonl")) == 2
+
+
+def test_a_sigterm_while_a_step_is_written_leaves_summary_and_file_in_agreement(tmp_path):
+    """The signal arrives between counting a step and writing it (the old order): both must agree."""
+    loop = build({"plant": "b1", "steps": 8})
+
+    class SignalOnFifthLine:
+        def __init__(self, fh):
+            self.fh, self.lines = fh, 0
+
+        def write(self, text):
+            self.lines += 1
+            if self.lines == 5:
+                os.kill(os.getpid(), signal.SIGTERM)
+            return self.fh.write(text)
+
+        def __getattr__(self, name):
+            return getattr(self.fh, name)
+
+    from surrogate_nmpc import results
+
+    original = results.RunRecorder._open
+
+    def open_wrapped(self):
+        original(self)
+        self._fh = SignalOnFifthLine(self._fh)
+
+    results.RunRecorder._open = open_wrapped
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            loop.run(tmp_path)
+    finally:
+        results.RunRecorder._open = original
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"] == "interrupted"
+    assert summary["n_steps"] == len(read_jsonl(tmp_path / "steps.jsonl")) == 5
+
+
+def test_resume_with_another_configuration_is_refused_with_the_differences(tmp_path):
+    build({"plant": "b1", "steps": 2}).run(tmp_path)
+    other = build({"plant": {"name": "b1", "options": {"control_horizon": 5}}, "steps": 4,
+                   "backend": {"name": "casadi-ipopt", "options": {"tol": 1e-6}}})
+    with pytest.raises(ConfigError) as error:
+        other.run(tmp_path, resume=True)
+    message = str(error.value)
+    assert "plant.options.control_horizon: recorded 10, now 5" in message
+    assert "backend.options.tol: recorded 1e-08, now 1e-06" in message
+    assert "steps: recorded" not in message  # a resumed run may run more steps
+    summary = build({"plant": "b1", "steps": 4}).run(tmp_path, resume=True)  # the same settings continue
+    assert summary["n_steps"] == 4
+
+
+def test_a_corrupt_line_in_the_middle_of_the_records_is_one_line_naming_it(tmp_path):
+    out = tmp_path / "run"
+    build({"plant": "b1", "steps": 4}).run(out)
+    lines = (out / "steps.jsonl").read_text().splitlines(keepends=True)
+    lines[1] = lines[1][:40] + "\n"
+    (out / "steps.jsonl").write_text("".join(lines))
+    with pytest.raises(RecordError, match=r"steps.jsonl line 2 is not valid JSON"):
+        build({"plant": "b1", "steps": 6}).run(out, resume=True)
+    proc = run_cli("run", "b1", "--steps", "6", "--out", str(out), "--resume", "--quiet")
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "line 2" in proc.stderr
+    lines[1] = json.dumps({"k": 7}) + "\n"  # valid JSON, but not the step that belongs there
+    (out / "steps.jsonl").write_text("".join(lines))
+    with pytest.raises(RecordError, match="line 2 is not a step record"):
+        build({"plant": "b1", "steps": 6}).run(out, resume=True)
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"control_horizon": 41}, "control_horizon (41) cannot exceed prediction_horizon (40)"),
+    ({"prediction_horizon": True}, "prediction_horizon: Value error, a boolean is not a number"),
+    ({"c_bounds": [1.0, 0.1]}, "c_bounds: the lower bound 1.0 is above the upper bound 0.1"),
+    ({"flow_bounds": [0.0, True]}, "flow_bounds: Value error, a boolean is not a number"),
+])
+def test_settings_the_controller_would_silently_change_are_refused(options, message):
+    with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        build({"plant": {"name": "b1", "options": options}})
+    with pytest.raises(ConfigError, match="steps: Value error, a boolean"):
+        experiment_config({"plant": "b1", "steps": True})
+
+
+def test_reversed_bounds_on_the_command_line_are_one_line(tmp_path):
+    config = tmp_path / "bad.toml"
+    config.write_text('[plant]\nname = "b2"\n[plant.options]\nt_bounds = [320.0, 300.0]\n')
+    proc = run_cli("run", "--config", str(config), "--out", str(tmp_path / "out"))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.count("\n") == 1 and "t_bounds: the lower bound 320.0 is above the upper bound 300.0" in proc.stderr
+
+
+@pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])
+def test_an_unavailable_linear_solver_or_unknown_ipopt_option_is_refused_at_build(backend):
+    if backend == "pyomo-cyipopt":
+        pytest.importorskip("cyipopt")
+    with pytest.raises(ConfigError, match=r"linear_solver 'ma57' is not available in this Ipopt; available: mumps"):
+        build({"plant": "b1", "backend": {"name": backend, "options": {"linear_solver": "ma57"}}})
+    with pytest.raises(ConfigError, match="Ipopt refused the options: .*foo_bar"):
+        build({"plant": "b1", "backend": {"name": backend, "options": {"options": {"foo_bar": 1}}}})
+
+
+def test_iteration_counts_the_solver_did_not_report_are_recorded_as_none():
+    assert reported_iterations("Invalid_Option", 1383643824) is None  # CasADi's uninitialised counter
+    assert reported_iterations("Solve_Succeeded", None) is None
+    assert reported_iterations("Maximum_Iterations_Exceeded", 3000) == 3000
+
+
+def test_out_that_is_a_file_is_refused_before_the_build(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    for out in (blocker, blocker / "below"):
+        proc = run_cli("run", "b1", "--out", str(out))
+        assert proc.returncode == 2 and "building" not in proc.stderr
+        assert f"--out {out}: {blocker} is a file, not a folder" in proc.stderr
+
+
+def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    marker = tmp_path / "building"
+    fake_distribution(site, "slowbuild", "slowbuild_plugin", (
+        "import pathlib, time\n"
+        "from surrogate_nmpc import hookimpl\n"
+        "from surrogate_nmpc.transcribers.direct import DirectTranscriber\n"
+        "class SlowBuild(DirectTranscriber):\n"
+        "    NAME = 'slow-build'\n"
+        "    def build(self, *args):\n"
+        f"        pathlib.Path({str(marker)!r}).touch()\n"
+        "        time.sleep(600)\n"
+        "@hookimpl\ndef surrogate_nmpc_register_transcribers():\n    return [SlowBuild]\n"
+    ))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(site), os.environ.get("PYTHONPATH"))))}
+    proc = subprocess.Popen([sys.executable, "-m", "surrogate_nmpc.cli", "run", "b1", "--transcriber", "slow-build",
+                             "--out", str(tmp_path / "out")], stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 120
+    while not marker.exists():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() is not None else "no build"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in stderr and "interrupted" in stderr
+
+
+def test_running_out_of_memory_while_building_says_what_was_built(monkeypatch):
+    from surrogate_nmpc.assembly import assemble
+    from surrogate_nmpc.controller import ClosedLoop
+    from surrogate_nmpc.plugins import load_registry
+
+    experiment = assemble(experiment_config({"plant": "b1"}), load_registry())
+
+    def exhausted(*args):
+        raise MemoryError
+
+    monkeypatch.setattr(experiment.transcriber, "build", exhausted)
+    with pytest.raises(ProblemTooLargeError, match=r"ran out of memory building b1 / mechanistic / casadi-ipopt / direct: "
+                                                   r"40 prediction steps of 10 states and 2 inputs .* try a shorter"):
+        ClosedLoop(experiment)
