@@ -20,7 +20,7 @@ class Entry:
     def availability(self) -> Availability:
         try:
             return self.cls.available()
-        except Exception as exc:  # a plugin's own check must not break the listing
+        except (Exception, SystemExit) as exc:  # a plugin's own check must not break the listing
             return Availability(False, f"availability check failed: {exc!r}")
 
 
