@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import pickle
+import sys
 
 import numpy as np
 import pytest
@@ -476,3 +477,30 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert status == 2 and err.count("\n") == 1 and "does not exist" in err
     status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "pinn", "--channels", "8")
     assert status == 2 and err.count("\n") == 1 and "unknown option" in err
+
+
+@pytest.mark.parametrize("command, flag, where, message", [
+    ("train", "--out", lambda f: f, "{f}: {f} is a file, not a folder"),
+    ("train", "--out", lambda f: f / "run", "{f}/run: {f} is a file, not a folder"),
+    ("train", "--out", lambda f: "/proc/run", "/proc/run: /proc is not writable"),
+    ("export", "--onnx", lambda f: f.parent, "{d}: {d} is a folder, not a file"),
+    ("export", "--onnx", lambda f: f / "m.onnx", "{f}/m.onnx: {f} is a file, not a folder"),
+    ("export", "--onnx", lambda f: "/proc/m.onnx", "/proc/m.onnx: /proc is not writable"),
+], ids=["train-file", "train-under-file", "train-read-only", "export-folder", "export-under-file", "export-read-only"])
+def test_cli_refuses_an_output_it_cannot_write_before_any_work(tmp_path, capsys, monkeypatch, command, flag, where, message):
+    from surrogate_nmpc.surrogates import cli, training
+
+    if command == "export" and not importlib.util.find_spec("onnx"):
+        pytest.skip("needs onnx")
+    if "/proc" in message and not sys.platform.startswith("linux"):
+        pytest.skip("needs Linux's /proc")
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("work started before the output path was checked")
+
+    monkeypatch.setattr(training, "train", no_work)
+    monkeypatch.setattr(cli, "_bound_surrogate", no_work)
+    file = tmp_path / "a.txt"
+    file.write_text("not a folder")
+    status, _, err = run_cli(capsys, command, "b1", "--surrogate", "pinn", flag, str(where(file)))
+    assert status == 2 and err == f"surrogate-nmpc: error: {flag} {message.format(f=file, d=tmp_path)}\n"

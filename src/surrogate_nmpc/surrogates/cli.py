@@ -8,6 +8,7 @@ from pathlib import Path
 
 from ..errors import ConfigError, UnavailablePluginError
 from ..interfaces.component import modules_available
+from ..paths import check_writable_dir, check_writable_file
 from .neural import NeuralSurrogate
 
 EXIT_INTERRUPTED = 130
@@ -112,7 +113,7 @@ def _train(args) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    out = Path(args.out) if args.out else Path("runs") / f"train-{plant.NAME}-{cls.NAME}"
+    out = check_writable_dir(args.out or Path("runs") / f"train-{plant.NAME}-{cls.NAME}", "--out")
     flags = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
     initial = None
     if args.init_from:
@@ -169,10 +170,11 @@ def _export(args) -> int:
 
     if not modules_available("onnx"):
         raise UnavailablePluginError("export needs onnx: pip install 'surrogate-nmpc[onnx]'")
+    onnx_path = check_writable_file(args.onnx, "--onnx")
     plant, surrogate = _bound_surrogate(args)
     if not isinstance(surrogate, NeuralSurrogate):
         raise ConfigError(f"surrogate {surrogate.NAME!r} has no layer description to export")
-    path = export_onnx(surrogate.description(), args.onnx)
+    path = export_onnx(surrogate.description(), onnx_path)
     if not modules_available("onnxruntime"):
         print(f"wrote {path} (not checked: onnxruntime is not installed)")
         return 0
