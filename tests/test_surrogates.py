@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import pickle
+import re
 import sys
 
 import numpy as np
@@ -210,8 +211,18 @@ def test_training_is_reproducible_with_a_seed():
     assert not all(np.array_equal(a[k], c[k]) for k in a)
 
 
-def test_training_resumed_from_a_checkpoint_ends_as_an_uninterrupted_run(tmp_path):
-    """3 epochs, then 3 more from the checkpoint, give the weights and history of 6 epochs in one go."""
+def forbid_unpickling(monkeypatch):
+    import torch
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("something was unpickled")
+
+    for module, name in ((pickle, "load"), (pickle, "loads"), (pickle, "Unpickler"), (torch, "load"), (np, "load")):
+        monkeypatch.setattr(module, name, forbidden)
+
+
+def test_training_resumed_from_a_checkpoint_ends_as_an_uninterrupted_run(tmp_path, monkeypatch):
+    """3 epochs, then 3 more from the checkpoint (never unpickled), give the weights and history of 6 epochs in one go."""
     from surrogate_nmpc.surrogates.architecture import FNNArchitecture
     from surrogate_nmpc.surrogates.training import TrainingConfig, train
 
@@ -219,8 +230,9 @@ def test_training_resumed_from_a_checkpoint_ends_as_an_uninterrupted_run(tmp_pat
     architecture = FNNArchitecture(hidden_layers=2, width=8)
     config = dict(samples=600, batch_size=50, lr_step=2)
     whole = train(plant, architecture, TrainingConfig(epochs=6, **config))
-    checkpoint = tmp_path / "checkpoint.pt"
+    checkpoint = tmp_path / "checkpoint.json"
     train(plant, architecture, TrainingConfig(epochs=3, **config), checkpoint=checkpoint, checkpoint_every=2)
+    forbid_unpickling(monkeypatch)
     resumed = train(plant, architecture, TrainingConfig(epochs=6, **config), checkpoint=checkpoint, resume=True)
     a, b = whole.network.tensors(), resumed.network.tensors()
     assert all(np.allclose(a[k], b[k], rtol=0, atol=1e-12) for k in a)
@@ -229,7 +241,50 @@ def test_training_resumed_from_a_checkpoint_ends_as_an_uninterrupted_run(tmp_pat
     with pytest.raises(ConfigError, match=r"other settings \(lr\)"):
         train(plant, architecture, TrainingConfig(epochs=8, lr=0.5, **config), checkpoint=checkpoint, resume=True)
     with pytest.raises(ConfigError, match="nothing to resume"):
-        train(plant, architecture, TrainingConfig(epochs=8, **config), checkpoint=tmp_path / "none.pt", resume=True)
+        train(plant, architecture, TrainingConfig(epochs=8, **config), checkpoint=tmp_path / "none.json", resume=True)
+
+
+def test_a_save_stopped_between_its_two_files_leaves_the_previous_checkpoint_usable(tmp_path, monkeypatch):
+    import torch
+
+    from surrogate_nmpc.surrogates import checkpoint as ck
+
+    path = tmp_path / "checkpoint.json"
+    ck.save_checkpoint(path, {"w": torch.zeros(3)}, {"epoch": 1})
+
+    def killed(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ck, "write_json", killed)
+    with pytest.raises(KeyboardInterrupt):  # the new tensors are written, the JSON is not
+        ck.save_checkpoint(path, {"w": torch.ones(3)}, {"epoch": 2})
+    info, tensors = ck.load_checkpoint(path)
+    assert info["epoch"] == 1 and torch.equal(tensors["w"], torch.zeros(3))
+    monkeypatch.undo()
+    ck.save_checkpoint(path, {"w": torch.full((3,), 2.0)}, {"epoch": 3})
+    info, tensors = ck.load_checkpoint(path)
+    assert info["epoch"] == 3 and torch.equal(tensors["w"], torch.full((3,), 2.0))
+    assert output_names(tmp_path) == {"checkpoint.json", "checkpoint-<sha>.safetensors"}  # the stale tensor files are gone
+
+
+@pytest.mark.parametrize("tamper, message", [
+    (lambda t, m: t.write_bytes(t.read_bytes()[:-1] + bytes([t.read_bytes()[-1] ^ 1])), "SHA-256 differs"),
+    (lambda t, m: t.unlink(), "does not exist"),
+    (lambda t, m: _edit_metadata(m, lambda d: d.update(format_version=0)), "not a version-1 surrogate-nmpc-checkpoint file"),
+    (lambda t, m: _edit_metadata(m, lambda d: d["tensors"].update(file="../elsewhere.safetensors")), "malformed entry Invalid name"),
+    (lambda t, m: _edit_metadata(m, lambda d: d.pop("schedule")), "does not fit this run ('schedule')"),
+])
+def test_a_damaged_checkpoint_is_refused_in_one_line(tmp_path, tamper, message):
+    from surrogate_nmpc.surrogates.architecture import FNNArchitecture
+    from surrogate_nmpc.surrogates.training import TrainingConfig, train
+
+    plant, architecture, config = IsothermalPFRPlant(), FNNArchitecture(hidden_layers=1, width=4), dict(samples=100, batch_size=50)
+    meta = tmp_path / "checkpoint.json"
+    train(plant, architecture, TrainingConfig(epochs=1, **config), checkpoint=meta)
+    tamper(next(tmp_path.glob("checkpoint-*.safetensors")), meta)
+    with pytest.raises(ConfigError, match=re.escape(message)) as refused:
+        train(plant, architecture, TrainingConfig(epochs=2, **config), checkpoint=meta, resume=True)
+    assert "\n" not in str(refused.value)
 
 
 def test_a_warm_restart_starts_from_the_model_weights_with_a_new_schedule(tmp_path):
@@ -248,7 +303,7 @@ def test_a_warm_restart_starts_from_the_model_weights_with_a_new_schedule(tmp_pa
     assert warm.history[0]["test_loss"] == pytest.approx(first.best["test_loss"], rel=1e-10)
     assert warm.history[1]["lr"] == 1e-3  # a schedule of its own
     assert warm.init_from == str(initial.path)
-    checkpoint = tmp_path / "warm.pt"
+    checkpoint = tmp_path / "warm.json"
     train(plant, architecture, TrainingConfig(epochs=1, lr=1e-3, **config), initial=initial, checkpoint=checkpoint)
     resumed = train(plant, architecture, TrainingConfig(epochs=2, lr=1e-3, **config), checkpoint=checkpoint, resume=True)
     assert resumed.init_from == str(initial.path)  # so the resumed run's model file still names it
@@ -300,15 +355,9 @@ def test_save_load_round_trip_is_bit_identical(tmp_path, kind):
 
 
 def test_loading_never_unpickles(tmp_path, monkeypatch):
-    import torch
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("a model file was unpickled")
-
     plant = IsothermalPFRPlant()
     _, meta = saved_tiny_model(tmp_path, plant)
-    for module, name in ((pickle, "load"), (pickle, "loads"), (pickle, "Unpickler"), (torch, "load"), (np, "load")):
-        monkeypatch.setattr(module, name, forbidden)
+    forbid_unpickling(monkeypatch)
     x, u = samples(plant, 4)
     assert bound("pinn", plant, meta).predict(x.numpy(), u.numpy()).shape == (4, 1, 10)
 
@@ -442,6 +491,13 @@ def run_cli(capsys, *argv):
     return status, out, err
 
 
+def output_names(folder):
+    """The names of the files in `folder`, a checkpoint's tensor file (named by its hash) as `checkpoint-<sha>.safetensors`."""
+    names = [re.sub(r"^checkpoint-[0-9a-f]{16}\.safetensors$", "checkpoint-<sha>.safetensors", p.name) for p in folder.iterdir()]
+    assert len(names) == len(set(names))
+    return set(names)
+
+
 def test_cli_train_then_validate_and_export(tmp_path, capsys):
     out = tmp_path / "run"
     status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "picnn", "--samples", "400", "--epochs", "2",
@@ -449,12 +505,13 @@ def test_cli_train_then_validate_and_export(tmp_path, capsys):
                              "--out", str(out))
     assert status == 0, err
     assert "train b1 cnn" in err and "completed after 2 epochs" in err  # progress bar and summary
-    names = {p.name for p in out.iterdir()}
-    assert names == {"b1-picnn.json", "b1-picnn.safetensors", "b1-picnn-losses.csv", "b1-picnn-losses.png", "checkpoint.pt"}
+    assert output_names(out) == {"b1-picnn.json", "b1-picnn.safetensors", "b1-picnn-losses.csv", "b1-picnn-losses.png",
+                                 "checkpoint.json", "checkpoint-<sha>.safetensors"}
     flags = ["train", "b1", "--surrogate", "picnn", "--samples", "400", "--batch-size", "100", "--conv-layers", "1",
              "--channels", "4", "--threads", "1", "--out", str(out), "--resume"]
     status, _, err = run_cli(capsys, *flags, "--epochs", "3")  # one more epoch from the checkpoint
     assert status == 0 and "completed after 3 epochs" in err, err
+    assert "checkpoint-<sha>.safetensors" in output_names(out)  # the new tensors, and only them
     status, _, err = run_cli(capsys, *flags, "--epochs", "4", "--lr", "0.5")
     assert status == 2 and "other settings (lr)" in err
     meta = json.loads((out / "b1-picnn.json").read_text())
@@ -470,6 +527,46 @@ def test_cli_train_then_validate_and_export(tmp_path, capsys):
     if importlib.util.find_spec("onnxruntime") and importlib.util.find_spec("onnx"):
         status, stdout, err = run_cli(capsys, "export", "b1", "--surrogate", "picnn", "--model", model, "--onnx", str(tmp_path / "m.onnx"))
         assert status == 0 and "ONNX Runtime matches torch" in stdout, err
+
+
+class _Payload:
+    """Unpickled, it creates `marker`: what a crafted checkpoint could do with any code."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return exec, (f"open({self.marker!r}, 'w').close()",)
+
+
+@pytest.mark.parametrize("where, message", [
+    ("checkpoint.pt", "checkpoints are now safetensors + JSON (checkpoint.json), and the old pickled format is not loaded"),
+    ("checkpoint.json", "checkpoint.json: it is not valid JSON"),
+    ("checkpoint.safetensors", "checkpoint.safetensors is not a readable safetensors file"),
+])
+def test_a_pickle_in_place_of_a_checkpoint_is_refused_without_running(tmp_path, capsys, where, message):
+    import hashlib
+    import io
+
+    import torch
+
+    marker = tmp_path / "payload-ran"
+    buffer = io.BytesIO()
+    torch.save(_Payload(marker), buffer)  # as a crafted checkpoint.pt of earlier versions would be
+    payload = buffer.getvalue()
+    torch.load(io.BytesIO(payload), weights_only=False)
+    assert marker.exists()  # the payload does run when unpickled, as `train --resume` used to
+    marker.unlink()
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / where).write_bytes(payload)
+    if where == "checkpoint.safetensors":  # named by a well-formed JSON file, with its hash
+        (out / "checkpoint.json").write_text(json.dumps({
+            "format": "surrogate-nmpc-checkpoint", "format_version": 1,
+            "tensors": {"file": where, "sha256": hashlib.sha256(payload).hexdigest()}}))
+    status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "pinn", "--out", str(out), "--resume", "--quiet")
+    assert status == 2 and err.count("\n") == 1 and message in err, err
+    assert not marker.exists()
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):

@@ -49,7 +49,7 @@ def add_subcommands(sub) -> None:
     tp.add_argument("--init-from", metavar="MODEL",
                     help="start from this model's weights (same architecture and plant) with a new schedule: a warm restart")
     tp.add_argument("--checkpoint-every", type=int, default=10, metavar="EPOCHS",
-                    help="write <out>/checkpoint.pt this often, and when stopped (default 10)")
+                    help="write <out>/checkpoint.json (and its tensors) this often, and when stopped (default 10)")
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
     tp.set_defaults(func=_train)
 

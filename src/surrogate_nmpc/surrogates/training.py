@@ -3,11 +3,11 @@
 The best model (lowest test loss) is what is kept: at the end, after a non-finite loss, or when
 the user presses Ctrl-C, so an interrupted run still leaves a usable model file and its curves.
 With a checkpoint file, the whole training state (weights, Adam moments, learning-rate schedule,
-random generator, best model, history) is saved every few epochs and at an interruption, and
-`resume` continues from it as if the run had not stopped. `initial` starts a new run (fresh Adam
-state and learning-rate schedule) from a trained model's weights instead of a random draw: a warm
-restart, for when a finished run's schedule has decayed too far. Runs are reproducible for a given
-seed, device and thread count.
+random generator, best model, history) is saved every few epochs and at an interruption, as JSON
+and safetensors (`checkpoint.py`: nothing is unpickled), and `resume` continues from it as if the
+run had not stopped. `initial` starts a new run (fresh Adam state and learning-rate schedule) from
+a trained model's weights instead of a random draw: a warm restart, for when a finished run's
+schedule has decayed too far. Runs are reproducible for a given seed, device and thread count.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError, TrainingError
+from .checkpoint import load_checkpoint, save_checkpoint
 
 
 class TrainingConfig(BaseModel):
@@ -60,32 +61,28 @@ class TrainingRun:
         return self.history[self.best_epoch]
 
 
-CHECKPOINT_FILE = "checkpoint.pt"
+CHECKPOINT_FILE = "checkpoint.json"  # its tensors lie beside it (checkpoint.py)
 
 
-def _save_checkpoint(path: Path, state: dict) -> None:
-    import torch
-
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
-
-
-def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) -> dict:
-    """The saved state, refused (with the differing settings named) if it belongs to another run."""
-    import torch
-
-    if not path.is_file():
-        raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
-    state = torch.load(path, map_location="cpu", weights_only=False)
+def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) -> tuple[dict, dict]:
+    """The saved (info, tensors), refused (with the differing settings named) if they belong to another run."""
+    state, tensors = load_checkpoint(path)
     mine = {"plant": plant.NAME, "architecture": architecture.model_dump(), **config.model_dump(exclude={"epochs"})}
-    saved = {**TrainingConfig().model_dump(), **state["config"]}  # settings added since the checkpoint take their defaults
-    theirs = {"plant": state["plant"], "architecture": state["architecture"], **{k: v for k, v in saved.items() if k != "epochs"}}
+    try:
+        saved = {**TrainingConfig().model_dump(), **state["config"]}  # settings added since the checkpoint take their defaults
+        theirs = {"plant": state["plant"], "architecture": state["architecture"], **{k: v for k, v in saved.items() if k != "epochs"}}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"cannot resume from {path}: missing or malformed entry {exc}") from None
     differing = sorted(k for k in mine if mine[k] != theirs.get(k))
     if differing:
         raise ConfigError(f"cannot resume from {path}: it was trained with other settings ({', '.join(differing)}); "
                           "resume with the same options (only --epochs may change)")
-    return state
+    return state, tensors
+
+
+def _prefixed(tensors: dict, prefix: str) -> dict:
+    """The entries of a flat checkpoint tensor dict under `prefix/`, with the prefix taken off."""
+    return {name[len(prefix) + 1:]: t for name, t in tensors.items() if name.startswith(prefix + "/")}
 
 
 def train(plant, architecture, config: TrainingConfig, progress: bool = False, checkpoint: str | Path | None = None,
@@ -108,6 +105,13 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
     n_train = config.samples - n_test
     if n_train < 1:
         raise ConfigError(f"{config.samples} samples leave none for training after a test fraction of {config.test_fraction}")
+    if resume and initial is not None:
+        raise ConfigError("a run either resumes its checkpoint or starts from a model's weights, not both")
+    if resume and checkpoint is None:
+        raise ConfigError("nothing to resume: no checkpoint was given")
+    checkpoint = Path(checkpoint) if checkpoint is not None else None
+    if resume:  # before any sampling, so that an unusable checkpoint is refused at once
+        state, tensors = _load_checkpoint(checkpoint, architecture, config, plant)
 
     torch.manual_seed(config.seed)  # weight initialisation
     generator = torch.Generator().manual_seed(config.seed)  # samples and mini-batch order
@@ -121,8 +125,6 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
     scaling = Scaling.from_plant(plant)
     network = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling, dtype=dtype).to(device)
     if initial is not None:
-        if resume:
-            raise ConfigError("a run either resumes its checkpoint or starts from a model's weights, not both")
         if initial.architecture != architecture:
             raise ConfigError(f"cannot start from {initial.path}: its architecture is {initial.architecture.model_dump()}, "
                               f"this run's is {architecture.model_dump()}")
@@ -136,31 +138,42 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
             parts = [(loss_fn(network, xb, ub).item(), len(xb)) for xb, ub in zip(xs.split(config.batch_size), us.split(config.batch_size))]
         return sum(value * n for value, n in parts) / len(xs)
 
-    checkpoint = Path(checkpoint) if checkpoint is not None else None
     best_loss, best_state, best_epoch, stop_reason, elapsed = math.inf, None, 0, "completed", 0.0
     init_from = str(initial.path) if initial is not None else None
     if resume:
-        state = _load_checkpoint(checkpoint, architecture, config, plant)
-        init_from = state.get("init_from")
-        network.load_state_dict(state["network"])
-        optimizer.load_state_dict(state["optimizer"])
-        schedule.load_state_dict(state["schedule"])
-        generator.set_state(state["generator"])
-        history, best_loss, best_epoch, elapsed = state["history"], state["best_loss"], state["best_epoch"], state["elapsed_s"]
-        best_state = {k: v.to(device) for k, v in state["best_state"].items()} if state["best_state"] else None
+        try:
+            network.load_state_dict(_prefixed(tensors, "network"))
+            moments = {}
+            for name, t in _prefixed(tensors, "optimizer").items():  # "<parameter index>/<step, exp_avg or exp_avg_sq>"
+                index, key = name.split("/")
+                moments.setdefault(int(index), {})[key] = t
+            optimizer.load_state_dict({"state": moments, "param_groups": state["optimizer_param_groups"]})
+            schedule.load_state_dict(state["schedule"])
+            generator.set_state(tensors["generator"])
+            history, best_loss, best_epoch, elapsed = state["history"], state["best_loss"], state["best_epoch"], state["elapsed_s"]
+            init_from = state["init_from"]
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # torch's messages run over several lines
+            first_line = str(exc).partition("\n")[0]
+            raise ConfigError(f"cannot resume from {checkpoint}: its state does not fit this run ({first_line})") from None
+        best_state = {k: v.to(device) for k, v in _prefixed(tensors, "best").items()} or None
     else:
         history = [{"epoch": 0, "train_loss": mean_loss(x_train, u_train), "test_loss": mean_loss(x_test, u_test),
                     "lr": config.lr, "time_s": 0.0}]  # the initial network, for the curves
     start = time.perf_counter() - elapsed
 
     def save_state():
-        if checkpoint is not None:
-            _save_checkpoint(checkpoint, {
-                "plant": plant.NAME, "architecture": architecture.model_dump(), "config": config.model_dump(),
-                "network": network.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
-                "generator": generator.get_state(), "history": history, "best_loss": best_loss, "best_epoch": best_epoch,
-                "best_state": best_state, "elapsed_s": time.perf_counter() - start, "init_from": init_from,
-            })
+        if checkpoint is None:
+            return
+        adam = optimizer.state_dict()
+        flat = {"generator": generator.get_state(),
+                   **{f"network/{k}": v for k, v in network.state_dict().items()},
+                   **{f"best/{k}": v for k, v in (best_state or {}).items()},
+                   **{f"optimizer/{i}/{k}": v for i, moments in adam["state"].items() for k, v in moments.items()}}
+        save_checkpoint(checkpoint, flat, {
+            "plant": plant.NAME, "architecture": architecture.model_dump(), "config": config.model_dump(),
+            "optimizer_param_groups": adam["param_groups"], "schedule": schedule.state_dict(), "history": history,
+            "best_loss": best_loss, "best_epoch": best_epoch, "elapsed_s": time.perf_counter() - start, "init_from": init_from,
+        })
 
     first_epoch = len(history)
     bar = tqdm(range(first_epoch, config.epochs + 1), desc=f"train {plant.NAME} {architecture.kind}", unit="epoch",

@@ -1,0 +1,78 @@
+"""Training checkpoints as a JSON file plus a safetensors file of tensors: nothing is ever unpickled.
+
+A pickled checkpoint (`torch.load`) runs whatever code its file names, so a checkpoint handed over
+with a run folder could take over the machine on `train --resume`. Here the tensors (weights, Adam
+moments, the random generator's state) are raw arrays behind a JSON header, and everything else
+is JSON. The JSON names its tensor file and that file's SHA-256, and the tensor file's name
+carries the hash: a save writes the new tensor file beside the old one, then replaces the JSON
+(each whole or not at all), then removes the old tensors, so a kill at any moment leaves a JSON
+that describes a complete tensor file. An old `checkpoint.pt` is refused without being opened.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from ..errors import ConfigError
+from ..results import write_json
+
+FORMAT = "surrogate-nmpc-checkpoint"
+FORMAT_VERSION = 1
+PICKLED_SUFFIX = ".pt"  # the pickled checkpoints of earlier versions, `checkpoint.pt`
+
+
+def _tensor_files(path: Path):
+    """The tensor files a save of `path` may have written: `<stem>-<16 hex digits>.safetensors`."""
+    return path.parent.glob(f"{path.stem}-{'[0-9a-f]' * 16}.safetensors")
+
+
+def save_checkpoint(path: Path, tensors: dict, info: dict) -> None:
+    """Write `tensors` (name -> torch tensor) and `info` (JSON data) as the checkpoint `path`."""
+    from safetensors.torch import save
+
+    data = save({name: t.detach().cpu().contiguous() for name, t in tensors.items()})
+    sha256 = hashlib.sha256(data).hexdigest()
+    tensor_path = path.with_name(f"{path.stem}-{sha256[:16]}.safetensors")
+    tmp = tensor_path.with_suffix(".tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp.write_bytes(data)
+    tmp.replace(tensor_path)
+    write_json(path, {"format": FORMAT, "format_version": FORMAT_VERSION,
+                      "tensors": {"file": tensor_path.name, "sha256": sha256}, **info})
+    for old in _tensor_files(path):
+        if old != tensor_path:
+            old.unlink(missing_ok=True)
+
+
+def load_checkpoint(path: Path) -> tuple[dict, dict]:
+    """(info, tensors) of the checkpoint `path`, or a one-line `ConfigError` saying why it cannot be used."""
+    from safetensors.torch import load
+
+    pickled = path.with_suffix(PICKLED_SUFFIX)
+    if not path.is_file():
+        if pickled.is_file():
+            raise ConfigError(f"cannot resume from {pickled}: checkpoints are now safetensors + JSON ({path.name}), and the "
+                              "old pickled format is not loaded, for safety (unpickling can run code); train again without --resume")
+        raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"cannot resume from {path}: it is not valid JSON ({exc})") from None
+    if not isinstance(info, dict) or info.get("format") != FORMAT or info.get("format_version") != FORMAT_VERSION:
+        raise ConfigError(f"cannot resume from {path}: it is not a version-{FORMAT_VERSION} {FORMAT} file")
+    try:
+        tensor_path, sha256 = path.with_name(info["tensors"]["file"]), info["tensors"]["sha256"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ConfigError(f"cannot resume from {path}: missing or malformed entry {exc}") from None
+    if not tensor_path.is_file():
+        raise ConfigError(f"cannot resume from {path}: its tensor file {tensor_path.name} does not exist")
+    data = tensor_path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != sha256:
+        raise ConfigError(f"cannot resume from {path}: {tensor_path.name} is not the tensor file it was written with (SHA-256 differs)")
+    try:
+        tensors = load(data)
+    except Exception as exc:  # safetensors raises its own error types for every malformed header
+        raise ConfigError(f"cannot resume from {path}: {tensor_path.name} is not a readable safetensors file: {exc}") from None
+    return info, tensors
