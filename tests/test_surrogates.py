@@ -398,6 +398,37 @@ def test_unreadable_weights_with_a_matching_hash_are_refused(tmp_path):
         bound("pinn", plant, meta)
 
 
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
+def test_non_finite_weights_with_a_matching_hash_are_refused(tmp_path, value):
+    import hashlib
+
+    from safetensors.numpy import load_file, save_file
+
+    plant = IsothermalPFRPlant()
+    _, meta = saved_tiny_model(tmp_path, plant)
+    weights = meta.with_suffix(".safetensors")
+    tensors = load_file(str(weights))
+    tensors["layers.1.bias"][3] = value
+    save_file(tensors, str(weights))
+    _edit_metadata(meta, lambda d: d["weights"].update(sha256=hashlib.sha256(weights.read_bytes()).hexdigest()))
+    with pytest.raises(ModelFileError, match=r"tensor layers\.1\.bias has NaN or infinite values"):
+        bound("pinn", plant, meta)
+
+
+@pytest.mark.parametrize("name, value", [("x_lo", -np.inf), ("x_hi", np.inf), ("u_lo", np.nan), ("u_hi", np.inf)])
+def test_non_finite_scaling_is_refused(tmp_path, name, value):
+    plant = IsothermalPFRPlant()
+    _, meta = saved_tiny_model(tmp_path, plant)
+
+    def set_first(data):  # JSON has no NaN or infinity, but Python's reader takes NaN and Infinity
+        entry = data["scaling"][name]
+        (entry[0] if isinstance(entry[0], list) else entry)[0] = value
+
+    _edit_metadata(meta, set_first)
+    with pytest.raises(ModelFileError, match=f"the scaling's {name} has NaN or infinite values"):
+        bound("pinn", plant, meta)
+
+
 @pytest.mark.parametrize("plant, kind, message", [
     (IsothermalPFRPlant(IsothermalPFRPlant.Config(n_nodes=12)), "pinn", "n_nodes = 10.*n_nodes = 12"),
     (IsothermalPFRPlant(IsothermalPFRPlant.Config(dt=0.05)), "pinn", "dt = 0.1.*dt = 0.05"),

@@ -3,8 +3,9 @@
 Nothing is ever unpickled: safetensors holds raw little-endian arrays behind a JSON header, and the
 metadata is JSON. A file is refused with a `ModelFileError` that says what is wrong when it is
 unreadable, when the weights are not the ones the metadata was written for (SHA-256), when its
-tensors do not have the shapes its architecture implies, or when it was trained for another
-surrogate or another plant discretization (plant name, fields, inputs, nodes, Δt).
+tensors do not have the shapes its architecture implies, when a weight or scaling value is NaN or
+infinite, or when it was trained for another surrogate or another plant discretization (plant
+name, fields, inputs, nodes, Δt).
 """
 
 from __future__ import annotations
@@ -143,6 +144,9 @@ def read_model(path: str | Path) -> ModelFile:
     shapes_ok = all(a.shape == shape for a in (scaling.x_lo, scaling.x_hi)) and all(a.shape == (n_inputs,) for a in (scaling.u_lo, scaling.u_hi))
     if not shapes_ok or np.any(scaling.x_hi <= scaling.x_lo) or np.any(scaling.u_hi <= scaling.u_lo):
         raise ModelFileError(f"{meta_path}: the scaling is not a box of the plant's state and input shapes")
+    for name in ("x_lo", "x_hi", "u_lo", "u_hi"):
+        if not np.all(np.isfinite(getattr(scaling, name))):
+            raise ModelFileError(f"{meta_path}: the scaling's {name} has NaN or infinite values")
     if _sha256(weights_path) != sha256:
         raise ModelFileError(f"weights {weights_path} are not the ones {meta_path.name} was written for (SHA-256 differs)")
     tensors = _read_tensors(weights_path)
@@ -158,6 +162,8 @@ def read_model(path: str | Path) -> ModelFile:
                 f"weights {weights_path}: tensor {name} is {tensors[name].dtype} {tensors[name].shape}, "
                 f"the architecture needs float64 {needed}"
             )
+        if not np.all(np.isfinite(tensors[name])):  # a matching hash only says the file is the one written
+            raise ModelFileError(f"weights {weights_path}: tensor {name} has NaN or infinite values")
     return ModelFile(meta_path, metadata, architecture, scaling, tensors)
 
 
