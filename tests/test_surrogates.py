@@ -341,6 +341,8 @@ def test_ctrl_c_keeps_the_best_model_so_far(tmp_path, monkeypatch):
 # ---- model files -------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", ["pinn", "picnn"])
 def test_save_load_round_trip_is_bit_identical(tmp_path, kind):
+    """The loaded network computes what the saved one did, bit for bit, for the same call; a call of
+    another batch shape may sum in another order (BLAS picks kernels by shape), so it agrees to rounding."""
     import torch
 
     plant = NonIsothermalPFRPlant()
@@ -348,9 +350,11 @@ def test_save_load_round_trip_is_bit_identical(tmp_path, kind):
     surrogate = bound(kind, plant, meta)
     x, u = samples(plant, 64, seed=5)
     with torch.no_grad():
-        expected = network(x, u).numpy()
+        expected, expected_one = network(x, u).numpy(), network(x[3:4], u[3:4]).numpy()[0]
     assert np.array_equal(surrogate.predict(x.numpy(), u.numpy()), expected)
-    assert np.array_equal(surrogate.predict(x.numpy()[3], u.numpy()[3]), expected[3])  # unbatched
+    unbatched = surrogate.predict(x.numpy()[3], u.numpy()[3])
+    assert np.array_equal(unbatched, expected_one)
+    np.testing.assert_allclose(unbatched, expected[3], rtol=1e-14, atol=0)
     assert surrogate.network.x_lo.dtype == torch.float64
 
 
