@@ -54,7 +54,8 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
     if not path.is_file():
         if pickled.is_file():
             raise ConfigError(f"cannot resume from {pickled}: checkpoints are now safetensors + JSON ({path.name}), and the "
-                              "old pickled format is not loaded, for safety (unpickling can run code); train again without --resume")
+                              "old pickled format is not loaded, for safety (unpickling can run code); train again without --resume, "
+                              "or from the run's model with --init-from")
         raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
     try:
         info = json.loads(path.read_text(encoding="utf-8"))
