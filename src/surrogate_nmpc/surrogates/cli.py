@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError, UnavailablePluginError
+from ..output_lock import OutputLock
 from ..interfaces.component import modules_available
 from ..paths import check_writable_dir, check_writable_file
 from .neural import NeuralSurrogate
@@ -46,6 +47,7 @@ def add_subcommands(sub) -> None:
     tp.add_argument("--activation", choices=("tanh", "sigmoid", "softplus"), help="default tanh")
     tp.add_argument("--out", help="output folder (default runs/train-<plant>-<surrogate>)")
     tp.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint (same options; --epochs may grow)")
+    tp.add_argument("--overwrite", action="store_true", help="start afresh in an --out that holds a training run")
     tp.add_argument("--init-from", metavar="MODEL",
                     help="start from this model's weights (same architecture and plant) with a new schedule: a warm restart")
     tp.add_argument("--checkpoint-every", type=int, default=10, metavar="EPOCHS",
@@ -121,16 +123,21 @@ def _train(args) -> int:
 
         initial = read_model(args.init_from)
         initial.check_matches(cls.NAME, plant)
-    out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_FILE
-    with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written
-        run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
-                    checkpoint_every=args.checkpoint_every, initial=initial)
-    if run.init_from:  # also when a warm restart was resumed: the model's weights came from there
-        flags["init_from"] = run.init_from
-    command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
-                        *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
-    paths = save_training(run, cls.NAME, plant, config, out, command=command)
+    if args.resume and args.overwrite:
+        raise ConfigError("--resume continues the training in --out and --overwrite replaces it: give one of them")
+    with OutputLock(out, "training folder"):  # one trainer per folder: two would write over each other's checkpoint
+        if checkpoint.exists() and not (args.resume or args.overwrite):
+            raise ConfigError(f"{out} already holds a training run ({checkpoint.name}): pass --resume to continue it, "
+                              "--overwrite to start afresh over it, or choose another --out")
+        with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written
+            run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
+                        checkpoint_every=args.checkpoint_every, initial=initial)
+        if run.init_from:  # also when a warm restart was resumed: the model's weights came from there
+            flags["init_from"] = run.init_from
+        command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
+                            *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
+        paths = save_training(run, cls.NAME, plant, config, out, command=command)
     best = run.best
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     say(f"{run.stop_reason} after {len(run.history) - 1} epochs in {run.wall_time_s:.1f} s; best epoch {run.best_epoch}: "
