@@ -1,11 +1,12 @@
-"""Stopping long runs cleanly: Ctrl-C and SIGTERM both become KeyboardInterrupt, and are not lost.
+"""Stopping long runs cleanly: Ctrl-C, SIGTERM and SIGHUP become KeyboardInterrupt, and are not lost.
 
 Closed loops, benches and training runs catch KeyboardInterrupt to close their records (steps,
-summaries, checkpoints). SIGTERM (a scheduler's or `kill`'s) would otherwise end the process
-without that, and a process started in the background may have SIGINT ignored. Solvers that run
-Python callbacks (CasADi's Ipopt interface, cyipopt) catch the exception raised inside them and
-return an error status instead, so the handler also records the request: `take_request()` after
-a solve tells the caller to stop.
+summaries, checkpoints). SIGTERM (a scheduler's or `kill`'s) and SIGHUP (a closed terminal, a
+dropped ssh connection) would otherwise end the process without that, and a process started in the
+background may have SIGINT ignored. SIGHUP is left alone where it is ignored (`nohup`), which asks
+the process to outlive its terminal. Solvers that run Python callbacks (CasADi's Ipopt interface,
+cyipopt) catch the exception raised inside them and return an error status instead, so the
+handler also records the request: `take_request()` after a solve tells the caller to stop.
 """
 
 from __future__ import annotations
@@ -32,14 +33,18 @@ def take_request() -> bool:
 
 @contextmanager
 def interrupt_on_signals():
-    """Within the block, SIGINT and SIGTERM raise KeyboardInterrupt and are recorded; the previous
-    handlers return after it. Outside the main thread (where handlers cannot be set) it does nothing."""
+    """Within the block, SIGINT, SIGTERM and SIGHUP raise KeyboardInterrupt and are recorded; the
+    previous handlers return after it. Outside the main thread (where handlers cannot be set) it does nothing."""
     global _requested
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     _requested = False
-    previous = {signum: signal.signal(signum, _interrupt) for signum in (signal.SIGINT, signal.SIGTERM)}
+    signums = [signal.SIGINT, signal.SIGTERM]
+    hangup = getattr(signal, "SIGHUP", None)  # not on Windows
+    if hangup is not None and signal.getsignal(hangup) is not signal.SIG_IGN:
+        signums.append(hangup)
+    previous = {signum: signal.signal(signum, _interrupt) for signum in signums}
     try:
         yield
     finally:
