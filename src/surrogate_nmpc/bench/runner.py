@@ -6,6 +6,7 @@ A crash, hang or memory blow-up of one combination cannot take the others down: 
 its resident memory passes the memory limit (by default 85 % of the machine's, before the
 operating system starts killing processes at random). The runner adds `bench.json` there, saying how the
 combination ended; `--resume` relies on it to skip what is finished and continue the rest.
+A worker dies with its bench (see `worker`), so none is left writing after the bench is gone.
 """
 
 from __future__ import annotations
@@ -81,9 +82,10 @@ class _Running:
         self.steps_before = count_steps(case_dir)
         self.killed_for_time = False
         self.killed_at_mb: float | None = None
+        # stdin is a pipe that this process never writes: the worker ends when it closes (see worker)
         self.process = subprocess.Popen(
             [sys.executable, "-m", "surrogate_nmpc.bench.worker", str(case_dir)],
-            stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+            stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, start_new_session=True,
         )
 
     def stop(self, grace_s: float) -> None:
@@ -98,6 +100,7 @@ class _Running:
 
     def outcome(self, interrupted: bool = False) -> dict:
         self.log.close()
+        self.process.stdin.close()
         code = self.process.returncode
         summary = read_json(self.case_dir / SUMMARY_FILE) or {}
         ended = summary.get("completed", "")

@@ -5,16 +5,46 @@ continuing from the steps already recorded there. It stops itself between steps 
 time limit (counted from the start of this process, build included) is reached; the runner kills it
 if a single solve overruns. Exit status: 0 when the run ended normally or at its limit, 2 on a
 library error, 130 when interrupted.
+
+A worker dies with its bench, however the bench ends (SIGKILL, a closed terminal, a crash): one left
+running would write the same steps as the worker of a resumed bench. Its stdin is a pipe that the
+bench holds open and never writes, so end-of-file there means the bench is gone (run it by hand with
+stdin left open, e.g. from a terminal).
 """
 
 from __future__ import annotations
 
+import ctypes
 import json
+import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 CASE_FILE = "case.json"
+PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+def die_with_parent() -> None:
+    """Be killed when the bench ends, records so far kept (steps are flushed one by one, a line cut
+    short is dropped on resume). On Linux the kernel does it (PR_SET_PDEATHSIG), which works even
+    while a solver holds the interpreter; a thread waiting for end-of-file on stdin does it
+    everywhere, and covers a bench that ended before this process got here."""
+    kill = getattr(signal, "SIGKILL", signal.SIGTERM)  # Windows has no SIGKILL; its SIGTERM is as final
+    if sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(kill), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass  # the thread below still does it
+
+    def watch() -> None:
+        while os.read(0, 4096):  # the raw descriptor: a buffered stdin would block the interpreter's exit
+            pass
+        os.kill(os.getpid(), kill)
+
+    threading.Thread(target=watch, name="bench-watchdog", daemon=True).start()
 
 
 def main(argv=None) -> int:
@@ -42,4 +72,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    die_with_parent()
     sys.exit(main())
