@@ -20,8 +20,10 @@
     paper = { avg_s = 1.180, first_s = 12.299, variables = 15120 }
 
 A combination is identified by its `id` (its folder in the bench output); grid cases get one made of
-their component names and options. The baseline of each plant (the row that ratios refer to) is the
-case marked `baseline = true`, else its first mechanistic direct-transcription case.
+their component names and options. Ids and the matrix `name` (the default output folder) must be
+single folder names: letters, digits, `-`, `_` and `.`, not `.` or `..`. The baseline of each plant
+(the row that ratios refer to) is the case marked `baseline = true`, else its first mechanistic
+direct-transcription case.
 """
 
 from __future__ import annotations
@@ -33,17 +35,26 @@ from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic_core import PydanticCustomError
 
-from ..assembly import is_compatible
+from ..assembly import check_compatible, is_compatible
 from ..config import ComponentChoice, describe_validation_error, load_config_file, tomllib
-from ..errors import ConfigError
+from ..errors import ConfigError, IncompatibleCombinationError, UnknownPluginError
 from ..registry import Registry
 
 BUILTIN_MATRICES = ("b1", "b2", "b3")
+FOLDER_NAME = re.compile(r"[A-Za-z0-9_.-]+")
 
 
 def _choice(value):
     return {"name": value} if isinstance(value, str) else value
+
+
+def _folder_name(value: str | None) -> str | None:
+    """Ids and matrix names become folders: a path (`../x`, `/x`) would write outside the bench output."""
+    if value is not None and (not FOLDER_NAME.fullmatch(value) or value in (".", "..")):
+        raise PydanticCustomError("folder_name", "must be one folder name: letters, digits, '-', '_' and '.', not '.' or '..'")
+    return value
 
 
 class PaperFigures(BaseModel):
@@ -73,6 +84,7 @@ class CaseSpec(BaseModel):
     _coerce = field_validator("plant", "surrogate", "embedding", "backend", "transcriber", mode="before")(
         classmethod(lambda cls, v: _choice(v))
     )
+    _safe_id = field_validator("id")(classmethod(lambda cls, v: _folder_name(v)))
 
 
 class GridSpec(BaseModel):
@@ -98,6 +110,8 @@ class BenchMatrix(BaseModel):
     time_limit_s: float | None = Field(None, gt=0)
     grid: list[GridSpec] = []
     case: list[CaseSpec] = []
+
+    _safe_name = field_validator("name")(classmethod(lambda cls, v: _folder_name(v)))
 
 
 class BenchCase(BaseModel):
@@ -156,18 +170,31 @@ def _case(spec: CaseSpec, matrix: BenchMatrix) -> BenchCase:
 
 
 def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
-    """The matrix's cases in order: explicit ones as written, grid ones where the combination is compatible."""
+    """The matrix's cases in order: explicit ones as written, grid ones where the combination is compatible.
+    A grid naming an unknown component, or with no compatible combination at all, is an error."""
     specs = list(matrix.case)
-    for grid in matrix.grid:
-        for plant, surrogate, embedding, backend, transcriber in itertools.product(
-            grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers
-        ):
+    for i, grid in enumerate(matrix.grid):
+        where = f"bench matrix {matrix.name!r}: grid.{i}"
+        combinations = list(itertools.product(grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers))
+        if not combinations:
+            raise ConfigError(f"{where}: one of its lists is empty, so it has no combination")
+        compatible = 0
+        for plant, surrogate, embedding, backend, transcriber in combinations:
             named = {"plant": plant, "embedding": embedding, "backend": backend, "transcriber": transcriber}
             if surrogate is not None:
                 named["surrogate"] = surrogate
-            classes = {kind: registry.get(kind, choice.name).cls for kind, choice in named.items()}
+            try:
+                classes = {kind: registry.get(kind, choice.name).cls for kind, choice in named.items()}
+            except UnknownPluginError as exc:
+                raise ConfigError(f"{where}: {exc}") from None
             if is_compatible(classes):
                 specs.append(CaseSpec(**named))
+                compatible += 1
+        if not compatible:
+            try:
+                check_compatible(registry, classes)  # the last combination tried explains why
+            except IncompatibleCombinationError as exc:
+                raise ConfigError(f"{where}: none of its combinations is compatible, e.g. {exc}") from None
     cases = [_case(spec, matrix) for spec in specs]
     seen: dict[str, int] = {}
     for case in cases:
