@@ -6,7 +6,8 @@ A crash, hang or memory blow-up of one combination cannot take the others down: 
 its resident memory passes the memory limit (by default 85 % of the machine's, before the
 operating system starts killing processes at random). The runner adds `bench.json` there, saying how the
 combination ended; `--resume` relies on it to skip what is finished and continue the rest.
-A worker dies with its bench (see `worker`), so none is left writing after the bench is gone.
+The bench holds the folder's `OutputLock` throughout, so a second bench on it is refused; a worker
+dies with its bench (see `worker`), so none is left writing after the bench is gone.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from ..assembly import check_experiment
 from ..config import experiment_config
 from ..errors import ConfigError, SurrogateNMPCError
 from ..interrupts import interrupt_on_signals
+from ..output_lock import LOCK_FILE, OutputLock
 from ..results import STEPS_FILE, SUMMARY_FILE, read_json, write_json
 from .matrix import BenchCase
 from .worker import CASE_FILE
@@ -33,6 +35,8 @@ LOG_FILE = "log.txt"
 #: states after which --resume leaves a combination alone ("time limit" too, unless the limit grew)
 FINAL_STATES = ("completed", "failed", "memory limit")
 POLL_S = 0.5
+#: how long a worker asked to stop (SIGINT) may take to write its records before it is killed
+STOP_GRACE_S = 10.0
 
 
 def default_memory_limit_mb() -> float | None:
@@ -138,6 +142,10 @@ def preflight(case: BenchCase, registry) -> tuple[int | None, str]:
     return config.steps or checked["plant"][1].n_steps, ""
 
 
+def _holds_results(out_dir: Path) -> bool:
+    return any(path.name != LOCK_FILE for path in out_dir.iterdir())
+
+
 def _merge_cases(out_dir: Path, cases: list[BenchCase]) -> None:
     """cases.json lists every case ever run into this folder (a resumed bench may select others)."""
     known = {c["id"]: c for c in read_json(out_dir / CASES_FILE) or []}
@@ -164,48 +172,49 @@ def run_bench(
     memory_limit_mb = memory_limit_mb or default_memory_limit_mb()
     if jobs < 1:
         raise ConfigError(f"--jobs must be at least 1 (got {jobs})")
-    if out_dir.exists() and any(out_dir.iterdir()) and not resume:
-        raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _merge_cases(out_dir, cases)
+    with OutputLock(out_dir, "bench folder"), interrupt_on_signals():
+        if not resume and _holds_results(out_dir):
+            raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
+        _merge_cases(out_dir, cases)
+        outcomes: dict[str, dict] = {}
+        pending: list[tuple[BenchCase, int, float | None]] = []
+        for case in cases:
+            case_dir = out_dir / case.id
+            case_dir.mkdir(exist_ok=True)
+            limit = time_limit_s or case.time_limit_s
+            prior = read_json(case_dir / OUTCOME_FILE) if resume else None
+            if prior and (prior["state"] in FINAL_STATES or (
+                prior["state"] == "time limit" and (limit or 0) <= (prior.get("time_limit_s") or 0)
+            )):
+                outcomes[case.id] = prior
+                continue
+            n_steps, why_not = preflight(case, registry)
+            if n_steps is None:
+                outcomes[case.id] = {"id": case.id, "state": "unavailable", "message": why_not, "steps": count_steps(case_dir)}
+                write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
+                continue
+            pending.append((case, n_steps, limit))
 
-    outcomes: dict[str, dict] = {}
-    pending: list[tuple[BenchCase, int, float | None]] = []
-    for case in cases:
-        case_dir = out_dir / case.id
-        case_dir.mkdir(exist_ok=True)
-        limit = time_limit_s or case.time_limit_s
-        prior = read_json(case_dir / OUTCOME_FILE) if resume else None
-        if prior and (prior["state"] in FINAL_STATES or (
-            prior["state"] == "time limit" and (limit or 0) <= (prior.get("time_limit_s") or 0)
-        )):
-            outcomes[case.id] = prior
-            continue
-        n_steps, why_not = preflight(case, registry)
-        if n_steps is None:
-            outcomes[case.id] = {"id": case.id, "state": "unavailable", "message": why_not, "steps": count_steps(case_dir)}
-            write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
-            continue
-        pending.append((case, n_steps, limit))
+        bar = None
+        if progress and pending:
+            from tqdm import tqdm
 
-    bar = None
-    if progress and pending:
-        from tqdm import tqdm
+            bar = tqdm(total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True)
+        running: list[_Running] = []
 
-        bar = tqdm(total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True)
-    running: list[_Running] = []
+        def record(run: _Running, interrupted: bool = False) -> dict:
+            outcome = run.outcome(interrupted)
+            write_json(run.case_dir / OUTCOME_FILE, outcome)
+            outcomes[run.case.id] = outcome
+            running.remove(run)
+            return outcome
 
-    def finish(run: _Running, interrupted: bool = False) -> None:
-        outcome = run.outcome(interrupted)
-        write_json(run.case_dir / OUTCOME_FILE, outcome)
-        outcomes[run.case.id] = outcome
-        running.remove(run)
-        if bar is not None:
-            bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
-                      f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
-            bar.update(1)
+        def announce(run: _Running, outcome: dict) -> None:
+            if bar is not None:
+                bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
+                          f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
+                bar.update(1)
 
-    with interrupt_on_signals():
         try:
             while pending or running:
                 while pending and len(running) < jobs:
@@ -214,23 +223,25 @@ def run_bench(
                 time.sleep(POLL_S)
                 for run in list(running):
                     if run.process.poll() is not None:
-                        finish(run)
+                        announce(run, record(run))
                     elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
                         run.killed_for_time = True
-                        run.stop(grace_s=10.0)
-                        finish(run)
+                        run.stop(grace_s=STOP_GRACE_S)
+                        announce(run, record(run))
                     elif memory_limit_mb and (resident := resident_mb(run.process.pid) or 0) > memory_limit_mb:
                         run.killed_at_mb = resident
                         run.stop(grace_s=0.0)
-                        finish(run)
+                        announce(run, record(run))
                 if bar is not None:
                     status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in running)
                     if status != bar.postfix:
                         bar.set_postfix_str(status)
-        except KeyboardInterrupt:
-            for run in list(running):
-                run.stop(grace_s=10.0)
-                finish(run, interrupted=True)
+        except BaseException:  # an interrupt (SIGINT, SIGTERM, SIGHUP) or a failure of the bench itself
+            stopped = list(running)
+            for run in stopped:  # every worker stopped and recorded before anything else can go wrong
+                run.stop(grace_s=STOP_GRACE_S)
+            for run, outcome in [(run, record(run, interrupted=True)) for run in stopped]:
+                announce(run, outcome)
             raise
         finally:
             if bar is not None:
