@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from .errors import SurrogateNMPCError
+from .errors import ConfigError, SurrogateNMPCError
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
 
 EXIT_ERROR = 2
@@ -142,15 +142,14 @@ def _bench(args) -> int:
     from .bench.runner import run_bench
     from .plugins import load_registry
 
+    if args.steps is not None and args.steps < 1:
+        raise ConfigError(f"--steps must be at least 1 (got {args.steps})")
     registry = load_registry()
     matrix = load_matrix(args.matrix)
     if args.steps is not None:
         matrix.steps = args.steps
     cases = select(expand(matrix, registry), args.only, args.skip)
     out_dir = Path(args.out or Path("bench") / matrix.name)
-    if not args.quiet:
-        print(f"bench {matrix.name}: {len(cases)} combinations into {out_dir}/"
-              f"{' (resuming)' if args.resume else ''}", file=sys.stderr)
     try:
         outcomes = run_bench(cases, out_dir, registry, resume=args.resume, jobs=args.jobs,
                              time_limit_s=args.time_limit, memory_limit_mb=args.memory_limit, progress=not args.quiet)
@@ -224,9 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--skip", action="append", metavar="PATTERN", help="leave out combinations whose id matches (repeatable)")
     bp.add_argument("--out", help="output folder (default: bench/<matrix name>)")
     bp.add_argument("--resume", action="store_true", help="skip finished combinations, continue interrupted ones")
-    bp.add_argument("--time-limit", type=float, metavar="SECONDS", help="per combination, build included; the steps done are kept")
+    bp.add_argument("--time-limit", type=float, metavar="SECONDS",
+                    help="per combination, build included, more than 0; the steps done are kept")
     bp.add_argument("--memory-limit", type=float, metavar="MB",
-                    help="stop a combination whose resident memory passes this (default: 85%% of the machine's)")
+                    help="stop a combination whose resident memory passes this, more than 0 (default: 85%% of the machine's)")
     bp.add_argument("--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)")
     bp.add_argument("--no-figures", action="store_true", help="tables only")
     bp.add_argument("--quiet", action="store_true", help="no progress or table output")

@@ -22,9 +22,10 @@ from pathlib import Path
 
 from ..assembly import check_experiment
 from ..config import experiment_config
-from ..errors import ConfigError, SurrogateNMPCError
+from ..errors import ConfigError, SurrogateNMPCError, UnavailablePluginError
 from ..interrupts import interrupt_on_signals
 from ..output_lock import LOCK_FILE, OutputLock
+from ..paths import check_writable_dir
 from ..results import STEPS_FILE, SUMMARY_FILE, read_json, write_json
 from .matrix import BenchCase
 from .worker import CASE_FILE
@@ -133,17 +134,41 @@ class _Running:
 
 
 def preflight(case: BenchCase, registry) -> tuple[int | None, str]:
-    """(closed-loop steps, '') when the case can run here, else (None, why not) — nothing is built."""
+    """(closed-loop steps, '') when the case can run here, (None, why not) when a component it needs
+    is unavailable here; a case the matrix gets wrong (unknown name or option, incompatible parts,
+    bad steps) is a ConfigError naming it, so that a bench refuses it before anything runs.
+    Nothing is built."""
     try:
         config = experiment_config(case.experiment)
         checked = check_experiment(config, registry)
-    except SurrogateNMPCError as exc:
+    except UnavailablePluginError as exc:
         return None, str(exc)
+    except SurrogateNMPCError as exc:
+        raise ConfigError(f"bench case {case.id!r}: {exc}") from None
     return config.steps or checked["plant"][1].n_steps, ""
+
+
+def check_limits(jobs: int, time_limit_s: float | None, memory_limit_mb: float | None) -> None:
+    """Refuse limits that would stop every combination at once (or, as 0 once did, mean no limit)."""
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1 (got {jobs})")
+    for flag, value in (("--time-limit", time_limit_s), ("--memory-limit", memory_limit_mb)):
+        if value is not None and not value > 0:
+            raise ConfigError(f"{flag} must be more than 0 (got {value:g}); leave it out for the default")
 
 
 def _holds_results(out_dir: Path) -> bool:
     return any(path.name != LOCK_FILE for path in out_dir.iterdir())
+
+
+def finished_before(prior: dict | None, time_limit_s: float | None) -> bool:
+    """Whether --resume leaves a combination alone: it completed, failed or passed the memory limit,
+    or its time limit stopped it and is no larger now (a larger one runs it on from its last step)."""
+    if prior is None:
+        return False
+    if prior["state"] == "time limit":
+        return (time_limit_s or 0) <= (prior.get("time_limit_s") or 0)
+    return prior["state"] in FINAL_STATES
 
 
 def _merge_cases(out_dir: Path, cases: list[BenchCase]) -> None:
@@ -167,28 +192,27 @@ def run_bench(
     progress: bool = True,
 ) -> dict[str, dict]:
     """Run `cases` into `out_dir` (one sub-folder each); returns each case's outcome by id.
-    `memory_limit_mb` (default `default_memory_limit_mb()`) applies to each combination's process."""
-    out_dir = Path(out_dir)
-    memory_limit_mb = memory_limit_mb or default_memory_limit_mb()
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be at least 1 (got {jobs})")
+    `memory_limit_mb` (default `default_memory_limit_mb()`) applies to each combination's process.
+    Everything the arguments and the matrix get wrong is refused before anything is written."""
+    out_dir = check_writable_dir(out_dir, "--out")
+    check_limits(jobs, time_limit_s, memory_limit_mb)
+    if memory_limit_mb is None:
+        memory_limit_mb = default_memory_limit_mb()
+    planned = [(case, *preflight(case, registry)) for case in cases]
     with OutputLock(out_dir, "bench folder"), interrupt_on_signals():
         if not resume and _holds_results(out_dir):
             raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
         _merge_cases(out_dir, cases)
         outcomes: dict[str, dict] = {}
         pending: list[tuple[BenchCase, int, float | None]] = []
-        for case in cases:
+        for case, n_steps, why_not in planned:
             case_dir = out_dir / case.id
-            case_dir.mkdir(exist_ok=True)
             limit = time_limit_s or case.time_limit_s
             prior = read_json(case_dir / OUTCOME_FILE) if resume else None
-            if prior and (prior["state"] in FINAL_STATES or (
-                prior["state"] == "time limit" and (limit or 0) <= (prior.get("time_limit_s") or 0)
-            )):
+            if finished_before(prior, limit):
                 outcomes[case.id] = prior
                 continue
-            n_steps, why_not = preflight(case, registry)
+            case_dir.mkdir(exist_ok=True)
             if n_steps is None:
                 outcomes[case.id] = {"id": case.id, "state": "unavailable", "message": why_not, "steps": count_steps(case_dir)}
                 write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
@@ -196,6 +220,9 @@ def run_bench(
             pending.append((case, n_steps, limit))
 
         bar = None
+        if progress:
+            print(f"bench: {len(cases)} combinations into {out_dir}/{f' (resuming: {len(pending)} to run)' if resume else ''}",
+                  file=sys.stderr)
         if progress and pending:
             from tqdm import tqdm
 
