@@ -33,8 +33,8 @@ from .worker import CASE_FILE
 OUTCOME_FILE = "bench.json"
 CASES_FILE = "cases.json"
 LOG_FILE = "log.txt"
-#: states after which --resume leaves a combination alone ("time limit" too, unless the limit grew)
-FINAL_STATES = ("completed", "failed", "memory limit")
+#: states after which --resume leaves a combination alone ("time limit" and "memory limit" too, unless the limit grew)
+FINAL_STATES = ("completed", "failed")
 POLL_S = 0.5
 #: how long a worker asked to stop (SIGINT) may take to write its records before it is killed
 STOP_GRACE_S = 10.0
@@ -161,13 +161,15 @@ def _holds_results(out_dir: Path) -> bool:
     return any(path.name != LOCK_FILE for path in out_dir.iterdir())
 
 
-def finished_before(prior: dict | None, time_limit_s: float | None) -> bool:
-    """Whether --resume leaves a combination alone: it completed, failed or passed the memory limit,
-    or its time limit stopped it and is no larger now (a larger one runs it on from its last step)."""
+def finished_before(prior: dict | None, time_limit_s: float | None, memory_limit_mb: float | None) -> bool:
+    """Whether --resume leaves a combination alone: it completed or failed, or a limit stopped it
+    that is no larger now (a larger one runs it on from its last step)."""
     if prior is None:
         return False
     if prior["state"] == "time limit":
         return (time_limit_s or 0) <= (prior.get("time_limit_s") or 0)
+    if prior["state"] == "memory limit":
+        return (memory_limit_mb or 0) <= (prior.get("memory_limit_mb") or 0)
     return prior["state"] in FINAL_STATES
 
 
@@ -209,7 +211,7 @@ def run_bench(
             case_dir = out_dir / case.id
             limit = time_limit_s or case.time_limit_s
             prior = read_json(case_dir / OUTCOME_FILE) if resume else None
-            if finished_before(prior, limit):
+            if finished_before(prior, limit, memory_limit_mb):
                 outcomes[case.id] = prior
                 continue
             case_dir.mkdir(exist_ok=True)
