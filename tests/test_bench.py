@@ -1,7 +1,9 @@
 """The bench harness: matrices, isolated runs with time limits, resume, tables and figures, report."""
 
+import contextlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,7 +18,9 @@ from surrogate_nmpc import build
 from surrogate_nmpc.bench.matrix import BUILTIN_MATRICES, expand, load_matrix, matrix_from_dict, select
 from surrogate_nmpc.bench.report import load_records, trajectory_distance, write_report
 from surrogate_nmpc.bench.runner import run_bench
+from surrogate_nmpc.cli import main
 from surrogate_nmpc.errors import ConfigError
+from surrogate_nmpc.plugins import DISABLE_AUTOLOAD_ENV, load_registry
 
 TINY = """
 name = "tiny"
@@ -36,8 +40,91 @@ paper = { avg_s = 0.120, first_s = 0.273, variables = 1461 }
 """
 
 
+#: how long a test waits for something that must happen (never a bound on how fast it happens)
+PATIENCE_S = 240
+
+
 def bench_cli(*argv, **kwargs):
     return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv], capture_output=True, text=True, **kwargs)
+
+
+def wait_for(condition, what: str, process=None, patience_s: float = PATIENCE_S) -> None:
+    deadline = time.monotonic() + patience_s
+    while not condition():
+        assert process is None or process.poll() is None, f"the bench ended before {what}"
+        assert time.monotonic() < deadline, f"waited {patience_s} s for {what}"
+        time.sleep(0.1)
+
+
+def workers_writing(folder: Path) -> list[int]:
+    """Pids of the bench workers that run a case below `folder` (read from /proc)."""
+    pids = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            args = cmdline.read_bytes().split(b"\0")
+        except OSError:  # ended meanwhile
+            continue
+        if b"surrogate_nmpc.bench.worker" in args and any(a.startswith(os.fsencode(folder)) for a in args):
+            pids.append(int(cmdline.parent.name))
+    return pids
+
+
+def steps_of(case_dir: Path) -> list[int]:
+    path = case_dir / "steps.jsonl"
+    return [s["k"] for s in read_jsonl(path)] if path.exists() else []
+
+
+class Gated:
+    """The test-only backend `test-gated` (tests/bench_components.py) as an installed plugin, for
+    this process and every bench and worker it starts (they inherit PYTHONPATH). Its solves take
+    `sleep_s`, wait for the file `release` after `free_solves`, or hold `hold_mb`. Benches started
+    with `start` and workers left running below tmp_path are ended at teardown."""
+
+    def __init__(self, tmp_path: Path, monkeypatch):
+        folder = tmp_path / "plugin"
+        dist = folder / "bench_components-0.0.dist-info"
+        dist.mkdir(parents=True)
+        shutil.copy(Path(__file__).with_name("bench_components.py"), folder)
+        (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: bench-components\nVersion: 0.0\n")
+        (dist / "entry_points.txt").write_text("[surrogate_nmpc]\nbench_components = bench_components\n")
+        monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")])))
+        monkeypatch.delenv(DISABLE_AUTOLOAD_ENV, raising=False)
+        monkeypatch.syspath_prepend(str(folder))
+        self.tmp_path, self.release = tmp_path, tmp_path / "release"
+        self.registry = load_registry()
+        self.started: list[subprocess.Popen] = []
+
+    def case(self, id: str, **options) -> dict:
+        return {"id": id, "plant": "b1", "transcriber": "shooting", "backend": {"name": "test-gated", "options": options}}
+
+    def toml_case(self, id: str, **options) -> str:
+        inline = ", ".join(f"{key} = {json.dumps(value)}" for key, value in options.items())
+        return (f'[[case]]\nid = "{id}"\nplant = "b1"\ntranscriber = "shooting"\n'
+                f'backend = {{ name = "test-gated", options = {{ {inline} }} }}\n')
+
+    def start(self, *argv) -> subprocess.Popen:
+        """A bench in its own session, as from a terminal of its own."""
+        with (self.tmp_path / f"bench-{len(self.started)}.log").open("w") as log:
+            process = subprocess.Popen([sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv],
+                                       stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.started.append(process)
+        return process
+
+    def end_everything(self) -> None:
+        for process in self.started:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+        for pid in workers_writing(self.tmp_path):
+            with contextlib.suppress(ProcessLookupError):  # ended meanwhile
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.fixture
+def gated(tmp_path, monkeypatch):
+    plugin = Gated(tmp_path, monkeypatch)
+    yield plugin
+    plugin.end_everything()
 
 
 def test_builtin_matrices_expand_to_runnable_cases(registry):
@@ -86,6 +173,8 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     matrix = tmp_path / "tiny.toml"
     matrix.write_text(TINY)
     out = tmp_path / "out"
+    out.mkdir()
+    (out / ".lock").write_text("12345\n")  # left by an earlier bench that was refused: not results
     proc = bench_cli(str(matrix), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "b1-dae: completed" in proc.stderr, proc.stderr[-2000:]  # progress names each combination as it ends
@@ -119,69 +208,174 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
 
 
 @needs("torch")
-def test_failing_and_time_limited_combinations_are_recorded_and_the_others_complete(tmp_path, registry):
+def test_failing_and_time_limited_combinations_are_recorded_and_the_others_complete(tmp_path, gated):
+    """The hung case's first solve waits for a file that never appears, and the slow case's steps
+    take 0.2 s each without end, so both meet their limits however fast or loaded the machine is."""
     matrix = matrix_from_dict({"name": "mixed", "case": [
         {"id": "broken", "plant": "b1", "surrogate": {"name": "pinn", "options": {"model": str(tmp_path / "none.json")}},
          "embedding": "efe", "backend": "casadi-ipopt"},
-        {"id": "slow", "plant": "b1", "backend": "casadi-ipopt", "time_limit_s": 6},
-        {"id": "hung", "plant": "b1", "transcriber": {"name": "shooting", "options": {"derivatives": "finite-difference"}},
-         "backend": "scipy-slsqp", "time_limit_s": 1},
+        {**gated.case("hung", free_solves=0, release=str(tmp_path / "never")), "time_limit_s": 1},
         {"id": "fine", "plant": "b1", "backend": "casadi-ipopt"},
+        {**gated.case("slow", sleep_s=0.2), "time_limit_s": 2},
     ]}, "test")
-    steps = {"fine": 4, "slow": 100_000}  # "slow" cannot finish in 6 s; "hung" is still in its first solve at 6 s
-    cases = [c.model_copy(update={"experiment": {**c.experiment, "steps": steps.get(c.id, 100)}})
-             for c in expand(matrix, registry)]
-    outcomes = run_bench(cases, tmp_path / "out", registry, kill_grace_s=5, progress=False)
+    cases = {c.id: c.model_copy(update={"experiment": {**c.experiment, "steps": 4 if c.id == "fine" else 100_000}})
+             for c in expand(matrix, gated.registry)}
+    out = tmp_path / "out"
+    # the runner kills "hung" 1 s past its limit; "slow" must stop itself, so its bench gives it all the time it needs
+    outcomes = run_bench([cases[i] for i in ("broken", "hung", "fine")], out, gated.registry, kill_grace_s=1, progress=False)
+    outcomes |= run_bench([cases["slow"]], out, gated.registry, resume=True, kill_grace_s=3600, progress=False)
     assert outcomes["broken"]["state"] == "failed" and "none.json" in outcomes["broken"]["message"]
-    # stopped by the worker between steps, with the steps it completed kept
-    assert outcomes["slow"]["state"] == "time limit" and "between steps" in outcomes["slow"]["message"]
-    assert 0 < outcomes["slow"]["steps"] < 100_000
-    assert len(read_jsonl(tmp_path / "out" / "slow" / "steps.jsonl")) == outcomes["slow"]["steps"]
     # killed by the runner once the limit and the grace have passed
     assert outcomes["hung"]["state"] == "time limit" and "overran" in outcomes["hung"]["message"]
+    assert outcomes["hung"]["steps"] == 0
+    # stopped by the worker between steps, with the steps it completed kept
+    assert outcomes["slow"]["state"] == "time limit" and "between steps" in outcomes["slow"]["message"]
+    assert steps_of(out / "slow") == list(range(outcomes["slow"]["steps"])) and outcomes["slow"]["steps"] < 100_000
     assert outcomes["fine"]["state"] == "completed" and outcomes["fine"]["steps"] == 4
-    rows = {r.case.id: r.row() for r in load_records(tmp_path / "out")}
+    rows = {r.case.id: r.row() for r in load_records(out)}
     assert rows["slow"]["steps"] == outcomes["slow"]["steps"] and rows["fine"]["state"] == "completed"
+    assert rows["hung"]["state"] == "time limit" and rows["broken"]["state"] == "failed"
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="resident memory is read from /proc")
-def test_a_combination_past_the_memory_limit_is_stopped_and_recorded(tmp_path, registry):
-    matrix = matrix_from_dict({"name": "memory", "case": [{"id": "big", "plant": "b1", "backend": "casadi-ipopt"}]}, "test")
-    cases = [c.model_copy(update={"experiment": {**c.experiment, "steps": 100_000}}) for c in expand(matrix, registry)]
-    outcome = run_bench(cases, tmp_path / "out", registry, memory_limit_mb=60, progress=False)["big"]
-    assert outcome["state"] == "memory limit" and "limit 60 MB" in outcome["message"]
-    assert outcome["steps"] < 100_000
-    assert json.loads((tmp_path / "out" / "big" / "bench.json").read_text())["state"] == "memory limit"
-
-
-def test_resume_reruns_nothing_finished_and_completes_the_interrupted_combination(tmp_path):
-    matrix = tmp_path / "m.toml"
-    matrix.write_text('name = "m"\n[[case]]\nid = "first"\nplant = "b1"\n'
-                      '[[case]]\nid = "second"\nplant = "b1"\ntranscriber = "shooting"\nbackend = "scipy-slsqp"\n')
+def test_a_combination_past_the_memory_limit_is_stopped_and_resume_runs_it_on_under_a_larger_limit(tmp_path, gated):
+    """The case holds 400 MB and its first solve waits, so the 300 MB limit stops it for certain."""
+    matrix = matrix_from_dict({"name": "memory", "case": [
+        gated.case("big", hold_mb=400, free_solves=0, release=str(gated.release))]}, "test")
+    cases = [c.model_copy(update={"experiment": {**c.experiment, "steps": 5}}) for c in expand(matrix, gated.registry)]
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "surrogate_nmpc.cli", "bench", str(matrix), "--out", str(out),
-                             "--steps", "12", "--no-figures"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    second = out / "second" / "steps.jsonl"
-    deadline = time.monotonic() + 240
-    while not (second.exists() and len(second.read_text().splitlines()) >= 2):
-        assert proc.poll() is None and time.monotonic() < deadline, "the bench ended before it could be interrupted"
-        time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGINT)  # Ctrl-C in the terminal reaches the whole group
-    proc.communicate(timeout=60)
-    assert proc.returncode == 130
+    outcome = run_bench(cases, out, gated.registry, memory_limit_mb=300, progress=False)["big"]
+    assert outcome["state"] == "memory limit" and "limit 300 MB" in outcome["message"]
+    assert json.loads((out / "big" / "bench.json").read_text())["state"] == "memory limit"
+    # resumed under the same limit it is left alone; under a larger one it runs on to its last step
+    assert run_bench(cases, out, gated.registry, resume=True, memory_limit_mb=300, progress=False)["big"] == outcome
+    gated.release.touch()
+    again = run_bench(cases, out, gated.registry, resume=True, memory_limit_mb=3000, progress=False)["big"]
+    assert again["state"] == "completed" and steps_of(out / "big") == list(range(5))
+
+
+@pytest.mark.parametrize("interrupt", ["ctrl-c", "hangup"])
+def test_resume_reruns_nothing_finished_and_completes_the_interrupted_combination(tmp_path, gated, interrupt):
+    """Ctrl-C in the terminal (SIGINT to the whole group) or a closed terminal (SIGHUP to the bench)
+    stops the bench with its records written. The second case's third solve waits until the test
+    lets it go on, so the interrupt finds it at exactly two steps."""
+    matrix = tmp_path / "m.toml"
+    matrix.write_text('name = "m"\n' + gated.toml_case("first") + gated.toml_case("second", free_solves=2, release=str(gated.release)))
+    out = tmp_path / "out"
+    proc = gated.start(str(matrix), "--out", str(out), "--steps", "12", "--no-figures")
+    wait_for(lambda: len(steps_of(out / "second")) >= 2, "the second case made two steps", proc)
+    if interrupt == "ctrl-c":
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        os.kill(proc.pid, signal.SIGHUP)
+    assert proc.wait(PATIENCE_S) == 130
     first_outcome = json.loads((out / "first" / "bench.json").read_text())
     assert first_outcome["state"] == "completed"
     assert json.loads((out / "second" / "bench.json").read_text())["state"] == "interrupted"
-    done = len(read_jsonl(second))
-    assert 2 <= done < 12
+    assert json.loads((out / "second" / "summary.json").read_text())["completed"] == "interrupted"
+    assert steps_of(out / "second") == [0, 1] and not workers_writing(out)
 
+    gated.release.touch()
     resumed = bench_cli(str(matrix), "--out", str(out), "--steps", "12", "--resume", "--no-figures")
     assert resumed.returncode == 0, resumed.stderr
     assert json.loads((out / "first" / "bench.json").read_text()) == first_outcome  # not re-run
     outcome = json.loads((out / "second" / "bench.json").read_text())
-    assert outcome["state"] == "completed" and outcome["steps_this_run"] == 12 - done
-    assert [s["k"] for s in read_jsonl(second)] == list(range(12))
+    assert outcome["state"] == "completed" and outcome["steps_this_run"] == 10
+    assert steps_of(out / "second") == list(range(12))
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="the test finds workers in /proc")
+def test_a_bench_killed_by_sigkill_takes_its_worker_along_and_resume_runs_every_step_once(tmp_path, gated):
+    """SIGKILL gives the bench no chance to stop its worker: the worker must end by itself, or the
+    resumed bench's worker would write the same steps again."""
+    matrix = tmp_path / "m.toml"
+    matrix.write_text('name = "m"\n' + gated.toml_case("only", free_solves=2, release=str(gated.release)))
+    out = tmp_path / "out"
+    proc = gated.start(str(matrix), "--out", str(out), "--steps", "8", "--no-figures")
+    wait_for(lambda: len(steps_of(out / "only")) >= 2, "the case made two steps", proc)
+    assert workers_writing(out)
+    proc.kill()  # the bench alone, not its group (the worker runs in a session of its own anyway)
+    proc.wait()
+    wait_for(lambda: not workers_writing(out), "the worker to end with its bench", patience_s=60)
+
+    gated.release.touch()
+    resumed = bench_cli(str(matrix), "--out", str(out), "--steps", "8", "--resume", "--no-figures")
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads((out / "only" / "bench.json").read_text())["state"] == "completed"
+    assert steps_of(out / "only") == list(range(8))
+
+
+def test_a_second_bench_on_the_same_folder_is_refused_naming_the_first(tmp_path, gated):
+    matrix = tmp_path / "m.toml"
+    matrix.write_text('name = "m"\n' + gated.toml_case("only", free_solves=1, release=str(gated.release)))
+    out = tmp_path / "out"
+    first = gated.start(str(matrix), "--out", str(out), "--steps", "3", "--no-figures")
+    wait_for(lambda: len(steps_of(out / "only")) >= 1, "the first bench's case made a step", first)
+    second = bench_cli(str(matrix), "--out", str(out), "--steps", "3", "--resume", "--no-figures", timeout=PATIENCE_S)
+    assert second.returncode == 2 and f"pid {first.pid}" in second.stderr
+    assert len(second.stderr.splitlines()) == 1, second.stderr
+    gated.release.touch()
+    assert first.wait(PATIENCE_S) == 0
+    assert steps_of(out / "only") == [0, 1, 2]
+
+
+def bench_main(capsys, *argv) -> tuple[int, list[str]]:
+    """Exit status and stderr lines of `surrogate-nmpc bench ARGV`, run in this process."""
+    code = main(["bench", *argv, "--quiet", "--no-figures"])
+    return code, capsys.readouterr().err.splitlines()
+
+
+OK_CASE = '[[case]]\nid = "ok"\nplant = "b1"\n'
+INPUT_ERRORS = {
+    "steps 0": (OK_CASE, ["--steps", "0"], "--steps must be at least 1 (got 0)"),
+    "negative steps": (OK_CASE, ["--steps", "-3"], "--steps must be at least 1 (got -3)"),
+    "unknown plant": (OK_CASE + '[[case]]\nid = "x"\nplant = "b9"\n', [], "bench case 'x': unknown plant 'b9'"),
+    "unknown option": (OK_CASE + '[[case]]\nid = "x"\nplant = { name = "b1", options = { horizon = 3 } }\n', [],
+                       "bench case 'x': plant.options.horizon: unknown option"),
+    "no compatible combination": (OK_CASE + '[[grid]]\nplants = ["b1"]\nembeddings = ["ece-fs"]\nbackends = ["casadi-ipopt"]\n',
+                                  [], "grid.0: none of its combinations is compatible"),
+    "unknown component in a grid": (OK_CASE + '[[grid]]\nplants = ["b1"]\nbackends = ["casadi-iptop"]\n', [],
+                                    "grid.0: unknown backend 'casadi-iptop'"),
+    "path as id": (OK_CASE + '[[case]]\nid = "../escaped"\nplant = "b1"\n', [], "case.1.id: must be one folder name"),
+    "time limit 0": (OK_CASE, ["--time-limit", "0"], "--time-limit must be more than 0"),
+    "negative time limit": (OK_CASE, ["--time-limit", "-5"], "--time-limit must be more than 0"),
+    "memory limit 0": (OK_CASE, ["--memory-limit", "0"], "--memory-limit must be more than 0"),
+    "negative memory limit": (OK_CASE, ["--memory-limit", "-1"], "--memory-limit must be more than 0"),
+}
+
+
+@pytest.mark.parametrize("error", INPUT_ERRORS)
+def test_matrix_and_limit_errors_stop_the_bench_before_anything_runs(tmp_path, capsys, error):
+    cases, argv, message = INPUT_ERRORS[error]
+    matrix = tmp_path / "m.toml"
+    matrix.write_text('name = "m"\nsteps = 1\n' + cases)
+    out = tmp_path / "bench" / "out"
+    code, err = bench_main(capsys, str(matrix), "--out", str(out), *argv)
+    assert code == 2 and len(err) == 1 and message in err[0], err
+    assert not (tmp_path / "bench").exists() and not (tmp_path / "escaped").exists()
+
+
+@pytest.mark.parametrize("bad", ["../../escaped", "/tmp/escaped", "a/b", "a\\b", ".", "..", "", "a b"])
+def test_case_ids_and_matrix_names_must_be_single_folder_names(bad):
+    with pytest.raises(ConfigError, match=r"case\.0\.id: must be one folder name"):
+        matrix_from_dict({"name": "m", "case": [{"id": bad, "plant": "b1"}]}, "m.toml")
+    with pytest.raises(ConfigError, match=r"m\.toml: name: must be one folder name"):
+        matrix_from_dict({"name": bad, "case": [{"plant": "b1"}]}, "m.toml")
+    assert matrix_from_dict({"name": "b1.v-2_x", "case": [{"id": "B1-pinn_2.0", "plant": "b1"}]}, "m.toml")
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file", "not writable"])
+def test_an_out_folder_that_cannot_be_written_is_refused_in_one_line(tmp_path, capsys, where):
+    if where == "not writable" and os.geteuid() == 0:
+        pytest.skip("root may write anywhere")
+    matrix = tmp_path / "m.toml"
+    matrix.write_text('name = "m"\nsteps = 1\n' + OK_CASE)
+    (tmp_path / "file").write_text("")
+    (tmp_path / "locked").mkdir(mode=0o500)
+    out = {"a file": tmp_path / "file", "under a file": tmp_path / "file" / "out", "not writable": tmp_path / "locked" / "out"}[where]
+    code, err = bench_main(capsys, str(matrix), "--out", str(out))
+    assert code == 2 and len(err) == 1 and "--out" in err[0], err
+    assert (tmp_path / "file").read_text() == "" and not (tmp_path / "locked" / "out").exists()
 
 
 def test_controller_resume_continues_the_same_closed_loop(tmp_path):
