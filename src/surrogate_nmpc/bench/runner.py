@@ -6,6 +6,8 @@ A crash, hang or memory blow-up of one combination cannot take the others down: 
 its resident memory passes the memory limit (by default 85 % of the machine's, before the
 operating system starts killing processes at random). The runner adds `bench.json` there, saying how the
 combination ended; `--resume` relies on it to skip what is finished and continue the rest.
+The bench holds the folder's `OutputLock` throughout, so a second bench on it is refused; a worker
+dies with its bench (see `worker`), so none is left writing after the bench is gone.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from pathlib import Path
 
 from ..assembly import check_experiment
 from ..config import experiment_config
-from ..errors import ConfigError, SurrogateNMPCError
+from ..errors import ConfigError, SurrogateNMPCError, UnavailablePluginError
 from ..interrupts import interrupt_on_signals
+from ..output_lock import LOCK_FILE, OutputLock
+from ..paths import check_writable_dir
 from ..results import STEPS_FILE, SUMMARY_FILE, read_json, write_json
 from .matrix import BenchCase
 from .worker import CASE_FILE
@@ -29,9 +33,11 @@ from .worker import CASE_FILE
 OUTCOME_FILE = "bench.json"
 CASES_FILE = "cases.json"
 LOG_FILE = "log.txt"
-#: states after which --resume leaves a combination alone ("time limit" too, unless the limit grew)
-FINAL_STATES = ("completed", "failed", "memory limit")
+#: states after which --resume leaves a combination alone ("time limit" and "memory limit" too, unless the limit grew)
+FINAL_STATES = ("completed", "failed")
 POLL_S = 0.5
+#: how long a worker asked to stop (SIGINT) may take to write its records before it is killed
+STOP_GRACE_S = 10.0
 
 
 def default_memory_limit_mb() -> float | None:
@@ -81,9 +87,10 @@ class _Running:
         self.steps_before = count_steps(case_dir)
         self.killed_for_time = False
         self.killed_at_mb: float | None = None
+        # stdin is a pipe that this process never writes: the worker ends when it closes (see worker)
         self.process = subprocess.Popen(
             [sys.executable, "-m", "surrogate_nmpc.bench.worker", str(case_dir)],
-            stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+            stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, start_new_session=True,
         )
 
     def stop(self, grace_s: float) -> None:
@@ -98,6 +105,7 @@ class _Running:
 
     def outcome(self, interrupted: bool = False) -> dict:
         self.log.close()
+        self.process.stdin.close()
         code = self.process.returncode
         summary = read_json(self.case_dir / SUMMARY_FILE) or {}
         ended = summary.get("completed", "")
@@ -126,13 +134,43 @@ class _Running:
 
 
 def preflight(case: BenchCase, registry) -> tuple[int | None, str]:
-    """(closed-loop steps, '') when the case can run here, else (None, why not) — nothing is built."""
+    """(closed-loop steps, '') when the case can run here, (None, why not) when a component it needs
+    is unavailable here; a case the matrix gets wrong (unknown name or option, incompatible parts,
+    bad steps) is a ConfigError naming it, so that a bench refuses it before anything runs.
+    Nothing is built."""
     try:
         config = experiment_config(case.experiment)
         checked = check_experiment(config, registry)
-    except SurrogateNMPCError as exc:
+    except UnavailablePluginError as exc:
         return None, str(exc)
+    except SurrogateNMPCError as exc:
+        raise ConfigError(f"bench case {case.id!r}: {exc}") from None
     return config.steps or checked["plant"][1].n_steps, ""
+
+
+def check_limits(jobs: int, time_limit_s: float | None, memory_limit_mb: float | None) -> None:
+    """Refuse limits that would stop every combination at once (or, as 0 once did, mean no limit)."""
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be at least 1 (got {jobs})")
+    for flag, value in (("--time-limit", time_limit_s), ("--memory-limit", memory_limit_mb)):
+        if value is not None and not value > 0:
+            raise ConfigError(f"{flag} must be more than 0 (got {value:g}); leave it out for the default")
+
+
+def _holds_results(out_dir: Path) -> bool:
+    return any(path.name != LOCK_FILE for path in out_dir.iterdir())
+
+
+def finished_before(prior: dict | None, time_limit_s: float | None, memory_limit_mb: float | None) -> bool:
+    """Whether --resume leaves a combination alone: it completed or failed, or a limit stopped it
+    that is no larger now (a larger one runs it on from its last step)."""
+    if prior is None:
+        return False
+    if prior["state"] == "time limit":
+        return (time_limit_s or 0) <= (prior.get("time_limit_s") or 0)
+    if prior["state"] == "memory limit":
+        return (memory_limit_mb or 0) <= (prior.get("memory_limit_mb") or 0)
+    return prior["state"] in FINAL_STATES
 
 
 def _merge_cases(out_dir: Path, cases: list[BenchCase]) -> None:
@@ -156,53 +194,56 @@ def run_bench(
     progress: bool = True,
 ) -> dict[str, dict]:
     """Run `cases` into `out_dir` (one sub-folder each); returns each case's outcome by id.
-    `memory_limit_mb` (default `default_memory_limit_mb()`) applies to each combination's process."""
-    out_dir = Path(out_dir)
-    memory_limit_mb = memory_limit_mb or default_memory_limit_mb()
-    if jobs < 1:
-        raise ConfigError(f"--jobs must be at least 1 (got {jobs})")
-    if out_dir.exists() and any(out_dir.iterdir()) and not resume:
-        raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    _merge_cases(out_dir, cases)
+    `memory_limit_mb` (default `default_memory_limit_mb()`) applies to each combination's process.
+    Everything the arguments and the matrix get wrong is refused before anything is written."""
+    out_dir = check_writable_dir(out_dir, "--out")
+    check_limits(jobs, time_limit_s, memory_limit_mb)
+    if memory_limit_mb is None:
+        memory_limit_mb = default_memory_limit_mb()
+    planned = [(case, *preflight(case, registry)) for case in cases]
+    with OutputLock(out_dir, "bench folder"), interrupt_on_signals():
+        if not resume and _holds_results(out_dir):
+            raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
+        _merge_cases(out_dir, cases)
+        outcomes: dict[str, dict] = {}
+        pending: list[tuple[BenchCase, int, float | None]] = []
+        for case, n_steps, why_not in planned:
+            case_dir = out_dir / case.id
+            limit = time_limit_s or case.time_limit_s
+            prior = read_json(case_dir / OUTCOME_FILE) if resume else None
+            if finished_before(prior, limit, memory_limit_mb):
+                outcomes[case.id] = prior
+                continue
+            case_dir.mkdir(exist_ok=True)
+            if n_steps is None:
+                outcomes[case.id] = {"id": case.id, "state": "unavailable", "message": why_not, "steps": count_steps(case_dir)}
+                write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
+                continue
+            pending.append((case, n_steps, limit))
 
-    outcomes: dict[str, dict] = {}
-    pending: list[tuple[BenchCase, int, float | None]] = []
-    for case in cases:
-        case_dir = out_dir / case.id
-        case_dir.mkdir(exist_ok=True)
-        limit = time_limit_s or case.time_limit_s
-        prior = read_json(case_dir / OUTCOME_FILE) if resume else None
-        if prior and (prior["state"] in FINAL_STATES or (
-            prior["state"] == "time limit" and (limit or 0) <= (prior.get("time_limit_s") or 0)
-        )):
-            outcomes[case.id] = prior
-            continue
-        n_steps, why_not = preflight(case, registry)
-        if n_steps is None:
-            outcomes[case.id] = {"id": case.id, "state": "unavailable", "message": why_not, "steps": count_steps(case_dir)}
-            write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
-            continue
-        pending.append((case, n_steps, limit))
+        bar = None
+        if progress:
+            print(f"bench: {len(cases)} combinations into {out_dir}/{f' (resuming: {len(pending)} to run)' if resume else ''}",
+                  file=sys.stderr)
+        if progress and pending:
+            from tqdm import tqdm
 
-    bar = None
-    if progress and pending:
-        from tqdm import tqdm
+            bar = tqdm(total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True)
+        running: list[_Running] = []
 
-        bar = tqdm(total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True)
-    running: list[_Running] = []
+        def record(run: _Running, interrupted: bool = False) -> dict:
+            outcome = run.outcome(interrupted)
+            write_json(run.case_dir / OUTCOME_FILE, outcome)
+            outcomes[run.case.id] = outcome
+            running.remove(run)
+            return outcome
 
-    def finish(run: _Running, interrupted: bool = False) -> None:
-        outcome = run.outcome(interrupted)
-        write_json(run.case_dir / OUTCOME_FILE, outcome)
-        outcomes[run.case.id] = outcome
-        running.remove(run)
-        if bar is not None:
-            bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
-                      f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
-            bar.update(1)
+        def announce(run: _Running, outcome: dict) -> None:
+            if bar is not None:
+                bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
+                          f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
+                bar.update(1)
 
-    with interrupt_on_signals():
         try:
             while pending or running:
                 while pending and len(running) < jobs:
@@ -211,23 +252,25 @@ def run_bench(
                 time.sleep(POLL_S)
                 for run in list(running):
                     if run.process.poll() is not None:
-                        finish(run)
+                        announce(run, record(run))
                     elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
                         run.killed_for_time = True
-                        run.stop(grace_s=10.0)
-                        finish(run)
+                        run.stop(grace_s=STOP_GRACE_S)
+                        announce(run, record(run))
                     elif memory_limit_mb and (resident := resident_mb(run.process.pid) or 0) > memory_limit_mb:
                         run.killed_at_mb = resident
                         run.stop(grace_s=0.0)
-                        finish(run)
+                        announce(run, record(run))
                 if bar is not None:
                     status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in running)
                     if status != bar.postfix:
                         bar.set_postfix_str(status)
-        except KeyboardInterrupt:
-            for run in list(running):
-                run.stop(grace_s=10.0)
-                finish(run, interrupted=True)
+        except BaseException:  # an interrupt (SIGINT, SIGTERM, SIGHUP) or a failure of the bench itself
+            stopped = list(running)
+            for run in stopped:  # every worker stopped and recorded before anything else can go wrong
+                run.stop(grace_s=STOP_GRACE_S)
+            for run, outcome in [(run, record(run, interrupted=True)) for run in stopped]:
+                announce(run, outcome)
             raise
         finally:
             if bar is not None:
