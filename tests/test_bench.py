@@ -365,17 +365,15 @@ def test_case_ids_and_matrix_names_must_be_single_folder_names(bad):
 
 
 @pytest.mark.parametrize("where", ["a file", "under a file", "not writable"])
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="a read-only folder that root cannot write either: /proc")
 def test_an_out_folder_that_cannot_be_written_is_refused_in_one_line(tmp_path, capsys, where):
-    if where == "not writable" and os.geteuid() == 0:
-        pytest.skip("root may write anywhere")
     matrix = tmp_path / "m.toml"
     matrix.write_text('name = "m"\nsteps = 1\n' + OK_CASE)
     (tmp_path / "file").write_text("")
-    (tmp_path / "locked").mkdir(mode=0o500)
-    out = {"a file": tmp_path / "file", "under a file": tmp_path / "file" / "out", "not writable": tmp_path / "locked" / "out"}[where]
+    out = {"a file": tmp_path / "file", "under a file": tmp_path / "file" / "out", "not writable": "/proc/bench-out"}[where]
     code, err = bench_main(capsys, str(matrix), "--out", str(out))
     assert code == 2 and len(err) == 1 and "--out" in err[0], err
-    assert (tmp_path / "file").read_text() == "" and not (tmp_path / "locked" / "out").exists()
+    assert (tmp_path / "file").read_text() == ""
 
 
 def test_controller_resume_continues_the_same_closed_loop(tmp_path):
@@ -429,3 +427,12 @@ def test_the_matrix_example_in_the_docs_expands(registry):
     assert "cstr-cascade-mechanistic-scipy-slsqp-shooting-derivatives=exact" in cases
     assert cases["cascade-nl"].variant == "nl-file solver" and cases["cascade-nl"].backend == "pyomo-nl"
     assert not any(i.endswith("scipy-slsqp-direct") for i in cases)
+
+
+def test_ratios_to_a_zero_or_missing_reference_are_empty_cells_not_an_error():
+    from surrogate_nmpc.bench.report import variant_ratios
+
+    row = {"benchmark": "b1", "approach": "EFE", "model": "PINN", "backend": "casadi-ipopt"}
+    ratios = variant_ratios([{**row, "variant": "a", "avg_s": 0.0, "first_s": float("nan")},
+                             {**row, "variant": "b", "avg_s": 0.2, "first_s": 0.4}])
+    assert len(ratios) == 1 and np.isnan(ratios[0]["avg_ratio"]) and np.isnan(ratios[0]["first_ratio"])

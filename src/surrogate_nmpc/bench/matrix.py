@@ -21,7 +21,7 @@
 
 A combination is identified by its `id` (its folder in the bench output); grid cases get one made of
 their component names and options. Ids and the matrix `name` (the default output folder) must be
-single folder names: letters, digits, `-`, `_` and `.`, not `.` or `..`. The baseline of each plant
+single folder names: letters, digits, `-`, `_`, `.` and `=`, not `.` or `..`. The baseline of each plant
 (the row that ratios refer to) is the case marked `baseline = true`, else its first mechanistic
 direct-transcription case.
 """
@@ -43,7 +43,9 @@ from ..errors import ConfigError, IncompatibleCombinationError, UnknownPluginErr
 from ..registry import Registry
 
 BUILTIN_MATRICES = ("b1", "b2", "b3")
-FOLDER_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+#: what a case id or matrix name may be made of: it becomes a folder (grid ids carry `option=value`)
+FOLDER_CHARACTERS = "A-Za-z0-9_.=-"
+FOLDER_NAME = re.compile(f"[{FOLDER_CHARACTERS}]+")
 
 
 def _choice(value):
@@ -53,7 +55,7 @@ def _choice(value):
 def _folder_name(value: str | None) -> str | None:
     """Ids and matrix names become folders: a path (`../x`, `/x`) would write outside the bench output."""
     if value is not None and (not FOLDER_NAME.fullmatch(value) or value in (".", "..")):
-        raise PydanticCustomError("folder_name", "must be one folder name: letters, digits, '-', '_' and '.', not '.' or '..'")
+        raise PydanticCustomError("folder_name", "must be one folder name: letters, digits, '-', '_', '.' and '=', not '.' or '..'")
     return value
 
 
@@ -142,7 +144,7 @@ def _slug(choice: ComponentChoice | None) -> str:
     if choice is None:
         return ""
     options = "-".join(f"{k}={v}" for k, v in sorted(choice.options.items()))
-    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", "-".join(filter(None, [choice.name, options])))
+    return re.sub(f"[^{FOLDER_CHARACTERS}]+", "_", "-".join(filter(None, [choice.name, options])))
 
 
 def _case(spec: CaseSpec, matrix: BenchMatrix) -> BenchCase:

@@ -79,9 +79,14 @@ def table_rows(records: list[BenchRecords]) -> list[dict]:
     for rec, row in zip(records, rows):
         base = next((other_row for other, other_row in zip(records, rows)
                      if other.case.baseline and other.case.plant == rec.case.plant), None)
-        if base and base["avg_s"] and not math.isnan(base["avg_s"]) and not math.isnan(row["avg_s"]):
-            row["vs_baseline"] = row["avg_s"] / base["avg_s"]
+        if base:
+            row["vs_baseline"] = _ratio(row["avg_s"], base["avg_s"])
     return rows
+
+
+def _ratio(value: float, reference: float) -> float:
+    """value / reference, NaN (an empty cell) where the reference is missing or zero."""
+    return value / reference if reference and not math.isnan(reference) else math.nan
 
 
 def _cell(key: str, value) -> str:
@@ -122,7 +127,7 @@ def variant_ratios(rows: list[dict]) -> list[dict]:
             ratios.append({
                 "benchmark": plant, "approach": approach, "model": model, "backend": backend,
                 "variant": other["variant"], "reference": reference["variant"],
-                "avg_ratio": other["avg_s"] / reference["avg_s"], "first_ratio": other["first_s"] / reference["first_s"],
+                "avg_ratio": _ratio(other["avg_s"], reference["avg_s"]), "first_ratio": _ratio(other["first_s"], reference["first_s"]),
             })
     return ratios
 

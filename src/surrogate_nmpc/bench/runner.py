@@ -26,7 +26,7 @@ from ..errors import ConfigError, SurrogateNMPCError, UnavailablePluginError
 from ..interrupts import interrupt_on_signals
 from ..output_lock import LOCK_FILE, OutputLock
 from ..paths import check_writable_dir
-from ..results import STEPS_FILE, SUMMARY_FILE, read_json, write_json
+from ..results import STEPS_FILE, SUMMARY_FILE, count_lines, read_json, write_json
 from .matrix import BenchCase
 from .worker import CASE_FILE
 
@@ -61,11 +61,7 @@ def resident_mb(pid: int) -> float | None:
 
 
 def count_steps(case_dir: Path) -> int:
-    try:
-        with (case_dir / STEPS_FILE).open("rb") as fh:
-            return sum(1 for line in fh if line.endswith(b"\n"))
-    except FileNotFoundError:
-        return 0
+    return count_lines(case_dir / STEPS_FILE)
 
 
 def _log_tail(case_dir: Path, lines: int = 3) -> str:
