@@ -134,7 +134,7 @@ def test_non_finite_plant_state_stops_with_a_clear_error(tmp_path, test_registry
         loop.run(tmp_path)
     assert len(read_jsonl(tmp_path / "steps.jsonl")) == 3
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["completed"].startswith("failed: step 2") and summary["n_steps"] == 3
+    assert summary["completed"] == "failed" and summary["failure"].startswith("step 2") and summary["n_steps"] == 3
 
 
 def test_the_problem_is_built_once_and_warm_started_from_the_shifted_solution(tmp_path, monkeypatch):

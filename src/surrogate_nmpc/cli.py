@@ -143,6 +143,7 @@ def _bench(args) -> int:
     from .bench.report import write_report
     from .bench.runner import run_bench
     from .plugins import load_registry
+    from .status import CaseState
 
     if args.steps is not None and args.steps < 1:
         raise ConfigError(f"--steps must be at least 1 (got {args.steps})")
@@ -165,7 +166,7 @@ def _bench(args) -> int:
         for note in written.get("missing", []):
             print(note, file=sys.stderr)
         print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}", file=sys.stderr)
-    bad = [o for o in outcomes.values() if o["state"] in ("failed", "crashed")]
+    bad = [o for o in outcomes.values() if CaseState(o["state"]).is_problem]
     return 1 if bad else 0
 
 

@@ -21,6 +21,7 @@ from .errors import PlantSimulationError, ProblemTooLargeError, SolveError
 from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
 from .results import RunRecorder, StepRecord, prepare_run_folder, summarize
+from .status import RunEnd
 
 
 def peak_rss_mb() -> float:
@@ -78,12 +79,12 @@ class ClosedLoop:
             x, u_prev = plant.initial_state(), plant.initial_input()
         guess = problem.initial_guess(x, u_prev)
         fallback_plan = None
-        ended = "completed"
+        ended, failure = RunEnd.COMPLETED, None
         with interrupt_on_signals():
             try:
                 for k in range(len(previous), n_steps):
                     if deadline is not None and time.monotonic() >= deadline:
-                        ended = "time limit"
+                        ended = RunEnd.TIME_LIMIT
                         break
                     setpoint = plant.setpoint(k)
                     result, plan = problem.solve(x, setpoint, u_prev, guess)
@@ -117,20 +118,21 @@ class ClosedLoop:
                         raise PlantSimulationError(f"step {k}: the plant state became non-finite under input {u.tolist()}")
                     u_prev = u
             except KeyboardInterrupt:
-                ended = "interrupted"
+                ended = RunEnd.INTERRUPTED
                 raise
             except Exception as exc:
-                ended = f"failed: {exc}"
+                ended, failure = RunEnd.FAILED, str(exc)
                 raise
             finally:
-                summary = recorder.finish(ended)
+                summary = recorder.finish(ended, failure)
         return summary
 
-    def summary(self, steps, ended: str) -> dict:
+    def summary(self, steps, ended: RunEnd, failure: str | None = None) -> dict:
         exp = self.experiment
         return {
             "config": exp.resolved,
             "completed": ended,
+            "failure": failure,
             "n_variables": self.problem.n_variables,
             "n_constraints": self.problem.n_constraints,
             "build_time_s": self.build_time_s,

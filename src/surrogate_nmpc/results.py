@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import ConfigError, RecordError
 from .interrupts import deferred_interrupts
+from .status import RunEnd, SolveStatus, run_end
 
 STEPS_FILE = "steps.jsonl"
 SUMMARY_FILE = "summary.json"
@@ -56,7 +57,7 @@ class RunRecorder:
     until the first new step is recorded (a run whose first solve fails has wiped nothing).
     """
 
-    def __init__(self, out_dir: str | Path, summary_of: Callable[[list, str], dict], previous: list[StepRecord] = (),
+    def __init__(self, out_dir: str | Path, summary_of: Callable[..., dict], previous: list[StepRecord] = (),
                  replace: bool = False):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -72,7 +73,7 @@ class RunRecorder:
         """Start `steps.jsonl` afresh with the previous steps (of a run being resumed) in it."""
         (self.out_dir / SUMMARY_FILE).unlink(missing_ok=True)  # never a summary of the old run beside new steps
         self._fh = (self.out_dir / STEPS_FILE).open("w", encoding="utf-8")
-        write_json(self.out_dir / SUMMARY_FILE, self.summary_of([], "running"))
+        write_json(self.out_dir / SUMMARY_FILE, self.summary_of([], RunEnd.RUNNING))
         for step in self._previous:
             self._write(step)
 
@@ -87,9 +88,9 @@ class RunRecorder:
             self._open()
         self._write(step)
 
-    def finish(self, ended: str) -> dict[str, Any]:
+    def finish(self, ended: RunEnd, failure: str | None = None) -> dict[str, Any]:
         """Close the steps file and write the final summary (not when nothing replaced the earlier run)."""
-        summary = self.summary_of(self.steps, ended)
+        summary = self.summary_of(self.steps, ended, failure)
         if self._fh is not None:
             self._fh.close()
             write_json(self.out_dir / SUMMARY_FILE, summary)
@@ -107,7 +108,8 @@ def describe_run(out_dir: str | Path) -> str | None:
              if isinstance(config.get(k), dict) and "name" in config[k]]
     steps = count_lines(out_dir / STEPS_FILE)
     total = f" of {config['steps']}" if isinstance(config.get("steps"), int) else ""
-    ended = summary.get("completed", "no summary")
+    end, failure = run_end(summary)
+    ended = "no summary" if end is None else f"{end.value}: {failure}" if failure else end.value
     return f"{' / '.join(parts) or 'unknown configuration'}, {steps}{total} steps, {ended}"
 
 
@@ -230,7 +232,7 @@ def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any
     nan = math.nan
     return {
         "n_steps": len(steps),
-        "n_failed": sum(1 for s in steps if s.status not in ("optimal", "acceptable")),
+        "n_failed": sum(1 for s in steps if not SolveStatus(s.status).success),
         "solve_time_first_s": times[0] if times else nan,
         "solve_time_avg_s": statistics.fmean(later) if later else nan,
         "solve_time_median_s": statistics.median(later) if later else nan,

@@ -12,10 +12,11 @@ import time
 
 import numpy as np
 
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, ProblemBuilder, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, ProblemBuilder, SolveResult
 from ..interfaces.component import modules_available
 from ..physics.ops import ops_named
-from .ipopt_options import IPOPT_STATUS, IpoptConfig, captured_stdout, check_ipopt_options, reported_iterations
+from ..status import ipopt_status
+from .ipopt_options import IpoptConfig, captured_stdout, check_ipopt_options, reported_iterations
 
 
 def _bounds(value, shape, default):
@@ -152,7 +153,7 @@ class CasadiNLP(CompiledNLP):
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         status_name = stats.get("return_status", "unknown")
-        status = IPOPT_STATUS.get(status_name, SolveStatus.ERROR)
+        status = ipopt_status(status_name)
         values = self._unpack(np.asarray(sol["x"]).ravel())
         return SolveResult(
             status=status,

@@ -15,7 +15,6 @@ from typing import Literal, Union, get_args
 from pydantic import Field
 
 from ..errors import ConfigError
-from ..interfaces.backend import SolveStatus
 from ..interfaces.component import ComponentConfig
 
 
@@ -57,29 +56,6 @@ class IpoptConfig(ComponentConfig):
             opts["max_wall_time"] = self.max_wall_time
         opts.update(self.options)
         return opts
-
-
-#: Ipopt's return-status names (as CasADi and cyipopt report them) mapped onto the library's statuses
-IPOPT_STATUS = {
-    "Solve_Succeeded": SolveStatus.OPTIMAL,
-    "Solved_To_Acceptable_Level": SolveStatus.ACCEPTABLE,
-    "Maximum_Iterations_Exceeded": SolveStatus.MAX_ITERATIONS,
-    "Maximum_CpuTime_Exceeded": SolveStatus.TIME_LIMIT,
-    "Maximum_WallTime_Exceeded": SolveStatus.TIME_LIMIT,
-    "Infeasible_Problem_Detected": SolveStatus.INFEASIBLE,
-}
-
-
-#: Ipopt's ApplicationReturnStatus codes (what cyipopt reports as `info["status"]`) by name
-IPOPT_RETURN_CODES = {
-    0: "Solve_Succeeded", 1: "Solved_To_Acceptable_Level", 2: "Infeasible_Problem_Detected",
-    3: "Search_Direction_Becomes_Too_Small", 4: "Diverging_Iterates", 5: "User_Requested_Stop",
-    6: "Feasible_Point_Found", -1: "Maximum_Iterations_Exceeded", -2: "Restoration_Failed",
-    -3: "Error_In_Step_Computation", -4: "Maximum_CpuTime_Exceeded", -5: "Maximum_WallTime_Exceeded",
-    -10: "Not_Enough_Degrees_Of_Freedom", -11: "Invalid_Problem_Definition", -12: "Invalid_Option",
-    -13: "Invalid_Number_Detected", -100: "Unrecoverable_Exception", -101: "NonIpopt_Exception_Thrown",
-    -102: "Insufficient_Memory", -199: "Internal_Error",
-}
 
 
 #: statuses with which Ipopt stops before its first iteration: it reported no iteration count

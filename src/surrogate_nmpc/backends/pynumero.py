@@ -11,9 +11,10 @@ import os
 import time
 from pathlib import Path
 
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult
 from ..interfaces.component import Availability, modules_available
-from .ipopt_options import IPOPT_STATUS, IpoptConfig
+from ..status import pyomo_status
+from .ipopt_options import IpoptConfig
 from .pyomo_compile import ModelContents
 from .pyomo_model import PyomoBuilder
 
@@ -45,8 +46,7 @@ class PyNumeroNLP(CompiledNLP):
         results = self.solver.solve(self.builder.model, load_solutions=True)
         elapsed = time.perf_counter() - start
         message = str(results.solver.message)
-        status = next((s for name, s in IPOPT_STATUS.items() if name.replace("_", " ").lower() in message.lower()),
-                      SolveStatus.OPTIMAL if str(results.solver.termination_condition) == "optimal" else SolveStatus.ERROR)
+        status = pyomo_status(results.solver.termination_condition)
         return SolveResult(status=status, values=self.builder.read_values(),
                            objective=float(self.pyo.value(self.builder.model.objective)),
                            iterations=count if isinstance(count := getattr(results.solver, "iterations", None), int) else None,

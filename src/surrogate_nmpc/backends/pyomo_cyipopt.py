@@ -12,9 +12,10 @@ import time
 import numpy as np
 from pydantic import Field
 
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult
 from ..interfaces.component import Availability, modules_available
-from .ipopt_options import IPOPT_RETURN_CODES, IPOPT_STATUS, IpoptConfig, check_ipopt_options, reported_iterations
+from ..status import ipopt_status, ipopt_status_name
+from .ipopt_options import IpoptConfig, check_ipopt_options, reported_iterations
 from .pyomo_model import PyomoBuilder
 
 
@@ -141,8 +142,8 @@ class CyipoptNLP(CompiledNLP):
         start = time.perf_counter()
         w, info = problem.solve(w0, **kwargs)
         elapsed = time.perf_counter() - start
-        status_name = IPOPT_RETURN_CODES.get(int(info["status"]), str(info["status_msg"]))
-        status = IPOPT_STATUS.get(status_name, SolveStatus.ERROR)
+        status_name = ipopt_status_name(int(info["status"]))
+        status = ipopt_status(status_name)
         if status.success:
             self.last = np.asarray(w, dtype=float)
             self.multipliers = (info["mult_g"], info["mult_x_L"], info["mult_x_U"])

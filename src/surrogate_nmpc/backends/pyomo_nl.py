@@ -17,7 +17,8 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import UnavailablePluginError
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult, SolveStatus
+from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult
+from ..status import pyomo_status
 from ..interfaces.component import Availability, modules_available
 from .ipopt_options import IpoptConfig
 from .pyomo_compile import ModelContents
@@ -78,13 +79,7 @@ class PyomoNLNLP(CompiledNLP):
         results = self.solver.solve(self.builder.model, load_solutions=False, logfile=str(log), symbolic_solver_labels=False)
         elapsed = time.perf_counter() - start
         tc = results.solver.termination_condition
-        status = {
-            pyo.TerminationCondition.optimal: SolveStatus.OPTIMAL,
-            pyo.TerminationCondition.locallyOptimal: SolveStatus.OPTIMAL,
-            pyo.TerminationCondition.maxIterations: SolveStatus.MAX_ITERATIONS,
-            pyo.TerminationCondition.maxTimeLimit: SolveStatus.TIME_LIMIT,
-            pyo.TerminationCondition.infeasible: SolveStatus.INFEASIBLE,
-        }.get(tc, SolveStatus.ERROR)
+        status = pyomo_status(tc)
         if len(results.solution) > 0:
             self.builder.model.solutions.load_from(results)
         text = log.read_text(errors="replace") if log.exists() else ""

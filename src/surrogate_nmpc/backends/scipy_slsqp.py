@@ -8,11 +8,9 @@ import numpy as np
 from pydantic import Field
 from scipy.optimize import minimize
 
-from ..interfaces.backend import ShootingBackend, SolveResult, SolveStatus
+from ..interfaces.backend import ShootingBackend, SolveResult
 from ..interfaces.component import ComponentConfig
-
-#: SLSQP exit modes -> the library's statuses
-SLSQP_STATUS = {0: SolveStatus.OPTIMAL, 4: SolveStatus.INFEASIBLE, 9: SolveStatus.MAX_ITERATIONS}
+from ..status import slsqp_status
 
 
 class SLSQPConfig(ComponentConfig):
@@ -39,6 +37,6 @@ class SLSQPBackend(ShootingBackend):
         )
         elapsed = time.perf_counter() - start
         return SolveResult(
-            status=SLSQP_STATUS.get(int(res.status), SolveStatus.ERROR), values={"v": np.asarray(res.x, dtype=float)},
+            status=slsqp_status(res.status), values={"v": np.asarray(res.x, dtype=float)},
             objective=float(res.fun), iterations=int(res.nit), solve_time_s=elapsed, message=str(res.message),
         )

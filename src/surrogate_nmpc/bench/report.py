@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..results import SUMMARY_FILE, StepRecord, read_json, read_steps, summarize
+from ..status import CaseState
 from .matrix import BenchCase
 from .runner import CASES_FILE, OUTCOME_FILE
 
@@ -38,7 +39,7 @@ class BenchRecords:
     def __init__(self, out_dir: Path, case: dict):
         self.case = BenchCase.model_validate(case)
         folder = out_dir / self.case.id
-        self.outcome = read_json(folder / OUTCOME_FILE) or {"state": "not run", "message": ""}
+        self.outcome = read_json(folder / OUTCOME_FILE) or {"state": CaseState.NOT_RUN, "message": ""}
         self.summary = read_json(folder / SUMMARY_FILE) or {}
         self.steps = read_steps(folder)
 
@@ -108,7 +109,7 @@ def markdown_table(rows: list[dict]) -> str:
              "|" + "---|" * len(TABLE_COLUMNS)]
     for row in rows:
         cells = [_cell(key, row[key]) for key, _ in TABLE_COLUMNS]
-        if row["state"] != "completed" and row["message"]:
+        if CaseState(row["state"]) is not CaseState.COMPLETED and row["message"]:
             cells[-1] = f"{row['state']}: {row['message']}".replace("|", "/")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

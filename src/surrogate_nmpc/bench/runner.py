@@ -27,6 +27,7 @@ from ..interrupts import interrupt_on_signals
 from ..output_lock import LOCK_FILE, OutputLock
 from ..paths import check_writable_dir
 from ..results import STEPS_FILE, SUMMARY_FILE, count_lines, read_json, write_json
+from ..status import CaseState, RunEnd, run_end
 from .matrix import BenchCase
 from .worker import CASE_FILE
 
@@ -34,7 +35,7 @@ OUTCOME_FILE = "bench.json"
 CASES_FILE = "cases.json"
 LOG_FILE = "log.txt"
 #: states after which --resume leaves a combination alone ("time limit" and "memory limit" too, unless the limit grew)
-FINAL_STATES = ("completed", "failed")
+FINAL_STATES = (CaseState.COMPLETED, CaseState.FAILED)
 POLL_S = 0.5
 #: how long a worker asked to stop (SIGINT) may take to write its records before it is killed
 STOP_GRACE_S = 10.0
@@ -103,24 +104,23 @@ class _Running:
         self.log.close()
         self.process.stdin.close()
         code = self.process.returncode
-        summary = read_json(self.case_dir / SUMMARY_FILE) or {}
-        ended = summary.get("completed", "")
+        ended, failure = run_end(read_json(self.case_dir / SUMMARY_FILE) or {})
         steps = count_steps(self.case_dir)
         if interrupted:
-            state, message = "interrupted", "the bench was interrupted"
+            state, message = CaseState.INTERRUPTED, "the bench was interrupted"
         elif self.killed_at_mb is not None:
-            state, message = "memory limit", f"stopped at {self.killed_at_mb:.0f} MB resident (limit {self.memory_limit_mb:.0f} MB)"
+            state, message = CaseState.MEMORY_LIMIT, f"stopped at {self.killed_at_mb:.0f} MB resident (limit {self.memory_limit_mb:.0f} MB)"
         elif self.killed_for_time:
-            state, message = "time limit", f"stopped after {self.time_limit_s:g} s (a solve overran the limit)"
-        elif code == 0 and ended == "time limit":
-            state, message = "time limit", f"reached its {self.time_limit_s:g} s limit between steps"
+            state, message = CaseState.TIME_LIMIT, f"stopped after {self.time_limit_s:g} s (a solve overran the limit)"
+        elif code == 0 and ended is RunEnd.TIME_LIMIT:
+            state, message = CaseState.TIME_LIMIT, f"reached its {self.time_limit_s:g} s limit between steps"
         elif code == 0 and steps >= self.n_steps:
-            state, message = "completed", ""
-        elif code == 2 or ended.startswith("failed"):
-            state, message = "failed", ended.removeprefix("failed: ") or _log_tail(self.case_dir)
+            state, message = CaseState.COMPLETED, ""
+        elif code == 2 or ended is RunEnd.FAILED:
+            state, message = CaseState.FAILED, failure or _log_tail(self.case_dir)
         else:
             reason = f"killed by signal {-code}" if code < 0 else f"exit status {code}"
-            state, message = "crashed", f"{reason}: {_log_tail(self.case_dir)}"
+            state, message = CaseState.CRASHED, f"{reason}: {_log_tail(self.case_dir)}"
         return {
             "id": self.case.id, "state": state, "message": message, "exit_code": code, "steps": steps,
             "n_steps": self.n_steps, "steps_this_run": steps - self.steps_before, "time_limit_s": self.time_limit_s,
@@ -162,11 +162,12 @@ def finished_before(prior: dict | None, time_limit_s: float | None, memory_limit
     that is no larger now (a larger one runs it on from its last step)."""
     if prior is None:
         return False
-    if prior["state"] == "time limit":
+    state = CaseState(prior["state"])
+    if state is CaseState.TIME_LIMIT:
         return (time_limit_s or 0) <= (prior.get("time_limit_s") or 0)
-    if prior["state"] == "memory limit":
+    if state is CaseState.MEMORY_LIMIT:
         return (memory_limit_mb or 0) <= (prior.get("memory_limit_mb") or 0)
-    return prior["state"] in FINAL_STATES
+    return state in FINAL_STATES
 
 
 def _merge_cases(out_dir: Path, cases: list[BenchCase]) -> None:
@@ -212,7 +213,7 @@ def run_bench(
                 continue
             case_dir.mkdir(exist_ok=True)
             if n_steps is None:
-                outcomes[case.id] = {"id": case.id, "state": "unavailable", "message": why_not, "steps": count_steps(case_dir)}
+                outcomes[case.id] = {"id": case.id, "state": CaseState.UNAVAILABLE, "message": why_not, "steps": count_steps(case_dir)}
                 write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
                 continue
             pending.append((case, n_steps, limit))

@@ -7,7 +7,6 @@ then compiles the problem once per controller and solves it at every step with n
 
 from __future__ import annotations
 
-import enum
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -15,20 +14,8 @@ from typing import Any, Callable
 import numpy as np
 
 from ..physics.ops import ArrayOps
+from ..status import SolveStatus  # noqa: F401  (part of this interface: SolveResult.status)
 from .component import Component
-
-
-class SolveStatus(str, enum.Enum):
-    OPTIMAL = "optimal"
-    ACCEPTABLE = "acceptable"
-    MAX_ITERATIONS = "max_iterations"
-    TIME_LIMIT = "time_limit"
-    INFEASIBLE = "infeasible"
-    ERROR = "error"
-
-    @property
-    def success(self) -> bool:
-        return self in (SolveStatus.OPTIMAL, SolveStatus.ACCEPTABLE)
 
 
 @dataclass
