@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
 
+from .assembly import COMBINATION_KINDS
 from .errors import SurrogateNMPCError
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
 
@@ -60,6 +62,29 @@ def _list_combinations(registry, as_json: bool) -> int:
     for row in table:
         print("  ".join(str(c).ljust(w) for c, w in zip(row, widths)).rstrip())
     return 0
+
+
+def _check_plugin(args) -> int:
+    """Run `surrogate_nmpc.testing`'s checks on one installed component, a line per check as it ends;
+    exit status 1 when one failed."""
+    from .errors import UnknownPluginError
+    from .plugins import load_registry
+    from .testing import component_checks
+
+    registry = load_registry()
+    kinds = [args.kind] if args.kind else [k for k in COMBINATION_KINDS if args.name in registry.components[k]]
+    if not kinds:
+        broken = f"; plugins that failed to load: {', '.join(f.name for f in registry.failures)}" if registry.failures else ""
+        raise UnknownPluginError(f"no component is named {args.name!r} (see `surrogate-nmpc list-plugins`){broken}")
+    if len(kinds) > 1:
+        raise SurrogateNMPCError(f"{args.name!r} is the name of components of several kinds ({', '.join(kinds)}): choose one with --kind")
+    failed = False
+    for check in component_checks(kinds[0], args.name, registry, plant=args.plant, surrogate=args.surrogate):
+        with contextlib.redirect_stdout(sys.stderr):  # what solvers print stays out of the check lines
+            result = check.run()
+        failed = failed or result.passed is False
+        print(result.line, flush=True)
+    return 1 if failed else 0
 
 
 def _experiment_dict(args) -> dict:
@@ -205,6 +230,14 @@ def build_parser() -> argparse.ArgumentParser:
     lp.add_argument("--json", action="store_true", help="print a JSON list (kind, name, origin, available, reason)")
     lp.add_argument("--combinations", action="store_true", help="list every valid combination of components instead")
     lp.set_defaults(func=_list_plugins)
+
+    cp = sub.add_parser("check-plugin", help="run the checks every component of its kind must pass on an installed one")
+    cp.add_argument("name", help="the component's name, as list-plugins shows it")
+    cp.add_argument("--kind", choices=COMBINATION_KINDS,
+                    help="needed only when the name is taken in several kinds")
+    cp.add_argument("--plant", help="check a surrogate on this plant only, an embedding, backend or transcriber in a combination with it")
+    cp.add_argument("--surrogate", help="check an embedding, backend or transcriber in a combination with this surrogate")
+    cp.set_defaults(func=_check_plugin)
 
     rp = sub.add_parser("run", help="run one closed-loop NMPC experiment")
     rp.add_argument("plant", nargs="?", help="plant name, e.g. b1 or b2")
