@@ -17,8 +17,11 @@ from surrogate_nmpc.surrogates.neural import PINNSurrogate
 from surrogate_nmpc.plugins import load_registry
 from surrogate_nmpc.testing import check_component, component_checks, parametrize_with_checks
 from test_cli import run_cli
+from test_matrix import RUN_BY_CHECK_PLUGIN
 
 REGISTRY = load_registry()
+#: the checks that run a closed loop and name its combination first
+CLOSED_LOOP_CHECKS = ("short mechanistic closed loop has no failed solve", "closed loop agrees with the mechanistic reference")
 #: every built-in component and the plugin example
 CHECKED = [(kind, entry.name) for kind, entry in REGISTRY.entries() if entry.origin == "builtin"] + [("plant", "cstr-cascade")]
 #: the ece embeddings are checked with the pinn: the first available network, the picnn, takes 5-12 s to build at P = 10
@@ -65,6 +68,8 @@ def test_check_plugin_passes_on_every_builtin_and_the_plugin_example(kind, name,
     assert len(lines) == len(component_checks(kind, name, REGISTRY))
     assert all(line.startswith(("PASS ", "SKIP ")) for line in lines), lines
     assert all(": " in line for line in lines if line.startswith("SKIP "))
+    for combination in [c for c, component in RUN_BY_CHECK_PLUGIN.items() if component == (kind, name)]:
+        assert any(f"PASS {check}: {combination}" in line for line in lines for check in CLOSED_LOOP_CHECKS), (combination, lines)
 
 
 @pytest.fixture(scope="module")
