@@ -6,10 +6,15 @@ import pytest
 from conftest import needs
 from surrogate_nmpc.physics.ops import NUMPY_OPS, ops_for
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
-from surrogate_nmpc.plants.steam_reformer import SteamReformerPlant
+from surrogate_nmpc.plugins import load_registry
 
-PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant, SteamReformerPlant]
-#: plants whose real process is the method of lines integrated with RK45 (b3 is its own backward-Euler step)
+#: every registered plant, the installed plugins' too (plugins/cstr-cascade)
+REGISTRY = load_registry()
+PLANTS = [REGISTRY.get("plant", name).cls for name in REGISTRY.names("plant")]
+PLANT_IDS = REGISTRY.names("plant")
+#: plants whose real process is the method of lines integrated with RK45 (b3 is its own backward-Euler step) and
+#: whose dt is small enough for the order test below: cstr-cascade's dt (F/V + k) = 0.75 shrinks its error only
+#: 2.45x when dt halves (`surrogate_nmpc.testing` checks its predict_step against its simulator)
 METHOD_OF_LINES_PLANTS = [IsothermalPFRPlant, NonIsothermalPFRPlant]
 
 
@@ -23,7 +28,7 @@ def random_point(plant, rng):
 
 
 @needs("torch")
-@pytest.mark.parametrize("plant_cls", PLANTS)
+@pytest.mark.parametrize("plant_cls", PLANTS, ids=PLANT_IDS)
 def test_torch_matches_numpy(plant_cls):
     import torch
 
@@ -38,7 +43,7 @@ def test_torch_matches_numpy(plant_cls):
 
 
 @needs("casadi")
-@pytest.mark.parametrize("plant_cls", PLANTS)
+@pytest.mark.parametrize("plant_cls", PLANTS, ids=PLANT_IDS)
 def test_casadi_matches_numpy(plant_cls):
     import casadi as ca
 
@@ -56,7 +61,7 @@ def test_casadi_matches_numpy(plant_cls):
 
 
 @needs("pyomo")
-@pytest.mark.parametrize("plant_cls", PLANTS)
+@pytest.mark.parametrize("plant_cls", PLANTS, ids=PLANT_IDS)
 def test_pyomo_matches_numpy(plant_cls):
     import pyomo.environ as pyo
 
