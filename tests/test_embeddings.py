@@ -169,6 +169,15 @@ COMBINATIONS = {
     "pinn": [("efe", "pyomo-cyipopt"), ("efe", "casadi-ipopt"), ("ece-rs", "pyomo-cyipopt"), ("ece-fs", "pyomo-cyipopt")],
     "picnn": [("efe", "pyomo-cyipopt"), ("efe", "casadi-ipopt"), ("ece-rs", "pyomo-cyipopt"), ("ece-fs", "pyomo-cyipopt")],
 }
+#: (embedding, backend) pairs that the registry allows under direct transcription but the closed loops above leave
+#: out, and why; the meta-test below keeps COMBINATIONS and this complete (test_matrix.py solves each once)
+LEFT_OUT = {
+    ("efe", "pynumero"): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    ("ece-fs", "pynumero"): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    ("ece-rs", "pynumero"): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    ("ece-fs", "pyomo-nl"): "ripopt through nl files: 2.5 s per solve of b1-picnn at P = 4, minutes for these closed loops",
+    ("ece-rs", "pyomo-nl"): "ripopt ran out of memory on the reduced space's nested expressions (test_matrix.SLOW)",
+}
 #: NLP sizes (variables, constraints) of each embedding on Benchmark 1 with the shipped architectures
 SIZES = {("pinn", "efe"): (430, 410), ("pinn", "ece-rs"): (2190, 2170), ("pinn", "ece-fs"): (14990, 14970),
          ("picnn", "efe"): (430, 410)}
@@ -204,6 +213,17 @@ def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, plant_opt
             reference = u
             continue
         assert np.abs(u - reference).max() / (u_hi - u_lo).min() < 1e-5, (embedding, backend)
+
+
+def test_every_surrogate_embedding_and_backend_is_compared_or_left_out_with_a_reason(registry):
+    """Each surrogate's closed loops cover every (embedding, backend) pair of the registry, bar those in LEFT_OUT."""
+    from surrogate_nmpc.assembly import compatible_combinations
+
+    for surrogate, rows in COMBINATIONS.items():
+        pairs = {(e, b) for _, s, e, b, t in compatible_combinations(registry, "b1") if s == surrogate and t == "direct"}
+        assert len(set(rows)) == len(rows) and not set(rows) & set(LEFT_OUT)
+        assert set(rows) | set(LEFT_OUT) == pairs, surrogate
+    assert all(LEFT_OUT.values())
 
 
 @pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
