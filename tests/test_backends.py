@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from conftest import read_jsonl, steps_array
+from conftest import read_jsonl
 from surrogate_nmpc import build
+from surrogate_nmpc.testing import closed_loop_differences
 
 #: (backend, transcriber) pairs of the agreement matrix; the meta-test below keeps it complete
 MATRIX = [
@@ -35,17 +36,11 @@ def _run(registry, plant, backend, transcriber, steps, out):
 
 
 def _assert_same_closed_loop(plant_name, steps, reference, registry):
-    from surrogate_nmpc.plugins import load_registry
-
     plant = registry.get("plant", plant_name).cls()
-    u_lo, u_hi = plant.input_bounds()
-    x_lo, x_hi = plant.state_bounds()
-    y_range = np.array([x_hi[f, v] - x_lo[f, v] for f, v in plant.OUTPUT_NODES])
     assert all(s["status"] in ("optimal", "acceptable") for s in steps)
     assert len(steps) == len(reference)
-    du = np.abs(steps_array(steps, "u") - steps_array(reference, "u")) / (u_hi - u_lo)
-    dy = np.abs(steps_array(steps, "y") - steps_array(reference, "y")) / y_range
-    assert du.max() < 1e-4 and dy.max() < 1e-4, (du.max(), dy.max())
+    du, dy = closed_loop_differences(plant, steps, reference)  # the largest, relative to the bound ranges
+    assert du < 1e-4 and dy < 1e-4, (du, dy)
 
 
 @pytest.fixture(scope="module")
