@@ -156,6 +156,6 @@ class Plant(Component):
 
     def predict_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step of the discrete (backward Euler) model, solved numerically; used for initial guesses."""
-        from ..plants.simulation import solve_backward_euler_step
+        from ..numerics.steppers import solve_backward_euler_step  # scipy, only once a plant is stepped
 
         return solve_backward_euler_step(self, x, u)
