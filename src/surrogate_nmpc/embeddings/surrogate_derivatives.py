@@ -27,6 +27,8 @@ import numpy as np
 import torch
 from torch.func import grad, jacrev, jvp, vmap
 
+from ..numerics.sparsity import greedy_colouring, shared_rows
+
 
 def _as_tensor(a):
     return torch.as_tensor(np.asarray(a, dtype=float), dtype=torch.float64)
@@ -82,15 +84,6 @@ def _softplus_derivatives(z):
 ACTIVATION_DERIVATIVES = {"tanh": _tanh_derivatives, "sigmoid": _sigmoid_derivatives, "softplus": _softplus_derivatives}
 
 
-def greedy_colouring(conflicts: np.ndarray) -> np.ndarray:
-    """The smallest colour for each column in turn that none of its conflicting columns has."""
-    colours = np.full(len(conflicts), -1)
-    for d in range(len(conflicts)):
-        taken = set(colours[conflicts[d] & (colours >= 0)].tolist())
-        colours[d] = next(c for c in range(len(conflicts)) if c not in taken)
-    return colours
-
-
 class Compression:
     """Which input directions share a tangent through the leading layers, and how to undo it.
 
@@ -104,8 +97,7 @@ class Compression:
         self.colours, self.n_layers = np.arange(n_z), 0
         conflicts = np.zeros((n_z, n_z), dtype=bool)
         for pattern in patterns:
-            p = pattern.astype(float)
-            conflicts |= (p @ p.T) > 0
+            conflicts |= shared_rows(pattern.T)
             colours = greedy_colouring(conflicts)
             if colours.max() + 1 > n_z // 2:
                 break

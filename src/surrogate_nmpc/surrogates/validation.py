@@ -88,15 +88,14 @@ class ColouredJacobian:
     def __init__(self, residual, x, u):
         import torch
 
-        from ..embeddings.surrogate_derivatives import greedy_colouring
+        from ..numerics.sparsity import greedy_colouring, shared_rows
 
         self.residual = residual
         noise = torch.rand((2, *x.shape), generator=torch.Generator().manual_seed(0), dtype=x.dtype).to(x.device)
         # x_next near x, nudged up so that no node sits at an exact zero where a derivative could vanish
         probe = x * (1 + 0.1 * noise[0]) + 1e-3 * x.abs().max() * noise[1]
         self.pattern = torch.func.jacrev(residual)(probe, x, u).reshape(x.numel(), x.numel()) != 0
-        p = self.pattern.to(torch.float64)
-        self.colours = torch.as_tensor(greedy_colouring(((p.T @ p) > 0).cpu().numpy()), device=x.device)
+        self.colours = torch.as_tensor(greedy_colouring(shared_rows(self.pattern.cpu().numpy())), device=x.device)
         n_colours = int(self.colours.max()) + 1
         self.seed = torch.zeros((len(self.colours), n_colours), dtype=x.dtype, device=x.device)
         self.seed[torch.arange(len(self.colours)), self.colours] = 1.0
