@@ -11,8 +11,7 @@ from .interfaces import (
     AlgebraicNLPBackend, ShootingBackend, ShootingNLP, Availability, CompiledNLP, ComponentConfig, Embedding, NLPBackend, Plan, Plant, PlantConfig,
     ProblemBuilder, SolveResult, SolveStatus, Surrogate, TranscribedProblem, Transcriber,
 )
-
-__version__ = "0.1.0"
+from .version import __version__
 
 
 def build(config, registry=None):

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import TypeAdapter, ValidationError
 
-from .. import __version__
 from ..errors import ConfigError, ModelFileError
+from ..version import __version__
 from .architecture import Architecture
 from .description import Scaling
 
