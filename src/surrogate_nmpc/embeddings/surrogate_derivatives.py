@@ -28,6 +28,7 @@ import torch
 from torch.func import grad, jacrev, jvp, vmap
 
 from ..numerics.sparsity import greedy_colouring, shared_rows
+from ..surrogates.description import conv1d, from_unit, to_unit
 
 
 def _as_tensor(a):
@@ -55,12 +56,12 @@ class DenseNetwork(torch.nn.Module):
         self.activations = [None if layer.activation is None else TORCH_ACTIVATIONS[layer.activation] for layer in description.layers]
 
     def forward(self, x, u):
-        r = 2 * (torch.cat([x.flatten(1), u], dim=1) - self.lo) / (self.hi - self.lo) - 1
+        r = to_unit(torch.cat([x.flatten(1), u], dim=1), self.lo, self.hi)
         for w, b, act in zip(self.weights, self.biases, self.activations):
             r = r @ w.T + b
             if act is not None:
                 r = act(r)
-        return (self.out_lo + (r + 1) * (self.out_hi - self.out_lo) / 2).reshape(-1, *self.state_shape)
+        return from_unit(r, self.out_lo, self.out_hi).reshape(-1, *self.state_shape)
 
 
 #: activation -> (its slope, its curvature), as functions of the pre-activation
@@ -181,8 +182,7 @@ class StepDerivatives:
 
     def _input(self, x, u):
         """The network input r0 of states (B, fields, nodes) and inputs (B, n_u)."""
-        xs = 2 * (x - self.x_lo) / (self.x_hi - self.x_lo) - 1
-        us = 2 * (u - self.u_lo) / (self.u_hi - self.u_lo) - 1
+        xs, us = to_unit(x, self.x_lo, self.x_hi), to_unit(u, self.u_lo, self.u_hi)
         if self.description.layout == "flat":
             return torch.cat([xs.flatten(1), us], dim=1)
         return torch.cat([xs, us[:, :, None].expand(-1, -1, self.state_shape[1])], dim=1)
@@ -209,13 +209,8 @@ class StepDerivatives:
 
     @staticmethod
     def _linear(kind, weight, r):
-        """The layer's linear map (no bias) on a batch r. A convolution as sliding windows times the
-        kernel matrix: one BLAS product (torch's float64 conv1d on the CPU is several times slower)."""
-        if kind == "conv1d":
-            n_out, n_in, width = weight.shape
-            windows = r.unfold(2, width, 1).transpose(1, 2).reshape(len(r), -1, n_in * width)  # (B, L_out, C_in K)
-            return (windows @ weight.reshape(n_out, -1).T).transpose(1, 2)
-        return r.flatten(1) @ weight.T
+        """The layer's linear map (no bias) on a batch r."""
+        return conv1d(r, weight) if kind == "conv1d" else r.flatten(1) @ weight.T
 
     @staticmethod
     def _linear_transpose(kind, weight, g, input_shape):

@@ -5,7 +5,7 @@ from, without torch. `evaluate` is the reference forward pass in numpy, so every
 be checked against it, and `dense_equivalent` rewrites Conv1d layers as dense ones (a no-padding
 convolution is a banded matrix), for tools that only know dense layers.
 
-Conventions (the torch module in `network.py` follows them exactly):
+Conventions (`to_unit`, `from_unit` and `conv1d` below write them once, for numpy and torch):
 - scaling: z = 2 (v - lo) / (hi - lo) - 1 on states (per field and node) and inputs, and the inverse
   on the network output;
 - layout "flat": r0 = [scaled states flattened field by field, scaled inputs]   (FNN);
@@ -26,6 +26,31 @@ from scipy.special import expit
 
 #: the smooth activations, in numpy; softplus is log(1 + e^x) written without overflow
 NUMPY_ACTIVATIONS = {"tanh": np.tanh, "sigmoid": expit, "softplus": lambda z: np.logaddexp(0.0, z)}
+
+
+# The conventions as array code that runs on numpy arrays and torch tensors alike, so that every
+# form of the network (numpy reference, torch module, derivatives) computes them the same way.
+def to_unit(v, lo, hi):
+    """The box [lo, hi] mapped to [-1, 1]."""
+    return 2 * (v - lo) / (hi - lo) - 1
+
+
+def from_unit(z, lo, hi):
+    """[-1, 1] mapped back to the box [lo, hi] (the inverse of `to_unit`)."""
+    return lo + (z + 1) * (hi - lo) / 2
+
+
+def conv1d(r, weight, bias=None):
+    """Stride-1, no-padding Conv1d of r (batch, in channels, length) as one matrix product over sliding
+    windows: the same values as `torch.nn.functional.conv1d` (to rounding), and about three times
+    faster in float64 on the CPU, where torch has no optimized double-precision convolution."""
+    out_channels, in_channels, kernel = weight.shape
+    if isinstance(r, np.ndarray):
+        windows = np.lib.stride_tricks.sliding_window_view(r, kernel, axis=2)
+    else:
+        windows = r.unfold(2, kernel, 1)
+    z = windows.swapaxes(1, 2).reshape(r.shape[0], -1, in_channels * kernel) @ weight.reshape(out_channels, -1).T
+    return (z if bias is None else z + bias).swapaxes(1, 2)
 
 
 @dataclass(frozen=True)
@@ -51,13 +76,13 @@ class Scaling:
         return {"x_lo": self.x_lo.tolist(), "x_hi": self.x_hi.tolist(), "u_lo": self.u_lo.tolist(), "u_hi": self.u_hi.tolist()}
 
     def scale_x(self, x):
-        return 2 * (x - self.x_lo) / (self.x_hi - self.x_lo) - 1
+        return to_unit(x, self.x_lo, self.x_hi)
 
     def scale_u(self, u):
-        return 2 * (u - self.u_lo) / (self.u_hi - self.u_lo) - 1
+        return to_unit(u, self.u_lo, self.u_hi)
 
     def unscale_x(self, z):
-        return self.x_lo + (z + 1) * (self.x_hi - self.x_lo) / 2
+        return from_unit(z, self.x_lo, self.x_hi)
 
 
 @dataclass(frozen=True)
@@ -89,8 +114,7 @@ class NetworkDescription:
         r = self.network_input(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
         for layer in self.layers:
             if layer.kind == "conv1d":
-                windows = np.lib.stride_tricks.sliding_window_view(r, layer.weight.shape[2], axis=2)
-                r = np.einsum("bcvk,ock->bov", windows, layer.weight) + layer.bias[:, None]
+                r = conv1d(r, layer.weight, layer.bias)
             else:
                 r = r.reshape(len(r), -1) @ layer.weight.T + layer.bias
             if layer.activation is not None:

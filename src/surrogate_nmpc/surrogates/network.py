@@ -11,24 +11,13 @@ import numpy as np
 import torch
 
 from .architecture import CNNArchitecture, FNNArchitecture
-from .description import Layer, NetworkDescription, Scaling
+from .description import Layer, NetworkDescription, Scaling, conv1d, from_unit, to_unit
 
 TORCH_ACTIVATIONS = {
     "tanh": torch.tanh,
     "sigmoid": torch.sigmoid,
     "softplus": lambda z: torch.logaddexp(z, torch.zeros_like(z)),  # same formula as the numpy one
 }
-
-
-def conv1d(r, weight, bias):
-    """Stride-1, no-padding Conv1d as one matrix product over sliding windows.
-
-    Same values as `torch.nn.functional.conv1d` (to rounding), about three times faster in float64
-    on CPU, where torch has no optimized double-precision convolution; training runs in float64.
-    """
-    out_channels, in_channels, kernel = weight.shape
-    windows = r.unfold(2, kernel, 1).transpose(1, 2).reshape(r.shape[0], -1, in_channels * kernel)
-    return (windows @ weight.reshape(out_channels, -1).T + bias).transpose(1, 2)
 
 
 class SurrogateNetwork(torch.nn.Module):
@@ -55,8 +44,7 @@ class SurrogateNetwork(torch.nn.Module):
             self.register_buffer(name, torch.as_tensor(value, dtype=dtype), persistent=False)
 
     def forward(self, x, u):
-        xs = 2 * (x - self.x_lo) / (self.x_hi - self.x_lo) - 1
-        us = 2 * (u - self.u_lo) / (self.u_hi - self.u_lo) - 1
+        xs, us = to_unit(x, self.x_lo, self.x_hi), to_unit(u, self.u_lo, self.u_hi)
         if self.layout == "flat":
             r = torch.cat([xs.flatten(1), us], dim=1)
         else:
@@ -69,8 +57,7 @@ class SurrogateNetwork(torch.nn.Module):
                 r = layer(r.flatten(1))
             if i < last:
                 r = self.activation(r)
-        z = r.reshape(-1, *self.state_shape)
-        return self.x_lo + (z + 1) * (self.x_hi - self.x_lo) / 2
+        return from_unit(r.reshape(-1, *self.state_shape), self.x_lo, self.x_hi)
 
     def tensors(self) -> dict[str, np.ndarray]:
         """The trained parameters as float64 numpy arrays, named as in the model file."""
