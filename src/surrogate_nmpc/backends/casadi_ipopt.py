@@ -14,6 +14,7 @@ import numpy as np
 
 from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, ProblemBuilder, SolveResult, SolveStatus
 from ..interfaces.component import modules_available
+from ..numerics.blocks import BlockLayout
 from ..physics.ops import ops_named
 from .ipopt_options import IPOPT_STATUS, IpoptConfig, captured_stdout, check_ipopt_options, reported_iterations
 
@@ -110,13 +111,13 @@ class CasadiNLP(CompiledNLP):
     def __init__(self, builder: CasadiBuilder, config: IpoptConfig):
         ca = builder.casadi
         self.casadi, self.config = ca, config
-        self.var_specs = builder.variables
-        self.par_specs = builder.parameters
-        w = ca.vertcat(*(v["sym"] for v in self.var_specs.values()))
-        p = ca.vertcat(*(v["sym"] for v in self.par_specs.values()))
+        self.variables = BlockLayout({name: v["shape"] for name, v in builder.variables.items()})
+        self.parameters = BlockLayout({name: v["shape"] for name, v in builder.parameters.items()})
+        w = ca.vertcat(*(v["sym"] for v in builder.variables.values()))
+        p = ca.vertcat(*(v["sym"] for v in builder.parameters.values()))
         g = ca.vertcat(*builder.constraints)
-        self.lbx = np.concatenate([v["lb"].ravel() for v in self.var_specs.values()])
-        self.ubx = np.concatenate([v["ub"].ravel() for v in self.var_specs.values()])
+        self.lbx = np.concatenate([v["lb"].ravel() for v in builder.variables.values()])
+        self.ubx = np.concatenate([v["ub"].ravel() for v in builder.variables.values()])
         self.n_variables, self.n_constraints = int(w.numel()), int(g.numel())
         opts = {"ipopt": config.ipopt_options(), "print_time": False}
         nlp = {"x": w, "p": p, "f": builder.objective, "g": g}
@@ -132,28 +133,16 @@ class CasadiNLP(CompiledNLP):
             self.n_constraints += sum(eq.n_equations for eq, _, _ in externals)
         self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
 
-    def _pack(self, specs, values):
-        parts = [np.broadcast_to(np.asarray(values[name], dtype=float), s["shape"]).ravel() for name, s in specs.items()]
-        return np.concatenate(parts) if parts else np.zeros(0)
-
-    def _unpack(self, vector):
-        out, offset = {}, 0
-        for name, s in self.var_specs.items():
-            n = int(np.prod(s["shape"]))
-            out[name] = vector[offset : offset + n].reshape(s["shape"])
-            offset += n
-        return out
-
     def solve(self, parameters, initial):
-        x0 = np.clip(self._pack(self.var_specs, initial), self.lbx, self.ubx)
-        p = self._pack(self.par_specs, parameters)
+        x0 = np.clip(self.variables.pack(initial), self.lbx, self.ubx)
+        p = self.parameters.pack(parameters)
         start = time.perf_counter()
         sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         status_name = stats.get("return_status", "unknown")
         status = IPOPT_STATUS.get(status_name, SolveStatus.ERROR)
-        values = self._unpack(np.asarray(sol["x"]).ravel())
+        values = self.variables.unpack(np.asarray(sol["x"]).ravel())
         return SolveResult(
             status=status,
             values=values,

@@ -99,10 +99,7 @@ class CyipoptNLP(CompiledNLP):
         self.builder, self.config = builder, config
         self.compiled = CompiledPyomoModel(builder.model, builder.builder_variable_data())
         self.n_variables, self.n_constraints = self.compiled.n, self.compiled.m
-        self.slices, offset = {}, 0
-        for name, entries in builder.variables.items():
-            self.slices[name] = (slice(offset, offset + entries.size), entries.shape)
-            offset += entries.size
+        self.layout = builder.variable_layout()  # the builder's blocks come first in the compiled vector
         self.last = np.array([0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float)
         self.multipliers = None
         self._callbacks, self._problem = self._make_problem()
@@ -127,11 +124,7 @@ class CyipoptNLP(CompiledNLP):
     def solve(self, parameters, initial):
         self.builder.set_parameters(parameters)
         c = self.compiled
-        w0 = self.last.copy()
-        for name, (sl, shape) in self.slices.items():
-            if name in initial:
-                w0[sl] = np.broadcast_to(np.asarray(initial[name], dtype=float), shape).ravel()
-        w0 = np.clip(w0, c.lbx, c.ubx)
+        w0 = np.clip(self.layout.pack(initial, base=self.last), c.lbx, c.ubx)
         callbacks, problem = self._callbacks, self._problem
         callbacks.p, callbacks.iterations = c.parameter_values(), None
         kwargs = {}
@@ -146,7 +139,7 @@ class CyipoptNLP(CompiledNLP):
         if status.success:
             self.last = np.asarray(w, dtype=float)
             self.multipliers = (info["mult_g"], info["mult_x_L"], info["mult_x_U"])
-        values = {name: np.asarray(w[sl]).reshape(shape) for name, (sl, shape) in self.slices.items()}
+        values = self.layout.unpack(w)
         return SolveResult(
             status=status, values=values, objective=float(info["obj_val"]), iterations=reported_iterations(status_name, callbacks.iterations),
             solve_time_s=elapsed, message=status_name,

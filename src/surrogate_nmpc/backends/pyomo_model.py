@@ -12,6 +12,7 @@ import numpy as np
 
 from ..interfaces.backend import ProblemBuilder
 from ..interfaces.component import modules_available
+from ..numerics.blocks import BlockLayout, as_block
 from ..physics.ops import ops_named
 
 
@@ -83,27 +84,26 @@ class PyomoBuilder(ProblemBuilder):
 
     # ---- helpers for the backends ----------------------------------------------------------
     def builder_variable_data(self):
-        """Every entry of the builder's own variables, in declaration order."""
+        """Every entry of the builder's own variables, in declaration order (as `variable_layout` lays them out)."""
         return [v for entries in self.variables.values() for v in entries.ravel()]
+
+    def variable_layout(self) -> BlockLayout:
+        return BlockLayout({name: entries.shape for name, entries in self.variables.items()})
 
     def set_parameters(self, values: dict[str, np.ndarray]) -> None:
         for name, entries in self.parameters.items():
-            flat = np.broadcast_to(np.asarray(values[name], dtype=float), entries.shape).ravel()
-            for param, v in zip(entries.ravel(), flat):
+            for param, v in zip(entries.ravel(), as_block(values[name], entries.shape)):
                 param.set_value(float(v))
 
     def set_initial(self, values: dict[str, np.ndarray]) -> None:
         for name, entries in self.variables.items():
             if name in values:
-                flat = np.broadcast_to(np.asarray(values[name], dtype=float), entries.shape).ravel()
-                for var, v in zip(entries.ravel(), flat):
+                for var, v in zip(entries.ravel(), as_block(values[name], entries.shape)):
                     var.set_value(float(v), skip_validation=True)
 
     def read_values(self) -> dict[str, np.ndarray]:
-        return {
-            name: np.array([np.nan if v.value is None else v.value for v in entries.ravel()], dtype=float).reshape(entries.shape)
-            for name, entries in self.variables.items()
-        }
+        values = [np.nan if v.value is None else v.value for v in self.builder_variable_data()]
+        return self.variable_layout().unpack(np.array(values, dtype=float))
 
 
 def grey_box_model(equations, name: str):
