@@ -8,10 +8,9 @@ from typing import Any
 
 from .config import ComponentChoice, ExperimentConfig, validate_options
 from .errors import IncompatibleCombinationError, UnavailablePluginError
+from .interfaces import KINDS
 from .registry import Registry
 
-#: the kinds that make up a combination, in the order they are named in messages
-COMBINATION_KINDS = ("plant", "surrogate", "embedding", "backend", "transcriber")
 #: backends tried, in this order, when a configuration names none
 PREFERRED_BACKENDS = ("casadi-ipopt", "pyomo-cyipopt", "scipy-slsqp")
 
@@ -33,7 +32,7 @@ def is_compatible(classes: dict[str, type]) -> bool:
 
 
 def _describe(classes: dict[str, type]) -> str:
-    return ", ".join(f"{kind} {classes[kind].NAME!r}" for kind in COMBINATION_KINDS if kind in classes)
+    return ", ".join(f"{kind} {classes[kind].NAME!r}" for kind in KINDS if kind in classes)
 
 
 def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
@@ -111,14 +110,14 @@ def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, 
     """Everything `assemble` refuses, found without instantiating anything (no model loaded, no solver
     started): unknown names, bad options, an incompatible combination, an unavailable part.
     Returns kind -> (registry entry, validated options)."""
-    choices = {kind: getattr(config, kind) for kind in COMBINATION_KINDS if getattr(config, kind) is not None}
+    choices = {kind: getattr(config, kind) for kind in KINDS if getattr(config, kind) is not None}
     entries = {kind: registry.get(kind, choice.name) for kind, choice in choices.items()}
     if "backend" not in choices:
         choices["backend"] = ComponentChoice(name=default_backend(registry, entries))
         entries["backend"] = registry.get("backend", choices["backend"].name)
     check_compatible(registry, {kind: e.cls for kind, e in entries.items()})
     checked = {}
-    for kind in COMBINATION_KINDS:
+    for kind in KINDS:
         if kind not in choices:
             continue
         entry = entries[kind]
@@ -135,7 +134,7 @@ def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
     checked = check_experiment(config, registry)
     components: dict[str, Any] = {}
     resolved: dict[str, Any] = {}
-    for kind in COMBINATION_KINDS:
+    for kind in KINDS:
         if kind not in checked:
             resolved[kind] = None
             continue

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from .errors import SurrogateNMPCError
+from .interfaces import KINDS
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
 
 EXIT_ERROR = 2
@@ -44,17 +45,16 @@ def _list_combinations(registry, as_json: bool) -> int:
     """Every valid combination of the registered components, and whether all its parts are available here."""
     from .assembly import compatible_combinations
 
-    kinds = ("plant", "surrogate", "embedding", "backend", "transcriber")
     rows = []
     for combo in compatible_combinations(registry):
-        entries = [registry.get(kind, name) for kind, name in zip(kinds, combo) if name is not None]
+        entries = [registry.get(kind, name) for kind, name in zip(KINDS, combo) if name is not None]
         missing = [f"{e.name}: {a.reason}" for e in entries for a in [e.availability()] if not a]
-        rows.append({**dict(zip(kinds, combo)), "available": not missing, "reason": "; ".join(missing)})
+        rows.append({**dict(zip(KINDS, combo)), "available": not missing, "reason": "; ".join(missing)})
     if as_json:
         print(json.dumps(rows, indent=2))
         return 0
-    table = [[r[k] or "-" for k in kinds] + ["yes" if r["available"] else "no", r["reason"]] for r in rows]
-    headers = [*kinds, "available", "reason"]
+    table = [[r[k] or "-" for k in KINDS] + ["yes" if r["available"] else "no", r["reason"]] for r in rows]
+    headers = [*KINDS, "available", "reason"]
     widths = [max(len(h), *(len(str(row[i])) for row in table)) for i, h in enumerate(headers)]
     print("  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip())
     for row in table:
@@ -66,7 +66,7 @@ def _experiment_dict(args) -> dict:
     from .config import load_config_file
 
     data = load_config_file(args.config) if args.config else {}
-    for kind in ("plant", "embedding", "backend", "transcriber", "surrogate"):
+    for kind in KINDS:
         name = getattr(args, kind)
         if name is None:
             continue
@@ -82,7 +82,7 @@ def _experiment_dict(args) -> dict:
 
 
 def _default_out_dir(resolved) -> Path:
-    parts = [resolved[kind]["name"] for kind in ("plant", "surrogate", "embedding", "backend", "transcriber") if resolved[kind]]
+    parts = [resolved[kind]["name"] for kind in KINDS if resolved[kind]]
     return Path("runs") / "-".join(parts)
 
 

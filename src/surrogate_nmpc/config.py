@@ -21,6 +21,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import ConfigError
+from .interfaces import KINDS
 from .interfaces.component import refuse_booleans_as_numbers
 
 if sys.version_info >= (3, 11):
@@ -55,7 +56,7 @@ class ExperimentConfig(BaseModel):
         False, description="stop at the first failed solve instead of falling back to the previous plan"
     )
 
-    _coerce = field_validator("plant", "embedding", "backend", "transcriber", "surrogate", mode="before")(
+    _coerce = field_validator(*KINDS, mode="before")(
         classmethod(lambda cls, v: _choice(v))
     )
     _no_booleans = field_validator("steps", mode="before")(classmethod(refuse_booleans_as_numbers))

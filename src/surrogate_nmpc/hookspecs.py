@@ -2,6 +2,8 @@
 
 import pluggy
 
+from .interfaces import KINDS
+
 PROJECT = "surrogate_nmpc"
 hookspec = pluggy.HookspecMarker(PROJECT)
 hookimpl = pluggy.HookimplMarker(PROJECT)
@@ -32,11 +34,5 @@ def surrogate_nmpc_register_transcribers():
     """:return: Transcriber subclasses (optimal control problem -> NLP)."""
 
 
-#: hook name for each component kind
-HOOKS = {
-    "plant": "surrogate_nmpc_register_plants",
-    "surrogate": "surrogate_nmpc_register_surrogates",
-    "embedding": "surrogate_nmpc_register_embeddings",
-    "backend": "surrogate_nmpc_register_backends",
-    "transcriber": "surrogate_nmpc_register_transcribers",
-}
+#: hook name for each component kind (each is one of the hook specs above)
+HOOKS = {kind: f"surrogate_nmpc_register_{kind}s" for kind in KINDS}

@@ -10,6 +10,7 @@ from .plant import Plant, PlantConfig
 from .surrogate import Surrogate
 from .transcriber import Plan, TranscribedProblem, Transcriber
 
+#: the component kinds, in the order a combination names them; hooks, registry, assembly and CLI derive theirs from it
 KINDS = {
     "plant": Plant,
     "surrogate": Surrogate,
