@@ -385,8 +385,3 @@ class CompiledPyomoModel:
                 gb.model.set_output_constraint_multipliers(lagrange[start : start + gb.n_out])
                 parts.append(-self._values_in(gb.model.evaluate_hessian_outputs(), gb.hess_out, gb.block.name))
         return np.concatenate(parts)
-
-    def load_values(self, w) -> None:
-        """Write a solution back into the Pyomo variables (for users who inspect the model)."""
-        for v, value in zip(self.variables, w):
-            v.set_value(float(value), skip_validation=True)

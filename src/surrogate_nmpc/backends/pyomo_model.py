@@ -11,13 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..interfaces.backend import ProblemBuilder
-from ..interfaces.component import modules_available
 from ..numerics.blocks import BlockLayout, as_block
 from ..physics.ops import ops_named
-
-
-def pyomo_available():
-    return modules_available("pyomo", hint="pip install pyomo")
 
 
 def _bound(value):

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import enum
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -39,7 +39,6 @@ class SolveResult:
     iterations: int | None  # None where the solver reported no count
     solve_time_s: float
     message: str = ""
-    multipliers: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class ExternalEquations(ABC):
@@ -118,8 +117,6 @@ class CompiledNLP(ABC):
 
 class NLPBackend(Component):
     """Base of every backend; subclass `AlgebraicNLPBackend` or `ShootingBackend`."""
-
-    KIND = "backend"
 
 
 class AlgebraicNLPBackend(NLPBackend):

@@ -73,7 +73,6 @@ class Component:
     embedding that needs external-function support from the backend only under direct transcription.
     """
 
-    KIND: ClassVar[str] = ""
     NAME: ClassVar[str] = ""
     DESCRIPTION: ClassVar[str] = ""
     Config: ClassVar[type[ComponentConfig]] = ComponentConfig

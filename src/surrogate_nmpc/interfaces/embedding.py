@@ -25,8 +25,6 @@ class Embedding(Component):
     """Embeddings for direct transcription provide `step-constraints` (`add_step_model`); those that can
     drive single shooting provide `rollout-model` (`rollout_model`)."""
 
-    KIND = "embedding"
-
     @abstractmethod
     def add_step_model(self, builder, plant, surrogate, x_next, x, u) -> None:
         """Constrain x_next[k] to follow (x[k], u[k]) for every step k.

@@ -51,7 +51,6 @@ class Plant(Component):
     derived from them once, here.
     """
 
-    KIND = "plant"
     Config: ClassVar[type[PlantConfig]] = PlantConfig
     PROVIDES = frozenset({"plant"})
 

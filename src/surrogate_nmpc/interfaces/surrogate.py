@@ -12,7 +12,6 @@ from .component import Component
 class Surrogate(Component):
     """A one-step model of a plant. `bind` loads or checks the trained weights for that plant."""
 
-    KIND = "surrogate"
     PROVIDES = frozenset({"surrogate"})
 
     @abstractmethod

@@ -43,7 +43,7 @@ class TranscribedProblem(ABC):
 
 
 class Transcriber(Component):
-    KIND = "transcriber"
+    """Writes a plant's optimal control problem, with an embedding's step model, for a backend."""
 
     @abstractmethod
     def build(self, plant, embedding, backend, surrogate=None) -> TranscribedProblem: ...
