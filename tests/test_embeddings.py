@@ -29,9 +29,8 @@ def check_formulation(plant_name, surrogate_name, embedding_name):
     surrogate = registry.get("surrogate", surrogate_name).cls()
     surrogate.bind(plant)
     embedding = registry.get("embedding", embedding_name).cls()
-    embedding.description = surrogate.description().dense_equivalent()
-    embedding.values = ece.LayerValues(embedding.description)
-    embedding.check(plant, surrogate, ece.omlt_network(embedding.description))
+    formulation = ece.ECEFormulation(surrogate.description().dense_equivalent(), embedding.FULL_SPACE, embedding.config.initialize)
+    embedding.check(plant, surrogate, formulation)
 
 
 @pytest.mark.parametrize("embedding", ["ece-fs", "ece-rs"])

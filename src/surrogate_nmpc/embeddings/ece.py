@@ -21,7 +21,7 @@ from pydantic import Field
 
 from ..errors import ProblemTooLargeError, SurrogateNMPCError
 from ..interfaces.component import ComponentConfig, modules_available
-from ..interfaces.embedding import Embedding
+from ..interfaces.embedding import Embedding, StepFormulation
 
 #: OMLT's names for our activations
 _OMLT_ACTIVATION = {"tanh": "tanh", "sigmoid": "sigmoid", "softplus": "softplus", None: "linear"}
@@ -67,26 +67,63 @@ def omlt_network(description):
     return net
 
 
-class LayerValues:
-    """Every value of a forward pass, per step, in the order the formulation's variables are collected."""
+class ECEFormulation(StepFormulation):
+    """What an ECE embedding writes into one NLP: the flat, dense network its OMLT blocks are made of,
+    and every block variable's value by a forward pass (in the order of `block_variables`)."""
 
-    def __init__(self, description):
-        self.description = description
+    def __init__(self, description, full_space: bool, initialize: bool):
+        self.description, self.full_space, self.initialize = description, full_space, initialize
+        self.net = omlt_network(description)
+
+    def omlt_formulation(self):
+        from .omlt_layers import full_space_formulation, reduced_space_formulation
+
+        return (full_space_formulation if self.full_space else reduced_space_formulation)(self.net)
+
+    def block_variables(self, block):
+        """The block's variables in the order of `values` (inputs, scaled inputs, layers, outputs)."""
+        import pyomo.environ as pyo
+
+        entries = [*block.inputs.values(), *block.scaled_inputs.values()]
+        for layer in self.net.layers:
+            layer_block = block.layer[id(layer)]
+            for name in ("zhat", "z"):
+                component = layer_block.component(name)
+                if isinstance(component, pyo.Var):
+                    entries += list(component.values())
+        entries += [*block.scaled_outputs.values(), *block.outputs.values()]
+        return entries
 
     def forward(self, x, u):
         """(inputs, scaled inputs, [(pre-activation, activation) per layer]) for batches x, u."""
+        from ..surrogates.description import NUMPY_ACTIVATIONS
+
         d = self.description
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
         inputs = np.concatenate([x.reshape(len(x), -1), u], axis=1)
         scaled = d.network_input(x, u)
         layers, r = [], scaled
-        from ..surrogates.description import NUMPY_ACTIVATIONS
-
         for layer in d.layers:
             pre = r @ layer.weight.T + layer.bias
             r = NUMPY_ACTIVATIONS[layer.activation](pre) if layer.activation else pre
             layers.append((pre, r))
         return inputs, scaled, layers
+
+    def values(self, x, u):
+        """Every block variable's value, per step (rows) for batches x, u."""
+        inputs, scaled, layers = self.forward(x, u)
+        parts = [inputs, scaled]
+        if self.full_space:
+            parts.append(scaled)  # the input layer's z
+            for pre, post in layers:
+                parts += [pre, post]
+        out = layers[-1][1]
+        state_shape = self.description.state_shape
+        parts += [out, self.description.scaling.unscale_x(out.reshape(len(out), *state_shape)).reshape(len(out), -1)]
+        return np.concatenate(parts, axis=1)
+
+    def auxiliary_values(self, x, u):
+        return {"ece_aux": self.values(x, u)} if self.initialize else {}
 
 
 def _evaluator(variables, expressions):
@@ -104,7 +141,8 @@ def _evaluator(variables, expressions):
 
 
 class OMLTEmbedding(Embedding):
-    """Shared by the full- and reduced-space ECE embeddings; `formulation_class` picks OMLT's formulation."""
+    """Shared by the full- and reduced-space ECE embeddings; `FULL_SPACE` picks the formulation (full space:
+    OMLT's with our sparse dense layer; reduced space: ours, see `omlt_layers`)."""
 
     Config = ECEConfig
     PROVIDES = frozenset({"step-constraints"})
@@ -117,90 +155,55 @@ class OMLTEmbedding(Embedding):
     def available(cls):
         return modules_available("omlt", "torch", hint="pip install 'surrogate-nmpc[omlt]'")
 
-    def formulation(self, net):
-        from .omlt_layers import full_space_formulation, reduced_space_formulation
-
-        return (full_space_formulation if self.FULL_SPACE else reduced_space_formulation)(net)
-
-    def _per_step_variables(self, block, net):
-        """The block's variables in the order of `_values` (inputs, scaled inputs, layers, outputs)."""
-        import pyomo.environ as pyo
-
-        entries = [*block.inputs.values(), *block.scaled_inputs.values()]
-        for layer in net.layers:
-            layer_block = block.layer[id(layer)]
-            for name in ("zhat", "z"):
-                component = layer_block.component(name)
-                if isinstance(component, pyo.Var):
-                    entries += list(component.values())
-        entries += [*block.scaled_outputs.values(), *block.outputs.values()]
-        return entries
-
-    def _values(self, plant, x, u):
-        inputs, scaled, layers = self.values.forward(x, u)
-        parts = [inputs, scaled]
-        if self.FULL_SPACE:
-            parts.append(scaled)  # the input layer's z
-            for pre, post in layers:
-                parts += [pre, post]
-        out = layers[-1][1]
-        parts += [out, self.description.scaling.unscale_x(out.reshape(len(out), *plant.state_shape)).reshape(len(out), -1)]
-        return np.concatenate(parts, axis=1)
-
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         import pyomo.environ as pyo
         from omlt import OmltBlock
 
-        self.description = surrogate.description().dense_equivalent()
-        self.refuse_if_too_large(surrogate, len(x))
-        self.values = LayerValues(self.description)
-        net = omlt_network(self.description)
+        description = surrogate.description().dense_equivalent()
+        self.refuse_if_too_large(description, surrogate, len(x))
+        formulation = ECEFormulation(description, self.FULL_SPACE, self.config.initialize)
         if self.config.check_formulation:
-            self.check(plant, surrogate, net)
+            self.check(plant, surrogate, formulation)
         m, steps = builder.model, len(x)
         m.ece = OmltBlock(range(steps))
         aux = []
         for k in range(steps):
-            m.ece[k].build_formulation(self.formulation(net))
-            aux.append(self._per_step_variables(m.ece[k], net))
+            m.ece[k].build_formulation(formulation.omlt_formulation())
+            aux.append(formulation.block_variables(m.ece[k]))
         r = np.concatenate([x.reshape(steps, -1), u], axis=1)
         out = x_next.reshape(steps, -1)
         m.ece_inputs = pyo.Constraint(range(steps), range(r.shape[1]), rule=lambda m, k, i: m.ece[k].inputs[i] == r[k, i])
         m.ece_outputs = pyo.Constraint(range(steps), range(out.shape[1]), rule=lambda m, k, i: m.ece[k].outputs[i] == out[k, i])
         builder.register_variable("ece_aux", np.array(aux, dtype=object))
-
-    def auxiliary_values(self, plant, surrogate, x, u):
-        if not self.config.initialize:
-            return {}
-        return {"ece_aux": self._values(plant, x, u)}
+        return formulation
 
     def predict_step(self, plant, surrogate, x, u):
         return surrogate.predict(x, u)
 
-    def refuse_if_too_large(self, surrogate, steps):
+    def refuse_if_too_large(self, description, surrogate, steps):
         """Full space has no size limit of its own (its rows are one neuron each)."""
 
     # ---- the formulation check ------------------------------------------------------------
-    def check(self, plant, surrogate, net, seed: int = 0):
+    def check(self, plant, surrogate, formulation: ECEFormulation, seed: int = 0):
         """Evaluate a scratch copy of the formulation at random inputs inside the training box and
         compare it with the torch network, layer by layer."""
         import pyomo.environ as pyo
         from omlt import OmltBlock
 
-        s = self.description.scaling
+        s = formulation.description.scaling
         rng = np.random.default_rng(seed)
         n = self.config.check_points
         x = rng.uniform(s.x_lo, s.x_hi, (n, *plant.state_shape))
         u = rng.uniform(s.u_lo, s.u_hi, (n, plant.n_inputs))
         tol = self.config.check_tolerance
         reference = surrogate.predict(x, u)
-        described = self.description.evaluate(x, u)
+        described = formulation.description.evaluate(x, u)
         self._raise_if(np.abs(described - reference).max(), tol, "the network description (numpy layers) against the torch network")
         m = pyo.ConcreteModel()
         m.block = OmltBlock()
-        m.block.build_formulation(self.formulation(net))
-        variables = self._per_step_variables(m.block, net)
-        layers = list(net.layers)[1:]
+        m.block.build_formulation(formulation.omlt_formulation())
+        variables = formulation.block_variables(m.block)
+        layers = list(formulation.net.layers)[1:]
         # what is evaluated: the block's own constraints (scaling, assignments), then per layer either
         # its constraint residuals (full space; zero when the layer matches) or its outputs (reduced)
         residual = lambda c: c.body - c.upper
@@ -212,8 +215,8 @@ class OMLTEmbedding(Embedding):
         evaluate = _evaluator(variables, [e for g in groups for e in g])
         bounds = np.cumsum([0] + [len(g) for g in groups])
         for i in range(n):
-            values = evaluate(self._values(plant, x[i : i + 1], u[i : i + 1])[0])
-            forward = self.values.forward(x[i : i + 1], u[i : i + 1])[2]
+            values = evaluate(formulation.values(x[i : i + 1], u[i : i + 1])[0])
+            forward = formulation.forward(x[i : i + 1], u[i : i + 1])[2]
             for index, (layer, (_, post)) in enumerate(zip(layers, forward)):
                 got = values[bounds[index + 1] : bounds[index + 2]]
                 gap = np.abs(got if self.FULL_SPACE else got - post[0]).max()
@@ -249,7 +252,7 @@ class ECEReducedSpace(OMLTEmbedding):
 
     config: ECEReducedSpaceConfig
 
-    def refuse_if_too_large(self, surrogate, steps):
+    def refuse_if_too_large(self, description, surrogate, steps):
         """Stop before building what cannot fit in memory.
 
         Every output of a step is one nested expression over all its inputs, so the exact Hessian the
@@ -257,8 +260,8 @@ class ECEReducedSpace(OMLTEmbedding):
         nonzero weight) per input direction: steps x weights x inputs terms. Memory and build time grow
         with it (about 300 bytes a term on Benchmarks 1 and 2); the Benchmark 3 PICNN at P = 30 would
         need 5.4e9 terms, over a terabyte."""
-        weights = sum(int(np.count_nonzero(layer.weight)) for layer in self.description.layers)
-        inputs = self.description.layers[0].weight.shape[1]
+        weights = sum(int(np.count_nonzero(layer.weight)) for layer in description.layers)
+        inputs = description.layers[0].weight.shape[1]
         terms = steps * weights * inputs
         if terms > self.config.max_hessian_terms:
             raise ProblemTooLargeError(

@@ -5,7 +5,7 @@ from .backend import (
     SolveStatus,
 )
 from .component import Availability, Component, ComponentConfig, modules_available
-from .embedding import Embedding, RolloutModel
+from .embedding import Embedding, RolloutModel, StepFormulation
 from .plant import Plant, PlantConfig
 from .surrogate import Surrogate
 from .transcriber import Plan, TranscribedProblem, Transcriber
@@ -21,6 +21,6 @@ KINDS = {
 
 __all__ = [
     "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "Component", "ComponentConfig", "Embedding", "ExternalEquations", "KINDS", "NLPBackend",
-    "Plan", "Plant", "RolloutModel", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "Surrogate",
+    "Plan", "Plant", "RolloutModel", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "StepFormulation", "Surrogate",
     "TranscribedProblem", "Transcriber", "modules_available",
 ]

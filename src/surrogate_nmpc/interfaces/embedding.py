@@ -21,13 +21,23 @@ class RolloutModel(ABC):
         """The states and their exact derivatives d x_k / d u_steps[j], shaped (P+1, fields, nodes, P, n_inputs)."""
 
 
+class StepFormulation:
+    """What `Embedding.add_step_model` wrote into one NLP, kept by the transcriber: a formulation with
+    variables of its own gives their initial values, so the embedding itself stays unchanged by a build."""
+
+    def auxiliary_values(self, x: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+        """Initial values of the formulation's own variables (per step: x[k], u[k] -> x[k+1]), by name; {} if none."""
+        return {}
+
+
 class Embedding(Component):
     """Embeddings for direct transcription provide `step-constraints` (`add_step_model`); those that can
     drive single shooting provide `rollout-model` (`rollout_model`)."""
 
     @abstractmethod
-    def add_step_model(self, builder, plant, surrogate, x_next, x, u) -> None:
-        """Constrain x_next[k] to follow (x[k], u[k]) for every step k.
+    def add_step_model(self, builder, plant, surrogate, x_next, x, u) -> StepFormulation | None:
+        """Constrain x_next[k] to follow (x[k], u[k]) for every step k; return what was built when it has
+        variables of its own to initialize (None: nothing beyond the constraints).
 
         `x_next` and `x` are object arrays shaped (P, n_fields, n_nodes) of the builder's variables,
         `u` is shaped (P, n_inputs) (inputs already held after the control horizon).
@@ -36,10 +46,6 @@ class Embedding(Component):
     @abstractmethod
     def predict_step(self, plant, surrogate, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The same step model evaluated numerically, for initial guesses and warm starts."""
-
-    def auxiliary_values(self, plant, surrogate, x: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
-        """Initial values of the embedding's own variables (per step: x[k], u[k] -> x[k+1]), by name; {} if none."""
-        return {}
 
     def rollout_model(self, plant, surrogate) -> RolloutModel:
         raise NotImplementedError(f"embedding {self.NAME!r} cannot drive single shooting")

@@ -38,6 +38,7 @@ def tracking_objective(plant, x, u, y_sp, u_previous):
 class DirectProblem(TranscribedProblem):
     def __init__(self, plant, embedding, backend, surrogate):
         self.plant, self.embedding, self.surrogate = plant, embedding, surrogate
+        self.formulation = None  # what the embedding built, if it has variables of its own
         cfg = plant.config
         self.P, self.M = cfg.prediction_horizon, cfg.control_horizon  # M <= P: PlantConfig checks it
         shape = plant.state_shape
@@ -65,7 +66,7 @@ class DirectProblem(TranscribedProblem):
         return builder.variable("x", lb.shape, lb, ub)
 
     def add_step_model(self, builder, x, u_steps):
-        self.embedding.add_step_model(builder, self.plant, self.surrogate, x[1:], x[:-1], u_steps)
+        self.formulation = self.embedding.add_step_model(builder, self.plant, self.surrogate, x[1:], x[:-1], u_steps)
 
     def initial_guess(self, x0, u_previous):
         u = np.tile(np.asarray(u_previous, dtype=float), (self.M, 1))
@@ -76,7 +77,9 @@ class DirectProblem(TranscribedProblem):
         return Plan(u=u, x=x, extra=self._auxiliary(x, u))
 
     def _auxiliary(self, x, u):
-        return self.embedding.auxiliary_values(self.plant, self.surrogate, x[:-1], held_inputs(u, self.P))
+        if self.formulation is None:
+            return {}
+        return self.formulation.auxiliary_values(x[:-1], held_inputs(u, self.P))
 
     def solve(self, x0, setpoint, u_previous, guess):
         initial = {"x": guess.x.copy(), "u": guess.u}
