@@ -11,7 +11,7 @@ SOURCE = Path(__file__).resolve().parents[1] / "src" / PACKAGE
 
 #: lowest first; a module belongs to the longest prefix named here (`surrogates.cli` is command-line code)
 LAYERS = (
-    ("errors", "version", "physics", "numerics", "interrupts", "output_lock", "paths", "results"),
+    ("errors", "version", "physics", "numerics", "interrupts", "output_lock", "paths", "process", "results"),
     ("interfaces", "hookspecs"),
     ("plants", "surrogates"),
     ("backends",),

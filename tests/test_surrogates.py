@@ -455,6 +455,22 @@ def test_a_plant_without_a_shipped_model_says_how_to_get_one():
         bound("pinn", Other())
 
 
+
+def test_binding_leaves_the_thread_count_to_the_assembly():
+    """torch's thread count is the whole process's: binding a surrogate does not change it, assembling a
+    closed loop sets the surrogate's `torch_threads` option."""
+    import torch
+
+    from surrogate_nmpc.assembly import assemble
+    from surrogate_nmpc.config import experiment_config
+    from surrogate_nmpc.plugins import load_registry
+
+    torch.set_num_threads(2)
+    bound("pinn", IsothermalPFRPlant())
+    assert torch.get_num_threads() == 2
+    assemble(experiment_config({"plant": "b1", "surrogate": "pinn", "embedding": "efe"}), load_registry())
+    assert torch.get_num_threads() == 1
+
 # ---- the layer description and ONNX ----------------------------------------------------------------
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "softplus"])
 @pytest.mark.parametrize("kind", ["pinn", "picnn"])

@@ -9,6 +9,7 @@ from typing import Any
 from .config import ComponentChoice, ExperimentConfig, validate_options
 from .errors import IncompatibleCombinationError, UnavailablePluginError
 from .interfaces import KINDS
+from .process import component_torch_threads, set_torch_threads
 from .registry import Registry
 
 #: backends tried, in this order, when a configuration names none
@@ -145,6 +146,7 @@ def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
     resolved["fail_on_solve_error"] = config.fail_on_solve_error
     if "surrogate" in components:
         components["surrogate"].bind(components["plant"])
+        set_torch_threads(component_torch_threads(components["surrogate"]))
     return Experiment(
         plant=components["plant"], embedding=components["embedding"], backend=components["backend"],
         transcriber=components["transcriber"], surrogate=components.get("surrogate"),

@@ -10,6 +10,7 @@ from ..errors import ConfigError, UnavailablePluginError
 from ..output_lock import OutputLock
 from ..interfaces.component import modules_available
 from ..paths import check_writable_dir, check_writable_file
+from ..process import component_torch_threads, set_torch_threads
 from .neural import NeuralSurrogate
 
 EXIT_INTERRUPTED = 130
@@ -96,6 +97,7 @@ def _bound_surrogate(args):
     plant, cls = _components(args)
     surrogate = cls(validate_options(cls.Config, _given(args, ("model",)), "surrogate.options"))
     surrogate.bind(plant)
+    set_torch_threads(component_torch_threads(surrogate))
     return plant, surrogate
 
 
@@ -111,10 +113,7 @@ def _train(args) -> int:
         raise ConfigError(f"surrogate {cls.NAME!r} is not a network this command can train")
     architecture = validate_options(cls.ARCHITECTURE, _given(args, ARCHITECTURE_FLAGS), f"{cls.NAME} architecture")
     config = validate_options(TrainingConfig, _given(args, TRAINING_FLAGS), "training")
-    if args.threads is not None:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     out = check_writable_dir(args.out or Path("runs") / f"train-{plant.NAME}-{cls.NAME}", "--out")
     flags = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
     initial = None

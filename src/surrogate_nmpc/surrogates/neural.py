@@ -69,10 +69,6 @@ class NeuralSurrogate(Surrogate):
             )
         model = read_model(path)
         model.check_matches(self.NAME, plant)
-        if self.config.torch_threads is not None:
-            import torch
-
-            torch.set_num_threads(self.config.torch_threads)
         self.network, self.metadata, self.plant = model.build_network(), model.metadata, plant
 
     def _bound(self):
