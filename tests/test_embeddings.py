@@ -5,7 +5,7 @@ import pytest
 
 from conftest import needs, read_jsonl, steps_array
 from surrogate_nmpc import build
-from surrogate_nmpc.errors import IncompatibleCombinationError
+from surrogate_nmpc.errors import FormulationMismatchError, IncompatibleCombinationError
 
 pytestmark = needs("torch", "safetensors", "pyomo", "casadi", "cyipopt", "omlt")
 
@@ -54,7 +54,7 @@ def test_formulation_check_catches_a_dropped_bias(monkeypatch):
 
     monkeypatch.setattr(ece, "omlt_network", without_bias_in_layer_2)
     for embedding in ("ece-fs", "ece-rs"):
-        with pytest.raises(ece.FormulationMismatchError, match=r"layer 2 of \d+"):
+        with pytest.raises(FormulationMismatchError, match=r"layer 2 of \d+"):
             check_formulation("b1", "pinn", embedding)
 
 

@@ -141,7 +141,8 @@ def test_shared_unnamed_subexpressions_are_translated_once():
 def test_unsupported_node_names_type_and_component():
     import pyomo.environ as pyo
 
-    from surrogate_nmpc.backends.pyomo_to_casadi import PyomoToCasadi, UnsupportedExpressionError
+    from surrogate_nmpc.backends.pyomo_to_casadi import PyomoToCasadi
+    from surrogate_nmpc.errors import UnsupportedExpressionError
 
     m = pyo.ConcreteModel()
     m.x = pyo.Var(initialize=1.0)

@@ -456,6 +456,13 @@ def test_a_plant_without_a_shipped_model_says_how_to_get_one():
 
 
 
+def test_a_surrogate_used_before_binding_says_so():
+    from surrogate_nmpc.errors import NotBoundError
+    from surrogate_nmpc.surrogates.neural import PINNSurrogate
+
+    with pytest.raises(NotBoundError, match=r"'pinn' is used before `bind\(plant\)`"):
+        PINNSurrogate().predict(np.zeros((1, 10)), np.zeros(2))
+
 def test_binding_leaves_the_thread_count_to_the_assembly():
     """torch's thread count is the whole process's: binding a surrogate does not change it, assembling a
     closed loop sets the surrogate's `torch_threads` option."""

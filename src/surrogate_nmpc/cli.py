@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from .errors import SurrogateNMPCError
+from .errors import ConfigError, SurrogateNMPCError
 from .interfaces import KINDS
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
 
@@ -77,7 +77,7 @@ def _experiment_dict(args) -> dict:
     if args.steps is not None:
         data["steps"] = args.steps
     if "plant" not in data:
-        raise SurrogateNMPCError("name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table")
+        raise ConfigError("name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table")
     return data
 
 

@@ -37,6 +37,18 @@ class ModelFileError(SurrogateNMPCError):
     """A stored surrogate is malformed or does not match the plant."""
 
 
+class NotBoundError(SurrogateNMPCError):
+    """A surrogate used before `bind(plant)` loaded its model."""
+
+
+class UnsupportedExpressionError(SurrogateNMPCError):
+    """A Pyomo expression the library cannot translate or read, named with the component it came from."""
+
+
+class FormulationMismatchError(SurrogateNMPCError):
+    """An algebraic formulation does not reproduce the network it was built from."""
+
+
 class TrainingError(SurrogateNMPCError):
     """Training produced no usable model (stopped before one epoch gave a finite loss)."""
 

@@ -16,11 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..errors import SurrogateNMPCError
-
-
-class UnsupportedExpressionError(SurrogateNMPCError):
-    """A Pyomo expression node the translator cannot express in CasADi."""
+from ..errors import UnsupportedExpressionError
 
 
 def _unary_functions(ca):

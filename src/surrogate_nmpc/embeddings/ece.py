@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from ..errors import ProblemTooLargeError, SurrogateNMPCError
+from ..errors import FormulationMismatchError, ProblemTooLargeError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
 
@@ -28,10 +28,6 @@ _OMLT_ACTIVATION = {"tanh": "tanh", "sigmoid": "sigmoid", "softplus": "softplus"
 #: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
 #: the measured state x_0 can sit slightly outside the state bounds
 SCALED_INPUT_BOUND = 1.5
-
-
-class FormulationMismatchError(SurrogateNMPCError):
-    """An algebraic formulation does not reproduce the network it was built from."""
 
 
 class ECEConfig(ComponentConfig):

@@ -17,7 +17,7 @@ from typing import ClassVar
 import numpy as np
 from pydantic import Field
 
-from ..errors import ModelFileError
+from ..errors import ModelFileError, NotBoundError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.surrogate import Surrogate
 from .architecture import CNNArchitecture, FNNArchitecture
@@ -73,7 +73,7 @@ class NeuralSurrogate(Surrogate):
 
     def _bound(self):
         if self.network is None:
-            raise ModelFileError(f"surrogate {self.NAME!r} is used before `bind(plant)` loaded its model")
+            raise NotBoundError(f"surrogate {self.NAME!r} is used before `bind(plant)` loaded its model")
         return self.network
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 from pydantic import Field
 
-from ..errors import ConfigError
+from ..errors import IncompatibleCombinationError, UnsupportedExpressionError
 from ..interfaces.component import ComponentConfig
 from ..interfaces.plant import Plant
 from ..interfaces.transcriber import Transcriber
@@ -37,7 +37,7 @@ def _solved_for(constraint, var):
 
     repn = generate_standard_repn(constraint.body, compute_values=True, quadratic=False)
     if repn.nonlinear_expr is not None:
-        raise ConfigError(f"{constraint.name}: expected a linear discretization equation")
+        raise UnsupportedExpressionError(f"{constraint.name}: expected a linear discretization equation")
     coef, rest = None, repn.constant
     for c, v in zip(repn.linear_coefs, repn.linear_vars):
         if v is var:
@@ -45,14 +45,14 @@ def _solved_for(constraint, var):
         else:
             rest = rest + c * v
     if not coef:
-        raise ConfigError(f"{constraint.name} does not define {var.name}")
+        raise UnsupportedExpressionError(f"{constraint.name} does not define {var.name}")
     return -rest / coef
 
 
 class DaeProblem(DirectProblem):
     def __init__(self, plant, embedding, backend, surrogate, config: DaeConfig):
         if type(plant).accumulation is not Plant.accumulation:
-            raise ConfigError(f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation")
+            raise IncompatibleCombinationError(f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation")
         self.config = config
         super().__init__(plant, embedding, backend, surrogate)
 
