@@ -76,8 +76,9 @@ def make_callbacks(equations, name: str):
 def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
     """The NLP and its derivative Functions when external equations are present.
 
-    `externals`: list of (equations, input indices into w, callbacks). Returns the MX NLP dict, the
-    nlpsol options that hand over grad_f, jac_g and hess_lag, and the callbacks (kept alive).
+    `externals`: list of (equations, input indices into w, callbacks). Returns the MX NLP dict and the
+    nlpsol options that hand over grad_f, jac_g and hess_lag; the caller keeps the callbacks alive
+    (CasADi holds no Python references to them).
     """
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
     sigma, lam_alg = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
