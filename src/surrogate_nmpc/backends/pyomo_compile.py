@@ -201,18 +201,41 @@ class CompiledPyomoModel:
 
         self.ca, self.model = ca, model
         contents = ModelContents(model, first_variables)
-        self.variables, self.parameters = variables, parameters = contents.variables, contents.parameters
-        self.n = len(variables)
-        index = {id(v): i for i, v in enumerate(variables)}
-
-        tr = PyomoToCasadi(variables, parameters)
+        self.variables, self.parameters = contents.variables, contents.parameters
+        self.n = len(self.variables)
+        index = {id(v): i for i, v in enumerate(self.variables)}
+        tr = PyomoToCasadi(self.variables, self.parameters)
         objective = contents.objective
         sense = 1.0 if objective.sense == pyo.minimize else -1.0
         f = sense * tr.translate(objective.expr, objective.name)
+        rows, lbg, ubg, linear, nonlinear_rows = self._algebraic_rows(contents.constraints, tr, index)
+        self.n_algebraic = len(rows)
+        jacobian, hessian = self._algebraic_functions(tr, f, rows, linear, nonlinear_rows)
+        self.grey_boxes: list[_GreyBox] = []
+        row = self.n_algebraic  # grey boxes: rows after the algebraic ones
+        for block in contents.grey_boxes:
+            gb = self._grey_box(block, index, row)
+            self.grey_boxes.append(gb)
+            row += gb.n_eq + gb.n_out
+            lbg += [0.0] * (gb.n_eq + gb.n_out)
+            ubg += [0.0] * (gb.n_eq + gb.n_out)
+        self.m = row
+        self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
+        self.exact_hessian = all(gb.has_hessian for gb in self.grey_boxes)
+        self.jacobian_structure, self.hessian_structure = self._structures(jacobian, hessian)
+        self.lbx = np.array([-np.inf if v.lb is None else v.lb for v in self.variables], dtype=float)
+        self.ubx = np.array([np.inf if v.ub is None else v.ub for v in self.variables], dtype=float)
+
+    # ---- algebraic rows -------------------------------------------------------------------
+    def _algebraic_rows(self, constraints, tr, index):
+        """Every constraint as rows with bounds lbg <= row <= ubg (an inequality with two variable sides
+        gives two rows); also the (row, column, coefficient) lists of the linear rows, whose Jacobian is
+        read off Pyomo, and the positions of the other rows."""
+        ca = self.ca
         rows, lbg, ubg = [], [], []
-        linear = ([], [], [])  # (row, column, coefficient) of the rows whose Jacobian is read off Pyomo
+        linear = ([], [], [])
         nonlinear_rows = []
-        for con in contents.constraints:
+        for con in constraints:
             sides = [None if s is None else tr.translate(s, con.name) for s in (con.lower, con.upper)]
             constant = [s is None or s.is_constant() for s in sides]
             fixed_sides = all(s is None or not s.is_potentially_variable() for s in (con.lower, con.upper))
@@ -243,12 +266,17 @@ class CompiledPyomoModel:
                         rows.append(body - side)
                         lbg.append(0.0 if is_lower else -np.inf)
                         ubg.append(np.inf if is_lower else 0.0)
-        self.n_algebraic = len(rows)
+        return rows, lbg, ubg, linear, nonlinear_rows
+
+    def _algebraic_functions(self, tr, f, rows, linear, nonlinear_rows):
+        """CasADi functions of f, ∇f, g, the nonlinear rows' Jacobian and the lower Hessian of the
+        Lagrangian; returns the (rows, columns) of the algebraic Jacobian and of that Hessian."""
+        ca = self.ca
         g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
         g_nonlinear = ca.vertcat(*(rows[i] for i in nonlinear_rows)) if nonlinear_rows else ca.SX(0, 1)
         w, p = tr.w, tr.p
         sigma = ca.SX.sym("sigma")
-        lam = ca.SX.sym("lam", self.n_algebraic)
+        lam = ca.SX.sym("lam", len(rows))
         jac = ca.jacobian(g_nonlinear, w)
         lam_nonlinear = lam[nonlinear_rows] if nonlinear_rows else ca.SX(0, 1)
         hess = ca.tril(ca.hessian(sigma * f + ca.dot(lam_nonlinear, g_nonlinear), w)[0])
@@ -262,33 +290,12 @@ class CompiledPyomoModel:
         jr = np.concatenate([np.asarray(linear[0], dtype=int), np.asarray(nonlinear_rows, dtype=int)[np.asarray(jr, dtype=int)]])
         jc = np.concatenate([np.asarray(linear[1], dtype=int), np.asarray(jc, dtype=int)])
         hr, hc = hess.sparsity().get_triplet()
+        return (jr, jc), (np.asarray(hr, dtype=int), np.asarray(hc, dtype=int))
 
-        # Grey boxes: rows after the algebraic ones.
-        self.grey_boxes: list[_GreyBox] = []
-        row = self.n_algebraic
-        for block in contents.grey_boxes:
-            ext = block.get_external_model()
-            if ext.has_objective():
-                raise SurrogateNMPCError(f"grey box {block.name}: grey-box objectives are not supported")
-            gb = _GreyBox(
-                block=block, model=ext,
-                inputs=np.array([index[id(v)] for v in block.inputs.values()], dtype=int),
-                outputs=np.array([index[id(v)] for v in block.outputs.values()], dtype=int),
-                row0=row, n_eq=ext.n_equality_constraints(), n_out=ext.n_outputs(),
-                has_hessian=(ext.n_equality_constraints() == 0 or hasattr(ext, "evaluate_hessian_equality_constraints"))
-                and (ext.n_outputs() == 0 or hasattr(ext, "evaluate_hessian_outputs")),
-            )
-            self._structure_of(gb)
-            row += gb.n_eq + gb.n_out
-            lbg += [0.0] * (gb.n_eq + gb.n_out)
-            ubg += [0.0] * (gb.n_eq + gb.n_out)
-            self.grey_boxes.append(gb)
-        self.m = row
-        self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
-        self.exact_hessian = all(gb.has_hessian for gb in self.grey_boxes)
-
-        jac_rows, jac_cols = [np.asarray(jr, dtype=int)], [np.asarray(jc, dtype=int)]
-        hess_rows, hess_cols = [np.asarray(hr, dtype=int)], [np.asarray(hc, dtype=int)]
+    def _structures(self, jacobian, hessian):
+        """The (rows, columns) of the whole Jacobian and lower Hessian: the algebraic part's, then each grey box's."""
+        jac_rows, jac_cols = [jacobian[0]], [jacobian[1]]
+        hess_rows, hess_cols = [hessian[0]], [hessian[1]]
         for gb in self.grey_boxes:
             if gb.n_eq:
                 jac_rows.append(gb.row0 + gb.jac_eq[0])
@@ -303,12 +310,25 @@ class CompiledPyomoModel:
                         r, c = gb.inputs[pattern[0]], gb.inputs[pattern[1]]
                         hess_rows.append(np.maximum(r, c))
                         hess_cols.append(np.minimum(r, c))
-        self.jacobian_structure = (np.concatenate(jac_rows), np.concatenate(jac_cols))
-        self.hessian_structure = (np.concatenate(hess_rows), np.concatenate(hess_cols))
-        self.lbx = np.array([-np.inf if v.lb is None else v.lb for v in variables], dtype=float)
-        self.ubx = np.array([np.inf if v.ub is None else v.ub for v in variables], dtype=float)
+        return (np.concatenate(jac_rows), np.concatenate(jac_cols)), (np.concatenate(hess_rows), np.concatenate(hess_cols))
 
     # ---- grey boxes -----------------------------------------------------------------------
+    def _grey_box(self, block, index, row0) -> _GreyBox:
+        """A grey box whose rows start at `row0`, with its sparsity patterns."""
+        ext = block.get_external_model()
+        if ext.has_objective():
+            raise SurrogateNMPCError(f"grey box {block.name}: grey-box objectives are not supported")
+        gb = _GreyBox(
+            block=block, model=ext,
+            inputs=np.array([index[id(v)] for v in block.inputs.values()], dtype=int),
+            outputs=np.array([index[id(v)] for v in block.outputs.values()], dtype=int),
+            row0=row0, n_eq=ext.n_equality_constraints(), n_out=ext.n_outputs(),
+            has_hessian=(ext.n_equality_constraints() == 0 or hasattr(ext, "evaluate_hessian_equality_constraints"))
+            and (ext.n_outputs() == 0 or hasattr(ext, "evaluate_hessian_outputs")),
+        )
+        self._structure_of(gb)
+        return gb
+
     def _structure_of(self, gb: _GreyBox) -> None:
         # the library's own grey boxes (pyomo_model.grey_box_model) declare their patterns
         declared = getattr(gb.model, "declared_structures", None)
