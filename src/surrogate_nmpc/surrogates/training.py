@@ -85,6 +85,119 @@ def _prefixed(tensors: dict, prefix: str) -> dict:
     return {name[len(prefix) + 1:]: t for name, t in tensors.items() if name.startswith(prefix + "/")}
 
 
+def _check_settings(config: TrainingConfig, checkpoint, resume: bool, initial) -> int:
+    """What a run cannot start with, refused before any work; returns the number of training samples."""
+    import torch
+
+    if config.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {config.device!r}: this torch build has no CUDA device available")
+    n_train = config.samples - max(1, round(config.samples * config.test_fraction))
+    if n_train < 1:
+        raise ConfigError(f"{config.samples} samples leave none for training after a test fraction of {config.test_fraction}")
+    if resume and initial is not None:
+        raise ConfigError("a run either resumes its checkpoint or starts from a model's weights, not both")
+    if resume and checkpoint is None:
+        raise ConfigError("nothing to resume: no checkpoint was given")
+    return n_train
+
+
+def _samples(plant, config: TrainingConfig, generator, dtype, progress: bool):
+    """The run's states and inputs (train and test together): drawn by `config.sampling`, a share of the
+    states replaced by ones the mechanistic model reaches."""
+    import torch
+
+    from .physics_loss import SAMPLERS
+    from .validation import reachable_states
+
+    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype)
+    n_reached = round(config.samples * config.trajectory_fraction)
+    if n_reached:
+        x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
+            plant, n_reached, generator, progress=progress).to(dtype)
+    return x, u
+
+
+class _Training:
+    """One run's state, which is what a checkpoint holds: the network, Adam, the learning-rate schedule,
+    the sample generator, the history and the best weights so far."""
+
+    def __init__(self, plant, architecture, config: TrainingConfig, network, generator, loss_fn, init_from):
+        import torch
+
+        self.plant, self.architecture, self.config = plant, architecture, config
+        self.network, self.generator, self.loss_fn = network, generator, loss_fn
+        self.optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
+        self.schedule = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=config.lr_step, gamma=config.lr_decay)
+        self.history: list[dict] = []
+        self.best_loss, self.best_state, self.best_epoch, self.elapsed = math.inf, None, 0, 0.0
+        self.init_from = init_from
+        self.start = 0.0  # perf_counter() at which the run would have started had it never stopped
+
+    def mean_loss(self, xs, us):
+        import torch
+
+        size = self.config.batch_size
+        with torch.no_grad():
+            parts = [(self.loss_fn(self.network, xb, ub).item(), len(xb)) for xb, ub in zip(xs.split(size), us.split(size))]
+        return sum(value * n for value, n in parts) / len(xs)
+
+    def restore(self, state: dict, tensors: dict, checkpoint: Path, device) -> None:
+        """Continue where the checkpoint (`_load_checkpoint`) left off."""
+        try:
+            self.network.load_state_dict(_prefixed(tensors, "network"))
+            moments = {}
+            for name, t in _prefixed(tensors, "optimizer").items():  # "<parameter index>/<step, exp_avg or exp_avg_sq>"
+                index, key = name.split("/")
+                moments.setdefault(int(index), {})[key] = t
+            self.optimizer.load_state_dict({"state": moments, "param_groups": state["optimizer_param_groups"]})
+            self.schedule.load_state_dict(state["schedule"])
+            self.generator.set_state(tensors["generator"])
+            self.history, self.best_loss, self.best_epoch = state["history"], state["best_loss"], state["best_epoch"]
+            self.elapsed, self.init_from = state["elapsed_s"], state["init_from"]
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # torch's messages run over several lines
+            first_line = str(exc).partition("\n")[0]
+            raise ConfigError(f"cannot resume from {checkpoint}: its state does not fit this run ({first_line})") from None
+        self.best_state = {k: v.to(device) for k, v in _prefixed(tensors, "best").items()} or None
+
+    def save(self, checkpoint: Path | None) -> None:
+        if checkpoint is None:
+            return
+        adam = self.optimizer.state_dict()
+        flat = {"generator": self.generator.get_state(),
+                **{f"network/{k}": v for k, v in self.network.state_dict().items()},
+                **{f"best/{k}": v for k, v in (self.best_state or {}).items()},
+                **{f"optimizer/{i}/{k}": v for i, moments in adam["state"].items() for k, v in moments.items()}}
+        save_checkpoint(checkpoint, flat, {
+            "plant": self.plant.NAME, "architecture": self.architecture.model_dump(), "config": self.config.model_dump(),
+            "optimizer_param_groups": adam["param_groups"], "schedule": self.schedule.state_dict(), "history": self.history,
+            "best_loss": self.best_loss, "best_epoch": self.best_epoch, "elapsed_s": time.perf_counter() - self.start,
+            "init_from": self.init_from,
+        })
+
+    def epoch(self, epoch: int, x_train, u_train, x_test, u_test) -> bool:
+        """One pass over the training samples in random mini-batches; False when a loss was not finite."""
+        import torch
+
+        total, n_train = 0.0, len(x_train)
+        for batch in torch.randperm(n_train, generator=self.generator).to(x_train.device).split(self.config.batch_size):
+            self.optimizer.zero_grad(set_to_none=True)
+            loss = self.loss_fn(self.network, x_train[batch], u_train[batch])
+            loss.backward()
+            self.optimizer.step()
+            total += loss.item() * len(batch)
+        test_loss = self.mean_loss(x_test, u_test)
+        lr = self.optimizer.param_groups[0]["lr"]
+        self.schedule.step()
+        self.history.append({"epoch": epoch, "train_loss": total / n_train, "test_loss": test_loss, "lr": lr,
+                             "time_s": time.perf_counter() - self.start})
+        if not (math.isfinite(test_loss) and math.isfinite(total)):
+            return False
+        if test_loss < self.best_loss:
+            self.best_loss, self.best_epoch = test_loss, epoch
+            self.best_state = {k: v.detach().clone() for k, v in self.network.state_dict().items()}
+        return True
+
+
 def train(plant, architecture, config: TrainingConfig, progress: bool = False, checkpoint: str | Path | None = None,
           resume: bool = False, checkpoint_every: int = 10, initial=None) -> TrainingRun:
     """Train from scratch (or from the weights of `initial`, a `ModelFile` of the same architecture
@@ -95,31 +208,17 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
 
     from .description import Scaling
     from .network import SurrogateNetwork
-    from .physics_loss import SAMPLERS, PhysicsLoss
-    from .validation import reachable_states
+    from .physics_loss import PhysicsLoss
 
-    if config.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device {config.device!r}: this torch build has no CUDA device available")
+    n_train = _check_settings(config, checkpoint, resume, initial)
     dtype, device = getattr(torch, config.dtype), torch.device(config.device)
-    n_test = max(1, round(config.samples * config.test_fraction))
-    n_train = config.samples - n_test
-    if n_train < 1:
-        raise ConfigError(f"{config.samples} samples leave none for training after a test fraction of {config.test_fraction}")
-    if resume and initial is not None:
-        raise ConfigError("a run either resumes its checkpoint or starts from a model's weights, not both")
-    if resume and checkpoint is None:
-        raise ConfigError("nothing to resume: no checkpoint was given")
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     if resume:  # before any sampling, so that an unusable checkpoint is refused at once
         state, tensors = _load_checkpoint(checkpoint, architecture, config, plant)
 
     torch.manual_seed(config.seed)  # weight initialisation
     generator = torch.Generator().manual_seed(config.seed)  # samples and mini-batch order
-    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype)
-    n_reached = round(config.samples * config.trajectory_fraction)
-    if n_reached:
-        x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
-            plant, n_reached, generator, progress=progress).to(dtype)
+    x, u = _samples(plant, config, generator, dtype, progress)
     x_train, u_train = x[:n_train].to(device), u[:n_train].to(device)
     x_test, u_test = x[n_train:].to(device), u[n_train:].to(device)
     scaling = Scaling.from_plant(plant)
@@ -129,89 +228,38 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
             raise ConfigError(f"cannot start from {initial.path}: its architecture is {initial.architecture.model_dump()}, "
                               f"this run's is {architecture.model_dump()}")
         network.load_state_dict({k: torch.from_numpy(v.copy()).to(device, dtype) for k, v in initial.tensors.items()})
-    loss_fn = PhysicsLoss(plant, dtype, device)
-    optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
-    schedule = torch.optim.lr_scheduler.StepLR(optimizer, step_size=config.lr_step, gamma=config.lr_decay)
-
-    def mean_loss(xs, us):
-        with torch.no_grad():
-            parts = [(loss_fn(network, xb, ub).item(), len(xb)) for xb, ub in zip(xs.split(config.batch_size), us.split(config.batch_size))]
-        return sum(value * n for value, n in parts) / len(xs)
-
-    best_loss, best_state, best_epoch, stop_reason, elapsed = math.inf, None, 0, "completed", 0.0
-    init_from = str(initial.path) if initial is not None else None
+    run = _Training(plant, architecture, config, network, generator, PhysicsLoss(plant, dtype, device),
+                    str(initial.path) if initial is not None else None)
     if resume:
-        try:
-            network.load_state_dict(_prefixed(tensors, "network"))
-            moments = {}
-            for name, t in _prefixed(tensors, "optimizer").items():  # "<parameter index>/<step, exp_avg or exp_avg_sq>"
-                index, key = name.split("/")
-                moments.setdefault(int(index), {})[key] = t
-            optimizer.load_state_dict({"state": moments, "param_groups": state["optimizer_param_groups"]})
-            schedule.load_state_dict(state["schedule"])
-            generator.set_state(tensors["generator"])
-            history, best_loss, best_epoch, elapsed = state["history"], state["best_loss"], state["best_epoch"], state["elapsed_s"]
-            init_from = state["init_from"]
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # torch's messages run over several lines
-            first_line = str(exc).partition("\n")[0]
-            raise ConfigError(f"cannot resume from {checkpoint}: its state does not fit this run ({first_line})") from None
-        best_state = {k: v.to(device) for k, v in _prefixed(tensors, "best").items()} or None
+        run.restore(state, tensors, checkpoint, device)
     else:
-        history = [{"epoch": 0, "train_loss": mean_loss(x_train, u_train), "test_loss": mean_loss(x_test, u_test),
-                    "lr": config.lr, "time_s": 0.0}]  # the initial network, for the curves
-    start = time.perf_counter() - elapsed
+        run.history = [{"epoch": 0, "train_loss": run.mean_loss(x_train, u_train), "test_loss": run.mean_loss(x_test, u_test),
+                        "lr": config.lr, "time_s": 0.0}]  # the initial network, for the curves
+    run.start = time.perf_counter() - run.elapsed
 
-    def save_state():
-        if checkpoint is None:
-            return
-        adam = optimizer.state_dict()
-        flat = {"generator": generator.get_state(),
-                   **{f"network/{k}": v for k, v in network.state_dict().items()},
-                   **{f"best/{k}": v for k, v in (best_state or {}).items()},
-                   **{f"optimizer/{i}/{k}": v for i, moments in adam["state"].items() for k, v in moments.items()}}
-        save_checkpoint(checkpoint, flat, {
-            "plant": plant.NAME, "architecture": architecture.model_dump(), "config": config.model_dump(),
-            "optimizer_param_groups": adam["param_groups"], "schedule": schedule.state_dict(), "history": history,
-            "best_loss": best_loss, "best_epoch": best_epoch, "elapsed_s": time.perf_counter() - start, "init_from": init_from,
-        })
-
-    first_epoch = len(history)
+    stop_reason, first_epoch = "completed", len(run.history)
     bar = tqdm(range(first_epoch, config.epochs + 1), desc=f"train {plant.NAME} {architecture.kind}", unit="epoch",
                disable=not progress, dynamic_ncols=True, initial=first_epoch - 1, total=config.epochs)
     try:
         for epoch in bar:
-            total = 0.0
-            for batch in torch.randperm(n_train, generator=generator).to(device).split(config.batch_size):
-                optimizer.zero_grad(set_to_none=True)
-                loss = loss_fn(network, x_train[batch], u_train[batch])
-                loss.backward()
-                optimizer.step()
-                total += loss.item() * len(batch)
-            test_loss = mean_loss(x_test, u_test)
-            lr = optimizer.param_groups[0]["lr"]
-            schedule.step()
-            history.append({"epoch": epoch, "train_loss": total / n_train, "test_loss": test_loss, "lr": lr,
-                            "time_s": time.perf_counter() - start})
-            if not (math.isfinite(test_loss) and math.isfinite(total)):
+            if not run.epoch(epoch, x_train, u_train, x_test, u_test):
                 stop_reason = "non-finite loss"
                 break
-            if test_loss < best_loss:
-                best_loss, best_epoch = test_loss, epoch
-                best_state = {k: v.detach().clone() for k, v in network.state_dict().items()}
-            bar.set_postfix_str(f"train {total / n_train:.3e} test {test_loss:.3e} best {best_loss:.3e} lr {lr:.2e}")
+            last = run.history[-1]
+            bar.set_postfix_str(f"train {last['train_loss']:.3e} test {last['test_loss']:.3e} best {run.best_loss:.3e} lr {last['lr']:.2e}")
             if epoch % checkpoint_every == 0:
-                save_state()
+                run.save(checkpoint)
     except KeyboardInterrupt:
         stop_reason = "interrupted"
     finally:
         bar.close()
     if stop_reason != "non-finite loss":
-        save_state()
-    if best_state is None:
+        run.save(checkpoint)
+    if run.best_state is None:
         raise TrainingError(f"training {plant.NAME} {architecture.kind} stopped ({stop_reason}) before one epoch gave a finite loss")
     final = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling)
-    final.load_state_dict({k: v.cpu() for k, v in best_state.items()})
-    return TrainingRun(final.eval(), history, best_epoch, stop_reason, time.perf_counter() - start, init_from)
+    final.load_state_dict({k: v.cpu() for k, v in run.best_state.items()})
+    return TrainingRun(final.eval(), run.history, run.best_epoch, stop_reason, time.perf_counter() - run.start, run.init_from)
 
 
 def save_training(run: TrainingRun, surrogate: str, plant, config: TrainingConfig, out_dir: str | Path,
