@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from surrogate_nmpc import build
-from surrogate_nmpc.assembly import COMBINATION_KINDS, compatible_combinations
+from surrogate_nmpc.assembly import compatible_combinations
 from surrogate_nmpc.errors import ConfigError, ModelFileError, ProblemTooLargeError
+from surrogate_nmpc.interfaces import KINDS
 from surrogate_nmpc.plugins import load_registry
 from surrogate_nmpc.surrogates.neural import NeuralSurrogate, shipped_model
 from surrogate_nmpc.testing import SHORT_HORIZON
@@ -61,7 +62,7 @@ def combination_id(combination) -> str:
 def expected_refusal(combination):
     """(error, message pattern) for a combination the library refuses, else None. A built-in network
     binds only to the plants it was trained for (a shipped model file)."""
-    choice = dict(zip(COMBINATION_KINDS, combination))
+    choice = dict(zip(KINDS, combination))
     surrogate = choice["surrogate"] and REGISTRY.get("surrogate", choice["surrogate"]).cls
     if surrogate and issubclass(surrogate, NeuralSurrogate) and not shipped_model(choice["plant"], choice["surrogate"]).is_file():
         return ModelFileError, f"no shipped {choice['surrogate']} model for plant '{choice['plant']}'"
@@ -74,7 +75,7 @@ def slow_reason(combination):
 
 @pytest.mark.parametrize("combination", COMBINATIONS, ids=[combination_id(c) for c in COMBINATIONS])
 def test_combination_builds_and_solves_on_a_short_horizon(combination):
-    choice = {kind: name for kind, name in zip(COMBINATION_KINDS, combination) if name is not None}
+    choice = {kind: name for kind, name in zip(KINDS, combination) if name is not None}
     for kind, name in choice.items():
         availability = REGISTRY.get(kind, name).availability()
         if not availability:

@@ -8,8 +8,8 @@ import json
 import sys
 from pathlib import Path
 
-from .assembly import COMBINATION_KINDS
 from .errors import ConfigError, SurrogateNMPCError
+from .interfaces import KINDS
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
 
 EXIT_ERROR = 2
@@ -46,17 +46,16 @@ def _list_combinations(registry, as_json: bool) -> int:
     """Every valid combination of the registered components, and whether all its parts are available here."""
     from .assembly import compatible_combinations
 
-    kinds = ("plant", "surrogate", "embedding", "backend", "transcriber")
     rows = []
     for combo in compatible_combinations(registry):
-        entries = [registry.get(kind, name) for kind, name in zip(kinds, combo) if name is not None]
+        entries = [registry.get(kind, name) for kind, name in zip(KINDS, combo) if name is not None]
         missing = [f"{e.name}: {a.reason}" for e in entries for a in [e.availability()] if not a]
-        rows.append({**dict(zip(kinds, combo)), "available": not missing, "reason": "; ".join(missing)})
+        rows.append({**dict(zip(KINDS, combo)), "available": not missing, "reason": "; ".join(missing)})
     if as_json:
         print(json.dumps(rows, indent=2))
         return 0
-    table = [[r[k] or "-" for k in kinds] + ["yes" if r["available"] else "no", r["reason"]] for r in rows]
-    headers = [*kinds, "available", "reason"]
+    table = [[r[k] or "-" for k in KINDS] + ["yes" if r["available"] else "no", r["reason"]] for r in rows]
+    headers = [*KINDS, "available", "reason"]
     widths = [max(len(h), *(len(str(row[i])) for row in table)) for i, h in enumerate(headers)]
     print("  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip())
     for row in table:
@@ -72,7 +71,7 @@ def _check_plugin(args) -> int:
     from .testing import component_checks
 
     registry = load_registry()
-    kinds = [args.kind] if args.kind else [k for k in COMBINATION_KINDS if args.name in registry.components[k]]
+    kinds = [args.kind] if args.kind else [k for k in KINDS if args.name in registry.components[k]]
     if not kinds:
         broken = f"; plugins that failed to load: {', '.join(f.name for f in registry.failures)}" if registry.failures else ""
         raise UnknownPluginError(f"no component is named {args.name!r} (see `surrogate-nmpc list-plugins`){broken}")
@@ -91,7 +90,7 @@ def _experiment_dict(args) -> dict:
     from .config import load_config_file
 
     data = load_config_file(args.config) if args.config else {}
-    for kind in ("plant", "embedding", "backend", "transcriber", "surrogate"):
+    for kind in KINDS:
         name = getattr(args, kind)
         if name is None:
             continue
@@ -102,12 +101,12 @@ def _experiment_dict(args) -> dict:
     if args.steps is not None:
         data["steps"] = args.steps
     if "plant" not in data:
-        raise SurrogateNMPCError("name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table")
+        raise ConfigError("name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table")
     return data
 
 
 def _default_out_dir(resolved) -> Path:
-    parts = [resolved[kind]["name"] for kind in ("plant", "surrogate", "embedding", "backend", "transcriber") if resolved[kind]]
+    parts = [resolved[kind]["name"] for kind in KINDS if resolved[kind]]
     return Path("runs") / "-".join(parts)
 
 
@@ -233,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     cp = sub.add_parser("check-plugin", help="run the checks every component of its kind must pass on an installed one")
     cp.add_argument("name", help="the component's name, as list-plugins shows it")
-    cp.add_argument("--kind", choices=COMBINATION_KINDS,
+    cp.add_argument("--kind", choices=list(KINDS),
                     help="needed only when the name is taken in several kinds")
     cp.add_argument("--plant", help="check a surrogate on this plant only, an embedding, backend or transcriber in a combination with it")
     cp.add_argument("--surrogate", help="check an embedding, backend or transcriber in a combination with this surrogate")

@@ -27,8 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .assembly import COMBINATION_KINDS, compatible_combinations
+from .assembly import compatible_combinations
 from .errors import ConfigError, SurrogateNMPCError
+from .interfaces import KINDS
 from .physics.ops import NUMPY_OPS
 
 #: the plant's closed loop predicts at most this far: a short build, yet every block of the NLP is built once,
@@ -229,7 +230,7 @@ def _failed_solves(records) -> str:
 
 def _combination_id(loop) -> str:
     resolved = loop.experiment.resolved
-    return "-".join(resolved[kind]["name"] for kind in COMBINATION_KINDS if resolved[kind])
+    return "-".join(resolved[kind]["name"] for kind in KINDS if resolved[kind])
 
 
 # ---- plants ------------------------------------------------------------------------------------
@@ -467,7 +468,7 @@ def _combination_checks(registry, entry, plant: str | None = None, surrogate: st
             options = _horizon(plant_component, AGREEMENT_HORIZON)
             ref_loop, expected = reference(choice["plant"], options)
             resolved = ref_loop.experiment.resolved
-            ref_names = {k: resolved[k] and resolved[k]["name"] for k in COMBINATION_KINDS}
+            ref_names = {k: resolved[k] and resolved[k]["name"] for k in KINDS}
             if ref_names == choice:
                 continue
             config = {**{k: n for k, n in choice.items() if n is not None}, "plant": {"name": choice["plant"], "options": options}}
@@ -499,7 +500,7 @@ def _available_choices(registry, kind: str, name: str, plant, surrogate, passed_
     """kind -> name of each compatible combination with the component (and `plant`, `surrogate` where given)
     whose parts are all available; the reasons of those passed over are appended to `passed_over`."""
     for combination in compatible_combinations(registry, plant):
-        choice = dict(zip(COMBINATION_KINDS, combination))
+        choice = dict(zip(KINDS, combination))
         if choice[kind] != name or (surrogate is not None and choice["surrogate"] != surrogate):
             continue
         missing = [f"{k} {n}: {a.reason}" for k, n in choice.items() if n is not None

@@ -5,11 +5,12 @@ from .backend import (
     SolveStatus,
 )
 from .component import Availability, Component, ComponentConfig, modules_available
-from .embedding import Embedding, RolloutModel
+from .embedding import Embedding, RolloutModel, StepFormulation
 from .plant import Plant, PlantConfig
 from .surrogate import Surrogate
 from .transcriber import Plan, TranscribedProblem, Transcriber
 
+#: the component kinds, in the order a combination names them; hooks, registry, assembly and CLI derive theirs from it
 KINDS = {
     "plant": Plant,
     "surrogate": Surrogate,
@@ -20,6 +21,6 @@ KINDS = {
 
 __all__ = [
     "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "Component", "ComponentConfig", "Embedding", "ExternalEquations", "KINDS", "NLPBackend",
-    "Plan", "Plant", "RolloutModel", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "Surrogate",
+    "Plan", "Plant", "RolloutModel", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "StepFormulation", "Surrogate",
     "TranscribedProblem", "Transcriber", "modules_available",
 ]

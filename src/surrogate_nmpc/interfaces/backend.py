@@ -8,7 +8,7 @@ then compiles the problem once per controller and solves it at every step with n
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -26,7 +26,6 @@ class SolveResult:
     iterations: int | None  # None where the solver reported no count
     solve_time_s: float
     message: str = ""
-    multipliers: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 class ExternalEquations(ABC):
@@ -105,8 +104,6 @@ class CompiledNLP(ABC):
 
 class NLPBackend(Component):
     """Base of every backend; subclass `AlgebraicNLPBackend` or `ShootingBackend`."""
-
-    KIND = "backend"
 
 
 class AlgebraicNLPBackend(NLPBackend):

@@ -51,7 +51,6 @@ class Plant(Component):
     derived from them once, here.
     """
 
-    KIND = "plant"
     Config: ClassVar[type[PlantConfig]] = PlantConfig
     PROVIDES = frozenset({"plant"})
 
@@ -156,6 +155,6 @@ class Plant(Component):
 
     def predict_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step of the discrete (backward Euler) model, solved numerically; used for initial guesses."""
-        from ..plants.simulation import solve_backward_euler_step
+        from ..numerics.steppers import solve_backward_euler_step  # scipy, only once a plant is stepped
 
         return solve_backward_euler_step(self, x, u)
