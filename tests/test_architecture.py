@@ -11,13 +11,13 @@ SOURCE = Path(__file__).resolve().parents[1] / "src" / PACKAGE
 
 #: lowest first; a module belongs to the longest prefix named here (`surrogates.cli` is command-line code)
 LAYERS = (
-    ("errors", "version", "physics", "numerics", "interrupts", "output_lock", "paths", "process", "results"),
+    ("errors", "status", "version", "physics", "numerics", "interrupts", "output_lock", "paths", "process", "results"),
     ("interfaces", "hookspecs"),
     ("plants", "surrogates"),
     ("backends",),
     ("embeddings", "transcribers"),
     ("config", "registry", "plugins", "assembly", "controller"),
-    ("", "cli", "surrogates.cli", "bench"),  # "": the package itself (its public API)
+    ("", "cli", "surrogates.cli", "bench", "testing"),  # "": the package itself (its public API)
 )
 RANK = {prefix: rank for rank, prefixes in enumerate(LAYERS) for prefix in prefixes}
 
