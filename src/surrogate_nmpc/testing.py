@@ -138,7 +138,7 @@ def component_checks(kind: str, name: str, registry=None, plant: str | None = No
             raise ConfigError(f"a {kind} is not checked on a {k}: {choosable}")
         registry.get(k, n)
     makers = {"plant": _plant_checks, "surrogate": _surrogate_checks}
-    checks = makers.get(kind, _combination_checks)(registry, entry, **on)
+    checks = (makers.get(kind) or functools.partial(_combination_checks, kind=kind))(registry, entry, **on)
     availability = entry.availability()
     if not availability:
         reason = f"{kind} {name!r} is not available here: {availability.reason}"
@@ -446,8 +446,7 @@ def _surrogate_checks(registry, entry, plant: str | None = None) -> list[Check]:
 
 
 # ---- embeddings, backends, transcribers -----------------------------------------------------------
-def _combination_checks(registry, entry, plant: str | None = None, surrogate: str | None = None) -> list[Check]:
-    kind = entry.cls.KIND
+def _combination_checks(registry, entry, plant: str | None = None, surrogate: str | None = None, *, kind: str) -> list[Check]:
     references = {}  # plant name -> its reference loop and records, run once
 
     def reference(plant_name: str, options: dict):
