@@ -204,37 +204,48 @@ def write_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
     written = []
     for plant in dict.fromkeys(r.case.plant for r in records):
         group = [r for r in records if r.case.plant == plant and r.steps]
-        if not group:
-            continue
-        info = _plant_info(group)
-        units = info.get("units", {})
-        t_unit = units.get("t", "time")
-        base = next((r for r in group if r.case.baseline), None)
-        direct = [r for r in group if r.case.approach != "shooting"]
-        shooting = [r for r in group if r.case.approach == "shooting"]
-        changes = _setpoint_changes(max(group, key=lambda r: len(r.steps)).steps)
+        if group:
+            figures = _PlantFigures(plt, plant, group, out_dir)
+            written += [*figures.solve_time(), *figures.tracking(), *figures.distance()]
+    return written
 
-        def mark_changes(ax):
-            for i, t in enumerate(changes):
-                ax.axvline(t, color="red", linestyle="--", linewidth=1, label="setpoint change" if i == 0 else None)
 
-        # Fig. 9: solve time per step
-        fig, ax = plt.subplots(figsize=(12, 5))
-        for i, rec in enumerate(direct):
+class _PlantFigures:
+    """The figures of one plant's runs, each drawn by a method of its own."""
+
+    def __init__(self, plt, plant: str, group: list[BenchRecords], out_dir: Path):
+        self.plt, self.plant, self.group, self.out_dir = plt, plant, group, out_dir
+        self.info = _plant_info(group)
+        self.units = self.info.get("units", {})
+        self.t_unit = self.units.get("t", "time")
+        self.base = next((r for r in group if r.case.baseline), None)
+        self.direct = [r for r in group if r.case.approach != "shooting"]
+        self.shooting = [r for r in group if r.case.approach == "shooting"]
+        self.changes = _setpoint_changes(max(group, key=lambda r: len(r.steps)).steps)
+
+    def _mark_changes(self, ax) -> None:
+        for i, t in enumerate(self.changes):
+            ax.axvline(t, color="red", linestyle="--", linewidth=1, label="setpoint change" if i == 0 else None)
+
+    def solve_time(self) -> list[Path]:
+        """Fig. 9: solve time per step."""
+        fig, ax = self.plt.subplots(figsize=(12, 5))
+        for i, rec in enumerate(self.direct):
             ax.semilogy([s["t"] for s in rec.steps], rec.solve_times, **_style(i, rec))
-        mark_changes(ax)
-        ax.set(xlabel=f"time [{t_unit}]", ylabel="NMPC solve wall-clock [s]", title=f"{plant}: solve time per step")
+        self._mark_changes(ax)
+        ax.set(xlabel=f"time [{self.t_unit}]", ylabel="NMPC solve wall-clock [s]", title=f"{self.plant}: solve time per step")
         _legend(ax)
         ax.grid(True, which="both", alpha=0.3)
-        written.append(_save(fig, out_dir / f"fig9_solve_time_{plant}.png"))
+        return [_save(fig, self.out_dir / f"fig9_solve_time_{self.plant}.png")]
 
-        # Fig. 10 and 12: tracking of the controlled outputs
-        outputs = info.get("outputs", [])
-        for name, runs in (("fig10_tracking", direct), ("fig12_shooting_tracking", shooting)):
+    def tracking(self) -> list[Path]:
+        """Fig. 10 and 12: tracking of the controlled outputs (direct transcription, single shooting)."""
+        outputs, written = self.info.get("outputs", []), []
+        for name, runs in (("fig10_tracking", self.direct), ("fig12_shooting_tracking", self.shooting)):
             if not runs or not outputs:
                 continue
-            runs = runs if base in runs or base is None else [base, *runs]
-            fig, axes = plt.subplots(len(outputs), 1, figsize=(12, 3.2 * len(outputs)), sharex=True, squeeze=False)
+            runs = runs if self.base in runs or self.base is None else [self.base, *runs]
+            fig, axes = self.plt.subplots(len(outputs), 1, figsize=(12, 3.2 * len(outputs)), sharex=True, squeeze=False)
             for j, output in enumerate(outputs):
                 ax = axes[j, 0]
                 ref = max(runs, key=lambda r: len(r.steps))
@@ -242,38 +253,40 @@ def write_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
                         color="black", linestyle=":", label="setpoint")
                 for i, rec in enumerate(runs):
                     ax.plot([s["t"] for s in rec.steps], [s["y"][j] for s in rec.steps], **_style(i, rec))
-                ax.set_ylabel(f"{output} [{units.get(output, '-')}]")
+                ax.set_ylabel(f"{output} [{self.units.get(output, '-')}]")
                 ax.grid(True, alpha=0.3)
-            axes[0, 0].set_title(f"{plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else ""))
-            axes[-1, 0].set_xlabel(f"time [{t_unit}]")
+            axes[0, 0].set_title(f"{self.plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else ""))
+            axes[-1, 0].set_xlabel(f"time [{self.t_unit}]")
             _legend(axes[0, 0])
-            written.append(_save(fig, out_dir / f"{name}_{plant}.png"))
+            written.append(_save(fig, self.out_dir / f"{name}_{self.plant}.png"))
+        return written
 
-        # Fig. 11: distance of state and input trajectories to the mechanistic run
-        if base is not None and info.get("state_bounds"):
-            x_lo, x_hi = (np.asarray(b) for b in info["state_bounds"])
-            u_lo, u_hi = (np.asarray(b) for b in info["input_bounds"])
-            x_factor = np.where(x_hi > x_lo, x_hi - x_lo, 1.0)
-            u_factor = np.where(u_hi > u_lo, u_hi - u_lo, 1.0)
-            others = [r for r in group if r is not base]
-            if others:
-                fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
-                base_x = np.array([s["x"] for s in base.steps])
-                base_u = np.array([s["u"] for s in base.steps])
-                for i, rec in enumerate(others):
-                    t = [s["t"] for s in rec.steps][: len(base.steps)]
-                    dx = trajectory_distance(base_x, np.array([s["x"] for s in rec.steps]), x_factor)
-                    du = trajectory_distance(base_u, np.array([s["u"] for s in rec.steps]), u_factor)
-                    axes[0].semilogy(t, np.maximum(dx, DISTANCE_FLOOR), **_style(i, rec))
-                    axes[1].semilogy(t, np.maximum(du, DISTANCE_FLOOR), **_style(i, rec))
-                axes[0].set(ylabel="state distance (eq. 35) [-]",
-                            title=f"{plant}: distance to {_label(base)} (values below {DISTANCE_FLOOR:g} drawn at it)")
-                axes[1].set(ylabel="input distance (eq. 36) [-]", xlabel=f"time [{t_unit}]")
-                for ax in axes:
-                    ax.grid(True, which="both", alpha=0.3)
-                _legend(axes[0])
-                written.append(_save(fig, out_dir / f"fig11_trajectory_distance_{plant}.png"))
-    return written
+    def distance(self) -> list[Path]:
+        """Fig. 11: distance of state and input trajectories to the mechanistic run."""
+        base, info = self.base, self.info
+        others = [r for r in self.group if r is not base]
+        if base is None or not info.get("state_bounds") or not others:
+            return []
+        x_lo, x_hi = (np.asarray(b) for b in info["state_bounds"])
+        u_lo, u_hi = (np.asarray(b) for b in info["input_bounds"])
+        x_factor = np.where(x_hi > x_lo, x_hi - x_lo, 1.0)
+        u_factor = np.where(u_hi > u_lo, u_hi - u_lo, 1.0)
+        fig, axes = self.plt.subplots(2, 1, figsize=(12, 7), sharex=True)
+        base_x = np.array([s["x"] for s in base.steps])
+        base_u = np.array([s["u"] for s in base.steps])
+        for i, rec in enumerate(others):
+            t = [s["t"] for s in rec.steps][: len(base.steps)]
+            dx = trajectory_distance(base_x, np.array([s["x"] for s in rec.steps]), x_factor)
+            du = trajectory_distance(base_u, np.array([s["u"] for s in rec.steps]), u_factor)
+            axes[0].semilogy(t, np.maximum(dx, DISTANCE_FLOOR), **_style(i, rec))
+            axes[1].semilogy(t, np.maximum(du, DISTANCE_FLOOR), **_style(i, rec))
+        axes[0].set(ylabel="state distance (eq. 35) [-]",
+                    title=f"{self.plant}: distance to {_label(base)} (values below {DISTANCE_FLOOR:g} drawn at it)")
+        axes[1].set(ylabel="input distance (eq. 36) [-]", xlabel=f"time [{self.t_unit}]")
+        for ax in axes:
+            ax.grid(True, which="both", alpha=0.3)
+        _legend(axes[0])
+        return [_save(fig, self.out_dir / f"fig11_trajectory_distance_{self.plant}.png")]
 
 
 def _save(fig, path: Path) -> Path:

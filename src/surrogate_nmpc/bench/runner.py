@@ -203,73 +203,93 @@ def run_bench(
             raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
         _merge_cases(out_dir, cases)
         outcomes: dict[str, dict] = {}
-        pending: list[tuple[BenchCase, int, float | None]] = []
-        for case, n_steps, why_not in planned:
-            case_dir = out_dir / case.id
-            limit = time_limit_s or case.time_limit_s
-            prior = read_json(case_dir / OUTCOME_FILE) if resume else None
-            if finished_before(prior, limit, memory_limit_mb):
-                outcomes[case.id] = prior
-                continue
-            case_dir.mkdir(exist_ok=True)
-            if n_steps is None:
-                outcomes[case.id] = {"id": case.id, "state": CaseState.UNAVAILABLE, "message": why_not, "steps": count_steps(case_dir)}
-                write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
-                continue
-            pending.append((case, n_steps, limit))
-
-        bar = None
+        pending = _still_to_run(planned, out_dir, outcomes, resume, time_limit_s, memory_limit_mb)
         if progress:
             print(f"bench: {len(cases)} combinations into {out_dir}/{f' (resuming: {len(pending)} to run)' if resume else ''}",
                   file=sys.stderr)
+        bar = None
         if progress and pending:
             from tqdm import tqdm
 
             bar = tqdm(total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True)
-        running: list[_Running] = []
-
-        def record(run: _Running, interrupted: bool = False) -> dict:
-            outcome = run.outcome(interrupted)
-            write_json(run.case_dir / OUTCOME_FILE, outcome)
-            outcomes[run.case.id] = outcome
-            running.remove(run)
-            return outcome
-
-        def announce(run: _Running, outcome: dict) -> None:
-            if bar is not None:
-                bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
-                          f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
-                bar.update(1)
-
         try:
-            while pending or running:
-                while pending and len(running) < jobs:
-                    case, n_steps, limit = pending.pop(0)
-                    running.append(_Running(case, out_dir / case.id, n_steps, limit, memory_limit_mb))
-                time.sleep(POLL_S)
-                for run in list(running):
-                    if run.process.poll() is not None:
-                        announce(run, record(run))
-                    elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
-                        run.killed_for_time = True
-                        run.stop(grace_s=STOP_GRACE_S)
-                        announce(run, record(run))
-                    elif memory_limit_mb and (resident := resident_mb(run.process.pid) or 0) > memory_limit_mb:
-                        run.killed_at_mb = resident
-                        run.stop(grace_s=0.0)
-                        announce(run, record(run))
-                if bar is not None:
-                    status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in running)
-                    if status != bar.postfix:
-                        bar.set_postfix_str(status)
-        except BaseException:  # an interrupt (SIGINT, SIGTERM, SIGHUP) or a failure of the bench itself
-            stopped = list(running)
-            for run in stopped:  # every worker stopped and recorded before anything else can go wrong
-                run.stop(grace_s=STOP_GRACE_S)
-            for run, outcome in [(run, record(run, interrupted=True)) for run in stopped]:
-                announce(run, outcome)
-            raise
+            _Workers(out_dir, outcomes, memory_limit_mb, bar).run(pending, jobs, kill_grace_s)
         finally:
             if bar is not None:
                 bar.close()
     return outcomes
+
+
+def _still_to_run(planned, out_dir: Path, outcomes: dict, resume: bool, time_limit_s, memory_limit_mb) -> list[tuple]:
+    """The (case, steps, time limit) left to run; the outcomes of the others (finished before, or
+    unavailable here) go into `outcomes`, and an unavailable one's into its folder too."""
+    pending = []
+    for case, n_steps, why_not in planned:
+        case_dir = out_dir / case.id
+        limit = time_limit_s or case.time_limit_s
+        prior = read_json(case_dir / OUTCOME_FILE) if resume else None
+        if finished_before(prior, limit, memory_limit_mb):
+            outcomes[case.id] = prior
+            continue
+        case_dir.mkdir(exist_ok=True)
+        if n_steps is None:
+            outcomes[case.id] = {"id": case.id, "state": CaseState.UNAVAILABLE, "message": why_not, "steps": count_steps(case_dir)}
+            write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
+            continue
+        pending.append((case, n_steps, limit))
+    return pending
+
+
+class _Workers:
+    """The worker processes of a bench: started up to `jobs` at a time, polled, stopped at their limits,
+    and each one's outcome recorded (in `outcomes` and its `bench.json`) as it ends."""
+
+    def __init__(self, out_dir: Path, outcomes: dict, memory_limit_mb: float | None, bar):
+        self.out_dir, self.outcomes, self.memory_limit_mb, self.bar = out_dir, outcomes, memory_limit_mb, bar
+        self.running: list[_Running] = []
+
+    def run(self, pending: list[tuple], jobs: int, kill_grace_s: float) -> None:
+        try:
+            while pending or self.running:
+                while pending and len(self.running) < jobs:
+                    case, n_steps, limit = pending.pop(0)
+                    self.running.append(_Running(case, self.out_dir / case.id, n_steps, limit, self.memory_limit_mb))
+                time.sleep(POLL_S)
+                self._poll(kill_grace_s)
+        except BaseException:  # an interrupt (SIGINT, SIGTERM, SIGHUP) or a failure of the bench itself
+            stopped = list(self.running)
+            for run in stopped:  # every worker stopped and recorded before anything else can go wrong
+                run.stop(grace_s=STOP_GRACE_S)
+            for run, outcome in [(run, self._record(run, interrupted=True)) for run in stopped]:
+                self._announce(run, outcome)
+            raise
+
+    def _poll(self, kill_grace_s: float) -> None:
+        for run in list(self.running):
+            if run.process.poll() is not None:
+                self._announce(run, self._record(run))
+            elif run.time_limit_s and time.monotonic() - run.started > run.time_limit_s + kill_grace_s:
+                run.killed_for_time = True
+                run.stop(grace_s=STOP_GRACE_S)
+                self._announce(run, self._record(run))
+            elif self.memory_limit_mb and (resident := resident_mb(run.process.pid) or 0) > self.memory_limit_mb:
+                run.killed_at_mb = resident
+                run.stop(grace_s=0.0)
+                self._announce(run, self._record(run))
+        if self.bar is not None:
+            status = ", ".join(f"{r.case.id} {count_steps(r.case_dir)}/{r.n_steps}" for r in self.running)
+            if status != self.bar.postfix:
+                self.bar.set_postfix_str(status)
+
+    def _record(self, run: _Running, interrupted: bool = False) -> dict:
+        outcome = run.outcome(interrupted)
+        write_json(run.case_dir / OUTCOME_FILE, outcome)
+        self.outcomes[run.case.id] = outcome
+        self.running.remove(run)
+        return outcome
+
+    def _announce(self, run: _Running, outcome: dict) -> None:
+        if self.bar is not None:
+            self.bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
+                           f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
+            self.bar.update(1)

@@ -236,7 +236,7 @@ class ECEFullSpace(OMLTEmbedding):
 class ECEReducedSpaceConfig(ECEConfig):
     max_hessian_terms: float = Field(
         1e8, gt=0, description="refuse to build when the estimated symbolic Hessian of the nested rows is larger "
-        "(Benchmark 2's PICNN at P = 40: 2.1e7 terms, 6.3 GB and 133 s to build)"
+        "(docs/benchmarks.md gives the sizes and costs measured on Benchmarks 2 and 3)"
     )
 
 
@@ -254,8 +254,7 @@ class ECEReducedSpace(OMLTEmbedding):
         Every output of a step is one nested expression over all its inputs, so the exact Hessian the
         backend derives symbolically costs about one sweep of the step's expression graph (one term per
         nonzero weight) per input direction: steps x weights x inputs terms. Memory and build time grow
-        with it (about 300 bytes a term on Benchmarks 1 and 2); the Benchmark 3 PICNN at P = 30 would
-        need 5.4e9 terms, over a terabyte."""
+        with it (docs/benchmarks.md, "ECE-RS build size", has the measured bytes per term)."""
         weights = sum(int(np.count_nonzero(layer.weight)) for layer in description.layers)
         inputs = description.layers[0].weight.shape[1]
         terms = steps * weights * inputs
