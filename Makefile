@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.install-stamp
 
-.PHONY: install run test test-fast bench clean
+.PHONY: install run test test-fast lint format bench clean
 
 $(STAMP): pyproject.toml constraints.txt plugins/cstr-cascade/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,9 +18,18 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/surrogate-nmpc run b1 --out runs/b1 --overwrite
 
-## The whole test suite.
-test: $(STAMP)
+## The whole test suite, after the style checks (ruff lint and format, settings in pyproject.toml).
+test: lint
 	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+## Rewrite the code in the project's style (what `make lint` checks).
+format: $(STAMP)
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
 
 ## Without the slow closed-loop runs.
 test-fast: $(STAMP)

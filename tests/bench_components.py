@@ -18,7 +18,9 @@ from surrogate_nmpc import ComponentConfig, ShootingBackend, SolveResult, SolveS
 
 class GatedConfig(ComponentConfig):
     sleep_s: float = Field(0.0, description="every solve takes at least this long")
-    free_solves: int | None = Field(None, description="solves of this process after this many wait until `release` exists")
+    free_solves: int | None = Field(
+        None, description="solves of this process after this many wait until `release` exists"
+    )
     release: str = ""
     hold_mb: int = Field(0, description="memory held (resident) from construction on")
 
@@ -40,9 +42,13 @@ class GatedBackend(ShootingBackend):
                 time.sleep(0.05)
         time.sleep(c.sleep_s)
         self.solves += 1
-        return SolveResult(status=SolveStatus.OPTIMAL, values={"v": np.asarray(initial, dtype=float)},
-                           objective=float(problem.objective(initial)), iterations=0,
-                           solve_time_s=time.perf_counter() - start)
+        return SolveResult(
+            status=SolveStatus.OPTIMAL,
+            values={"v": np.asarray(initial, dtype=float)},
+            objective=float(problem.objective(initial)),
+            iterations=0,
+            solve_time_s=time.perf_counter() - start,
+        )
 
 
 @hookimpl

@@ -11,7 +11,18 @@ SOURCE = Path(__file__).resolve().parents[1] / "src" / PACKAGE
 
 #: lowest first; a module belongs to the longest prefix named here (`surrogates.cli` is command-line code)
 LAYERS = (
-    ("errors", "status", "version", "physics", "numerics", "interrupts", "output_lock", "paths", "process", "results"),
+    (
+        "errors",
+        "status",
+        "version",
+        "physics",
+        "numerics",
+        "interrupts",
+        "output_lock",
+        "paths",
+        "process",
+        "results",
+    ),
     ("interfaces", "hookspecs"),
     ("plants", "surrogates"),
     ("backends",),
@@ -60,7 +71,12 @@ def _top_level(body):
     for node in body:
         yield node
         if isinstance(node, (ast.If, ast.Try)):
-            for block in (node.body, node.orelse, getattr(node, "finalbody", []), *(h.body for h in getattr(node, "handlers", []))):
+            for block in (
+                node.body,
+                node.orelse,
+                getattr(node, "finalbody", []),
+                *(h.body for h in getattr(node, "handlers", [])),
+            ):
                 yield from _top_level(block)
 
 
@@ -69,7 +85,12 @@ def imports(module_level: bool) -> dict[str, set[str]]:
     for module, path in MODULES.items():
         tree = ast.parse(path.read_text(encoding="utf-8"))
         nodes = _top_level(tree.body) if module_level else ast.walk(tree)
-        graph[module] = {t for node in nodes if isinstance(node, (ast.Import, ast.ImportFrom)) for t in _imported(module, node)}
+        graph[module] = {
+            t
+            for node in nodes
+            if isinstance(node, (ast.Import, ast.ImportFrom))
+            for t in _imported(module, node)
+        }
     return graph
 
 
@@ -80,8 +101,12 @@ def test_every_module_has_a_layer():
 
 
 def test_no_module_imports_a_higher_layer():
-    upward = [f"{m} ({rank(m)}) imports {t} ({rank(t)})" for m, targets in imports(module_level=False).items()
-              for t in sorted(targets) if rank(t) > rank(m)]
+    upward = [
+        f"{m} ({rank(m)}) imports {t} ({rank(t)})"
+        for m, targets in imports(module_level=False).items()
+        for t in sorted(targets)
+        if rank(t) > rank(m)
+    ]
     assert upward == []
 
 
@@ -89,8 +114,13 @@ def test_no_module_imports_a_higher_layer():
 def test_the_interfaces_physics_and_numerics_import_no_implementation(low):
     implementations = ("plants", "surrogates", "embeddings", "backends", "transcribers", "bench", "cli")
     graph = imports(module_level=False)
-    found = [f"{m} imports {t}" for m, targets in graph.items() if m.split(".")[1:2] == [low]
-             for t in sorted(targets) if set(t.split(".")[1:2]) & set(implementations)]
+    found = [
+        f"{m} imports {t}"
+        for m, targets in graph.items()
+        if m.split(".")[1:2] == [low]
+        for t in sorted(targets)
+        if set(t.split(".")[1:2]) & set(implementations)
+    ]
     assert found == []
 
 
@@ -104,7 +134,7 @@ def test_imports_have_no_circle(module_level):
         state[module] = "open"
         for target in sorted(graph.get(module, ())):
             if state.get(target) == "open":
-                circles.append(" -> ".join([*path[path.index(target):], target]))
+                circles.append(" -> ".join([*path[path.index(target) :], target]))
             elif target not in state:
                 visit(target, [*path, target])
         state[module] = "done"

@@ -5,13 +5,18 @@ import dataclasses
 
 import numpy as np
 import pytest
-
 from conftest import needs, read_jsonl, steps_array
+
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import ConfigError, PlantSimulationError
 from surrogate_nmpc.physics.ops import NUMPY_OPS
 from surrogate_nmpc.physics.steam_reformer import (
-    FORMATION_ENTHALPY, GAS_CONSTANT, HEAT_CAPACITY, REFERENCE_TEMPERATURE, STOICHIOMETRY, vant_hoff_coefficients,
+    FORMATION_ENTHALPY,
+    GAS_CONSTANT,
+    HEAT_CAPACITY,
+    REFERENCE_TEMPERATURE,
+    STOICHIOMETRY,
+    vant_hoff_coefficients,
 )
 from surrogate_nmpc.plants.steam_reformer import B3Config, SteamReformerPlant
 
@@ -117,18 +122,24 @@ def test_step_sensitivities_match_finite_differences(plant):
         np.testing.assert_allclose(b[:, j], fd, rtol=1e-5, atol=1e-7 * np.abs(b[:, j]).max())
     dx = np.zeros(plant.n_states)
     dx[[7, 120, 249]] = 1e-6
-    fd = (plant.simulate(x + dx.reshape(x.shape), u) - plant.simulate(x - dx.reshape(x.shape), u)).ravel() / 2e-6
+    fd = (
+        plant.simulate(x + dx.reshape(x.shape), u) - plant.simulate(x - dx.reshape(x.shape), u)
+    ).ravel() / 2e-6
     np.testing.assert_allclose(a @ (dx / 1e-6), fd, rtol=1e-5, atol=1e-9)
 
 
 @pytest.mark.parametrize("u", [[-1.0, 9.33, 848.0], [3.11, 9.33, 0.0]])
 def test_an_impossible_input_gives_a_plant_simulation_error(plant, u):
-    with pytest.raises(PlantSimulationError, match=r"plant b3: the backward-Euler step did not converge under input"):
+    with pytest.raises(
+        PlantSimulationError, match=r"plant b3: the backward-Euler step did not converge under input"
+    ):
         plant.simulate(plant.initial_state(), np.array(u))
 
 
 def test_a_negative_feed_has_no_steady_state(plant):
-    with pytest.raises(PlantSimulationError, match=r"plant b3: no steady state found at node 1 for input \[-1.0"):
+    with pytest.raises(
+        PlantSimulationError, match=r"plant b3: no steady state found at node 1 for input \[-1.0"
+    ):
         plant.steady_state(np.array([-1.0, 9.33, 848.0]))
 
 

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from conftest import read_jsonl
+
 from surrogate_nmpc import build
 from surrogate_nmpc.testing import closed_loop_differences
 
@@ -20,8 +20,14 @@ REFERENCE = ("casadi-ipopt", "direct")
 
 
 def test_every_registered_algebraic_backend_and_transcriber_is_in_the_matrix(registry):
-    algebraic = {n for n in registry.names("backend") if "algebraic-nlp" in registry.get("backend", n).cls.PROVIDES}
-    transcribers = {n for n in registry.names("transcriber") if "algebraic-nlp" in registry.get("transcriber", n).cls.REQUIRES}
+    algebraic = {
+        n for n in registry.names("backend") if "algebraic-nlp" in registry.get("backend", n).cls.PROVIDES
+    }
+    transcribers = {
+        n
+        for n in registry.names("transcriber")
+        if "algebraic-nlp" in registry.get("transcriber", n).cls.REQUIRES
+    }
     assert algebraic == {b for b, _ in MATRIX}
     assert transcribers == {t for _, t in MATRIX}
 
@@ -49,7 +55,9 @@ def references(tmp_path_factory, registry):
 
     def get(plant, steps):
         if (plant, steps) not in cache:
-            cache[plant, steps] = _run(registry, plant, *REFERENCE, steps, tmp_path_factory.mktemp(f"ref-{plant}"))
+            cache[plant, steps] = _run(
+                registry, plant, *REFERENCE, steps, tmp_path_factory.mktemp(f"ref-{plant}")
+            )
         return cache[plant, steps]
 
     return get
@@ -83,7 +91,9 @@ def test_backends_record_solver_version_and_options(registry, tmp_path):
     for backend in ("casadi-ipopt", "pyomo-cyipopt", "pyomo-nl"):
         if not registry.get("backend", backend).availability():
             continue
-        loop = build({"plant": "b1", "backend": {"name": backend, "options": {"tol": 1e-7}}, "steps": 1}, registry)
+        loop = build(
+            {"plant": "b1", "backend": {"name": backend, "options": {"tol": 1e-7}}, "steps": 1}, registry
+        )
         summary = loop.run(tmp_path / backend)
         info = summary["solver"]
         assert info["ipopt_options"]["tol"] == 1e-7 and info["ipopt_options"]["max_iter"] == 3000
@@ -95,7 +105,14 @@ def test_mumps_ordering_reaches_ipopt_and_gives_the_same_solution(registry, back
     """A named MUMPS ordering becomes Ipopt's mumps_pivot_order; it changes the factorization, not the optimum."""
     plans = {}
     for ordering in ("auto", "qamd"):
-        loop = build({"plant": "b1", "backend": {"name": backend, "options": {"mumps_ordering": ordering}}, "steps": 1}, registry)
+        loop = build(
+            {
+                "plant": "b1",
+                "backend": {"name": backend, "options": {"mumps_ordering": ordering}},
+                "steps": 1,
+            },
+            registry,
+        )
         options = loop.problem.solver_info()["ipopt_options"]
         assert options.get("mumps_pivot_order") == (None if ordering == "auto" else 6)
         x0, u0 = loop.plant.initial_state(), loop.plant.initial_input()
@@ -104,4 +121,6 @@ def test_mumps_ordering_reaches_ipopt_and_gives_the_same_solution(registry, back
         plans[ordering] = plan.u
     np.testing.assert_allclose(plans["qamd"], plans["auto"], rtol=1e-6, atol=1e-8)
     with pytest.raises(Exception, match="mumps_ordering"):
-        build({"plant": "b1", "backend": {"name": backend, "options": {"mumps_ordering": "fastest"}}}, registry)
+        build(
+            {"plant": "b1", "backend": {"name": backend, "options": {"mumps_ordering": "fastest"}}}, registry
+        )

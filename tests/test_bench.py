@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import needs, read_jsonl
+
 from surrogate_nmpc import build
 from surrogate_nmpc.bench.matrix import BUILTIN_MATRICES, expand, load_matrix, matrix_from_dict, select
 from surrogate_nmpc.bench.report import load_records, trajectory_distance, write_report
@@ -45,7 +45,9 @@ PATIENCE_S = 240
 
 
 def bench_cli(*argv, **kwargs):
-    return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv], capture_output=True, text=True, **kwargs)
+    return subprocess.run(
+        [sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv], capture_output=True, text=True, **kwargs
+    )
 
 
 def wait_for(condition, what: str, process=None, patience_s: float = PATIENCE_S) -> None:
@@ -87,7 +89,9 @@ class Gated:
         shutil.copy(Path(__file__).with_name("bench_components.py"), folder)
         (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: bench-components\nVersion: 0.0\n")
         (dist / "entry_points.txt").write_text("[surrogate_nmpc]\nbench_components = bench_components\n")
-        monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")])))
+        monkeypatch.setenv(
+            "PYTHONPATH", os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")]))
+        )
         monkeypatch.delenv(DISABLE_AUTOLOAD_ENV, raising=False)
         monkeypatch.syspath_prepend(str(folder))
         self.tmp_path, self.release = tmp_path, tmp_path / "release"
@@ -95,18 +99,29 @@ class Gated:
         self.started: list[subprocess.Popen] = []
 
     def case(self, id: str, **options) -> dict:
-        return {"id": id, "plant": "b1", "transcriber": "shooting", "backend": {"name": "test-gated", "options": options}}
+        return {
+            "id": id,
+            "plant": "b1",
+            "transcriber": "shooting",
+            "backend": {"name": "test-gated", "options": options},
+        }
 
     def toml_case(self, id: str, **options) -> str:
         inline = ", ".join(f"{key} = {json.dumps(value)}" for key, value in options.items())
-        return (f'[[case]]\nid = "{id}"\nplant = "b1"\ntranscriber = "shooting"\n'
-                f'backend = {{ name = "test-gated", options = {{ {inline} }} }}\n')
+        return (
+            f'[[case]]\nid = "{id}"\nplant = "b1"\ntranscriber = "shooting"\n'
+            f'backend = {{ name = "test-gated", options = {{ {inline} }} }}\n'
+        )
 
     def start(self, *argv) -> subprocess.Popen:
         """A bench in its own session, as from a terminal of its own."""
         with (self.tmp_path / f"bench-{len(self.started)}.log").open("w") as log:
-            process = subprocess.Popen([sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv],
-                                       stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            process = subprocess.Popen(
+                [sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
         self.started.append(process)
         return process
 
@@ -137,18 +152,41 @@ def test_builtin_matrices_expand_to_runnable_cases(registry):
     # issue 8: Benchmark 3's bench finishes in under two hours, every combination under its own limit
     assert all(c.time_limit_s for c in b3) and sum(c.time_limit_s for c in b3) < 2 * 3600
     assert sorted((c.approach, c.model) for c in b3 if c.paper) == [
-        ("ECE-FS", "PICNN"), ("EFE", "PICNN"), ("direct transcription", "mechanistic")]
+        ("ECE-FS", "PICNN"),
+        ("EFE", "PICNN"),
+        ("direct transcription", "mechanistic"),
+    ]
     b1 = {c.id: c for c in expand(load_matrix("b1"), registry)}
     # every Table 3 row of Benchmark 1 has a case carrying the paper's figures
-    assert sorted((c.approach, c.model) for c in b1.values() if c.paper) == sorted([
-        ("direct transcription", "mechanistic"), ("ECE-FS", "PINN"), ("ECE-RS", "PINN"), ("EFE", "PINN"),
-        ("ECE-FS", "PICNN"), ("EFE", "PICNN"), ("shooting", "mechanistic"), ("shooting", "PINN"), ("shooting", "PICNN"),
-    ])
+    assert sorted((c.approach, c.model) for c in b1.values() if c.paper) == sorted(
+        [
+            ("direct transcription", "mechanistic"),
+            ("ECE-FS", "PINN"),
+            ("ECE-RS", "PINN"),
+            ("EFE", "PINN"),
+            ("ECE-FS", "PICNN"),
+            ("EFE", "PICNN"),
+            ("shooting", "mechanistic"),
+            ("shooting", "PINN"),
+            ("shooting", "PICNN"),
+        ]
+    )
 
 
 def test_grid_keeps_only_compatible_combinations_and_select_filters(registry):
-    matrix = matrix_from_dict({"name": "g", "grid": [{"plants": ["b1"], "embeddings": ["mechanistic", "ece-fs"],
-                                                      "backends": ["casadi-ipopt", "pyomo-cyipopt"]}]}, "test")
+    matrix = matrix_from_dict(
+        {
+            "name": "g",
+            "grid": [
+                {
+                    "plants": ["b1"],
+                    "embeddings": ["mechanistic", "ece-fs"],
+                    "backends": ["casadi-ipopt", "pyomo-cyipopt"],
+                }
+            ],
+        },
+        "test",
+    )
     ids = [c.id for c in expand(matrix, registry)]
     # ece-fs needs a surrogate, so the grid without surrogates gives the two mechanistic cases only
     assert ids == ["b1-mechanistic-casadi-ipopt-direct", "b1-mechanistic-pyomo-cyipopt-direct"]
@@ -177,7 +215,9 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     (out / ".lock").write_text("12345\n")  # left by an earlier bench that was refused: not results
     proc = bench_cli(str(matrix), "--out", str(out))
     assert proc.returncode == 0, proc.stderr
-    assert "b1-dae: completed" in proc.stderr, proc.stderr[-2000:]  # progress names each combination as it ends
+    assert "b1-dae: completed" in proc.stderr, proc.stderr[
+        -2000:
+    ]  # progress names each combination as it ends
     case_ids = ["b1-mechanistic-casadi-ipopt-direct", "b1-mechanistic-pyomo-cyipopt-direct", "b1-dae"]
     for case in case_ids:
         for name in ("steps.jsonl", "summary.json", "bench.json", "case.json"):
@@ -198,8 +238,11 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     before = {name: (out / name).read_text() for name in ("table3.md", "table3.csv")}
     for name in before:
         (out / name).unlink()
-    rep = subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", "report", str(out), "--no-figures"],
-                         capture_output=True, text=True)
+    rep = subprocess.run(
+        [sys.executable, "-m", "surrogate_nmpc.cli", "report", str(out), "--no-figures"],
+        capture_output=True,
+        text=True,
+    )
     assert rep.returncode == 0, rep.stderr
     assert {name: (out / name).read_text() for name in before} == before
     # without --resume the folder is not overwritten
@@ -211,26 +254,46 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
 def test_failing_and_time_limited_combinations_are_recorded_and_the_others_complete(tmp_path, gated):
     """The hung case's first solve waits for a file that never appears, and the slow case's steps
     take 0.2 s each without end, so both meet their limits however fast or loaded the machine is."""
-    matrix = matrix_from_dict({"name": "mixed", "case": [
-        {"id": "broken", "plant": "b1", "surrogate": {"name": "pinn", "options": {"model": str(tmp_path / "none.json")}},
-         "embedding": "efe", "backend": "casadi-ipopt"},
-        {**gated.case("hung", free_solves=0, release=str(tmp_path / "never")), "time_limit_s": 1},
-        {"id": "fine", "plant": "b1", "backend": "casadi-ipopt"},
-        {**gated.case("slow", sleep_s=0.2), "time_limit_s": 2},
-    ]}, "test")
-    cases = {c.id: c.model_copy(update={"experiment": {**c.experiment, "steps": 4 if c.id == "fine" else 100_000}})
-             for c in expand(matrix, gated.registry)}
+    matrix = matrix_from_dict(
+        {
+            "name": "mixed",
+            "case": [
+                {
+                    "id": "broken",
+                    "plant": "b1",
+                    "surrogate": {"name": "pinn", "options": {"model": str(tmp_path / "none.json")}},
+                    "embedding": "efe",
+                    "backend": "casadi-ipopt",
+                },
+                {**gated.case("hung", free_solves=0, release=str(tmp_path / "never")), "time_limit_s": 1},
+                {"id": "fine", "plant": "b1", "backend": "casadi-ipopt"},
+                {**gated.case("slow", sleep_s=0.2), "time_limit_s": 2},
+            ],
+        },
+        "test",
+    )
+    cases = {
+        c.id: c.model_copy(update={"experiment": {**c.experiment, "steps": 4 if c.id == "fine" else 100_000}})
+        for c in expand(matrix, gated.registry)
+    }
     out = tmp_path / "out"
     # the runner kills "hung" 1 s past its limit; "slow" must stop itself, so its bench gives it all the time it needs
-    outcomes = run_bench([cases[i] for i in ("broken", "hung", "fine")], out, gated.registry, kill_grace_s=1, progress=False)
-    outcomes |= run_bench([cases["slow"]], out, gated.registry, resume=True, kill_grace_s=3600, progress=False)
+    outcomes = run_bench(
+        [cases[i] for i in ("broken", "hung", "fine")], out, gated.registry, kill_grace_s=1, progress=False
+    )
+    outcomes |= run_bench(
+        [cases["slow"]], out, gated.registry, resume=True, kill_grace_s=3600, progress=False
+    )
     assert outcomes["broken"]["state"] == "failed" and "none.json" in outcomes["broken"]["message"]
     # killed by the runner once the limit and the grace have passed
     assert outcomes["hung"]["state"] == "time limit" and "overran" in outcomes["hung"]["message"]
     assert outcomes["hung"]["steps"] == 0
     # stopped by the worker between steps, with the steps it completed kept
     assert outcomes["slow"]["state"] == "time limit" and "between steps" in outcomes["slow"]["message"]
-    assert steps_of(out / "slow") == list(range(outcomes["slow"]["steps"])) and outcomes["slow"]["steps"] < 100_000
+    assert (
+        steps_of(out / "slow") == list(range(outcomes["slow"]["steps"]))
+        and outcomes["slow"]["steps"] < 100_000
+    )
     assert outcomes["fine"]["state"] == "completed" and outcomes["fine"]["steps"] == 4
     rows = {r.case.id: r.row() for r in load_records(out)}
     assert rows["slow"]["steps"] == outcomes["slow"]["steps"] and rows["fine"]["state"] == "completed"
@@ -238,17 +301,30 @@ def test_failing_and_time_limited_combinations_are_recorded_and_the_others_compl
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="resident memory is read from /proc")
-def test_a_combination_past_the_memory_limit_is_stopped_and_resume_runs_it_on_under_a_larger_limit(tmp_path, gated):
+def test_a_combination_past_the_memory_limit_is_stopped_and_resume_runs_it_on_under_a_larger_limit(
+    tmp_path, gated
+):
     """The case holds 400 MB and its first solve waits, so the 300 MB limit stops it for certain."""
-    matrix = matrix_from_dict({"name": "memory", "case": [
-        gated.case("big", hold_mb=400, free_solves=0, release=str(gated.release))]}, "test")
-    cases = [c.model_copy(update={"experiment": {**c.experiment, "steps": 5}}) for c in expand(matrix, gated.registry)]
+    matrix = matrix_from_dict(
+        {
+            "name": "memory",
+            "case": [gated.case("big", hold_mb=400, free_solves=0, release=str(gated.release))],
+        },
+        "test",
+    )
+    cases = [
+        c.model_copy(update={"experiment": {**c.experiment, "steps": 5}})
+        for c in expand(matrix, gated.registry)
+    ]
     out = tmp_path / "out"
     outcome = run_bench(cases, out, gated.registry, memory_limit_mb=300, progress=False)["big"]
     assert outcome["state"] == "memory limit" and "limit 300 MB" in outcome["message"]
     assert json.loads((out / "big" / "bench.json").read_text())["state"] == "memory limit"
     # resumed under the same limit it is left alone; under a larger one it runs on to its last step
-    assert run_bench(cases, out, gated.registry, resume=True, memory_limit_mb=300, progress=False)["big"] == outcome
+    assert (
+        run_bench(cases, out, gated.registry, resume=True, memory_limit_mb=300, progress=False)["big"]
+        == outcome
+    )
     gated.release.touch()
     again = run_bench(cases, out, gated.registry, resume=True, memory_limit_mb=3000, progress=False)["big"]
     assert again["state"] == "completed" and steps_of(out / "big") == list(range(5))
@@ -260,7 +336,11 @@ def test_resume_reruns_nothing_finished_and_completes_the_interrupted_combinatio
     stops the bench with its records written. The second case's third solve waits until the test
     lets it go on, so the interrupt finds it at exactly two steps."""
     matrix = tmp_path / "m.toml"
-    matrix.write_text('name = "m"\n' + gated.toml_case("first") + gated.toml_case("second", free_solves=2, release=str(gated.release)))
+    matrix.write_text(
+        'name = "m"\n'
+        + gated.toml_case("first")
+        + gated.toml_case("second", free_solves=2, release=str(gated.release))
+    )
     out = tmp_path / "out"
     proc = gated.start(str(matrix), "--out", str(out), "--steps", "12", "--no-figures")
     wait_for(lambda: len(steps_of(out / "second")) >= 2, "the second case made two steps", proc)
@@ -311,7 +391,9 @@ def test_a_second_bench_on_the_same_folder_is_refused_naming_the_first(tmp_path,
     out = tmp_path / "out"
     first = gated.start(str(matrix), "--out", str(out), "--steps", "3", "--no-figures")
     wait_for(lambda: len(steps_of(out / "only")) >= 1, "the first bench's case made a step", first)
-    second = bench_cli(str(matrix), "--out", str(out), "--steps", "3", "--resume", "--no-figures", timeout=PATIENCE_S)
+    second = bench_cli(
+        str(matrix), "--out", str(out), "--steps", "3", "--resume", "--no-figures", timeout=PATIENCE_S
+    )
     assert second.returncode == 2 and f"pid {first.pid}" in second.stderr
     assert len(second.stderr.splitlines()) == 1, second.stderr
     gated.release.touch()
@@ -329,14 +411,31 @@ OK_CASE = '[[case]]\nid = "ok"\nplant = "b1"\n'
 INPUT_ERRORS = {
     "steps 0": (OK_CASE, ["--steps", "0"], "--steps must be at least 1 (got 0)"),
     "negative steps": (OK_CASE, ["--steps", "-3"], "--steps must be at least 1 (got -3)"),
-    "unknown plant": (OK_CASE + '[[case]]\nid = "x"\nplant = "b9"\n', [], "bench case 'x': unknown plant 'b9'"),
-    "unknown option": (OK_CASE + '[[case]]\nid = "x"\nplant = { name = "b1", options = { horizon = 3 } }\n', [],
-                       "bench case 'x': plant.options.horizon: unknown option"),
-    "no compatible combination": (OK_CASE + '[[grid]]\nplants = ["b1"]\nembeddings = ["ece-fs"]\nbackends = ["casadi-ipopt"]\n',
-                                  [], "grid.0: none of its combinations is compatible"),
-    "unknown component in a grid": (OK_CASE + '[[grid]]\nplants = ["b1"]\nbackends = ["casadi-iptop"]\n', [],
-                                    "grid.0: unknown backend 'casadi-iptop'"),
-    "path as id": (OK_CASE + '[[case]]\nid = "../escaped"\nplant = "b1"\n', [], "case.1.id: must be one folder name"),
+    "unknown plant": (
+        OK_CASE + '[[case]]\nid = "x"\nplant = "b9"\n',
+        [],
+        "bench case 'x': unknown plant 'b9'",
+    ),
+    "unknown option": (
+        OK_CASE + '[[case]]\nid = "x"\nplant = { name = "b1", options = { horizon = 3 } }\n',
+        [],
+        "bench case 'x': plant.options.horizon: unknown option",
+    ),
+    "no compatible combination": (
+        OK_CASE + '[[grid]]\nplants = ["b1"]\nembeddings = ["ece-fs"]\nbackends = ["casadi-ipopt"]\n',
+        [],
+        "grid.0: none of its combinations is compatible",
+    ),
+    "unknown component in a grid": (
+        OK_CASE + '[[grid]]\nplants = ["b1"]\nbackends = ["casadi-iptop"]\n',
+        [],
+        "grid.0: unknown backend 'casadi-iptop'",
+    ),
+    "path as id": (
+        OK_CASE + '[[case]]\nid = "../escaped"\nplant = "b1"\n',
+        [],
+        "case.1.id: must be one folder name",
+    ),
     "time limit 0": (OK_CASE, ["--time-limit", "0"], "--time-limit must be more than 0"),
     "negative time limit": (OK_CASE, ["--time-limit", "-5"], "--time-limit must be more than 0"),
     "memory limit 0": (OK_CASE, ["--memory-limit", "0"], "--memory-limit must be more than 0"),
@@ -365,12 +464,18 @@ def test_case_ids_and_matrix_names_must_be_single_folder_names(bad):
 
 
 @pytest.mark.parametrize("where", ["a file", "under a file", "not writable"])
-@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="a read-only folder that root cannot write either: /proc")
+@pytest.mark.skipif(
+    not os.path.isdir("/proc/self"), reason="a read-only folder that root cannot write either: /proc"
+)
 def test_an_out_folder_that_cannot_be_written_is_refused_in_one_line(tmp_path, capsys, where):
     matrix = tmp_path / "m.toml"
     matrix.write_text('name = "m"\nsteps = 1\n' + OK_CASE)
     (tmp_path / "file").write_text("")
-    out = {"a file": tmp_path / "file", "under a file": tmp_path / "file" / "out", "not writable": "/proc/bench-out"}[where]
+    out = {
+        "a file": tmp_path / "file",
+        "under a file": tmp_path / "file" / "out",
+        "not writable": "/proc/bench-out",
+    }[where]
     code, err = bench_main(capsys, str(matrix), "--out", str(out))
     assert code == 2 and len(err) == 1 and "--out" in err[0], err
     assert (tmp_path / "file").read_text() == ""
@@ -433,6 +538,10 @@ def test_ratios_to_a_zero_or_missing_reference_are_empty_cells_not_an_error():
     from surrogate_nmpc.bench.report import variant_ratios
 
     row = {"benchmark": "b1", "approach": "EFE", "model": "PINN", "backend": "casadi-ipopt"}
-    ratios = variant_ratios([{**row, "variant": "a", "avg_s": 0.0, "first_s": float("nan")},
-                             {**row, "variant": "b", "avg_s": 0.2, "first_s": 0.4}])
+    ratios = variant_ratios(
+        [
+            {**row, "variant": "a", "avg_s": 0.0, "first_s": float("nan")},
+            {**row, "variant": "b", "avg_s": 0.2, "first_s": 0.4},
+        ]
+    )
     assert len(ratios) == 1 and np.isnan(ratios[0]["avg_ratio"]) and np.isnan(ratios[0]["first_ratio"])

@@ -6,24 +6,29 @@ import sys
 import types
 
 import pytest
-
 from conftest import fake_distribution
+from test_cli import run_cli
+from test_matrix import RUN_BY_CHECK_PLUGIN
+
 from surrogate_nmpc import hookimpl
 from surrogate_nmpc.cli import main
 from surrogate_nmpc.embeddings.mechanistic import MechanisticEmbedding
 from surrogate_nmpc.errors import ConfigError, UnknownPluginError
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
-from surrogate_nmpc.surrogates.neural import PINNSurrogate
 from surrogate_nmpc.plugins import load_registry
+from surrogate_nmpc.surrogates.neural import PINNSurrogate
 from surrogate_nmpc.testing import check_component, component_checks, parametrize_with_checks
-from test_cli import run_cli
-from test_matrix import RUN_BY_CHECK_PLUGIN
 
 REGISTRY = load_registry()
 #: the checks that run a closed loop and name its combination first
-CLOSED_LOOP_CHECKS = ("short mechanistic closed loop has no failed solve", "closed loop agrees with the mechanistic reference")
+CLOSED_LOOP_CHECKS = (
+    "short mechanistic closed loop has no failed solve",
+    "closed loop agrees with the mechanistic reference",
+)
 #: every built-in component and the plugin example
-CHECKED = [(kind, entry.name) for kind, entry in REGISTRY.entries() if entry.origin == "builtin"] + [("plant", "cstr-cascade")]
+CHECKED = [(kind, entry.name) for kind, entry in REGISTRY.entries() if entry.origin == "builtin"] + [
+    ("plant", "cstr-cascade")
+]
 #: the ece embeddings are checked with the pinn: the first available network, the picnn, takes 5-12 s to build at P = 10
 OPTIONS = {("embedding", "ece-fs"): ["--surrogate", "pinn"], ("embedding", "ece-rs"): ["--surrogate", "pinn"]}
 
@@ -69,7 +74,9 @@ def test_check_plugin_passes_on_every_builtin_and_the_plugin_example(kind, name,
     assert all(line.startswith(("PASS ", "SKIP ")) for line in lines), lines
     assert all(": " in line for line in lines if line.startswith("SKIP "))
     for combination in [c for c, component in RUN_BY_CHECK_PLUGIN.items() if component == (kind, name)]:
-        assert any(f"PASS {check}: {combination}" in line for line in lines for check in CLOSED_LOOP_CHECKS), (combination, lines)
+        assert any(
+            f"PASS {check}: {combination}" in line for line in lines for check in CLOSED_LOOP_CHECKS
+        ), (combination, lines)
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +97,10 @@ def test_a_plant_whose_physics_differs_off_numpy_fails_those_checks_only(broken_
 def test_a_plant_that_starts_outside_its_bounds_fails_with_the_entry_named(broken_registry):
     results = {r.name: r for r in check_component("plant", "b1-starts-outside", broken_registry)}
     line = results["initial state and input lie inside the bounds"].line
-    assert line == "FAIL initial state and input lie inside the bounds: initial state: C at node 9 = 1.01 is above its upper bound 1"
+    assert (
+        line
+        == "FAIL initial state and input lie inside the bounds: initial state: C at node 9 = 1.01 is above its upper bound 1"
+    )
 
 
 def test_check_plugin_on_an_installed_broken_plant_prints_the_failing_line_and_exits_1(tmp_path):
@@ -100,7 +110,9 @@ def test_check_plugin_on_an_installed_broken_plant_prints_the_failing_line_and_e
     lines = proc.stdout.splitlines()
     assert "PASS initial state and input lie inside the bounds" in lines
     (casadi,) = [line for line in lines if line.startswith("FAIL physics agrees on casadi")]
-    assert casadi.startswith("FAIL physics agrees on casadi arrays: at 4 random states the casadi residual differs from numpy's by")
+    assert casadi.startswith(
+        "FAIL physics agrees on casadi arrays: at 4 random states the casadi residual differs from numpy's by"
+    )
 
 
 def test_check_plugin_names_the_kinds_of_an_ambiguous_name_and_refuses_an_unknown_one(monkeypatch, capsys):
@@ -113,12 +125,16 @@ def test_check_plugin_names_the_kinds_of_an_ambiguous_name_and_refuses_an_unknow
     monkeypatch.setattr("surrogate_nmpc.plugins.load_registry", lambda: registry)
     assert main(["check-plugin", "direct"]) == 2
     err = capsys.readouterr().err
-    assert err == ("surrogate-nmpc: error: 'direct' is the name of components of several kinds (plant, transcriber): "
-                   "choose one with --kind\n")
+    assert err == (
+        "surrogate-nmpc: error: 'direct' is the name of components of several kinds (plant, transcriber): "
+        "choose one with --kind\n"
+    )
     assert main(["check-plugin", "nowhere"]) == 2
     assert capsys.readouterr().err.startswith("surrogate-nmpc: error: no component is named 'nowhere'")
     assert main(["check-plugin", "nowhere", "--kind", "backend"]) == 2
-    assert capsys.readouterr().err.startswith("surrogate-nmpc: error: unknown backend 'nowhere'; known backends: casadi-ipopt")
+    assert capsys.readouterr().err.startswith(
+        "surrogate-nmpc: error: unknown backend 'nowhere'; known backends: casadi-ipopt"
+    )
 
 
 def test_an_embedding_with_another_step_model_fails_the_agreement_with_the_numbers(tmp_path):
@@ -129,16 +145,26 @@ def test_an_embedding_with_another_step_model_fails_the_agreement_with_the_numbe
 
         def add_step_model(self, builder, plant, surrogate, x_next, x, u):
             ops = builder.ops
-            builder.add_step_equalities("drifting", lambda xn, xk, uk: (plant.step_residual(xn, xk, uk, ops) - 0.5).ravel(), x_next, x, u)
+            builder.add_step_equalities(
+                "drifting",
+                lambda xn, xk, uk: (plant.step_residual(xn, xk, uk, ops) - 0.5).ravel(),
+                x_next,
+                x,
+                u,
+            )
 
     plugin = types.ModuleType("drifting_embedding")
     plugin.surrogate_nmpc_register_embeddings = hookimpl(lambda: [Drifting])
     registry = load_registry(extra_plugins=[plugin], autoload=False)
     (result,) = check_component("embedding", "mechanistic-drifting", registry)
-    assert result.line.startswith("FAIL closed loop agrees with the mechanistic reference: b1-mechanistic-drifting-casadi-ipopt-direct "
-                                  "against b1-mechanistic-casadi-ipopt-direct over 5 steps: inputs differ by 0.1")
+    assert result.line.startswith(
+        "FAIL closed loop agrees with the mechanistic reference: b1-mechanistic-drifting-casadi-ipopt-direct "
+        "against b1-mechanistic-casadi-ipopt-direct over 5 steps: inputs differ by 0.1"
+    )
     (result,) = check_component("embedding", "mechanistic", registry, plant="b2")
-    assert result.line.startswith("PASS closed loop agrees with the mechanistic reference: b2-mechanistic-pyomo-cyipopt-direct against")
+    assert result.line.startswith(
+        "PASS closed loop agrees with the mechanistic reference: b2-mechanistic-pyomo-cyipopt-direct against"
+    )
 
 
 def test_a_surrogate_that_binds_to_no_plant_fails_and_a_choice_that_does_not_apply_is_refused():
@@ -150,8 +176,11 @@ def test_a_surrogate_that_binds_to_no_plant_fails_and_a_choice_that_does_not_app
     registry = load_registry(extra_plugins=[plugin], autoload=False)
     results = check_component("surrogate", "pinn-untrained", registry, plant="b1")
     assert [r.line.split(":")[0] for r in results] == [
-        "SKIP binds to b1", "SKIP predict on b1 is batched and unbatched consistent", "SKIP description reproduces predict on b1",
-        "FAIL binds to at least one plant"]
+        "SKIP binds to b1",
+        "SKIP predict on b1 is batched and unbatched consistent",
+        "SKIP description reproduces predict on b1",
+        "FAIL binds to at least one plant",
+    ]
     assert results[0].detail.startswith("ModelFileError: no shipped pinn-untrained model for plant 'b1'")
     with pytest.raises(ConfigError, match="a plant is not checked on a surrogate: nothing can be chosen"):
         check_component("plant", "b1", registry, surrogate="pinn")
@@ -170,7 +199,10 @@ def test_the_checks_import_without_pytest():
 
 
 def test_a_failed_check_fails_its_pytest_case_with_the_line(broken_registry):
-    (check,) = [c for c in parametrize_with_checks([("plant", "b1-numpy-only")], broken_registry).args[1]
-                if c.name == "physics agrees on pyomo arrays"]
+    (check,) = [
+        c
+        for c in parametrize_with_checks([("plant", "b1-numpy-only")], broken_registry).args[1]
+        if c.name == "physics agrees on pyomo arrays"
+    ]
     with pytest.raises(AssertionError, match="FAIL physics agrees on pyomo arrays: at 4 random states"):
         check()

@@ -13,7 +13,9 @@ def run_cli(*argv, pythonpath=None):
     env = os.environ.copy()
     if pythonpath is not None:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(pythonpath), env.get("PYTHONPATH")) if p)
-    return subprocess.run([sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True, env=env
+    )
 
 
 def test_run_writes_records_and_prints_a_summary(tmp_path):
@@ -56,12 +58,29 @@ def test_sigterm_stops_a_run_cleanly_with_its_records(tmp_path):
     import signal
     import time
 
-    proc = subprocess.Popen([sys.executable, "-m", "surrogate_nmpc.cli", "run", "b1", "--steps", "100000",
-                             "--out", str(tmp_path), "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "surrogate_nmpc.cli",
+            "run",
+            "b1",
+            "--steps",
+            "100000",
+            "--out",
+            str(tmp_path),
+            "--quiet",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     steps = tmp_path / "steps.jsonl"
     deadline = time.monotonic() + 120
     while not (steps.exists() and len(steps.read_text().splitlines()) >= 3):
-        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() is not None else "slow"
+        assert proc.poll() is None and time.monotonic() < deadline, (
+            proc.stderr.read() if proc.poll() is not None else "slow"
+        )
         time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

@@ -4,8 +4,8 @@ import types
 
 import numpy as np
 import pytest
-
 from conftest import read_jsonl, steps_array
+
 from surrogate_nmpc import build, hookimpl
 from surrogate_nmpc.backends.casadi_ipopt import CasadiIpoptBackend
 from surrogate_nmpc.errors import PlantSimulationError, SolveError
@@ -49,8 +49,18 @@ def test_records_have_the_documented_keys(tmp_path):
         assert key in steps[0]
     assert steps[0]["x"] == IsothermalPFRPlant().initial_state().tolist()
     assert steps[1]["t"] == pytest.approx(0.1)
-    for key in ("config", "n_variables", "n_constraints", "build_time_s", "solve_time_first_s",
-                "solve_time_avg_s", "solve_time_median_s", "n_steps", "n_failed", "ise"):
+    for key in (
+        "config",
+        "n_variables",
+        "n_constraints",
+        "build_time_s",
+        "solve_time_first_s",
+        "solve_time_avg_s",
+        "solve_time_median_s",
+        "n_steps",
+        "n_failed",
+        "ise",
+    ):
         assert key in summary
     assert summary["config"]["backend"]["options"]["linear_solver"] == "mumps"
     assert summary["completed"] == "completed"
@@ -134,7 +144,11 @@ def test_non_finite_plant_state_stops_with_a_clear_error(tmp_path, test_registry
         loop.run(tmp_path)
     assert len(read_jsonl(tmp_path / "steps.jsonl")) == 3
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["completed"] == "failed" and summary["failure"].startswith("step 2") and summary["n_steps"] == 3
+    assert (
+        summary["completed"] == "failed"
+        and summary["failure"].startswith("step 2")
+        and summary["n_steps"] == 3
+    )
 
 
 def test_the_problem_is_built_once_and_warm_started_from_the_shifted_solution(tmp_path, monkeypatch):

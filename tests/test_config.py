@@ -23,11 +23,15 @@ def test_wrong_type_names_field_and_value(registry):
 
 
 def test_unknown_option_lists_allowed_ones(registry):
-    config = experiment_config({"plant": "b1", "backend": {"name": "casadi-ipopt", "options": {"tolerance": 1e-6}}})
+    config = experiment_config(
+        {"plant": "b1", "backend": {"name": "casadi-ipopt", "options": {"tolerance": 1e-6}}}
+    )
     with pytest.raises(ConfigError) as err:
         assemble(config, registry)
     message = str(err.value)
-    assert "backend.options.tolerance: unknown option" in message and "tol" in message and "max_iter" in message
+    assert (
+        "backend.options.tolerance: unknown option" in message and "tol" in message and "max_iter" in message
+    )
 
 
 def test_unknown_top_level_key():
@@ -98,7 +102,10 @@ def test_bad_toml_is_a_config_error(tmp_path):
 @pytest.mark.parametrize(
     "argv, expected",
     [
-        (["run", "b1", "--embedding", "nope"], "unknown embedding 'nope'; known embeddings: ece-fs, ece-rs, efe, mechanistic"),
+        (
+            ["run", "b1", "--embedding", "nope"],
+            "unknown embedding 'nope'; known embeddings: ece-fs, ece-rs, efe, mechanistic",
+        ),
         (["run", "b9"], "unknown plant 'b9'; known plants: b1, b2"),
         (["run", "b1", "--steps", "-1"], "steps: Input should be greater than 0 (got -1)"),
         (["run", "b1", "--config", "/nonexistent.toml"], "config file '/nonexistent.toml' does not exist"),

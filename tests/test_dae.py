@@ -2,16 +2,22 @@
 
 import numpy as np
 import pytest
-
 from conftest import needs
+
 from surrogate_nmpc import build
 
 pytestmark = needs("pyomo", "casadi", "cyipopt")
 
 
 def _compiled(plant, transcriber, options=None):
-    loop = build({"plant": plant, "backend": "pyomo-cyipopt", "steps": 1,
-                  "transcriber": {"name": transcriber, "options": options or {}}})
+    loop = build(
+        {
+            "plant": plant,
+            "backend": "pyomo-cyipopt",
+            "steps": 1,
+            "transcriber": {"name": transcriber, "options": options or {}},
+        }
+    )
     return loop.problem.nlp
 
 
@@ -20,9 +26,11 @@ def test_same_sizes_and_residuals_at_a_random_point(plant):
     array, dae = _compiled(plant, "direct"), _compiled(plant, "direct-dae")
     assert (dae.n_variables, dae.n_constraints) == (array.n_variables, array.n_constraints)
     rng = np.random.default_rng(3)
-    params = {"x0": rng.uniform(0.3, 0.9, array.builder.parameters["x0"].shape),
-              "setpoint": rng.uniform(0.3, 0.6, array.builder.parameters["setpoint"].shape),
-              "u_previous": rng.uniform(0.2, 0.8, array.builder.parameters["u_previous"].shape)}
+    params = {
+        "x0": rng.uniform(0.3, 0.9, array.builder.parameters["x0"].shape),
+        "setpoint": rng.uniform(0.3, 0.6, array.builder.parameters["setpoint"].shape),
+        "u_previous": rng.uniform(0.2, 0.8, array.builder.parameters["u_previous"].shape),
+    }
     w = rng.uniform(0.2, 1.0, array.n_variables)
     if plant == "b2":  # temperatures where the Arrhenius term is meaningful
         w = w * 20 + 300

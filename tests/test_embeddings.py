@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from conftest import needs, read_jsonl, steps_array
+
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import FormulationMismatchError, IncompatibleCombinationError
 
@@ -14,8 +14,15 @@ SHORT = {"prediction_horizon": 4, "control_horizon": 2}  # a short horizon keeps
 
 
 def loop_for(plant, surrogate, embedding, backend, steps=1, plant_options=SHORT, **options):
-    return build({"plant": {"name": plant, "options": plant_options}, "surrogate": surrogate,
-                  "embedding": {"name": embedding, "options": options}, "backend": backend, "steps": steps})
+    return build(
+        {
+            "plant": {"name": plant, "options": plant_options},
+            "surrogate": surrogate,
+            "embedding": {"name": embedding, "options": options},
+            "backend": backend,
+            "steps": steps,
+        }
+    )
 
 
 # ---- the formulation check ------------------------------------------------------------------
@@ -29,7 +36,9 @@ def check_formulation(plant_name, surrogate_name, embedding_name):
     surrogate = registry.get("surrogate", surrogate_name).cls()
     surrogate.bind(plant)
     embedding = registry.get("embedding", embedding_name).cls()
-    formulation = ece.ECEFormulation(surrogate.description().dense_equivalent(), embedding.FULL_SPACE, embedding.config.initialize)
+    formulation = ece.ECEFormulation(
+        surrogate.description().dense_equivalent(), embedding.FULL_SPACE, embedding.config.initialize
+    )
     embedding.check(plant, surrogate, formulation)
 
 
@@ -70,7 +79,10 @@ def test_reduced_space_refuses_a_network_whose_symbolic_hessian_cannot_fit():
     the way out; the limit is an option, and B1's PINN under a tiny one is refused too."""
     from surrogate_nmpc.errors import ProblemTooLargeError
 
-    with pytest.raises(ProblemTooLargeError, match=r"30 steps of 710,752 nonzero weights over 253 inputs .* 5.4e\+09 terms.* ece-fs"):
+    with pytest.raises(
+        ProblemTooLargeError,
+        match=r"30 steps of 710,752 nonzero weights over 253 inputs .* 5.4e\+09 terms.* ece-fs",
+    ):
         loop_for("b3", "picnn", "ece-rs", "pyomo-cyipopt", plant_options={})
     with pytest.raises(ProblemTooLargeError, match="4 steps of 3,408 nonzero weights over 12 inputs"):
         loop_for("b1", "pinn", "ece-rs", "pyomo-cyipopt", max_hessian_terms=1e4)
@@ -85,7 +97,9 @@ def test_auxiliary_variables_start_at_a_forward_pass():
     w = np.concatenate([guess.x.ravel(), guess.u.ravel(), guess.extra["ece_aux"].ravel()])
     assert len(w) == compiled.n
     builder = loop.problem.nlp.builder
-    builder.set_parameters({"x0": plant.initial_state(), "setpoint": plant.setpoint(0), "u_previous": plant.initial_input()})
+    builder.set_parameters(
+        {"x0": plant.initial_state(), "setpoint": plant.setpoint(0), "u_previous": plant.initial_input()}
+    )
     assert np.abs(compiled.constraints(w, compiled.parameter_values())).max() < 1e-8
     cold = loop_for("b1", "pinn", "ece-fs", "pyomo-cyipopt", initialize=False)
     assert "ece_aux" not in cold.problem.initial_guess(plant.initial_state(), plant.initial_input()).extra
@@ -107,7 +121,9 @@ def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
     rng = np.random.default_rng(0)
     lo, hi = plant.state_bounds()
     u_lo, u_hi = plant.input_bounds()
-    y = np.concatenate([rng.uniform(lo, hi, (7, *plant.state_shape)).ravel(), rng.uniform(u_lo, u_hi, (3, 2)).ravel()])
+    y = np.concatenate(
+        [rng.uniform(lo, hi, (7, *plant.state_shape)).ravel(), rng.uniform(u_lo, u_hi, (3, 2)).ravel()]
+    )
     lam = rng.normal(size=structured.n_equations)
     np.testing.assert_allclose(structured.jacobian(y), dense.jacobian(y), rtol=0, atol=1e-10)
     np.testing.assert_allclose(structured.hessian(y, lam), dense.hessian(y, lam), rtol=0, atol=1e-10)
@@ -116,7 +132,13 @@ def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
     jac = np.zeros((structured.n_equations, structured.n_inputs))
     np.add.at(jac, (rows, cols), structured.jacobian(y))
     h = 1e-6
-    fd = np.stack([(structured.residuals(y + h * e) - structured.residuals(y - h * e)) / (2 * h) for e in np.eye(len(y))], axis=1)
+    fd = np.stack(
+        [
+            (structured.residuals(y + h * e) - structured.residuals(y - h * e)) / (2 * h)
+            for e in np.eye(len(y))
+        ],
+        axis=1,
+    )
     np.testing.assert_allclose(jac, fd, atol=1e-6)
 
     def gradient(v):
@@ -127,7 +149,9 @@ def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
     hess = np.zeros((len(y), len(y)))
     np.add.at(hess, structured.hessian_structure(), structured.hessian(y, lam))
     hess = hess + np.tril(hess, -1).T
-    fd_hess = np.stack([(gradient(y + h * e) - gradient(y - h * e)) / (2 * h) for e in np.eye(len(y))], axis=1)
+    fd_hess = np.stack(
+        [(gradient(y + h * e) - gradient(y - h * e)) / (2 * h) for e in np.eye(len(y))], axis=1
+    )
     np.testing.assert_allclose(hess, fd_hess, atol=1e-6)
 
 
@@ -165,26 +189,62 @@ def test_ece_needs_a_pyomo_backend_and_efe_external_functions():
 # ---- closed loops -----------------------------------------------------------------------------
 #: (surrogate, embedding, backend) per plant; each must reproduce the first row's closed loop
 COMBINATIONS = {
-    "pinn": [("efe", "pyomo-cyipopt"), ("efe", "casadi-ipopt"), ("ece-rs", "pyomo-cyipopt"), ("ece-fs", "pyomo-cyipopt")],
-    "picnn": [("efe", "pyomo-cyipopt"), ("efe", "casadi-ipopt"), ("ece-rs", "pyomo-cyipopt"), ("ece-fs", "pyomo-cyipopt")],
+    "pinn": [
+        ("efe", "pyomo-cyipopt"),
+        ("efe", "casadi-ipopt"),
+        ("ece-rs", "pyomo-cyipopt"),
+        ("ece-fs", "pyomo-cyipopt"),
+    ],
+    "picnn": [
+        ("efe", "pyomo-cyipopt"),
+        ("efe", "casadi-ipopt"),
+        ("ece-rs", "pyomo-cyipopt"),
+        ("ece-fs", "pyomo-cyipopt"),
+    ],
 }
 #: (embedding, backend) pairs that the registry allows under direct transcription but the closed loops above leave
 #: out, and why; the meta-test below keeps COMBINATIONS and this complete (test_matrix.py solves each once)
 LEFT_OUT = {
-    ("efe", "pynumero"): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
-    ("ece-fs", "pynumero"): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
-    ("ece-rs", "pynumero"): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
-    ("ece-fs", "pyomo-nl"): "ripopt through nl files: 2.5 s per solve of b1-picnn at P = 4, minutes for these closed loops",
-    ("ece-rs", "pyomo-nl"): "ripopt ran out of memory on the reduced space's nested expressions (test_matrix.SLOW)",
+    (
+        "efe",
+        "pynumero",
+    ): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    (
+        "ece-fs",
+        "pynumero",
+    ): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    (
+        "ece-rs",
+        "pynumero",
+    ): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    (
+        "ece-fs",
+        "pyomo-nl",
+    ): "ripopt through nl files: 2.5 s per solve of b1-picnn at P = 4, minutes for these closed loops",
+    (
+        "ece-rs",
+        "pyomo-nl",
+    ): "ripopt ran out of memory on the reduced space's nested expressions (test_matrix.SLOW)",
 }
 #: NLP sizes (variables, constraints) of each embedding on Benchmark 1 with the shipped architectures
-SIZES = {("pinn", "efe"): (430, 410), ("pinn", "ece-rs"): (2190, 2170), ("pinn", "ece-fs"): (14990, 14970),
-         ("picnn", "efe"): (430, 410)}
+SIZES = {
+    ("pinn", "efe"): (430, 410),
+    ("pinn", "ece-rs"): (2190, 2170),
+    ("pinn", "ece-fs"): (14990, 14970),
+    ("picnn", "efe"): (430, 410),
+}
 
 
 def _closed_loop(plant, surrogate, embedding, backend, steps, out, plant_options):
-    loop = build({"plant": {"name": plant, "options": plant_options}, "surrogate": surrogate, "embedding": embedding,
-                  "backend": {"name": backend, "options": {"tol": 1e-10}}, "steps": steps})
+    loop = build(
+        {
+            "plant": {"name": plant, "options": plant_options},
+            "surrogate": surrogate,
+            "embedding": embedding,
+            "backend": {"name": backend, "options": {"tol": 1e-10}},
+            "steps": steps,
+        }
+    )
     summary = loop.run(out)
     return summary, read_jsonl(out / "steps.jsonl")
 
@@ -192,7 +252,11 @@ def _closed_loop(plant, surrogate, embedding, backend, steps, out, plant_options
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "plant, surrogate, steps, plant_options",
-    [("b1", "pinn", 20, {}), ("b1", "picnn", 20, {"prediction_horizon": 10}), ("b2", "picnn", 10, {"prediction_horizon": 10})],
+    [
+        ("b1", "pinn", 20, {}),
+        ("b1", "picnn", 20, {"prediction_horizon": 10}),
+        ("b2", "picnn", 10, {"prediction_horizon": 10}),
+    ],
 )
 def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, plant_options, tmp_path):
     """The paper's Fig. 10-11 finding: the embedding does not change the trajectory. The PICNN cases use a
@@ -203,7 +267,9 @@ def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, plant_opt
     u_lo, u_hi = p.input_bounds()
     reference = None
     for embedding, backend in COMBINATIONS[surrogate]:
-        summary, records = _closed_loop(plant, surrogate, embedding, backend, steps, tmp_path / f"{embedding}-{backend}", plant_options)
+        summary, records = _closed_loop(
+            plant, surrogate, embedding, backend, steps, tmp_path / f"{embedding}-{backend}", plant_options
+        )
         assert summary["n_failed"] == 0, (embedding, backend)
         if (surrogate, embedding) in SIZES and plant == "b1" and not plant_options:
             assert (summary["n_variables"], summary["n_constraints"]) == SIZES[surrogate, embedding]
@@ -219,7 +285,11 @@ def test_every_surrogate_embedding_and_backend_is_compared_or_left_out_with_a_re
     from surrogate_nmpc.assembly import compatible_combinations
 
     for surrogate, rows in COMBINATIONS.items():
-        pairs = {(e, b) for _, s, e, b, t in compatible_combinations(registry, "b1") if s == surrogate and t == "direct"}
+        pairs = {
+            (e, b)
+            for _, s, e, b, t in compatible_combinations(registry, "b1")
+            if s == surrogate and t == "direct"
+        }
         assert len(set(rows)) == len(rows) and not set(rows) & set(LEFT_OUT)
         assert set(rows) | set(LEFT_OUT) == pairs, surrogate
     assert all(LEFT_OUT.values())
@@ -235,9 +305,13 @@ def test_nlp_sizes(surrogate, embedding):
     options = {} if embedding == "efe" else {"check_formulation": False}
     loop = loop_for("b1", surrogate, embedding, backend, **options)
     P, M, n_x, n_u = 4, 2, 10, 2
-    widths = [layer.weight.shape[0] for layer in loop.experiment.surrogate.description().dense_equivalent().layers]
+    widths = [
+        layer.weight.shape[0] for layer in loop.experiment.surrogate.description().dense_equivalent().layers
+    ]
     n_in, n_out = n_x + n_u, n_x
-    per_step = {"efe": 0, "ece-rs": 2 * n_in + 2 * n_out, "ece-fs": 3 * n_in + 2 * sum(widths) + 2 * n_out}[embedding]
+    per_step = {"efe": 0, "ece-rs": 2 * n_in + 2 * n_out, "ece-fs": 3 * n_in + 2 * sum(widths) + 2 * n_out}[
+        embedding
+    ]
     assert loop.problem.n_variables == (P + 1) * n_x + M * n_u + P * per_step
     assert loop.problem.n_constraints == loop.problem.n_variables - M * n_u
 
@@ -250,10 +324,16 @@ def test_compiling_the_efe_grey_box_evaluates_no_derivatives(monkeypatch):
     calls = []
     for name in ("jacobian", "hessian"):
         original = getattr(HorizonEquations, name)
-        monkeypatch.setattr(HorizonEquations, name, lambda self, *a, _f=original, _n=name: calls.append(_n) or _f(self, *a))
+        monkeypatch.setattr(
+            HorizonEquations, name, lambda self, *a, _f=original, _n=name: calls.append(_n) or _f(self, *a)
+        )
     loop = loop_for("b1", "pinn", "efe", "pyomo-cyipopt", derivatives="dense")
     assert calls == []
     plant = loop.plant
-    result, _ = loop.problem.solve(plant.initial_state(), plant.setpoint(0), plant.initial_input(),
-                                   loop.problem.initial_guess(plant.initial_state(), plant.initial_input()))
+    result, _ = loop.problem.solve(
+        plant.initial_state(),
+        plant.setpoint(0),
+        plant.initial_input(),
+        loop.problem.initial_guess(plant.initial_state(), plant.initial_input()),
+    )
     assert result.status.name in ("OPTIMAL", "ACCEPTABLE") and {"jacobian", "hessian"} <= set(calls)

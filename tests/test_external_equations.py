@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from conftest import needs
+
 from surrogate_nmpc.interfaces import ExternalEquations
 
 pytestmark = needs("casadi", "pyomo", "cyipopt")
@@ -52,9 +52,16 @@ def test_external_equations_give_the_algebraic_optimum(backend):
     assert result.status.success and nlp.n_variables == 3 and nlp.n_constraints == 2
     # the same problem written algebraically in CasADi
     x = ca.SX.sym("x", 3)
-    solver = ca.nlpsol("ref", "ipopt", {"x": x, "f": (x[0] - 1.5) ** 2 + (x[1] - 0.5) ** 2 + (x[2] - 1.0) ** 2,
-                                        "g": ca.vertcat(x[0] ** 2 + x[1] ** 2 - 4, x[2] - x[0] * x[1])},
-                       {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10}, "print_time": False})
+    solver = ca.nlpsol(
+        "ref",
+        "ipopt",
+        {
+            "x": x,
+            "f": (x[0] - 1.5) ** 2 + (x[1] - 0.5) ** 2 + (x[2] - 1.0) ** 2,
+            "g": ca.vertcat(x[0] ** 2 + x[1] ** 2 - 4, x[2] - x[0] * x[1]),
+        },
+        {"ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-10}, "print_time": False},
+    )
     ref = np.asarray(solver(x0=[1, 1, 1], lbx=-3, ubx=3, lbg=0, ubg=0)["x"]).ravel()
     np.testing.assert_allclose(result.values["v"], ref, atol=1e-7)
     assert 1 < result.iterations < 30  # exact second derivatives: a handful of Newton steps

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from conftest import needs
 
 pytestmark = needs("pyomo", "casadi", "cyipopt")
@@ -34,11 +33,15 @@ def _grey_box_model_class(with_hessian: bool):
             return np.array([self.a * np.exp(self.b / 2)])
 
         def evaluate_jacobian_equality_constraints(self):
-            return coo_matrix((np.array([2 * self.a, 2 * self.b]), (np.array([0, 0]), np.array([0, 1]))), shape=(1, 2))
+            return coo_matrix(
+                (np.array([2 * self.a, 2 * self.b]), (np.array([0, 0]), np.array([0, 1]))), shape=(1, 2)
+            )
 
         def evaluate_jacobian_outputs(self):
             e = np.exp(self.b / 2)
-            return coo_matrix((np.array([e, self.a * e / 2]), (np.array([0, 0]), np.array([0, 1]))), shape=(1, 2))
+            return coo_matrix(
+                (np.array([e, self.a * e / 2]), (np.array([0, 0]), np.array([0, 1]))), shape=(1, 2)
+            )
 
         def set_equality_constraint_multipliers(self, values):
             self.lam_eq = values
@@ -50,11 +53,15 @@ def _grey_box_model_class(with_hessian: bool):
 
         def evaluate_hessian_equality_constraints(self):
             lam = self.lam_eq[0]
-            return coo_matrix((np.array([2 * lam, 2 * lam]), (np.array([0, 1]), np.array([0, 1]))), shape=(2, 2))
+            return coo_matrix(
+                (np.array([2 * lam, 2 * lam]), (np.array([0, 1]), np.array([0, 1]))), shape=(2, 2)
+            )
 
         def evaluate_hessian_outputs(self):
             lam, e = self.lam_out[0], np.exp(self.b / 2)
-            return coo_matrix((lam * np.array([e / 2, self.a * e / 4]), (np.array([1, 1]), np.array([0, 1]))), shape=(2, 2))
+            return coo_matrix(
+                (lam * np.array([e / 2, self.a * e / 4]), (np.array([1, 1]), np.array([0, 1]))), shape=(2, 2)
+            )
 
         Circle.evaluate_hessian_equality_constraints = evaluate_hessian_equality_constraints
         Circle.evaluate_hessian_outputs = evaluate_hessian_outputs

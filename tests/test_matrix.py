@@ -26,25 +26,28 @@ COMBINATIONS = list(compatible_combinations(REGISTRY))
 
 #: combinations refused by design, by id pattern: the error and what its message says
 REFUSED = {
-    "b3-*-direct-dae": (ConfigError, "direct-dae' needs a plant whose time derivative acts on the state itself; 'b3'"),
+    "b3-*-direct-dae": (
+        ConfigError,
+        "direct-dae' needs a plant whose time derivative acts on the state itself; 'b3'",
+    ),
     "b3-picnn-ece-rs-*": (ProblemTooLargeError, "symbolic Hessian of about .* Use ece-fs"),
 }
 #: combinations not built here, by id pattern, and why
 SLOW = {
     "*-ece-rs-pyomo-nl-direct": "ripopt reads the reduced-space network's nested expressions from the nl file: "
-                                "b1-pinn at P = 1 was killed near 10 GB resident, b1-picnn took 52 s per solve",
+    "b1-pinn at P = 1 was killed near 10 GB resident, b1-picnn took 52 s per solve",
     "b3-picnn-ece-fs-*": "Benchmark 3's full-space PICNN: 56 s to build and 63 s for one solve at P = 2 on pyomo-cyipopt "
-                         "(2 busy cores); docs/benchmarks.md has its bench run",
+    "(2 busy cores); docs/benchmarks.md has its bench run",
     # what follows takes 6-13 s on 2 busy cores, together a minute more than the suite may grow;
     # each is run elsewhere, as said
     "b3-*-scipy-slsqp-shooting": "9-13 s for one solve: every objective evaluation rolls the 250 states out through "
-                                 "backward-Euler solves with sensitivities (test_b3.py checks those against finite differences)",
+    "backward-Euler solves with sensitivities (test_b3.py checks those against finite differences)",
     "b3-mechanistic-pyomo-*-direct": "7-8 s to compile the 250-state Pyomo model; test_b3.py runs pyomo-cyipopt's closed loop (slow)",
     "b3-picnn-efe-pyomo-cyipopt-direct": "6 s; b3-picnn-efe-casadi-ipopt-direct runs the same network here",
     "b2-*-ece-rs-pyomo-cyipopt-direct": "8-13 s for the reduced space's nested symbolic Hessian; test_embeddings.py runs "
-                                        "b2-picnn's closed loop (slow) and b1-pinn's runs in test_check_plugin.py",
+    "b2-picnn's closed loop (slow) and b1-pinn's runs in test_check_plugin.py",
     "b1-picnn-ece-*-pyomo-cyipopt-direct": "4 s to build; test_embeddings.py builds it at P = 4 (test_nlp_sizes) and runs "
-                                           "its 20-step closed loop (slow)",
+    "its 20-step closed loop (slow)",
 }
 #: combinations that test_check_plugin.py runs in closed loop, on this horizon or a longer one, by the component
 #: whose check runs them (a plant's mechanistic loop, the agreement check of an embedding); 1-4 s each
@@ -64,13 +67,22 @@ def expected_refusal(combination):
     binds only to the plants it was trained for (a shipped model file)."""
     choice = dict(zip(KINDS, combination))
     surrogate = choice["surrogate"] and REGISTRY.get("surrogate", choice["surrogate"]).cls
-    if surrogate and issubclass(surrogate, NeuralSurrogate) and not shipped_model(choice["plant"], choice["surrogate"]).is_file():
+    if (
+        surrogate
+        and issubclass(surrogate, NeuralSurrogate)
+        and not shipped_model(choice["plant"], choice["surrogate"]).is_file()
+    ):
         return ModelFileError, f"no shipped {choice['surrogate']} model for plant '{choice['plant']}'"
-    return next((refusal for pattern, refusal in REFUSED.items() if fnmatch(combination_id(combination), pattern)), None)
+    return next(
+        (refusal for pattern, refusal in REFUSED.items() if fnmatch(combination_id(combination), pattern)),
+        None,
+    )
 
 
 def slow_reason(combination):
-    return next((reason for pattern, reason in SLOW.items() if fnmatch(combination_id(combination), pattern)), None)
+    return next(
+        (reason for pattern, reason in SLOW.items() if fnmatch(combination_id(combination), pattern)), None
+    )
 
 
 @pytest.mark.parametrize("combination", COMBINATIONS, ids=[combination_id(c) for c in COMBINATIONS])
@@ -104,7 +116,9 @@ def test_combination_builds_and_solves_on_a_short_horizon(combination):
 def test_the_matrix_covers_every_compatible_combination_the_registry_lists(registry):
     """The collected ids are the registry's combinations, one each, with the plugin's plant among them;
     every refusal and skip pattern still names a combination."""
-    (mark,) = [m for m in test_combination_builds_and_solves_on_a_short_horizon.pytestmark if m.name == "parametrize"]
+    (mark,) = [
+        m for m in test_combination_builds_and_solves_on_a_short_horizon.pytestmark if m.name == "parametrize"
+    ]
     ids = mark.kwargs["ids"]
     assert len(set(ids)) == len(ids)
     assert set(ids) == {combination_id(c) for c in compatible_combinations(registry)}

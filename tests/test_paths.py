@@ -9,7 +9,9 @@ import pytest
 from surrogate_nmpc.errors import ConfigError
 from surrogate_nmpc.paths import check_writable_dir, check_writable_file
 
-linux_proc = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="needs Linux's /proc (no entries can be created in it)")
+linux_proc = pytest.mark.skipif(
+    not sys.platform.startswith("linux"), reason="needs Linux's /proc (no entries can be created in it)"
+)
 
 
 def refused(check, path, message):
@@ -53,7 +55,11 @@ def test_a_file_path_is_accepted_where_a_file_can_be_written_and_left_as_it_was(
 def test_a_file_path_that_is_a_folder_or_lies_under_a_file_is_refused(tmp_path):
     (tmp_path / "a.txt").write_text("x")
     refused(check_writable_file, tmp_path, f"--out {tmp_path}: {tmp_path} is a folder, not a file")
-    refused(check_writable_file, tmp_path / "a.txt" / "m.onnx", f"--out {tmp_path / 'a.txt' / 'm.onnx'}: {tmp_path / 'a.txt'} is a file, not a folder")
+    refused(
+        check_writable_file,
+        tmp_path / "a.txt" / "m.onnx",
+        f"--out {tmp_path / 'a.txt' / 'm.onnx'}: {tmp_path / 'a.txt'} is a file, not a folder",
+    )
 
 
 @linux_proc
@@ -62,7 +68,9 @@ def test_a_file_that_cannot_be_written_is_refused_also_for_root():
     refused(check_writable_file, "/proc/version", "--out /proc/version: /proc is not writable")
 
 
-@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root writes into read-only folders and files")
+@pytest.mark.skipif(
+    not hasattr(os, "geteuid") or os.geteuid() == 0, reason="root writes into read-only folders and files"
+)
 def test_a_read_only_folder_or_file_is_refused(tmp_path):
     folder, file = tmp_path / "locked", tmp_path / "m.onnx"
     folder.mkdir()

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from conftest import needs
+
 from surrogate_nmpc.physics.ops import NUMPY_OPS, ops_for
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
 from surrogate_nmpc.plugins import load_registry

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from conftest import needs
 
 pytestmark = needs("pyomo", "casadi")
@@ -44,7 +43,7 @@ def random_tree(rng, leaves, depth):
     if kind == 12:
         return pyo.log(1 + pyo.exp(pyo.tanh(b)))  # softplus
     if kind == 13:
-        return a ** 2 - b ** 3
+        return a**2 - b**3
     return pyo.atan(a) * 2.0
 
 
@@ -149,7 +148,9 @@ def test_unsupported_node_names_type_and_component():
     m.c = pyo.Constraint(expr=pyo.Expr_if(IF=m.x >= 0, THEN=m.x, ELSE=-m.x) == 1)
     m.d = pyo.Constraint(expr=pyo.floor(m.x) + m.x == 1)
     tr = PyomoToCasadi([m.x], [])
-    with pytest.raises(UnsupportedExpressionError, match=r"^c: cannot translate Pyomo expression node InequalityExpression"):
+    with pytest.raises(
+        UnsupportedExpressionError, match=r"^c: cannot translate Pyomo expression node InequalityExpression"
+    ):
         tr.translate(m.c.body, m.c.name)
     with pytest.raises(UnsupportedExpressionError, match=r"^d: .* node UnaryFunctionExpression \(floor\)"):
         tr.translate(m.d.body, m.d.name)

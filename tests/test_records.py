@@ -9,15 +9,14 @@ import sys
 import time
 
 import pytest
-
 from conftest import fake_distribution, read_jsonl
+from test_cli import run_cli
+
 from surrogate_nmpc import build
 from surrogate_nmpc.backends.ipopt_options import reported_iterations
 from surrogate_nmpc.config import experiment_config
 from surrogate_nmpc.errors import ConfigError, OutputInUseError, ProblemTooLargeError, RecordError, SolveError
-from surrogate_nmpc.interrupts import interrupt_on_signals
 from surrogate_nmpc.output_lock import OutputLock
-from test_cli import run_cli
 
 
 def test_run_into_a_folder_holding_a_run_is_refused_unless_resumed_or_overwritten(tmp_path):
@@ -45,8 +44,14 @@ def test_run_into_a_folder_holding_a_run_is_refused_unless_resumed_or_overwritte
 def test_an_overwriting_run_whose_first_solve_fails_leaves_the_earlier_run_intact(tmp_path):
     build({"plant": "b1", "steps": 3}).run(tmp_path)
     before = {name: (tmp_path / name).read_text() for name in ("steps.jsonl", "summary.json")}
-    failing = build({"plant": "b1", "steps": 3, "fail_on_solve_error": True,
-                     "backend": {"name": "casadi-ipopt", "options": {"max_iter": 1}}})
+    failing = build(
+        {
+            "plant": "b1",
+            "steps": 3,
+            "fail_on_solve_error": True,
+            "backend": {"name": "casadi-ipopt", "options": {"max_iter": 1}},
+        }
+    )
     with pytest.raises(SolveError, match="step 0"):
         failing.run(tmp_path, overwrite=True)
     assert {name: (tmp_path / name).read_text() for name in before} == before
@@ -57,9 +62,16 @@ def test_an_overwriting_run_whose_first_solve_fails_leaves_the_earlier_run_intac
 def test_a_second_process_is_refused_while_the_first_holds_the_folder_and_admitted_once_it_died(tmp_path):
     out = tmp_path / "run"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from surrogate_nmpc.output_lock import OutputLock; "
-         f"OutputLock({str(out)!r}).acquire(); print('held', flush=True); sys.stdin.read()"],
-        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            "-c",
+            "import sys; from surrogate_nmpc.output_lock import OutputLock; "
+            f"OutputLock({str(out)!r}).acquire(); print('held', flush=True); sys.stdin.read()",
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         refused = run_cli("run", "b1", "--steps", "2", "--out", str(out), "--quiet")
@@ -113,8 +125,13 @@ def test_a_sigterm_while_a_step_is_written_leaves_summary_and_file_in_agreement(
 
 def test_resume_with_another_configuration_is_refused_with_the_differences(tmp_path):
     build({"plant": "b1", "steps": 2}).run(tmp_path)
-    other = build({"plant": {"name": "b1", "options": {"control_horizon": 5}}, "steps": 4,
-                   "backend": {"name": "casadi-ipopt", "options": {"tol": 1e-6}}})
+    other = build(
+        {
+            "plant": {"name": "b1", "options": {"control_horizon": 5}},
+            "steps": 4,
+            "backend": {"name": "casadi-ipopt", "options": {"tol": 1e-6}},
+        }
+    )
     with pytest.raises(ConfigError) as error:
         other.run(tmp_path, resume=True)
     message = str(error.value)
@@ -141,12 +158,15 @@ def test_a_corrupt_line_in_the_middle_of_the_records_is_one_line_naming_it(tmp_p
         build({"plant": "b1", "steps": 6}).run(out, resume=True)
 
 
-@pytest.mark.parametrize("options, message", [
-    ({"control_horizon": 41}, "control_horizon (41) cannot exceed prediction_horizon (40)"),
-    ({"prediction_horizon": True}, "prediction_horizon: Value error, a boolean is not a number"),
-    ({"c_bounds": [1.0, 0.1]}, "c_bounds: the lower bound 1.0 is above the upper bound 0.1"),
-    ({"flow_bounds": [0.0, True]}, "flow_bounds: Value error, a boolean is not a number"),
-])
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"control_horizon": 41}, "control_horizon (41) cannot exceed prediction_horizon (40)"),
+        ({"prediction_horizon": True}, "prediction_horizon: Value error, a boolean is not a number"),
+        ({"c_bounds": [1.0, 0.1]}, "c_bounds: the lower bound 1.0 is above the upper bound 0.1"),
+        ({"flow_bounds": [0.0, True]}, "flow_bounds: Value error, a boolean is not a number"),
+    ],
+)
 def test_settings_the_controller_would_silently_change_are_refused(options, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
         build({"plant": {"name": "b1", "options": options}})
@@ -159,14 +179,19 @@ def test_reversed_bounds_on_the_command_line_are_one_line(tmp_path):
     config.write_text('[plant]\nname = "b2"\n[plant.options]\nt_bounds = [320.0, 300.0]\n')
     proc = run_cli("run", "--config", str(config), "--out", str(tmp_path / "out"))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert proc.stderr.count("\n") == 1 and "t_bounds: the lower bound 320.0 is above the upper bound 300.0" in proc.stderr
+    assert (
+        proc.stderr.count("\n") == 1
+        and "t_bounds: the lower bound 320.0 is above the upper bound 300.0" in proc.stderr
+    )
 
 
 @pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])
 def test_an_unavailable_linear_solver_or_unknown_ipopt_option_is_refused_at_build(backend):
     if backend == "pyomo-cyipopt":
         pytest.importorskip("cyipopt")
-    with pytest.raises(ConfigError, match=r"linear_solver 'ma57' is not available in this Ipopt; available: mumps"):
+    with pytest.raises(
+        ConfigError, match=r"linear_solver 'ma57' is not available in this Ipopt; available: mumps"
+    ):
         build({"plant": "b1", "backend": {"name": backend, "options": {"linear_solver": "ma57"}}})
     with pytest.raises(ConfigError, match="Ipopt refused the options: .*foo_bar"):
         build({"plant": "b1", "backend": {"name": backend, "options": {"options": {"foo_bar": 1}}}})
@@ -191,23 +216,47 @@ def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
     site = tmp_path / "site"
     site.mkdir()
     marker = tmp_path / "building"
-    fake_distribution(site, "slowbuild", "slowbuild_plugin", (
-        "import pathlib, time\n"
-        "from surrogate_nmpc import hookimpl\n"
-        "from surrogate_nmpc.transcribers.direct import DirectTranscriber\n"
-        "class SlowBuild(DirectTranscriber):\n"
-        "    NAME = 'slow-build'\n"
-        "    def build(self, *args):\n"
-        f"        pathlib.Path({str(marker)!r}).touch()\n"
-        "        time.sleep(600)\n"
-        "@hookimpl\ndef surrogate_nmpc_register_transcribers():\n    return [SlowBuild]\n"
-    ))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, (str(site), os.environ.get("PYTHONPATH"))))}
-    proc = subprocess.Popen([sys.executable, "-m", "surrogate_nmpc.cli", "run", "b1", "--transcriber", "slow-build",
-                             "--out", str(tmp_path / "out")], stderr=subprocess.PIPE, text=True, env=env)
+    fake_distribution(
+        site,
+        "slowbuild",
+        "slowbuild_plugin",
+        (
+            "import pathlib, time\n"
+            "from surrogate_nmpc import hookimpl\n"
+            "from surrogate_nmpc.transcribers.direct import DirectTranscriber\n"
+            "class SlowBuild(DirectTranscriber):\n"
+            "    NAME = 'slow-build'\n"
+            "    def build(self, *args):\n"
+            f"        pathlib.Path({str(marker)!r}).touch()\n"
+            "        time.sleep(600)\n"
+            "@hookimpl\ndef surrogate_nmpc_register_transcribers():\n    return [SlowBuild]\n"
+        ),
+    )
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(filter(None, (str(site), os.environ.get("PYTHONPATH")))),
+    }
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "surrogate_nmpc.cli",
+            "run",
+            "b1",
+            "--transcriber",
+            "slow-build",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     deadline = time.monotonic() + 120
     while not marker.exists():
-        assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() is not None else "no build"
+        assert proc.poll() is None and time.monotonic() < deadline, (
+            proc.stderr.read() if proc.poll() is not None else "no build"
+        )
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
@@ -225,6 +274,9 @@ def test_running_out_of_memory_while_building_says_what_was_built(monkeypatch):
         raise MemoryError
 
     monkeypatch.setattr(experiment.transcriber, "build", exhausted)
-    with pytest.raises(ProblemTooLargeError, match=r"ran out of memory building b1 / mechanistic / casadi-ipopt / direct: "
-                                                   r"40 prediction steps of 10 states and 2 inputs .* try a shorter"):
+    with pytest.raises(
+        ProblemTooLargeError,
+        match=r"ran out of memory building b1 / mechanistic / casadi-ipopt / direct: "
+        r"40 prediction steps of 10 states and 2 inputs .* try a shorter",
+    ):
         ClosedLoop(experiment)

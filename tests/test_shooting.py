@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from conftest import needs, read_jsonl, steps_array
+
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import IncompatibleCombinationError
 
@@ -11,7 +11,11 @@ pytestmark = needs("casadi")
 
 
 def shooting_loop(derivatives="exact", steps=1, **extra):
-    config = {"plant": "b1", "transcriber": {"name": "shooting", "options": {"derivatives": derivatives}}, "steps": steps}
+    config = {
+        "plant": "b1",
+        "transcriber": {"name": "shooting", "options": {"derivatives": derivatives}},
+        "steps": steps,
+    }
     return build({**config, **extra})
 
 
@@ -27,7 +31,10 @@ def nlp_at_a_random_point(loop, seed=0):
 
 
 def central_differences(fn, v, h=1e-6):
-    return np.stack([(np.atleast_1d(fn(v + h * e)) - np.atleast_1d(fn(v - h * e))) / (2 * h) for e in np.eye(len(v))], axis=-1)
+    return np.stack(
+        [(np.atleast_1d(fn(v + h * e)) - np.atleast_1d(fn(v - h * e))) / (2 * h) for e in np.eye(len(v))],
+        axis=-1,
+    )
 
 
 def test_exact_gradients_match_finite_differences_mechanistic():
@@ -48,7 +55,9 @@ def test_exact_gradients_match_finite_differences_surrogates(surrogate):
     fd = central_differences(nlp.objective, v)[0]
     np.testing.assert_allclose(nlp.gradient(v), fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
     fd_jac = central_differences(nlp.constraints, v)
-    np.testing.assert_allclose(nlp.constraints_jacobian(v), fd_jac, rtol=1e-5, atol=1e-6 * np.abs(fd_jac).max())
+    np.testing.assert_allclose(
+        nlp.constraints_jacobian(v), fd_jac, rtol=1e-5, atol=1e-6 * np.abs(fd_jac).max()
+    )
 
 
 def test_finite_difference_mode_leaves_derivatives_to_the_solver():
@@ -79,12 +88,16 @@ def test_shooting_with_an_algebraic_backend_is_refused_with_the_valid_choices():
 
 
 def test_shooting_with_explicit_constraints_is_refused_with_the_valid_choices():
-    with pytest.raises(IncompatibleCombinationError, match=r"needs rollout-model.*embedding efe with backend scipy-slsqp"):
+    with pytest.raises(
+        IncompatibleCombinationError, match=r"needs rollout-model.*embedding efe with backend scipy-slsqp"
+    ):
         shooting_loop(surrogate="pinn", embedding="ece-fs")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("model", [{}, {"surrogate": "pinn", "embedding": "efe"}], ids=["mechanistic", "pinn"])
+@pytest.mark.parametrize(
+    "model", [{}, {"surrogate": "pinn", "embedding": "efe"}], ids=["mechanistic", "pinn"]
+)
 def test_benchmark_1_shooting_reaches_both_setpoints(model, tmp_path):
     summary = shooting_loop(steps=100, **model).run(tmp_path)
     steps = read_jsonl(tmp_path / "steps.jsonl")

@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import needs
+
 from surrogate_nmpc.errors import ConfigError, ModelFileError
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
 from surrogate_nmpc.plants.steam_reformer import SteamReformerPlant
@@ -50,8 +50,11 @@ def tiny_network(plant, kind, activation="tanh", seed=0):
     from surrogate_nmpc.surrogates.description import Scaling
     from surrogate_nmpc.surrogates.network import SurrogateNetwork
 
-    architecture = (FNNArchitecture(hidden_layers=2, width=8, activation=activation) if kind == "pinn"
-                    else CNNArchitecture(conv_layers=2, channels=4, kernel_size=3, activation=activation))
+    architecture = (
+        FNNArchitecture(hidden_layers=2, width=8, activation=activation)
+        if kind == "pinn"
+        else CNNArchitecture(conv_layers=2, channels=4, kernel_size=3, activation=activation)
+    )
     torch.manual_seed(seed)
     return SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, Scaling.from_plant(plant))
 
@@ -84,7 +87,7 @@ def test_loss_vanishes_at_the_mechanistic_step_and_only_there(plant_cls):
     x, u = samples(plant, 16)
     exact = torch.tensor(np.stack([plant.predict_step(xi, ui) for xi, ui in zip(x.numpy(), u.numpy())]))
     loss = PhysicsLoss(plant)
-    assert loss(lambda xb, ub: exact, x, u).item() < 1e-10 ** 2
+    assert loss(lambda xb, ub: exact, x, u).item() < 1e-10**2
     assert loss.normalized_residual(exact, x, u).abs().max().item() < 1e-10
     lo, hi = plant.state_bounds()
     off_by_a_percent = exact + 0.01 * torch.tensor(hi - lo)
@@ -152,7 +155,9 @@ def test_reachable_states_are_reactor_profiles_inside_the_bounds():
     lo, hi = (torch.tensor(b) for b in plant.state_bounds())
     x = reachable_states(plant, 300, torch.Generator().manual_seed(1), steps=40)
     assert x.shape == (300, *plant.state_shape) and bool(((x >= lo) & (x <= hi)).all())
-    roughness = lambda s: ((s.diff(dim=-1) / (hi - lo)[:, 1:]).square().mean()).item()  # neighbouring nodes' differences
+    roughness = lambda s: (
+        (s.diff(dim=-1) / (hi - lo)[:, 1:]).square().mean()
+    ).item()  # neighbouring nodes' differences
     assert roughness(x) < 0.05 * roughness(uniform_samples(plant, 300, torch.Generator().manual_seed(1))[0])
     assert not torch.allclose(x[:40], x[40:80])  # the trajectories differ
 
@@ -171,7 +176,10 @@ def test_level_mix_samples_stay_in_the_box_and_reach_flat_profiles():
 
     x, u = level_mix_samples(plant, 4000, torch.Generator().manual_seed(0))
     assert bool(((x >= lo) & (x <= hi)).all()) and bool(((u >= u_lo) & (u <= u_hi)).all())
-    assert flat_share(x) > 0.05 and flat_share(uniform_samples(plant, 4000, torch.Generator().manual_seed(0))[0]) == 0
+    assert (
+        flat_share(x) > 0.05
+        and flat_share(uniform_samples(plant, 4000, torch.Generator().manual_seed(0))[0]) == 0
+    )
 
 
 # ---- training ----------------------------------------------------------------------------------
@@ -179,8 +187,11 @@ def tiny_training(plant, kind, **overrides):
     from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
     from surrogate_nmpc.surrogates.training import TrainingConfig, train
 
-    architecture = (FNNArchitecture(hidden_layers=2, width=8) if kind == "pinn"
-                    else CNNArchitecture(conv_layers=1, channels=4, kernel_size=3))
+    architecture = (
+        FNNArchitecture(hidden_layers=2, width=8)
+        if kind == "pinn"
+        else CNNArchitecture(conv_layers=1, channels=4, kernel_size=3)
+    )
     config = TrainingConfig(**{"samples": 1100, "epochs": 20, "batch_size": 50, "lr_step": 10, **overrides})
     return train(plant, architecture, config), config
 
@@ -199,7 +210,10 @@ def test_float32_training_gives_a_float64_model():
 
     run, _ = tiny_training(NonIsothermalPFRPlant(), "picnn", epochs=2, dtype="float32", sampling="level-mix")
     assert run.best["test_loss"] < run.history[0]["test_loss"]
-    assert all(p.dtype == torch.float64 for p in run.network.parameters()) and run.network.x_lo.dtype == torch.float64
+    assert (
+        all(p.dtype == torch.float64 for p in run.network.parameters())
+        and run.network.x_lo.dtype == torch.float64
+    )
 
 
 def test_training_is_reproducible_with_a_seed():
@@ -217,7 +231,13 @@ def forbid_unpickling(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("something was unpickled")
 
-    for module, name in ((pickle, "load"), (pickle, "loads"), (pickle, "Unpickler"), (torch, "load"), (np, "load")):
+    for module, name in (
+        (pickle, "load"),
+        (pickle, "loads"),
+        (pickle, "Unpickler"),
+        (torch, "load"),
+        (np, "load"),
+    ):
         monkeypatch.setattr(module, name, forbidden)
 
 
@@ -233,15 +253,31 @@ def test_training_resumed_from_a_checkpoint_ends_as_an_uninterrupted_run(tmp_pat
     checkpoint = tmp_path / "checkpoint.json"
     train(plant, architecture, TrainingConfig(epochs=3, **config), checkpoint=checkpoint, checkpoint_every=2)
     forbid_unpickling(monkeypatch)
-    resumed = train(plant, architecture, TrainingConfig(epochs=6, **config), checkpoint=checkpoint, resume=True)
+    resumed = train(
+        plant, architecture, TrainingConfig(epochs=6, **config), checkpoint=checkpoint, resume=True
+    )
     a, b = whole.network.tensors(), resumed.network.tensors()
     assert all(np.allclose(a[k], b[k], rtol=0, atol=1e-12) for k in a)
     assert [row["epoch"] for row in resumed.history] == list(range(7))
-    np.testing.assert_allclose([r["test_loss"] for r in resumed.history], [r["test_loss"] for r in whole.history], rtol=1e-10)
+    np.testing.assert_allclose(
+        [r["test_loss"] for r in resumed.history], [r["test_loss"] for r in whole.history], rtol=1e-10
+    )
     with pytest.raises(ConfigError, match=r"other settings \(lr\)"):
-        train(plant, architecture, TrainingConfig(epochs=8, lr=0.5, **config), checkpoint=checkpoint, resume=True)
+        train(
+            plant,
+            architecture,
+            TrainingConfig(epochs=8, lr=0.5, **config),
+            checkpoint=checkpoint,
+            resume=True,
+        )
     with pytest.raises(ConfigError, match="nothing to resume"):
-        train(plant, architecture, TrainingConfig(epochs=8, **config), checkpoint=tmp_path / "none.json", resume=True)
+        train(
+            plant,
+            architecture,
+            TrainingConfig(epochs=8, **config),
+            checkpoint=tmp_path / "none.json",
+            resume=True,
+        )
 
 
 def test_a_save_stopped_between_its_two_files_leaves_the_previous_checkpoint_usable(tmp_path, monkeypatch):
@@ -264,21 +300,40 @@ def test_a_save_stopped_between_its_two_files_leaves_the_previous_checkpoint_usa
     ck.save_checkpoint(path, {"w": torch.full((3,), 2.0)}, {"epoch": 3})
     info, tensors = ck.load_checkpoint(path)
     assert info["epoch"] == 3 and torch.equal(tensors["w"], torch.full((3,), 2.0))
-    assert output_names(tmp_path) == {"checkpoint.json", "checkpoint-<sha>.safetensors"}  # the stale tensor files are gone
+    assert output_names(tmp_path) == {
+        "checkpoint.json",
+        "checkpoint-<sha>.safetensors",
+    }  # the stale tensor files are gone
 
 
-@pytest.mark.parametrize("tamper, message", [
-    (lambda t, m: t.write_bytes(t.read_bytes()[:-1] + bytes([t.read_bytes()[-1] ^ 1])), "SHA-256 differs"),
-    (lambda t, m: t.unlink(), "does not exist"),
-    (lambda t, m: _edit_metadata(m, lambda d: d.update(format_version=0)), "not a version-1 surrogate-nmpc-checkpoint file"),
-    (lambda t, m: _edit_metadata(m, lambda d: d["tensors"].update(file="../elsewhere.safetensors")), "malformed entry Invalid name"),
-    (lambda t, m: _edit_metadata(m, lambda d: d.pop("schedule")), "does not fit this run ('schedule')"),
-])
+@pytest.mark.parametrize(
+    "tamper, message",
+    [
+        (
+            lambda t, m: t.write_bytes(t.read_bytes()[:-1] + bytes([t.read_bytes()[-1] ^ 1])),
+            "SHA-256 differs",
+        ),
+        (lambda t, m: t.unlink(), "does not exist"),
+        (
+            lambda t, m: _edit_metadata(m, lambda d: d.update(format_version=0)),
+            "not a version-1 surrogate-nmpc-checkpoint file",
+        ),
+        (
+            lambda t, m: _edit_metadata(m, lambda d: d["tensors"].update(file="../elsewhere.safetensors")),
+            "malformed entry Invalid name",
+        ),
+        (lambda t, m: _edit_metadata(m, lambda d: d.pop("schedule")), "does not fit this run ('schedule')"),
+    ],
+)
 def test_a_damaged_checkpoint_is_refused_in_one_line(tmp_path, tamper, message):
     from surrogate_nmpc.surrogates.architecture import FNNArchitecture
     from surrogate_nmpc.surrogates.training import TrainingConfig, train
 
-    plant, architecture, config = IsothermalPFRPlant(), FNNArchitecture(hidden_layers=1, width=4), dict(samples=100, batch_size=50)
+    plant, architecture, config = (
+        IsothermalPFRPlant(),
+        FNNArchitecture(hidden_layers=1, width=4),
+        dict(samples=100, batch_size=50),
+    )
     meta = tmp_path / "checkpoint.json"
     train(plant, architecture, TrainingConfig(epochs=1, **config), checkpoint=meta)
     tamper(next(tmp_path.glob("checkpoint-*.safetensors")), meta)
@@ -304,13 +359,26 @@ def test_a_warm_restart_starts_from_the_model_weights_with_a_new_schedule(tmp_pa
     assert warm.history[1]["lr"] == 1e-3  # a schedule of its own
     assert warm.init_from == str(initial.path)
     checkpoint = tmp_path / "warm.json"
-    train(plant, architecture, TrainingConfig(epochs=1, lr=1e-3, **config), initial=initial, checkpoint=checkpoint)
-    resumed = train(plant, architecture, TrainingConfig(epochs=2, lr=1e-3, **config), checkpoint=checkpoint, resume=True)
+    train(
+        plant,
+        architecture,
+        TrainingConfig(epochs=1, lr=1e-3, **config),
+        initial=initial,
+        checkpoint=checkpoint,
+    )
+    resumed = train(
+        plant, architecture, TrainingConfig(epochs=2, lr=1e-3, **config), checkpoint=checkpoint, resume=True
+    )
     assert resumed.init_from == str(initial.path)  # so the resumed run's model file still names it
     cold = train(plant, architecture, TrainingConfig(epochs=1, **config))
     assert cold.history[0]["test_loss"] > 2 * warm.history[0]["test_loss"]
     with pytest.raises(ConfigError, match="architecture"):
-        train(plant, FNNArchitecture(hidden_layers=3, width=8), TrainingConfig(epochs=1, **config), initial=initial)
+        train(
+            plant,
+            FNNArchitecture(hidden_layers=3, width=8),
+            TrainingConfig(epochs=1, **config),
+            initial=initial,
+        )
 
 
 def test_ctrl_c_keeps_the_best_model_so_far(tmp_path, monkeypatch):
@@ -372,16 +440,31 @@ def _edit_metadata(meta, change):
     meta.write_text(json.dumps(data))
 
 
-@pytest.mark.parametrize("tamper, message", [
-    (lambda w, m: w.write_bytes(w.read_bytes()[:-8] + b"\x00" * 8), "SHA-256 differs"),
-    (lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(width=9)), "tensor layers.0.weight"),
-    (lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(hidden_layers=3)), "missing ['layers.3.bias'"),
-    (lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(activation="relu")), "invalid architecture"),
-    (lambda w, m: _edit_metadata(m, lambda d: d.pop("scaling")), "missing entries scaling"),
-    (lambda w, m: _edit_metadata(m, lambda d: d["scaling"].update(u_hi=[0.0, 0.0])), "scaling is not a box"),
-    (lambda w, m: m.write_text("{not json"), "not valid JSON"),
-    (lambda w, m: w.unlink(), "does not exist"),
-])
+@pytest.mark.parametrize(
+    "tamper, message",
+    [
+        (lambda w, m: w.write_bytes(w.read_bytes()[:-8] + b"\x00" * 8), "SHA-256 differs"),
+        (
+            lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(width=9)),
+            "tensor layers.0.weight",
+        ),
+        (
+            lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(hidden_layers=3)),
+            "missing ['layers.3.bias'",
+        ),
+        (
+            lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(activation="relu")),
+            "invalid architecture",
+        ),
+        (lambda w, m: _edit_metadata(m, lambda d: d.pop("scaling")), "missing entries scaling"),
+        (
+            lambda w, m: _edit_metadata(m, lambda d: d["scaling"].update(u_hi=[0.0, 0.0])),
+            "scaling is not a box",
+        ),
+        (lambda w, m: m.write_text("{not json"), "not valid JSON"),
+        (lambda w, m: w.unlink(), "does not exist"),
+    ],
+)
 def test_a_tampered_file_is_refused(tmp_path, tamper, message):
     plant = IsothermalPFRPlant()
     _, meta = saved_tiny_model(tmp_path, plant)
@@ -397,7 +480,9 @@ def test_unreadable_weights_with_a_matching_hash_are_refused(tmp_path):
     _, meta = saved_tiny_model(tmp_path, plant)
     weights = meta.with_suffix(".safetensors")
     weights.write_bytes(b"\xff" * 64)
-    _edit_metadata(meta, lambda d: d["weights"].update(sha256=hashlib.sha256(weights.read_bytes()).hexdigest()))
+    _edit_metadata(
+        meta, lambda d: d["weights"].update(sha256=hashlib.sha256(weights.read_bytes()).hexdigest())
+    )
     with pytest.raises(ModelFileError, match="not a readable safetensors file"):
         bound("pinn", plant, meta)
 
@@ -414,12 +499,16 @@ def test_non_finite_weights_with_a_matching_hash_are_refused(tmp_path, value):
     tensors = load_file(str(weights))
     tensors["layers.1.bias"][3] = value
     save_file(tensors, str(weights))
-    _edit_metadata(meta, lambda d: d["weights"].update(sha256=hashlib.sha256(weights.read_bytes()).hexdigest()))
+    _edit_metadata(
+        meta, lambda d: d["weights"].update(sha256=hashlib.sha256(weights.read_bytes()).hexdigest())
+    )
     with pytest.raises(ModelFileError, match=r"tensor layers\.1\.bias has NaN or infinite values"):
         bound("pinn", plant, meta)
 
 
-@pytest.mark.parametrize("name, value", [("x_lo", -np.inf), ("x_hi", np.inf), ("u_lo", np.nan), ("u_hi", np.inf)])
+@pytest.mark.parametrize(
+    "name, value", [("x_lo", -np.inf), ("x_hi", np.inf), ("u_lo", np.nan), ("u_hi", np.inf)]
+)
 def test_non_finite_scaling_is_refused(tmp_path, name, value):
     plant = IsothermalPFRPlant()
     _, meta = saved_tiny_model(tmp_path, plant)
@@ -433,12 +522,15 @@ def test_non_finite_scaling_is_refused(tmp_path, name, value):
         bound("pinn", plant, meta)
 
 
-@pytest.mark.parametrize("plant, kind, message", [
-    (IsothermalPFRPlant(IsothermalPFRPlant.Config(n_nodes=12)), "pinn", "n_nodes = 10.*n_nodes = 12"),
-    (IsothermalPFRPlant(IsothermalPFRPlant.Config(dt=0.05)), "pinn", "dt = 0.1.*dt = 0.05"),
-    (NonIsothermalPFRPlant(), "pinn", "name = 'b1'.*name = 'b2'"),
-    (IsothermalPFRPlant(), "picnn", "is a 'pinn' model, not 'picnn'"),
-])
+@pytest.mark.parametrize(
+    "plant, kind, message",
+    [
+        (IsothermalPFRPlant(IsothermalPFRPlant.Config(n_nodes=12)), "pinn", "n_nodes = 10.*n_nodes = 12"),
+        (IsothermalPFRPlant(IsothermalPFRPlant.Config(dt=0.05)), "pinn", "dt = 0.1.*dt = 0.05"),
+        (NonIsothermalPFRPlant(), "pinn", "name = 'b1'.*name = 'b2'"),
+        (IsothermalPFRPlant(), "picnn", "is a 'pinn' model, not 'picnn'"),
+    ],
+)
 def test_a_model_for_another_plant_or_surrogate_is_refused(tmp_path, plant, kind, message):
     _, meta = saved_tiny_model(tmp_path, IsothermalPFRPlant())
     with pytest.raises(ModelFileError, match=message):
@@ -455,13 +547,13 @@ def test_a_plant_without_a_shipped_model_says_how_to_get_one():
         bound("pinn", Other())
 
 
-
 def test_a_surrogate_used_before_binding_says_so():
     from surrogate_nmpc.errors import NotBoundError
     from surrogate_nmpc.surrogates.neural import PINNSurrogate
 
     with pytest.raises(NotBoundError, match=r"'pinn' is used before `bind\(plant\)`"):
         PINNSurrogate().predict(np.zeros((1, 10)), np.zeros(2))
+
 
 def test_binding_leaves_the_thread_count_to_the_assembly():
     """torch's thread count is the whole process's: binding a surrogate does not change it, assembling a
@@ -477,6 +569,7 @@ def test_binding_leaves_the_thread_count_to_the_assembly():
     assert torch.get_num_threads() == 2
     assemble(experiment_config({"plant": "b1", "surrogate": "pinn", "embedding": "efe"}), load_registry())
     assert torch.get_num_threads() == 1
+
 
 # ---- the layer description and ONNX ----------------------------------------------------------------
 @pytest.mark.parametrize("activation", ["tanh", "sigmoid", "softplus"])
@@ -513,7 +606,9 @@ def test_onnx_export_of_softplus_matches_torch(tmp_path):
 
     plant = IsothermalPFRPlant()
     network = tiny_network(plant, "picnn", "softplus")
-    assert max_difference_to_torch(export_onnx(network.describe(), tmp_path / "m.onnx"), network, plant) < 1e-9
+    assert (
+        max_difference_to_torch(export_onnx(network.describe(), tmp_path / "m.onnx"), network, plant) < 1e-9
+    )
 
 
 # ---- shipped models ----------------------------------------------------------------------------
@@ -535,7 +630,9 @@ def test_shipped_benchmark_3_model_is_as_accurate_as_its_documented_validation()
     from surrogate_nmpc.surrogates.validation import ValidationConfig, validate
 
     plant = plant_named("b3")
-    report = validate(plant, bound("picnn", plant).network, ValidationConfig(samples=200, rollouts=8, seed=12345))
+    report = validate(
+        plant, bound("picnn", plant).network, ValidationConfig(samples=200, rollouts=8, seed=12345)
+    )
     assert all(value <= 0.03 for value in report["one_step_rms"].values()), report["one_step_rms"]
     assert all(value <= 0.05 for value in report["rollout_rms"].values()), report["rollout_rms"]
 
@@ -551,41 +648,116 @@ def run_cli(capsys, *argv):
 
 def output_names(folder):
     """The names of the files in `folder`, a checkpoint's tensor file (named by its hash) as `checkpoint-<sha>.safetensors`."""
-    names = [re.sub(r"^checkpoint-[0-9a-f]{16}\.safetensors$", "checkpoint-<sha>.safetensors", p.name) for p in folder.iterdir()]
+    names = [
+        re.sub(r"^checkpoint-[0-9a-f]{16}\.safetensors$", "checkpoint-<sha>.safetensors", p.name)
+        for p in folder.iterdir()
+    ]
     assert len(names) == len(set(names))
     return set(names)
 
 
 def test_cli_train_then_validate_and_export(tmp_path, capsys):
     out = tmp_path / "run"
-    status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "picnn", "--samples", "400", "--epochs", "2",
-                             "--batch-size", "100", "--conv-layers", "1", "--channels", "4", "--threads", "1",
-                             "--out", str(out))
+    status, _, err = run_cli(
+        capsys,
+        "train",
+        "b1",
+        "--surrogate",
+        "picnn",
+        "--samples",
+        "400",
+        "--epochs",
+        "2",
+        "--batch-size",
+        "100",
+        "--conv-layers",
+        "1",
+        "--channels",
+        "4",
+        "--threads",
+        "1",
+        "--out",
+        str(out),
+    )
     assert status == 0, err
     assert "train b1 cnn" in err and "completed after 2 epochs" in err  # progress bar and summary
-    assert output_names(out) == {"b1-picnn.json", "b1-picnn.safetensors", "b1-picnn-losses.csv", "b1-picnn-losses.png",
-                                 "checkpoint.json", "checkpoint-<sha>.safetensors", ".lock"}
-    flags = ["train", "b1", "--surrogate", "picnn", "--samples", "400", "--batch-size", "100", "--conv-layers", "1",
-             "--channels", "4", "--threads", "1", "--out", str(out), "--resume"]
+    assert output_names(out) == {
+        "b1-picnn.json",
+        "b1-picnn.safetensors",
+        "b1-picnn-losses.csv",
+        "b1-picnn-losses.png",
+        "checkpoint.json",
+        "checkpoint-<sha>.safetensors",
+        ".lock",
+    }
+    flags = [
+        "train",
+        "b1",
+        "--surrogate",
+        "picnn",
+        "--samples",
+        "400",
+        "--batch-size",
+        "100",
+        "--conv-layers",
+        "1",
+        "--channels",
+        "4",
+        "--threads",
+        "1",
+        "--out",
+        str(out),
+        "--resume",
+    ]
     status, _, err = run_cli(capsys, *flags, "--epochs", "3")  # one more epoch from the checkpoint
     assert status == 0 and "completed after 3 epochs" in err, err
     assert "checkpoint-<sha>.safetensors" in output_names(out)  # the new tensors, and only them
     status, _, err = run_cli(capsys, *flags, "--epochs", "4", "--lr", "0.5")
     assert status == 2 and "other settings (lr)" in err
     status, _, err = run_cli(capsys, *flags[:-1], "--epochs", "3")  # neither --resume nor --overwrite: kept
-    assert status == 2 and "already holds a training run" in err and "checkpoint-<sha>.safetensors" in output_names(out)
+    assert (
+        status == 2
+        and "already holds a training run" in err
+        and "checkpoint-<sha>.safetensors" in output_names(out)
+    )
     meta = json.loads((out / "b1-picnn.json").read_text())
-    assert meta["training"]["command"].startswith("surrogate-nmpc train b1 --surrogate picnn --conv-layers 1 --channels 4")
+    assert meta["training"]["command"].startswith(
+        "surrogate-nmpc train b1 --surrogate picnn --conv-layers 1 --channels 4"
+    )
     assert meta["plant"]["dt"] == 0.1 and meta["library_version"]
 
     model = str(out / "b1-picnn.json")
-    status, stdout, err = run_cli(capsys, "validate-surrogate", "b1", "--surrogate", "picnn", "--model", model,
-                                  "--samples", "50", "--rollouts", "4", "--json")
+    status, stdout, err = run_cli(
+        capsys,
+        "validate-surrogate",
+        "b1",
+        "--surrogate",
+        "picnn",
+        "--model",
+        model,
+        "--samples",
+        "50",
+        "--rollouts",
+        "4",
+        "--json",
+    )
     assert status == 0, err
     report = json.loads(stdout)
-    assert {"one_step_rms", "rollout_rms", "rollout_max"} <= set(report) and set(report["rollout_rms"]) == {"C"}
+    assert {"one_step_rms", "rollout_rms", "rollout_max"} <= set(report) and set(report["rollout_rms"]) == {
+        "C"
+    }
     if importlib.util.find_spec("onnxruntime") and importlib.util.find_spec("onnx"):
-        status, stdout, err = run_cli(capsys, "export", "b1", "--surrogate", "picnn", "--model", model, "--onnx", str(tmp_path / "m.onnx"))
+        status, stdout, err = run_cli(
+            capsys,
+            "export",
+            "b1",
+            "--surrogate",
+            "picnn",
+            "--model",
+            model,
+            "--onnx",
+            str(tmp_path / "m.onnx"),
+        )
         assert status == 0 and "ONNX Runtime matches torch" in stdout, err
 
 
@@ -599,11 +771,17 @@ class _Payload:
         return exec, (f"open({self.marker!r}, 'w').close()",)
 
 
-@pytest.mark.parametrize("where, message", [
-    ("checkpoint.pt", "checkpoints are now safetensors + JSON (checkpoint.json), and the old pickled format is not loaded"),
-    ("checkpoint.json", "checkpoint.json: it is not valid JSON"),
-    ("checkpoint.safetensors", "checkpoint.safetensors is not a readable safetensors file"),
-])
+@pytest.mark.parametrize(
+    "where, message",
+    [
+        (
+            "checkpoint.pt",
+            "checkpoints are now safetensors + JSON (checkpoint.json), and the old pickled format is not loaded",
+        ),
+        ("checkpoint.json", "checkpoint.json: it is not valid JSON"),
+        ("checkpoint.safetensors", "checkpoint.safetensors is not a readable safetensors file"),
+    ],
+)
 def test_a_pickle_in_place_of_a_checkpoint_is_refused_without_running(tmp_path, capsys, where, message):
     import hashlib
     import io
@@ -621,30 +799,53 @@ def test_a_pickle_in_place_of_a_checkpoint_is_refused_without_running(tmp_path, 
     out.mkdir()
     (out / where).write_bytes(payload)
     if where == "checkpoint.safetensors":  # named by a well-formed JSON file, with its hash
-        (out / "checkpoint.json").write_text(json.dumps({
-            "format": "surrogate-nmpc-checkpoint", "format_version": 1,
-            "tensors": {"file": where, "sha256": hashlib.sha256(payload).hexdigest()}}))
-    status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "pinn", "--out", str(out), "--resume", "--quiet")
+        (out / "checkpoint.json").write_text(
+            json.dumps(
+                {
+                    "format": "surrogate-nmpc-checkpoint",
+                    "format_version": 1,
+                    "tensors": {"file": where, "sha256": hashlib.sha256(payload).hexdigest()},
+                }
+            )
+        )
+    status, _, err = run_cli(
+        capsys, "train", "b1", "--surrogate", "pinn", "--out", str(out), "--resume", "--quiet"
+    )
     assert status == 2 and err.count("\n") == 1 and message in err, err
     assert not marker.exists()
 
 
 def test_cli_errors_are_one_line(tmp_path, capsys):
-    status, _, err = run_cli(capsys, "validate-surrogate", "b1", "--surrogate", "pinn", "--model", str(tmp_path / "none.json"))
+    status, _, err = run_cli(
+        capsys, "validate-surrogate", "b1", "--surrogate", "pinn", "--model", str(tmp_path / "none.json")
+    )
     assert status == 2 and err.count("\n") == 1 and "does not exist" in err
     status, _, err = run_cli(capsys, "train", "b1", "--surrogate", "pinn", "--channels", "8")
     assert status == 2 and err.count("\n") == 1 and "unknown option" in err
 
 
-@pytest.mark.parametrize("command, flag, where, message", [
-    ("train", "--out", lambda f: f, "{f}: {f} is a file, not a folder"),
-    ("train", "--out", lambda f: f / "run", "{f}/run: {f} is a file, not a folder"),
-    ("train", "--out", lambda f: "/proc/run", "/proc/run: /proc is not writable"),
-    ("export", "--onnx", lambda f: f.parent, "{d}: {d} is a folder, not a file"),
-    ("export", "--onnx", lambda f: f / "m.onnx", "{f}/m.onnx: {f} is a file, not a folder"),
-    ("export", "--onnx", lambda f: "/proc/m.onnx", "/proc/m.onnx: /proc is not writable"),
-], ids=["train-file", "train-under-file", "train-read-only", "export-folder", "export-under-file", "export-read-only"])
-def test_cli_refuses_an_output_it_cannot_write_before_any_work(tmp_path, capsys, monkeypatch, command, flag, where, message):
+@pytest.mark.parametrize(
+    "command, flag, where, message",
+    [
+        ("train", "--out", lambda f: f, "{f}: {f} is a file, not a folder"),
+        ("train", "--out", lambda f: f / "run", "{f}/run: {f} is a file, not a folder"),
+        ("train", "--out", lambda f: "/proc/run", "/proc/run: /proc is not writable"),
+        ("export", "--onnx", lambda f: f.parent, "{d}: {d} is a folder, not a file"),
+        ("export", "--onnx", lambda f: f / "m.onnx", "{f}/m.onnx: {f} is a file, not a folder"),
+        ("export", "--onnx", lambda f: "/proc/m.onnx", "/proc/m.onnx: /proc is not writable"),
+    ],
+    ids=[
+        "train-file",
+        "train-under-file",
+        "train-read-only",
+        "export-folder",
+        "export-under-file",
+        "export-read-only",
+    ],
+)
+def test_cli_refuses_an_output_it_cannot_write_before_any_work(
+    tmp_path, capsys, monkeypatch, command, flag, where, message
+):
     from surrogate_nmpc.surrogates import cli, training
 
     if command == "export" and not importlib.util.find_spec("onnx"):

@@ -8,8 +8,23 @@ from __future__ import annotations
 
 from .hookspecs import hookimpl
 from .interfaces import (
-    AlgebraicNLPBackend, ShootingBackend, ShootingNLP, Availability, CompiledNLP, ComponentConfig, Embedding, NLPBackend, Plan, Plant, PlantConfig,
-    ProblemBuilder, SolveResult, SolveStatus, Surrogate, TranscribedProblem, Transcriber,
+    AlgebraicNLPBackend,
+    Availability,
+    CompiledNLP,
+    ComponentConfig,
+    Embedding,
+    NLPBackend,
+    Plan,
+    Plant,
+    PlantConfig,
+    ProblemBuilder,
+    ShootingBackend,
+    ShootingNLP,
+    SolveResult,
+    SolveStatus,
+    Surrogate,
+    TranscribedProblem,
+    Transcriber,
 )
 from .version import __version__
 
@@ -32,7 +47,25 @@ def run(config, out_dir, n_steps=None, registry=None) -> dict:
 
 
 __all__ = [
-    "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "ComponentConfig", "Embedding", "NLPBackend", "Plan", "Plant",
-    "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "Surrogate", "TranscribedProblem",
-    "Transcriber", "build", "hookimpl", "run", "__version__",
+    "AlgebraicNLPBackend",
+    "ShootingBackend",
+    "ShootingNLP",
+    "Availability",
+    "CompiledNLP",
+    "ComponentConfig",
+    "Embedding",
+    "NLPBackend",
+    "Plan",
+    "Plant",
+    "PlantConfig",
+    "ProblemBuilder",
+    "SolveResult",
+    "SolveStatus",
+    "Surrogate",
+    "TranscribedProblem",
+    "Transcriber",
+    "build",
+    "hookimpl",
+    "run",
+    "__version__",
 ]

@@ -25,7 +25,9 @@ def missing_capabilities(classes: dict[str, type]) -> dict[str, set[str]]:
 
 def _unused_surrogate(classes: dict[str, type]) -> bool:
     provided = set().union(*(c.PROVIDES for c in classes.values()))
-    return "surrogate" in classes and not any("surrogate" in c.requirements(provided) for c in classes.values())
+    return "surrogate" in classes and not any(
+        "surrogate" in c.requirements(provided) for c in classes.values()
+    )
 
 
 def is_compatible(classes: dict[str, type]) -> bool:
@@ -42,9 +44,13 @@ def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
         return
     problems = []
     for kind, tags in missing_capabilities(classes).items():
-        problems.append(f"{kind} {classes[kind].NAME!r} needs {', '.join(sorted(tags))}, which nothing in the combination provides")
+        problems.append(
+            f"{kind} {classes[kind].NAME!r} needs {', '.join(sorted(tags))}, which nothing in the combination provides"
+        )
     if _unused_surrogate(classes):
-        problems.append(f"embedding {classes['embedding'].NAME!r} uses no surrogate, but surrogate {classes['surrogate'].NAME!r} was given")
+        problems.append(
+            f"embedding {classes['embedding'].NAME!r} uses no surrogate, but surrogate {classes['surrogate'].NAME!r} was given"
+        )
     alternatives = []
     for kind in ("embedding", "backend", "transcriber", "surrogate"):
         options = []
@@ -52,7 +58,11 @@ def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
             trial = {**classes, kind: registry.get(kind, name).cls}
             if is_compatible(trial):
                 options.append(name)
-        if kind == "surrogate" and "surrogate" in classes and is_compatible({k: v for k, v in classes.items() if k != "surrogate"}):
+        if (
+            kind == "surrogate"
+            and "surrogate" in classes
+            and is_compatible({k: v for k, v in classes.items() if k != "surrogate"})
+        ):
             options.append("(none)")
         if options and not (kind in classes and options == [classes[kind].NAME]):
             alternatives.append(f"{kind}: {', '.join(options)}")
@@ -66,16 +76,28 @@ def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
         if pairs:
             alternatives.append(", ".join(pairs))
     hint = f"; keeping the rest, compatible choices are — {'; '.join(alternatives)}" if alternatives else ""
-    raise IncompatibleCombinationError(f"incompatible combination ({_describe(classes)}): {'; '.join(problems)}{hint}")
+    raise IncompatibleCombinationError(
+        f"incompatible combination ({_describe(classes)}): {'; '.join(problems)}{hint}"
+    )
 
 
 def compatible_combinations(registry: Registry, plant: str | None = None):
     """Every valid (plant, surrogate, embedding, backend, transcriber) name tuple, surrogate None where unused."""
     plants = [plant] if plant else registry.names("plant")
     surrogates = [None, *registry.names("surrogate")]
-    for p, s, e, b, t in itertools.product(plants, surrogates, registry.names("embedding"), registry.names("backend"), registry.names("transcriber")):
-        classes = {"plant": registry.get("plant", p).cls, "embedding": registry.get("embedding", e).cls,
-                   "backend": registry.get("backend", b).cls, "transcriber": registry.get("transcriber", t).cls}
+    for p, s, e, b, t in itertools.product(
+        plants,
+        surrogates,
+        registry.names("embedding"),
+        registry.names("backend"),
+        registry.names("transcriber"),
+    ):
+        classes = {
+            "plant": registry.get("plant", p).cls,
+            "embedding": registry.get("embedding", e).cls,
+            "backend": registry.get("backend", b).cls,
+            "transcriber": registry.get("transcriber", t).cls,
+        }
         if s is not None:
             classes["surrogate"] = registry.get("surrogate", s).cls
         if is_compatible(classes):
@@ -125,7 +147,9 @@ def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, 
         options = validate_options(entry.cls.Config, choices[kind].options, f"{kind}.options")
         availability = entry.availability()
         if not availability:
-            raise UnavailablePluginError(f"{kind} {entry.name!r} is not available here: {availability.reason}")
+            raise UnavailablePluginError(
+                f"{kind} {entry.name!r} is not available here: {availability.reason}"
+            )
         checked[kind] = (entry, options)
     return checked
 
@@ -141,14 +165,22 @@ def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
             continue
         entry, options = checked[kind]
         components[kind] = entry.cls(options)
-        resolved[kind] = {"name": entry.name, "origin": entry.origin, "options": options.model_dump(mode="json")}
+        resolved[kind] = {
+            "name": entry.name,
+            "origin": entry.origin,
+            "options": options.model_dump(mode="json"),
+        }
     resolved["steps"] = config.steps or components["plant"].config.n_steps
     resolved["fail_on_solve_error"] = config.fail_on_solve_error
     if "surrogate" in components:
         components["surrogate"].bind(components["plant"])
         set_torch_threads(component_torch_threads(components["surrogate"]))
     return Experiment(
-        plant=components["plant"], embedding=components["embedding"], backend=components["backend"],
-        transcriber=components["transcriber"], surrogate=components.get("surrogate"),
-        config=config, resolved=resolved,
+        plant=components["plant"],
+        embedding=components["embedding"],
+        backend=components["backend"],
+        transcriber=components["transcriber"],
+        surrogate=components.get("surrogate"),
+        config=config,
+        resolved=resolved,
     )

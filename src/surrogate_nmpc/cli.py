@@ -25,11 +25,26 @@ def _list_plugins(args) -> int:
     rows = []
     for kind, entry in registry.entries():
         availability = entry.availability()
-        rows.append({"kind": kind, "name": entry.name, "origin": entry.origin,
-                     "available": availability.ok, "reason": availability.reason})
+        rows.append(
+            {
+                "kind": kind,
+                "name": entry.name,
+                "origin": entry.origin,
+                "available": availability.ok,
+                "reason": availability.reason,
+            }
+        )
     for label, problems in (("broken", registry.failures), ("warning", registry.warnings)):
-        rows += [{"kind": "plugin", "name": p.name, "origin": p.origin, "available": label == "warning",
-                  "reason": f"{label}: {p.error}"} for p in problems]
+        rows += [
+            {
+                "kind": "plugin",
+                "name": p.name,
+                "origin": p.origin,
+                "available": label == "warning",
+                "reason": f"{label}: {p.error}",
+            }
+            for p in problems
+        ]
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
@@ -73,10 +88,18 @@ def _check_plugin(args) -> int:
     registry = load_registry()
     kinds = [args.kind] if args.kind else [k for k in KINDS if args.name in registry.components[k]]
     if not kinds:
-        broken = f"; plugins that failed to load: {', '.join(f.name for f in registry.failures)}" if registry.failures else ""
-        raise UnknownPluginError(f"no component is named {args.name!r} (see `surrogate-nmpc list-plugins`){broken}")
+        broken = (
+            f"; plugins that failed to load: {', '.join(f.name for f in registry.failures)}"
+            if registry.failures
+            else ""
+        )
+        raise UnknownPluginError(
+            f"no component is named {args.name!r} (see `surrogate-nmpc list-plugins`){broken}"
+        )
     if len(kinds) > 1:
-        raise SurrogateNMPCError(f"{args.name!r} is the name of components of several kinds ({', '.join(kinds)}): choose one with --kind")
+        raise SurrogateNMPCError(
+            f"{args.name!r} is the name of components of several kinds ({', '.join(kinds)}): choose one with --kind"
+        )
     failed = False
     for check in component_checks(kinds[0], args.name, registry, plant=args.plant, surrogate=args.surrogate):
         with contextlib.redirect_stdout(sys.stderr):  # what solvers print stays out of the check lines
@@ -97,11 +120,15 @@ def _experiment_dict(args) -> dict:
         current = data.get(kind)
         if isinstance(current, dict) and current.get("name") == name:
             continue
-        data[kind] = {"name": name, "options": current.get("options", {})} if isinstance(current, dict) else name
+        data[kind] = (
+            {"name": name, "options": current.get("options", {})} if isinstance(current, dict) else name
+        )
     if args.steps is not None:
         data["steps"] = args.steps
     if "plant" not in data:
-        raise ConfigError("name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table")
+        raise ConfigError(
+            "name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table"
+        )
     return data
 
 
@@ -124,23 +151,33 @@ def _run(args) -> int:
     out_dir = check_writable_dir(args.out or _default_out_dir(experiment.resolved), "--out")
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     with OutputLock(out_dir, "run folder"):  # held from these checks to the last record
-        done = len(prepare_run_folder(out_dir, experiment.resolved, resume=args.resume, overwrite=args.overwrite))
-        say(f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "
-            f"on {experiment.resolved['backend']['name']} for plant {experiment.plant.NAME} ...")
+        done = len(
+            prepare_run_folder(out_dir, experiment.resolved, resume=args.resume, overwrite=args.overwrite)
+        )
+        say(
+            f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "
+            f"on {experiment.resolved['backend']['name']} for plant {experiment.plant.NAME} ..."
+        )
         loop = ClosedLoop(experiment)
         n_steps = experiment.resolved["steps"]
-        say(f"built in {loop.build_time_s:.3f} s: {loop.problem.n_variables} variables, "
-            f"{loop.problem.n_constraints} constraints; writing {out_dir}/")
+        say(
+            f"built in {loop.build_time_s:.3f} s: {loop.problem.n_variables} variables, "
+            f"{loop.problem.n_constraints} constraints; writing {out_dir}/"
+        )
 
         progress = None
         if not args.quiet:
             from tqdm import tqdm
 
-            progress = tqdm(total=n_steps, unit="step", desc="closed loop", file=sys.stderr, dynamic_ncols=True)
+            progress = tqdm(
+                total=n_steps, unit="step", desc="closed loop", file=sys.stderr, dynamic_ncols=True
+            )
 
         def on_step(step):
             if progress is not None:
-                progress.set_postfix_str(f"{step.status} {step.solve_time_s * 1e3:.1f} ms y={[round(v, 4) for v in step.y]}")
+                progress.set_postfix_str(
+                    f"{step.status} {step.solve_time_s * 1e3:.1f} ms y={[round(v, 4) for v in step.y]}"
+                )
                 progress.update(1)
 
         if done:
@@ -148,7 +185,9 @@ def _run(args) -> int:
             if progress is not None:
                 progress.update(min(done, n_steps))
         try:
-            summary = loop.run(out_dir, n_steps, on_step=on_step, resume=args.resume, overwrite=args.overwrite)
+            summary = loop.run(
+                out_dir, n_steps, on_step=on_step, resume=args.resume, overwrite=args.overwrite
+            )
         except KeyboardInterrupt:
             if progress is not None:
                 progress.close()
@@ -178,8 +217,16 @@ def _bench(args) -> int:
     cases = select(expand(matrix, registry), args.only, args.skip)
     out_dir = Path(args.out or Path("bench") / matrix.name)
     try:
-        outcomes = run_bench(cases, out_dir, registry, resume=args.resume, jobs=args.jobs,
-                             time_limit_s=args.time_limit, memory_limit_mb=args.memory_limit, progress=not args.quiet)
+        outcomes = run_bench(
+            cases,
+            out_dir,
+            registry,
+            resume=args.resume,
+            jobs=args.jobs,
+            time_limit_s=args.time_limit,
+            memory_limit_mb=args.memory_limit,
+            progress=not args.quiet,
+        )
     except KeyboardInterrupt:
         write_report(out_dir, figures=False)
         print(f"interrupted: records so far are kept in {out_dir}/; continue with --resume", file=sys.stderr)
@@ -189,7 +236,9 @@ def _bench(args) -> int:
         print((out_dir / "table3.md").read_text(encoding="utf-8"))
         for note in written.get("missing", []):
             print(note, file=sys.stderr)
-        print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}", file=sys.stderr)
+        print(
+            f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}", file=sys.stderr
+        )
     bad = [o for o in outcomes.values() if CaseState(o["state"]).is_problem]
     return 1 if bad else 0
 
@@ -226,46 +275,90 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     lp = sub.add_parser("list-plugins", help="list every registered component and whether it is available")
-    lp.add_argument("--json", action="store_true", help="print a JSON list (kind, name, origin, available, reason)")
-    lp.add_argument("--combinations", action="store_true", help="list every valid combination of components instead")
+    lp.add_argument(
+        "--json", action="store_true", help="print a JSON list (kind, name, origin, available, reason)"
+    )
+    lp.add_argument(
+        "--combinations", action="store_true", help="list every valid combination of components instead"
+    )
     lp.set_defaults(func=_list_plugins)
 
-    cp = sub.add_parser("check-plugin", help="run the checks every component of its kind must pass on an installed one")
+    cp = sub.add_parser(
+        "check-plugin", help="run the checks every component of its kind must pass on an installed one"
+    )
     cp.add_argument("name", help="the component's name, as list-plugins shows it")
-    cp.add_argument("--kind", choices=list(KINDS),
-                    help="needed only when the name is taken in several kinds")
-    cp.add_argument("--plant", help="check a surrogate on this plant only, an embedding, backend or transcriber in a combination with it")
-    cp.add_argument("--surrogate", help="check an embedding, backend or transcriber in a combination with this surrogate")
+    cp.add_argument("--kind", choices=list(KINDS), help="needed only when the name is taken in several kinds")
+    cp.add_argument(
+        "--plant",
+        help="check a surrogate on this plant only, an embedding, backend or transcriber in a combination with it",
+    )
+    cp.add_argument(
+        "--surrogate", help="check an embedding, backend or transcriber in a combination with this surrogate"
+    )
     cp.set_defaults(func=_check_plugin)
 
     rp = sub.add_parser("run", help="run one closed-loop NMPC experiment")
     rp.add_argument("plant", nargs="?", help="plant name, e.g. b1 or b2")
     rp.add_argument("--embedding", help="default: mechanistic")
-    rp.add_argument("--backend", help="default: casadi-ipopt, or the first available backend that suits the other choices")
+    rp.add_argument(
+        "--backend", help="default: casadi-ipopt, or the first available backend that suits the other choices"
+    )
     rp.add_argument("--transcriber", help="default: direct")
     rp.add_argument("--surrogate", help="trained surrogate (for surrogate embeddings)")
     rp.add_argument("--steps", type=int, help="closed-loop steps (default: the benchmark's)")
     rp.add_argument("--out", help="output folder (default: runs/<combination>)")
     rp.add_argument("--config", help="TOML experiment file; command-line options override it")
     rp.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
-    rp.add_argument("--resume", action="store_true",
-                    help="continue the run recorded in --out after its last completed step (same configuration only)")
-    rp.add_argument("--overwrite", action="store_true",
-                    help="replace the run recorded in --out (it is kept until the new run records its first step)")
+    rp.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run recorded in --out after its last completed step (same configuration only)",
+    )
+    rp.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run recorded in --out (it is kept until the new run records its first step)",
+    )
     rp.set_defaults(func=_run)
 
-    bp = sub.add_parser("bench", help="run a benchmark matrix, each combination in its own process, and report it")
-    bp.add_argument("matrix", help="built-in benchmark (b1, b2, b3) or a TOML matrix file (see docs/benchmarks.md)")
+    bp = sub.add_parser(
+        "bench", help="run a benchmark matrix, each combination in its own process, and report it"
+    )
+    bp.add_argument(
+        "matrix", help="built-in benchmark (b1, b2, b3) or a TOML matrix file (see docs/benchmarks.md)"
+    )
     bp.add_argument("--steps", type=int, help="closed-loop steps per combination (default: the benchmark's)")
-    bp.add_argument("--only", action="append", metavar="PATTERN", help="run only combinations whose id matches (shell pattern; repeatable)")
-    bp.add_argument("--skip", action="append", metavar="PATTERN", help="leave out combinations whose id matches (repeatable)")
+    bp.add_argument(
+        "--only",
+        action="append",
+        metavar="PATTERN",
+        help="run only combinations whose id matches (shell pattern; repeatable)",
+    )
+    bp.add_argument(
+        "--skip",
+        action="append",
+        metavar="PATTERN",
+        help="leave out combinations whose id matches (repeatable)",
+    )
     bp.add_argument("--out", help="output folder (default: bench/<matrix name>)")
-    bp.add_argument("--resume", action="store_true", help="skip finished combinations, continue interrupted ones")
-    bp.add_argument("--time-limit", type=float, metavar="SECONDS",
-                    help="per combination, build included, more than 0; the steps done are kept")
-    bp.add_argument("--memory-limit", type=float, metavar="MB",
-                    help="stop a combination whose resident memory passes this, more than 0 (default: 85%% of the machine's)")
-    bp.add_argument("--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)")
+    bp.add_argument(
+        "--resume", action="store_true", help="skip finished combinations, continue interrupted ones"
+    )
+    bp.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="SECONDS",
+        help="per combination, build included, more than 0; the steps done are kept",
+    )
+    bp.add_argument(
+        "--memory-limit",
+        type=float,
+        metavar="MB",
+        help="stop a combination whose resident memory passes this, more than 0 (default: 85%% of the machine's)",
+    )
+    bp.add_argument(
+        "--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)"
+    )
     bp.add_argument("--no-figures", action="store_true", help="tables only")
     bp.add_argument("--quiet", action="store_true", help="no progress or table output")
     bp.set_defaults(func=_bench)
@@ -290,8 +383,11 @@ def main(argv=None) -> int:
         print("surrogate-nmpc: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except MemoryError:
-        print(f"surrogate-nmpc: error: ran out of memory in `{args.command}`; try a smaller problem "
-              "(shorter horizon, fewer nodes or samples) or a machine with more memory", file=sys.stderr)
+        print(
+            f"surrogate-nmpc: error: ran out of memory in `{args.command}`; try a smaller problem "
+            "(shorter horizon, fewer nodes or samples) or a machine with more memory",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     except BrokenPipeError:  # output piped into `head` and the like
         sys.stderr.close()

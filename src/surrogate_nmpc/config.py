@@ -56,9 +56,7 @@ class ExperimentConfig(BaseModel):
         False, description="stop at the first failed solve instead of falling back to the previous plan"
     )
 
-    _coerce = field_validator(*KINDS, mode="before")(
-        classmethod(lambda cls, v: _choice(v))
-    )
+    _coerce = field_validator(*KINDS, mode="before")(classmethod(lambda cls, v: _choice(v)))
     _no_booleans = field_validator("steps", mode="before")(classmethod(refuse_booleans_as_numbers))
 
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import resource
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -63,11 +63,17 @@ class ClosedLoop:
         run writes. `deadline` is a `time.monotonic()` value checked between steps.
         """
         with OutputLock(out_dir, "run folder"):
-            previous = prepare_run_folder(out_dir, self.experiment.resolved, resume=resume, overwrite=overwrite)
+            previous = prepare_run_folder(
+                out_dir, self.experiment.resolved, resume=resume, overwrite=overwrite
+            )
             recorder = RunRecorder(out_dir, self.summary, previous, replace=overwrite)
-            return self._run(recorder, previous, n_steps or self.experiment.resolved["steps"], on_step, deadline)
+            return self._run(
+                recorder, previous, n_steps or self.experiment.resolved["steps"], on_step, deadline
+            )
 
-    def _run(self, recorder: RunRecorder, previous: list[StepRecord], n_steps: int, on_step, deadline) -> dict:
+    def _run(
+        self, recorder: RunRecorder, previous: list[StepRecord], n_steps: int, on_step, deadline
+    ) -> dict:
         plant, problem = self.plant, self.problem
         fail_fast = self.experiment.resolved["fail_on_solve_error"]
         u_lo, u_hi = plant.input_bounds()
@@ -95,7 +101,9 @@ class ClosedLoop:
                         u = plan.u[0]
                         guess = fallback_plan = problem.shift(plan)
                     elif fail_fast:
-                        raise SolveError(f"step {k}: solve failed with status {result.status.value} ({result.message})")
+                        raise SolveError(
+                            f"step {k}: solve failed with status {result.status.value} ({result.message})"
+                        )
                     elif fallback_plan is not None:
                         u, fallback = fallback_plan.u[0], "previous plan shifted"
                         guess = fallback_plan = problem.shift(fallback_plan)
@@ -104,10 +112,17 @@ class ClosedLoop:
                         guess = problem.initial_guess(x, u_prev)
                     u = np.clip(np.asarray(u, dtype=float), u_lo, u_hi)
                     step = StepRecord(
-                        k=k, t=k * plant.config.dt, setpoint=setpoint.tolist(), x=x.tolist(),
-                        y=plant.outputs(x).tolist(), u=u.tolist(), solve_time_s=result.solve_time_s,
-                        iterations=result.iterations, status=result.status.value,
-                        objective=result.objective if np.isfinite(result.objective) else None, fallback=fallback,
+                        k=k,
+                        t=k * plant.config.dt,
+                        setpoint=setpoint.tolist(),
+                        x=x.tolist(),
+                        y=plant.outputs(x).tolist(),
+                        u=u.tolist(),
+                        solve_time_s=result.solve_time_s,
+                        iterations=result.iterations,
+                        status=result.status.value,
+                        objective=result.objective if np.isfinite(result.objective) else None,
+                        fallback=fallback,
                         message=None if result.status.success else (result.message or result.status.value),
                     )
                     recorder.record(step)
@@ -115,7 +130,9 @@ class ClosedLoop:
                         on_step(step)
                     x = plant.simulate(x, u)
                     if not np.all(np.isfinite(x)):
-                        raise PlantSimulationError(f"step {k}: the plant state became non-finite under input {u.tolist()}")
+                        raise PlantSimulationError(
+                            f"step {k}: the plant state became non-finite under input {u.tolist()}"
+                        )
                     u_prev = u
             except KeyboardInterrupt:
                 ended = RunEnd.INTERRUPTED
@@ -140,8 +157,10 @@ class ClosedLoop:
             **summarize(steps, self.plant.OUTPUTS, self.plant.config.dt),
             "solver": self.problem.solver_info(),
             "plant": {
-                "fields": list(self.plant.FIELDS), "inputs": list(self.plant.INPUTS),
-                "outputs": list(self.plant.OUTPUTS), "units": self.plant.UNITS,
+                "fields": list(self.plant.FIELDS),
+                "inputs": list(self.plant.INPUTS),
+                "outputs": list(self.plant.OUTPUTS),
+                "units": self.plant.UNITS,
                 "state_bounds": [b.tolist() for b in self.plant.state_bounds()],
                 "input_bounds": [b.tolist() for b in self.plant.input_bounds()],
             },
@@ -151,8 +170,14 @@ class ClosedLoop:
 def out_of_memory_message(experiment: Experiment) -> str:
     """What was being built when memory ran out, and what to try instead."""
     plant, resolved = experiment.plant, experiment.resolved
-    names = " / ".join(resolved[k]["name"] for k in ("plant", "surrogate", "embedding", "backend", "transcriber") if resolved[k])
+    names = " / ".join(
+        resolved[k]["name"]
+        for k in ("plant", "surrogate", "embedding", "backend", "transcriber")
+        if resolved[k]
+    )
     cfg = plant.config
-    return (f"ran out of memory building {names}: {cfg.prediction_horizon} prediction steps of {plant.n_states} states "
-            f"and {plant.n_inputs} inputs (peak {peak_rss_mb():.0f} MB resident); try a shorter prediction_horizon, "
-            "the efe or ece-fs embedding, or a machine with more memory")
+    return (
+        f"ran out of memory building {names}: {cfg.prediction_horizon} prediction steps of {plant.n_states} states "
+        f"and {plant.n_inputs} inputs (peak {peak_rss_mb():.0f} MB resident); try a shorter prediction_horizon, "
+        "the efe or ece-fs embedding, or a machine with more memory"
+    )

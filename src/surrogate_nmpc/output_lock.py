@@ -56,7 +56,7 @@ class OutputLock:
         self.what = what
         self._key: Path | None = None
 
-    def acquire(self) -> "OutputLock":
+    def acquire(self) -> OutputLock:
         self.folder.mkdir(parents=True, exist_ok=True)
         key = self.folder.resolve()
         if key in OutputLock._held:
@@ -69,7 +69,8 @@ class OutputLock:
             os.close(fd)
             raise OutputInUseError(
                 f"{self.what} {self.folder} is in use by another surrogate-nmpc process (pid {holder}); "
-                "wait for it to end or choose another folder")
+                "wait for it to end or choose another folder"
+            )
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode("ascii"))
         OutputLock._held[key] = [fd, 1]
@@ -87,7 +88,7 @@ class OutputLock:
             os.close(held[0])
         self._key = None
 
-    def __enter__(self) -> "OutputLock":
+    def __enter__(self) -> OutputLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

@@ -42,7 +42,9 @@ def _check_folder(folder: Path, flag: str, given: Path) -> None:
     """Refuse unless the nearest existing one of `folder` and its parents is a folder we can create entries in."""
     existing = next(p for p in (folder, *folder.parents) if os.path.lexists(p))
     if not existing.is_dir():
-        raise ConfigError(f"{flag} {given}: {existing} is {'a file' if existing.exists() else 'a broken link'}, not a folder")
+        raise ConfigError(
+            f"{flag} {given}: {existing} is {'a file' if existing.exists() else 'a broken link'}, not a folder"
+        )
     try:
         os.rmdir(tempfile.mkdtemp(prefix=".write-check-", dir=existing))
     except OSError:

@@ -46,7 +46,9 @@ def _run_plugin_code(fn):
         return None, f"{type(exc).__name__}: {message}" if message else type(exc).__name__
 
 
-def plugin_manager(extra_plugins=(), autoload: bool | None = None) -> tuple[pluggy.PluginManager, dict[str, str], list[PluginFailure]]:
+def plugin_manager(
+    extra_plugins=(), autoload: bool | None = None
+) -> tuple[pluggy.PluginManager, dict[str, str], list[PluginFailure]]:
     """A plugin manager with the built-ins, entry points (unless disabled) and `extra_plugins` registered.
 
     Returns it with the origin of each registered plugin name and the plugins that failed to load.
@@ -87,7 +89,9 @@ def _unknown_hooks(pm: pluggy.PluginManager, origins: dict[str, str]) -> list[Pl
         for impl in caller.get_hookimpls():
             if not impl.optionalhook:
                 origin = origins.get(impl.plugin_name, impl.plugin_name)
-                warnings.append(PluginFailure(impl.plugin_name, origin, f"unknown hook {hook_name!r} ignored{hint}"))
+                warnings.append(
+                    PluginFailure(impl.plugin_name, origin, f"unknown hook {hook_name!r} ignored{hint}")
+                )
     return warnings
 
 

@@ -42,9 +42,13 @@ class Registry:
     def add(self, kind: str, cls: type, origin: str) -> None:
         base = KINDS[kind]
         if not (isinstance(cls, type) and issubclass(cls, base)):
-            raise PluginRegistrationError(f"{origin} registered {cls!r} as a {kind}, but it is not a {base.__name__} subclass")
+            raise PluginRegistrationError(
+                f"{origin} registered {cls!r} as a {kind}, but it is not a {base.__name__} subclass"
+            )
         if not (isinstance(cls.NAME, str) and cls.NAME):
-            raise PluginRegistrationError(f"{origin} registered {cls.__qualname__} as a {kind} without a NAME")
+            raise PluginRegistrationError(
+                f"{origin} registered {cls.__qualname__} as a {kind} without a NAME"
+            )
         if not (isinstance(cls.Config, type) and issubclass(cls.Config, base.Config)):
             raise PluginRegistrationError(
                 f"{origin} registered {cls.__qualname__} as a {kind} without a Config ({base.Config.__name__} subclass)"

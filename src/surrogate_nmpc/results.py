@@ -10,9 +10,10 @@ from __future__ import annotations
 import json
 import math
 import statistics
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -57,8 +58,13 @@ class RunRecorder:
     until the first new step is recorded (a run whose first solve fails has wiped nothing).
     """
 
-    def __init__(self, out_dir: str | Path, summary_of: Callable[..., dict], previous: list[StepRecord] = (),
-                 replace: bool = False):
+    def __init__(
+        self,
+        out_dir: str | Path,
+        summary_of: Callable[..., dict],
+        previous: list[StepRecord] = (),
+        replace: bool = False,
+    ):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.summary_of = summary_of
@@ -71,7 +77,9 @@ class RunRecorder:
 
     def _open(self) -> None:
         """Start `steps.jsonl` afresh with the previous steps (of a run being resumed) in it."""
-        (self.out_dir / SUMMARY_FILE).unlink(missing_ok=True)  # never a summary of the old run beside new steps
+        (self.out_dir / SUMMARY_FILE).unlink(
+            missing_ok=True
+        )  # never a summary of the old run beside new steps
         self._fh = (self.out_dir / STEPS_FILE).open("w", encoding="utf-8")
         write_json(self.out_dir / SUMMARY_FILE, self.summary_of([], RunEnd.RUNNING))
         for step in self._previous:
@@ -104,8 +112,11 @@ def describe_run(out_dir: str | Path) -> str | None:
         return None
     summary = read_json(out_dir / SUMMARY_FILE) or {}
     config = summary.get("config") or {}
-    parts = [config[k]["name"] for k in ("plant", "surrogate", "embedding", "backend", "transcriber")
-             if isinstance(config.get(k), dict) and "name" in config[k]]
+    parts = [
+        config[k]["name"]
+        for k in ("plant", "surrogate", "embedding", "backend", "transcriber")
+        if isinstance(config.get(k), dict) and "name" in config[k]
+    ]
     steps = count_lines(out_dir / STEPS_FILE)
     total = f" of {config['steps']}" if isinstance(config.get("steps"), int) else ""
     end, failure = run_end(summary)
@@ -138,31 +149,47 @@ def _flatten(value, prefix: str = "") -> dict[str, Any]:
 
 def config_differences(recorded: dict, current: dict) -> list[str]:
     """'field: recorded X, now Y' for each setting in which two resolved configurations differ."""
-    a, b = _flatten(json.loads(json.dumps(recorded))), _flatten(json.loads(json.dumps(current, default=_json_default)))
-    return [f"{key}: recorded {a.get(key, '(unset)')!r}, now {b.get(key, '(unset)')!r}"
-            for key in sorted(set(a) | set(b)) if a.get(key, "(unset)") != b.get(key, "(unset)")]
+    a, b = (
+        _flatten(json.loads(json.dumps(recorded))),
+        _flatten(json.loads(json.dumps(current, default=_json_default))),
+    )
+    return [
+        f"{key}: recorded {a.get(key, '(unset)')!r}, now {b.get(key, '(unset)')!r}"
+        for key in sorted(set(a) | set(b))
+        if a.get(key, "(unset)") != b.get(key, "(unset)")
+    ]
 
 
-def prepare_run_folder(out_dir: str | Path, resolved: dict, resume: bool = False, overwrite: bool = False) -> list[StepRecord]:
+def prepare_run_folder(
+    out_dir: str | Path, resolved: dict, resume: bool = False, overwrite: bool = False
+) -> list[StepRecord]:
     """The steps a run into `out_dir` continues from; refuses to write over a recorded run unless
     told how (`resume`: continue it, only with the same configuration; `overwrite`: replace it)."""
     if resume and overwrite:
-        raise ConfigError("--resume continues the run in the folder and --overwrite replaces it: give one of them")
+        raise ConfigError(
+            "--resume continues the run in the folder and --overwrite replaces it: give one of them"
+        )
     out_dir = Path(out_dir)
     existing = describe_run(out_dir)
     if existing is None or overwrite:
         return []
     if not resume:
-        raise ConfigError(f"{out_dir} already holds a run ({existing}): pass --resume to continue it, "
-                          "--overwrite to replace it, or choose another --out")
+        raise ConfigError(
+            f"{out_dir} already holds a run ({existing}): pass --resume to continue it, "
+            "--overwrite to replace it, or choose another --out"
+        )
     summary = read_json(out_dir / SUMMARY_FILE)
     if not isinstance(summary, dict) or not isinstance(summary.get("config"), dict):
-        raise RecordError(f"cannot resume {out_dir}: its {SUMMARY_FILE} is missing or unreadable, so the configuration "
-                          "of its steps is unknown; --overwrite replaces the run")
+        raise RecordError(
+            f"cannot resume {out_dir}: its {SUMMARY_FILE} is missing or unreadable, so the configuration "
+            "of its steps is unknown; --overwrite replaces the run"
+        )
     differences = config_differences(summary["config"], resolved)
     if differences:
-        raise ConfigError(f"cannot resume {out_dir}: it was recorded with another configuration ({'; '.join(differences)}); "
-                          "resume with the same settings, or --overwrite to replace it")
+        raise ConfigError(
+            f"cannot resume {out_dir}: it was recorded with another configuration ({'; '.join(differences)}); "
+            "resume with the same settings, or --overwrite to replace it"
+        )
     steps = []
     for line_no, data in read_step_lines(out_dir):
         try:
@@ -170,7 +197,9 @@ def prepare_run_folder(out_dir: str | Path, resolved: dict, resume: bool = False
         except TypeError as exc:
             raise RecordError(f"{out_dir / STEPS_FILE} line {line_no} is not a step record ({exc})") from None
         if step.k != len(steps):
-            raise RecordError(f"{out_dir / STEPS_FILE} line {line_no} records step {step.k} where step {len(steps)} was expected")
+            raise RecordError(
+                f"{out_dir / STEPS_FILE} line {line_no} records step {step.k} where step {len(steps)} was expected"
+            )
         steps.append(step)
     return steps
 
@@ -208,8 +237,10 @@ def read_step_lines(out_dir: str | Path) -> list[tuple[int, dict[str, Any]]]:
         except json.JSONDecodeError as exc:
             if i == len(lines):  # no newline after it: written when the process was killed
                 break
-            raise RecordError(f"{path} line {i} is not valid JSON ({exc.msg} at column {exc.colno}); "
-                              "the records were altered after they were written") from None
+            raise RecordError(
+                f"{path} line {i} is not valid JSON ({exc.msg} at column {exc.colno}); "
+                "the records were altered after they were written"
+            ) from None
         if not isinstance(data, dict):
             raise RecordError(f"{path} line {i} is not a step record (a JSON {type(data).__name__})")
         steps.append((i, data))
@@ -237,6 +268,8 @@ def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any
         "solve_time_avg_s": statistics.fmean(later) if later else nan,
         "solve_time_median_s": statistics.median(later) if later else nan,
         "solve_time_max_s": max(times) if times else nan,
-        "iterations_avg": statistics.fmean(counts) if (counts := [s.iterations for s in steps if s.iterations is not None]) else nan,
+        "iterations_avg": statistics.fmean(counts)
+        if (counts := [s.iterations for s in steps if s.iterations is not None])
+        else nan,
         "ise": ise,
     }

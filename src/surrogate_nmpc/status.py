@@ -61,7 +61,7 @@ def run_end(summary: dict) -> tuple[RunEnd | None, str]:
     if not isinstance(value, str):
         return None, ""
     if value.startswith(f"{RunEnd.FAILED.value}: "):
-        return RunEnd.FAILED, value[len(RunEnd.FAILED.value) + 2:]
+        return RunEnd.FAILED, value[len(RunEnd.FAILED.value) + 2 :]
     try:
         end = RunEnd(value)
     except ValueError:
@@ -97,13 +97,26 @@ class CaseState(_Vocabulary):
 
 #: Ipopt's ApplicationReturnStatus codes (what cyipopt reports as `info["status"]`) by name
 IPOPT_RETURN_CODES = {
-    0: "Solve_Succeeded", 1: "Solved_To_Acceptable_Level", 2: "Infeasible_Problem_Detected",
-    3: "Search_Direction_Becomes_Too_Small", 4: "Diverging_Iterates", 5: "User_Requested_Stop",
-    6: "Feasible_Point_Found", -1: "Maximum_Iterations_Exceeded", -2: "Restoration_Failed",
-    -3: "Error_In_Step_Computation", -4: "Maximum_CpuTime_Exceeded", -5: "Maximum_WallTime_Exceeded",
-    -10: "Not_Enough_Degrees_Of_Freedom", -11: "Invalid_Problem_Definition", -12: "Invalid_Option",
-    -13: "Invalid_Number_Detected", -100: "Unrecoverable_Exception", -101: "NonIpopt_Exception_Thrown",
-    -102: "Insufficient_Memory", -199: "Internal_Error",
+    0: "Solve_Succeeded",
+    1: "Solved_To_Acceptable_Level",
+    2: "Infeasible_Problem_Detected",
+    3: "Search_Direction_Becomes_Too_Small",
+    4: "Diverging_Iterates",
+    5: "User_Requested_Stop",
+    6: "Feasible_Point_Found",
+    -1: "Maximum_Iterations_Exceeded",
+    -2: "Restoration_Failed",
+    -3: "Error_In_Step_Computation",
+    -4: "Maximum_CpuTime_Exceeded",
+    -5: "Maximum_WallTime_Exceeded",
+    -10: "Not_Enough_Degrees_Of_Freedom",
+    -11: "Invalid_Problem_Definition",
+    -12: "Invalid_Option",
+    -13: "Invalid_Number_Detected",
+    -100: "Unrecoverable_Exception",
+    -101: "NonIpopt_Exception_Thrown",
+    -102: "Insufficient_Memory",
+    -199: "Internal_Error",
 }
 
 #: Ipopt's return-status names (as CasADi reports them, and IPOPT_RETURN_CODES names them)
@@ -119,7 +132,11 @@ _IPOPT_STATUS = {
 
 def ipopt_status_name(code_or_name: int | str) -> str:
     """Ipopt's name for a return status given by its code (cyipopt) or its name (CasADi)."""
-    return IPOPT_RETURN_CODES.get(code_or_name, str(code_or_name)) if isinstance(code_or_name, int) else code_or_name
+    return (
+        IPOPT_RETURN_CODES.get(code_or_name, str(code_or_name))
+        if isinstance(code_or_name, int)
+        else code_or_name
+    )
 
 
 def ipopt_status(code_or_name: int | str) -> SolveStatus:
@@ -138,12 +155,18 @@ def slsqp_status(mode: int) -> SolveStatus:
 
 #: Pyomo's TerminationCondition members, by name (no Pyomo import needed to read them)
 _PYOMO_STATUS = {
-    "optimal": SolveStatus.OPTIMAL, "locallyOptimal": SolveStatus.OPTIMAL, "globallyOptimal": SolveStatus.OPTIMAL,
-    "maxIterations": SolveStatus.MAX_ITERATIONS, "maxTimeLimit": SolveStatus.TIME_LIMIT,
-    "infeasible": SolveStatus.INFEASIBLE, "locallyInfeasible": SolveStatus.INFEASIBLE,
+    "optimal": SolveStatus.OPTIMAL,
+    "locallyOptimal": SolveStatus.OPTIMAL,
+    "globallyOptimal": SolveStatus.OPTIMAL,
+    "maxIterations": SolveStatus.MAX_ITERATIONS,
+    "maxTimeLimit": SolveStatus.TIME_LIMIT,
+    "infeasible": SolveStatus.INFEASIBLE,
+    "locallyInfeasible": SolveStatus.INFEASIBLE,
 }
 
 
 def pyomo_status(termination_condition) -> SolveStatus:
     """The library's status for a Pyomo `TerminationCondition` (or its name)."""
-    return _PYOMO_STATUS.get(getattr(termination_condition, "name", str(termination_condition)), SolveStatus.ERROR)
+    return _PYOMO_STATUS.get(
+        getattr(termination_condition, "name", str(termination_condition)), SolveStatus.ERROR
+    )

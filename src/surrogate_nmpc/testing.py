@@ -122,7 +122,9 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def component_checks(kind: str, name: str, registry=None, plant: str | None = None, surrogate: str | None = None) -> list[Check]:
+def component_checks(
+    kind: str, name: str, registry=None, plant: str | None = None, surrogate: str | None = None
+) -> list[Check]:
     """The checks of one registered component, not yet run (an unknown name raises `UnknownPluginError`).
 
     `plant` limits a surrogate's checks to that plant; `plant` and `surrogate` choose the combination an
@@ -134,7 +136,9 @@ def component_checks(kind: str, name: str, registry=None, plant: str | None = No
     on = {k: n for k, n in (("plant", plant), ("surrogate", surrogate)) if n is not None}
     for k, n in on.items():
         if k not in allowed:
-            choosable = f"only its {' and '.join(allowed)} can be chosen" if allowed else "nothing can be chosen"
+            choosable = (
+                f"only its {' and '.join(allowed)} can be chosen" if allowed else "nothing can be chosen"
+            )
             raise ConfigError(f"a {kind} is not checked on a {k}: {choosable}")
         registry.get(k, n)
     makers = {"plant": _plant_checks, "surrogate": _surrogate_checks}
@@ -146,23 +150,30 @@ def component_checks(kind: str, name: str, registry=None, plant: str | None = No
     return checks
 
 
-def check_component(kind: str, name: str, registry=None, plant: str | None = None,
-                    surrogate: str | None = None) -> list[CheckResult]:
+def check_component(
+    kind: str, name: str, registry=None, plant: str | None = None, surrogate: str | None = None
+) -> list[CheckResult]:
     """Run every check of one component (see `component_checks`); one that cannot run here is skipped with the reason."""
     return [check.run() for check in component_checks(kind, name, registry, plant, surrogate)]
 
 
-def parametrize_with_checks(components, registry=None, plant: str | None = None, surrogate: str | None = None):
+def parametrize_with_checks(
+    components, registry=None, plant: str | None = None, surrogate: str | None = None
+):
     """A `pytest.mark.parametrize` over the checks of `components`, (kind, name) pairs; the test calls `check()`:
 
-        @parametrize_with_checks([("plant", "cstr-cascade")])
-        def test_my_plugin(check):
-            check()
+    @parametrize_with_checks([("plant", "cstr-cascade")])
+    def test_my_plugin(check):
+        check()
     """
     import pytest
 
     registry = _registry(registry)
-    checks = [check for kind, name in components for check in component_checks(kind, name, registry, plant, surrogate)]
+    checks = [
+        check
+        for kind, name in components
+        for check in component_checks(kind, name, registry, plant, surrogate)
+    ]
     return pytest.mark.parametrize("check", checks, ids=[check.id for check in checks])
 
 
@@ -195,7 +206,11 @@ def _random_points(plant, n: int):
     lo, hi = plant.state_bounds()
     u_lo, u_hi = plant.input_bounds()
     shape = (n, *plant.state_shape)
-    return rng.uniform(lo, hi, shape), rng.uniform(lo, hi, shape), rng.uniform(u_lo, u_hi, (n, plant.n_inputs))
+    return (
+        rng.uniform(lo, hi, shape),
+        rng.uniform(lo, hi, shape),
+        rng.uniform(u_lo, u_hi, (n, plant.n_inputs)),
+    )
 
 
 def _state_ranges(plant) -> np.ndarray:
@@ -224,7 +239,9 @@ def _closed_loop(registry, config: dict, steps: int):
 
 
 def _failed_solves(records) -> str:
-    failed = [f"step {r.k}: {r.status} ({r.message})" for r in records if r.status not in ("optimal", "acceptable")]
+    failed = [
+        f"step {r.k}: {r.status} ({r.message})" for r in records if r.status not in ("optimal", "acceptable")
+    ]
     return "; ".join(failed)
 
 
@@ -242,24 +259,39 @@ def _plant_checks(registry, entry) -> list[Check]:
 
     def bounds():
         p = plant()
-        for what, (lo, hi), shape in (("state bounds", p.state_bounds(), p.state_shape),
-                                      ("input bounds", p.input_bounds(), (p.n_inputs,))):
+        for what, (lo, hi), shape in (
+            ("state bounds", p.state_bounds(), p.state_shape),
+            ("input bounds", p.input_bounds(), (p.n_inputs,)),
+        ):
             lo, hi = _expect_shape(f"lower {what}", lo, shape), _expect_shape(f"upper {what}", hi, shape)
             if np.any(lo > hi):
-                raise CheckFailed(f"{what}: a lower bound is above its upper bound at {np.argwhere(lo > hi)[0].tolist()}")
-        if len(p.OUTPUT_NODES) != p.n_outputs or any(not (0 <= f < len(p.FIELDS) and 0 <= v < p.n_nodes) for f, v in p.OUTPUT_NODES):
-            raise CheckFailed(f"OUTPUT_NODES {p.OUTPUT_NODES} do not name one (field, node) of {p.state_shape} per output {p.OUTPUTS}")
+                raise CheckFailed(
+                    f"{what}: a lower bound is above its upper bound at {np.argwhere(lo > hi)[0].tolist()}"
+                )
+        if len(p.OUTPUT_NODES) != p.n_outputs or any(
+            not (0 <= f < len(p.FIELDS) and 0 <= v < p.n_nodes) for f, v in p.OUTPUT_NODES
+        ):
+            raise CheckFailed(
+                f"OUTPUT_NODES {p.OUTPUT_NODES} do not name one (field, node) of {p.state_shape} per output {p.OUTPUTS}"
+            )
 
     def initial_point():
         p = plant()
-        for what, value, (lo, hi), names in (("initial state", p.initial_state(), p.state_bounds(), None),
-                                             ("initial input", p.initial_input(), p.input_bounds(), p.INPUTS)):
+        for what, value, (lo, hi), names in (
+            ("initial state", p.initial_state(), p.state_bounds(), None),
+            ("initial input", p.initial_input(), p.input_bounds(), p.INPUTS),
+        ):
             value = _expect_shape(what, value, np.shape(lo))
-            for side, outside, bound in (("below its lower", value < lo, lo), ("above its upper", value > hi, hi)):
+            for side, outside, bound in (
+                ("below its lower", value < lo, lo),
+                ("above its upper", value > hi, hi),
+            ):
                 if np.any(outside):
                     index = tuple(np.argwhere(outside)[0])
                     where = names[index[0]] if names else f"{p.FIELDS[index[0]]} at node {index[1]}"
-                    raise CheckFailed(f"{what}: {where} = {value[index]:.6g} is {side} bound {bound[index]:.6g}")
+                    raise CheckFailed(
+                        f"{what}: {where} = {value[index]:.6g} is {side} bound {bound[index]:.6g}"
+                    )
 
     def setpoints():
         p = plant()
@@ -277,19 +309,27 @@ def _plant_checks(registry, entry) -> list[Check]:
             _require(library)
             p = plant()
             points = _random_points(p, N_POINTS)
-            reference = _expect_shape("the numpy residual at random states inside the bounds",
-                                      p.step_residual(*points, NUMPY_OPS), (N_POINTS, *p.state_shape))
+            reference = _expect_shape(
+                "the numpy residual at random states inside the bounds",
+                p.step_residual(*points, NUMPY_OPS),
+                (N_POINTS, *p.state_shape),
+            )
             got = np.asarray(residuals(p, *points), dtype=float)
             if got.shape != reference.shape:
-                raise CheckFailed(f"the {library} residual is shaped {got.shape}, the numpy one {reference.shape}")
+                raise CheckFailed(
+                    f"the {library} residual is shaped {got.shape}, the numpy one {reference.shape}"
+                )
             scale = max(np.abs(reference).max(), np.finfo(float).tiny)
             worst = np.abs(got - reference).max() / scale
             if not worst <= PHYSICS_RTOL:
                 index = tuple(int(i) for i in np.unravel_index(np.argmax(np.abs(got - reference)), got.shape))
-                raise CheckFailed(f"at {N_POINTS} random states the {library} residual differs from numpy's by {worst:.3g} "
-                                  f"of the largest residual (tolerance {PHYSICS_RTOL:g}); most at point, field, node {list(index)}: "
-                                  f"{got[index]:.10g} against {reference[index]:.10g}")
+                raise CheckFailed(
+                    f"at {N_POINTS} random states the {library} residual differs from numpy's by {worst:.3g} "
+                    f"of the largest residual (tolerance {PHYSICS_RTOL:g}); most at point, field, node {list(index)}: "
+                    f"{got[index]:.10g} against {reference[index]:.10g}"
+                )
             return f"largest difference {worst:.2g} of the largest residual"
+
         return check
 
     def predicted_step():
@@ -306,24 +346,33 @@ def _plant_checks(registry, entry) -> list[Check]:
         scale = np.maximum(np.abs(p.accumulation(x, u, NUMPY_OPS)), 1e-12) / p.config.dt
         worst = np.abs(p.step_residual(x_next, x, u, NUMPY_OPS) / scale).max()
         if not worst <= STEP_RESIDUAL_TOL:
-            raise CheckFailed(f"the step residual at predict_step's state is {worst:.3g} of the accumulated quantity "
-                              f"per step (tolerance {STEP_RESIDUAL_TOL:g}): the NLP's step model is another one")
+            raise CheckFailed(
+                f"the step residual at predict_step's state is {worst:.3g} of the accumulated quantity "
+                f"per step (tolerance {STEP_RESIDUAL_TOL:g}): the NLP's step model is another one"
+            )
         return f"relative step residual {worst:.2g}"
 
     def predict_step_agrees():
         p, x, u, x_next = predicted_step()
         simulated = _expect_shape("simulate", p.simulate(x, u), p.state_shape)
         ranges = _state_ranges(p)
-        change, difference = np.linalg.norm((simulated - x) / ranges), np.linalg.norm((x_next - simulated) / ranges)
+        change, difference = (
+            np.linalg.norm((simulated - x) / ranges),
+            np.linalg.norm((x_next - simulated) / ranges),
+        )
         ratio = difference / change if change > 0 else (0.0 if difference == 0 else np.inf)
         if not ratio <= SIMULATOR_TOL:
-            raise CheckFailed(f"one step from the initial state, predict_step and simulate differ by {ratio:.3g} of the "
-                              f"simulator's change of the state (tolerance {SIMULATOR_TOL:g}; norms relative to the state ranges)")
+            raise CheckFailed(
+                f"one step from the initial state, predict_step and simulate differ by {ratio:.3g} of the "
+                f"simulator's change of the state (tolerance {SIMULATOR_TOL:g}; norms relative to the state ranges)"
+            )
         return f"they differ by {ratio:.2g} of the simulator's change of the state"
 
     def closed_loop():
         p = plant()
-        loop, records = _closed_loop(registry, {"plant": {"name": entry.name, "options": _horizon(p, SHORT_HORIZON)}}, PLANT_LOOP_STEPS)
+        loop, records = _closed_loop(
+            registry, {"plant": {"name": entry.name, "options": _horizon(p, SHORT_HORIZON)}}, PLANT_LOOP_STEPS
+        )
         failed = _failed_solves(records)
         if failed:
             raise CheckFailed(f"{_combination_id(loop)}: {failed}")
@@ -348,7 +397,9 @@ def _plant_checks(registry, entry) -> list[Check]:
 def _torch_residuals(plant, x_next, x, u):
     import torch
 
-    return plant.step_residual(*(torch.tensor(a, dtype=torch.float64) for a in (x_next, x, u))).detach().numpy()
+    return (
+        plant.step_residual(*(torch.tensor(a, dtype=torch.float64) for a in (x_next, x, u))).detach().numpy()
+    )
 
 
 def _casadi_residuals(plant, x_next, x, u):
@@ -356,9 +407,13 @@ def _casadi_residuals(plant, x_next, x, u):
     import casadi as ca
 
     symbols = [ca.SX.sym(name, a[0].size) for name, a in (("x_next", x_next), ("x", x), ("u", u))]
-    arrays = [np.array(ca.vertsplit(s), dtype=object).reshape(a[0].shape) for s, a in zip(symbols, (x_next, x, u))]
+    arrays = [
+        np.array(ca.vertsplit(s), dtype=object).reshape(a[0].shape) for s, a in zip(symbols, (x_next, x, u))
+    ]
     residual = ca.Function("residual", symbols, [ca.vertcat(*np.ravel(plant.step_residual(*arrays)))])
-    return np.stack([np.asarray(residual(*(a.ravel() for a in point))).reshape(x[0].shape) for point in zip(x_next, x, u)])
+    return np.stack(
+        [np.asarray(residual(*(a.ravel() for a in point))).reshape(x[0].shape) for point in zip(x_next, x, u)]
+    )
 
 
 def _pyomo_residuals(plant, x_next, x, u):
@@ -412,11 +467,18 @@ def _surrogate_checks(registry, entry, plant: str | None = None) -> list[Check]:
         surrogate, plant = bound_or_skip(plant_name)
         _, x, u = _random_points(plant, N_POINTS)
         together = _expect_shape("predict on a batch", surrogate.predict(x, u), x.shape)
-        alone = np.stack([_expect_shape("predict on one point", surrogate.predict(xi, ui), plant.state_shape) for xi, ui in zip(x, u)])
+        alone = np.stack(
+            [
+                _expect_shape("predict on one point", surrogate.predict(xi, ui), plant.state_shape)
+                for xi, ui in zip(x, u)
+            ]
+        )
         worst = (np.abs(alone - together) / _state_ranges(plant)).max()
         if not worst <= PREDICT_RTOL:
-            raise CheckFailed(f"predict on {N_POINTS} points at once and one at a time differ by {worst:.3g} of the state "
-                              f"ranges (tolerance {PREDICT_RTOL:g})")
+            raise CheckFailed(
+                f"predict on {N_POINTS} points at once and one at a time differ by {worst:.3g} of the state "
+                f"ranges (tolerance {PREDICT_RTOL:g})"
+            )
         return f"largest difference {worst:.2g} of the state ranges"
 
     def described(plant_name: str):
@@ -426,11 +488,16 @@ def _surrogate_checks(registry, entry, plant: str | None = None) -> list[Check]:
         _, x, u = _random_points(plant, N_POINTS)
         predicted = surrogate.predict(x, u)
         description = surrogate.description()
-        for what, d in (("description()", description), ("its dense equivalent", description.dense_equivalent())):
+        for what, d in (
+            ("description()", description),
+            ("its dense equivalent", description.dense_equivalent()),
+        ):
             worst = (np.abs(d.evaluate(x, u) - predicted) / _state_ranges(plant)).max()
             if not worst <= PREDICT_RTOL:
-                raise CheckFailed(f"{what} evaluated at {N_POINTS} random points differs from predict by {worst:.3g} of the "
-                                  f"state ranges (tolerance {PREDICT_RTOL:g})")
+                raise CheckFailed(
+                    f"{what} evaluated at {N_POINTS} random points differs from predict by {worst:.3g} of the "
+                    f"state ranges (tolerance {PREDICT_RTOL:g})"
+                )
         return f"largest difference {worst:.2g} of the state ranges"
 
     def binds_somewhere():
@@ -439,19 +506,35 @@ def _surrogate_checks(registry, entry, plant: str | None = None) -> list[Check]:
 
     checks = []
     for p in plants:
-        checks += [Check("surrogate", entry.name, f"binds to {p}", functools.partial(binds, p)),
-                   Check("surrogate", entry.name, f"predict on {p} is batched and unbatched consistent", functools.partial(batched, p)),
-                   Check("surrogate", entry.name, f"description reproduces predict on {p}", functools.partial(described, p))]
+        checks += [
+            Check("surrogate", entry.name, f"binds to {p}", functools.partial(binds, p)),
+            Check(
+                "surrogate",
+                entry.name,
+                f"predict on {p} is batched and unbatched consistent",
+                functools.partial(batched, p),
+            ),
+            Check(
+                "surrogate",
+                entry.name,
+                f"description reproduces predict on {p}",
+                functools.partial(described, p),
+            ),
+        ]
     return [*checks, Check("surrogate", entry.name, "binds to at least one plant", binds_somewhere)]
 
 
 # ---- embeddings, backends, transcribers -----------------------------------------------------------
-def _combination_checks(registry, entry, plant: str | None = None, surrogate: str | None = None, *, kind: str) -> list[Check]:
+def _combination_checks(
+    registry, entry, plant: str | None = None, surrogate: str | None = None, *, kind: str
+) -> list[Check]:
     references = {}  # plant name -> its reference loop and records, run once
 
     def reference(plant_name: str, options: dict):
         if plant_name not in references:
-            loop, records = _closed_loop(registry, {"plant": {"name": plant_name, "options": options}}, AGREEMENT_STEPS)
+            loop, records = _closed_loop(
+                registry, {"plant": {"name": plant_name, "options": options}}, AGREEMENT_STEPS
+            )
             failed = _failed_solves(records)
             if failed:
                 raise CheckFailed(f"the reference {_combination_id(loop)} itself failed: {failed}")
@@ -470,27 +553,39 @@ def _combination_checks(registry, entry, plant: str | None = None, surrogate: st
             ref_names = {k: resolved[k] and resolved[k]["name"] for k in KINDS}
             if ref_names == choice:
                 continue
-            config = {**{k: n for k, n in choice.items() if n is not None}, "plant": {"name": choice["plant"], "options": options}}
+            config = {
+                **{k: n for k, n in choice.items() if n is not None},
+                "plant": {"name": choice["plant"], "options": options},
+            }
             try:
                 _, records = _closed_loop(registry, config, AGREEMENT_STEPS)
-            except SurrogateNMPCError as exc:  # e.g. no trained surrogate for this plant, or a build too large
+            except (
+                SurrogateNMPCError
+            ) as exc:  # e.g. no trained surrogate for this plant, or a build too large
                 passed_over.append(f"{label}: {_one_line(exc)}")
                 continue
             failed = _failed_solves(records)
             if failed:
                 raise CheckFailed(f"{label}: {failed}")
-            methods = [registry.get("transcriber", t).cls.PROVIDES for t in (choice["transcriber"], ref_names["transcriber"])]
+            methods = [
+                registry.get("transcriber", t).cls.PROVIDES
+                for t in (choice["transcriber"], ref_names["transcriber"])
+            ]
             same_nlp = choice["embedding"] == ref_names["embedding"] and methods[0] == methods[1]
             tolerance = SAME_NLP_TOL if same_nlp else OTHER_MODEL_TOL
             du, dy = closed_loop_differences(plant_component, records, expected)
             against = f"{label} against {_combination_id(ref_loop)} over {AGREEMENT_STEPS} steps"
             if not max(du, dy) <= tolerance:
-                raise CheckFailed(f"{against}: inputs differ by {du:.3g} and outputs by {dy:.3g} of their ranges "
-                                  f"(tolerance {tolerance:g})")
+                raise CheckFailed(
+                    f"{against}: inputs differ by {du:.3g} and outputs by {dy:.3g} of their ranges "
+                    f"(tolerance {tolerance:g})"
+                )
             return f"{against}: largest difference {max(du, dy):.2g} of the ranges (tolerance {tolerance:g})"
         among = "".join(f" with {k} {n!r}" for k, n in (("plant", plant), ("surrogate", surrogate)) if n)
-        raise CheckSkipped(f"no combination with {kind} {entry.name!r}{among} runs here: "
-                           f"{'; '.join(dict.fromkeys(passed_over)) or 'none but the reference'}")
+        raise CheckSkipped(
+            f"no combination with {kind} {entry.name!r}{among} runs here: "
+            f"{'; '.join(dict.fromkeys(passed_over)) or 'none but the reference'}"
+        )
 
     return [Check(kind, entry.name, "closed loop agrees with the mechanistic reference", agrees)]
 
@@ -502,8 +597,13 @@ def _available_choices(registry, kind: str, name: str, plant, surrogate, passed_
         choice = dict(zip(KINDS, combination))
         if choice[kind] != name or (surrogate is not None and choice["surrogate"] != surrogate):
             continue
-        missing = [f"{k} {n}: {a.reason}" for k, n in choice.items() if n is not None
-                   for a in [registry.get(k, n).availability()] if not a]
+        missing = [
+            f"{k} {n}: {a.reason}"
+            for k, n in choice.items()
+            if n is not None
+            for a in [registry.get(k, n).availability()]
+            if not a
+        ]
         if missing:
             passed_over.append("; ".join(missing))
         else:
@@ -514,6 +614,7 @@ def closed_loop_differences(plant, steps, reference) -> tuple[float, float]:
     """The largest difference of two closed loops' inputs and outputs, each relative to its bound range.
 
     `steps` and `reference` are step records (`StepRecord`s or the dicts of `steps.jsonl`) of equal length."""
+
     def array(records, key):
         return np.array([r[key] if isinstance(r, dict) else getattr(r, key) for r in records], dtype=float)
 

@@ -14,7 +14,9 @@ import numpy as np
 
 def _triplet(casadi, n_rows, n_cols, rows, cols):
     """A CasADi sparsity from triplets, and the permutation that puts triplet-ordered values into it."""
-    sparsity, mapping = casadi.Sparsity.triplet(int(n_rows), int(n_cols), [int(r) for r in rows], [int(c) for c in cols], True)
+    sparsity, mapping = casadi.Sparsity.triplet(
+        int(n_rows), int(n_cols), [int(r) for r in rows], [int(c) for c in cols], True
+    )
     return sparsity, np.asarray(mapping, dtype=int)
 
 
@@ -55,9 +57,15 @@ def make_callbacks(equations, name: str):
         def eval(self, arg):
             return [self.evaluate(*(np.asarray(a).ravel() for a in arg))]
 
-    jacobian = Evaluator(f"{name}_jac", (n_y,), jac_sp, lambda y: scatter(jac_sp, jac_map, equations.jacobian(y)))
-    hessian = Evaluator(f"{name}_hess", (n_y, n_r), hess_sp,
-                        lambda y, lam: scatter(hess_sp, hess_map, equations.hessian(y, lam)))
+    jacobian = Evaluator(
+        f"{name}_jac", (n_y,), jac_sp, lambda y: scatter(jac_sp, jac_map, equations.jacobian(y))
+    )
+    hessian = Evaluator(
+        f"{name}_hess",
+        (n_y, n_r),
+        hess_sp,
+        lambda y, lam: scatter(hess_sp, hess_map, equations.hessian(y, lam)),
+    )
 
     class Residual(Evaluator):
         """The residuals, with first-order reverse mode (J^T adj through the Jacobian callback)."""
@@ -82,9 +90,14 @@ def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
     """
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
     sigma, lam_alg = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
-    algebraic = ca.Function("algebraic", [w_sx, p_sx], [f_sx, g_sx, ca.gradient(f_sx, w_sx), ca.jacobian(g_sx, w_sx)])
-    hess_alg = ca.Function("hess_alg", [w_sx, p_sx, sigma, lam_alg],
-                           [ca.triu(ca.hessian(sigma * f_sx + ca.dot(lam_alg, g_sx), w_sx)[0])])
+    algebraic = ca.Function(
+        "algebraic", [w_sx, p_sx], [f_sx, g_sx, ca.gradient(f_sx, w_sx), ca.jacobian(g_sx, w_sx)]
+    )
+    hess_alg = ca.Function(
+        "hess_alg",
+        [w_sx, p_sx, sigma, lam_alg],
+        [ca.triu(ca.hessian(sigma * f_sx + ca.dot(lam_alg, g_sx), w_sx)[0])],
+    )
     w, p = ca.MX.sym("x", n), ca.MX.sym("p", n_p)
     m_ext = sum(eq.n_equations for eq, _, _ in externals)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_ext)
@@ -93,7 +106,9 @@ def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
     hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
     row = m_alg
     for equations, index, (residual, jacobian, hessian) in externals:
-        select = ca.DM(ca.Sparsity.triplet(len(index), n, list(range(len(index))), [int(i) for i in index]), 1.0)
+        select = ca.DM(
+            ca.Sparsity.triplet(len(index), n, list(range(len(index))), [int(i) for i in index]), 1.0
+        )
         y = ca.mtimes(select, w)
         g_parts.append(residual(y))
         jac_parts.append(ca.mtimes(jacobian(y), select))

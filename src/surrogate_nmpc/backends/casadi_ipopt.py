@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, ProblemBuilder, SolveResult
+from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, ProblemBuilder, SolveResult
 from ..interfaces.component import modules_available
 from ..numerics.blocks import BlockLayout
 from ..physics.ops import ops_named
@@ -33,7 +33,9 @@ def bundled_ipopt_version() -> str:
     import casadi as ca
 
     x = ca.SX.sym("x")
-    solver = ca.nlpsol("probe", "ipopt", {"x": x, "f": x**2}, {"ipopt": {"print_level": 5}, "print_time": False})
+    solver = ca.nlpsol(
+        "probe", "ipopt", {"x": x, "f": x**2}, {"ipopt": {"print_level": 5}, "print_time": False}
+    )
     with captured_stdout() as capture:
         solver(x0=1.0)
     match = re.search(r"Ipopt version ([\d.]+)", capture.text)
@@ -47,7 +49,9 @@ def _probe(items: tuple) -> str | None:
     x = ca.SX.sym("x")
     options = {**dict(items), "print_level": 0, "sb": "yes"}
     try:
-        solver = ca.nlpsol("options_probe", "ipopt", {"x": x, "f": (x - 1) ** 2}, {"ipopt": options, "print_time": False})
+        solver = ca.nlpsol(
+            "options_probe", "ipopt", {"x": x, "f": (x - 1) ** 2}, {"ipopt": options, "print_time": False}
+        )
     except RuntimeError as exc:  # an unknown option or a value of the wrong type
         return str(exc).strip().splitlines()[-1].split(": ", 1)[-1]
     solver(x0=0.0)
@@ -81,7 +85,12 @@ class CasadiBuilder(ProblemBuilder):
 
     def variable(self, name, shape, lb=None, ub=None):
         sym, arr = self._symbols(name, shape)
-        self.variables[name] = {"sym": sym, "shape": shape, "lb": _bounds(lb, shape, -np.inf), "ub": _bounds(ub, shape, np.inf)}
+        self.variables[name] = {
+            "sym": sym,
+            "shape": shape,
+            "lb": _bounds(lb, shape, -np.inf),
+            "ub": _bounds(ub, shape, np.inf),
+        }
         return arr
 
     def parameter(self, name, shape):
@@ -126,8 +135,10 @@ class CasadiNLP(CompiledNLP):
             from .casadi_external import external_nlp_functions, make_callbacks
 
             position = {e.element_hash(): i for i, e in enumerate(ca.vertsplit(w))}
-            externals = [(eq, np.array([position[e.element_hash()] for e in entries]), make_callbacks(eq, name))
-                         for name, eq, entries in builder.externals]
+            externals = [
+                (eq, np.array([position[e.element_hash()] for e in entries]), make_callbacks(eq, name))
+                for name, eq, entries in builder.externals
+            ]
             self._callbacks = [cb for *_, cbs in externals for cb in cbs]  # CasADi holds no Python references
             nlp, derivative_options = external_nlp_functions(ca, w, p, builder.objective, g, externals)
             opts.update(derivative_options)

@@ -10,13 +10,12 @@ import sys
 import tempfile
 from contextlib import contextmanager
 from types import SimpleNamespace
-from typing import Literal, Union, get_args
+from typing import Literal, get_args
 
 from pydantic import Field
 
 from ..errors import ConfigError
 from ..interfaces.component import ComponentConfig
-
 
 #: MUMPS ICNTL(7) codes by name
 MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6, "auto": 7}
@@ -31,18 +30,19 @@ class IpoptConfig(ComponentConfig):
     max_iter: int = Field(3000, gt=0)
     linear_solver: LinearSolver = Field("mumps", description="checked at build against those this Ipopt has")
     mumps_ordering: Literal["auto", "amd", "amf", "scotch", "pord", "metis", "qamd"] = Field(
-        "auto", description="MUMPS fill-reducing ordering (Ipopt `mumps_pivot_order`); qamd suits the dense "
-        "per-step blocks of EFE, auto the sparse mechanistic problems"
+        "auto",
+        description="MUMPS fill-reducing ordering (Ipopt `mumps_pivot_order`); qamd suits the dense "
+        "per-step blocks of EFE, auto the sparse mechanistic problems",
     )
     print_level: int = Field(0, ge=0, le=12)
     max_wall_time: float | None = Field(None, gt=0, description="s; None = no limit")
-    options: dict[str, Union[int, float, str]] = Field(
+    options: dict[str, int | float | str] = Field(
         default_factory=dict, description="any further Ipopt options, passed through unchanged"
     )
 
-    def ipopt_options(self) -> dict[str, Union[int, float, str]]:
+    def ipopt_options(self) -> dict[str, int | float | str]:
         """The options as Ipopt names them."""
-        opts: dict[str, Union[int, float, str]] = {
+        opts: dict[str, int | float | str] = {
             "tol": self.tol,
             "acceptable_tol": self.acceptable_tol,
             "max_iter": self.max_iter,
@@ -59,8 +59,15 @@ class IpoptConfig(ComponentConfig):
 
 
 #: statuses with which Ipopt stops before its first iteration: it reported no iteration count
-NOT_STARTED = {"Invalid_Option", "Invalid_Problem_Definition", "Not_Enough_Degrees_Of_Freedom",
-               "Unrecoverable_Exception", "NonIpopt_Exception_Thrown", "Insufficient_Memory", "Internal_Error"}
+NOT_STARTED = {
+    "Invalid_Option",
+    "Invalid_Problem_Definition",
+    "Not_Enough_Degrees_Of_Freedom",
+    "Unrecoverable_Exception",
+    "NonIpopt_Exception_Thrown",
+    "Insufficient_Memory",
+    "Internal_Error",
+}
 
 
 def reported_iterations(status_name: str, count: int | None) -> int | None:
@@ -107,10 +114,16 @@ def _probe_apart(probe: str, trials: list[dict]) -> list[str | None]:
     refused, and the rest are tried in a new child."""
     results: list[str | None] = []
     while len(results) < len(trials):
-        rest = trials[len(results):]
-        proc = subprocess.run([sys.executable, "-c", _PROBE_SCRIPT, probe, json.dumps(rest)],
-                              capture_output=True, text=True, stdin=subprocess.DEVNULL)
-        results += [json.loads(line[6:]) for line in proc.stdout.splitlines() if line.startswith("PROBE ")][:len(rest)]
+        rest = trials[len(results) :]
+        proc = subprocess.run(
+            [sys.executable, "-c", _PROBE_SCRIPT, probe, json.dumps(rest)],
+            capture_output=True,
+            text=True,
+            stdin=subprocess.DEVNULL,
+        )
+        results += [json.loads(line[6:]) for line in proc.stdout.splitlines() if line.startswith("PROBE ")][
+            : len(rest)
+        ]
         if proc.returncode != 0 and len(results) < len(trials):
             results.append(f"Ipopt crashed trying it (exit status {proc.returncode})")
     return results
@@ -127,7 +140,11 @@ def _probe(probe: str, options: dict) -> str | None:
 def available_linear_solvers(probe: str) -> list[str]:
     """The linear solvers this Ipopt can load, by trying each on a one-variable problem."""
     names = get_args(LinearSolver)
-    return [name for name, problem in zip(names, _probe_apart(probe, [{"linear_solver": n} for n in names])) if problem is None]
+    return [
+        name
+        for name, problem in zip(names, _probe_apart(probe, [{"linear_solver": n} for n in names]))
+        if problem is None
+    ]
 
 
 def check_ipopt_options(options: dict, probe: str, backend: str) -> None:
@@ -143,6 +160,8 @@ def check_ipopt_options(options: dict, probe: str, backend: str) -> None:
     wanted = options.get("linear_solver", "mumps")
     have = available_linear_solvers(probe)
     if wanted not in have:
-        raise ConfigError(f"backend {backend!r}: linear_solver {wanted!r} is not available in this Ipopt; "
-                          f"available: {', '.join(have) or 'none'}")
+        raise ConfigError(
+            f"backend {backend!r}: linear_solver {wanted!r} is not available in this Ipopt; "
+            f"available: {', '.join(have) or 'none'}"
+        )
     raise ConfigError(f"backend {backend!r}: Ipopt refused the options: {problem}")

@@ -11,7 +11,7 @@ import os
 import time
 from pathlib import Path
 
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult
+from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult
 from ..interfaces.component import Availability, modules_available
 from ..status import pyomo_status
 from .ipopt_options import IpoptConfig
@@ -47,13 +47,22 @@ class PyNumeroNLP(CompiledNLP):
         elapsed = time.perf_counter() - start
         message = str(results.solver.message)
         status = pyomo_status(results.solver.termination_condition)
-        return SolveResult(status=status, values=self.builder.read_values(),
-                           objective=float(self.pyo.value(self.builder.model.objective)),
-                           iterations=count if isinstance(count := getattr(results.solver, "iterations", None), int) else None,
-                           solve_time_s=elapsed, message=message)
+        return SolveResult(
+            status=status,
+            values=self.builder.read_values(),
+            objective=float(self.pyo.value(self.builder.model.objective)),
+            iterations=count
+            if isinstance(count := getattr(results.solver, "iterations", None), int)
+            else None,
+            solve_time_s=elapsed,
+            message=message,
+        )
 
     def solver_info(self):
-        return {"solver": "ipopt (Pyomo cyipopt solver, PyNumero ASL)", "ipopt_options": self.config.ipopt_options()}
+        return {
+            "solver": "ipopt (Pyomo cyipopt solver, PyNumero ASL)",
+            "ipopt_options": self.config.ipopt_options(),
+        }
 
 
 class PyNumeroBackend(AlgebraicNLPBackend):
@@ -68,7 +77,10 @@ class PyNumeroBackend(AlgebraicNLPBackend):
         if not base:
             return base
         if not asl_available():
-            return Availability(False, "needs the pynumero_ASL library: run `pyomo build-extensions` (downloads and compiles the ASL)")
+            return Availability(
+                False,
+                "needs the pynumero_ASL library: run `pyomo build-extensions` (downloads and compiles the ASL)",
+            )
         return Availability(True)
 
     def new_builder(self):

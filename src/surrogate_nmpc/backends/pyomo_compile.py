@@ -137,7 +137,9 @@ class ModelContents:
         self.constraints = list(model.component_data_objects(pyo.Constraint, active=True, descend_into=True))
         objectives = list(model.component_data_objects(pyo.Objective, active=True, descend_into=True))
         if len(objectives) != 1:
-            raise SurrogateNMPCError(f"the Pyomo model needs exactly one active objective, it has {len(objectives)}")
+            raise SurrogateNMPCError(
+                f"the Pyomo model needs exactly one active objective, it has {len(objectives)}"
+            )
         self.objective = objectives[0]
         self.grey_boxes = _grey_box_blocks(model)
         variables, parameters, seen = [], [], set()
@@ -172,7 +174,10 @@ class ModelContents:
     @property
     def n_rows(self) -> int:
         """Constraint rows as the solver sees them (grey boxes: equalities plus outputs)."""
-        gb_rows = sum(b.get_external_model().n_equality_constraints() + b.get_external_model().n_outputs() for b in self.grey_boxes)
+        gb_rows = sum(
+            b.get_external_model().n_equality_constraints() + b.get_external_model().n_outputs()
+            for b in self.grey_boxes
+        )
         return len(self.constraints) + gb_rows
 
 
@@ -287,7 +292,12 @@ class CompiledPyomoModel:
         self._hess = ca.Function("hess_l", [w, p, sigma, lam], [hess])
         self._linear_jacobian = np.asarray(linear[2], dtype=float)
         jr, jc = jac.sparsity().get_triplet()
-        jr = np.concatenate([np.asarray(linear[0], dtype=int), np.asarray(nonlinear_rows, dtype=int)[np.asarray(jr, dtype=int)]])
+        jr = np.concatenate(
+            [
+                np.asarray(linear[0], dtype=int),
+                np.asarray(nonlinear_rows, dtype=int)[np.asarray(jr, dtype=int)],
+            ]
+        )
         jc = np.concatenate([np.asarray(linear[1], dtype=int), np.asarray(jc, dtype=int)])
         hr, hc = hess.sparsity().get_triplet()
         return (jr, jc), (np.asarray(hr, dtype=int), np.asarray(hc, dtype=int))
@@ -310,7 +320,10 @@ class CompiledPyomoModel:
                         r, c = gb.inputs[pattern[0]], gb.inputs[pattern[1]]
                         hess_rows.append(np.maximum(r, c))
                         hess_cols.append(np.minimum(r, c))
-        return (np.concatenate(jac_rows), np.concatenate(jac_cols)), (np.concatenate(hess_rows), np.concatenate(hess_cols))
+        return (np.concatenate(jac_rows), np.concatenate(jac_cols)), (
+            np.concatenate(hess_rows),
+            np.concatenate(hess_cols),
+        )
 
     # ---- grey boxes -----------------------------------------------------------------------
     def _grey_box(self, block, index, row0) -> _GreyBox:
@@ -319,11 +332,16 @@ class CompiledPyomoModel:
         if ext.has_objective():
             raise SurrogateNMPCError(f"grey box {block.name}: grey-box objectives are not supported")
         gb = _GreyBox(
-            block=block, model=ext,
+            block=block,
+            model=ext,
             inputs=np.array([index[id(v)] for v in block.inputs.values()], dtype=int),
             outputs=np.array([index[id(v)] for v in block.outputs.values()], dtype=int),
-            row0=row0, n_eq=ext.n_equality_constraints(), n_out=ext.n_outputs(),
-            has_hessian=(ext.n_equality_constraints() == 0 or hasattr(ext, "evaluate_hessian_equality_constraints"))
+            row0=row0,
+            n_eq=ext.n_equality_constraints(),
+            n_out=ext.n_outputs(),
+            has_hessian=(
+                ext.n_equality_constraints() == 0 or hasattr(ext, "evaluate_hessian_equality_constraints")
+            )
             and (ext.n_outputs() == 0 or hasattr(ext, "evaluate_hessian_outputs")),
         )
         self._structure_of(gb)
@@ -337,7 +355,9 @@ class CompiledPyomoModel:
             gb.jac_eq = tuple(np.asarray(a, dtype=int) for a in jacobian)
             gb.hess_eq = tuple(np.asarray(a, dtype=int) for a in hessian) if gb.has_hessian else None
             return
-        gb.model.set_input_values(np.array([v.value if v.value is not None else 0.0 for v in gb.block.inputs.values()], dtype=float))
+        gb.model.set_input_values(
+            np.array([v.value if v.value is not None else 0.0 for v in gb.block.inputs.values()], dtype=float)
+        )
         if gb.n_eq:
             j = gb.model.evaluate_jacobian_equality_constraints().tocoo()
             gb.jac_eq = (j.row.astype(int), j.col.astype(int))
@@ -357,7 +377,9 @@ class CompiledPyomoModel:
     @staticmethod
     def _values_in(matrix, pattern, name):
         coo = matrix.tocoo()
-        if coo.nnz != len(pattern[0]) or not (np.array_equal(coo.row, pattern[0]) and np.array_equal(coo.col, pattern[1])):
+        if coo.nnz != len(pattern[0]) or not (
+            np.array_equal(coo.row, pattern[0]) and np.array_equal(coo.col, pattern[1])
+        ):
             raise SurrogateNMPCError(f"grey box {name}: the sparsity pattern changed between evaluations")
         return coo.data
 
@@ -388,20 +410,35 @@ class CompiledPyomoModel:
         for gb in self.grey_boxes:
             gb.model.set_input_values(w[gb.inputs])
             if gb.n_eq:
-                parts.append(self._values_in(gb.model.evaluate_jacobian_equality_constraints(), gb.jac_eq, gb.block.name))
+                parts.append(
+                    self._values_in(
+                        gb.model.evaluate_jacobian_equality_constraints(), gb.jac_eq, gb.block.name
+                    )
+                )
             if gb.n_out:
-                parts += [np.ones(gb.n_out), -self._values_in(gb.model.evaluate_jacobian_outputs(), gb.jac_out, gb.block.name)]
+                parts += [
+                    np.ones(gb.n_out),
+                    -self._values_in(gb.model.evaluate_jacobian_outputs(), gb.jac_out, gb.block.name),
+                ]
         return np.concatenate(parts)
 
     def hessian(self, w, p, lagrange, obj_factor):
-        parts = [np.asarray(self._hess(w, p, obj_factor, lagrange[: self.n_algebraic]).nonzeros(), dtype=float)]
+        parts = [
+            np.asarray(self._hess(w, p, obj_factor, lagrange[: self.n_algebraic]).nonzeros(), dtype=float)
+        ]
         for gb in self.grey_boxes:
             gb.model.set_input_values(w[gb.inputs])
             if gb.n_eq:
                 gb.model.set_equality_constraint_multipliers(lagrange[gb.row0 : gb.row0 + gb.n_eq])
-                parts.append(self._values_in(gb.model.evaluate_hessian_equality_constraints(), gb.hess_eq, gb.block.name))
+                parts.append(
+                    self._values_in(
+                        gb.model.evaluate_hessian_equality_constraints(), gb.hess_eq, gb.block.name
+                    )
+                )
             if gb.n_out:
                 start = gb.row0 + gb.n_eq
                 gb.model.set_output_constraint_multipliers(lagrange[start : start + gb.n_out])
-                parts.append(-self._values_in(gb.model.evaluate_hessian_outputs(), gb.hess_out, gb.block.name))
+                parts.append(
+                    -self._values_in(gb.model.evaluate_hessian_outputs(), gb.hess_out, gb.block.name)
+                )
         return np.concatenate(parts)

@@ -12,7 +12,7 @@ import time
 import numpy as np
 from pydantic import Field
 
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult
+from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult
 from ..interfaces.component import Availability, modules_available
 from ..status import ipopt_status, ipopt_status_name
 from .ipopt_options import IpoptConfig, check_ipopt_options, reported_iterations
@@ -101,7 +101,9 @@ class CyipoptNLP(CompiledNLP):
         self.compiled = CompiledPyomoModel(builder.model, builder.builder_variable_data())
         self.n_variables, self.n_constraints = self.compiled.n, self.compiled.m
         self.layout = builder.variable_layout()  # the builder's blocks come first in the compiled vector
-        self.last = np.array([0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float)
+        self.last = np.array(
+            [0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float
+        )
         self.multipliers = None
         self._callbacks, self._problem = self._make_problem()
 
@@ -142,8 +144,12 @@ class CyipoptNLP(CompiledNLP):
             self.multipliers = (info["mult_g"], info["mult_x_L"], info["mult_x_U"])
         values = self.layout.unpack(w)
         return SolveResult(
-            status=status, values=values, objective=float(info["obj_val"]), iterations=reported_iterations(status_name, callbacks.iterations),
-            solve_time_s=elapsed, message=status_name,
+            status=status,
+            values=values,
+            objective=float(info["obj_val"]),
+            iterations=reported_iterations(status_name, callbacks.iterations),
+            solve_time_s=elapsed,
+            message=status_name,
         )
 
     def solver_info(self):

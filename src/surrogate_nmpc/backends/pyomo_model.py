@@ -62,7 +62,10 @@ class PyomoBuilder(ProblemBuilder):
 
     def add_step_equalities(self, name, residual, *per_step):
         """One indexed constraint over (step, row), so the model stays readable by name."""
-        rows = [np.asarray(residual(*(a[k] for a in per_step)), dtype=object).ravel() for k in range(per_step[0].shape[0])]
+        rows = [
+            np.asarray(residual(*(a[k] for a in per_step)), dtype=object).ravel()
+            for k in range(per_step[0].shape[0])
+        ]
         index = [(k, i) for k, r in enumerate(rows) for i in range(len(r))]
         self.model.add_component(name, self.pyo.Constraint(index, rule=lambda m, k, i: rows[k][i] == 0))
 
@@ -75,7 +78,9 @@ class PyomoBuilder(ProblemBuilder):
 
         block = ExternalGreyBoxBlock()
         self.model.add_component(name, block)
-        block.set_external_model(grey_box_model(equations, name), inputs=list(np.asarray(inputs, dtype=object).ravel()))
+        block.set_external_model(
+            grey_box_model(equations, name), inputs=list(np.asarray(inputs, dtype=object).ravel())
+        )
 
     # ---- helpers for the backends ----------------------------------------------------------
     def builder_variable_data(self):
@@ -138,11 +143,15 @@ def grey_box_model(equations, name: str):
             return equations.residuals(self.y)
 
         def evaluate_jacobian_equality_constraints(self):
-            return coo_matrix((equations.jacobian(self.y), (self.jac_rows, self.jac_cols)),
-                              shape=(equations.n_equations, equations.n_inputs))
+            return coo_matrix(
+                (equations.jacobian(self.y), (self.jac_rows, self.jac_cols)),
+                shape=(equations.n_equations, equations.n_inputs),
+            )
 
         def evaluate_hessian_equality_constraints(self):
-            return coo_matrix((equations.hessian(self.y, self.multipliers), (self.hess_rows, self.hess_cols)),
-                              shape=(equations.n_inputs, equations.n_inputs))
+            return coo_matrix(
+                (equations.hessian(self.y, self.multipliers), (self.hess_rows, self.hess_cols)),
+                shape=(equations.n_inputs, equations.n_inputs),
+            )
 
     return EquationsGreyBox()

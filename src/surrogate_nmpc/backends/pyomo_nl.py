@@ -13,13 +13,12 @@ import time
 from pathlib import Path
 from typing import Literal
 
-import numpy as np
 from pydantic import Field
 
 from ..errors import UnavailablePluginError
-from ..interfaces.backend import CompiledNLP, AlgebraicNLPBackend, SolveResult
-from ..status import pyomo_status
+from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult
 from ..interfaces.component import Availability, modules_available
+from ..status import pyomo_status
 from .ipopt_options import IpoptConfig
 from .pyomo_compile import ModelContents
 from .pyomo_model import PyomoBuilder
@@ -45,11 +44,17 @@ def resolve_solver(name: str) -> str:
             return "ipopt"
         if _ripopt_available():
             return "ripopt"
-        raise UnavailablePluginError("backend 'pyomo-nl': no nl-file solver found: install ipopt on PATH or `pip install pyomo-ripopt`")
+        raise UnavailablePluginError(
+            "backend 'pyomo-nl': no nl-file solver found: install ipopt on PATH or `pip install pyomo-ripopt`"
+        )
     if name == "ipopt" and not shutil.which("ipopt"):
-        raise UnavailablePluginError("backend 'pyomo-nl': solver 'ipopt' requested but no ipopt executable is on PATH")
+        raise UnavailablePluginError(
+            "backend 'pyomo-nl': solver 'ipopt' requested but no ipopt executable is on PATH"
+        )
     if name == "ripopt" and not _ripopt_available():
-        raise UnavailablePluginError("backend 'pyomo-nl': solver 'ripopt' requested but pyomo-ripopt is not installed")
+        raise UnavailablePluginError(
+            "backend 'pyomo-nl': solver 'ripopt' requested but pyomo-ripopt is not installed"
+        )
     return name
 
 
@@ -62,8 +67,11 @@ class PyomoNLNLP(CompiledNLP):
         if self.solver_name == "ripopt":
             import pyomo_ripopt  # noqa: F401  (registers 'ripopt' with SolverFactory)
         self.solver = pyo.SolverFactory(self.solver_name)
-        self.options = {k: v for k, v in config.ipopt_options().items()
-                        if not (self.solver_name == "ripopt" and k in _RIPOPT_UNKNOWN)}
+        self.options = {
+            k: v
+            for k, v in config.ipopt_options().items()
+            if not (self.solver_name == "ripopt" and k in _RIPOPT_UNKNOWN)
+        }
         for key, value in self.options.items():
             self.solver.options[key] = value
         contents = ModelContents(builder.model, builder.builder_variable_data())
@@ -76,7 +84,9 @@ class PyomoNLNLP(CompiledNLP):
         self.builder.set_initial(initial)
         log = self._log_dir / "solver.log"
         start = time.perf_counter()
-        results = self.solver.solve(self.builder.model, load_solutions=False, logfile=str(log), symbolic_solver_labels=False)
+        results = self.solver.solve(
+            self.builder.model, load_solutions=False, logfile=str(log), symbolic_solver_labels=False
+        )
         elapsed = time.perf_counter() - start
         tc = results.solver.termination_condition
         status = pyomo_status(tc)
@@ -86,8 +96,14 @@ class PyomoNLNLP(CompiledNLP):
         iterations = next((int(m.group(1)) for rx in _ITERATIONS for m in [rx.search(text)] if m), None)
         values = self.builder.read_values()
         objective = float(pyo.value(self.builder.model.objective)) if status.success else float("nan")
-        return SolveResult(status=status, values=values, objective=objective, iterations=iterations,
-                           solve_time_s=elapsed, message=str(results.solver.message or tc))
+        return SolveResult(
+            status=status,
+            values=values,
+            objective=objective,
+            iterations=iterations,
+            solve_time_s=elapsed,
+            message=str(results.solver.message or tc),
+        )
 
     def solver_info(self):
         version = self.solver.version()
@@ -95,13 +111,15 @@ class PyomoNLNLP(CompiledNLP):
             "solver": f"{self.solver_name} (Pyomo nl-file interface)",
             "solver_version": ".".join(map(str, version)) if version else "unknown",
             "ipopt_options": self.options,
-            "note": "timing includes writing the .nl file and reading the .sol file" ,
+            "note": "timing includes writing the .nl file and reading the .sol file",
         }
 
 
 class PyomoNLBackend(AlgebraicNLPBackend):
     NAME = "pyomo-nl"
-    DESCRIPTION = "Pyomo's SolverFactory nl-file path: ipopt executable if present, else ripopt (pyomo-ripopt)"
+    DESCRIPTION = (
+        "Pyomo's SolverFactory nl-file path: ipopt executable if present, else ripopt (pyomo-ripopt)"
+    )
     Config = PyomoNLConfig
     PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"pyomo"})
 
@@ -112,7 +130,9 @@ class PyomoNLBackend(AlgebraicNLPBackend):
             return base
         if shutil.which("ipopt") or _ripopt_available():
             return Availability(True)
-        return Availability(False, "needs an nl-file solver: an ipopt executable on PATH, or `pip install pyomo-ripopt`")
+        return Availability(
+            False, "needs an nl-file solver: an ipopt executable on PATH, or `pip install pyomo-ripopt`"
+        )
 
     def new_builder(self):
         return PyomoBuilder()

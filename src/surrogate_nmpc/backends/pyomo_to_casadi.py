@@ -21,10 +21,23 @@ from ..errors import UnsupportedExpressionError
 
 def _unary_functions(ca):
     return {
-        "exp": ca.exp, "log": ca.log, "log10": ca.log10, "sqrt": ca.sqrt,
-        "sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "asin": ca.asin, "acos": ca.acos, "atan": ca.atan,
-        "sinh": ca.sinh, "cosh": ca.cosh, "tanh": ca.tanh,
-        "asinh": ca.asinh, "acosh": ca.acosh, "atanh": ca.atanh, "abs": ca.fabs,
+        "exp": ca.exp,
+        "log": ca.log,
+        "log10": ca.log10,
+        "sqrt": ca.sqrt,
+        "sin": ca.sin,
+        "cos": ca.cos,
+        "tan": ca.tan,
+        "asin": ca.asin,
+        "acos": ca.acos,
+        "atan": ca.atan,
+        "sinh": ca.sinh,
+        "cosh": ca.cosh,
+        "tanh": ca.tanh,
+        "asinh": ca.asinh,
+        "acosh": ca.acosh,
+        "atanh": ca.atanh,
+        "abs": ca.fabs,
     }
 
 
@@ -187,7 +200,9 @@ class PyomoToCasadi:
             return ca.mmax(ca.vertcat(*args))
         if isinstance(node, ne.MinExpression):
             return ca.mmin(ca.vertcat(*args))
-        raise UnsupportedExpressionError(f"{where}: cannot translate Pyomo expression node {type(node).__name__} to CasADi")
+        raise UnsupportedExpressionError(
+            f"{where}: cannot translate Pyomo expression node {type(node).__name__} to CasADi"
+        )
 
     def translate(self, expr, where: str = "expression"):
         """The CasADi SX of one Pyomo expression; `where` names the component in errors."""

@@ -16,7 +16,9 @@ from ..status import slsqp_status
 class SLSQPConfig(ComponentConfig):
     ftol: float = Field(1e-6, gt=0, description="SLSQP `ftol` (fmin_slsqp's `acc`; 1e-6 is its default)")
     maxiter: int = Field(100, gt=0)
-    finite_difference_step: float = Field(1.4901161193847656e-08, gt=0, description="step of the solver's own finite differences")
+    finite_difference_step: float = Field(
+        1.4901161193847656e-08, gt=0, description="step of the solver's own finite differences"
+    )
 
 
 class SLSQPBackend(ShootingBackend):
@@ -31,12 +33,20 @@ class SLSQPBackend(ShootingBackend):
             constraint["jac"] = problem.constraints_jacobian
         start = time.perf_counter()
         res = minimize(
-            problem.objective, initial, method="SLSQP", jac=problem.gradient,
-            bounds=list(zip(problem.lower, problem.upper)), constraints=[constraint],
+            problem.objective,
+            initial,
+            method="SLSQP",
+            jac=problem.gradient,
+            bounds=list(zip(problem.lower, problem.upper)),
+            constraints=[constraint],
             options={"ftol": c.ftol, "maxiter": c.maxiter, "eps": c.finite_difference_step},
         )
         elapsed = time.perf_counter() - start
         return SolveResult(
-            status=slsqp_status(res.status), values={"v": np.asarray(res.x, dtype=float)},
-            objective=float(res.fun), iterations=int(res.nit), solve_time_s=elapsed, message=str(res.message),
+            status=slsqp_status(res.status),
+            values={"v": np.asarray(res.x, dtype=float)},
+            objective=float(res.fun),
+            iterations=int(res.nit),
+            solve_time_s=elapsed,
+            message=str(res.message),
         )

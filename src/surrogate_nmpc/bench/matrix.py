@@ -55,7 +55,9 @@ def _choice(value):
 def _folder_name(value: str | None) -> str | None:
     """Ids and matrix names become folders: a path (`../x`, `/x`) would write outside the bench output."""
     if value is not None and (not FOLDER_NAME.fullmatch(value) or value in (".", "..")):
-        raise PydanticCustomError("folder_name", "must be one folder name: letters, digits, '-', '_', '.' and '=', not '.' or '..'")
+        raise PydanticCustomError(
+            "folder_name", "must be one folder name: letters, digits, '-', '_', '.' and '=', not '.' or '..'"
+        )
     return value
 
 
@@ -98,9 +100,9 @@ class GridSpec(BaseModel):
     backends: list[ComponentChoice]
     transcribers: list[ComponentChoice] = [ComponentChoice(name="direct")]
 
-    _coerce = field_validator("plants", "surrogates", "embeddings", "backends", "transcribers", mode="before")(
-        classmethod(lambda cls, v: [_choice(item) for item in v])
-    )
+    _coerce = field_validator(
+        "plants", "surrogates", "embeddings", "backends", "transcribers", mode="before"
+    )(classmethod(lambda cls, v: [_choice(item) for item in v]))
 
 
 class BenchMatrix(BaseModel):
@@ -149,8 +151,11 @@ def _slug(choice: ComponentChoice | None) -> str:
 
 def _case(spec: CaseSpec, matrix: BenchMatrix) -> BenchCase:
     parts = [spec.plant, spec.surrogate, spec.embedding, spec.backend, spec.transcriber]
-    experiment = {"plant": spec.plant.model_dump(), "embedding": spec.embedding.model_dump(),
-                  "transcriber": spec.transcriber.model_dump()}
+    experiment = {
+        "plant": spec.plant.model_dump(),
+        "embedding": spec.embedding.model_dump(),
+        "transcriber": spec.transcriber.model_dump(),
+    }
     if spec.surrogate is not None:
         experiment["surrogate"] = spec.surrogate.model_dump()
     if spec.backend is not None:
@@ -177,7 +182,9 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
     specs = list(matrix.case)
     for i, grid in enumerate(matrix.grid):
         where = f"bench matrix {matrix.name!r}: grid.{i}"
-        combinations = list(itertools.product(grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers))
+        combinations = list(
+            itertools.product(grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers)
+        )
         if not combinations:
             raise ConfigError(f"{where}: one of its lists is empty, so it has no combination")
         compatible = 0
@@ -203,7 +210,9 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
         seen[case.id] = seen.get(case.id, 0) + 1
     duplicated = sorted(i for i, n in seen.items() if n > 1)
     if duplicated:
-        raise ConfigError(f"bench matrix {matrix.name!r}: case ids used more than once: {', '.join(duplicated)}")
+        raise ConfigError(
+            f"bench matrix {matrix.name!r}: case ids used more than once: {', '.join(duplicated)}"
+        )
     for plant in dict.fromkeys(c.plant for c in cases):
         own = [c for c in cases if c.plant == plant]
         if not any(c.baseline for c in own):
@@ -224,7 +233,11 @@ def matrix_from_dict(data: dict[str, Any], where: str) -> BenchMatrix:
 def load_matrix(name_or_path: str) -> BenchMatrix:
     """A built-in matrix by benchmark name (b1, b2) or a TOML file of the format above."""
     if name_or_path in BUILTIN_MATRICES:
-        text = resources.files(__package__).joinpath("matrices", f"{name_or_path}.toml").read_text(encoding="utf-8")
+        text = (
+            resources.files(__package__)
+            .joinpath("matrices", f"{name_or_path}.toml")
+            .read_text(encoding="utf-8")
+        )
         return matrix_from_dict(tomllib.loads(text), name_or_path)
     path = Path(name_or_path)
     if path.suffix != ".toml" and not path.exists():
@@ -241,5 +254,7 @@ def select(cases: list[BenchCase], only: list[str] | None, skip: list[str] | Non
     chosen = [c for c in cases if not only or any(fnmatchcase(c.id, p) for p in only)]
     chosen = [c for c in chosen if not skip or not any(fnmatchcase(c.id, p) for p in skip)]
     if not chosen:
-        raise ConfigError(f"no bench case matches --only {only} / --skip {skip}; the cases are: {', '.join(c.id for c in cases)}")
+        raise ConfigError(
+            f"no bench case matches --only {only} / --skip {skip}; the cases are: {', '.join(c.id for c in cases)}"
+        )
     return chosen

@@ -21,11 +21,24 @@ from .matrix import BenchCase
 from .runner import CASES_FILE, OUTCOME_FILE
 
 TABLE_COLUMNS = (
-    ("benchmark", "benchmark"), ("approach", "solution approach"), ("model", "model"), ("variant", "variant"),
-    ("backend", "backend"), ("avg_s", "avg s/solve"), ("first_s", "first solve s"), ("variables", "variables"),
-    ("iterations", "iterations/solve"), ("failed", "failed solves"), ("steps", "steps"), ("build_s", "build s"),
-    ("peak_rss_mb", "peak MB"), ("paper_avg_s", "paper avg s"), ("paper_first_s", "paper first s"),
-    ("paper_variables", "paper variables"), ("vs_baseline", "avg / mechanistic"), ("state", "state"),
+    ("benchmark", "benchmark"),
+    ("approach", "solution approach"),
+    ("model", "model"),
+    ("variant", "variant"),
+    ("backend", "backend"),
+    ("avg_s", "avg s/solve"),
+    ("first_s", "first solve s"),
+    ("variables", "variables"),
+    ("iterations", "iterations/solve"),
+    ("failed", "failed solves"),
+    ("steps", "steps"),
+    ("build_s", "build s"),
+    ("peak_rss_mb", "peak MB"),
+    ("paper_avg_s", "paper avg s"),
+    ("paper_first_s", "paper first s"),
+    ("paper_variables", "paper variables"),
+    ("vs_baseline", "avg / mechanistic"),
+    ("state", "state"),
 )
 
 
@@ -49,18 +62,30 @@ class BenchRecords:
 
     def row(self) -> dict:
         summary, paper = self.summary, self.case.paper
-        stats = summarize([StepRecord(**step) for step in self.steps], (), 1.0)  # the run's own figures, from its steps
+        stats = summarize(
+            [StepRecord(**step) for step in self.steps], (), 1.0
+        )  # the run's own figures, from its steps
         backend = self.case.backend or ((summary.get("config") or {}).get("backend") or {}).get("name")
         return {
-            "benchmark": self.case.plant, "approach": self.case.approach, "model": self.case.model,
-            "variant": self.case.variant, "backend": backend or "",
-            "avg_s": stats["solve_time_avg_s"], "first_s": stats["solve_time_first_s"],
-            "variables": summary.get("n_variables"), "iterations": stats["iterations_avg"],
-            "failed": stats["n_failed"], "steps": stats["n_steps"],
-            "build_s": summary.get("build_time_s", math.nan), "peak_rss_mb": summary.get("peak_rss_mb", math.nan),
-            "paper_avg_s": paper.avg_s if paper else None, "paper_first_s": paper.first_s if paper else None,
+            "benchmark": self.case.plant,
+            "approach": self.case.approach,
+            "model": self.case.model,
+            "variant": self.case.variant,
+            "backend": backend or "",
+            "avg_s": stats["solve_time_avg_s"],
+            "first_s": stats["solve_time_first_s"],
+            "variables": summary.get("n_variables"),
+            "iterations": stats["iterations_avg"],
+            "failed": stats["n_failed"],
+            "steps": stats["n_steps"],
+            "build_s": summary.get("build_time_s", math.nan),
+            "peak_rss_mb": summary.get("peak_rss_mb", math.nan),
+            "paper_avg_s": paper.avg_s if paper else None,
+            "paper_first_s": paper.first_s if paper else None,
             "paper_variables": paper.variables if paper else None,
-            "vs_baseline": None, "state": self.outcome["state"], "message": self.outcome.get("message", ""),
+            "vs_baseline": None,
+            "state": self.outcome["state"],
+            "message": self.outcome.get("message", ""),
         }
 
 
@@ -70,7 +95,9 @@ def load_records(out_dir: str | Path) -> list[BenchRecords]:
     if cases is None:
         from ..errors import ConfigError
 
-        raise ConfigError(f"{out_dir} holds no bench records ({CASES_FILE} is missing): run `surrogate-nmpc bench` into it first")
+        raise ConfigError(
+            f"{out_dir} holds no bench records ({CASES_FILE} is missing): run `surrogate-nmpc bench` into it first"
+        )
     return [BenchRecords(out_dir, case) for case in cases]
 
 
@@ -78,8 +105,14 @@ def table_rows(records: list[BenchRecords]) -> list[dict]:
     """One row per combination; `vs_baseline` is its average solve over its plant's baseline average."""
     rows = [r.row() for r in records]
     for rec, row in zip(records, rows):
-        base = next((other_row for other, other_row in zip(records, rows)
-                     if other.case.baseline and other.case.plant == rec.case.plant), None)
+        base = next(
+            (
+                other_row
+                for other, other_row in zip(records, rows)
+                if other.case.baseline and other.case.plant == rec.case.plant
+            ),
+            None,
+        )
         if base:
             row["vs_baseline"] = _ratio(row["avg_s"], base["avg_s"])
     return rows
@@ -105,8 +138,7 @@ def _cell(key: str, value) -> str:
 
 
 def markdown_table(rows: list[dict]) -> str:
-    lines = ["| " + " | ".join(title for _, title in TABLE_COLUMNS) + " |",
-             "|" + "---|" * len(TABLE_COLUMNS)]
+    lines = ["| " + " | ".join(title for _, title in TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
     for row in rows:
         cells = [_cell(key, row[key]) for key, _ in TABLE_COLUMNS]
         if CaseState(row["state"]) is not CaseState.COMPLETED and row["message"]:
@@ -125,20 +157,31 @@ def variant_ratios(rows: list[dict]) -> list[dict]:
     for (plant, approach, model, backend), group in groups.items():
         reference = group[0]
         for other in group[1:]:
-            ratios.append({
-                "benchmark": plant, "approach": approach, "model": model, "backend": backend,
-                "variant": other["variant"], "reference": reference["variant"],
-                "avg_ratio": _ratio(other["avg_s"], reference["avg_s"]), "first_ratio": _ratio(other["first_s"], reference["first_s"]),
-            })
+            ratios.append(
+                {
+                    "benchmark": plant,
+                    "approach": approach,
+                    "model": model,
+                    "backend": backend,
+                    "variant": other["variant"],
+                    "reference": reference["variant"],
+                    "avg_ratio": _ratio(other["avg_s"], reference["avg_s"]),
+                    "first_ratio": _ratio(other["first_s"], reference["first_s"]),
+                }
+            )
     return ratios
 
 
 def markdown_ratios(ratios: list[dict]) -> str:
-    lines = ["| benchmark | approach | model | backend | variant | against | avg ratio | first-solve ratio |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| benchmark | approach | model | backend | variant | against | avg ratio | first-solve ratio |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in ratios:
-        lines.append(f"| {r['benchmark']} | {r['approach']} | {r['model']} | {r['backend']} | {r['variant']} | "
-                     f"{r['reference'] or '-'} | {_cell('vs_baseline', r['avg_ratio'])} | {_cell('vs_baseline', r['first_ratio'])} |")
+        lines.append(
+            f"| {r['benchmark']} | {r['approach']} | {r['model']} | {r['backend']} | {r['variant']} | "
+            f"{r['reference'] or '-'} | {_cell('vs_baseline', r['avg_ratio'])} | {_cell('vs_baseline', r['first_ratio'])} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -178,8 +221,12 @@ def _style(index: int, rec: BenchRecords) -> dict:
     """A distinct colour per run (20 of them) and a line style per model."""
     import matplotlib.pyplot as plt
 
-    return {"color": plt.cm.tab20(index % 20), "linestyle": _MODEL_STYLES.get(rec.case.model, "-."),
-            "label": _label(rec), "linewidth": 1.4}
+    return {
+        "color": plt.cm.tab20(index % 20),
+        "linestyle": _MODEL_STYLES.get(rec.case.model, "-."),
+        "label": _label(rec),
+        "linewidth": 1.4,
+    }
 
 
 def _legend(ax) -> None:
@@ -225,7 +272,9 @@ class _PlantFigures:
 
     def _mark_changes(self, ax) -> None:
         for i, t in enumerate(self.changes):
-            ax.axvline(t, color="red", linestyle="--", linewidth=1, label="setpoint change" if i == 0 else None)
+            ax.axvline(
+                t, color="red", linestyle="--", linewidth=1, label="setpoint change" if i == 0 else None
+            )
 
     def solve_time(self) -> list[Path]:
         """Fig. 9: solve time per step."""
@@ -233,7 +282,11 @@ class _PlantFigures:
         for i, rec in enumerate(self.direct):
             ax.semilogy([s["t"] for s in rec.steps], rec.solve_times, **_style(i, rec))
         self._mark_changes(ax)
-        ax.set(xlabel=f"time [{self.t_unit}]", ylabel="NMPC solve wall-clock [s]", title=f"{self.plant}: solve time per step")
+        ax.set(
+            xlabel=f"time [{self.t_unit}]",
+            ylabel="NMPC solve wall-clock [s]",
+            title=f"{self.plant}: solve time per step",
+        )
         _legend(ax)
         ax.grid(True, which="both", alpha=0.3)
         return [_save(fig, self.out_dir / f"fig9_solve_time_{self.plant}.png")]
@@ -245,17 +298,27 @@ class _PlantFigures:
             if not runs or not outputs:
                 continue
             runs = runs if self.base in runs or self.base is None else [self.base, *runs]
-            fig, axes = self.plt.subplots(len(outputs), 1, figsize=(12, 3.2 * len(outputs)), sharex=True, squeeze=False)
+            fig, axes = self.plt.subplots(
+                len(outputs), 1, figsize=(12, 3.2 * len(outputs)), sharex=True, squeeze=False
+            )
             for j, output in enumerate(outputs):
                 ax = axes[j, 0]
                 ref = max(runs, key=lambda r: len(r.steps))
-                ax.step([s["t"] for s in ref.steps], [s["setpoint"][j] for s in ref.steps], where="post",
-                        color="black", linestyle=":", label="setpoint")
+                ax.step(
+                    [s["t"] for s in ref.steps],
+                    [s["setpoint"][j] for s in ref.steps],
+                    where="post",
+                    color="black",
+                    linestyle=":",
+                    label="setpoint",
+                )
                 for i, rec in enumerate(runs):
                     ax.plot([s["t"] for s in rec.steps], [s["y"][j] for s in rec.steps], **_style(i, rec))
                 ax.set_ylabel(f"{output} [{self.units.get(output, '-')}]")
                 ax.grid(True, alpha=0.3)
-            axes[0, 0].set_title(f"{self.plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else ""))
+            axes[0, 0].set_title(
+                f"{self.plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else "")
+            )
             axes[-1, 0].set_xlabel(f"time [{self.t_unit}]")
             _legend(axes[0, 0])
             written.append(_save(fig, self.out_dir / f"{name}_{self.plant}.png"))
@@ -280,8 +343,10 @@ class _PlantFigures:
             du = trajectory_distance(base_u, np.array([s["u"] for s in rec.steps]), u_factor)
             axes[0].semilogy(t, np.maximum(dx, DISTANCE_FLOOR), **_style(i, rec))
             axes[1].semilogy(t, np.maximum(du, DISTANCE_FLOOR), **_style(i, rec))
-        axes[0].set(ylabel="state distance (eq. 35) [-]",
-                    title=f"{self.plant}: distance to {_label(base)} (values below {DISTANCE_FLOOR:g} drawn at it)")
+        axes[0].set(
+            ylabel="state distance (eq. 35) [-]",
+            title=f"{self.plant}: distance to {_label(base)} (values below {DISTANCE_FLOOR:g} drawn at it)",
+        )
         axes[1].set(ylabel="input distance (eq. 36) [-]", xlabel=f"time [{self.t_unit}]")
         for ax in axes:
             ax.grid(True, which="both", alpha=0.3)
@@ -306,7 +371,9 @@ def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Pa
     text = markdown_table(rows)
     ratios = variant_ratios(rows)
     if ratios:
-        text += "\nSame approach, model and backend, measured in this run (ratio = this variant / the other):\n\n"
+        text += (
+            "\nSame approach, model and backend, measured in this run (ratio = this variant / the other):\n\n"
+        )
         text += markdown_ratios(ratios)
     (out_dir / "table3.md").write_text(text, encoding="utf-8")
     (out_dir / "table3.csv").write_text(csv_table(rows), encoding="utf-8")

@@ -74,10 +74,20 @@ def _log_tail(case_dir: Path, lines: int = 3) -> str:
 
 
 class _Running:
-    def __init__(self, case: BenchCase, case_dir: Path, n_steps: int, time_limit_s: float | None, memory_limit_mb: float | None):
+    def __init__(
+        self,
+        case: BenchCase,
+        case_dir: Path,
+        n_steps: int,
+        time_limit_s: float | None,
+        memory_limit_mb: float | None,
+    ):
         self.case, self.case_dir, self.n_steps, self.time_limit_s = case, case_dir, n_steps, time_limit_s
         self.memory_limit_mb = memory_limit_mb
-        write_json(case_dir / CASE_FILE, {**case.model_dump(mode="json"), "time_limit_s": time_limit_s, "n_steps": n_steps})
+        write_json(
+            case_dir / CASE_FILE,
+            {**case.model_dump(mode="json"), "time_limit_s": time_limit_s, "n_steps": n_steps},
+        )
         self.log = (case_dir / LOG_FILE).open("a", encoding="utf-8")
         self.started = time.monotonic()
         self.started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
@@ -87,7 +97,10 @@ class _Running:
         # stdin is a pipe that this process never writes: the worker ends when it closes (see worker)
         self.process = subprocess.Popen(
             [sys.executable, "-m", "surrogate_nmpc.bench.worker", str(case_dir)],
-            stdout=self.log, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, start_new_session=True,
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.PIPE,
+            start_new_session=True,
         )
 
     def stop(self, grace_s: float) -> None:
@@ -109,9 +122,15 @@ class _Running:
         if interrupted:
             state, message = CaseState.INTERRUPTED, "the bench was interrupted"
         elif self.killed_at_mb is not None:
-            state, message = CaseState.MEMORY_LIMIT, f"stopped at {self.killed_at_mb:.0f} MB resident (limit {self.memory_limit_mb:.0f} MB)"
+            state, message = (
+                CaseState.MEMORY_LIMIT,
+                f"stopped at {self.killed_at_mb:.0f} MB resident (limit {self.memory_limit_mb:.0f} MB)",
+            )
         elif self.killed_for_time:
-            state, message = CaseState.TIME_LIMIT, f"stopped after {self.time_limit_s:g} s (a solve overran the limit)"
+            state, message = (
+                CaseState.TIME_LIMIT,
+                f"stopped after {self.time_limit_s:g} s (a solve overran the limit)",
+            )
         elif code == 0 and ended is RunEnd.TIME_LIMIT:
             state, message = CaseState.TIME_LIMIT, f"reached its {self.time_limit_s:g} s limit between steps"
         elif code == 0 and steps >= self.n_steps:
@@ -122,10 +141,17 @@ class _Running:
             reason = f"killed by signal {-code}" if code < 0 else f"exit status {code}"
             state, message = CaseState.CRASHED, f"{reason}: {_log_tail(self.case_dir)}"
         return {
-            "id": self.case.id, "state": state, "message": message, "exit_code": code, "steps": steps,
-            "n_steps": self.n_steps, "steps_this_run": steps - self.steps_before, "time_limit_s": self.time_limit_s,
+            "id": self.case.id,
+            "state": state,
+            "message": message,
+            "exit_code": code,
+            "steps": steps,
+            "n_steps": self.n_steps,
+            "steps_this_run": steps - self.steps_before,
+            "time_limit_s": self.time_limit_s,
             "memory_limit_mb": self.memory_limit_mb,
-            "wall_s": round(time.monotonic() - self.started, 3), "started": self.started_at,
+            "wall_s": round(time.monotonic() - self.started, 3),
+            "started": self.started_at,
         }
 
 
@@ -200,18 +226,24 @@ def run_bench(
     planned = [(case, *preflight(case, registry)) for case in cases]
     with OutputLock(out_dir, "bench folder"), interrupt_on_signals():
         if not resume and _holds_results(out_dir):
-            raise ConfigError(f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out")
+            raise ConfigError(
+                f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out"
+            )
         _merge_cases(out_dir, cases)
         outcomes: dict[str, dict] = {}
         pending = _still_to_run(planned, out_dir, outcomes, resume, time_limit_s, memory_limit_mb)
         if progress:
-            print(f"bench: {len(cases)} combinations into {out_dir}/{f' (resuming: {len(pending)} to run)' if resume else ''}",
-                  file=sys.stderr)
+            print(
+                f"bench: {len(cases)} combinations into {out_dir}/{f' (resuming: {len(pending)} to run)' if resume else ''}",
+                file=sys.stderr,
+            )
         bar = None
         if progress and pending:
             from tqdm import tqdm
 
-            bar = tqdm(total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True)
+            bar = tqdm(
+                total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True
+            )
         try:
             _Workers(out_dir, outcomes, memory_limit_mb, bar).run(pending, jobs, kill_grace_s)
         finally:
@@ -220,7 +252,9 @@ def run_bench(
     return outcomes
 
 
-def _still_to_run(planned, out_dir: Path, outcomes: dict, resume: bool, time_limit_s, memory_limit_mb) -> list[tuple]:
+def _still_to_run(
+    planned, out_dir: Path, outcomes: dict, resume: bool, time_limit_s, memory_limit_mb
+) -> list[tuple]:
     """The (case, steps, time limit) left to run; the outcomes of the others (finished before, or
     unavailable here) go into `outcomes`, and an unavailable one's into its folder too."""
     pending = []
@@ -233,7 +267,12 @@ def _still_to_run(planned, out_dir: Path, outcomes: dict, resume: bool, time_lim
             continue
         case_dir.mkdir(exist_ok=True)
         if n_steps is None:
-            outcomes[case.id] = {"id": case.id, "state": CaseState.UNAVAILABLE, "message": why_not, "steps": count_steps(case_dir)}
+            outcomes[case.id] = {
+                "id": case.id,
+                "state": CaseState.UNAVAILABLE,
+                "message": why_not,
+                "steps": count_steps(case_dir),
+            }
             write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
             continue
         pending.append((case, n_steps, limit))
@@ -253,7 +292,9 @@ class _Workers:
             while pending or self.running:
                 while pending and len(self.running) < jobs:
                     case, n_steps, limit = pending.pop(0)
-                    self.running.append(_Running(case, self.out_dir / case.id, n_steps, limit, self.memory_limit_mb))
+                    self.running.append(
+                        _Running(case, self.out_dir / case.id, n_steps, limit, self.memory_limit_mb)
+                    )
                 time.sleep(POLL_S)
                 self._poll(kill_grace_s)
         except BaseException:  # an interrupt (SIGINT, SIGTERM, SIGHUP) or a failure of the bench itself
@@ -272,7 +313,10 @@ class _Workers:
                 run.killed_for_time = True
                 run.stop(grace_s=STOP_GRACE_S)
                 self._announce(run, self._record(run))
-            elif self.memory_limit_mb and (resident := resident_mb(run.process.pid) or 0) > self.memory_limit_mb:
+            elif (
+                self.memory_limit_mb
+                and (resident := resident_mb(run.process.pid) or 0) > self.memory_limit_mb
+            ):
                 run.killed_at_mb = resident
                 run.stop(grace_s=0.0)
                 self._announce(run, self._record(run))
@@ -290,6 +334,9 @@ class _Workers:
 
     def _announce(self, run: _Running, outcome: dict) -> None:
         if self.bar is not None:
-            self.bar.write(f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
-                           f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}", file=sys.stderr)
+            self.bar.write(
+                f"{run.case.id}: {outcome['state']} ({outcome['steps']}/{outcome['n_steps']} steps, "
+                f"{outcome['wall_s']:.0f} s){' — ' + outcome['message'] if outcome['message'] else ''}",
+                file=sys.stderr,
+            )
             self.bar.update(1)

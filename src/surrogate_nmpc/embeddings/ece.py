@@ -31,8 +31,13 @@ SCALED_INPUT_BOUND = 1.5
 
 
 class ECEConfig(ComponentConfig):
-    initialize: bool = Field(True, description="initialize auxiliary variables by a forward pass (false: OMLT's defaults, as in the paper)")
-    check_formulation: bool = Field(True, description="compare the formulation with the torch network before the first solve")
+    initialize: bool = Field(
+        True,
+        description="initialize auxiliary variables by a forward pass (false: OMLT's defaults, as in the paper)",
+    )
+    check_formulation: bool = Field(
+        True, description="compare the formulation with the torch network before the first solve"
+    )
     check_points: int = Field(3, ge=1)
     check_tolerance: float = Field(1e-8, gt=0)
 
@@ -48,15 +53,26 @@ def omlt_network(description):
     hi = np.concatenate([s.x_hi.ravel(), s.u_hi])
     out_lo, out_hi = s.x_lo.ravel(), s.x_hi.ravel()
     scaling = OffsetScaling(
-        offset_inputs=dict(enumerate((lo + hi) / 2)), factor_inputs=dict(enumerate((hi - lo) / 2)),
-        offset_outputs=dict(enumerate((out_lo + out_hi) / 2)), factor_outputs=dict(enumerate((out_hi - out_lo) / 2)),
+        offset_inputs=dict(enumerate((lo + hi) / 2)),
+        factor_inputs=dict(enumerate((hi - lo) / 2)),
+        offset_outputs=dict(enumerate((out_lo + out_hi) / 2)),
+        factor_outputs=dict(enumerate((out_hi - out_lo) / 2)),
     )
-    net = NetworkDefinition(scaling_object=scaling, scaled_input_bounds={i: (-SCALED_INPUT_BOUND, SCALED_INPUT_BOUND) for i in range(len(lo))})
+    net = NetworkDefinition(
+        scaling_object=scaling,
+        scaled_input_bounds={i: (-SCALED_INPUT_BOUND, SCALED_INPUT_BOUND) for i in range(len(lo))},
+    )
     previous = InputLayer([len(lo)])
     net.add_layer(previous)
     for layer in description.layers:
         n_out, n_in = layer.weight.shape
-        dense = DenseLayer([n_in], [n_out], activation=_OMLT_ACTIVATION[layer.activation], weights=layer.weight.T, biases=layer.bias)
+        dense = DenseLayer(
+            [n_in],
+            [n_out],
+            activation=_OMLT_ACTIVATION[layer.activation],
+            weights=layer.weight.T,
+            biases=layer.bias,
+        )
         net.add_layer(dense)
         net.add_edge(previous, dense)
         previous = dense
@@ -115,7 +131,10 @@ class ECEFormulation(StepFormulation):
                 parts += [pre, post]
         out = layers[-1][1]
         state_shape = self.description.state_shape
-        parts += [out, self.description.scaling.unscale_x(out.reshape(len(out), *state_shape)).reshape(len(out), -1)]
+        parts += [
+            out,
+            self.description.scaling.unscale_x(out.reshape(len(out), *state_shape)).reshape(len(out), -1),
+        ]
         return np.concatenate(parts, axis=1)
 
     def auxiliary_values(self, x, u):
@@ -132,7 +151,9 @@ def _evaluator(variables, expressions):
     from ..backends.pyomo_to_casadi import PyomoToCasadi
 
     tr = PyomoToCasadi(variables, [])
-    fn = ca.Function("formulation", [tr.w], [ca.vertcat(*(tr.translate(e, "formulation check") for e in expressions))])
+    fn = ca.Function(
+        "formulation", [tr.w], [ca.vertcat(*(tr.translate(e, "formulation check") for e in expressions))]
+    )
     return lambda values: np.asarray(fn(values)).ravel()
 
 
@@ -168,8 +189,12 @@ class OMLTEmbedding(Embedding):
             aux.append(formulation.block_variables(m.ece[k]))
         r = np.concatenate([x.reshape(steps, -1), u], axis=1)
         out = x_next.reshape(steps, -1)
-        m.ece_inputs = pyo.Constraint(range(steps), range(r.shape[1]), rule=lambda m, k, i: m.ece[k].inputs[i] == r[k, i])
-        m.ece_outputs = pyo.Constraint(range(steps), range(out.shape[1]), rule=lambda m, k, i: m.ece[k].outputs[i] == out[k, i])
+        m.ece_inputs = pyo.Constraint(
+            range(steps), range(r.shape[1]), rule=lambda m, k, i: m.ece[k].inputs[i] == r[k, i]
+        )
+        m.ece_outputs = pyo.Constraint(
+            range(steps), range(out.shape[1]), rule=lambda m, k, i: m.ece[k].outputs[i] == out[k, i]
+        )
         builder.register_variable("ece_aux", np.array(aux, dtype=object))
         return formulation
 
@@ -194,7 +219,11 @@ class OMLTEmbedding(Embedding):
         tol = self.config.check_tolerance
         reference = surrogate.predict(x, u)
         described = formulation.description.evaluate(x, u)
-        self._raise_if(np.abs(described - reference).max(), tol, "the network description (numpy layers) against the torch network")
+        self._raise_if(
+            np.abs(described - reference).max(),
+            tol,
+            "the network description (numpy layers) against the torch network",
+        )
         m = pyo.ConcreteModel()
         m.block = OmltBlock()
         m.block.build_formulation(formulation.omlt_formulation())
@@ -203,11 +232,19 @@ class OMLTEmbedding(Embedding):
         # what is evaluated: the block's own constraints (scaling, assignments), then per layer either
         # its constraint residuals (full space; zero when the layer matches) or its outputs (reduced)
         residual = lambda c: c.body - c.upper
-        groups = [[residual(c) for c in m.block.component_data_objects(pyo.Constraint, active=True, descend_into=False)]]
+        groups = [
+            [
+                residual(c)
+                for c in m.block.component_data_objects(pyo.Constraint, active=True, descend_into=False)
+            ]
+        ]
         for layer in layers:
             block = m.block.layer[id(layer)]
-            groups.append([residual(c) for c in block.component_data_objects(pyo.Constraint, active=True)]
-                          if self.FULL_SPACE else list(block.z.values()))
+            groups.append(
+                [residual(c) for c in block.component_data_objects(pyo.Constraint, active=True)]
+                if self.FULL_SPACE
+                else list(block.z.values())
+            )
         evaluate = _evaluator(variables, [e for g in groups for e in g])
         bounds = np.cumsum([0] + [len(g) for g in groups])
         for i in range(n):
@@ -216,8 +253,14 @@ class OMLTEmbedding(Embedding):
             for index, (layer, (_, post)) in enumerate(zip(layers, forward)):
                 got = values[bounds[index + 1] : bounds[index + 2]]
                 gap = np.abs(got if self.FULL_SPACE else got - post[0]).max()
-                self._raise_if(gap, tol, f"layer {index + 1} of {len(layers)} ({layer.input_size[0]} -> {layer.output_size[0]}, {layer.activation})")
-            self._raise_if(np.abs(values[: bounds[1]]).max(), tol, "the input/output scaling and assignment constraints")
+                self._raise_if(
+                    gap,
+                    tol,
+                    f"layer {index + 1} of {len(layers)} ({layer.input_size[0]} -> {layer.output_size[0]}, {layer.activation})",
+                )
+            self._raise_if(
+                np.abs(values[: bounds[1]]).max(), tol, "the input/output scaling and assignment constraints"
+            )
 
     def _raise_if(self, gap, tol, where):
         if not gap <= tol:
@@ -229,20 +272,26 @@ class OMLTEmbedding(Embedding):
 
 class ECEFullSpace(OMLTEmbedding):
     NAME = "ece-fs"
-    DESCRIPTION = "the surrogate as OMLT full-space constraints (a variable for every neuron), one block per step"
+    DESCRIPTION = (
+        "the surrogate as OMLT full-space constraints (a variable for every neuron), one block per step"
+    )
     FULL_SPACE = True
 
 
 class ECEReducedSpaceConfig(ECEConfig):
     max_hessian_terms: float = Field(
-        1e8, gt=0, description="refuse to build when the estimated symbolic Hessian of the nested rows is larger "
-        "(docs/benchmarks.md gives the sizes and costs measured on Benchmarks 2 and 3)"
+        1e8,
+        gt=0,
+        description="refuse to build when the estimated symbolic Hessian of the nested rows is larger "
+        "(docs/benchmarks.md gives the sizes and costs measured on Benchmarks 2 and 3)",
     )
 
 
 class ECEReducedSpace(OMLTEmbedding):
     NAME = "ece-rs"
-    DESCRIPTION = "the surrogate as OMLT reduced-space expressions (no auxiliary neuron variables), one block per step"
+    DESCRIPTION = (
+        "the surrogate as OMLT reduced-space expressions (no auxiliary neuron variables), one block per step"
+    )
     FULL_SPACE = False
     Config = ECEReducedSpaceConfig
 

@@ -22,7 +22,8 @@ from ..interfaces.embedding import Embedding
 
 class EFEConfig(ComponentConfig):
     derivatives: Literal["structured", "dense"] = Field(
-        "structured", description="structured: batched per-step blocks; dense: the paper's full jacrev/hessian"
+        "structured",
+        description="structured: batched per-step blocks; dense: the paper's full jacrev/hessian",
     )
 
 
@@ -108,7 +109,9 @@ def _unique_rows(rows):
 
 class EFEEmbedding(Embedding):
     NAME = "efe"
-    DESCRIPTION = "the surrogate as external equations: values, Jacobian and Hessian from batched torch derivatives"
+    DESCRIPTION = (
+        "the surrogate as external equations: values, Jacobian and Hessian from batched torch derivatives"
+    )
     Config = EFEConfig
     PROVIDES = frozenset({"step-constraints", "rollout-model"})
     REQUIRES = frozenset({"surrogate"})
@@ -123,7 +126,9 @@ class EFEEmbedding(Embedding):
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)
-        equations = HorizonEquations(self.derivatives(plant, surrogate), len(x), len(moves), self.config.derivatives == "dense")
+        equations = HorizonEquations(
+            self.derivatives(plant, surrogate), len(x), len(moves), self.config.derivatives == "dense"
+        )
         inputs = np.concatenate([x[:1].ravel(), x_next.ravel(), moves.ravel()])
         builder.add_external_equations("efe", equations, inputs)
 

@@ -63,7 +63,10 @@ def full_space_formulation(net):
 
     class SparseFullSpaceSmoothNNFormulation(FullSpaceSmoothNNFormulation):
         def _supported_default_layer_constraints(self):
-            return {**super()._supported_default_layer_constraints(), DenseLayer: sparse_full_space_dense_layer}
+            return {
+                **super()._supported_default_layer_constraints(),
+                DenseLayer: sparse_full_space_dense_layer,
+            }
 
     return SparseFullSpaceSmoothNNFormulation(net)
 
@@ -104,7 +107,9 @@ def reduced_space_formulation(net):
                 z_in = [block.layer[id(_predecessor(net, layer))].z[i] for i in range(weight.shape[1])]
                 layer_block.zhat = pyo.Expression(
                     range(len(rows)),
-                    rule=lambda b, j: SumExpression([*(float(weight[j, i]) * z_in[i] for i in rows[j]), float(bias[j])]),
+                    rule=lambda b, j: SumExpression(
+                        [*(float(weight[j, i]) * z_in[i] for i in rows[j]), float(bias[j])]
+                    ),
                 )
                 layer_block.z = pyo.Expression(range(len(rows)), rule=lambda b, j: activation(b.zhat[j]))
             last = block.layer[id(layers[-1])]

@@ -53,7 +53,10 @@ class DenseNetwork(torch.nn.Module):
         self.out_lo, self.out_hi = _as_tensor(s.x_lo.ravel()), _as_tensor(s.x_hi.ravel())
         self.weights = [_as_tensor(layer.weight) for layer in description.layers]
         self.biases = [_as_tensor(layer.bias) for layer in description.layers]
-        self.activations = [None if layer.activation is None else TORCH_ACTIVATIONS[layer.activation] for layer in description.layers]
+        self.activations = [
+            None if layer.activation is None else TORCH_ACTIVATIONS[layer.activation]
+            for layer in description.layers
+        ]
 
     def forward(self, x, u):
         r = to_unit(torch.cat([x.flatten(1), u], dim=1), self.lo, self.hi)
@@ -82,7 +85,11 @@ def _softplus_derivatives(z):
     return s, s * (1 - s)
 
 
-ACTIVATION_DERIVATIVES = {"tanh": _tanh_derivatives, "sigmoid": _sigmoid_derivatives, "softplus": _softplus_derivatives}
+ACTIVATION_DERIVATIVES = {
+    "tanh": _tanh_derivatives,
+    "sigmoid": _sigmoid_derivatives,
+    "softplus": _softplus_derivatives,
+}
 
 
 class Compression:
@@ -171,8 +178,10 @@ class StepDerivatives:
         self.x_lo, self.x_hi = _as_tensor(s.x_lo), _as_tensor(s.x_hi)
         self.u_lo, self.u_hi = _as_tensor(s.u_lo), _as_tensor(s.u_hi)
         self.out_scale = ((self.x_hi - self.x_lo) / 2).reshape(-1)
-        self.layers = [(layer.kind, _as_tensor(layer.weight), _as_tensor(layer.bias), layer.activation)
-                       for layer in description.layers]
+        self.layers = [
+            (layer.kind, _as_tensor(layer.weight), _as_tensor(layer.bias), layer.activation)
+            for layer in description.layers
+        ]
         self.activations = {name: TORCH_ACTIVATIONS[name] for _, _, _, name in self.layers if name}
         self.input_tangents = self._input_tangents()
         self.compression = Compression(self._patterns())
@@ -228,7 +237,9 @@ class StepDerivatives:
         x, u = z[:, : self.n_x].reshape(P, *self.state_shape), z[:, self.n_x :]
         r = self._input(x, u)
         n_dirs = compression.n_colours
-        tangents = self.seed_tangents.expand(P, *self.seed_tangents.shape).reshape(P * n_dirs, *self.seed_tangents.shape[1:])
+        tangents = self.seed_tangents.expand(P, *self.seed_tangents.shape).reshape(
+            P * n_dirs, *self.seed_tangents.shape[1:]
+        )
         record = []
         for i, (kind, weight, bias, activation) in enumerate(self.layers):
             shape = r.shape[1:]
@@ -257,7 +268,11 @@ class StepDerivatives:
     def values(self, x, u) -> np.ndarray:
         """x_{k+1} for every step, shaped (P, n_x)."""
         with torch.no_grad():
-            return self.network(_as_tensor(x).reshape(-1, *self.state_shape), _as_tensor(u)).reshape(len(x), -1).numpy()
+            return (
+                self.network(_as_tensor(x).reshape(-1, *self.state_shape), _as_tensor(u))
+                .reshape(len(x), -1)
+                .numpy()
+            )
 
     def jacobians(self, x, u) -> np.ndarray:
         """d x_{k+1} / d (x_k, u_k) for every step, shaped (P, n_x, n_x + n_u)."""
@@ -280,7 +295,9 @@ class StepDerivatives:
                 slope, curvature = ACTIVATION_DERIVATIVES[activation](zhat)
                 weights = (g * curvature).reshape(P, -1)
                 if i < compression.n_layers:
-                    compression.add_hessian_term(i, t_hat.reshape(P, compression.n_colours, -1), weights, hess)
+                    compression.add_hessian_term(
+                        i, t_hat.reshape(P, compression.n_colours, -1), weights, hess
+                    )
                 else:
                     t = t_hat.reshape(P, self.n_z, -1)
                     hess += (t * weights[:, None, :]) @ t.transpose(1, 2)

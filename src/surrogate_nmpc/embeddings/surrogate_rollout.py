@@ -23,7 +23,10 @@ class SurrogateRollout(RolloutModel):
 
     def rollout(self, x0, u_steps):
         with torch.no_grad():
-            return self._rollout(torch.as_tensor(np.asarray(x0, dtype=float)), torch.as_tensor(np.asarray(u_steps, dtype=float))).numpy()
+            return self._rollout(
+                torch.as_tensor(np.asarray(x0, dtype=float)),
+                torch.as_tensor(np.asarray(u_steps, dtype=float)),
+            ).numpy()
 
     def rollout_jacobian(self, x0, u_steps):
         x0 = torch.as_tensor(np.asarray(x0, dtype=float))

@@ -1,7 +1,14 @@
 """The five component interfaces."""
 
 from .backend import (
-    AlgebraicNLPBackend, CompiledNLP, ExternalEquations, NLPBackend, ProblemBuilder, ShootingBackend, ShootingNLP, SolveResult,
+    AlgebraicNLPBackend,
+    CompiledNLP,
+    ExternalEquations,
+    NLPBackend,
+    ProblemBuilder,
+    ShootingBackend,
+    ShootingNLP,
+    SolveResult,
     SolveStatus,
 )
 from .component import Availability, Component, ComponentConfig, modules_available
@@ -20,7 +27,27 @@ KINDS = {
 }
 
 __all__ = [
-    "AlgebraicNLPBackend", "ShootingBackend", "ShootingNLP", "Availability", "CompiledNLP", "Component", "ComponentConfig", "Embedding", "ExternalEquations", "KINDS", "NLPBackend",
-    "Plan", "Plant", "RolloutModel", "PlantConfig", "ProblemBuilder", "SolveResult", "SolveStatus", "StepFormulation", "Surrogate",
-    "TranscribedProblem", "Transcriber", "modules_available",
+    "AlgebraicNLPBackend",
+    "ShootingBackend",
+    "ShootingNLP",
+    "Availability",
+    "CompiledNLP",
+    "Component",
+    "ComponentConfig",
+    "Embedding",
+    "ExternalEquations",
+    "KINDS",
+    "NLPBackend",
+    "Plan",
+    "Plant",
+    "RolloutModel",
+    "PlantConfig",
+    "ProblemBuilder",
+    "SolveResult",
+    "SolveStatus",
+    "StepFormulation",
+    "Surrogate",
+    "TranscribedProblem",
+    "Transcriber",
+    "modules_available",
 ]

@@ -34,11 +34,20 @@ class PlantConfig(ComponentConfig):
         """A control horizon past the prediction horizon, or a (low, high) pair the wrong way round, is
         refused: the controller would otherwise quietly use other values than the ones recorded."""
         if self.control_horizon > self.prediction_horizon:
-            raise ValueError(f"control_horizon ({self.control_horizon}) cannot exceed prediction_horizon "
-                             f"({self.prediction_horizon}): inputs are only free within the prediction")
+            raise ValueError(
+                f"control_horizon ({self.control_horizon}) cannot exceed prediction_horizon "
+                f"({self.prediction_horizon}): inputs are only free within the prediction"
+            )
         for name, value in self:
-            if name.endswith("_bounds") and isinstance(value, tuple) and len(value) == 2 and value[0] > value[1]:
-                raise ValueError(f"{name}: the lower bound {value[0]!r} is above the upper bound {value[1]!r}")
+            if (
+                name.endswith("_bounds")
+                and isinstance(value, tuple)
+                and len(value) == 2
+                and value[0] > value[1]
+            ):
+                raise ValueError(
+                    f"{name}: the lower bound {value[0]!r} is above the upper bound {value[1]!r}"
+                )
         return self
 
 
@@ -76,9 +85,9 @@ class Plant(Component):
     def step_residual(self, x_next, x, u, ops: ArrayOps | None = None):
         """Backward Euler over one sampling step; zero when x_next follows x under input u."""
         ops = ops or ops_for(x_next)
-        return (
-            self.accumulation(x_next, u, ops) - self.accumulation(x, u, ops)
-        ) / self.config.dt - self.rhs(x_next, u, ops)
+        return (self.accumulation(x_next, u, ops) - self.accumulation(x, u, ops)) / self.config.dt - self.rhs(
+            x_next, u, ops
+        )
 
     # ---- shapes, bounds, operating point ---------------------------------------------------
     @property
@@ -148,7 +157,9 @@ class Plant(Component):
     def simulate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Advance the real plant by one sampling time under constant input u."""
 
-    def simulate_with_sensitivities(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def simulate_with_sensitivities(
+        self, x: np.ndarray, u: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`simulate` with the exact derivatives of the result: (x_next, d x_next/d x, d x_next/d u),
         the Jacobians flattened to (n_states, n_states) and (n_states, n_inputs)."""
         raise NotImplementedError(f"plant {self.NAME!r} gives no simulation sensitivities")

@@ -32,7 +32,9 @@ class TranscribedProblem(ABC):
         """A feasible path under constant input u_previous, simulated with the step model."""
 
     @abstractmethod
-    def solve(self, x0: np.ndarray, setpoint: np.ndarray, u_previous: np.ndarray, guess: Plan) -> tuple[SolveResult, Plan]: ...
+    def solve(
+        self, x0: np.ndarray, setpoint: np.ndarray, u_previous: np.ndarray, guess: Plan
+    ) -> tuple[SolveResult, Plan]: ...
 
     @abstractmethod
     def shift(self, plan: Plan) -> Plan:

@@ -34,4 +34,6 @@ class BlockLayout:
 
     def unpack(self, vector: np.ndarray) -> dict[str, np.ndarray]:
         """Each block of `vector` (which may go on past the blocks), in its shape."""
-        return {name: np.asarray(vector[where]).reshape(self.shapes[name]) for name, where in self.slices.items()}
+        return {
+            name: np.asarray(vector[where]).reshape(self.shapes[name]) for name, where in self.slices.items()
+        }

@@ -24,7 +24,9 @@ def simulate_method_of_lines(plant, x: np.ndarray, u: np.ndarray, rtol: float = 
     def f(_t, y):
         return plant.rhs(y.reshape(shape), u, NUMPY_OPS).ravel()
 
-    sol = solve_ivp(f, (0.0, plant.config.dt), np.asarray(x, dtype=float).ravel(), method="RK45", rtol=rtol, atol=atol)
+    sol = solve_ivp(
+        f, (0.0, plant.config.dt), np.asarray(x, dtype=float).ravel(), method="RK45", rtol=rtol, atol=atol
+    )
     if not sol.success:
         raise PlantSimulationError(f"plant {plant.NAME}: RK45 failed over one step: {sol.message}")
     return sol.y[:, -1].reshape(shape)
@@ -70,15 +72,23 @@ def method_of_lines_sensitivities(plant, rtol: float = 1e-10, atol: float = 1e-1
     xs = np.array(ca.vertsplit(x_sym), dtype=object).reshape(plant.state_shape)
     us = np.array(ca.vertsplit(u_sym), dtype=object)
     ode = ca.vertcat(*plant.rhs(xs, us, ops_named("casadi")).ravel())
-    integrator = ca.integrator("step", "cvodes", {"x": x_sym, "p": u_sym, "ode": ode}, 0.0, plant.config.dt,
-                               {"reltol": rtol, "abstol": atol})
+    integrator = ca.integrator(
+        "step",
+        "cvodes",
+        {"x": x_sym, "p": u_sym, "ode": ode},
+        0.0,
+        plant.config.dt,
+        {"reltol": rtol, "abstol": atol},
+    )
     sensitivities = integrator.factory("step_sensitivities", ["x0", "p"], ["xf", "jac:xf:x0", "jac:xf:p"])
 
     def step(x, u):
         try:
             x_next, a, b = sensitivities(np.asarray(x, dtype=float).ravel(), np.asarray(u, dtype=float))
         except RuntimeError as exc:
-            raise PlantSimulationError(f"plant {plant.NAME}: CVODES with sensitivities failed over one step: {exc}") from None
+            raise PlantSimulationError(
+                f"plant {plant.NAME}: CVODES with sensitivities failed over one step: {exc}"
+            ) from None
         return np.asarray(x_next).reshape(plant.state_shape), np.asarray(a), np.asarray(b)
 
     return step
@@ -94,16 +104,23 @@ def backward_euler_sensitivities(plant):
     import casadi as ca
     from scipy.sparse.linalg import splu
 
-    syms = [ca.SX.sym(name, n) for name, n in (("xn", plant.n_states), ("x", plant.n_states), ("u", plant.n_inputs))]
+    syms = [
+        ca.SX.sym(name, n)
+        for name, n in (("xn", plant.n_states), ("x", plant.n_states), ("u", plant.n_inputs))
+    ]
     xn, xk, uk = (np.array(ca.vertsplit(s), dtype=object) for s in syms)
     shape = plant.state_shape
-    r = ca.vertcat(*plant.step_residual(xn.reshape(shape), xk.reshape(shape), uk, ops_named("casadi")).ravel())
+    r = ca.vertcat(
+        *plant.step_residual(xn.reshape(shape), xk.reshape(shape), uk, ops_named("casadi")).ravel()
+    )
     jacobians = ca.Function("step_jacobians", syms, [ca.jacobian(r, s) for s in syms])
 
     def step(x, u):
         x_next = solve_backward_euler_step(plant, x, u)
         r_xn, r_x, r_u = jacobians(x_next.ravel(), np.ravel(x), np.ravel(u))
-        sens = -splu(r_xn.sparse().tocsc()).solve(np.hstack([r_x.full(), r_u.full()]))  # R_xn is banded (upwind)
+        sens = -splu(r_xn.sparse().tocsc()).solve(
+            np.hstack([r_x.full(), r_u.full()])
+        )  # R_xn is banded (upwind)
         return x_next, sens[:, : plant.n_states], sens[:, plant.n_states :]
 
     return step

@@ -7,8 +7,9 @@ torch tensors (training loss) and numpy object arrays of CasADi or Pyomo scalars
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 

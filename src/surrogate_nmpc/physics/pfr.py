@@ -55,7 +55,8 @@ class NonIsothermalPFR:
         c_in, flow, t_a, t_in = u[..., 0:1], u[..., 1:2], u[..., 2:3], u[..., 3:4]
         rate = self.k0 * ops.exp(-self.activation_energy / (self.gas_constant * temp)) * c**2
         dcdt = -flow * upwind_difference(c, c_in, self.dz, ops) - rate
-        dtdt = -flow * upwind_difference(temp, t_in, self.dz, ops) + (
-            self.ua * (t_a - temp) - self.delta_h * rate
-        ) / self.rho_cp
+        dtdt = (
+            -flow * upwind_difference(temp, t_in, self.dz, ops)
+            + (self.ua * (t_a - temp) - self.delta_h * rate) / self.rho_cp
+        )
         return ops.stack([dcdt, dtdt])

@@ -33,8 +33,13 @@ REFERENCE_TEMPERATURE = 298.15  # K
 #: Xu & Froment (1989): (pre-exponential factor, activation energy or adsorption enthalpy in kJ/mol),
 #: k = A exp(-E/(R T)) and K_a = B exp(-dH_a/(R T)), bar basis
 XU_FROMENT_KINETICS = {
-    "k1": (4.225e15, 240.1), "k2": (1.955e6, 67.13), "k3": (1.020e15, 243.9),
-    "K_CO": (8.23e-5, -70.65), "K_H2": (6.12e-9, -82.90), "K_CH4": (6.65e-4, -38.28), "K_H2O": (1.77e5, 88.68),
+    "k1": (4.225e15, 240.1),
+    "k2": (1.955e6, 67.13),
+    "k3": (1.020e15, 243.9),
+    "K_CO": (8.23e-5, -70.65),
+    "K_H2": (6.12e-9, -82.90),
+    "K_CH4": (6.65e-4, -38.28),
+    "K_H2O": (1.77e5, 88.68),
 }
 #: Xu–Froment's fits ln K = a + b/T for reactions 1 and 2 (K1 in bar², K2 dimensionless); K3 = K1 K2
 XU_FROMENT_EQUILIBRIUM_FITS = ((30.114, -26830.0), (-4.036, 4400.0))

@@ -110,14 +110,23 @@ class B2Config(PlantConfig):
 
 class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
     NAME = "b2"
-    DESCRIPTION = "Benchmark 2: non-isothermal PFR with heat exchange (butane isomerization; C and T on 10 nodes)"
+    DESCRIPTION = (
+        "Benchmark 2: non-isothermal PFR with heat exchange (butane isomerization; C and T on 10 nodes)"
+    )
     Config = B2Config
     FIELDS = ("C", "T")
     INPUTS = ("C_in", "F", "T_a", "T_in")
     OUTPUTS = ("C_out", "T_out")
     UNITS = {
-        "C": "mol/L", "T": "K", "C_in": "mol/L", "F": "L/s", "T_a": "K", "T_in": "K",
-        "C_out": "mol/L", "T_out": "K", "t": "s",
+        "C": "mol/L",
+        "T": "K",
+        "C_in": "mol/L",
+        "F": "L/s",
+        "T_a": "K",
+        "T_in": "K",
+        "C_out": "mol/L",
+        "T_out": "K",
+        "t": "s",
     }
 
     config: B2Config
@@ -126,8 +135,13 @@ class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
         super().__init__(config)
         c = self.config
         self.physics = NonIsothermalPFR(
-            dz=c.volume / c.n_nodes, rho_cp=c.rho_cp, ua=c.ua, delta_h=c.delta_h, k0=c.k0,
-            activation_energy=c.activation_energy, gas_constant=c.gas_constant,
+            dz=c.volume / c.n_nodes,
+            rho_cp=c.rho_cp,
+            ua=c.ua,
+            delta_h=c.delta_h,
+            k0=c.k0,
+            activation_energy=c.activation_energy,
+            gas_constant=c.gas_constant,
         )
         self.OUTPUT_NODES = ((0, c.n_nodes - 1), (1, c.n_nodes - 1))
 
@@ -159,10 +173,12 @@ class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
 
     def setpoint(self, k):
         c = self.config
-        return np.array([
-            setpoint_schedule(k, c.c_out_setpoint_changes, c.c_out_setpoint),
-            setpoint_schedule(k, c.t_out_setpoint_changes, c.t_out_setpoint),
-        ])
+        return np.array(
+            [
+                setpoint_schedule(k, c.c_out_setpoint_changes, c.c_out_setpoint),
+                setpoint_schedule(k, c.t_out_setpoint_changes, c.t_out_setpoint),
+            ]
+        )
 
     def output_weights(self):
         return np.array([self.config.weight_c_out, self.config.weight_t_out])

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 from ..interfaces.plant import Plant
 from ..numerics.steppers import (
-    backward_euler_sensitivities, method_of_lines_sensitivities, simulate_method_of_lines, solve_backward_euler_step,
+    backward_euler_sensitivities,
+    method_of_lines_sensitivities,
+    simulate_method_of_lines,
+    solve_backward_euler_step,
 )
 
 

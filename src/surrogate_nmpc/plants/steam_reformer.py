@@ -15,7 +15,15 @@ from ..errors import PlantSimulationError
 from ..interfaces.component import ComponentConfig
 from ..interfaces.plant import PlantConfig, setpoint_schedule
 from ..physics.ops import NUMPY_OPS
-from ..physics.steam_reformer import SPECIES, XU_FROMENT_KINETICS, CH4, CO, H2, EquilibriumRoute, SteamReformerPFR
+from ..physics.steam_reformer import (
+    CH4,
+    CO,
+    H2,
+    SPECIES,
+    XU_FROMENT_KINETICS,
+    EquilibriumRoute,
+    SteamReformerPFR,
+)
 from .grid import SteadyStartPlant
 from .simulation import BackwardEulerPlant
 
@@ -65,7 +73,10 @@ class B3Config(PlantConfig):
     bounds_margin_relative: float = Field(0.1, ge=0, description="margin as a fraction of each node's range")
     bounds_margin_absolute: float = Field(1e-3, ge=0, description="mmol/s added to the margin")
     bounds_min_fraction: float = Field(
-        0.5, gt=0, lt=1, description="the lower bound never falls below this fraction of the smallest steady flow"
+        0.5,
+        gt=0,
+        lt=1,
+        description="the lower bound never falls below this fraction of the smallest steady flow",
     )
 
 
@@ -77,8 +88,12 @@ class SteamReformerPlant(SteadyStartPlant, BackwardEulerPlant):
     INPUTS = ("F_CH4_in", "F_H2O_in", "T_in")
     OUTPUTS = ("F_CH4_out", "F_H2_out", "F_CO_out")
     UNITS = {
-        **{f: "mmol/s" for f in FIELDS}, "F_CH4_in": "mmol/s", "F_H2O_in": "mmol/s", "T_in": "K",
-        **{y: "mmol/s" for y in OUTPUTS}, "t": "s",
+        **{f: "mmol/s" for f in FIELDS},
+        "F_CH4_in": "mmol/s",
+        "F_H2O_in": "mmol/s",
+        "T_in": "K",
+        **{y: "mmol/s" for y in OUTPUTS},
+        "t": "s",
     }
 
     config: B3Config
@@ -87,8 +102,12 @@ class SteamReformerPlant(SteadyStartPlant, BackwardEulerPlant):
         super().__init__(config)
         c = self.config
         self.physics = SteamReformerPFR(
-            dz=c.length / c.n_nodes, area=c.area, catalyst_density=c.catalyst_density, pressure=c.pressure,
-            h2_cofeed=c.h2_cofeed, kinetics=tuple(getattr(c.kinetics, name) for name in XU_FROMENT_KINETICS),
+            dz=c.length / c.n_nodes,
+            area=c.area,
+            catalyst_density=c.catalyst_density,
+            pressure=c.pressure,
+            h2_cofeed=c.h2_cofeed,
+            kinetics=tuple(getattr(c.kinetics, name) for name in XU_FROMENT_KINETICS),
             equilibrium=c.equilibrium,
         )
         last = c.n_nodes - 1
@@ -150,11 +169,13 @@ class SteamReformerPlant(SteadyStartPlant, BackwardEulerPlant):
 
     def setpoint(self, k):
         c = self.config
-        return np.array([
-            c.f_ch4_out_setpoint,
-            setpoint_schedule(k, c.f_h2_out_setpoint_changes, c.f_h2_out_setpoint),
-            c.f_co_out_setpoint,
-        ])
+        return np.array(
+            [
+                c.f_ch4_out_setpoint,
+                setpoint_schedule(k, c.f_h2_out_setpoint_changes, c.f_h2_out_setpoint),
+                c.f_co_out_setpoint,
+            ]
+        )
 
     def output_weights(self):
         c = self.config

@@ -6,7 +6,7 @@ before anything is built, and the torch module is built from the same list.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Union
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -30,7 +30,9 @@ class FNNArchitecture(BaseModel):
 
     def parameter_shapes(self, n_fields: int, n_nodes: int, n_inputs: int) -> ParameterShapes:
         sizes = [n_fields * n_nodes + n_inputs, *([self.width] * self.hidden_layers), n_fields * n_nodes]
-        return [(f"layers.{i}", (n_out, n_in), (n_out,)) for i, (n_in, n_out) in enumerate(zip(sizes, sizes[1:]))]
+        return [
+            (f"layers.{i}", (n_out, n_in), (n_out,)) for i, (n_in, n_out) in enumerate(zip(sizes, sizes[1:]))
+        ]
 
 
 class CNNArchitecture(BaseModel):
@@ -56,8 +58,14 @@ class CNNArchitecture(BaseModel):
         for i in range(self.conv_layers):
             shapes.append((f"layers.{i}", (self.channels, c_in, self.kernel_size), (self.channels,)))
             c_in = self.channels
-        shapes.append((f"layers.{self.conv_layers}", (n_fields * n_nodes, self.channels * length), (n_fields * n_nodes,)))
+        shapes.append(
+            (
+                f"layers.{self.conv_layers}",
+                (n_fields * n_nodes, self.channels * length),
+                (n_fields * n_nodes,),
+            )
+        )
         return shapes
 
 
-Architecture = Annotated[Union[FNNArchitecture, CNNArchitecture], Field(discriminator="kind")]
+Architecture = Annotated[FNNArchitecture | CNNArchitecture, Field(discriminator="kind")]

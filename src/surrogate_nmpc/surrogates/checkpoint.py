@@ -39,8 +39,15 @@ def save_checkpoint(path: Path, tensors: dict, info: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp.write_bytes(data)
     tmp.replace(tensor_path)
-    write_json(path, {"format": FORMAT, "format_version": FORMAT_VERSION,
-                      "tensors": {"file": tensor_path.name, "sha256": sha256}, **info})
+    write_json(
+        path,
+        {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "tensors": {"file": tensor_path.name, "sha256": sha256},
+            **info,
+        },
+    )
     for old in _tensor_files(path):
         if old != tensor_path:
             old.unlink(missing_ok=True)
@@ -53,15 +60,21 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
     pickled = path.with_suffix(PICKLED_SUFFIX)
     if not path.is_file():
         if pickled.is_file():
-            raise ConfigError(f"cannot resume from {pickled}: checkpoints are now safetensors + JSON ({path.name}), and the "
-                              "old pickled format is not loaded, for safety (unpickling can run code); train again without --resume, "
-                              "or from the run's model with --init-from")
+            raise ConfigError(
+                f"cannot resume from {pickled}: checkpoints are now safetensors + JSON ({path.name}), and the "
+                "old pickled format is not loaded, for safety (unpickling can run code); train again without --resume, "
+                "or from the run's model with --init-from"
+            )
         raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
     try:
         info = json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ConfigError(f"cannot resume from {path}: it is not valid JSON ({exc})") from None
-    if not isinstance(info, dict) or info.get("format") != FORMAT or info.get("format_version") != FORMAT_VERSION:
+    if (
+        not isinstance(info, dict)
+        or info.get("format") != FORMAT
+        or info.get("format_version") != FORMAT_VERSION
+    ):
         raise ConfigError(f"cannot resume from {path}: it is not a version-{FORMAT_VERSION} {FORMAT} file")
     try:
         tensor_path, sha256 = path.with_name(info["tensors"]["file"]), info["tensors"]["sha256"]
@@ -71,9 +84,13 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
         raise ConfigError(f"cannot resume from {path}: its tensor file {tensor_path.name} does not exist")
     data = tensor_path.read_bytes()
     if hashlib.sha256(data).hexdigest() != sha256:
-        raise ConfigError(f"cannot resume from {path}: {tensor_path.name} is not the tensor file it was written with (SHA-256 differs)")
+        raise ConfigError(
+            f"cannot resume from {path}: {tensor_path.name} is not the tensor file it was written with (SHA-256 differs)"
+        )
     try:
         tensors = load(data)
     except Exception as exc:  # safetensors raises its own error types for every malformed header
-        raise ConfigError(f"cannot resume from {path}: {tensor_path.name} is not a readable safetensors file: {exc}") from None
+        raise ConfigError(
+            f"cannot resume from {path}: {tensor_path.name} is not a readable safetensors file: {exc}"
+        ) from None
     return info, tensors

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 from ..errors import ConfigError, UnavailablePluginError
-from ..output_lock import OutputLock
 from ..interfaces.component import modules_available
+from ..output_lock import OutputLock
 from ..paths import check_writable_dir, check_writable_file
 from ..process import component_torch_threads, set_torch_threads
 from .neural import NeuralSurrogate
@@ -17,28 +17,55 @@ EXIT_INTERRUPTED = 130
 
 #: hyperparameter flags -> architecture fields (each surrogate accepts those its ARCHITECTURE has)
 ARCHITECTURE_FLAGS = ("hidden_layers", "width", "conv_layers", "channels", "kernel_size", "activation")
-TRAINING_FLAGS = ("samples", "sampling", "trajectory_fraction", "test_fraction", "epochs", "batch_size", "lr", "lr_decay", "lr_step", "seed", "device", "dtype")
+TRAINING_FLAGS = (
+    "samples",
+    "sampling",
+    "trajectory_fraction",
+    "test_fraction",
+    "epochs",
+    "batch_size",
+    "lr",
+    "lr_decay",
+    "lr_step",
+    "seed",
+    "device",
+    "dtype",
+)
 
 
 def add_subcommands(sub) -> None:
-    tp = sub.add_parser("train", help="train a physics-informed surrogate (the plant's residual is the loss; no data)")
+    tp = sub.add_parser(
+        "train", help="train a physics-informed surrogate (the plant's residual is the loss; no data)"
+    )
     tp.add_argument("plant", help="plant name, e.g. b1 or b2")
     tp.add_argument("--surrogate", required=True, help="pinn or picnn")
     tp.add_argument("--samples", type=int, help="samples of the state and input boxes (default 100000)")
-    tp.add_argument("--sampling", choices=("uniform", "level-mix"),
-                    help="uniform over the boxes (default, as the paper) or mixed with flat profiles")
-    tp.add_argument("--trajectory-fraction", type=float,
-                    help="share of the samples whose states the mechanistic model reaches from the initial state "
-                         "under random inputs (default 0)")
+    tp.add_argument(
+        "--sampling",
+        choices=("uniform", "level-mix"),
+        help="uniform over the boxes (default, as the paper) or mixed with flat profiles",
+    )
+    tp.add_argument(
+        "--trajectory-fraction",
+        type=float,
+        help="share of the samples whose states the mechanistic model reaches from the initial state "
+        "under random inputs (default 0)",
+    )
     tp.add_argument("--test-fraction", type=float, help="held-out share of the samples (default 0.1)")
     tp.add_argument("--epochs", type=int, help="default 1000")
     tp.add_argument("--batch-size", type=int, help="default 1000")
     tp.add_argument("--lr", type=float, help="initial Adam learning rate (default 0.01)")
-    tp.add_argument("--lr-decay", type=float, help="learning-rate factor every --lr-step epochs (default 0.7)")
+    tp.add_argument(
+        "--lr-decay", type=float, help="learning-rate factor every --lr-step epochs (default 0.7)"
+    )
     tp.add_argument("--lr-step", type=int, help="default 100")
     tp.add_argument("--seed", type=int, help="default 0")
     tp.add_argument("--device", help="cpu (default) or cuda")
-    tp.add_argument("--dtype", choices=("float64", "float32"), help="training precision (default float64; files are float64)")
+    tp.add_argument(
+        "--dtype",
+        choices=("float64", "float32"),
+        help="training precision (default float64; files are float64)",
+    )
     tp.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     tp.add_argument("--hidden-layers", type=int, help="pinn: dense hidden layers (default 6)")
     tp.add_argument("--width", type=int, help="pinn: neurons per hidden layer (default 24)")
@@ -47,16 +74,32 @@ def add_subcommands(sub) -> None:
     tp.add_argument("--kernel-size", type=int, help="picnn: kernel size (default 4)")
     tp.add_argument("--activation", choices=("tanh", "sigmoid", "softplus"), help="default tanh")
     tp.add_argument("--out", help="output folder (default runs/train-<plant>-<surrogate>)")
-    tp.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint (same options; --epochs may grow)")
-    tp.add_argument("--overwrite", action="store_true", help="start afresh in an --out that holds a training run")
-    tp.add_argument("--init-from", metavar="MODEL",
-                    help="start from this model's weights (same architecture and plant) with a new schedule: a warm restart")
-    tp.add_argument("--checkpoint-every", type=int, default=10, metavar="EPOCHS",
-                    help="write <out>/checkpoint.json (and its tensors) this often, and when stopped (default 10)")
+    tp.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --out from its checkpoint (same options; --epochs may grow)",
+    )
+    tp.add_argument(
+        "--overwrite", action="store_true", help="start afresh in an --out that holds a training run"
+    )
+    tp.add_argument(
+        "--init-from",
+        metavar="MODEL",
+        help="start from this model's weights (same architecture and plant) with a new schedule: a warm restart",
+    )
+    tp.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=10,
+        metavar="EPOCHS",
+        help="write <out>/checkpoint.json (and its tensors) this often, and when stopped (default 10)",
+    )
     tp.add_argument("--quiet", action="store_true", help="no progress bar")
     tp.set_defaults(func=_train)
 
-    vp = sub.add_parser("validate-surrogate", help="one-step and 40-step rollout errors against the mechanistic model")
+    vp = sub.add_parser(
+        "validate-surrogate", help="one-step and 40-step rollout errors against the mechanistic model"
+    )
     vp.add_argument("plant")
     vp.add_argument("--surrogate", required=True)
     vp.add_argument("--model", help="model file (default: the shipped one)")
@@ -66,7 +109,9 @@ def add_subcommands(sub) -> None:
     vp.add_argument("--json", action="store_true", help="print one JSON object")
     vp.set_defaults(func=_validate)
 
-    ep = sub.add_parser("export", help="write a surrogate as an ONNX file (float64) and check it with ONNX Runtime")
+    ep = sub.add_parser(
+        "export", help="write a surrogate as an ONNX file (float64) and check it with ONNX Runtime"
+    )
     ep.add_argument("plant")
     ep.add_argument("--surrogate", required=True)
     ep.add_argument("--model", help="model file (default: the shipped one)")
@@ -83,11 +128,16 @@ def _components(args):
     from ..plugins import load_registry
 
     registry = load_registry()
-    plant_entry, surrogate_entry = registry.get("plant", args.plant), registry.get("surrogate", args.surrogate)
+    plant_entry, surrogate_entry = (
+        registry.get("plant", args.plant),
+        registry.get("surrogate", args.surrogate),
+    )
     for kind, entry in (("plant", plant_entry), ("surrogate", surrogate_entry)):
         availability = entry.availability()
         if not availability:
-            raise UnavailablePluginError(f"{kind} {entry.name!r} is not available here: {availability.reason}")
+            raise UnavailablePluginError(
+                f"{kind} {entry.name!r} is not available here: {availability.reason}"
+            )
     return plant_entry.cls(), surrogate_entry.cls
 
 
@@ -107,11 +157,15 @@ def _train(args) -> int:
     from .training import CHECKPOINT_FILE, TrainingConfig, save_training, train
 
     if not modules_available("matplotlib"):
-        raise UnavailablePluginError("train needs matplotlib for its loss curves: pip install 'surrogate-nmpc[train]'")
+        raise UnavailablePluginError(
+            "train needs matplotlib for its loss curves: pip install 'surrogate-nmpc[train]'"
+        )
     plant, cls = _components(args)
     if not issubclass(cls, NeuralSurrogate):
         raise ConfigError(f"surrogate {cls.NAME!r} is not a network this command can train")
-    architecture = validate_options(cls.ARCHITECTURE, _given(args, ARCHITECTURE_FLAGS), f"{cls.NAME} architecture")
+    architecture = validate_options(
+        cls.ARCHITECTURE, _given(args, ARCHITECTURE_FLAGS), f"{cls.NAME} architecture"
+    )
     config = validate_options(TrainingConfig, _given(args, TRAINING_FLAGS), "training")
     set_torch_threads(args.threads)
     out = check_writable_dir(args.out or Path("runs") / f"train-{plant.NAME}-{cls.NAME}", "--out")
@@ -124,23 +178,43 @@ def _train(args) -> int:
         initial.check_matches(cls.NAME, plant)
     checkpoint = out / CHECKPOINT_FILE
     if args.resume and args.overwrite:
-        raise ConfigError("--resume continues the training in --out and --overwrite replaces it: give one of them")
-    with OutputLock(out, "training folder"):  # one trainer per folder: two would write over each other's checkpoint
+        raise ConfigError(
+            "--resume continues the training in --out and --overwrite replaces it: give one of them"
+        )
+    with OutputLock(
+        out, "training folder"
+    ):  # one trainer per folder: two would write over each other's checkpoint
         if checkpoint.exists() and not (args.resume or args.overwrite):
-            raise ConfigError(f"{out} already holds a training run ({checkpoint.name}): pass --resume to continue it, "
-                              "--overwrite to start afresh over it, or choose another --out")
+            raise ConfigError(
+                f"{out} already holds a training run ({checkpoint.name}): pass --resume to continue it, "
+                "--overwrite to start afresh over it, or choose another --out"
+            )
         with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written
-            run = train(plant, architecture, config, progress=not args.quiet, checkpoint=checkpoint, resume=args.resume,
-                        checkpoint_every=args.checkpoint_every, initial=initial)
+            run = train(
+                plant,
+                architecture,
+                config,
+                progress=not args.quiet,
+                checkpoint=checkpoint,
+                resume=args.resume,
+                checkpoint_every=args.checkpoint_every,
+                initial=initial,
+            )
         if run.init_from:  # also when a warm restart was resumed: the model's weights came from there
             flags["init_from"] = run.init_from
-        command = " ".join([f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
-                            *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items())])
+        command = " ".join(
+            [
+                f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
+                *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items()),
+            ]
+        )
         paths = save_training(run, cls.NAME, plant, config, out, command=command)
     best = run.best
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
-    say(f"{run.stop_reason} after {len(run.history) - 1} epochs in {run.wall_time_s:.1f} s; best epoch {run.best_epoch}: "
-        f"train loss {best['train_loss']:.3e}, test loss {best['test_loss']:.3e}")
+    say(
+        f"{run.stop_reason} after {len(run.history) - 1} epochs in {run.wall_time_s:.1f} s; best epoch {run.best_epoch}: "
+        f"train loss {best['train_loss']:.3e}, test loss {best['test_loss']:.3e}"
+    )
     say(f"wrote {paths['metadata']}, {paths['weights']}, {paths['csv']}, {paths['png']}")
     return EXIT_INTERRUPTED if run.stop_reason == "interrupted" else 0
 
@@ -157,7 +231,11 @@ def _validate(args) -> int:
     def step(x, u):  # through the public interface, so any registered surrogate can be validated
         return torch.from_numpy(surrogate.predict(x.numpy(), u.numpy()))
 
-    report = {"surrogate": surrogate.NAME, "model": str(surrogate.model_path(plant)), **validate(plant, step, config)}
+    report = {
+        "surrogate": surrogate.NAME,
+        "model": str(surrogate.model_path(plant)),
+        **validate(plant, step, config),
+    }
     if args.json:
         print(json.dumps(report))
         return 0
@@ -166,8 +244,10 @@ def _validate(args) -> int:
     print("metric".ljust(22) + "".join(f.rjust(12) for f in plant.FIELDS))
     for row in rows:
         print(row.ljust(22) + "".join(f"{report[row][f]:12.3e}" for f in plant.FIELDS))
-    print(f"rollouts: {config.rollouts} of the {report['rollouts_inside_bounds']} (of {report['rollouts_drawn']}) random input "
-          f"sequences that kept the mechanistic model inside the state bounds; {config.horizon} steps after {config.warmup} warm-up steps")
+    print(
+        f"rollouts: {config.rollouts} of the {report['rollouts_inside_bounds']} (of {report['rollouts_drawn']}) random input "
+        f"sequences that kept the mechanistic model inside the state bounds; {config.horizon} steps after {config.warmup} warm-up steps"
+    )
     return 0
 
 

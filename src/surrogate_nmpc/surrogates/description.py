@@ -49,7 +49,10 @@ def conv1d(r, weight, bias=None):
         windows = np.lib.stride_tricks.sliding_window_view(r, kernel, axis=2)
     else:
         windows = r.unfold(2, kernel, 1)
-    z = windows.swapaxes(1, 2).reshape(r.shape[0], -1, in_channels * kernel) @ weight.reshape(out_channels, -1).T
+    z = (
+        windows.swapaxes(1, 2).reshape(r.shape[0], -1, in_channels * kernel)
+        @ weight.reshape(out_channels, -1).T
+    )
     return (z if bias is None else z + bias).swapaxes(1, 2)
 
 
@@ -63,17 +66,22 @@ class Scaling:
     u_hi: np.ndarray
 
     @classmethod
-    def from_plant(cls, plant) -> "Scaling":
+    def from_plant(cls, plant) -> Scaling:
         x_lo, x_hi = plant.state_bounds()
         u_lo, u_hi = plant.input_bounds()
         return cls(*(np.asarray(a, dtype=float) for a in (x_lo, x_hi, u_lo, u_hi)))
 
     @classmethod
-    def from_json(cls, data: dict) -> "Scaling":
+    def from_json(cls, data: dict) -> Scaling:
         return cls(*(np.asarray(data[k], dtype=float) for k in ("x_lo", "x_hi", "u_lo", "u_hi")))
 
     def to_json(self) -> dict:
-        return {"x_lo": self.x_lo.tolist(), "x_hi": self.x_hi.tolist(), "u_lo": self.u_lo.tolist(), "u_hi": self.u_hi.tolist()}
+        return {
+            "x_lo": self.x_lo.tolist(),
+            "x_hi": self.x_hi.tolist(),
+            "u_lo": self.u_lo.tolist(),
+            "u_hi": self.u_hi.tolist(),
+        }
 
     def scale_x(self, x):
         return to_unit(x, self.x_lo, self.x_hi)
@@ -121,7 +129,7 @@ class NetworkDescription:
                 r = NUMPY_ACTIVATIONS[layer.activation](r)
         return self.scaling.unscale_x(r.reshape(len(r), *self.state_shape))
 
-    def dense_equivalent(self) -> "NetworkDescription":
+    def dense_equivalent(self) -> NetworkDescription:
         """The same function with only dense layers and the flat input layout of an FNN."""
         if self.layout == "flat":
             return self
@@ -135,10 +143,19 @@ class NetworkDescription:
             out_length = length - kernel + 1
             weight = np.zeros((n_out, out_length, n_in, length))
             for v in range(out_length):
-                weight[:, v, :, v:v + kernel] = layer.weight
+                weight[:, v, :, v : v + kernel] = layer.weight
             weight = weight.reshape(n_out * out_length, n_in, length)
             if i == 0:  # the input channels are repeated over the nodes: add up their columns
-                weight = np.concatenate([weight[:, :n_fields].reshape(len(weight), -1), weight[:, n_fields:].sum(axis=2)], axis=1)
-            layers.append(Layer("dense", weight.reshape(len(weight), -1), np.repeat(layer.bias, out_length), layer.activation))
+                weight = np.concatenate(
+                    [weight[:, :n_fields].reshape(len(weight), -1), weight[:, n_fields:].sum(axis=2)], axis=1
+                )
+            layers.append(
+                Layer(
+                    "dense",
+                    weight.reshape(len(weight), -1),
+                    np.repeat(layer.bias, out_length),
+                    layer.activation,
+                )
+            )
             length = out_length
         return replace(self, layout="flat", layers=tuple(layers))

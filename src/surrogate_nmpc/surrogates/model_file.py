@@ -40,15 +40,22 @@ def model_paths(path: str | Path) -> tuple[Path, Path]:
 
 def plant_signature(plant) -> dict:
     """What a model must agree on with the plant it is bound to."""
-    return {"name": plant.NAME, "fields": list(plant.FIELDS), "inputs": list(plant.INPUTS),
-            "n_nodes": plant.n_nodes, "dt": plant.config.dt}
+    return {
+        "name": plant.NAME,
+        "fields": list(plant.FIELDS),
+        "inputs": list(plant.INPUTS),
+        "n_nodes": plant.n_nodes,
+        "dt": plant.config.dt,
+    }
 
 
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def save_model(path: str | Path, surrogate: str, network, plant, training: dict, losses: dict) -> tuple[Path, Path]:
+def save_model(
+    path: str | Path, surrogate: str, network, plant, training: dict, losses: dict
+) -> tuple[Path, Path]:
     """Write `network` (a SurrogateNetwork) as `<stem>.safetensors` + `<stem>.json`; returns both paths."""
     from safetensors.numpy import save_file
 
@@ -92,7 +99,9 @@ class ModelFile:
     def check_matches(self, surrogate: str, plant) -> None:
         """Refuse a model trained for another surrogate kind, plant or discretization, naming the difference."""
         if self.metadata["surrogate"] != surrogate:
-            raise ModelFileError(f"model {self.path} is a {self.metadata['surrogate']!r} model, not {surrogate!r}")
+            raise ModelFileError(
+                f"model {self.path} is a {self.metadata['surrogate']!r} model, not {surrogate!r}"
+            )
         stored, wanted = self.metadata["plant"], plant_signature(plant)
         for key, value in wanted.items():
             if stored.get(key) != value:
@@ -122,10 +131,14 @@ def read_model(path: str | Path) -> ModelFile:
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ModelFileError(f"model metadata {meta_path} is not valid JSON: {exc}") from None
     if not isinstance(metadata, dict) or metadata.get("format") != FORMAT:
-        raise ModelFileError(f"{meta_path} is not a surrogate-nmpc model file (no \"format\": \"{FORMAT}\")")
+        raise ModelFileError(f'{meta_path} is not a surrogate-nmpc model file (no "format": "{FORMAT}")')
     if metadata.get("format_version") != FORMAT_VERSION:
-        raise ModelFileError(f"{meta_path} has format version {metadata.get('format_version')!r}; this library reads {FORMAT_VERSION}")
-    missing = [key for key in ("surrogate", "architecture", "plant", "scaling", "weights") if key not in metadata]
+        raise ModelFileError(
+            f"{meta_path} has format version {metadata.get('format_version')!r}; this library reads {FORMAT_VERSION}"
+        )
+    missing = [
+        key for key in ("surrogate", "architecture", "plant", "scaling", "weights") if key not in metadata
+    ]
     if missing:
         raise ModelFileError(f"{meta_path}: missing entries {', '.join(missing)}")
     try:
@@ -141,16 +154,22 @@ def read_model(path: str | Path) -> ModelFile:
         raise ModelFileError(f"{meta_path}: {exc}") from None
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelFileError(f"{meta_path}: missing or malformed entry {exc}") from None
-    shapes_ok = all(a.shape == shape for a in (scaling.x_lo, scaling.x_hi)) and all(a.shape == (n_inputs,) for a in (scaling.u_lo, scaling.u_hi))
+    shapes_ok = all(a.shape == shape for a in (scaling.x_lo, scaling.x_hi)) and all(
+        a.shape == (n_inputs,) for a in (scaling.u_lo, scaling.u_hi)
+    )
     if not shapes_ok or np.any(scaling.x_hi <= scaling.x_lo) or np.any(scaling.u_hi <= scaling.u_lo):
         raise ModelFileError(f"{meta_path}: the scaling is not a box of the plant's state and input shapes")
     for name in ("x_lo", "x_hi", "u_lo", "u_hi"):
         if not np.all(np.isfinite(getattr(scaling, name))):
             raise ModelFileError(f"{meta_path}: the scaling's {name} has NaN or infinite values")
     if _sha256(weights_path) != sha256:
-        raise ModelFileError(f"weights {weights_path} are not the ones {meta_path.name} was written for (SHA-256 differs)")
+        raise ModelFileError(
+            f"weights {weights_path} are not the ones {meta_path.name} was written for (SHA-256 differs)"
+        )
     tensors = _read_tensors(weights_path)
-    wanted = {f"{name}.{part}": shape for name, w, b in expected for part, shape in (("weight", w), ("bias", b))}
+    wanted = {
+        f"{name}.{part}": shape for name, w, b in expected for part, shape in (("weight", w), ("bias", b))
+    }
     if set(tensors) != set(wanted):
         raise ModelFileError(
             f"weights {weights_path} do not match the {architecture.kind} architecture in the metadata: "

@@ -23,8 +23,14 @@ TORCH_ACTIVATIONS = {
 class SurrogateNetwork(torch.nn.Module):
     """One sampling step: states (B, n_fields, n_nodes) and inputs (B, n_inputs) -> states (B, n_fields, n_nodes)."""
 
-    def __init__(self, architecture: FNNArchitecture | CNNArchitecture, state_shape, n_inputs: int,
-                 scaling: Scaling, dtype=torch.float64):
+    def __init__(
+        self,
+        architecture: FNNArchitecture | CNNArchitecture,
+        state_shape,
+        n_inputs: int,
+        scaling: Scaling,
+        dtype=torch.float64,
+    ):
         super().__init__()
         self.architecture = architecture
         self.state_shape = tuple(state_shape)
@@ -40,7 +46,12 @@ class SurrogateNetwork(torch.nn.Module):
                 self.layers.append(torch.nn.Linear(weight_shape[1], weight_shape[0], dtype=dtype))
         self.activation = TORCH_ACTIVATIONS[architecture.activation]
         # the scaling is data of the model file (JSON), not a trained parameter: kept out of state_dict
-        for name, value in (("x_lo", scaling.x_lo), ("x_hi", scaling.x_hi), ("u_lo", scaling.u_lo), ("u_hi", scaling.u_hi)):
+        for name, value in (
+            ("x_lo", scaling.x_lo),
+            ("x_hi", scaling.x_hi),
+            ("u_lo", scaling.u_lo),
+            ("u_hi", scaling.u_hi),
+        ):
             self.register_buffer(name, torch.as_tensor(value, dtype=dtype), persistent=False)
 
     def forward(self, x, u):
@@ -67,9 +78,12 @@ class SurrogateNetwork(torch.nn.Module):
         last = len(self.layers) - 1
         tensors = self.tensors()
         layers = tuple(
-            Layer("conv1d" if isinstance(layer, torch.nn.Conv1d) else "dense",
-                  tensors[f"layers.{i}.weight"], tensors[f"layers.{i}.bias"],
-                  None if i == last else self.architecture.activation)
+            Layer(
+                "conv1d" if isinstance(layer, torch.nn.Conv1d) else "dense",
+                tensors[f"layers.{i}.weight"],
+                tensors[f"layers.{i}.bias"],
+                None if i == last else self.architecture.activation,
+            )
             for i, layer in enumerate(self.layers)
         )
         return NetworkDescription(self.layout, self.state_shape, self.n_inputs, layers, self.scaling)

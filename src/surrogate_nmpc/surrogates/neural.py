@@ -30,11 +30,14 @@ def shipped_model(plant_name: str, surrogate: str) -> Path:
 
 class NeuralSurrogateConfig(ComponentConfig):
     model: str | None = Field(
-        None, description="model file (.json or .safetensors, or their common stem); default: the shipped model for the plant"
+        None,
+        description="model file (.json or .safetensors, or their common stem); default: the shipped model for the plant",
     )
     torch_threads: int | None = Field(
-        1, ge=1, description="torch intra-op threads while the controller runs; these networks are small, so one "
-        "thread is fastest, and more threads collapse when another process shares the cores (None: torch's default)"
+        1,
+        ge=1,
+        description="torch intra-op threads while the controller runs; these networks are small, so one "
+        "thread is fastest, and more threads collapse when another process shares the cores (None: torch's default)",
     )
 
 
@@ -82,8 +85,10 @@ class NeuralSurrogate(Surrogate):
         network = self._bound()
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
         if x.shape[-2:] != network.state_shape or u.shape[-1:] != (network.n_inputs,):
-            raise ValueError(f"{self.NAME}: states must end in {network.state_shape} and inputs in ({network.n_inputs},), "
-                             f"got {x.shape} and {u.shape}")
+            raise ValueError(
+                f"{self.NAME}: states must end in {network.state_shape} and inputs in ({network.n_inputs},), "
+                f"got {x.shape} and {u.shape}"
+            )
         batch = np.broadcast_shapes(x.shape[:-2], u.shape[:-1])
         x = np.broadcast_to(x, batch + network.state_shape).reshape(-1, *network.state_shape)
         u = np.broadcast_to(u, batch + (network.n_inputs,)).reshape(-1, network.n_inputs)
@@ -104,5 +109,7 @@ class PINNSurrogate(NeuralSurrogate):
 
 class PICNNSurrogate(NeuralSurrogate):
     NAME = "picnn"
-    DESCRIPTION = "physics-informed CNN: fields and broadcast inputs as channels, Conv1d layers, linear output"
+    DESCRIPTION = (
+        "physics-informed CNN: fields and broadcast inputs as channels, Conv1d layers, linear output"
+    )
     ARCHITECTURE = CNNArchitecture

@@ -35,10 +35,36 @@ def onnx_model(description: NetworkDescription):
 
     one, two = const("one", 1.0), const("two", 2.0)
     # the same operations, in the same order, as SurrogateNetwork.forward: 2 (v - lo) / (hi - lo) - 1
-    xs = node("Sub", [node("Div", [node("Mul", [node("Sub", ["x", const("x_lo", s.x_lo)], "x_shift"), two], "x_2"),
-                                    const("x_span", s.x_hi - s.x_lo)], "x_div"), one], "x_scaled")
-    us = node("Sub", [node("Div", [node("Mul", [node("Sub", ["u", const("u_lo", s.u_lo)], "u_shift"), two], "u_2"),
-                                    const("u_span", s.u_hi - s.u_lo)], "u_div"), one], "u_scaled")
+    xs = node(
+        "Sub",
+        [
+            node(
+                "Div",
+                [
+                    node("Mul", [node("Sub", ["x", const("x_lo", s.x_lo)], "x_shift"), two], "x_2"),
+                    const("x_span", s.x_hi - s.x_lo),
+                ],
+                "x_div",
+            ),
+            one,
+        ],
+        "x_scaled",
+    )
+    us = node(
+        "Sub",
+        [
+            node(
+                "Div",
+                [
+                    node("Mul", [node("Sub", ["u", const("u_lo", s.u_lo)], "u_shift"), two], "u_2"),
+                    const("u_span", s.u_hi - s.u_lo),
+                ],
+                "u_div",
+            ),
+            one,
+        ],
+        "u_scaled",
+    )
     r = node("Concat", [node("Flatten", [xs], "x_flat", axis=1), us], "r0", axis=1)
     for i, layer in enumerate(net.layers):
         z = node("Gemm", [r, const(f"W{i}", layer.weight), const(f"b{i}", layer.bias)], f"z{i}", transB=1)
@@ -47,23 +73,50 @@ def onnx_model(description: NetworkDescription):
         elif layer.activation == "sigmoid":
             r = node("Sigmoid", [z], f"r{i + 1}")
         elif layer.activation == "softplus":
-            tail = node("Log", [node("Add", [one, node("Exp", [node("Neg", [node("Abs", [z], f"abs{i}")], f"neg{i}")], f"exp{i}")], f"add{i}")], f"log{i}")
+            tail = node(
+                "Log",
+                [
+                    node(
+                        "Add",
+                        [
+                            one,
+                            node("Exp", [node("Neg", [node("Abs", [z], f"abs{i}")], f"neg{i}")], f"exp{i}"),
+                        ],
+                        f"add{i}",
+                    )
+                ],
+                f"log{i}",
+            )
             r = node("Add", [node("Relu", [z], f"relu{i}"), tail], f"r{i + 1}")
         else:
             r = z
-    initializers.append(numpy_helper.from_array(np.array([-1, *net.state_shape], dtype=np.int64), "state_shape"))
+    initializers.append(
+        numpy_helper.from_array(np.array([-1, *net.state_shape], dtype=np.int64), "state_shape")
+    )
     z = node("Reshape", [r, "state_shape"], "z_out")
     # lo + (z + 1) (hi - lo) / 2, as in SurrogateNetwork.forward
-    node("Add", [const("x_lo_out", s.x_lo), node("Div", [node("Mul", [node("Add", [z, one], "z_1"), "x_span"], "z_span"), two], "z_half")], "x_next")
+    node(
+        "Add",
+        [
+            const("x_lo_out", s.x_lo),
+            node("Div", [node("Mul", [node("Add", [z, one], "z_1"), "x_span"], "z_span"), two], "z_half"),
+        ],
+        "x_next",
+    )
     n_fields, n_nodes = net.state_shape
     graph = helper.make_graph(
-        nodes, "surrogate_step",
-        [helper.make_tensor_value_info("x", TensorProto.DOUBLE, ["batch", n_fields, n_nodes]),
-         helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["batch", net.n_inputs])],
+        nodes,
+        "surrogate_step",
+        [
+            helper.make_tensor_value_info("x", TensorProto.DOUBLE, ["batch", n_fields, n_nodes]),
+            helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["batch", net.n_inputs]),
+        ],
         [helper.make_tensor_value_info("x_next", TensorProto.DOUBLE, ["batch", n_fields, n_nodes])],
         initializers,
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="surrogate-nmpc")
+    model = helper.make_model(
+        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="surrogate-nmpc"
+    )
     model.ir_version = 8  # readable by every ONNX Runtime since 1.10
     return model
 

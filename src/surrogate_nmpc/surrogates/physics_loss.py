@@ -38,8 +38,10 @@ class PhysicsLoss:
         self.plant = plant
         lo, hi = (torch.as_tensor(np.asarray(b), dtype=dtype, device=device) for b in plant.state_bounds())
         self.box = hi - lo
-        self.domain = [torch.as_tensor(np.broadcast_to(b, plant.state_shape).copy(), dtype=dtype, device=device)
-                       for b in plant.state_domain()]
+        self.domain = [
+            torch.as_tensor(np.broadcast_to(b, plant.state_shape).copy(), dtype=dtype, device=device)
+            for b in plant.state_domain()
+        ]
         if type(plant).accumulation is Plant.accumulation:
             spread = self.box
         else:

@@ -30,13 +30,19 @@ class TrainingConfig(BaseModel):
 
     samples: int = Field(100_000, ge=2, description="samples of the state and input boxes")
     sampling: Literal["uniform", "level-mix"] = Field(
-        "uniform", description="uniform over the boxes (the paper's), or mixed with flat profiles (physics_loss.level_mix_samples)"
+        "uniform",
+        description="uniform over the boxes (the paper's), or mixed with flat profiles (physics_loss.level_mix_samples)",
     )
     trajectory_fraction: float = Field(
-        0.0, ge=0, le=1, description="share of the samples whose states are instead reached by the mechanistic model "
-        "from the initial state under random inputs (validation.reachable_states); their inputs stay uniform"
+        0.0,
+        ge=0,
+        le=1,
+        description="share of the samples whose states are instead reached by the mechanistic model "
+        "from the initial state under random inputs (validation.reachable_states); their inputs stay uniform",
     )
-    test_fraction: float = Field(0.1, gt=0, lt=1, description="held out, never trained on; picks the best epoch")
+    test_fraction: float = Field(
+        0.1, gt=0, lt=1, description="held out, never trained on; picks the best epoch"
+    )
     epochs: int = Field(1000, ge=1)
     batch_size: int = Field(1000, ge=1)
     lr: float = Field(0.01, gt=0, description="initial Adam learning rate")
@@ -67,22 +73,35 @@ CHECKPOINT_FILE = "checkpoint.json"  # its tensors lie beside it (checkpoint.py)
 def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) -> tuple[dict, dict]:
     """The saved (info, tensors), refused (with the differing settings named) if they belong to another run."""
     state, tensors = load_checkpoint(path)
-    mine = {"plant": plant.NAME, "architecture": architecture.model_dump(), **config.model_dump(exclude={"epochs"})}
+    mine = {
+        "plant": plant.NAME,
+        "architecture": architecture.model_dump(),
+        **config.model_dump(exclude={"epochs"}),
+    }
     try:
-        saved = {**TrainingConfig().model_dump(), **state["config"]}  # settings added since the checkpoint take their defaults
-        theirs = {"plant": state["plant"], "architecture": state["architecture"], **{k: v for k, v in saved.items() if k != "epochs"}}
+        saved = {
+            **TrainingConfig().model_dump(),
+            **state["config"],
+        }  # settings added since the checkpoint take their defaults
+        theirs = {
+            "plant": state["plant"],
+            "architecture": state["architecture"],
+            **{k: v for k, v in saved.items() if k != "epochs"},
+        }
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"cannot resume from {path}: missing or malformed entry {exc}") from None
     differing = sorted(k for k in mine if mine[k] != theirs.get(k))
     if differing:
-        raise ConfigError(f"cannot resume from {path}: it was trained with other settings ({', '.join(differing)}); "
-                          "resume with the same options (only --epochs may change)")
+        raise ConfigError(
+            f"cannot resume from {path}: it was trained with other settings ({', '.join(differing)}); "
+            "resume with the same options (only --epochs may change)"
+        )
     return state, tensors
 
 
 def _prefixed(tensors: dict, prefix: str) -> dict:
     """The entries of a flat checkpoint tensor dict under `prefix/`, with the prefix taken off."""
-    return {name[len(prefix) + 1:]: t for name, t in tensors.items() if name.startswith(prefix + "/")}
+    return {name[len(prefix) + 1 :]: t for name, t in tensors.items() if name.startswith(prefix + "/")}
 
 
 def _check_settings(config: TrainingConfig, checkpoint, resume: bool, initial) -> int:
@@ -93,7 +112,9 @@ def _check_settings(config: TrainingConfig, checkpoint, resume: bool, initial) -
         raise ConfigError(f"device {config.device!r}: this torch build has no CUDA device available")
     n_train = config.samples - max(1, round(config.samples * config.test_fraction))
     if n_train < 1:
-        raise ConfigError(f"{config.samples} samples leave none for training after a test fraction of {config.test_fraction}")
+        raise ConfigError(
+            f"{config.samples} samples leave none for training after a test fraction of {config.test_fraction}"
+        )
     if resume and initial is not None:
         raise ConfigError("a run either resumes its checkpoint or starts from a model's weights, not both")
     if resume and checkpoint is None:
@@ -113,7 +134,8 @@ def _samples(plant, config: TrainingConfig, generator, dtype, progress: bool):
     n_reached = round(config.samples * config.trajectory_fraction)
     if n_reached:
         x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
-            plant, n_reached, generator, progress=progress).to(dtype)
+            plant, n_reached, generator, progress=progress
+        ).to(dtype)
     return x, u
 
 
@@ -127,7 +149,9 @@ class _Training:
         self.plant, self.architecture, self.config = plant, architecture, config
         self.network, self.generator, self.loss_fn = network, generator, loss_fn
         self.optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
-        self.schedule = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=config.lr_step, gamma=config.lr_decay)
+        self.schedule = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, step_size=config.lr_step, gamma=config.lr_decay
+        )
         self.history: list[dict] = []
         self.best_loss, self.best_state, self.best_epoch, self.elapsed = math.inf, None, 0, 0.0
         self.init_from = init_from
@@ -138,7 +162,10 @@ class _Training:
 
         size = self.config.batch_size
         with torch.no_grad():
-            parts = [(self.loss_fn(self.network, xb, ub).item(), len(xb)) for xb, ub in zip(xs.split(size), us.split(size))]
+            parts = [
+                (self.loss_fn(self.network, xb, ub).item(), len(xb))
+                for xb, ub in zip(xs.split(size), us.split(size))
+            ]
         return sum(value * n for value, n in parts) / len(xs)
 
     def restore(self, state: dict, tensors: dict, checkpoint: Path, device) -> None:
@@ -146,40 +173,69 @@ class _Training:
         try:
             self.network.load_state_dict(_prefixed(tensors, "network"))
             moments = {}
-            for name, t in _prefixed(tensors, "optimizer").items():  # "<parameter index>/<step, exp_avg or exp_avg_sq>"
+            for name, t in _prefixed(
+                tensors, "optimizer"
+            ).items():  # "<parameter index>/<step, exp_avg or exp_avg_sq>"
                 index, key = name.split("/")
                 moments.setdefault(int(index), {})[key] = t
-            self.optimizer.load_state_dict({"state": moments, "param_groups": state["optimizer_param_groups"]})
+            self.optimizer.load_state_dict(
+                {"state": moments, "param_groups": state["optimizer_param_groups"]}
+            )
             self.schedule.load_state_dict(state["schedule"])
             self.generator.set_state(tensors["generator"])
-            self.history, self.best_loss, self.best_epoch = state["history"], state["best_loss"], state["best_epoch"]
+            self.history, self.best_loss, self.best_epoch = (
+                state["history"],
+                state["best_loss"],
+                state["best_epoch"],
+            )
             self.elapsed, self.init_from = state["elapsed_s"], state["init_from"]
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:  # torch's messages run over several lines
+        except (
+            KeyError,
+            TypeError,
+            ValueError,
+            RuntimeError,
+        ) as exc:  # torch's messages run over several lines
             first_line = str(exc).partition("\n")[0]
-            raise ConfigError(f"cannot resume from {checkpoint}: its state does not fit this run ({first_line})") from None
+            raise ConfigError(
+                f"cannot resume from {checkpoint}: its state does not fit this run ({first_line})"
+            ) from None
         self.best_state = {k: v.to(device) for k, v in _prefixed(tensors, "best").items()} or None
 
     def save(self, checkpoint: Path | None) -> None:
         if checkpoint is None:
             return
         adam = self.optimizer.state_dict()
-        flat = {"generator": self.generator.get_state(),
-                **{f"network/{k}": v for k, v in self.network.state_dict().items()},
-                **{f"best/{k}": v for k, v in (self.best_state or {}).items()},
-                **{f"optimizer/{i}/{k}": v for i, moments in adam["state"].items() for k, v in moments.items()}}
-        save_checkpoint(checkpoint, flat, {
-            "plant": self.plant.NAME, "architecture": self.architecture.model_dump(), "config": self.config.model_dump(),
-            "optimizer_param_groups": adam["param_groups"], "schedule": self.schedule.state_dict(), "history": self.history,
-            "best_loss": self.best_loss, "best_epoch": self.best_epoch, "elapsed_s": time.perf_counter() - self.start,
-            "init_from": self.init_from,
-        })
+        flat = {
+            "generator": self.generator.get_state(),
+            **{f"network/{k}": v for k, v in self.network.state_dict().items()},
+            **{f"best/{k}": v for k, v in (self.best_state or {}).items()},
+            **{f"optimizer/{i}/{k}": v for i, moments in adam["state"].items() for k, v in moments.items()},
+        }
+        save_checkpoint(
+            checkpoint,
+            flat,
+            {
+                "plant": self.plant.NAME,
+                "architecture": self.architecture.model_dump(),
+                "config": self.config.model_dump(),
+                "optimizer_param_groups": adam["param_groups"],
+                "schedule": self.schedule.state_dict(),
+                "history": self.history,
+                "best_loss": self.best_loss,
+                "best_epoch": self.best_epoch,
+                "elapsed_s": time.perf_counter() - self.start,
+                "init_from": self.init_from,
+            },
+        )
 
     def epoch(self, epoch: int, x_train, u_train, x_test, u_test) -> bool:
         """One pass over the training samples in random mini-batches; False when a loss was not finite."""
         import torch
 
         total, n_train = 0.0, len(x_train)
-        for batch in torch.randperm(n_train, generator=self.generator).to(x_train.device).split(self.config.batch_size):
+        for batch in (
+            torch.randperm(n_train, generator=self.generator).to(x_train.device).split(self.config.batch_size)
+        ):
             self.optimizer.zero_grad(set_to_none=True)
             loss = self.loss_fn(self.network, x_train[batch], u_train[batch])
             loss.backward()
@@ -188,8 +244,15 @@ class _Training:
         test_loss = self.mean_loss(x_test, u_test)
         lr = self.optimizer.param_groups[0]["lr"]
         self.schedule.step()
-        self.history.append({"epoch": epoch, "train_loss": total / n_train, "test_loss": test_loss, "lr": lr,
-                             "time_s": time.perf_counter() - self.start})
+        self.history.append(
+            {
+                "epoch": epoch,
+                "train_loss": total / n_train,
+                "test_loss": test_loss,
+                "lr": lr,
+                "time_s": time.perf_counter() - self.start,
+            }
+        )
         if not (math.isfinite(test_loss) and math.isfinite(total)):
             return False
         if test_loss < self.best_loss:
@@ -198,8 +261,16 @@ class _Training:
         return True
 
 
-def train(plant, architecture, config: TrainingConfig, progress: bool = False, checkpoint: str | Path | None = None,
-          resume: bool = False, checkpoint_every: int = 10, initial=None) -> TrainingRun:
+def train(
+    plant,
+    architecture,
+    config: TrainingConfig,
+    progress: bool = False,
+    checkpoint: str | Path | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 10,
+    initial=None,
+) -> TrainingRun:
     """Train from scratch (or from the weights of `initial`, a `ModelFile` of the same architecture
     and plant), or with `resume` from `checkpoint` (which is written every `checkpoint_every` epochs
     and when the run stops, if given)."""
@@ -222,31 +293,60 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
     x_train, u_train = x[:n_train].to(device), u[:n_train].to(device)
     x_test, u_test = x[n_train:].to(device), u[n_train:].to(device)
     scaling = Scaling.from_plant(plant)
-    network = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling, dtype=dtype).to(device)
+    network = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling, dtype=dtype).to(
+        device
+    )
     if initial is not None:
         if initial.architecture != architecture:
-            raise ConfigError(f"cannot start from {initial.path}: its architecture is {initial.architecture.model_dump()}, "
-                              f"this run's is {architecture.model_dump()}")
-        network.load_state_dict({k: torch.from_numpy(v.copy()).to(device, dtype) for k, v in initial.tensors.items()})
-    run = _Training(plant, architecture, config, network, generator, PhysicsLoss(plant, dtype, device),
-                    str(initial.path) if initial is not None else None)
+            raise ConfigError(
+                f"cannot start from {initial.path}: its architecture is {initial.architecture.model_dump()}, "
+                f"this run's is {architecture.model_dump()}"
+            )
+        network.load_state_dict(
+            {k: torch.from_numpy(v.copy()).to(device, dtype) for k, v in initial.tensors.items()}
+        )
+    run = _Training(
+        plant,
+        architecture,
+        config,
+        network,
+        generator,
+        PhysicsLoss(plant, dtype, device),
+        str(initial.path) if initial is not None else None,
+    )
     if resume:
         run.restore(state, tensors, checkpoint, device)
     else:
-        run.history = [{"epoch": 0, "train_loss": run.mean_loss(x_train, u_train), "test_loss": run.mean_loss(x_test, u_test),
-                        "lr": config.lr, "time_s": 0.0}]  # the initial network, for the curves
+        run.history = [
+            {
+                "epoch": 0,
+                "train_loss": run.mean_loss(x_train, u_train),
+                "test_loss": run.mean_loss(x_test, u_test),
+                "lr": config.lr,
+                "time_s": 0.0,
+            }
+        ]  # the initial network, for the curves
     run.start = time.perf_counter() - run.elapsed
 
     stop_reason, first_epoch = "completed", len(run.history)
-    bar = tqdm(range(first_epoch, config.epochs + 1), desc=f"train {plant.NAME} {architecture.kind}", unit="epoch",
-               disable=not progress, dynamic_ncols=True, initial=first_epoch - 1, total=config.epochs)
+    bar = tqdm(
+        range(first_epoch, config.epochs + 1),
+        desc=f"train {plant.NAME} {architecture.kind}",
+        unit="epoch",
+        disable=not progress,
+        dynamic_ncols=True,
+        initial=first_epoch - 1,
+        total=config.epochs,
+    )
     try:
         for epoch in bar:
             if not run.epoch(epoch, x_train, u_train, x_test, u_test):
                 stop_reason = "non-finite loss"
                 break
             last = run.history[-1]
-            bar.set_postfix_str(f"train {last['train_loss']:.3e} test {last['test_loss']:.3e} best {run.best_loss:.3e} lr {last['lr']:.2e}")
+            bar.set_postfix_str(
+                f"train {last['train_loss']:.3e} test {last['test_loss']:.3e} best {run.best_loss:.3e} lr {last['lr']:.2e}"
+            )
             if epoch % checkpoint_every == 0:
                 run.save(checkpoint)
     except KeyboardInterrupt:
@@ -256,14 +356,24 @@ def train(plant, architecture, config: TrainingConfig, progress: bool = False, c
     if stop_reason != "non-finite loss":
         run.save(checkpoint)
     if run.best_state is None:
-        raise TrainingError(f"training {plant.NAME} {architecture.kind} stopped ({stop_reason}) before one epoch gave a finite loss")
+        raise TrainingError(
+            f"training {plant.NAME} {architecture.kind} stopped ({stop_reason}) before one epoch gave a finite loss"
+        )
     final = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling)
     final.load_state_dict({k: v.cpu() for k, v in run.best_state.items()})
-    return TrainingRun(final.eval(), run.history, run.best_epoch, stop_reason, time.perf_counter() - run.start, run.init_from)
+    return TrainingRun(
+        final.eval(), run.history, run.best_epoch, stop_reason, time.perf_counter() - run.start, run.init_from
+    )
 
 
-def save_training(run: TrainingRun, surrogate: str, plant, config: TrainingConfig, out_dir: str | Path,
-                  command: str | None = None) -> dict[str, Path]:
+def save_training(
+    run: TrainingRun,
+    surrogate: str,
+    plant,
+    config: TrainingConfig,
+    out_dir: str | Path,
+    command: str | None = None,
+) -> dict[str, Path]:
     """Model files, loss curves (CSV and PNG) under `out_dir`, all named `<plant>-<surrogate>...`."""
     import torch
 
@@ -272,9 +382,14 @@ def save_training(run: TrainingRun, surrogate: str, plant, config: TrainingConfi
     out_dir = Path(out_dir)
     stem = out_dir / f"{plant.NAME}-{surrogate}"
     training = {
-        **config.model_dump(), "epochs_run": len(run.history) - 1, "best_epoch": run.best_epoch,
-        "stop_reason": run.stop_reason, "wall_time_s": round(run.wall_time_s, 1),
-        "torch_version": torch.__version__, "threads": torch.get_num_threads(), "command": command,
+        **config.model_dump(),
+        "epochs_run": len(run.history) - 1,
+        "best_epoch": run.best_epoch,
+        "stop_reason": run.stop_reason,
+        "wall_time_s": round(run.wall_time_s, 1),
+        "torch_version": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "command": command,
     }
     losses = {"train": run.best["train_loss"], "test": run.best["test_loss"]}
     weights, metadata = save_model(stem, surrogate, run.network, plant, training, losses)

@@ -59,7 +59,9 @@ class BackwardEulerNewton:
             n = self.plant.n_states
             self.normalized = normalized = PhysicsLoss(self.plant, x.dtype, x.device).normalized_residual
             self.jacobian = ColouredJacobian(lambda xn, xk, uk: normalized(xn, xk, uk).reshape(n), x[0], u[0])
-        return torch.cat([self._solve(x[i : i + self.chunk], u[i : i + self.chunk]) for i in range(0, len(x), self.chunk)])
+        return torch.cat(
+            [self._solve(x[i : i + self.chunk], u[i : i + self.chunk]) for i in range(0, len(x), self.chunk)]
+        )
 
     def _solve(self, x, u):
         import torch
@@ -73,7 +75,8 @@ class BackwardEulerNewton:
             step = torch.linalg.solve(self.jacobian(x_next, x, u), residual)
             x_next = x_next - step.reshape(x.shape)
         raise PlantSimulationError(
-            f"plant {self.plant.NAME}: batched backward-Euler Newton did not converge in {self.max_iter} iterations")
+            f"plant {self.plant.NAME}: batched backward-Euler Newton did not converge in {self.max_iter} iterations"
+        )
 
 
 class ColouredJacobian:
@@ -91,11 +94,15 @@ class ColouredJacobian:
         from ..numerics.sparsity import greedy_colouring, shared_rows
 
         self.residual = residual
-        noise = torch.rand((2, *x.shape), generator=torch.Generator().manual_seed(0), dtype=x.dtype).to(x.device)
+        noise = torch.rand((2, *x.shape), generator=torch.Generator().manual_seed(0), dtype=x.dtype).to(
+            x.device
+        )
         # x_next near x, nudged up so that no node sits at an exact zero where a derivative could vanish
         probe = x * (1 + 0.1 * noise[0]) + 1e-3 * x.abs().max() * noise[1]
         self.pattern = torch.func.jacrev(residual)(probe, x, u).reshape(x.numel(), x.numel()) != 0
-        self.colours = torch.as_tensor(greedy_colouring(shared_rows(self.pattern.cpu().numpy())), device=x.device)
+        self.colours = torch.as_tensor(
+            greedy_colouring(shared_rows(self.pattern.cpu().numpy())), device=x.device
+        )
         n_colours = int(self.colours.max()) + 1
         self.seed = torch.zeros((len(self.colours), n_colours), dtype=x.dtype, device=x.device)
         self.seed[torch.arange(len(self.colours)), self.colours] = 1.0
@@ -107,7 +114,9 @@ class ColouredJacobian:
 
         def compressed(xn, xk, uk):  # (n, n_colours): column c sums the columns of colour c
             tangents = self.seed.T.reshape(-1, *shape)
-            return torch.func.vmap(lambda t: torch.func.jvp(lambda y: self.residual(y, xk, uk), (xn,), (t,))[1])(tangents).T
+            return torch.func.vmap(
+                lambda t: torch.func.jvp(lambda y: self.residual(y, xk, uk), (xn,), (t,))[1]
+            )(tangents).T
 
         packed = torch.func.vmap(compressed)(x_next, x, u)
         return torch.where(self.pattern, packed[:, :, self.colours], 0.0)
@@ -132,7 +141,9 @@ def mechanistic_trajectories(plant, x0, u, progress: bool = False):
     from tqdm import tqdm
 
     step, states = BackwardEulerNewton(plant), [x0]
-    for k in tqdm(range(u.shape[1]), desc=f"simulate {plant.NAME}", unit="step", disable=not progress, leave=False):
+    for k in tqdm(
+        range(u.shape[1]), desc=f"simulate {plant.NAME}", unit="step", disable=not progress, leave=False
+    ):
         states.append(step(states[-1], u[:, k]))
     return torch.stack(states, dim=1)
 
@@ -159,10 +170,14 @@ def reachable_states(plant, n: int, generator, steps: int = 80, hold: int = 10, 
     while count < n:
         batch = max(-(-(n - count) // steps), MIN_TRAJECTORIES)
         u = _piecewise_constant_inputs(plant, batch, steps, hold, generator, dtype)
-        x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u, progress)[:, 1:].flatten(0, 1)
+        x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u, progress)[:, 1:].flatten(
+            0, 1
+        )
         inside = x[_within_bounds(x, lo, hi)]
         if len(inside) == 0:
-            raise PlantSimulationError(f"plant {plant.NAME}: {batch} random input sequences left the state bounds at every step")
+            raise PlantSimulationError(
+                f"plant {plant.NAME}: {batch} random input sequences left the state bounds at every step"
+            )
         kept.append(inside)
         count += len(inside)
     return torch.cat(kept)[:n]
@@ -192,7 +207,7 @@ def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int
         kept_x.append(x[inside])
         tried, accepted = tried + batch, accepted + int(inside.sum())
     u, x = torch.cat(kept_u)[: config.rollouts], torch.cat(kept_x)[: config.rollouts]
-    return x[:, config.warmup], u[:, config.warmup:], x[:, config.warmup:], tried, accepted
+    return x[:, config.warmup], u[:, config.warmup :], x[:, config.warmup :], tried, accepted
 
 
 def validate(plant, network, config: ValidationConfig | None = None) -> dict:

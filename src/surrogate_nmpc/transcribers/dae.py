@@ -52,7 +52,9 @@ def _solved_for(constraint, var):
 class DaeProblem(DirectProblem):
     def __init__(self, plant, embedding, backend, surrogate, config: DaeConfig):
         if type(plant).accumulation is not Plant.accumulation:
-            raise IncompatibleCombinationError(f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation")
+            raise IncompatibleCombinationError(
+                f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation"
+            )
         self.config = config
         super().__init__(plant, embedding, backend, surrogate)
 
@@ -94,7 +96,7 @@ class DaeProblem(DirectProblem):
         m, eliminate = builder.model, self.config.eliminate_derivatives
         where = {}  # id(state entry) -> (field, t, z)
         for f, state in enumerate(self.states):
-            for (t, z) in state:
+            for t, z in state:
                 where[id(state[t, z])] = (f, t, z)
         boundary = []
 
@@ -120,7 +122,10 @@ class DaeProblem(DirectProblem):
         rows = []
         for k in range(self.P):
             t = self.t_points[k + 1]
-            dxdt = np.array([[derivative(self.ddt, f, t, z) for z in self.z_points[1:]] for f in range(len(self.states))], dtype=object)
+            dxdt = np.array(
+                [[derivative(self.ddt, f, t, z) for z in self.z_points[1:]] for f in range(len(self.states))],
+                dtype=object,
+            )
             rows.append((dxdt - self.plant.rhs(x[k + 1], u_steps[k], ops)).ravel())
         index = [(k, i) for k, r in enumerate(rows) for i in range(len(r))]
         m.dae_pde = pyo.Constraint(index, rule=lambda m, k, i: rows[k][i] == 0)
@@ -133,7 +138,9 @@ class DaeProblem(DirectProblem):
 
 class DaeTranscriber(Transcriber):
     NAME = "direct-dae"
-    DESCRIPTION = "direct transcription stated with pyomo.dae (ContinuousSet, DerivativeVar, backward differences)"
+    DESCRIPTION = (
+        "direct transcription stated with pyomo.dae (ContinuousSet, DerivativeVar, backward differences)"
+    )
     Config = DaeConfig
     PROVIDES = frozenset({"direct-transcription"})
     REQUIRES = frozenset({"algebraic-nlp", "pyomo", "pde-model"})

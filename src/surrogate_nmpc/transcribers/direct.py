@@ -66,7 +66,9 @@ class DirectProblem(TranscribedProblem):
         return builder.variable("x", lb.shape, lb, ub)
 
     def add_step_model(self, builder, x, u_steps):
-        self.formulation = self.embedding.add_step_model(builder, self.plant, self.surrogate, x[1:], x[:-1], u_steps)
+        self.formulation = self.embedding.add_step_model(
+            builder, self.plant, self.surrogate, x[1:], x[:-1], u_steps
+        )
 
     def initial_guess(self, x0, u_previous):
         u = np.tile(np.asarray(u_previous, dtype=float), (self.M, 1))

@@ -22,7 +22,8 @@ from .direct import held_inputs, tracking_objective
 
 class ShootingConfig(ComponentConfig):
     derivatives: Literal["exact", "finite-difference"] = Field(
-        "exact", description="exact: rollout sensitivities / autograd; finite-difference: the solver's own estimate"
+        "exact",
+        description="exact: rollout sensitivities / autograd; finite-difference: the solver's own estimate",
     )
 
 
@@ -98,14 +99,20 @@ class ShootingProblem(TranscribedProblem):
             return np.vstack([jac[self.lower_rows], -jac[self.upper_rows]])
 
         return ShootingNLP(
-            objective=objective, constraints=constraints,
-            lower=np.tile(self.u_lo, self.M), upper=np.tile(self.u_hi, self.M),
+            objective=objective,
+            constraints=constraints,
+            lower=np.tile(self.u_lo, self.M),
+            upper=np.tile(self.u_hi, self.M),
             gradient=gradient if self.exact else None,
             constraints_jacobian=constraints_jacobian if self.exact else None,
         )
 
     def solve(self, x0, setpoint, u_previous, guess):
-        nlp = self._nlp(np.asarray(x0, dtype=float), np.asarray(setpoint, dtype=float), np.asarray(u_previous, dtype=float))
+        nlp = self._nlp(
+            np.asarray(x0, dtype=float),
+            np.asarray(setpoint, dtype=float),
+            np.asarray(u_previous, dtype=float),
+        )
         v0 = np.clip(guess.u.ravel(), nlp.lower, nlp.upper)
         result = self.backend.minimize(nlp, v0)
         u = np.clip(self._moves(result.values["v"]), self.u_lo, self.u_hi)
@@ -120,7 +127,9 @@ class ShootingProblem(TranscribedProblem):
 
 class ShootingTranscriber(Transcriber):
     NAME = "shooting"
-    DESCRIPTION = "single shooting: the free input moves are the only variables; the model is rolled out per evaluation"
+    DESCRIPTION = (
+        "single shooting: the free input moves are the only variables; the model is rolled out per evaluation"
+    )
     Config = ShootingConfig
     PROVIDES = frozenset({"shooting"})
     REQUIRES = frozenset({"shooting-solver", "rollout-model"})

@@ -60,7 +60,9 @@ class CSTRCascade(MethodOfLinesPlant):
     def rhs(self, x, u, ops):
         c = x[..., 0, :]
         c_in, flow = u[..., 0:1], u[..., 1:2]
-        return ops.stack([-flow * upwind_difference(c, c_in, self.config.tank_volume, ops) - self.config.k * c])
+        return ops.stack(
+            [-flow * upwind_difference(c, c_in, self.config.tank_volume, ops) - self.config.k * c]
+        )
 
     def state_bounds(self):
         lo, hi = self.config.c_bounds
