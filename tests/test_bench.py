@@ -545,3 +545,16 @@ def test_ratios_to_a_zero_or_missing_reference_are_empty_cells_not_an_error():
         ]
     )
     assert len(ratios) == 1 and np.isnan(ratios[0]["avg_ratio"]) and np.isnan(ratios[0]["first_ratio"])
+
+
+def test_ctrl_c_before_the_bench_wrote_anything_exits_130(tmp_path, capsys, monkeypatch):
+    from surrogate_nmpc.bench import runner
+
+    def interrupted(case, registry):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "preflight", interrupted)
+    matrix = tmp_path / "m.toml"
+    matrix.write_text('name = "m"\nsteps = 1\n' + OK_CASE)
+    code, err = bench_main(capsys, str(matrix), "--out", str(tmp_path / "out"))
+    assert code == 130 and err[-1].startswith("interrupted"), err

@@ -1,6 +1,7 @@
 """Run records nobody can lose: no overwriting, one writer per folder, consistent counts, resumes
 only of the same configuration, and one-line errors before the expensive work."""
 
+import hashlib
 import json
 import os
 import signal
@@ -17,6 +18,7 @@ from surrogate_nmpc.backends.ipopt_options import reported_iterations
 from surrogate_nmpc.config import experiment_config
 from surrogate_nmpc.errors import ConfigError, OutputInUseError, ProblemTooLargeError, RecordError, SolveError
 from surrogate_nmpc.output_lock import OutputLock
+from surrogate_nmpc.results import config_differences
 
 
 def test_run_into_a_folder_holding_a_run_is_refused_unless_resumed_or_overwritten(tmp_path):
@@ -280,3 +282,79 @@ def test_running_out_of_memory_while_building_says_what_was_built(monkeypatch):
         r"40 prediction steps of 10 states and 2 inputs .* try a shorter",
     ):
         ClosedLoop(experiment)
+
+
+def test_a_resume_killed_before_its_first_new_step_keeps_every_recorded_step(tmp_path, monkeypatch):
+    """The recorded steps are never rewritten on resume: a kill at any moment keeps them."""
+    from surrogate_nmpc import results
+
+    build({"plant": "b1", "steps": 5}).run(tmp_path)
+    before = (tmp_path / "steps.jsonl").read_text()
+    with (tmp_path / "steps.jsonl").open("a") as fh:
+        fh.write('{"k": 5, "t"')  # cut short by an earlier kill: cut off, the rest kept
+
+    def killed(self, step):
+        raise KeyboardInterrupt  # the kill arrives as the first line is about to be written
+
+    monkeypatch.setattr(results.RunRecorder, "_write", killed)
+    with pytest.raises(KeyboardInterrupt):
+        build({"plant": "b1", "steps": 8}).run(tmp_path, resume=True)
+    assert (tmp_path / "steps.jsonl").read_text() == before
+    assert json.loads((tmp_path / "summary.json").read_text())["n_steps"] == 5
+
+
+def test_resume_on_other_weights_under_the_same_model_path_is_refused(tmp_path):
+    pytest.importorskip("torch")
+    from safetensors.numpy import load_file, save_file
+
+    from surrogate_nmpc.surrogates.model_file import model_paths
+    from surrogate_nmpc.surrogates.neural import shipped_model
+
+    weights, meta = model_paths(shipped_model("b1", "pinn"))
+    mine = tmp_path / "model"
+    mine.mkdir()
+    (mine / weights.name).write_bytes(weights.read_bytes())
+    (mine / meta.name).write_text(meta.read_text())
+    config = {
+        "plant": "b1",
+        "steps": 4,
+        "surrogate": {"name": "pinn", "options": {"model": str(mine / meta.name)}},
+        "embedding": "efe",
+    }
+    build({**config, "steps": 2}).run(tmp_path / "run")
+    tensors = load_file(str(mine / weights.name))
+    name = sorted(tensors)[0]
+    tensors[name] = tensors[name] * (1 + 1e-6)  # retrained in place, say
+    save_file(tensors, str(mine / weights.name))
+    metadata = json.loads((mine / meta.name).read_text())
+    metadata["weights"]["sha256"] = hashlib.sha256((mine / weights.name).read_bytes()).hexdigest()
+    (mine / meta.name).write_text(json.dumps(metadata))
+    with pytest.raises(
+        ConfigError, match=r"surrogate\.model\.weights_sha256: recorded '[0-9a-f]+', now '[0-9a-f]+'"
+    ):
+        build(config).run(tmp_path / "run", resume=True)
+
+
+def test_resume_for_fewer_steps_than_recorded_is_refused(tmp_path):
+    build({"plant": "b1", "steps": 4}).run(tmp_path)
+    with pytest.raises(ConfigError, match="cannot resume .* for 2 steps: it holds 4 already"):
+        build({"plant": "b1", "steps": 4}).run(tmp_path, n_steps=2, resume=True)
+
+
+def test_only_the_step_count_and_plugin_versions_may_change_on_resume():
+    recorded = {"steps": 5, "plant": {"name": "x", "origin": "x 1.0", "options": {"steps": 1, "origin": "a"}}}
+    current = {"steps": 9, "plant": {"name": "x", "origin": "x 1.1", "options": {"steps": 2, "origin": "b"}}}
+    assert config_differences(recorded, current) == [
+        "plant.options.origin: recorded 'a', now 'b'",
+        "plant.options.steps: recorded 1, now 2",
+    ]
+
+
+def test_ripopt_refuses_the_ipopt_options_it_does_not_take():
+    pytest.importorskip("pyomo_ripopt")
+    import shutil
+
+    if shutil.which("ipopt"):
+        pytest.skip("an ipopt executable is on PATH: pyomo-nl uses it, not ripopt")
+    with pytest.raises(ConfigError, match="ripopt has no linear_solver"):
+        build({"plant": "b1", "backend": {"name": "pyomo-nl", "options": {"linear_solver": "ma57"}}})

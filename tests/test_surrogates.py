@@ -862,3 +862,23 @@ def test_cli_refuses_an_output_it_cannot_write_before_any_work(
     file.write_text("not a folder")
     status, _, err = run_cli(capsys, command, "b1", "--surrogate", "pinn", flag, str(where(file)))
     assert status == 2 and err == f"surrogate-nmpc: error: {flag} {message.format(f=file, d=tmp_path)}\n"
+
+
+def test_train_into_a_folder_with_an_old_pickled_checkpoint_needs_resume_or_overwrite(tmp_path, capsys):
+    (tmp_path / "checkpoint.pt").write_bytes(b"not opened")
+    status, _, err = run_cli(
+        capsys,
+        "train",
+        "b1",
+        "--surrogate",
+        "pinn",
+        "--out",
+        str(tmp_path),
+        "--samples",
+        "20",
+        "--epochs",
+        "1",
+        "--quiet",
+    )
+    assert status == 2 and "already holds a training run (checkpoint.pt)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "checkpoint.pt"]

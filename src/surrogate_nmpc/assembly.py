@@ -174,6 +174,7 @@ def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
     resolved["fail_on_solve_error"] = config.fail_on_solve_error
     if "surrogate" in components:
         components["surrogate"].bind(components["plant"])
+        resolved["surrogate"]["model"] = components["surrogate"].bound_model()
         set_torch_threads(component_torch_threads(components["surrogate"]))
     return Experiment(
         plant=components["plant"],

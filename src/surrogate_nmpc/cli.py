@@ -228,7 +228,10 @@ def _bench(args) -> int:
             progress=not args.quiet,
         )
     except KeyboardInterrupt:
-        write_report(out_dir, figures=False)
+        try:
+            write_report(out_dir, figures=False)
+        except ConfigError:  # interrupted before any record was written: there is nothing to report
+            pass
         print(f"interrupted: records so far are kept in {out_dir}/; continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
     written = write_report(out_dir, figures=not args.no_figures)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .assembly import Experiment
-from .errors import PlantSimulationError, ProblemTooLargeError, SolveError
+from .errors import ConfigError, PlantSimulationError, ProblemTooLargeError, SolveError
 from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
 from .results import RunRecorder, StepRecord, prepare_run_folder, summarize
@@ -66,10 +66,14 @@ class ClosedLoop:
             previous = prepare_run_folder(
                 out_dir, self.experiment.resolved, resume=resume, overwrite=overwrite
             )
+            n_steps = n_steps or self.experiment.resolved["steps"]
+            if len(previous) > n_steps:
+                raise ConfigError(
+                    f"cannot resume {out_dir} for {n_steps} steps: it holds {len(previous)} already "
+                    "(ask for as many or more, or --overwrite)"
+                )
             recorder = RunRecorder(out_dir, self.summary, previous, replace=overwrite)
-            return self._run(
-                recorder, previous, n_steps or self.experiment.resolved["steps"], on_step, deadline
-            )
+            return self._run(recorder, previous, n_steps, on_step, deadline)
 
     def _run(
         self, recorder: RunRecorder, previous: list[StepRecord], n_steps: int, on_step, deadline

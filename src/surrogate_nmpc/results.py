@@ -76,14 +76,19 @@ class RunRecorder:
             self._open()
 
     def _open(self) -> None:
-        """Start `steps.jsonl` afresh with the previous steps (of a run being resumed) in it."""
-        (self.out_dir / SUMMARY_FILE).unlink(
-            missing_ok=True
-        )  # never a summary of the old run beside new steps
-        self._fh = (self.out_dir / STEPS_FILE).open("w", encoding="utf-8")
-        write_json(self.out_dir / SUMMARY_FILE, self.summary_of([], RunEnd.RUNNING))
-        for step in self._previous:
-            self._write(step)
+        """Open `steps.jsonl` for the new steps. A resumed run's steps stay where they are (only a line
+        cut short by a kill is cut off), so a kill at any moment keeps them; a new or replacing run
+        starts the file afresh, the earlier run's summary removed first (never beside new steps)."""
+        steps_path = self.out_dir / STEPS_FILE
+        if self._previous:
+            with steps_path.open("rb+") as fh:
+                fh.truncate(fh.read().rfind(b"\n") + 1)
+            self.steps = list(self._previous)
+            self._fh = steps_path.open("a", encoding="utf-8")
+        else:
+            (self.out_dir / SUMMARY_FILE).unlink(missing_ok=True)
+            self._fh = steps_path.open("w", encoding="utf-8")
+        write_json(self.out_dir / SUMMARY_FILE, self.summary_of(self.steps, RunEnd.RUNNING))
 
     def _write(self, step: StepRecord) -> None:
         with deferred_interrupts():
@@ -133,18 +138,17 @@ def count_lines(path: Path) -> int:
         return 0
 
 
-#: resolved-configuration entries a resumed run may change: how many steps it runs, a plugin's version
-RESUMABLE_CHANGES = ("steps", "origin")
-
-
-def _flatten(value, prefix: str = "") -> dict[str, Any]:
-    if isinstance(value, dict):
-        out = {}
-        for key, item in value.items():
-            if key not in RESUMABLE_CHANGES:
-                out.update(_flatten(item, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: value}
+def _flatten(value, path: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Dotted key -> value of a resolved configuration, without what a resumed run may change: how
+    many steps it runs (`steps`) and the version of the plugin a component comes from (`<kind>.origin`)."""
+    if not isinstance(value, dict):
+        return {".".join(path): value}
+    out = {}
+    for key, item in value.items():
+        where = (*path, key)
+        if where != ("steps",) and not (len(where) == 2 and key == "origin"):
+            out.update(_flatten(item, where))
+    return out
 
 
 def config_differences(recorded: dict, current: dict) -> list[str]:

@@ -15,7 +15,7 @@ from typing import Literal
 
 from pydantic import Field
 
-from ..errors import UnavailablePluginError
+from ..errors import ConfigError, UnavailablePluginError
 from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult
 from ..interfaces.component import Availability, modules_available
 from ..status import pyomo_status
@@ -133,6 +133,21 @@ class PyomoNLBackend(AlgebraicNLPBackend):
         return Availability(
             False, "needs an nl-file solver: an ipopt executable on PATH, or `pip install pyomo-ripopt`"
         )
+
+    def __init__(self, config=None):
+        super().__init__(config)
+        if resolve_solver(self.config.solver) == "ripopt":
+            defaults = type(self.config).model_fields
+            changed = [
+                f
+                for f in ("linear_solver", "mumps_ordering")
+                if getattr(self.config, f) != defaults[f].default
+            ]
+            if changed:
+                raise ConfigError(
+                    f"backend 'pyomo-nl': ripopt has no {' or '.join(changed)} (Ipopt's options, not passed to it); "
+                    "leave them at their defaults, or use solver = 'ipopt' with an ipopt executable on PATH"
+                )
 
     def new_builder(self):
         return PyomoBuilder()

@@ -21,3 +21,8 @@ class Surrogate(Component):
     @abstractmethod
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} for states shaped (..., n_fields, n_nodes) and inputs shaped (..., n_inputs)."""
+
+    def bound_model(self) -> dict:
+        """What identifies the trained model `bind` loaded (e.g. its file and the SHA-256 of its weights),
+        recorded in the run's resolved configuration so that a run is never resumed on other weights."""
+        return {}

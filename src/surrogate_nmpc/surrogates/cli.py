@@ -154,6 +154,7 @@ def _bound_surrogate(args):
 def _train(args) -> int:
     from ..config import validate_options
     from ..interrupts import interrupt_on_signals
+    from .checkpoint import PICKLED_SUFFIX
     from .training import CHECKPOINT_FILE, TrainingConfig, save_training, train
 
     if not modules_available("matplotlib"):
@@ -181,12 +182,12 @@ def _train(args) -> int:
         raise ConfigError(
             "--resume continues the training in --out and --overwrite replaces it: give one of them"
         )
-    with OutputLock(
-        out, "training folder"
-    ):  # one trainer per folder: two would write over each other's checkpoint
-        if checkpoint.exists() and not (args.resume or args.overwrite):
+    # one trainer per folder: two would write over each other's checkpoint
+    with OutputLock(out, "training folder"):
+        held = [p for p in (checkpoint, checkpoint.with_suffix(PICKLED_SUFFIX)) if p.exists()]
+        if held and not (args.resume or args.overwrite):
             raise ConfigError(
-                f"{out} already holds a training run ({checkpoint.name}): pass --resume to continue it, "
+                f"{out} already holds a training run ({held[0].name}): pass --resume to continue it, "
                 "--overwrite to start afresh over it, or choose another --out"
             )
         with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written

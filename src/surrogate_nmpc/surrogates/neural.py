@@ -53,6 +53,7 @@ class NeuralSurrogate(Surrogate):
         self.network = None
         self.metadata: dict = {}
         self.plant = None
+        self._model_path = None
 
     @classmethod
     def available(cls):
@@ -73,6 +74,11 @@ class NeuralSurrogate(Surrogate):
         model = read_model(path)
         model.check_matches(self.NAME, plant)
         self.network, self.metadata, self.plant = model.build_network(), model.metadata, plant
+        self._model_path = path
+
+    def bound_model(self) -> dict:
+        self._bound()
+        return {"file": str(self._model_path), "weights_sha256": self.metadata["weights"]["sha256"]}
 
     def _bound(self):
         if self.network is None:
