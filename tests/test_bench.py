@@ -327,7 +327,7 @@ def test_a_combination_past_the_memory_limit_is_stopped_and_resume_runs_it_on_un
     )
     gated.release.touch()
     again = run_bench(cases, out, gated.registry, resume=True, memory_limit_mb=3000, progress=False)["big"]
-    assert again["state"] == "completed" and steps_of(out / "big") == list(range(5))
+    assert again["state"] == "completed" and steps_of(out / "big") == list(range(5)), again
 
 
 @pytest.mark.parametrize("interrupt", ["ctrl-c", "hangup"])

@@ -358,3 +358,26 @@ def test_ripopt_refuses_the_ipopt_options_it_does_not_take():
         pytest.skip("an ipopt executable is on PATH: pyomo-nl uses it, not ripopt")
     with pytest.raises(ConfigError, match="ripopt has no linear_solver"):
         build({"plant": "b1", "backend": {"name": "pyomo-nl", "options": {"linear_solver": "ma57"}}})
+
+
+@pytest.mark.parametrize("left", ["an empty steps file", "a torn first line"])
+def test_a_run_killed_before_its_first_step_is_resumed_from_the_start(tmp_path, left):
+    """What a kill can leave before anything was recorded is no run to refuse or to lose."""
+    (tmp_path / "steps.jsonl").write_text("" if left == "an empty steps file" else '{"k": 0, "t"')
+    summary = build({"plant": "b1", "steps": 2}).run(tmp_path, resume=True)
+    assert summary["n_steps"] == 2 and [s["k"] for s in read_jsonl(tmp_path / "steps.jsonl")] == [0, 1]
+
+
+def test_a_new_run_writes_its_summary_before_its_steps_file(tmp_path, monkeypatch):
+    """A kill between the two leaves a summary and no steps: resumable, never steps without a summary."""
+    from surrogate_nmpc import results
+
+    seen = []
+    original = results.write_json
+    monkeypatch.setattr(
+        results,
+        "write_json",
+        lambda path, data: (seen.append((tmp_path / "steps.jsonl").exists()), original(path, data)),
+    )
+    build({"plant": "b1", "steps": 1}).run(tmp_path)
+    assert seen[0] is False

@@ -76,19 +76,22 @@ class RunRecorder:
             self._open()
 
     def _open(self) -> None:
-        """Open `steps.jsonl` for the new steps. A resumed run's steps stay where they are (only a line
-        cut short by a kill is cut off), so a kill at any moment keeps them; a new or replacing run
-        starts the file afresh, the earlier run's summary removed first (never beside new steps)."""
+        """Open `steps.jsonl` for the new steps, in an order that a kill at any moment leaves readable.
+
+        A resumed run's steps stay where they are (only a line cut short by a kill is cut off). A new
+        or replacing run removes the earlier steps first, then writes its own summary, then starts the
+        steps file: the folder never holds steps without a summary, nor steps beside another run's."""
         steps_path = self.out_dir / STEPS_FILE
         if self._previous:
             with steps_path.open("rb+") as fh:
                 fh.truncate(fh.read().rfind(b"\n") + 1)
             self.steps = list(self._previous)
-            self._fh = steps_path.open("a", encoding="utf-8")
+            mode = "a"
         else:
-            (self.out_dir / SUMMARY_FILE).unlink(missing_ok=True)
-            self._fh = steps_path.open("w", encoding="utf-8")
+            steps_path.unlink(missing_ok=True)
+            mode = "w"
         write_json(self.out_dir / SUMMARY_FILE, self.summary_of(self.steps, RunEnd.RUNNING))
+        self._fh = steps_path.open(mode, encoding="utf-8")
 
     def _write(self, step: StepRecord) -> None:
         with deferred_interrupts():
@@ -183,6 +186,8 @@ def prepare_run_folder(
             "--overwrite to replace it, or choose another --out"
         )
     summary = read_json(out_dir / SUMMARY_FILE)
+    if summary is None and not read_step_lines(out_dir):
+        return []  # a steps file with no complete step and no summary: nothing was recorded
     if not isinstance(summary, dict) or not isinstance(summary.get("config"), dict):
         raise RecordError(
             f"cannot resume {out_dir}: its {SUMMARY_FILE} is missing or unreadable, so the configuration "
