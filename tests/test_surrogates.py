@@ -5,6 +5,7 @@ import json
 import pickle
 import re
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -600,15 +601,90 @@ def test_onnx_export_matches_torch(tmp_path, plant_name, kind):
     assert max_difference_to_torch(path, surrogate.network, plant) < 1e-9
 
 
-@needs("onnx", "onnxruntime")
-def test_onnx_export_of_softplus_matches_torch(tmp_path):
+def omlt_outputs(path, x, u):
+    """The outputs of OMLT's full-space formulation of the exported file, read as a user would (the
+    file, its `.bounds.json`, OffsetScaling from its `.scaling.json`), with its inputs fixed at each
+    row of (x, u): every other variable computed from the one constraint that leaves it alone free."""
+    import onnx
+    import pyomo.environ as pyo
+    from omlt import OffsetScaling, OmltBlock
+    from omlt.io import load_onnx_neural_network, load_onnx_neural_network_with_bounds
+    from omlt.io.input_bounds import load_input_bounds
+    from omlt.neuralnet import FullSpaceNNFormulation
+    from pyomo.core.expr.visitor import identify_variables
+    from pyomo.util.calc_var_value import calculate_variable_from_constraint
+
+    bounds = load_onnx_neural_network_with_bounds(str(path)).scaled_input_bounds
+    assert set(bounds.values()) == {(-1.0, 1.0)} and len(bounds) == x[0].size + u.shape[1]
+    scaling = OffsetScaling(**json.loads(Path(f"{path}.scaling.json").read_text()))
+    net = load_onnx_neural_network(onnx.load(str(path)), scaling, load_input_bounds(f"{path}.bounds.json"))
+    outputs = []
+    for r in np.concatenate([x.reshape(len(x), -1), u], axis=1):
+        m = pyo.ConcreteModel()
+        m.nn = OmltBlock()
+        m.nn.build_formulation(FullSpaceNNFormulation(net))
+        for i, value in enumerate(r):
+            m.nn.inputs[i].fix(value)
+        pending = [(c, list(identify_variables(c.body))) for c in m.nn.component_data_objects(pyo.Constraint)]
+        while pending:
+            left = []
+            for c, variables in pending:
+                free = [v for v in variables if not v.fixed]
+                if len(free) == 1:
+                    calculate_variable_from_constraint(free[0], c)
+                    free[0].fix()
+                elif free:
+                    left.append((c, variables))
+            assert len(left) < len(pending), "the formulation is not a chain of assignments"
+            pending = left
+        outputs.append([pyo.value(v) for v in m.nn.outputs.values()])
+    return np.array(outputs)
+
+
+def random_states_and_inputs(plant, n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    (x_lo, x_hi), (u_lo, u_hi) = plant.state_bounds(), plant.input_bounds()
+    return rng.uniform(x_lo, x_hi, (n, *plant.state_shape)), rng.uniform(u_lo, u_hi, (n, plant.n_inputs))
+
+
+def torch_outputs(network, x, u):
+    import torch
+
+    with torch.no_grad():
+        return network(torch.from_numpy(x), torch.from_numpy(u)).numpy().reshape(len(x), -1)
+
+
+@needs("onnx", "omlt")
+@pytest.mark.parametrize("kind", ["pinn", "picnn"])
+def test_omlt_reads_the_export_and_its_formulation_computes_the_network(tmp_path, kind):
+    import onnx
+
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+
+    plant = IsothermalPFRPlant()
+    surrogate = bound(kind, plant)
+    path = export_onnx(surrogate.description(), tmp_path / "model.onnx")
+    graph = onnx.load(str(path)).graph
+    assert [i.name for i in graph.input] == ["x"] and {n.op_type for n in graph.node} == {"Gemm", "Tanh"}
+    x, u = random_states_and_inputs(plant)
+    np.testing.assert_allclose(
+        omlt_outputs(path, x, u), torch_outputs(surrogate.network, x, u), rtol=0, atol=1e-8
+    )
+
+
+@needs("onnx", "onnxruntime", "omlt")
+def test_softplus_exports_as_softplus_nodes_for_omlt_and_onnx_runtime_checks_them_expanded(tmp_path):
+    import onnx
+
     from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
 
     plant = IsothermalPFRPlant()
     network = tiny_network(plant, "picnn", "softplus")
-    assert (
-        max_difference_to_torch(export_onnx(network.describe(), tmp_path / "m.onnx"), network, plant) < 1e-9
-    )
+    path = export_onnx(network.describe(), tmp_path / "m.onnx")
+    assert {n.op_type for n in onnx.load(str(path)).graph.node} == {"Gemm", "Softplus"}
+    assert max_difference_to_torch(path, network, plant) < 1e-9
+    x, u = random_states_and_inputs(plant)
+    np.testing.assert_allclose(omlt_outputs(path, x, u), torch_outputs(network, x, u), rtol=0, atol=1e-8)
 
 
 # ---- shipped models ----------------------------------------------------------------------------

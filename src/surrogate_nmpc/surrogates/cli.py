@@ -110,7 +110,9 @@ def add_subcommands(sub) -> None:
     vp.set_defaults(func=_validate)
 
     ep = sub.add_parser(
-        "export", help="write a surrogate as an ONNX file (float64) and check it with ONNX Runtime"
+        "export",
+        help="write a surrogate as an ONNX file (float64, scaled units) that OMLT reads, with its "
+        "input bounds and scaling in OUT.onnx.bounds.json and OUT.onnx.scaling.json, and check it with ONNX Runtime",
     )
     ep.add_argument("plant")
     ep.add_argument("--surrogate", required=True)
@@ -253,7 +255,7 @@ def _validate(args) -> int:
 
 
 def _export(args) -> int:
-    from .onnx_export import export_onnx, max_difference_to_torch
+    from .onnx_export import BOUNDS_SUFFIX, SCALING_SUFFIX, export_onnx, max_difference_to_torch
 
     if not modules_available("onnx"):
         raise UnavailablePluginError("export needs onnx: pip install 'surrogate-nmpc[onnx]'")
@@ -262,9 +264,13 @@ def _export(args) -> int:
     if not isinstance(surrogate, NeuralSurrogate):
         raise ConfigError(f"surrogate {surrogate.NAME!r} has no layer description to export")
     path = export_onnx(surrogate.description(), onnx_path)
+    wrote = f"wrote {path}, {path}{BOUNDS_SUFFIX} and {path}{SCALING_SUFFIX}"
     if not modules_available("onnxruntime"):
-        print(f"wrote {path} (not checked: onnxruntime is not installed)")
+        print(f"{wrote} (not checked: onnxruntime is not installed)")
         return 0
     difference = max_difference_to_torch(path, surrogate.network, plant)
-    print(f"wrote {path}; ONNX Runtime matches torch to {difference:.1e} (max abs, 1000 random points)")
+    print(
+        f"{wrote}; ONNX Runtime matches torch to {difference:.1e} "
+        "(max abs in physical units through the scaling file, 1000 random points)"
+    )
     return 0

@@ -1,14 +1,23 @@
-"""ONNX export of a surrogate, written from its numpy layer description, in float64.
+"""ONNX export of a surrogate in the form OMLT's ONNX reader takes as is, float64.
 
-Graph inputs `x` (batch, n_fields, n_nodes) and `u` (batch, n_inputs) in physical units, output
-`x_next` of the same shape as `x`; the scaling is part of the graph. Conv1d layers are written as
-their dense equivalent (`NetworkDescription.dense_equivalent`): ONNX Runtime has no float64 Conv
-kernel, and OMLT's ONNX reader has no Conv1d, while both handle Gemm. Softplus is written as
-relu(z) + log(1 + exp(-|z|)) for the same reason (no float64 Softplus kernel).
+The graph is the network alone, in scaled units, as OMLT expects it (the scaling lives in OMLT's
+`OffsetScaling`): one input `x` (batch, n_states + n_inputs), the state flattened field by field
+(row-major, fields x nodes) then the inputs, each mapped to [-1, 1] over the training box; a chain
+of `Gemm` (+ `Tanh` / `Sigmoid` / `Softplus`) nodes; one output `x_next` (batch, n_states), the next
+state flattened the same way, in [-1, 1] units. Conv1d layers are written as their dense equivalent
+(`NetworkDescription.dense_equivalent`): ONNX Runtime has no float64 Conv kernel and OMLT's reader
+has no Conv1d, while both handle Gemm.
+
+Next to `OUT.onnx` go the sidecars:
+- `OUT.onnx.bounds.json`: the scaled input bounds ([-1, 1] each, the training box) in the format
+  of OMLT's `write_onnx_model_with_bounds`, read by `load_onnx_neural_network_with_bounds`;
+- `OUT.onnx.scaling.json`: `offset_inputs`, `factor_inputs`, `offset_outputs`, `factor_outputs`
+  (lists), the keyword arguments of OMLT's `OffsetScaling`: scaled = (v - offset) / factor.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -16,102 +25,37 @@ import numpy as np
 from .description import NetworkDescription
 
 OPSET = 17
+BOUNDS_SUFFIX, SCALING_SUFFIX = ".bounds.json", ".scaling.json"
+_ACTIVATION_OPS = {"tanh": "Tanh", "sigmoid": "Sigmoid", "softplus": "Softplus"}
 
 
 def onnx_model(description: NetworkDescription):
+    """The dense equivalent of the network as a Gemm/activation chain over scaled units."""
     from onnx import TensorProto, helper, numpy_helper
 
     net = description.dense_equivalent()
-    s = net.scaling
-    initializers, nodes = [], []
-
-    def const(name, value):
-        initializers.append(numpy_helper.from_array(np.asarray(value, dtype=np.float64), name))
-        return name
-
-    def node(op, inputs, output, **attrs):
-        nodes.append(helper.make_node(op, inputs, [output], **attrs))
-        return output
-
-    one, two = const("one", 1.0), const("two", 2.0)
-    # the same operations, in the same order, as SurrogateNetwork.forward: 2 (v - lo) / (hi - lo) - 1
-    xs = node(
-        "Sub",
-        [
-            node(
-                "Div",
-                [
-                    node("Mul", [node("Sub", ["x", const("x_lo", s.x_lo)], "x_shift"), two], "x_2"),
-                    const("x_span", s.x_hi - s.x_lo),
-                ],
-                "x_div",
-            ),
-            one,
-        ],
-        "x_scaled",
-    )
-    us = node(
-        "Sub",
-        [
-            node(
-                "Div",
-                [
-                    node("Mul", [node("Sub", ["u", const("u_lo", s.u_lo)], "u_shift"), two], "u_2"),
-                    const("u_span", s.u_hi - s.u_lo),
-                ],
-                "u_div",
-            ),
-            one,
-        ],
-        "u_scaled",
-    )
-    r = node("Concat", [node("Flatten", [xs], "x_flat", axis=1), us], "r0", axis=1)
+    initializers, nodes, r = [], [], "x"
+    last = len(net.layers) - 1
     for i, layer in enumerate(net.layers):
-        z = node("Gemm", [r, const(f"W{i}", layer.weight), const(f"b{i}", layer.bias)], f"z{i}", transB=1)
-        if layer.activation == "tanh":
-            r = node("Tanh", [z], f"r{i + 1}")
-        elif layer.activation == "sigmoid":
-            r = node("Sigmoid", [z], f"r{i + 1}")
-        elif layer.activation == "softplus":
-            tail = node(
-                "Log",
-                [
-                    node(
-                        "Add",
-                        [
-                            one,
-                            node("Exp", [node("Neg", [node("Abs", [z], f"abs{i}")], f"neg{i}")], f"exp{i}"),
-                        ],
-                        f"add{i}",
-                    )
-                ],
-                f"log{i}",
+        for name, value in ((f"W{i}", layer.weight), (f"b{i}", layer.bias)):
+            initializers.append(numpy_helper.from_array(np.asarray(value, dtype=np.float64), name))
+        z = "x_next" if i == last else f"z{i}"
+        # alpha and beta spelled out (OMLT's reader needs them), every node named (it keys nodes by name)
+        nodes.append(
+            helper.make_node(
+                "Gemm", [r, f"W{i}", f"b{i}"], [z], name=f"gemm{i}", alpha=1.0, beta=1.0, transB=1
             )
-            r = node("Add", [node("Relu", [z], f"relu{i}"), tail], f"r{i + 1}")
-        else:
-            r = z
-    initializers.append(
-        numpy_helper.from_array(np.array([-1, *net.state_shape], dtype=np.int64), "state_shape")
-    )
-    z = node("Reshape", [r, "state_shape"], "z_out")
-    # lo + (z + 1) (hi - lo) / 2, as in SurrogateNetwork.forward
-    node(
-        "Add",
-        [
-            const("x_lo_out", s.x_lo),
-            node("Div", [node("Mul", [node("Add", [z, one], "z_1"), "x_span"], "z_span"), two], "z_half"),
-        ],
-        "x_next",
-    )
-    n_fields, n_nodes = net.state_shape
+        )
+        r = z
+        if layer.activation is not None:
+            r = f"r{i + 1}"
+            nodes.append(helper.make_node(_ACTIVATION_OPS[layer.activation], [z], [r], name=f"act{i}"))
+    n_states = int(np.prod(net.state_shape))
     graph = helper.make_graph(
         nodes,
         "surrogate_step",
-        [
-            helper.make_tensor_value_info("x", TensorProto.DOUBLE, ["batch", n_fields, n_nodes]),
-            helper.make_tensor_value_info("u", TensorProto.DOUBLE, ["batch", net.n_inputs]),
-        ],
-        [helper.make_tensor_value_info("x_next", TensorProto.DOUBLE, ["batch", n_fields, n_nodes])],
+        [helper.make_tensor_value_info("x", TensorProto.DOUBLE, ["batch", n_states + net.n_inputs])],
+        [helper.make_tensor_value_info("x_next", TensorProto.DOUBLE, ["batch", n_states])],
         initializers,
     )
     model = helper.make_model(
@@ -121,7 +65,21 @@ def onnx_model(description: NetworkDescription):
     return model
 
 
+def offset_scaling(description: NetworkDescription) -> dict[str, list[float]]:
+    """The keyword arguments of OMLT's OffsetScaling for the exported graph (flat input order)."""
+    s = description.scaling
+    lo, hi = np.concatenate([s.x_lo.ravel(), s.u_lo]), np.concatenate([s.x_hi.ravel(), s.u_hi])
+    out_lo, out_hi = s.x_lo.ravel(), s.x_hi.ravel()
+    return {
+        "offset_inputs": ((lo + hi) / 2).tolist(),
+        "factor_inputs": ((hi - lo) / 2).tolist(),
+        "offset_outputs": ((out_lo + out_hi) / 2).tolist(),
+        "factor_outputs": ((out_hi - out_lo) / 2).tolist(),
+    }
+
+
 def export_onnx(description: NetworkDescription, path: str | Path) -> Path:
+    """Write `path` and its two sidecars (`path`.bounds.json, `path`.scaling.json); returns `path`."""
     import onnx
 
     model = onnx_model(description)
@@ -129,19 +87,65 @@ def export_onnx(description: NetworkDescription, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(path))
+    scaling = offset_scaling(description)
+    # the format of OMLT's write_input_bounds for a list of (lower, upper) pairs
+    bounds = [
+        {"key": i, "lower_bound": -1.0, "upper_bound": 1.0} for i in range(len(scaling["offset_inputs"]))
+    ]
+    Path(f"{path}{BOUNDS_SUFFIX}").write_text(json.dumps(bounds))
+    Path(f"{path}{SCALING_SUFFIX}").write_text(json.dumps(scaling, indent=1))
     return path
 
 
+def _softplus_expanded(model):
+    """A copy with every Softplus node written as relu(z) + log(1 + exp(-|z|)): the same function,
+    in the operators ONNX Runtime has float64 kernels for (it has none for Softplus)."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    model = onnx.ModelProto.FromString(model.SerializeToString())
+    graph = model.graph
+    nodes = list(graph.node)
+    if all(node.op_type != "Softplus" for node in nodes):
+        return model
+    del graph.node[:]
+    graph.initializer.append(numpy_helper.from_array(np.array(1.0), "softplus_one"))
+    for node in nodes:
+        if node.op_type != "Softplus":
+            graph.node.append(node)
+            continue
+        (z,), (y,), p = node.input, node.output, node.name
+        graph.node.extend(
+            [
+                helper.make_node("Abs", [z], [f"{p}_abs"]),
+                helper.make_node("Neg", [f"{p}_abs"], [f"{p}_neg"]),
+                helper.make_node("Exp", [f"{p}_neg"], [f"{p}_exp"]),
+                helper.make_node("Add", ["softplus_one", f"{p}_exp"], [f"{p}_1p"]),
+                helper.make_node("Log", [f"{p}_1p"], [f"{p}_log"]),
+                helper.make_node("Relu", [z], [f"{p}_relu"]),
+                helper.make_node("Add", [f"{p}_relu", f"{p}_log"], [y]),
+            ]
+        )
+    return model
+
+
 def max_difference_to_torch(path: str | Path, network, plant, samples: int = 1000, seed: int = 0) -> float:
-    """Largest |ONNX Runtime - torch| over random points of the state and input boxes."""
+    """Largest |ONNX Runtime - torch| in physical units over random points of the state and input
+    boxes, the file used as OMLT uses it: inputs scaled and the output unscaled by the offsets and
+    factors of its `.scaling.json` (Softplus nodes expanded, see `_softplus_expanded`)."""
+    import onnx
     import onnxruntime
     import torch
 
     from .physics_loss import uniform_samples
 
+    s = {k: np.asarray(v) for k, v in json.loads(Path(f"{path}{SCALING_SUFFIX}").read_text()).items()}
     x, u = uniform_samples(plant, samples, torch.Generator().manual_seed(seed))
-    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    (onnx_out,) = session.run(None, {"x": x.numpy(), "u": u.numpy()})
+    flat = np.concatenate([x.numpy().reshape(len(x), -1), u.numpy()], axis=1)
+    model = _softplus_expanded(onnx.load(str(path)))
+    session = onnxruntime.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    (scaled_out,) = session.run(None, {"x": (flat - s["offset_inputs"]) / s["factor_inputs"]})
+    onnx_out = s["offset_outputs"] + s["factor_outputs"] * scaled_out
     with torch.no_grad():
-        torch_out = network(x, u).numpy()
+        torch_out = network(x, u).numpy().reshape(len(x), -1)
     return float(np.abs(onnx_out - torch_out).max())
