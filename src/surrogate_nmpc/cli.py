@@ -97,7 +97,7 @@ def _check_plugin(args) -> int:
             f"no component is named {args.name!r} (see `surrogate-nmpc list-plugins`){broken}"
         )
     if len(kinds) > 1:
-        raise SurrogateNMPCError(
+        raise ConfigError(
             f"{args.name!r} is the name of components of several kinds ({', '.join(kinds)}): choose one with --kind"
         )
     failed = False

@@ -20,7 +20,7 @@ from .assembly import Experiment
 from .errors import ConfigError, PlantSimulationError, ProblemTooLargeError, SolveError
 from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
-from .results import RunRecorder, StepRecord, prepare_run_folder, summarize
+from .results import RunRecorder, StepRecord, combination_label, prepare_run_folder, summarize
 from .status import RunEnd
 
 
@@ -174,11 +174,7 @@ class ClosedLoop:
 def out_of_memory_message(experiment: Experiment) -> str:
     """What was being built when memory ran out, and what to try instead."""
     plant, resolved = experiment.plant, experiment.resolved
-    names = " / ".join(
-        resolved[k]["name"]
-        for k in ("plant", "surrogate", "embedding", "backend", "transcriber")
-        if resolved[k]
-    )
+    names = combination_label(resolved)
     cfg = plant.config
     return (
         f"ran out of memory building {names}: {cfg.prediction_horizon} prediction steps of {plant.n_states} states "

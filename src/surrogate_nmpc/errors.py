@@ -45,6 +45,11 @@ class UnsupportedExpressionError(SurrogateNMPCError):
     """A Pyomo expression the library cannot translate or read, named with the component it came from."""
 
 
+class UnsupportedModelError(SurrogateNMPCError):
+    """A built model a backend cannot solve as it stands: not one active objective, a grey box with an
+    objective, external equations whose sparsity pattern changed between evaluations."""
+
+
 class FormulationMismatchError(SurrogateNMPCError):
     """An algebraic formulation does not reproduce the network it was built from."""
 

@@ -12,16 +12,11 @@ import pluggy
 from . import hookspecs
 from .errors import PluginRegistrationError
 from .hookspecs import HOOKS, PROJECT
+from .interfaces import KINDS
 from .registry import PluginFailure, Registry
 
 #: built-in plugin modules, each with `surrogate_nmpc_register_*` hook implementations
-DEFAULT_PLUGINS = (
-    "surrogate_nmpc.plants.builtin",
-    "surrogate_nmpc.surrogates.builtin",
-    "surrogate_nmpc.embeddings.builtin",
-    "surrogate_nmpc.backends.builtin",
-    "surrogate_nmpc.transcribers.builtin",
-)
+DEFAULT_PLUGINS = tuple(f"surrogate_nmpc.{kind}s.builtin" for kind in KINDS)
 
 DISABLE_AUTOLOAD_ENV = "SURROGATE_NMPC_DISABLE_PLUGIN_AUTOLOAD"
 

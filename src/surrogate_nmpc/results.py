@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError, RecordError
+from .interfaces import KINDS
 from .interrupts import deferred_interrupts
 from .status import RunEnd, SolveStatus, run_end
 
@@ -120,16 +121,19 @@ def describe_run(out_dir: str | Path) -> str | None:
         return None
     summary = read_json(out_dir / SUMMARY_FILE) or {}
     config = summary.get("config") or {}
-    parts = [
-        config[k]["name"]
-        for k in ("plant", "surrogate", "embedding", "backend", "transcriber")
-        if isinstance(config.get(k), dict) and "name" in config[k]
-    ]
+    label = combination_label(config)
     steps = count_lines(out_dir / STEPS_FILE)
     total = f" of {config['steps']}" if isinstance(config.get("steps"), int) else ""
     end, failure = run_end(summary)
     ended = "no summary" if end is None else f"{end.value}: {failure}" if failure else end.value
-    return f"{' / '.join(parts) or 'unknown configuration'}, {steps}{total} steps, {ended}"
+    return f"{label or 'unknown configuration'}, {steps}{total} steps, {ended}"
+
+
+def combination_label(resolved: dict) -> str:
+    """'b1 / pinn / efe / casadi-ipopt / direct': the components of a resolved configuration, in kind order."""
+    return " / ".join(
+        resolved[k]["name"] for k in KINDS if isinstance(resolved.get(k), dict) and "name" in resolved[k]
+    )
 
 
 def count_lines(path: Path) -> int:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import SurrogateNMPCError
+from ..errors import UnsupportedModelError
 from .pyomo_to_casadi import PyomoToCasadi, numeric_linear_terms
 
 
@@ -137,7 +137,7 @@ class ModelContents:
         self.constraints = list(model.component_data_objects(pyo.Constraint, active=True, descend_into=True))
         objectives = list(model.component_data_objects(pyo.Objective, active=True, descend_into=True))
         if len(objectives) != 1:
-            raise SurrogateNMPCError(
+            raise UnsupportedModelError(
                 f"the Pyomo model needs exactly one active objective, it has {len(objectives)}"
             )
         self.objective = objectives[0]
@@ -330,7 +330,7 @@ class CompiledPyomoModel:
         """A grey box whose rows start at `row0`, with its sparsity patterns."""
         ext = block.get_external_model()
         if ext.has_objective():
-            raise SurrogateNMPCError(f"grey box {block.name}: grey-box objectives are not supported")
+            raise UnsupportedModelError(f"grey box {block.name}: grey-box objectives are not supported")
         gb = _GreyBox(
             block=block,
             model=ext,
@@ -380,7 +380,7 @@ class CompiledPyomoModel:
         if coo.nnz != len(pattern[0]) or not (
             np.array_equal(coo.row, pattern[0]) and np.array_equal(coo.col, pattern[1])
         ):
-            raise SurrogateNMPCError(f"grey box {name}: the sparsity pattern changed between evaluations")
+            raise UnsupportedModelError(f"grey box {name}: the sparsity pattern changed between evaluations")
         return coo.data
 
     # ---- evaluation -----------------------------------------------------------------------
