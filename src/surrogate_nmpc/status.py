@@ -95,6 +95,17 @@ class CaseState(_Vocabulary):
         return self in (CaseState.FAILED, CaseState.CRASHED)
 
 
+class TrainingEnd(_Vocabulary):
+    """How a training run ended (a model file's `training.stop_reason`)."""
+
+    COMPLETED = "completed"
+    """Every epoch it was asked for."""
+    INTERRUPTED = "interrupted"
+    """Stopped by Ctrl-C, SIGTERM or SIGHUP; the best model so far and a checkpoint are written."""
+    NON_FINITE = "non-finite loss"
+    """An epoch's loss was not finite; the best model before it is kept."""
+
+
 #: Ipopt's ApplicationReturnStatus codes (what cyipopt reports as `info["status"]`) by name
 IPOPT_RETURN_CODES = {
     0: "Solve_Succeeded",

@@ -11,6 +11,7 @@ from ..interfaces.component import modules_available
 from ..output_lock import OutputLock
 from ..paths import check_writable_dir, check_writable_file
 from ..process import component_torch_threads, set_torch_threads
+from ..status import TrainingEnd
 from .neural import NeuralSurrogate
 
 EXIT_INTERRUPTED = 130
@@ -219,7 +220,7 @@ def _train(args) -> int:
         f"train loss {best['train_loss']:.3e}, test loss {best['test_loss']:.3e}"
     )
     say(f"wrote {paths['metadata']}, {paths['weights']}, {paths['csv']}, {paths['png']}")
-    return EXIT_INTERRUPTED if run.stop_reason == "interrupted" else 0
+    return EXIT_INTERRUPTED if run.stop_reason is TrainingEnd.INTERRUPTED else 0
 
 
 def _validate(args) -> int:

@@ -22,6 +22,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError, TrainingError
+from ..status import TrainingEnd
 from .checkpoint import load_checkpoint, save_checkpoint
 
 
@@ -58,7 +59,7 @@ class TrainingRun:
     network: object  # SurrogateNetwork in float64 on the CPU, with the best weights
     history: list[dict]  # one row per epoch (0: before training): epoch, train_loss, test_loss, lr, time_s
     best_epoch: int
-    stop_reason: str  # "completed", "interrupted" or "non-finite loss"
+    stop_reason: TrainingEnd
     wall_time_s: float
     init_from: str | None = None  # the model file a warm restart started from (kept across resumes)
 
@@ -328,7 +329,7 @@ def train(
         ]  # the initial network, for the curves
     run.start = time.perf_counter() - run.elapsed
 
-    stop_reason, first_epoch = "completed", len(run.history)
+    stop_reason, first_epoch = TrainingEnd.COMPLETED, len(run.history)
     bar = tqdm(
         range(first_epoch, config.epochs + 1),
         desc=f"train {plant.NAME} {architecture.kind}",
@@ -341,7 +342,7 @@ def train(
     try:
         for epoch in bar:
             if not run.epoch(epoch, x_train, u_train, x_test, u_test):
-                stop_reason = "non-finite loss"
+                stop_reason = TrainingEnd.NON_FINITE
                 break
             last = run.history[-1]
             bar.set_postfix_str(
@@ -350,10 +351,10 @@ def train(
             if epoch % checkpoint_every == 0:
                 run.save(checkpoint)
     except KeyboardInterrupt:
-        stop_reason = "interrupted"
+        stop_reason = TrainingEnd.INTERRUPTED
     finally:
         bar.close()
-    if stop_reason != "non-finite loss":
+    if stop_reason is not TrainingEnd.NON_FINITE:
         run.save(checkpoint)
     if run.best_state is None:
         raise TrainingError(
