@@ -42,12 +42,12 @@ def bundled_ipopt_version() -> str:
     return match.group(1) if match else "unknown"
 
 
-@functools.cache
-def _probe(items: tuple) -> str | None:
+def probe_casadi_ipopt(options: dict) -> str | None:
+    """What the casadi wheel's Ipopt says of `options` on a one-variable problem (None: it takes them)."""
     import casadi as ca
 
     x = ca.SX.sym("x")
-    options = {**dict(items), "print_level": 0, "sb": "yes"}
+    options = {**options, "print_level": 0, "sb": "yes"}
     try:
         solver = ca.nlpsol(
             "options_probe", "ipopt", {"x": x, "f": (x - 1) ** 2}, {"ipopt": options, "print_time": False}
@@ -57,11 +57,6 @@ def _probe(items: tuple) -> str | None:
     solver(x0=0.0)
     status = solver.stats().get("return_status")
     return status if status == "Invalid_Option" else None
-
-
-def probe_casadi_ipopt(options: dict) -> str | None:
-    """What the casadi wheel's Ipopt says of `options` on a one-variable problem (None: it takes them)."""
-    return _probe(tuple(sorted(options.items())))
 
 
 class CasadiBuilder(ProblemBuilder):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 import os
@@ -129,7 +130,11 @@ def _probe_apart(probe: str, trials: list[dict]) -> list[str | None]:
     return results
 
 
-def _probe(probe: str, options: dict) -> str | None:
+@functools.cache
+def _probe(probe: str, items: tuple) -> str | None:
+    """`probe` of the options `items` (sorted pairs), once per process: every controller of a bench
+    or a test session builds its backend with the same options."""
+    options = dict(items)
     if options.get("linear_solver", "mumps") in BUILT_IN_LINEAR_SOLVERS:
         module, function = probe.split(":")
         with captured_stdout():  # Ipopt prints its complaints; the error says them in one line
@@ -154,12 +159,11 @@ def check_ipopt_options(options: dict, probe: str, backend: str) -> None:
     complaint (an error message, or Invalid_Option) or None. A linear solver this Ipopt cannot load
     (HSL's MA27/57/77/86/97 without the licensed library, say) is named with those it can.
     """
-    problem = _probe(probe, options)
+    problem = _probe(probe, tuple(sorted(options.items())))
     if problem is None:
         return
     wanted = options.get("linear_solver", "mumps")
-    have = available_linear_solvers(probe)
-    if wanted not in have:
+    if wanted not in BUILT_IN_LINEAR_SOLVERS and wanted not in (have := available_linear_solvers(probe)):
         raise ConfigError(
             f"backend {backend!r}: linear_solver {wanted!r} is not available in this Ipopt; "
             f"available: {', '.join(have) or 'none'}"

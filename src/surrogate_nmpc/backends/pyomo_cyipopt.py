@@ -6,7 +6,6 @@ starts from the given point and calls Ipopt through cyipopt's problem interface.
 
 from __future__ import annotations
 
-import functools
 import time
 
 import numpy as np
@@ -41,23 +40,18 @@ class _ProbeProblem:
         return np.zeros(0)
 
 
-@functools.cache
-def _probe(items: tuple) -> str | None:
+def probe_cyipopt(options: dict) -> str | None:
+    """What cyipopt's Ipopt says of `options` on a one-variable problem (None: it takes them)."""
     import cyipopt
 
     problem = cyipopt.Problem(n=1, m=0, problem_obj=_ProbeProblem(), lb=[-10.0], ub=[10.0])
-    for key, value in (*items, ("print_level", 0), ("sb", "yes")):
+    for key, value in (*options.items(), ("print_level", 0), ("sb", "yes")):
         try:
             problem.add_option(key, value)
         except TypeError:  # cyipopt's word for an unknown option or a value of the wrong type
             return f"{key} = {value!r} is not an option of this type (see Ipopt's option list)"
     _, info = problem.solve(np.array([0.0]))
     return "Invalid_Option" if info["status"] == -12 else None
-
-
-def probe_cyipopt(options: dict) -> str | None:
-    """What cyipopt's Ipopt says of `options` on a one-variable problem (None: it takes them)."""
-    return _probe(tuple(sorted(options.items())))
 
 
 class _IpoptProblem:
