@@ -1,5 +1,6 @@
 import importlib.util
 import json
+import os
 
 import numpy as np
 import pytest
@@ -25,6 +26,11 @@ def read_jsonl(path):
 
 def steps_array(steps, key):
     return np.array([s[key] for s in steps], dtype=float)
+
+
+def pythonpath_with(folder) -> str:
+    """PYTHONPATH with `folder` in front of the inherited one: how a subprocess finds a fake plugin."""
+    return os.pathsep.join(p for p in (str(folder), os.environ.get("PYTHONPATH")) if p)
 
 
 def fake_distribution(site, name, module, source=None):

@@ -3,7 +3,6 @@
 import contextlib
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -12,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import needs, read_jsonl
+from conftest import fake_distribution, needs, pythonpath_with, read_jsonl
 
 from surrogate_nmpc import build
 from surrogate_nmpc.bench.matrix import BUILTIN_MATRICES, expand, load_matrix, matrix_from_dict, select
@@ -84,14 +83,10 @@ class Gated:
 
     def __init__(self, tmp_path: Path, monkeypatch):
         folder = tmp_path / "plugin"
-        dist = folder / "bench_components-0.0.dist-info"
-        dist.mkdir(parents=True)
-        shutil.copy(Path(__file__).with_name("bench_components.py"), folder)
-        (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: bench-components\nVersion: 0.0\n")
-        (dist / "entry_points.txt").write_text("[surrogate_nmpc]\nbench_components = bench_components\n")
-        monkeypatch.setenv(
-            "PYTHONPATH", os.pathsep.join(filter(None, [str(folder), os.environ.get("PYTHONPATH")]))
-        )
+        folder.mkdir()
+        source = Path(__file__).with_name("bench_components.py").read_text()
+        fake_distribution(folder, "bench_components", "bench_components", source)
+        monkeypatch.setenv("PYTHONPATH", pythonpath_with(folder))
         monkeypatch.delenv(DISABLE_AUTOLOAD_ENV, raising=False)
         monkeypatch.syspath_prepend(str(folder))
         self.tmp_path, self.release = tmp_path, tmp_path / "release"

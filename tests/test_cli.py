@@ -5,14 +5,14 @@ import os
 import subprocess
 import sys
 
-from conftest import read_jsonl
+from conftest import pythonpath_with, read_jsonl
 
 
 def run_cli(*argv, pythonpath=None):
     """The CLI in a fresh process; `pythonpath` goes in front of the inherited PYTHONPATH (e.g. fake installed plugins)."""
     env = os.environ.copy()
     if pythonpath is not None:
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(pythonpath), env.get("PYTHONPATH")) if p)
+        env["PYTHONPATH"] = pythonpath_with(pythonpath)
     return subprocess.run(
         [sys.executable, "-m", "surrogate_nmpc.cli", *argv], capture_output=True, text=True, env=env
     )

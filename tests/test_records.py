@@ -10,7 +10,7 @@ import sys
 import time
 
 import pytest
-from conftest import fake_distribution, read_jsonl
+from conftest import fake_distribution, pythonpath_with, read_jsonl
 from test_cli import run_cli
 
 from surrogate_nmpc import build
@@ -234,10 +234,7 @@ def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
             "@hookimpl\ndef surrogate_nmpc_register_transcribers():\n    return [SlowBuild]\n"
         ),
     )
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join(filter(None, (str(site), os.environ.get("PYTHONPATH")))),
-    }
+    env = {**os.environ, "PYTHONPATH": pythonpath_with(site)}
     proc = subprocess.Popen(
         [
             sys.executable,

@@ -734,38 +734,6 @@ def output_names(folder):
 
 def test_cli_train_then_validate_and_export(tmp_path, capsys):
     out = tmp_path / "run"
-    status, _, err = run_cli(
-        capsys,
-        "train",
-        "b1",
-        "--surrogate",
-        "picnn",
-        "--samples",
-        "400",
-        "--epochs",
-        "2",
-        "--batch-size",
-        "100",
-        "--conv-layers",
-        "1",
-        "--channels",
-        "4",
-        "--threads",
-        "1",
-        "--out",
-        str(out),
-    )
-    assert status == 0, err
-    assert "train b1 cnn" in err and "completed after 2 epochs" in err  # progress bar and summary
-    assert output_names(out) == {
-        "b1-picnn.json",
-        "b1-picnn.safetensors",
-        "b1-picnn-losses.csv",
-        "b1-picnn-losses.png",
-        "checkpoint.json",
-        "checkpoint-<sha>.safetensors",
-        ".lock",
-    }
     flags = [
         "train",
         "b1",
@@ -783,14 +751,27 @@ def test_cli_train_then_validate_and_export(tmp_path, capsys):
         "1",
         "--out",
         str(out),
-        "--resume",
     ]
-    status, _, err = run_cli(capsys, *flags, "--epochs", "3")  # one more epoch from the checkpoint
+    status, _, err = run_cli(capsys, *flags, "--epochs", "2")
+    assert status == 0, err
+    assert "train b1 cnn" in err and "completed after 2 epochs" in err  # progress bar and summary
+    assert output_names(out) == {
+        "b1-picnn.json",
+        "b1-picnn.safetensors",
+        "b1-picnn-losses.csv",
+        "b1-picnn-losses.png",
+        "checkpoint.json",
+        "checkpoint-<sha>.safetensors",
+        ".lock",
+    }
+    status, _, err = run_cli(
+        capsys, *flags, "--resume", "--epochs", "3"
+    )  # one more epoch from the checkpoint
     assert status == 0 and "completed after 3 epochs" in err, err
     assert "checkpoint-<sha>.safetensors" in output_names(out)  # the new tensors, and only them
-    status, _, err = run_cli(capsys, *flags, "--epochs", "4", "--lr", "0.5")
+    status, _, err = run_cli(capsys, *flags, "--resume", "--epochs", "4", "--lr", "0.5")
     assert status == 2 and "other settings (lr)" in err
-    status, _, err = run_cli(capsys, *flags[:-1], "--epochs", "3")  # neither --resume nor --overwrite: kept
+    status, _, err = run_cli(capsys, *flags, "--epochs", "3")  # neither --resume nor --overwrite: kept
     assert (
         status == 2
         and "already holds a training run" in err
