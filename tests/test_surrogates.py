@@ -14,6 +14,7 @@ from conftest import needs
 from surrogate_nmpc.errors import ConfigError, ModelFileError
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
 from surrogate_nmpc.plants.steam_reformer import SteamReformerPlant
+from surrogate_nmpc.surrogates.activations import NAMES
 
 pytestmark = needs("torch", "safetensors")
 
@@ -454,7 +455,7 @@ def _edit_metadata(meta, change):
             "missing ['layers.3.bias'",
         ),
         (
-            lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(activation="relu")),
+            lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(activation="gelu")),
             "invalid architecture",
         ),
         (lambda w, m: _edit_metadata(m, lambda d: d.pop("scaling")), "missing entries scaling"),
@@ -573,7 +574,7 @@ def test_binding_leaves_the_thread_count_to_the_assembly():
 
 
 # ---- the layer description and ONNX ----------------------------------------------------------------
-@pytest.mark.parametrize("activation", ["tanh", "sigmoid", "softplus"])
+@pytest.mark.parametrize("activation", NAMES)
 @pytest.mark.parametrize("kind", ["pinn", "picnn"])
 def test_description_and_its_dense_equivalent_compute_the_network(kind, activation):
     import torch
@@ -587,7 +588,7 @@ def test_description_and_its_dense_equivalent_compute_the_network(kind, activati
     for d in (description, description.dense_equivalent()):
         np.testing.assert_allclose(d.evaluate(x.numpy(), u.numpy()), expected, rtol=1e-13, atol=1e-12)
     assert {layer.kind for layer in description.dense_equivalent().layers} == {"dense"}
-    assert description.layers[-1].activation is None and description.layers[0].activation == activation
+    assert description.layers[-1].activation is None and description.layers[0].activation.name == activation
 
 
 @needs("onnx", "onnxruntime")

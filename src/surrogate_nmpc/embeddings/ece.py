@@ -23,8 +23,6 @@ from ..errors import FormulationMismatchError, ProblemTooLargeError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
 
-#: OMLT's names for our activations
-_OMLT_ACTIVATION = {"tanh": "tanh", "sigmoid": "sigmoid", "softplus": "softplus", None: "linear"}
 #: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
 #: the measured state x_0 can sit slightly outside the state bounds
 SCALED_INPUT_BOUND = 1.5
@@ -69,7 +67,7 @@ def omlt_network(description):
         dense = DenseLayer(
             [n_in],
             [n_out],
-            activation=_OMLT_ACTIVATION[layer.activation],
+            activation="linear" if layer.activation is None else layer.activation.name,
             weights=layer.weight.T,
             biases=layer.bias,
         )
@@ -108,8 +106,6 @@ class ECEFormulation(StepFormulation):
 
     def forward(self, x, u):
         """(inputs, scaled inputs, [(pre-activation, activation) per layer]) for batches x, u."""
-        from ..surrogates.description import NUMPY_ACTIVATIONS
-
         d = self.description
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
         inputs = np.concatenate([x.reshape(len(x), -1), u], axis=1)
@@ -117,7 +113,7 @@ class ECEFormulation(StepFormulation):
         layers, r = [], scaled
         for layer in d.layers:
             pre = r @ layer.weight.T + layer.bias
-            r = NUMPY_ACTIVATIONS[layer.activation](pre) if layer.activation else pre
+            r = layer.activation.numpy(pre) if layer.activation else pre
             layers.append((pre, r))
         return inputs, scaled, layers
 
@@ -189,6 +185,8 @@ class OMLTEmbedding(Embedding):
             aux.append(formulation.block_variables(m.ece[k]))
         r = np.concatenate([x.reshape(steps, -1), u], axis=1)
         out = x_next.reshape(steps, -1)
+        if description.residual:  # the block gives x_{k+1} - x_k
+            out = out - x.reshape(steps, -1)
         m.ece_inputs = pyo.Constraint(
             range(steps), range(r.shape[1]), rule=lambda m, k, i: m.ece[k].inputs[i] == r[k, i]
         )

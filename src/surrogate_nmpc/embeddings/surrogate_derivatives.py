@@ -44,8 +44,7 @@ class DenseNetwork(torch.nn.Module):
 
     def __init__(self, description):
         super().__init__()
-        from ..surrogates.network import TORCH_ACTIVATIONS
-
+        self.residual = description.residual
         self.state_shape = tuple(description.state_shape)
         s = description.scaling
         self.lo = _as_tensor(np.concatenate([s.x_lo.ravel(), s.u_lo]))
@@ -53,43 +52,16 @@ class DenseNetwork(torch.nn.Module):
         self.out_lo, self.out_hi = _as_tensor(s.x_lo.ravel()), _as_tensor(s.x_hi.ravel())
         self.weights = [_as_tensor(layer.weight) for layer in description.layers]
         self.biases = [_as_tensor(layer.bias) for layer in description.layers]
-        self.activations = [
-            None if layer.activation is None else TORCH_ACTIVATIONS[layer.activation]
-            for layer in description.layers
-        ]
+        self.activations = [layer.activation for layer in description.layers]
 
     def forward(self, x, u):
         r = to_unit(torch.cat([x.flatten(1), u], dim=1), self.lo, self.hi)
         for w, b, act in zip(self.weights, self.biases, self.activations):
             r = r @ w.T + b
             if act is not None:
-                r = act(r)
-        return from_unit(r, self.out_lo, self.out_hi).reshape(-1, *self.state_shape)
-
-
-#: activation -> (its slope, its curvature), as functions of the pre-activation
-def _tanh_derivatives(z):
-    t = torch.tanh(z)
-    slope = 1 - t * t
-    return slope, -2 * t * slope
-
-
-def _sigmoid_derivatives(z):
-    s = torch.sigmoid(z)
-    slope = s * (1 - s)
-    return slope, slope * (1 - 2 * s)
-
-
-def _softplus_derivatives(z):
-    s = torch.sigmoid(z)
-    return s, s * (1 - s)
-
-
-ACTIVATION_DERIVATIVES = {
-    "tanh": _tanh_derivatives,
-    "sigmoid": _sigmoid_derivatives,
-    "softplus": _softplus_derivatives,
-}
+                r = act.torch(r)
+        out = from_unit(r, self.out_lo, self.out_hi).reshape(-1, *self.state_shape)
+        return out + x if self.residual else out
 
 
 class Compression:
@@ -166,8 +138,6 @@ class StepDerivatives:
     per-step Jacobians and Hessians computed layer by layer in float64."""
 
     def __init__(self, description):
-        from ..surrogates.network import TORCH_ACTIVATIONS
-
         self.description = description
         self.network = DenseNetwork(description.dense_equivalent())  # for the dense reference
         self.state_shape = tuple(description.state_shape)
@@ -182,7 +152,6 @@ class StepDerivatives:
             (layer.kind, _as_tensor(layer.weight), _as_tensor(layer.bias), layer.activation)
             for layer in description.layers
         ]
-        self.activations = {name: TORCH_ACTIVATIONS[name] for _, _, _, name in self.layers if name}
         self.input_tangents = self._input_tangents()
         self.compression = Compression(self._patterns())
         seed = self.compression.seed.T @ self.input_tangents.reshape(self.n_z, -1)
@@ -251,8 +220,8 @@ class StepDerivatives:
             if activation is None:
                 r, tangents = zhat, t_hat
             else:
-                slope = ACTIVATION_DERIVATIVES[activation](zhat)[0]
-                r = self.activations[activation](zhat)
+                slope = activation.derivatives(zhat)[0]
+                r = activation.torch(zhat)
                 tangents = (t_hat.reshape(P, n_dirs, -1) * slope.reshape(P, 1, -1)).reshape(t_hat.shape)
         if n_dirs != self.n_z:
             tangents = compression.expand(tangents, P)
@@ -279,6 +248,8 @@ class StepDerivatives:
         z = self.stacked(x, u)
         _, tangents, _ = self._forward(z)
         jac = tangents.reshape(len(z), self.n_z, self.n_x).transpose(1, 2) * self.out_scale[:, None]
+        if self.description.residual:  # x_{k+1} = x_k + N(x_k, u_k)
+            jac[:, :, : self.n_x] += torch.eye(self.n_x, dtype=torch.float64)
         return jac.numpy()
 
     def hessians(self, x, u, multipliers) -> np.ndarray:
@@ -292,7 +263,7 @@ class StepDerivatives:
         for i in reversed(range(len(self.layers))):
             (kind, weight, _, activation), (zhat, shape, t_hat) = self.layers[i], record[i]
             if activation is not None:
-                slope, curvature = ACTIVATION_DERIVATIVES[activation](zhat)
+                slope, curvature = activation.derivatives(zhat)
                 weights = (g * curvature).reshape(P, -1)
                 if i < compression.n_layers:
                     compression.add_hessian_term(

@@ -12,7 +12,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..errors import ConfigError
 
-Activation = Literal["tanh", "sigmoid", "softplus"]
+#: the names of `activations.NAMES` (a Literal, so that pydantic lists them in its error)
+Activation = Literal["tanh", "sigmoid", "softplus", "relu", "leaky_relu", "elu", "silu"]
 
 #: per affine layer: (name, weight shape, bias shape)
 ParameterShapes = list[tuple[str, tuple[int, ...], tuple[int, ...]]]

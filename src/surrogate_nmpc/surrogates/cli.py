@@ -12,6 +12,7 @@ from ..output_lock import OutputLock
 from ..paths import check_writable_dir, check_writable_file
 from ..process import component_torch_threads, set_torch_threads
 from ..status import TrainingEnd
+from .activations import NAMES
 from .neural import NeuralSurrogate
 
 EXIT_INTERRUPTED = 130
@@ -73,7 +74,7 @@ def add_subcommands(sub) -> None:
     tp.add_argument("--conv-layers", type=int, help="picnn: Conv1d layers (default 2)")
     tp.add_argument("--channels", type=int, help="picnn: channels per conv layer (default 32)")
     tp.add_argument("--kernel-size", type=int, help="picnn: kernel size (default 4)")
-    tp.add_argument("--activation", choices=("tanh", "sigmoid", "softplus"), help="default tanh")
+    tp.add_argument("--activation", choices=NAMES, help="default tanh")
     tp.add_argument("--out", help="output folder (default runs/train-<plant>-<surrogate>)")
     tp.add_argument(
         "--resume",

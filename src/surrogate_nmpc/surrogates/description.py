@@ -13,7 +13,7 @@ Conventions (`to_unit`, `from_unit` and `conv1d` below write them once, for nump
 - each layer computes act(W r + b) (dense, W shaped (out, in)) or act(conv(r) + b) (conv1d, W shaped
   (out_channels, in_channels, kernel), stride 1, no padding); a conv output is flattened channel by
   channel before the next dense layer; the last layer has no activation and its output is reshaped
-  to (n_fields, n_nodes).
+  to (n_fields, n_nodes), unscaled, and (`residual`) added to x_k.
 """
 
 from __future__ import annotations
@@ -22,10 +22,8 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
-from scipy.special import expit
 
-#: the smooth activations, in numpy; softplus is log(1 + e^x) written without overflow
-NUMPY_ACTIVATIONS = {"tanh": np.tanh, "sigmoid": expit, "softplus": lambda z: np.logaddexp(0.0, z)}
+from .activations import Activation
 
 
 # The conventions as array code that runs on numpy arrays and torch tensors alike, so that every
@@ -98,7 +96,7 @@ class Layer:
     kind: Literal["dense", "conv1d"]
     weight: np.ndarray
     bias: np.ndarray
-    activation: str | None  # None: linear (the output layer)
+    activation: Activation | None  # None: linear (the output layer)
 
 
 @dataclass(frozen=True)
@@ -108,6 +106,8 @@ class NetworkDescription:
     n_inputs: int
     layers: tuple[Layer, ...]
     scaling: Scaling
+    #: the network gives x_{k+1} - x_k: the step adds x_k to its output (a skip connection no layer holds)
+    residual: bool = False
 
     def network_input(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """r0 for states (B, n_fields, n_nodes) and inputs (B, n_inputs), scaled."""
@@ -119,15 +119,17 @@ class NetworkDescription:
 
     def evaluate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} in physical units for batches x (B, n_fields, n_nodes), u (B, n_inputs)."""
-        r = self.network_input(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        r = self.network_input(x, u)
         for layer in self.layers:
             if layer.kind == "conv1d":
                 r = conv1d(r, layer.weight, layer.bias)
             else:
                 r = r.reshape(len(r), -1) @ layer.weight.T + layer.bias
             if layer.activation is not None:
-                r = NUMPY_ACTIVATIONS[layer.activation](r)
-        return self.scaling.unscale_x(r.reshape(len(r), *self.state_shape))
+                r = layer.activation.numpy(r)
+        out = self.scaling.unscale_x(r.reshape(len(r), *self.state_shape))
+        return out + x if self.residual else out
 
     def dense_equivalent(self) -> NetworkDescription:
         """The same function with only dense layers and the flat input layout of an FNN."""

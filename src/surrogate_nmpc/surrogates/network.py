@@ -10,14 +10,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .activations import Activation
 from .architecture import CNNArchitecture, FNNArchitecture
 from .description import Layer, NetworkDescription, Scaling, conv1d, from_unit, to_unit
-
-TORCH_ACTIVATIONS = {
-    "tanh": torch.tanh,
-    "sigmoid": torch.sigmoid,
-    "softplus": lambda z: torch.logaddexp(z, torch.zeros_like(z)),  # same formula as the numpy one
-}
 
 
 class SurrogateNetwork(torch.nn.Module):
@@ -44,7 +39,7 @@ class SurrogateNetwork(torch.nn.Module):
                 self.layers.append(torch.nn.Conv1d(in_channels, out_channels, kernel, dtype=dtype))
             else:
                 self.layers.append(torch.nn.Linear(weight_shape[1], weight_shape[0], dtype=dtype))
-        self.activation = TORCH_ACTIVATIONS[architecture.activation]
+        self.activation = Activation(architecture.activation)
         # the scaling is data of the model file (JSON), not a trained parameter: kept out of state_dict
         for name, value in (
             ("x_lo", scaling.x_lo),
@@ -67,7 +62,7 @@ class SurrogateNetwork(torch.nn.Module):
             else:
                 r = layer(r.flatten(1))
             if i < last:
-                r = self.activation(r)
+                r = self.activation.torch(r)
         return from_unit(r.reshape(-1, *self.state_shape), self.x_lo, self.x_hi)
 
     def tensors(self) -> dict[str, np.ndarray]:
@@ -82,7 +77,7 @@ class SurrogateNetwork(torch.nn.Module):
                 "conv1d" if isinstance(layer, torch.nn.Conv1d) else "dense",
                 tensors[f"layers.{i}.weight"],
                 tensors[f"layers.{i}.bias"],
-                None if i == last else self.architecture.activation,
+                None if i == last else self.activation,
             )
             for i, layer in enumerate(self.layers)
         )

@@ -22,17 +22,34 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import UnsupportedModelError
+from .activations import DEFAULT_ALPHA, ONNX_OPS
 from .description import NetworkDescription
 
 OPSET = 17
 BOUNDS_SUFFIX, SCALING_SUFFIX = ".bounds.json", ".scaling.json"
-_ACTIVATION_OPS = {"tanh": "Tanh", "sigmoid": "Sigmoid", "softplus": "Softplus"}
+
+
+def _activation_nodes(helper, activation, z, r, name):
+    """The nodes of r = act(z): its ONNX operator, or x * Sigmoid(x) for silu (ONNX has no SiLU)."""
+    if activation.name == "silu":
+        return [
+            helper.make_node("Sigmoid", [z], [f"{z}_sigmoid"], name=f"{name}_sigmoid"),
+            helper.make_node("Mul", [z, f"{z}_sigmoid"], [r], name=name),
+        ]
+    alpha = {"alpha": activation.alpha} if activation.name in DEFAULT_ALPHA else {}
+    return [helper.make_node(ONNX_OPS[activation.name], [z], [r], name=name, **alpha)]
 
 
 def onnx_model(description: NetworkDescription):
     """The dense equivalent of the network as a Gemm/activation chain over scaled units."""
     from onnx import TensorProto, helper, numpy_helper
 
+    if description.residual:
+        raise UnsupportedModelError(
+            "export: a residual network (x_{k+1} = x_k + N(x_k, u_k)) needs a skip connection from the input, "
+            "which a Gemm/activation chain (what OMLT reads) cannot hold"
+        )
     net = description.dense_equivalent()
     initializers, nodes, r = [], [], "x"
     last = len(net.layers) - 1
@@ -49,7 +66,7 @@ def onnx_model(description: NetworkDescription):
         r = z
         if layer.activation is not None:
             r = f"r{i + 1}"
-            nodes.append(helper.make_node(_ACTIVATION_OPS[layer.activation], [z], [r], name=f"act{i}"))
+            nodes += _activation_nodes(helper, layer.activation, z, r, f"act{i}")
     n_states = int(np.prod(net.state_shape))
     graph = helper.make_graph(
         nodes,
