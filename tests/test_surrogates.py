@@ -428,6 +428,86 @@ def test_save_load_round_trip_is_bit_identical(tmp_path, kind):
     assert surrogate.network.x_lo.dtype == torch.float64
 
 
+#: (surrogate, architecture options, weight shapes on Benchmark 2: 2 fields x 10 nodes, 4 inputs)
+PER_LAYER = [
+    ("pinn", {"width": [24, 16]}, [(24, 24), (16, 24), (20, 16)]),
+    ("picnn", {"channels": [6, 4], "kernel_size": 3}, [(6, 6, 3), (4, 6, 3), (20, 24)]),
+]
+
+
+@pytest.mark.parametrize("kind, options, weights", PER_LAYER, ids=["fnn-width", "cnn-channels"])
+def test_per_layer_sizes_build_save_load_and_describe(tmp_path, kind, options, weights):
+    import torch
+
+    from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
+    from surrogate_nmpc.surrogates.description import Scaling
+    from surrogate_nmpc.surrogates.model_file import read_model, save_model
+    from surrogate_nmpc.surrogates.network import SurrogateNetwork
+
+    plant = NonIsothermalPFRPlant()
+    architecture = (FNNArchitecture if kind == "pinn" else CNNArchitecture)(**options)
+    assert (architecture.hidden_layers if kind == "pinn" else architecture.conv_layers) == 2  # implied
+    torch.manual_seed(0)
+    network = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, Scaling.from_plant(plant))
+    assert [layer.weight.shape for layer in network.layers] == [torch.Size(w) for w in weights]
+    _, meta = save_model(tmp_path / kind, kind, network, plant, training={}, losses={})
+    stored = json.loads(meta.read_text())["architecture"]
+    assert {k: stored[k] for k in options} == options  # the list, as given
+    model = read_model(meta)
+    assert model.architecture == architecture
+    assert [model.tensors[f"layers.{i}.weight"].shape for i in range(3)] == weights
+    loaded = bound(kind, plant, meta)
+    description = loaded.description()
+    assert [layer.weight.shape for layer in description.layers] == weights
+    x, u = samples(plant, 32, seed=3)
+    with torch.no_grad():
+        expected = network(x, u).numpy()
+    np.testing.assert_array_equal(loaded.predict(x.numpy(), u.numpy()), expected)
+    np.testing.assert_allclose(description.evaluate(x.numpy(), u.numpy()), expected, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"hidden_layers": 3, "width": [24, 16]}, "hidden_layers = 3 disagrees with width = [24, 16]"),
+        ({"width": [24, 0]}, "give a positive integer or a list of them"),
+        ({"width": []}, "an empty list gives no layers"),
+        ({"width": True}, "give a positive integer or a list of them"),
+        ({"kind": "cnn", "conv_layers": 1, "channels": [6, 4]}, "conv_layers = 1 disagrees with channels"),
+    ],
+)
+def test_bad_per_layer_sizes_are_refused_in_one_line(options, message):
+    from surrogate_nmpc.config import validate_options
+    from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
+
+    cls = CNNArchitecture if options.get("kind") == "cnn" else FNNArchitecture
+    with pytest.raises(ConfigError, match=re.escape(message)) as caught:
+        validate_options(cls, options, "architecture")
+    assert "\n" not in str(caught.value)
+
+
+def test_equal_per_layer_sizes_are_the_one_size_and_one_size_reads_as_before():
+    from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
+
+    assert FNNArchitecture(width=[24] * 6) == FNNArchitecture()
+    assert FNNArchitecture(width=[24] * 6).model_dump() == FNNArchitecture().model_dump()
+    assert CNNArchitecture(channels=[8, 8]).model_dump()["channels"] == 8
+    assert FNNArchitecture(hidden_layers=2, width=[5, 3]).widths == [5, 3]
+    assert FNNArchitecture(hidden_layers=3, width=5).widths == [5, 5, 5]
+
+
+@pytest.mark.parametrize("name", ["b1-pinn", "b1-picnn", "b2-pinn", "b2-picnn", "b3-picnn"])
+def test_shipped_models_with_one_width_load_and_keep_their_recorded_architecture(name):
+    from importlib.resources import files
+
+    from surrogate_nmpc.surrogates.model_file import read_model
+
+    model = read_model(Path(str(files("surrogate_nmpc") / "models" / f"{name}.json")))
+    recorded = model.metadata["architecture"]
+    assert isinstance(recorded["width" if recorded["kind"] == "fnn" else "channels"], int)
+    assert model.architecture.model_dump() == recorded
+
+
 def test_loading_never_unpickles(tmp_path, monkeypatch):
     plant = IsothermalPFRPlant()
     _, meta = saved_tiny_model(tmp_path, plant)

@@ -6,9 +6,9 @@ before anything is built, and the torch module is built from the same list.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..errors import ConfigError
 
@@ -18,34 +18,98 @@ Activation = Literal["tanh", "sigmoid", "softplus", "relu", "leaky_relu", "elu",
 #: per affine layer: (name, weight shape, bias shape)
 ParameterShapes = list[tuple[str, tuple[int, ...], tuple[int, ...]]]
 
+#: one size for every layer, or one per layer (a list, which then also gives the number of layers)
+Sizes = int | list[int]
+
+
+def _check_sizes(value: Any) -> Any:
+    """A positive integer, or a non-empty list of them (checked before pydantic's coercion, which
+    would read `true` as 1 and "8" as 8)."""
+    entries = value if isinstance(value, (list, tuple)) else [value]
+    if isinstance(value, (list, tuple)) and not value:
+        raise ValueError("an empty list gives no layers")
+    if not all(isinstance(e, int) and not isinstance(e, bool) and e >= 1 for e in entries):
+        raise ValueError("give a positive integer or a list of them, one per layer")
+    return value
+
+
+def _layers_from_sizes(data: Any, layers: str, sizes: str) -> Any:
+    """A list of sizes implies the number of layers; a number given as well must agree with it."""
+    if not isinstance(data, dict) or not isinstance(data.get(sizes), (list, tuple)) or not data[sizes]:
+        return data
+    given, count = data.get(layers), len(data[sizes])
+    if given is not None and given != count:
+        raise ValueError(
+            f"{layers} = {given!r} disagrees with {sizes} = {list(data[sizes])!r}, which gives {count} "
+            f"layers: give only {sizes}, or make them agree"
+        )
+    return {**data, layers: count}
+
+
+def _one_if_equal(sizes: Sizes) -> Sizes:
+    """A list of equal sizes is the same network as that one size: stored so, to compare equal."""
+    return sizes[0] if isinstance(sizes, list) and len(set(sizes)) == 1 else sizes
+
+
+def _per_layer(sizes: Sizes, layers: int) -> list[int]:
+    return list(sizes) if isinstance(sizes, list) else [sizes] * layers
+
 
 class FNNArchitecture(BaseModel):
-    """Flattened states and inputs -> `hidden_layers` dense layers of `width` -> linear output."""
+    """Flattened states and inputs -> `hidden_layers` dense layers of `width` -> linear output.
+
+    `width` is one number for every hidden layer or a list of one per layer (`[24, 16]`: two hidden
+    layers, then `hidden_layers` may be left out; given, it must agree)."""
 
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["fnn"] = "fnn"
     hidden_layers: int = Field(6, ge=1)
-    width: int = Field(24, ge=1)
+    width: Sizes = 24
     activation: Activation = "tanh"
 
+    _implied = model_validator(mode="before")(
+        classmethod(lambda cls, data: _layers_from_sizes(data, "hidden_layers", "width"))
+    )
+    _checked = field_validator("width", mode="before")(classmethod(lambda cls, v: _check_sizes(v)))
+    _canonical = field_validator("width")(classmethod(lambda cls, v: _one_if_equal(v)))
+
+    @property
+    def widths(self) -> list[int]:
+        """The width of each hidden layer."""
+        return _per_layer(self.width, self.hidden_layers)
+
     def parameter_shapes(self, n_fields: int, n_nodes: int, n_inputs: int) -> ParameterShapes:
-        sizes = [n_fields * n_nodes + n_inputs, *([self.width] * self.hidden_layers), n_fields * n_nodes]
+        sizes = [n_fields * n_nodes + n_inputs, *self.widths, n_fields * n_nodes]
         return [
             (f"layers.{i}", (n_out, n_in), (n_out,)) for i, (n_in, n_out) in enumerate(zip(sizes, sizes[1:]))
         ]
 
 
 class CNNArchitecture(BaseModel):
-    """State fields and broadcast inputs as channels -> Conv1d layers (no padding) -> flatten -> linear output."""
+    """State fields and broadcast inputs as channels -> Conv1d layers (no padding) -> flatten -> linear output.
+
+    `channels` is one number for every conv layer or a list of one per layer (`[16, 8]`: two conv
+    layers, then `conv_layers` may be left out; given, it must agree)."""
 
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["cnn"] = "cnn"
     conv_layers: int = Field(2, ge=1)
-    channels: int = Field(32, ge=1)
+    channels: Sizes = 32
     kernel_size: int = Field(4, ge=1)
     activation: Activation = "tanh"
+
+    _implied = model_validator(mode="before")(
+        classmethod(lambda cls, data: _layers_from_sizes(data, "conv_layers", "channels"))
+    )
+    _checked = field_validator("channels", mode="before")(classmethod(lambda cls, v: _check_sizes(v)))
+    _canonical = field_validator("channels")(classmethod(lambda cls, v: _one_if_equal(v)))
+
+    @property
+    def layer_channels(self) -> list[int]:
+        """The output channels of each conv layer."""
+        return _per_layer(self.channels, self.conv_layers)
 
     def parameter_shapes(self, n_fields: int, n_nodes: int, n_inputs: int) -> ParameterShapes:
         length = n_nodes - self.conv_layers * (self.kernel_size - 1)
@@ -56,13 +120,13 @@ class CNNArchitecture(BaseModel):
             )
         shapes: ParameterShapes = []
         c_in = n_fields + n_inputs
-        for i in range(self.conv_layers):
-            shapes.append((f"layers.{i}", (self.channels, c_in, self.kernel_size), (self.channels,)))
-            c_in = self.channels
+        for i, c_out in enumerate(self.layer_channels):
+            shapes.append((f"layers.{i}", (c_out, c_in, self.kernel_size), (c_out,)))
+            c_in = c_out
         shapes.append(
             (
                 f"layers.{self.conv_layers}",
-                (n_fields * n_nodes, self.channels * length),
+                (n_fields * n_nodes, c_in * length),
                 (n_fields * n_nodes,),
             )
         )
