@@ -962,6 +962,51 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert status == 2 and err.count("\n") == 1 and "unknown option" in err
 
 
+def test_cli_trains_per_layer_widths(tmp_path, capsys):
+    out = tmp_path / "run"
+    status, _, err = run_cli(
+        capsys,
+        *("train", "b1", "--surrogate", "pinn", "--width", "6,4", "--samples", "200", "--batch-size", "100"),
+        *("--epochs", "2", "--threads", "1", "--quiet", "--out", str(out)),
+    )
+    assert status == 0, err
+    meta = json.loads((out / "b1-pinn.json").read_text())
+    assert meta["architecture"]["hidden_layers"] == 2 and meta["architecture"]["width"] == [6, 4]
+    assert " --hidden-layers 2 --width 6,4 " in meta["training"]["command"]  # as the flag takes it back
+    network = bound("pinn", IsothermalPFRPlant(), out / "b1-pinn.json").network
+    assert [tuple(layer.weight.shape) for layer in network.layers] == [(6, 12), (4, 6), (10, 4)]
+
+
+@pytest.mark.parametrize(
+    "surrogate, flags, message",
+    [
+        ("pinn", ["--width", "24,x"], "--width '24,x': give a positive integer, or comma-separated"),
+        ("pinn", ["--width", "0"], "--width '0': give a positive integer"),
+        ("pinn", ["--width", "-3"], "--width '-3': give a positive integer"),
+        ("picnn", ["--channels", "16,,8"], "--channels '16,,8': give a positive integer"),
+        (
+            "pinn",
+            ["--hidden-layers", "3", "--width", "24,16"],
+            "hidden_layers = 3 disagrees with width = [24, 16], which gives 2 layers",
+        ),
+        (
+            "picnn",
+            ["--conv-layers", "3", "--channels", "16,8"],
+            "conv_layers = 3 disagrees with channels = [16, 8]",
+        ),
+    ],
+)
+def test_bad_per_layer_flags_are_one_line_errors(tmp_path, capsys, monkeypatch, surrogate, flags, message):
+    from surrogate_nmpc.surrogates import training
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("training started with a bad architecture")
+
+    monkeypatch.setattr(training, "train", no_work)
+    status, _, err = run_cli(capsys, "train", "b1", "--surrogate", surrogate, *flags, "--out", str(tmp_path))
+    assert status == 2 and err.count("\n") == 1 and message in err, err
+
+
 @pytest.mark.parametrize(
     "command, flag, where, message",
     [

@@ -69,10 +69,22 @@ def add_subcommands(sub) -> None:
         help="training precision (default float64; files are float64)",
     )
     tp.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
-    tp.add_argument("--hidden-layers", type=int, help="pinn: dense hidden layers (default 6)")
-    tp.add_argument("--width", type=int, help="pinn: neurons per hidden layer (default 24)")
-    tp.add_argument("--conv-layers", type=int, help="picnn: Conv1d layers (default 2)")
-    tp.add_argument("--channels", type=int, help="picnn: channels per conv layer (default 32)")
+    tp.add_argument(
+        "--hidden-layers", type=int, help="pinn: dense hidden layers (default 6; a list --width implies it)"
+    )
+    tp.add_argument(
+        "--width",
+        metavar="N[,N...]",
+        help="pinn: neurons per hidden layer, or one per layer comma-separated, e.g. 24,16 (default 24)",
+    )
+    tp.add_argument(
+        "--conv-layers", type=int, help="picnn: Conv1d layers (default 2; a list --channels implies it)"
+    )
+    tp.add_argument(
+        "--channels",
+        metavar="N[,N...]",
+        help="picnn: channels per conv layer, or one per layer comma-separated, e.g. 16,8 (default 32)",
+    )
     tp.add_argument("--kernel-size", type=int, help="picnn: kernel size (default 4)")
     tp.add_argument("--activation", choices=NAMES, help="default tanh")
     tp.add_argument("--out", help="output folder (default runs/train-<plant>-<surrogate>)")
@@ -127,6 +139,33 @@ def _given(args, names) -> dict:
     return {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
 
 
+#: architecture flags that take one size or a comma-separated list of one per layer
+SIZE_FLAGS = ("width", "channels")
+
+
+def _sizes(text: str, flag: str) -> int | list[int]:
+    """`24` -> 24, `24,16` -> [24, 16]; anything else a one-line ConfigError naming the flag."""
+    parts = [p.strip() for p in text.split(",")]
+    if not all(p.isascii() and p.isdigit() and int(p) >= 1 for p in parts):
+        raise ConfigError(
+            f"{flag} {text!r}: give a positive integer, or comma-separated positive integers (one per layer, e.g. 24,16)"
+        )
+    return int(parts[0]) if len(parts) == 1 else [int(p) for p in parts]
+
+
+def _architecture_options(args) -> dict:
+    options = _given(args, ARCHITECTURE_FLAGS)
+    for name in SIZE_FLAGS:
+        if name in options:
+            options[name] = _sizes(options[name], f"--{name.replace('_', '-')}")
+    return options
+
+
+def _flag_value(value) -> str:
+    """A value as its flag takes it back: a list of sizes comma-separated."""
+    return ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
+
+
 def _components(args):
     """The plant (default options) and the surrogate class named on the command line, checked available."""
     from ..plugins import load_registry
@@ -168,9 +207,7 @@ def _train(args) -> int:
     plant, cls = _components(args)
     if not issubclass(cls, NeuralSurrogate):
         raise ConfigError(f"surrogate {cls.NAME!r} is not a network this command can train")
-    architecture = validate_options(
-        cls.ARCHITECTURE, _given(args, ARCHITECTURE_FLAGS), f"{cls.NAME} architecture"
-    )
+    architecture = validate_options(cls.ARCHITECTURE, _architecture_options(args), f"{cls.NAME} architecture")
     config = validate_options(TrainingConfig, _given(args, TRAINING_FLAGS), "training")
     set_torch_threads(args.threads)
     out = check_writable_dir(args.out or Path("runs") / f"train-{plant.NAME}-{cls.NAME}", "--out")
@@ -210,7 +247,7 @@ def _train(args) -> int:
         command = " ".join(
             [
                 f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
-                *(f"--{k.replace('_', '-')} {v}" for k, v in flags.items()),
+                *(f"--{k.replace('_', '-')} {_flag_value(v)}" for k, v in flags.items()),
             ]
         )
         paths = save_training(run, cls.NAME, plant, config, out, command=command)
