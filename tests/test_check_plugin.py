@@ -25,10 +25,13 @@ CLOSED_LOOP_CHECKS = (
     "short mechanistic closed loop has no failed solve",
     "closed loop agrees with the mechanistic reference",
 )
-#: every built-in component and the plugin example
-CHECKED = [(kind, entry.name) for kind, entry in REGISTRY.entries() if entry.origin == "builtin"] + [
-    ("plant", "cstr-cascade")
-]
+#: every built-in component and the plugin example; the onnx surrogate needs a user's file, and
+#: test_imported_networks.py checks it on one
+CHECKED = [
+    (kind, entry.name)
+    for kind, entry in REGISTRY.entries()
+    if entry.origin == "builtin" and (kind, entry.name) != ("surrogate", "onnx")
+] + [("plant", "cstr-cascade")]
 #: the ece embeddings are checked with the pinn: the first available network, the picnn, takes 5-12 s to build at P = 10
 OPTIONS = {("embedding", "ece-fs"): ["--surrogate", "pinn"], ("embedding", "ece-rs"): ["--surrogate", "pinn"]}
 

@@ -106,23 +106,21 @@ def test_auxiliary_variables_start_at_a_forward_pass():
 
 
 # ---- EFE derivatives --------------------------------------------------------------------------
-@pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
-def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
-    from surrogate_nmpc.embeddings.efe import HorizonEquations
-    from surrogate_nmpc.plugins import load_registry
+def assert_derivatives_match(plant, surrogate, steps=6, moves=3):
+    """The efe embedding's structured Jacobian and Hessian of the horizon's equations equal the dense
+    torch.func ones and central finite differences, at a random point inside the training box."""
+    from surrogate_nmpc.embeddings.efe import EFEEmbedding, HorizonEquations
 
-    registry = load_registry()
-    plant = registry.get("plant", "b1").cls()
-    sur = registry.get("surrogate", surrogate).cls()
-    sur.bind(plant)
-    embedding = registry.get("embedding", "efe").cls()
-    d = embedding.derivatives(plant, sur)
-    structured, dense = HorizonEquations(d, 6, 3), HorizonEquations(d, 6, 3, dense=True)
+    d = EFEEmbedding().derivatives(plant, surrogate)
+    structured, dense = HorizonEquations(d, steps, moves), HorizonEquations(d, steps, moves, dense=True)
     rng = np.random.default_rng(0)
     lo, hi = plant.state_bounds()
     u_lo, u_hi = plant.input_bounds()
     y = np.concatenate(
-        [rng.uniform(lo, hi, (7, *plant.state_shape)).ravel(), rng.uniform(u_lo, u_hi, (3, 2)).ravel()]
+        [
+            rng.uniform(lo, hi, (steps + 1, *plant.state_shape)).ravel(),
+            rng.uniform(u_lo, u_hi, (moves, plant.n_inputs)).ravel(),
+        ]
     )
     lam = rng.normal(size=structured.n_equations)
     np.testing.assert_allclose(structured.jacobian(y), dense.jacobian(y), rtol=0, atol=1e-10)
@@ -153,6 +151,17 @@ def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
         [(gradient(y + h * e) - gradient(y - h * e)) / (2 * h) for e in np.eye(len(y))], axis=1
     )
     np.testing.assert_allclose(hess, fd_hess, atol=1e-6)
+
+
+@pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
+def test_structured_derivatives_equal_dense_and_finite_differences(surrogate):
+    from surrogate_nmpc.plugins import load_registry
+
+    registry = load_registry()
+    plant = registry.get("plant", "b1").cls()
+    sur = registry.get("surrogate", surrogate).cls()
+    sur.bind(plant)
+    assert_derivatives_match(plant, sur)
 
 
 def test_structured_derivatives_equal_dense_on_the_benchmark_3_picnn():

@@ -18,6 +18,7 @@ from surrogate_nmpc.assembly import compatible_combinations
 from surrogate_nmpc.errors import ConfigError, ModelFileError, ProblemTooLargeError
 from surrogate_nmpc.interfaces import KINDS
 from surrogate_nmpc.plugins import load_registry
+from surrogate_nmpc.surrogates.imported import OnnxSurrogate
 from surrogate_nmpc.surrogates.neural import NeuralSurrogate, shipped_model
 from surrogate_nmpc.testing import SHORT_HORIZON
 
@@ -73,6 +74,8 @@ def expected_refusal(combination):
         and not shipped_model(choice["plant"], choice["surrogate"]).is_file()
     ):
         return ModelFileError, f"no shipped {choice['surrogate']} model for plant '{choice['plant']}'"
+    if surrogate is OnnxSurrogate:  # a user's file; test_imported_networks.py runs it in every embedding
+        return ModelFileError, "surrogate 'onnx' needs option `model`"
     return next(
         (refusal for pattern, refusal in REFUSED.items() if fnmatch(combination_id(combination), pattern)),
         None,

@@ -29,16 +29,24 @@ from .interfaces import (
 from .version import __version__
 
 
-def build(config, registry=None):
-    """Assemble a ClosedLoop from an ExperimentConfig or a dict shaped like one (the problem is built once)."""
+def build(config, registry=None, **instances):
+    """Assemble a ClosedLoop from an ExperimentConfig or a dict shaped like one (the problem is built once).
+
+    A component may be given as an instance, as a keyword (`surrogate=from_torch(module, plant)`) or in
+    place of its choice in the dict; it is checked like a named one and used as it is."""
     from .assembly import assemble
     from .config import ExperimentConfig, experiment_config
     from .controller import ClosedLoop
+    from .interfaces.component import Component
     from .plugins import load_registry
 
     if not isinstance(config, ExperimentConfig):
+        config = dict(config)
+        for kind, value in list(config.items()):
+            if isinstance(value, Component):
+                instances.setdefault(kind, config.pop(kind))
         config = experiment_config(config)
-    return ClosedLoop(assemble(config, registry or load_registry()))
+    return ClosedLoop(assemble(config, registry or load_registry(), instances))
 
 
 def run(config, out_dir, n_steps=None, registry=None) -> dict:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .config import ComponentChoice, ExperimentConfig, validate_options
-from .errors import IncompatibleCombinationError, UnavailablePluginError
+from .errors import ConfigError, IncompatibleCombinationError, UnavailablePluginError
 from .interfaces import KINDS
 from .process import component_torch_threads, set_torch_threads
 from .registry import Registry
@@ -154,8 +154,27 @@ def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, 
     return checked
 
 
-def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
-    """Validate every component's options, check the combination and availability, instantiate."""
+def with_instances(config: ExperimentConfig, instances: dict[str, Any]) -> ExperimentConfig:
+    """The configuration naming the given component instances (e.g. a surrogate from `from_torch`), so that
+    they are checked like any other choice; refused unless each is a component of its kind."""
+    update = {}
+    for kind, instance in instances.items():
+        base = KINDS.get(kind)
+        if base is None:
+            raise ConfigError(f"unknown component kind {kind!r}; the kinds are {', '.join(KINDS)}")
+        if not isinstance(instance, base):
+            raise ConfigError(f"{kind}: expected a {base.__name__} instance, got {type(instance).__name__}")
+        update[kind] = ComponentChoice(name=instance.NAME, options=instance.config.model_dump(mode="json"))
+    return config.model_copy(update=update)
+
+
+def assemble(
+    config: ExperimentConfig, registry: Registry, instances: dict[str, Any] | None = None
+) -> Experiment:
+    """Validate every component's options, check the combination and availability, instantiate (or take
+    the instance given for a kind, which must be of the registered class its NAME names)."""
+    instances = instances or {}
+    config = with_instances(config, instances)
     checked = check_experiment(config, registry)
     components: dict[str, Any] = {}
     resolved: dict[str, Any] = {}
@@ -164,7 +183,12 @@ def assemble(config: ExperimentConfig, registry: Registry) -> Experiment:
             resolved[kind] = None
             continue
         entry, options = checked[kind]
-        components[kind] = entry.cls(options)
+        if kind in instances and not isinstance(instances[kind], entry.cls):
+            raise ConfigError(
+                f"{kind}: the instance given is a {type(instances[kind]).__name__}, not the registered "
+                f"{entry.name!r} ({entry.cls.__name__}) its NAME names"
+            )
+        components[kind] = instances[kind] if kind in instances else entry.cls(options)
         resolved[kind] = {
             "name": entry.name,
             "origin": entry.origin,

@@ -78,6 +78,17 @@ def _list_combinations(registry, as_json: bool) -> int:
     return 0
 
 
+def _key_value(item: str, flag: str) -> tuple[str, object]:
+    """KEY=VALUE with VALUE as JSON where it parses (numbers, true, lists), else the string."""
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise ConfigError(f"{flag} {item!r}: write KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
 def _check_plugin(args) -> int:
     """Run `surrogate_nmpc.testing`'s checks on one installed component, a line per check as it ends;
     exit status 1 when one failed."""
@@ -101,7 +112,11 @@ def _check_plugin(args) -> int:
             f"{args.name!r} is the name of components of several kinds ({', '.join(kinds)}): choose one with --kind"
         )
     failed = False
-    for check in component_checks(kinds[0], args.name, registry, plant=args.plant, surrogate=args.surrogate):
+    options = dict(_key_value(item, "--option") for item in args.option or [])
+    checks = component_checks(
+        kinds[0], args.name, registry, plant=args.plant, surrogate=args.surrogate, options=options
+    )
+    for check in checks:
         with contextlib.redirect_stdout(sys.stderr):  # what solvers print stays out of the check lines
             result = check.run()
         failed = failed or result.passed is False
@@ -297,6 +312,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cp.add_argument(
         "--surrogate", help="check an embedding, backend or transcriber in a combination with this surrogate"
+    )
+    cp.add_argument(
+        "--option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="an option of the surrogate checked (repeatable; VALUE read as JSON where it parses), "
+        "e.g. --option model=net.onnx",
     )
     cp.set_defaults(func=_check_plugin)
 

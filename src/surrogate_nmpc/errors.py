@@ -50,6 +50,11 @@ class UnsupportedModelError(SurrogateNMPCError):
     objective, external equations whose sparsity pattern changed between evaluations."""
 
 
+class UnsupportedNetworkError(SurrogateNMPCError):
+    """A network (an ONNX graph, a torch module) that the layer description cannot hold: an operator or
+    module it does not read, a skip connection, inputs or outputs that do not fit the plant."""
+
+
 class FormulationMismatchError(SurrogateNMPCError):
     """An algebraic formulation does not reproduce the network it was built from."""
 

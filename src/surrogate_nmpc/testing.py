@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .assembly import compatible_combinations
+from .config import validate_options
 from .errors import ConfigError, SurrogateNMPCError
 from .interfaces import KINDS
 from .physics.ops import NUMPY_OPS
@@ -123,15 +124,23 @@ def _one_line(exc: BaseException) -> str:
 
 
 def component_checks(
-    kind: str, name: str, registry=None, plant: str | None = None, surrogate: str | None = None
+    kind: str,
+    name: str,
+    registry=None,
+    plant: str | None = None,
+    surrogate: str | None = None,
+    options: dict | None = None,
 ) -> list[Check]:
     """The checks of one registered component, not yet run (an unknown name raises `UnknownPluginError`).
 
     `plant` limits a surrogate's checks to that plant; `plant` and `surrogate` choose the combination an
-    embedding, backend or transcriber is checked in (by default the first one available).
+    embedding, backend or transcriber is checked in (by default the first one available). `options` are
+    a surrogate's own (the `onnx` surrogate needs its `model` file).
     """
     registry = _registry(registry)
     entry = registry.get(kind, name)
+    if options and kind != "surrogate":
+        raise ConfigError(f"options are given to a surrogate's checks only, not to a {kind}'s")
     allowed = {"plant": (), "surrogate": ("plant",)}.get(kind, ("plant", "surrogate"))
     on = {k: n for k, n in (("plant", plant), ("surrogate", surrogate)) if n is not None}
     for k, n in on.items():
@@ -141,8 +150,12 @@ def component_checks(
             )
             raise ConfigError(f"a {kind} is not checked on a {k}: {choosable}")
         registry.get(k, n)
-    makers = {"plant": _plant_checks, "surrogate": _surrogate_checks}
-    checks = (makers.get(kind) or functools.partial(_combination_checks, kind=kind))(registry, entry, **on)
+    if kind == "surrogate":
+        config = validate_options(entry.cls.Config, options or {}, "surrogate.options")
+        checks = _surrogate_checks(registry, entry, config, **on)
+    else:
+        maker = _plant_checks if kind == "plant" else functools.partial(_combination_checks, kind=kind)
+        checks = maker(registry, entry, **on)
     availability = entry.availability()
     if not availability:
         reason = f"{kind} {name!r} is not available here: {availability.reason}"
@@ -151,10 +164,15 @@ def component_checks(
 
 
 def check_component(
-    kind: str, name: str, registry=None, plant: str | None = None, surrogate: str | None = None
+    kind: str,
+    name: str,
+    registry=None,
+    plant: str | None = None,
+    surrogate: str | None = None,
+    options: dict | None = None,
 ) -> list[CheckResult]:
     """Run every check of one component (see `component_checks`); one that cannot run here is skipped with the reason."""
-    return [check.run() for check in component_checks(kind, name, registry, plant, surrogate)]
+    return [check.run() for check in component_checks(kind, name, registry, plant, surrogate, options)]
 
 
 def parametrize_with_checks(
@@ -438,14 +456,14 @@ def _pyomo_residuals(plant, x_next, x, u):
 
 
 # ---- surrogates --------------------------------------------------------------------------------
-def _surrogate_checks(registry, entry, plant: str | None = None) -> list[Check]:
+def _surrogate_checks(registry, entry, config, plant: str | None = None) -> list[Check]:
     plants = [plant] if plant else registry.names("plant")
 
     @functools.cache
     def bound(plant_name: str):
         """(surrogate, plant) bound, or the library's reason why it does not bind."""
         plant = registry.get("plant", plant_name).cls()
-        surrogate = entry.cls()
+        surrogate = entry.cls(config)
         try:
             surrogate.bind(plant)
         except SurrogateNMPCError as exc:

@@ -26,3 +26,18 @@ class Surrogate(Component):
         """What identifies the trained model `bind` loaded (e.g. its file and the SHA-256 of its weights),
         recorded in the run's resolved configuration so that a run is never resumed on other weights."""
         return {}
+
+
+def batched(name: str, x, u, state_shape, n_inputs: int):
+    """States and inputs with any matching leading batch dimensions as (B, *state_shape) and
+    (B, n_inputs) float arrays, and that batch shape; a one-line error when they do not fit."""
+    x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+    state_shape = tuple(state_shape)
+    if x.shape[-2:] != state_shape or u.shape[-1:] != (n_inputs,):
+        raise ValueError(
+            f"{name}: states must end in {state_shape} and inputs in ({n_inputs},), got {x.shape} and {u.shape}"
+        )
+    batch = np.broadcast_shapes(x.shape[:-2], u.shape[:-1])
+    x = np.broadcast_to(x, batch + state_shape).reshape(-1, *state_shape)
+    u = np.broadcast_to(u, batch + (n_inputs,)).reshape(-1, n_inputs)
+    return x, u, batch

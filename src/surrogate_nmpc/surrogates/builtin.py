@@ -1,9 +1,10 @@
 """Registers the built-in surrogates (torch is imported only when one is bound)."""
 
 from ..hookspecs import hookimpl
+from .imported import OnnxSurrogate
 from .neural import PICNNSurrogate, PINNSurrogate
 
 
 @hookimpl
 def surrogate_nmpc_register_surrogates():
-    return [PINNSurrogate, PICNNSurrogate]
+    return [PINNSurrogate, PICNNSurrogate, OnnxSurrogate]

@@ -19,7 +19,7 @@ from pydantic import Field
 
 from ..errors import ModelFileError, NotBoundError
 from ..interfaces.component import ComponentConfig, modules_available
-from ..interfaces.surrogate import Surrogate
+from ..interfaces.surrogate import Surrogate, batched
 from .architecture import CNNArchitecture, FNNArchitecture
 
 
@@ -89,15 +89,7 @@ class NeuralSurrogate(Surrogate):
         import torch
 
         network = self._bound()
-        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        if x.shape[-2:] != network.state_shape or u.shape[-1:] != (network.n_inputs,):
-            raise ValueError(
-                f"{self.NAME}: states must end in {network.state_shape} and inputs in ({network.n_inputs},), "
-                f"got {x.shape} and {u.shape}"
-            )
-        batch = np.broadcast_shapes(x.shape[:-2], u.shape[:-1])
-        x = np.broadcast_to(x, batch + network.state_shape).reshape(-1, *network.state_shape)
-        u = np.broadcast_to(u, batch + (network.n_inputs,)).reshape(-1, network.n_inputs)
+        x, u, batch = batched(self.NAME, x, u, network.state_shape, network.n_inputs)
         with torch.no_grad():
             out = network(torch.tensor(x), torch.tensor(u))
         return out.numpy().reshape(*batch, *network.state_shape)

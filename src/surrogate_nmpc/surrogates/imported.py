@@ -1,0 +1,235 @@
+"""Networks trained elsewhere: the built-in `onnx` surrogate, and `from_torch` for a live torch module.
+
+Both read the network into the library's layer description (`onnx_import`), so every embedding
+(explicit constraints, external functions with structured derivatives, single shooting) takes
+it as it takes a network the library trained. A torch module goes through `torch.onnx.export`
+(the TorchScript exporter, which needs only the `onnx` package) and the same reader, and the
+result is compared with the module itself; an ONNX file is compared with ONNX Runtime when it is
+installed. Either comparison failing stops the bind: the reading would be wrong.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import warnings
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError
+from ..interfaces.component import ComponentConfig, modules_available
+from ..interfaces.surrogate import Surrogate, batched
+
+#: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
+#: a float32 graph is compared to the precision of float32)
+CHECK_POINTS, CHECK_RTOL, CHECK_RTOL_FLOAT32 = 8, 1e-9, 1e-4
+
+
+class OnnxSurrogateConfig(ComponentConfig):
+    model: str | None = Field(
+        None, description="the .onnx file (required, unless the surrogate comes from from_torch)"
+    )
+    residual: bool = Field(False, description="the network gives x_{k+1} - x_k instead of x_{k+1}")
+    state_input: str | None = Field(
+        None, description="two-input layout: the graph input holding the state (batch, fields, nodes)"
+    )
+    control_input: str | None = Field(
+        None, description="two-input layout: the graph input holding the plant inputs (batch, n_inputs)"
+    )
+    check_runtime: bool = Field(
+        True, description="compare the reading with ONNX Runtime at random points when binding (if installed)"
+    )
+
+    @model_validator(mode="after")
+    def _both_or_neither(self):
+        if (self.state_input is None) != (self.control_input is None):
+            raise ValueError("give both state_input and control_input (the two-input layout), or neither")
+        return self
+
+
+class OnnxSurrogate(Surrogate):
+    NAME = "onnx"
+    DESCRIPTION = "a feed-forward network from an ONNX file (or a torch module, via from_torch), plant units"
+    Config = OnnxSurrogateConfig
+
+    config: OnnxSurrogateConfig
+
+    def __init__(self, config=None, *, graph: bytes | None = None, source: str | None = None, reference=None):
+        """`graph`, `source` and `reference` come from `from_torch`: the exported graph, what it was
+        exported from, and a function computing the module's own output (x, u) -> x_{k+1}."""
+        super().__init__(config)
+        self._graph, self._source, self._reference = graph, source, reference
+        self._description = None
+        self._sha256 = None
+
+    @classmethod
+    def available(cls):
+        return modules_available("onnx", hint="pip install 'surrogate-nmpc[onnx]'")
+
+    def _read_graph(self) -> tuple[bytes, str]:
+        if self._graph is not None:
+            return self._graph, self._source
+        if self.config.model is None:
+            raise ModelFileError("surrogate 'onnx' needs option `model`: the path of a .onnx file")
+        path = Path(self.config.model)
+        if not path.is_file():
+            raise ModelFileError(f"surrogate 'onnx': model file {str(path)!r} does not exist")
+        return path.read_bytes(), str(path)
+
+    def bind(self, plant) -> None:
+        import onnx
+
+        data, source = self._read_graph()
+        try:
+            model = onnx.load_from_string(data)
+        except Exception as exc:  # protobuf's DecodeError and friends
+            raise ModelFileError(f"surrogate 'onnx': {source} is not an ONNX model ({exc})") from None
+        from .onnx_import import describe_onnx
+
+        c = self.config
+        try:
+            description = describe_onnx(
+                model, plant, residual=c.residual, state_input=c.state_input, control_input=c.control_input
+            )
+        except UnsupportedNetworkError as exc:
+            raise UnsupportedNetworkError(f"surrogate 'onnx' from {source}: {exc}") from None
+        self._description, self._sha256 = description, hashlib.sha256(data).hexdigest()
+        self._check(model, plant, source)
+
+    def _check(self, model, plant, source):
+        """The reading against the module itself (from_torch) or ONNX Runtime (a file)."""
+        rng = np.random.default_rng(0)
+        s = self._description.scaling
+        x = rng.uniform(s.x_lo, s.x_hi, (CHECK_POINTS, *plant.state_shape))
+        u = rng.uniform(s.u_lo, s.u_hi, (CHECK_POINTS, plant.n_inputs))
+        if self._reference is not None:
+            expected, rtol, against = self._reference(x, u), CHECK_RTOL, "the torch module"
+        elif self.config.check_runtime and modules_available("onnxruntime"):
+            expected, rtol = self._runtime_output(model, x, u, source)
+            against = "ONNX Runtime"
+            if expected is None:
+                return
+        else:
+            return
+        got = self._description.evaluate(x, u)
+        gap, scale = np.abs(got - expected).max(), 1.0 + np.abs(expected).max()
+        if not gap <= rtol * scale:
+            raise UnsupportedNetworkError(
+                f"surrogate 'onnx' from {source}: the network as read differs from {against} by {gap:.3g} at "
+                f"random points in the training box (tolerance {rtol * scale:.3g}); the graph does something "
+                "the reader does not capture"
+            )
+
+    def _runtime_output(self, model, x, u, source):
+        """x_{k+1} by ONNX Runtime, and the tolerance for the graph's float type; None if it cannot run it."""
+        import onnxruntime
+
+        try:
+            session = onnxruntime.InferenceSession(
+                model.SerializeToString(), providers=["CPUExecutionProvider"]
+            )
+        except Exception as exc:  # e.g. no float64 kernel for an operator
+            warnings.warn(
+                f"surrogate 'onnx' from {source}: ONNX Runtime cannot run the graph, so the agreement "
+                f"check is skipped ({str(exc).splitlines()[0]})",
+                stacklevel=3,
+            )
+            return None, None
+        inputs = session.get_inputs()
+        float32 = any(i.type == "tensor(float)" for i in inputs)
+        dtype = np.float32 if float32 else np.float64
+        c = self.config
+        if c.state_input is None:
+            feeds = {inputs[0].name: np.concatenate([x.reshape(len(x), -1), u], axis=1).astype(dtype)}
+        else:
+            feeds = {c.state_input: x.astype(dtype), c.control_input: u.astype(dtype)}
+        out = np.asarray(session.run(None, feeds)[0], dtype=float).reshape(x.shape)
+        return (out + x if c.residual else out), (CHECK_RTOL_FLOAT32 if float32 else CHECK_RTOL)
+
+    def _bound(self):
+        if self._description is None:
+            raise NotBoundError("surrogate 'onnx' is used before `bind(plant)` read its network")
+        return self._description
+
+    def bound_model(self) -> dict:
+        self._bound()
+        return {
+            "file": self.config.model,
+            "source": self._source or self.config.model,
+            "onnx_sha256": self._sha256,
+        }
+
+    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        d = self._bound()
+        x, u, batch = batched(self.NAME, x, u, d.state_shape, d.n_inputs)
+        return d.evaluate(x, u).reshape(*batch, *d.state_shape)
+
+    def description(self):
+        """The network as plain numpy layers (see `surrogates.description`)."""
+        return self._bound()
+
+
+@contextmanager
+def _evaluation_mode(module):
+    """The module in eval mode (dropout off, batch norm on its running statistics), then as it was."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)
+
+
+def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat", "two-input"] = "flat"):
+    """A bound `onnx` surrogate of a feed-forward torch module for `plant`, for `build(config, surrogate=...)`.
+
+    layout "flat": module(v) with v (batch, n_states + n_inputs) = [x flattened fields x nodes, u];
+    "two-input": module(x, u) with x (batch, fields, nodes), u (batch, n_inputs). Either returns
+    x_{k+1} (or x_{k+1} - x_k with `residual`), n_states values per row, plant units. The module is
+    read through its ONNX export, then compared with itself at random points."""
+    import torch
+
+    if not isinstance(module, torch.nn.Module):
+        raise UnsupportedNetworkError(f"from_torch takes a torch.nn.Module, got {type(module).__name__}")
+    if layout not in ("flat", "two-input"):
+        raise UnsupportedNetworkError(f"from_torch: layout must be 'flat' or 'two-input', got {layout!r}")
+    name = type(module).__name__
+    parameter = next(iter(module.parameters()), None)
+    dtype = torch.float64 if parameter is None else parameter.dtype
+    n_x = int(np.prod(plant.state_shape))
+
+    def arguments(x, u):
+        x, u = torch.as_tensor(x, dtype=dtype), torch.as_tensor(u, dtype=dtype)
+        return (torch.cat([x.reshape(len(x), n_x), u], dim=1),) if layout == "flat" else (x, u)
+
+    def reference(x, u):
+        with torch.no_grad(), _evaluation_mode(module):
+            out = module(*arguments(x, u))
+        out = np.asarray(out.detach().cpu().double().numpy()).reshape(x.shape)
+        return out + x if residual else out
+
+    names = ["v"] if layout == "flat" else ["x", "u"]
+    example = arguments(np.zeros((1, *plant.state_shape)), np.zeros((1, plant.n_inputs)))
+    buffer = io.BytesIO()
+    try:
+        with warnings.catch_warnings(), _evaluation_mode(module):
+            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+            torch.onnx.export(
+                module, example, buffer, dynamo=False, input_names=names, output_names=["x_next"]
+            )
+    except Exception as exc:
+        raise UnsupportedNetworkError(
+            f"from_torch: torch.onnx.export cannot trace {name}: {str(exc).splitlines()[0]}"
+        ) from None
+    config = OnnxSurrogateConfig(
+        residual=residual, **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {})
+    )
+    surrogate = OnnxSurrogate(
+        config, graph=buffer.getvalue(), source=f"torch module {name}", reference=reference
+    )
+    surrogate.bind(plant)
+    return surrogate

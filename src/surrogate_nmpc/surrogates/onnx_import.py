@@ -1,0 +1,419 @@
+"""An ONNX graph of a feed-forward network read into the library's layer description.
+
+The graph is evaluated symbolically: every tensor is held as an affine function of the output of
+the last activation (or of the network input), as a stack of rows — row 0 its constant part, row
+1 + i its coefficient of entry i — with the ONNX batch dimension standing for the rows. An affine
+node (Gemm, MatMul, Conv, Add or Mul by a constant, Reshape, ...) is then its own numpy
+computation on that stack (the constant row gets the bias, the other rows do not), and an
+activation closes one dense layer of the description. So whatever mix of normalizations,
+reshapes, convolutions and concatenations a module writes between two activations becomes one
+exact affine map, computed in float64.
+
+What this reads: a chain — each activation's input depends only on the previous activation's
+output (or on the network input, before the first). Skip connections, products of two network
+values and every other operator are refused in one line naming the node. Conv layers become
+dense (banded) layers; the embeddings write and differentiate only their nonzero weights.
+
+Input layouts (plant units): "flat" — one input (batch, n_states + n_inputs), the state flattened
+fields x nodes row-major, then the inputs; "two-input" — the state (batch, fields, nodes) and the
+inputs (batch, n_inputs) as two named graph inputs. The output is x_{k+1} (or x_{k+1} - x_k for a
+residual network), n_states values per batch row in the same order, any shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import UnsupportedNetworkError
+from .activations import ONNX_OPS, Activation
+from .description import Layer, NetworkDescription, Scaling
+
+AFFINE_OPS = (
+    "Gemm",
+    "MatMul",
+    "Add",
+    "Sub",
+    "Mul",
+    "Div",
+    "Neg",
+    "Conv",
+    "Flatten",
+    "Reshape",
+    "Concat",
+    "Identity",
+    "Unsqueeze",
+    "Squeeze",
+    "Transpose",
+    "Constant",
+)
+ACTIVATION_OPS = {op: name for name, op in ONNX_OPS.items()} | {"Silu": "silu", "Swish": "silu"}
+SUPPORTED_OPS = (*AFFINE_OPS, *ACTIVATION_OPS)
+
+
+@dataclass(eq=False)
+class _Affine:
+    """values[0] + sum_i values[1 + i] * h_i over the output h of layer `base` (0: the network input)."""
+
+    base: int
+    values: np.ndarray
+
+
+@dataclass(eq=False)
+class _Activated:
+    """act(pre), not yet a layer: a Sigmoid may turn out to be half of a SiLU (x * Sigmoid(x))."""
+
+    pre: _Affine
+    activation: Activation
+    node: str
+    output: _Affine | None = field(default=None)
+
+
+class _Reader:
+    def __init__(self, model, n_states: int, n_inputs: int, inputs: dict[str, tuple[int, tuple]]):
+        from onnx import numpy_helper
+
+        self.graph = model.graph
+        self.n = n_states + n_inputs
+        self.layers: list[tuple[np.ndarray, np.ndarray, Activation | None]] = []
+        self.values: dict[str, object] = {
+            t.name: numpy_helper.to_array(t).astype(np.float64) for t in self.graph.initializer
+        }
+        eye = np.eye(self.n)
+        for name, (start, shape) in inputs.items():
+            width = int(np.prod(shape))
+            rows = np.concatenate([np.zeros((1, width)), eye[:, start : start + width]])
+            self.values[name] = _Affine(0, rows.reshape(1 + self.n, *shape))
+
+    # ---- layers ------------------------------------------------------------------------------
+    def _layer(self, pre: _Affine, activation, where: str) -> _Affine:
+        """Close a layer act(W h + b) on the previous layer's output h; its output is the new base."""
+        if pre.base != len(self.layers):
+            raise UnsupportedNetworkError(
+                f"{where} takes the output of layer {pre.base} while layer {len(self.layers)} came after it "
+                "(a skip connection or parallel branch); only chains of layers are read"
+            )
+        shape = pre.values.shape[1:]
+        width = int(np.prod(shape))
+        rows = pre.values.reshape(len(pre.values), width)
+        self.layers.append((rows[1:].T.copy(), rows[0].copy(), activation))
+        identity = np.concatenate([np.zeros((1, width)), np.eye(width)])
+        return _Affine(len(self.layers), identity.reshape(1 + width, *shape))
+
+    def _affine(self, value, where: str) -> _Affine | np.ndarray:
+        if isinstance(value, _Activated):
+            if value.output is None:
+                value.output = self._layer(value.pre, value.activation, f"node {value.node!r}")
+            return value.output
+        return value
+
+    # ---- nodes -------------------------------------------------------------------------------
+    def run(self, output_name: str):
+        for index, node in enumerate(self.graph.node):
+            where = f"node {node.name or '#' + str(index)!r} ({node.op_type})"
+            if node.op_type not in SUPPORTED_OPS:
+                raise UnsupportedNetworkError(
+                    f"{where} is not supported; supported operators: {', '.join(SUPPORTED_OPS)}"
+                )
+            try:
+                out = self._node(node, where)
+            except UnsupportedNetworkError:
+                raise
+            except (ValueError, IndexError, KeyError) as exc:
+                raise UnsupportedNetworkError(f"{where} cannot be read: {exc}") from None
+            self.values[node.output[0]] = out
+        return self._affine(self.values[output_name], "the output")
+
+    @staticmethod
+    def _attributes(node) -> dict:
+        """The node's attributes; ONNX stores float ones in float32, so each is read back as the shortest
+        decimal that gives the same float32 (LeakyReLU(0.1) gets 0.1, not 0.10000000149)."""
+        from onnx import helper
+
+        values = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+        return {
+            k: float(np.format_float_positional(np.float32(v), unique=True)) if isinstance(v, float) else v
+            for k, v in values.items()
+        }
+
+    def _node(self, node, where):
+        from onnx import numpy_helper
+
+        attrs = self._attributes(node)
+        op = node.op_type
+        if op == "Constant":
+            if "value" not in attrs:
+                raise UnsupportedNetworkError(f"{where}: only a tensor `value` is read")
+            return numpy_helper.to_array(attrs["value"]).astype(np.float64)
+        args = [self.values[name] if name else None for name in node.input]
+        if op in ACTIVATION_OPS:
+            activation = Activation(ACTIVATION_OPS[op], attrs.get("alpha"))
+            return _Activated(self._affine(args[0], where), activation, node.name or where)
+        if op == "Mul" and (silu := self._silu(args)) is not None:
+            return silu
+        args = [a if a is None else self._affine(a, where) for a in args]
+        if op == "Gemm":
+            a, b = args[0], args[1]
+            c = args[2] if len(args) > 2 else None
+            if attrs.get("transA", 0):
+                raise UnsupportedNetworkError(f"{where}: transA = 1 (a transposed batch) is not read")
+            alpha, beta = attrs.get("alpha", 1.0), attrs.get("beta", 1.0)
+            b = b.T if attrs.get("transB", 0) else b
+            bias = 0.0 if c is None else beta * c
+            return self._apply(where, lambda v: alpha * (v @ b) + bias, a, constants=(b, c))
+        if op == "MatMul":
+            return self._binary(where, np.matmul, *args, linear_in=("left", "right"))
+        if op in ("Add", "Sub"):
+            fn = np.add if op == "Add" else np.subtract
+            return self._binary(where, fn, *args, linear_in=("left", "right"), additive=True)
+        if op == "Mul":
+            return self._binary(where, np.multiply, *args, linear_in=("left", "right"))
+        if op == "Div":
+            return self._binary(where, np.divide, *args, linear_in=("left",))
+        if op == "Neg":
+            return self._apply(where, np.negative, args[0])
+        if op == "Identity":
+            return args[0]
+        if op == "Conv":
+            return self._conv(where, attrs, *args)
+        if op == "Flatten":
+            if attrs.get("axis", 1) not in (1, 1 - np.ndim(getattr(args[0], "values", args[0]))):
+                raise UnsupportedNetworkError(f"{where}: only axis 1 (keeping the batch) is read")
+            return self._reshape(where, args[0], [0, -1])
+        if op == "Reshape":
+            return self._reshape(
+                where, args[0], [int(s) for s in self._constant(args[1], where, "the shape")]
+            )
+        if op == "Concat":
+            return self._concat(where, args, attrs["axis"])
+        if op in ("Unsqueeze", "Squeeze"):
+            axes = attrs.get("axes")
+            if axes is None and len(args) > 1 and args[1] is not None:
+                axes = self._constant(args[1], where, "the axes").astype(int).tolist()
+            return self._squeeze(where, op, args[0], axes)
+        if op == "Transpose":
+            perm = attrs.get("perm")
+            if perm is None or perm[0] != 0:
+                raise UnsupportedNetworkError(f"{where} moves the batch dimension (axis 0)")
+            return self._apply(where, lambda v: np.transpose(v, perm), args[0])
+        raise UnsupportedNetworkError(f"{where} is not supported")  # pragma: no cover - SUPPORTED_OPS
+
+    def _silu(self, args):
+        """x * Sigmoid(x), in either order, as one silu activation."""
+        for a, b in (args, args[::-1]):
+            if (
+                isinstance(b, _Activated)
+                and b.activation.name == "sigmoid"
+                and b.output is None
+                and self._affine(a, "") is b.pre
+            ):
+                return _Activated(b.pre, Activation("silu"), b.node)
+        return None
+
+    @staticmethod
+    def _constant(value, where, what):
+        if isinstance(value, _Affine):
+            raise UnsupportedNetworkError(f"{where}: {what} must be a constant, not computed from the input")
+        return value
+
+    @staticmethod
+    def _apply(where, fn, value, constants=()):
+        """fn (affine in its argument) of an affine value, or of a constant."""
+        for c in constants:
+            if isinstance(c, _Affine):
+                raise UnsupportedNetworkError(f"{where}: its weights must be constants")
+        if not isinstance(value, _Affine):
+            return fn(value)
+        full = fn(value.values)
+        offset = fn(np.zeros((1, *value.values.shape[1:])))
+        full[1:] -= offset
+        return _Affine(value.base, full)
+
+    def _binary(self, where, fn, left, right, linear_in, additive=False):
+        """fn(left, right) where at most one side is affine, or (Add, Sub) both are, on one base."""
+        if isinstance(left, _Affine) and isinstance(right, _Affine):
+            if not additive:
+                raise UnsupportedNetworkError(
+                    f"{where} multiplies two values computed from the input (not an affine map)"
+                )
+            if left.base != right.base:
+                raise UnsupportedNetworkError(
+                    f"{where} combines the outputs of layers {left.base} and {right.base} "
+                    "(a skip connection); only chains of layers are read"
+                )
+            if left.values.ndim != right.values.ndim:
+                raise UnsupportedNetworkError(f"{where} adds tensors of different ranks")
+            return _Affine(left.base, fn(left.values, right.values))
+        if isinstance(left, _Affine):
+            return self._apply(where, lambda v: fn(v, right), left)
+        if isinstance(right, _Affine):
+            if "right" not in linear_in:
+                raise UnsupportedNetworkError(f"{where} divides by a value computed from the input")
+            return self._apply(where, lambda v: fn(left, v), right)
+        return fn(left, right)
+
+    @staticmethod
+    def _reshape(where, value, target: list[int]):
+        """Reshape with ONNX's rules (0 copies a dimension, one -1 is inferred); axis 0 is the batch, so
+        a fixed size there (the batch size the graph was exported with) is read as the batch."""
+        if not isinstance(value, _Affine):
+            return value.reshape([value.shape[i] if t == 0 else t for i, t in enumerate(target)])
+        shape = value.values.shape
+        rest = [shape[i] if t == 0 and i < len(shape) else t for i, t in enumerate(target)][1:]
+        try:
+            return _Affine(value.base, value.values.reshape(len(value.values), *rest))
+        except ValueError:
+            raise UnsupportedNetworkError(
+                f"{where} reshapes {list(shape[1:])} values per batch row to {rest}"
+            ) from None
+
+    def _concat(self, where, args, axis):
+        affine = [a for a in args if isinstance(a, _Affine)]
+        if not affine:
+            return np.concatenate(args, axis=axis)
+        ndim = affine[0].values.ndim
+        if axis % ndim == 0:
+            raise UnsupportedNetworkError(f"{where} concatenates along the batch dimension (axis 0)")
+        bases = {a.base for a in affine}
+        if len(bases) > 1:
+            raise UnsupportedNetworkError(
+                f"{where} joins the outputs of layers {sorted(bases)} (a skip connection); "
+                "only chains of layers are read"
+            )
+        rows = len(affine[0].values)
+        parts = []
+        for a in args:
+            if isinstance(a, _Affine):
+                parts.append(a.values)
+            elif len(a) == 1:  # a constant block: in the constant row only
+                parts.append(np.concatenate([a, np.zeros((rows - 1, *a.shape[1:]))]))
+            else:
+                raise UnsupportedNetworkError(f"{where} joins a constant with a batch size of its own")
+        return _Affine(bases.pop(), np.concatenate(parts, axis=axis))
+
+    def _squeeze(self, where, op, value, axes):
+        if not isinstance(value, _Affine):
+            return np.expand_dims(value, axes) if op == "Unsqueeze" else np.squeeze(value, tuple(axes or ()))
+        if axes is None or 0 in axes:
+            raise UnsupportedNetworkError(f"{where} must name its axes, and not the batch axis 0")
+        fn = np.expand_dims if op == "Unsqueeze" else np.squeeze
+        return _Affine(value.base, fn(value.values, tuple(axes)))
+
+    def _conv(self, where, attrs, x, weight, bias=None):
+        """Conv over one spatial axis (1-D, or 2-D with height 1), any padding, stride and dilation."""
+        weight = self._constant(weight, where, "the kernel")
+        if attrs.get("group", 1) != 1:
+            raise UnsupportedNetworkError(f"{where}: grouped convolutions are not read")
+        two_d = weight.ndim == 4
+        if weight.ndim not in (3, 4) or (two_d and weight.shape[2] != 1):
+            raise UnsupportedNetworkError(
+                f"{where}: only 1-D convolutions, or 2-D ones with height 1, are read"
+            )
+        pads = list(attrs.get("pads", [0] * (2 * (weight.ndim - 2))))
+        if two_d and (pads[0] or pads[2]):
+            raise UnsupportedNetworkError(f"{where}: a 2-D convolution must not pad its height")
+        if attrs.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
+            raise UnsupportedNetworkError(f"{where}: auto_pad is not read; export with explicit pads")
+        stride = attrs.get("strides", [1] * (weight.ndim - 2))[-1]
+        dilation = attrs.get("dilations", [1] * (weight.ndim - 2))[-1]
+        left, right = (pads[1], pads[3]) if two_d else (pads[0], pads[1])
+        kernel = weight[:, :, 0] if two_d else weight
+
+        def conv(v):
+            v = v[:, :, 0] if two_d else v
+            v = np.pad(v, ((0, 0), (0, 0), (left, right)))
+            span = dilation * (kernel.shape[2] - 1) + 1
+            windows = np.lib.stride_tricks.sliding_window_view(v, span, axis=2)[:, :, ::stride, ::dilation]
+            out = np.einsum("bclk,ock->bol", windows, kernel)
+            if bias is not None:
+                out = out + bias[None, :, None]
+            return out[:, :, None] if two_d else out
+
+        return self._apply(where, conv, x, constants=(bias,))
+
+
+def describe_onnx(
+    model, plant, *, residual: bool = False, state_input: str | None = None, control_input: str | None = None
+) -> NetworkDescription:
+    """The layer description of an ONNX model (an `onnx.ModelProto`) for `plant`.
+
+    Default layout: one graph input of n_states + n_inputs values per batch row; with `state_input`
+    and `control_input`, the two named inputs (batch, fields, nodes) and (batch, n_inputs)."""
+    n_fields, n_nodes = plant.state_shape
+    n_x, n_u = n_fields * n_nodes, plant.n_inputs
+    initializers = {t.name for t in model.graph.initializer}
+    graph_inputs = [i for i in model.graph.input if i.name not in initializers]
+    names = [i.name for i in graph_inputs]
+    if (state_input is None) != (control_input is None):
+        raise UnsupportedNetworkError(
+            "give both state_input and control_input (the two-input layout), or neither"
+        )
+    if state_input is None:
+        if len(graph_inputs) != 1:
+            raise UnsupportedNetworkError(
+                f"the graph has inputs {names}: the flat layout takes one input of {n_x + n_u} values "
+                "(states then inputs); name the state and control inputs for the two-input layout"
+            )
+        layout = {names[0]: (0, (n_x + n_u,))}
+    else:
+        missing = [n for n in (state_input, control_input) if n not in names]
+        if missing or len(names) != 2:
+            raise UnsupportedNetworkError(
+                f"the graph has inputs {names}; the two-input layout needs exactly {state_input!r} and {control_input!r}"
+            )
+        layout = {state_input: (0, (n_fields, n_nodes)), control_input: (n_x, (n_u,))}
+    for graph_input in graph_inputs:
+        _check_declared_shape(graph_input, layout[graph_input.name][1])
+    if len(model.graph.output) != 1:
+        raise UnsupportedNetworkError(
+            f"the graph has {len(model.graph.output)} outputs; it must have one (the next state)"
+        )
+    reader = _Reader(model, n_x, n_u, layout)
+    out = reader.run(model.graph.output[0].name)
+    if not isinstance(out, _Affine):
+        raise UnsupportedNetworkError("the graph's output does not depend on its inputs")
+    out = reader._layer(out, None, "the output")
+    if int(np.prod(out.values.shape[1:])) != n_x:
+        raise UnsupportedNetworkError(
+            f"the output has {int(np.prod(out.values.shape[1:]))} values per batch row; plant {plant.NAME!r} "
+            f"has {n_x} states ({n_fields} fields x {n_nodes} nodes)"
+        )
+    return _scaled_description(reader.layers, plant, residual)
+
+
+def _check_declared_shape(graph_input, expected: tuple[int, ...]):
+    dims = graph_input.type.tensor_type.shape.dim
+    declared = [d.dim_value if d.HasField("dim_value") else None for d in dims]
+    if dims and (
+        len(declared) != 1 + len(expected)
+        or any(d is not None and d != e for d, e in zip(declared[1:], expected))
+    ):
+        raise UnsupportedNetworkError(
+            f"graph input {graph_input.name!r} is declared {['batch', *declared[1:]]}, expected (batch, "
+            f"{', '.join(map(str, expected))})"
+        )
+
+
+def _scaled_description(layers, plant, residual: bool) -> NetworkDescription:
+    """The layers in the description's units: the first takes the inputs scaled to [-1, 1] over the
+    plant's box, the last gives the output in those units (`Scaling`), both folded into the weights."""
+    scaling = Scaling.from_plant(plant)
+    lo = np.concatenate([scaling.x_lo.ravel(), scaling.u_lo])
+    hi = np.concatenate([scaling.x_hi.ravel(), scaling.u_hi])
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    out_mid = (scaling.x_lo.ravel() + scaling.x_hi.ravel()) / 2
+    out_half = (scaling.x_hi.ravel() - scaling.x_lo.ravel()) / 2
+    folded = [list(layer) for layer in layers]
+    weight, bias, _ = folded[0]
+    folded[0][0], folded[0][1] = weight * half, bias + weight @ mid  # v = mid + half * r0
+    weight, bias, _ = folded[-1]
+    folded[-1][0], folded[-1][1] = weight / out_half[:, None], (bias - out_mid) / out_half
+    return NetworkDescription(
+        "flat",
+        tuple(plant.state_shape),
+        plant.n_inputs,
+        tuple(Layer("dense", w, b, act) for w, b, act in folded),
+        scaling,
+        residual=residual,
+    )

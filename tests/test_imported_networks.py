@@ -1,0 +1,440 @@
+"""Networks trained elsewhere: a torch module (`from_torch`) or its ONNX file (surrogate `onnx`) predicts
+what the module computes, runs in every embedding, has exact structured derivatives, and what cannot be
+read is refused in one line naming the part."""
+
+import importlib.util
+import warnings
+
+import numpy as np
+import pytest
+from conftest import needs
+from test_embeddings import assert_derivatives_match
+
+from surrogate_nmpc import build
+from surrogate_nmpc.errors import ConfigError, ModelFileError, UnsupportedNetworkError
+from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
+from surrogate_nmpc.testing import SHORT_HORIZON
+
+pytestmark = needs("torch", "onnx")
+
+PLANT = IsothermalPFRPlant()
+N_FIELDS, N_NODES = PLANT.state_shape
+N_X, N_U = N_FIELDS * N_NODES, PLANT.n_inputs
+#: what every closed loop here runs: efe on both external-function backends, both explicit-constraint
+#: spaces, and single shooting
+COMBINATIONS = [
+    ("efe", "casadi-ipopt", "direct"),
+    ("efe", "pyomo-cyipopt", "direct"),
+    ("ece-fs", "pyomo-cyipopt", "direct"),
+    ("ece-rs", "pyomo-cyipopt", "direct"),
+    ("efe", "scipy-slsqp", "shooting"),
+]
+
+
+def plant_data(n=300, seed=0):
+    """(x, u, x_next) of the plant's own backward-Euler step at random points of its box."""
+    rng = np.random.default_rng(seed)
+    lo, hi = PLANT.state_bounds()
+    u_lo, u_hi = PLANT.input_bounds()
+    x = rng.uniform(lo, hi, (n, *PLANT.state_shape))
+    u = rng.uniform(u_lo, u_hi, (n, N_U))
+    return x, u, np.stack([PLANT.predict_step(xi, ui) for xi, ui in zip(x, u)])
+
+
+def fit(module, inputs, target, steps=150):
+    """A few Adam steps on the mean squared error: seconds, enough for a closed loop that tracks."""
+    import torch
+
+    torch.manual_seed(0)
+    optimizer = torch.optim.Adam(module.parameters(), lr=1e-2)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        loss = ((module(*inputs) - target) ** 2).mean()
+        loss.backward()
+        optimizer.step()
+    return module.requires_grad_(False)
+
+
+def mlp(activation: str):
+    """A user's MLP on [x flat, u] -> x_next: z-score normalization inside, unequal widths 24 and 16."""
+    import torch
+
+    x, u, x_next = plant_data()
+    v = torch.tensor(np.concatenate([x.reshape(len(x), -1), u], axis=1))
+    act = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[activation]
+
+    class UserMLP(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.register_buffer("mean", v.mean(0))
+            self.register_buffer("std", v.std(0) + 1e-3)
+            self.body = torch.nn.Sequential(
+                torch.nn.Linear(N_X + N_U, 24),
+                act(),
+                torch.nn.Linear(24, 16),
+                act(),
+                torch.nn.Linear(16, N_X),
+            )
+
+        def forward(self, v):
+            return self.body((v - self.mean) / self.std)
+
+    torch.manual_seed(0)
+    return fit(UserMLP().double(), (v,), torch.tensor(x_next.reshape(len(x), -1)))
+
+
+def conv_net():
+    """A Conv1d network in the two-input layout: the inputs enter the first convolution's channels through
+    a linear map, padding keeps the length, SiLU and tanh activations."""
+    import torch
+
+    x, u, x_next = plant_data()
+
+    class UserCNN(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv1 = torch.nn.Conv1d(N_FIELDS, 4, 3, padding=1)
+            self.inject = torch.nn.Linear(N_U, 4 * N_NODES)
+            self.conv2 = torch.nn.Conv1d(4, 3, 3)
+            self.out = torch.nn.Linear(3 * (N_NODES - 2), N_X)
+
+        def forward(self, x, u):
+            h = torch.nn.functional.silu(self.conv1(x) + self.inject(u).reshape(-1, 4, N_NODES))
+            h = torch.tanh(self.conv2(h)).flatten(1)
+            return self.out(h).reshape(-1, N_FIELDS, N_NODES)
+
+    torch.manual_seed(0)
+    return fit(UserCNN().double(), (torch.tensor(x), torch.tensor(u)), torch.tensor(x_next))
+
+
+@pytest.fixture(scope="module", params=["tanh", "relu"])
+def user_mlp(request):
+    return request.param, mlp(request.param)
+
+
+@pytest.fixture(scope="module")
+def user_cnn():
+    return conv_net()
+
+
+def module_output(module, x, u, layout="flat"):
+    import torch
+
+    x, u = torch.tensor(x), torch.tensor(u)
+    with torch.no_grad():
+        out = module(torch.cat([x.flatten(1), u], 1)) if layout == "flat" else module(x, u)
+    return out.numpy().reshape(x.shape)
+
+
+def export(module, path, layout="flat", dtype=None):
+    """The module as an ONNX file, the way a user writes one (the TorchScript exporter)."""
+    import torch
+
+    if dtype is not None:
+        module = module.to(dtype)
+    dtype = next(module.parameters()).dtype
+    args = (
+        (torch.zeros(1, N_X + N_U, dtype=dtype),)
+        if layout == "flat"
+        else (torch.zeros(1, N_FIELDS, N_NODES, dtype=dtype), torch.zeros(1, N_U, dtype=dtype))
+    )
+    names = ["v"] if layout == "flat" else ["state", "control"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            args,
+            str(path),
+            dynamo=False,
+            input_names=names,
+            dynamic_axes={n: {0: "batch"} for n in names},
+        )
+    return path
+
+
+def onnx_surrogate(path, **options):
+    from surrogate_nmpc.surrogates.imported import OnnxSurrogate
+
+    surrogate = OnnxSurrogate(OnnxSurrogate.Config(model=str(path), **options))
+    surrogate.bind(PLANT)
+    return surrogate
+
+
+def test_a_module_and_its_onnx_file_predict_what_the_module_computes(user_mlp, tmp_path):
+    from surrogate_nmpc.surrogates import from_torch
+
+    activation, module = user_mlp
+    x, u, _ = plant_data(20, seed=1)
+    expected = module_output(module, x, u)
+    from_module = from_torch(module, PLANT)
+    from_file = onnx_surrogate(export(module, tmp_path / "user.onnx"))
+    for surrogate in (from_module, from_file):
+        np.testing.assert_allclose(surrogate.predict(x, u), expected, rtol=0, atol=1e-12)
+        layers = surrogate.description().layers
+        assert [layer.weight.shape for layer in layers] == [(24, N_X + N_U), (16, 24), (N_X, 16)]
+        assert [layer.activation and layer.activation.name for layer in layers] == [
+            activation,
+            activation,
+            None,
+        ]
+    assert from_file.bound_model()["onnx_sha256"]
+
+
+def test_a_float32_file_is_read_in_float64_and_checked_against_onnx_runtime(user_mlp, tmp_path):
+    import copy
+
+    import torch
+
+    _, module = user_mlp
+    single = copy.deepcopy(module).to(torch.float32)
+    surrogate = onnx_surrogate(export(single, tmp_path / "single.onnx"))
+    x, u, _ = plant_data(20, seed=1)
+    expected = module_output(single.double(), x, u)  # the float32 weights, evaluated in float64
+    np.testing.assert_allclose(surrogate.predict(x, u), expected, rtol=0, atol=1e-12)
+
+
+def test_every_embedding_runs_a_closed_loop_on_a_user_network(user_mlp, tmp_path):
+    """3 steps on each embedding without a failed solve, and the same applied inputs: the same NLP
+    (single shooting: the same optimum) solved to the solvers' tolerances."""
+    from conftest import read_jsonl
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    _, module = user_mlp
+    surrogate = from_torch(module, PLANT)
+    moves = {}
+    for embedding, backend, transcriber in COMBINATIONS:
+        config = {
+            "plant": {"name": "b1", "options": SHORT_HORIZON},
+            "embedding": embedding,
+            "backend": backend,
+            "transcriber": transcriber,
+            "surrogate": surrogate,
+            "steps": 3,
+        }
+        out = tmp_path / f"{embedding}-{backend}"
+        summary = build(config).run(out)
+        assert summary["completed"] and summary["n_failed"] == 0, (embedding, backend, summary["failure"])
+        assert summary["config"]["surrogate"]["model"]["source"] == "torch module UserMLP"
+        moves[embedding, backend] = np.array([step["u"] for step in read_jsonl(out / "steps.jsonl")])
+    u_lo, u_hi = PLANT.input_bounds()
+    reference = moves[COMBINATIONS[0][:2]]
+    for combination, applied in moves.items():
+        np.testing.assert_allclose(
+            applied, reference, rtol=0, atol=1e-3 * (u_hi - u_lo).max(), err_msg=str(combination)
+        )
+
+
+def test_the_structured_derivatives_of_a_user_network_are_exact(user_mlp):
+    from surrogate_nmpc.surrogates import from_torch
+
+    _, module = user_mlp
+    assert_derivatives_match(PLANT, from_torch(module, PLANT))
+
+
+def test_a_residual_network_adds_the_state(user_mlp):
+    """residual=True: x_{k+1} = x_k + module(x_k, u_k), in predict and in the derivatives."""
+    from surrogate_nmpc.surrogates import from_torch
+
+    _, module = user_mlp
+    surrogate = from_torch(module, PLANT, residual=True)
+    x, u, _ = plant_data(10, seed=2)
+    np.testing.assert_allclose(surrogate.predict(x, u), x + module_output(module, x, u), rtol=0, atol=1e-12)
+    assert_derivatives_match(PLANT, surrogate)
+
+
+def test_a_conv1d_network_in_the_two_input_layout(user_cnn, tmp_path):
+    from surrogate_nmpc.surrogates import from_torch
+
+    x, u, _ = plant_data(20, seed=1)
+    expected = module_output(user_cnn, x, u, layout="two-input")
+    from_module = from_torch(user_cnn, PLANT, layout="two-input")
+    path = export(user_cnn, tmp_path / "cnn.onnx", layout="two-input")
+    with warnings.catch_warnings(record=True) as caught:  # ONNX Runtime has no float64 Conv
+        warnings.simplefilter("always")
+        from_file = onnx_surrogate(path, state_input="state", control_input="control")
+    if importlib.util.find_spec("onnxruntime"):
+        assert any("ONNX Runtime cannot run the graph" in str(w.message) for w in caught)
+    for surrogate in (from_module, from_file):
+        np.testing.assert_allclose(surrogate.predict(x, u), expected, rtol=0, atol=1e-12)
+    assert_derivatives_match(PLANT, from_module)
+    for embedding in ("efe", "ece-fs"):
+        loop = build(
+            {"plant": {"name": "b1", "options": SHORT_HORIZON}, "embedding": embedding, "steps": 3},
+            surrogate=from_module,
+        )
+        summary = loop.run(tmp_path / embedding)
+        assert summary["completed"] and summary["n_failed"] == 0, summary["failure"]
+
+
+# ---- what cannot be read --------------------------------------------------------------------------
+def one_line(exc_info) -> str:
+    message = str(exc_info.value)
+    assert "\n" not in message
+    return message
+
+
+def test_an_unsupported_operator_is_named_with_the_supported_list():
+    import torch
+
+    module = torch.nn.Sequential(
+        torch.nn.Linear(N_X + N_U, 8), torch.nn.GELU(), torch.nn.Linear(8, N_X)
+    ).double()
+    from surrogate_nmpc.surrogates import from_torch
+
+    with pytest.raises(UnsupportedNetworkError) as exc_info:
+        from_torch(module, PLANT)
+    message = one_line(exc_info)
+    assert "node '/1/Gelu' (Gelu) is not supported" in message
+    assert "supported operators: Gemm, MatMul" in message and "Tanh" in message
+
+
+def test_a_skip_connection_is_refused():
+    import torch
+
+    class Skip(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.b = torch.nn.Linear(N_X + N_U, 8), torch.nn.Linear(8 + N_X + N_U, N_X)
+
+        def forward(self, v):
+            return self.b(torch.cat([torch.tanh(self.a(v)), v], 1))
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    with pytest.raises(UnsupportedNetworkError) as exc_info:
+        from_torch(Skip().double(), PLANT)
+    assert "joins the outputs of layers [0, 1] (a skip connection)" in one_line(exc_info)
+
+
+def test_modules_that_do_not_fit_the_plant_or_the_reader_are_refused():
+    import torch
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    with pytest.raises(UnsupportedNetworkError, match="takes a torch.nn.Module, got str"):
+        from_torch("net.onnx", PLANT)
+    wrong_outputs = torch.nn.Linear(N_X + N_U, N_X + 1).double()
+    with pytest.raises(UnsupportedNetworkError) as exc_info:
+        from_torch(wrong_outputs, PLANT)
+    assert f"the output has {N_X + 1} values per batch row; plant 'b1' has {N_X} states" in one_line(exc_info)
+    with pytest.raises(UnsupportedNetworkError) as exc_info:
+        from_torch(torch.nn.Linear(N_X + N_U + 1, N_X).double(), PLANT)
+    assert "cannot trace Linear" in one_line(exc_info)
+
+    class Branching(torch.nn.Module):  # data-dependent control flow: the trace is not the module
+        def __init__(self):
+            super().__init__()
+            self.a = torch.nn.Linear(N_X + N_U, N_X)
+
+        def forward(self, v):
+            return self.a(v) if float(v.sum()) > 0 else -self.a(v)
+
+    with pytest.raises(UnsupportedNetworkError) as exc_info:
+        from_torch(Branching().double(), PLANT)
+    assert "differs from the torch module" in one_line(exc_info)
+
+
+def test_bad_onnx_surrogate_options_and_files(tmp_path, user_mlp):
+    from surrogate_nmpc.surrogates.imported import OnnxSurrogate
+
+    with pytest.raises(ModelFileError, match="needs option `model`"):
+        OnnxSurrogate().bind(PLANT)
+    with pytest.raises(ModelFileError, match="does not exist"):
+        onnx_surrogate(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not a protobuf at all")
+    with pytest.raises(ModelFileError, match="is not an ONNX model"):
+        onnx_surrogate(tmp_path / "junk.onnx")
+    path = export(user_mlp[1], tmp_path / "user.onnx")
+    with pytest.raises(UnsupportedNetworkError, match="the two-input layout needs exactly 'x' and 'u'"):
+        onnx_surrogate(path, state_input="x", control_input="u")
+    with pytest.raises(ConfigError, match="give both state_input and control_input"):
+        build(
+            {
+                "plant": "b1",
+                "embedding": "efe",
+                "surrogate": {"name": "onnx", "options": {"state_input": "x"}},
+            }
+        )
+
+
+def test_build_takes_a_surrogate_instance_only_where_it_fits(user_mlp):
+    from surrogate_nmpc.surrogates import from_torch
+
+    surrogate = from_torch(user_mlp[1], PLANT)
+    with pytest.raises(ConfigError, match="surrogate: expected a Surrogate instance, got IsothermalPFRPlant"):
+        build({"plant": "b1", "embedding": "efe"}, surrogate=PLANT)
+    loop = build({"plant": "b1", "embedding": "efe"}, surrogate=surrogate)
+    assert loop.experiment.surrogate is surrogate
+
+
+@needs("onnxruntime")
+def test_check_plugin_passes_on_an_onnx_file(user_mlp, tmp_path, capsys):
+    from surrogate_nmpc.cli import main
+
+    path = export(user_mlp[1], tmp_path / "user.onnx")
+    assert main(["check-plugin", "onnx", "--plant", "b1", "--option", f"model={path}"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines and all(line.startswith("PASS ") for line in lines), lines
+
+
+def test_the_reader_agrees_with_onnx_runtime_on_a_hand_written_graph(tmp_path):
+    """Nodes torch does not write for these modules (MatMul, Div, Sub from a constant, Transpose,
+    Squeeze, a 2-D convolution of height 1, LeakyRelu and Elu with their alpha, Gemm's alpha and beta),
+    in float32 (ONNX Runtime has no float64 Conv), compared with ONNX Runtime by the bind and here."""
+    pytest.importorskip("onnxruntime")
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(3)
+    init = lambda name, *shape: numpy_helper.from_array(  # noqa: E731
+        (rng.normal(size=shape) * 0.3).astype(np.float32), name
+    )
+    k = 3
+    nodes = [
+        helper.make_node(
+            "Constant", [], ["two"], value=numpy_helper.from_array(np.array(2.0, dtype=np.float32), "two")
+        ),
+        helper.make_node("Div", ["v", "two"], ["half"]),
+        helper.make_node("Sub", ["offset", "half"], ["centred"]),  # constant - value
+        helper.make_node("MatMul", ["centred", "W0"], ["h0"]),  # (B, 4 * N_NODES)
+        helper.make_node("Reshape", ["h0", "shape4"], ["h0r"]),  # (B, 4, 1, N_NODES)
+        helper.make_node("LeakyRelu", ["h0r"], ["a0"], alpha=0.2),
+        helper.make_node("Conv", ["a0", "K", "kb"], ["c"], pads=[0, 1, 0, 1], kernel_shape=[1, k]),
+        helper.make_node("Squeeze", ["c", "axis2"], ["cs"]),  # (B, 2, N_NODES)
+        helper.make_node("Transpose", ["cs"], ["ct"], perm=[0, 2, 1]),
+        helper.make_node("Elu", ["ct"], ["a1"], alpha=0.5),
+        helper.make_node("Flatten", ["a1"], ["f"], axis=1),
+        helper.make_node("Gemm", ["f", "W1", "b1"], ["y"], transB=1, alpha=0.5, beta=2.0),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "hand",
+        [helper.make_tensor_value_info("v", TensorProto.FLOAT, ["batch", N_X + N_U])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["batch", N_X])],
+        [
+            init("offset", N_X + N_U),
+            init("W0", N_X + N_U, 4 * N_NODES),
+            numpy_helper.from_array(np.array([-1, 4, 1, N_NODES]), "shape4"),
+            init("K", 2, 4, 1, k),
+            init("kb", 2),
+            numpy_helper.from_array(np.array([2]), "axis2"),
+            init("W1", N_X, 2 * N_NODES),
+            init("b1", N_X),
+        ],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    path = tmp_path / "hand.onnx"
+    path.write_bytes(model.SerializeToString())
+    surrogate = onnx_surrogate(path)  # the bind compares the reading with ONNX Runtime
+    assert [str(layer.activation) for layer in surrogate.description().layers] == [
+        "leaky_relu(alpha=0.2)",
+        "elu(alpha=0.5)",
+        "None",
+    ]
+    import onnxruntime
+
+    x, u, _ = plant_data(5, seed=4)
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (out,) = session.run(None, {"v": np.concatenate([x.reshape(5, -1), u], axis=1).astype(np.float32)})
+    np.testing.assert_allclose(surrogate.predict(x, u), out.reshape(x.shape), rtol=1e-5, atol=1e-5)
