@@ -149,7 +149,10 @@ class _Reader:
         args = [self.values[name] if name else None for name in node.input]
         if op in ACTIVATION_OPS:
             activation = Activation(ACTIVATION_OPS[op], attrs.get("alpha"))
-            return _Activated(self._affine(args[0], where), activation, node.name or where)
+            pre = self._affine(args[0], where)
+            if not isinstance(pre, _Affine):  # of a constant: a constant
+                return activation.numpy(pre)
+            return _Activated(pre, activation, node.name or where)
         if op == "Mul" and (silu := self._silu(args)) is not None:
             return silu
         args = [a if a is None else self._affine(a, where) for a in args]
@@ -206,7 +209,7 @@ class _Reader:
                 isinstance(b, _Activated)
                 and b.activation.name == "sigmoid"
                 and b.output is None
-                and self._affine(a, "") is b.pre
+                and a is b.pre
             ):
                 return _Activated(b.pre, Activation("silu"), b.node)
         return None
