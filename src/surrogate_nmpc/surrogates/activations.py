@@ -1,8 +1,9 @@
 """The activation functions a layer may use, each written once here for every form of the network.
 
 Per activation: its numpy value (the reference forward pass), its torch value and its slope and
-curvature (training, external-function derivatives), a Pyomo expression (reduced-space explicit
-constraints), its ONNX operator, and whether it is twice continuously differentiable. `alpha` is
+curvature (training, external-function derivatives), a Pyomo expression (explicit constraints),
+its range over an interval (bounds of full-space variables), its ONNX operator, and whether it is
+twice continuously differentiable. `alpha` is
 the parameter of the parameterized ones (LeakyReLU's negative slope, ELU's scale); the others
 ignore it. The piecewise-linear ones (relu, leaky_relu) and elu are not C2: their derivatives
 are the ones on each side (at exactly 0 the right-hand one), and their curvature is 0 except
@@ -16,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import expit
+from scipy.special import expit, lambertw
 
 #: default alpha of the parameterized activations (torch's and ONNX's defaults)
 DEFAULT_ALPHA = {"leaky_relu": 0.01, "elu": 1.0}
@@ -112,10 +113,12 @@ class Activation:
         slope = s * (1 + z * (1 - s))
         return slope, s * (1 - s) * (2 + z * (1 - 2 * s))
 
-    # ---- Pyomo (reduced-space explicit constraints) ------------------------------------------
-    def pyomo(self, z):
-        """The activation as one Pyomo expression of z; the kinks of relu, leaky_relu and elu are
-        written with abs(), which the backends differentiate on each side."""
+    # ---- Pyomo (explicit constraints) ---------------------------------------------------------
+    def pyomo(self, z, positive=None):
+        """The activation as one Pyomo expression of z. relu, leaky_relu and elu are smooth functions
+        of z and `positive` = max(z, 0), which is by default written with abs() (reduced space; the
+        backends differentiate each side of the kink) or is a variable the caller constrains to
+        max(z, 0) (full space: a complementarity, `embeddings.omlt_activations`)."""
         import pyomo.environ as pyo
 
         a = self.alpha
@@ -127,12 +130,24 @@ class Activation:
             return pyo.log(1 + pyo.exp(z))
         if self.name == "silu":
             return z / (1 + pyo.exp(-z))
-        positive = (z + abs(z)) / 2  # max(z, 0)
+        if positive is None:
+            positive = (z + abs(z)) / 2
         if self.name == "relu":
             return positive
         if self.name == "leaky_relu":
             return a * z + (1 - a) * positive
         return positive + a * (pyo.exp(z - positive) - 1)  # elu: z - max(z, 0) = min(z, 0)
+
+    def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the activation over lo <= z <= hi (finite arrays), for a full-space formulation's
+        post-activation variables. All are nondecreasing but silu, which falls to its minimum
+        -W(1/e) at z = -1 - W(1/e) (W: Lambert's) and rises after it."""
+        f_lo, f_hi = self.numpy(np.asarray(lo, dtype=float)), self.numpy(np.asarray(hi, dtype=float))
+        if self.name != "silu":
+            return f_lo, f_hi
+        w = lambertw(np.exp(-1.0)).real
+        low = np.where((lo < -1 - w) & (-1 - w < hi), -w, np.minimum(f_lo, f_hi))
+        return low, np.maximum(f_lo, f_hi)
 
     @property
     def smooth(self) -> bool:
