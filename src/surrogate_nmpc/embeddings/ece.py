@@ -5,7 +5,10 @@ variables by equalities. Full space (`ece-fs`) gives every pre- and post-activat
 variable; reduced space (`ece-rs`) nests the layers as expressions. Conv1d layers are given to OMLT
 as the dense layers they are (a no-padding convolution is a banded matrix; `dense_equivalent`), so
 the convolution bias is kept (OMLT's own ConvLayer2D drops it) and the PICNN also has a reduced
-space form (OMLT's reduced space takes dense layers only).
+space form (OMLT's reduced space takes dense layers only). Every activation is written from the
+description's `Activation` (OMLT's smooth formulations know only tanh, sigmoid and softplus): reduced
+space nests `Activation.pyomo`, full space adds, for relu, leaky_relu and elu, a variable
+p = max(ẑ, 0) held by a complementarity (`omlt_activations`).
 
 Two things the reference study lacked:
 - a formulation check: before the first solve the built formulation is evaluated at random points
@@ -22,6 +25,7 @@ from pydantic import Field
 from ..errors import FormulationMismatchError, ProblemTooLargeError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
+from .omlt_activations import has_positive_part
 
 #: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
 #: the measured state x_0 can sit slightly outside the state bounds
@@ -41,7 +45,9 @@ class ECEConfig(ComponentConfig):
 
 
 def omlt_network(description):
-    """An OMLT NetworkDefinition of a flat, dense-only NetworkDescription, with its [-1, 1] scaling."""
+    """An OMLT NetworkDefinition of a flat, dense-only NetworkDescription, with its [-1, 1] scaling,
+    and each of its layers' `Activation` (None: linear) by the id of the OMLT layer, which holds only
+    the activation's name: the formulations write every activation, alpha included, from these."""
     from omlt import OffsetScaling
     from omlt.neuralnet import NetworkDefinition
     from omlt.neuralnet.layer import DenseLayer, InputLayer
@@ -62,6 +68,7 @@ def omlt_network(description):
     )
     previous = InputLayer([len(lo)])
     net.add_layer(previous)
+    activations = {}
     for layer in description.layers:
         n_out, n_in = layer.weight.shape
         dense = DenseLayer(
@@ -73,8 +80,9 @@ def omlt_network(description):
         )
         net.add_layer(dense)
         net.add_edge(previous, dense)
+        activations[id(dense)] = layer.activation
         previous = dense
-    return net
+    return net, activations
 
 
 class ECEFormulation(StepFormulation):
@@ -83,21 +91,23 @@ class ECEFormulation(StepFormulation):
 
     def __init__(self, description, full_space: bool, initialize: bool):
         self.description, self.full_space, self.initialize = description, full_space, initialize
-        self.net = omlt_network(description)
+        self.net, self.activations = omlt_network(description)
 
     def omlt_formulation(self):
         from .omlt_layers import full_space_formulation, reduced_space_formulation
 
-        return (full_space_formulation if self.full_space else reduced_space_formulation)(self.net)
+        build = full_space_formulation if self.full_space else reduced_space_formulation
+        return build(self.net, self.activations)
 
     def block_variables(self, block):
-        """The block's variables in the order of `values` (inputs, scaled inputs, layers, outputs)."""
+        """The block's variables in the order of `values` (inputs, scaled inputs, layers, outputs;
+        per layer its pre-activations, activations and, for the relu family, positive parts)."""
         import pyomo.environ as pyo
 
         entries = [*block.inputs.values(), *block.scaled_inputs.values()]
         for layer in self.net.layers:
             layer_block = block.layer[id(layer)]
-            for name in ("zhat", "z"):
+            for name in ("zhat", "z", "p"):
                 component = layer_block.component(name)
                 if isinstance(component, pyo.Var):
                     entries += list(component.values())
@@ -123,8 +133,10 @@ class ECEFormulation(StepFormulation):
         parts = [inputs, scaled]
         if self.full_space:
             parts.append(scaled)  # the input layer's z
-            for pre, post in layers:
+            for layer, (pre, post) in zip(list(self.net.layers)[1:], layers):
                 parts += [pre, post]
+                if has_positive_part(self.activations[id(layer)]):
+                    parts.append(np.maximum(pre, 0.0))
         out = layers[-1][1]
         state_shape = self.description.state_shape
         parts += [
@@ -151,6 +163,24 @@ def _evaluator(variables, expressions):
         "formulation", [tr.w], [ca.vertcat(*(tr.translate(e, "formulation check") for e in expressions))]
     )
     return lambda values: np.asarray(fn(values)).ravel()
+
+
+def _rows(block, descend_into):
+    """What must hold in a Pyomo block at the forward pass: its constraints' bodies and its variables,
+    each with its bounds (a missing side infinite), as (expressions, lower, upper)."""
+    import pyomo.environ as pyo
+
+    constraints = list(block.component_data_objects(pyo.Constraint, active=True, descend_into=descend_into))
+    variables = list(block.component_data_objects(pyo.Var, descend_into=descend_into))
+    rows = constraints + variables
+    lower = np.array([-np.inf if r.lb is None else r.lb for r in rows])
+    upper = np.array([np.inf if r.ub is None else r.ub for r in rows])
+    return [c.body for c in constraints] + variables, lower, upper
+
+
+def _violation(values, lower, upper):
+    """How far values lie outside [lower, upper] at most (for an equality: its residual)."""
+    return np.maximum(np.maximum(lower - values, values - upper), 0.0).max(initial=0.0)
 
 
 class OMLTEmbedding(Embedding):
@@ -227,37 +257,34 @@ class OMLTEmbedding(Embedding):
         m.block.build_formulation(formulation.omlt_formulation())
         variables = formulation.block_variables(m.block)
         layers = list(formulation.net.layers)[1:]
-        # what is evaluated: the block's own constraints (scaling, assignments), then per layer either
-        # its constraint residuals (full space; zero when the layer matches) or its outputs (reduced)
-        residual = lambda c: c.body - c.upper
-        groups = [
-            [
-                residual(c)
-                for c in m.block.component_data_objects(pyo.Constraint, active=True, descend_into=False)
-            ]
-        ]
+        # what is evaluated: the block's own rows (scaling, assignments, bounds), then per layer either
+        # its rows (full space: each holds when the layer matches: the equalities to zero, the
+        # complementarity's inequalities and the variables' bounds at the forward pass) or its outputs,
+        # which must equal the forward pass's (reduced space)
+        groups = [_rows(m.block, descend_into=False)]
         for layer in layers:
             block = m.block.layer[id(layer)]
             groups.append(
-                [residual(c) for c in block.component_data_objects(pyo.Constraint, active=True)]
-                if self.FULL_SPACE
-                else list(block.z.values())
+                _rows(block, descend_into=True) if self.FULL_SPACE else (list(block.z.values()), None, None)
             )
-        evaluate = _evaluator(variables, [e for g in groups for e in g])
-        bounds = np.cumsum([0] + [len(g) for g in groups])
+        evaluate = _evaluator(variables, [e for g, _, _ in groups for e in g])
+        bounds = np.cumsum([0] + [len(g) for g, _, _ in groups])
         for i in range(n):
             values = evaluate(formulation.values(x[i : i + 1], u[i : i + 1])[0])
             forward = formulation.forward(x[i : i + 1], u[i : i + 1])[2]
             for index, (layer, (_, post)) in enumerate(zip(layers, forward)):
+                _, lower, upper = groups[index + 1]
                 got = values[bounds[index + 1] : bounds[index + 2]]
-                gap = np.abs(got if self.FULL_SPACE else got - post[0]).max()
+                activation = formulation.activations[id(layer)] or "linear"
                 self._raise_if(
-                    gap,
+                    _violation(got, post[0], post[0]) if lower is None else _violation(got, lower, upper),
                     tol,
-                    f"layer {index + 1} of {len(layers)} ({layer.input_size[0]} -> {layer.output_size[0]}, {layer.activation})",
+                    f"layer {index + 1} of {len(layers)} ({layer.input_size[0]} -> {layer.output_size[0]}, {activation})",
                 )
             self._raise_if(
-                np.abs(values[: bounds[1]]).max(), tol, "the input/output scaling and assignment constraints"
+                _violation(values[: bounds[1]], *groups[0][1:]),
+                tol,
+                "the input/output scaling, assignment and bounds",
             )
 
     def _raise_if(self, gap, tol, where):

@@ -5,9 +5,11 @@ FBBT one expression at a time. The dense equivalent of a Conv1d is mostly zeros,
 those zeros and that per-neuron FBBT are most of the build (and on Benchmark 3, tens of millions
 of useless terms). Here each neuron's expression holds its nonzero weights only, and the bounds of
 a layer come from one numpy interval product. The full-space layer is registered with OMLT's
-formulation machinery (`_supported_default_layer_constraints`), so OMLT's scaling, assignment and
-activation constraints are kept as they are; OMLT's reduced space has no such hook, so the reduced
-formulation is ours, with the same block layout (`layer[id].zhat`, `layer[id].z`).
+formulation machinery (`_supported_default_layer_constraints`), as are our activation constraints
+(`omlt_activations`), so OMLT's scaling and assignment constraints are kept as they are; OMLT's
+reduced space has no such hook, so the reduced formulation is ours, with the same block layout
+(`layer[id].zhat`, `layer[id].z`). Both take each layer's `Activation` from a mapping of OMLT
+layers (`ece.omlt_network`): an OMLT layer holds only its activation's name, not its parameter.
 """
 
 from __future__ import annotations
@@ -56,10 +58,14 @@ def sparse_full_space_dense_layer(net_block, net, layer_block, layer):
     layer_block.dense_layer = pyo.Constraint(layer.output_indexes, rule=rule)
 
 
-def full_space_formulation(net):
-    """OMLT's smooth full-space formulation with the sparse dense layer in place of OMLT's."""
+def full_space_formulation(net, activations):
+    """OMLT's full-space formulation with the sparse dense layer and our activation constraints
+    (`omlt_activations`; `activations`: id of an OMLT layer -> its `Activation`) in place of OMLT's."""
     from omlt.neuralnet import FullSpaceSmoothNNFormulation
     from omlt.neuralnet.layer import DenseLayer
+
+    from ..surrogates.activations import NAMES
+    from .omlt_activations import activation_constraint
 
     class SparseFullSpaceSmoothNNFormulation(FullSpaceSmoothNNFormulation):
         def _supported_default_layer_constraints(self):
@@ -68,14 +74,21 @@ def full_space_formulation(net):
                 DenseLayer: sparse_full_space_dense_layer,
             }
 
+        def _supported_default_activation_constraints(self):
+            constrain = activation_constraint(activations)
+            return {
+                **super()._supported_default_activation_constraints(),
+                **dict.fromkeys(NAMES, constrain),
+            }
+
     return SparseFullSpaceSmoothNNFormulation(net)
 
 
-def reduced_space_formulation(net):
-    """The network as nested expressions over the scaled inputs, nonzero weights only."""
+def reduced_space_formulation(net, activations):
+    """The network as nested expressions over the scaled inputs, nonzero weights only, each
+    activation written by `Activation.pyomo` (`activations`: id of an OMLT layer -> `Activation`)."""
     import pyomo.environ as pyo
     from omlt.formulation import _PyomoFormulation, _setup_scaled_inputs_outputs
-    from omlt.neuralnet.activations import ACTIVATION_FUNCTION_MAP
     from pyomo.core.expr.numeric_expr import SumExpression
 
     class SparseReducedSpaceSmoothNNFormulation(_PyomoFormulation):
@@ -102,7 +115,7 @@ def reduced_space_formulation(net):
             block.layer[id(first)].z = pyo.Expression(range(len(values)), rule=lambda b, i: values[i])
             for layer in layers[1:]:
                 weight, bias, rows = _rows(layer)
-                activation = ACTIVATION_FUNCTION_MAP[layer.activation]
+                activation = activations[id(layer)]
                 layer_block = block.layer[id(layer)]
                 z_in = [block.layer[id(_predecessor(net, layer))].z[i] for i in range(weight.shape[1])]
                 layer_block.zhat = pyo.Expression(
@@ -111,7 +124,10 @@ def reduced_space_formulation(net):
                         [*(float(weight[j, i]) * z_in[i] for i in rows[j]), float(bias[j])]
                     ),
                 )
-                layer_block.z = pyo.Expression(range(len(rows)), rule=lambda b, j: activation(b.zhat[j]))
+                layer_block.z = pyo.Expression(
+                    range(len(rows)),
+                    rule=lambda b, j: b.zhat[j] if activation is None else activation.pyomo(b.zhat[j]),
+                )
             last = block.layer[id(layers[-1])]
             block.output_assignment = pyo.Constraint(
                 range(len(self.output_indexes)), rule=lambda b, j: b.scaled_outputs[j] == last.z[j]
