@@ -193,6 +193,23 @@ def test_a_float32_file_is_read_in_float64_and_checked_against_onnx_runtime(user
     np.testing.assert_allclose(surrogate.predict(x, u), expected, rtol=0, atol=1e-12)
 
 
+def test_a_float32_module_is_read_in_float64_and_checked_to_float32_precision(user_mlp):
+    """torch's default dtype: from_torch compares with the module in float32, not to 1e-9."""
+    import copy
+
+    import torch
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    _, module = user_mlp
+    single = copy.deepcopy(module).to(torch.float32)
+    surrogate = from_torch(single, PLANT)
+    x, u, _ = plant_data(20, seed=1)
+    np.testing.assert_allclose(
+        surrogate.predict(x, u), module_output(copy.deepcopy(single).double(), x, u), rtol=0, atol=1e-12
+    )
+
+
 def test_every_embedding_runs_a_closed_loop_on_a_user_network(user_mlp, tmp_path):
     """3 steps on each embedding without a failed solve, and the same applied inputs: the same NLP
     (single shooting: the same optimum) solved to the solvers' tolerances."""

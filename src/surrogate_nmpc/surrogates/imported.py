@@ -58,11 +58,21 @@ class OnnxSurrogate(Surrogate):
 
     config: OnnxSurrogateConfig
 
-    def __init__(self, config=None, *, graph: bytes | None = None, source: str | None = None, reference=None):
-        """`graph`, `source` and `reference` come from `from_torch`: the exported graph, what it was
-        exported from, and a function computing the module's own output (x, u) -> x_{k+1}."""
+    def __init__(
+        self,
+        config=None,
+        *,
+        graph: bytes | None = None,
+        source: str | None = None,
+        reference=None,
+        reference_rtol: float = CHECK_RTOL,
+    ):
+        """`graph`, `source`, `reference` and `reference_rtol` come from `from_torch`: the exported
+        graph, what it was exported from, a function computing the module's own output (x, u) ->
+        x_{k+1}, and the tolerance of that comparison (the precision of the module's float type)."""
         super().__init__(config)
         self._graph, self._source, self._reference = graph, source, reference
+        self._reference_rtol = reference_rtol
         self._description = None
         self._sha256 = None
 
@@ -107,7 +117,7 @@ class OnnxSurrogate(Surrogate):
         x = rng.uniform(s.x_lo, s.x_hi, (CHECK_POINTS, *plant.state_shape))
         u = rng.uniform(s.u_lo, s.u_hi, (CHECK_POINTS, plant.n_inputs))
         if self._reference is not None:
-            expected, rtol, against = self._reference(x, u), CHECK_RTOL, "the torch module"
+            expected, rtol, against = self._reference(x, u), self._reference_rtol, "the torch module"
         elif self.config.check_runtime and modules_available("onnxruntime"):
             expected, rtol = self._runtime_output(model, x, u, source)
             against = "ONNX Runtime"
@@ -190,7 +200,8 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
     layout "flat": module(v) with v (batch, n_states + n_inputs) = [x flattened fields x nodes, u];
     "two-input": module(x, u) with x (batch, fields, nodes), u (batch, n_inputs). Either returns
     x_{k+1} (or x_{k+1} - x_k with `residual`), n_states values per row, plant units. The module is
-    read through its ONNX export, then compared with itself at random points."""
+    read through its ONNX export, then compared with itself at random points (a float32 module to
+    the precision of float32; its weights are read exactly, in float64)."""
     import torch
 
     if not isinstance(module, torch.nn.Module):
@@ -229,7 +240,12 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
         residual=residual, **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {})
     )
     surrogate = OnnxSurrogate(
-        config, graph=buffer.getvalue(), source=f"torch module {name}", reference=reference
+        config,
+        graph=buffer.getvalue(),
+        source=f"torch module {name}",
+        reference=reference,
+        # a float32 module (torch's default) computes in float32; the reading is float64
+        reference_rtol=CHECK_RTOL if dtype == torch.float64 else CHECK_RTOL_FLOAT32,
     )
     surrogate.bind(plant)
     return surrogate
