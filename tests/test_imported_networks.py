@@ -284,6 +284,29 @@ def test_a_conv1d_network_in_the_two_input_layout(user_cnn, tmp_path):
         assert summary["completed"] and summary["n_failed"] == 0, summary["failure"]
 
 
+def test_batch_normalization_in_eval_mode_is_read_as_the_affine_map_it_is():
+    import torch
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    torch.manual_seed(1)
+    norm = torch.nn.BatchNorm1d(16)
+    module = torch.nn.Sequential(
+        torch.nn.Linear(N_X + N_U, 16), norm, torch.nn.Tanh(), torch.nn.Linear(16, N_X)
+    )
+    module = module.double().requires_grad_(False)
+    norm.running_mean.normal_()
+    norm.running_var.uniform_(0.5, 2.0)
+    norm.weight.normal_()
+    norm.bias.normal_()
+    x, u, _ = plant_data(10, seed=5)
+    surrogate = from_torch(module, PLANT)
+    np.testing.assert_allclose(
+        surrogate.predict(x, u), module_output(module.eval(), x, u), rtol=0, atol=1e-12
+    )
+    assert len(surrogate.description().layers) == 2  # folded into the first layer
+
+
 # ---- what cannot be read --------------------------------------------------------------------------
 def one_line(exc_info) -> str:
     message = str(exc_info.value)

@@ -39,6 +39,7 @@ AFFINE_OPS = (
     "Div",
     "Neg",
     "Conv",
+    "BatchNormalization",
     "Flatten",
     "Reshape",
     "Concat",
@@ -180,6 +181,8 @@ class _Reader:
             return args[0]
         if op == "Conv":
             return self._conv(where, attrs, *args)
+        if op == "BatchNormalization":
+            return self._batch_norm(where, attrs, *args)
         if op == "Flatten":
             if attrs.get("axis", 1) not in (1, 1 - np.ndim(getattr(args[0], "values", args[0]))):
                 raise UnsupportedNetworkError(f"{where}: only axis 1 (keeping the batch) is read")
@@ -302,6 +305,23 @@ class _Reader:
             raise UnsupportedNetworkError(f"{where} must name its axes, and not the batch axis 0")
         fn = np.expand_dims if op == "Unsqueeze" else np.squeeze
         return _Affine(value.base, fn(value.values, tuple(axes)))
+
+    def _batch_norm(self, where, attrs, x, scale, bias, mean, var):
+        """Inference-mode batch normalization over axis 1: affine, with the running statistics."""
+        if attrs.get("training_mode", 0):
+            raise UnsupportedNetworkError(f"{where}: training mode (batch statistics) is not an affine map")
+        scale, bias, mean, var = (
+            self._constant(a, where, "its statistics") for a in (scale, bias, mean, var)
+        )
+        eps = attrs.get("epsilon", 1e-5)
+
+        def normalize(v):
+            shape = (1, -1) + (1,) * (v.ndim - 2)
+            return (v - mean.reshape(shape)) / np.sqrt(var.reshape(shape) + eps) * scale.reshape(
+                shape
+            ) + bias.reshape(shape)
+
+        return self._apply(where, normalize, x)
 
     def _conv(self, where, attrs, x, weight, bias=None):
         """Conv over one spatial axis (1-D, or 2-D with height 1), any padding, stride and dilation."""
