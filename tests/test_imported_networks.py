@@ -83,9 +83,10 @@ def mlp(activation: str):
     return fit(UserMLP().double(), (v,), torch.tensor(x_next.reshape(len(x), -1)))
 
 
-def conv_net():
-    """A Conv1d network in the two-input layout: the inputs enter the first convolution's channels through
-    a linear map, padding keeps the length, SiLU and tanh activations."""
+def conv_net(inputs: str):
+    """A Conv1d network in the two-input layout, padding keeping the length, SiLU and tanh. The inputs enter
+    the first convolution's channels either broadcast over the nodes (`expand`, as the picnn does) or
+    through a linear map added to the convolution ("inject")."""
     import torch
 
     x, u, x_next = plant_data()
@@ -93,14 +94,18 @@ def conv_net():
     class UserCNN(torch.nn.Module):
         def __init__(self):
             super().__init__()
-            self.conv1 = torch.nn.Conv1d(N_FIELDS, 4, 3, padding=1)
-            self.inject = torch.nn.Linear(N_U, 4 * N_NODES)
+            broadcast = inputs == "broadcast"
+            self.conv1 = torch.nn.Conv1d(N_FIELDS + (N_U if broadcast else 0), 4, 3, padding=1)
+            self.inject = None if broadcast else torch.nn.Linear(N_U, 4 * N_NODES)
             self.conv2 = torch.nn.Conv1d(4, 3, 3)
             self.out = torch.nn.Linear(3 * (N_NODES - 2), N_X)
 
         def forward(self, x, u):
-            h = torch.nn.functional.silu(self.conv1(x) + self.inject(u).reshape(-1, 4, N_NODES))
-            h = torch.tanh(self.conv2(h)).flatten(1)
+            if self.inject is None:
+                h = self.conv1(torch.cat([x, u[:, :, None].expand(-1, -1, N_NODES)], dim=1))
+            else:
+                h = self.conv1(x) + self.inject(u).reshape(-1, 4, N_NODES)
+            h = torch.tanh(self.conv2(torch.nn.functional.silu(h))).flatten(1)
             return self.out(h).reshape(-1, N_FIELDS, N_NODES)
 
     torch.manual_seed(0)
@@ -112,9 +117,9 @@ def user_mlp(request):
     return request.param, mlp(request.param)
 
 
-@pytest.fixture(scope="module")
-def user_cnn():
-    return conv_net()
+@pytest.fixture(scope="module", params=["broadcast", "inject"])
+def user_cnn(request):
+    return conv_net(request.param)
 
 
 def module_output(module, x, u, layout="flat"):

@@ -48,9 +48,20 @@ AFFINE_OPS = (
     "Squeeze",
     "Transpose",
     "Constant",
+    "Expand",
+    "Tile",
 )
+#: computed on constants only: the shape arithmetic exporters write for expand() and repeat()
+CONSTANT_OPS = {
+    "ConstantOfShape": lambda shape, value=None: np.full(
+        np.asarray(shape, dtype=int), 0.0 if value is None else value
+    ),
+    "Equal": np.equal,
+    "Where": np.where,
+    "Cast": lambda v: v,
+}
 ACTIVATION_OPS = {op: name for name, op in ONNX_OPS.items()} | {"Silu": "silu", "Swish": "silu"}
-SUPPORTED_OPS = (*AFFINE_OPS, *ACTIVATION_OPS)
+SUPPORTED_OPS = (*AFFINE_OPS, *CONSTANT_OPS, *ACTIVATION_OPS)
 
 
 @dataclass(eq=False)
@@ -148,6 +159,14 @@ class _Reader:
                 raise UnsupportedNetworkError(f"{where}: only a tensor `value` is read")
             return numpy_helper.to_array(attrs["value"]).astype(np.float64)
         args = [self.values[name] if name else None for name in node.input]
+        if op in CONSTANT_OPS:
+            if any(isinstance(a, (_Affine, _Activated)) for a in args):
+                raise UnsupportedNetworkError(
+                    f"{where} is read on constants only, not on values computed from the input"
+                )
+            if op == "ConstantOfShape" and "value" in attrs:
+                return CONSTANT_OPS[op](*args, float(numpy_helper.to_array(attrs["value"]).ravel()[0]))
+            return np.asarray(CONSTANT_OPS[op](*args), dtype=np.float64)
         if op in ACTIVATION_OPS:
             activation = Activation(ACTIVATION_OPS[op], attrs.get("alpha"))
             pre = self._affine(args[0], where)
@@ -198,6 +217,10 @@ class _Reader:
             if axes is None and len(args) > 1 and args[1] is not None:
                 axes = self._constant(args[1], where, "the axes").astype(int).tolist()
             return self._squeeze(where, op, args[0], axes)
+        if op in ("Expand", "Tile"):
+            return self._broadcast(
+                where, op, args[0], self._constant(args[1], where, "the shape").astype(int)
+            )
         if op == "Transpose":
             perm = attrs.get("perm")
             if perm is None or perm[0] != 0:
@@ -305,6 +328,22 @@ class _Reader:
             raise UnsupportedNetworkError(f"{where} must name its axes, and not the batch axis 0")
         fn = np.expand_dims if op == "Unsqueeze" else np.squeeze
         return _Affine(value.base, fn(value.values, tuple(axes)))
+
+    @staticmethod
+    def _broadcast(where, op, value, shape):
+        """Expand (broadcast to `shape`) or Tile (repeat `shape` times), never along the batch."""
+        if not isinstance(value, _Affine):
+            return np.tile(value, shape) if op == "Tile" else value * np.ones(shape)
+        rank = value.values.ndim
+        if len(shape) > rank or (op == "Tile" and shape[0] != 1):
+            raise UnsupportedNetworkError(f"{where} adds or repeats along the batch dimension (axis 0)")
+        if op == "Tile":
+            return _Affine(value.base, np.tile(value.values, (1, *shape[1:])))
+        shape = (1,) * (rank - len(shape)) + tuple(shape)
+        out = np.broadcast_shapes((1, *value.values.shape[1:]), shape)
+        if out[0] != 1:
+            raise UnsupportedNetworkError(f"{where} expands the batch dimension (axis 0)")
+        return _Affine(value.base, np.broadcast_to(value.values, (len(value.values), *out[1:])).copy())
 
     def _batch_norm(self, where, attrs, x, scale, bias, mean, var):
         """Inference-mode batch normalization over axis 1: affine, with the running statistics."""
