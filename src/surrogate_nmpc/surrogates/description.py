@@ -11,7 +11,8 @@ Conventions (`to_unit`, `from_unit` and `conv1d` below write them once, for nump
 - layout "flat": r0 = [scaled states flattened field by field, scaled inputs]   (FNN);
   layout "channels": r0 has one channel per field, then one per input repeated over the nodes (CNN);
 - each layer computes act(W r + b) (dense, W shaped (out, in)) or act(conv(r) + b) (conv1d, W shaped
-  (out_channels, in_channels, kernel), stride 1, no padding); a conv output is flattened channel by
+  (out_channels, in_channels, kernel), stride 1, no padding), a dense layer of the flat layout plus
+  W_in r0 where it also takes the network input (`input_weight`); a conv output is flattened channel by
   channel before the next dense layer; the last layer has no activation and its output is reshaped
   to (n_fields, n_nodes), unscaled, and (`residual`) added to x_k.
 """
@@ -97,6 +98,9 @@ class Layer:
     weight: np.ndarray
     bias: np.ndarray
     activation: Activation | None  # None: linear (the output layer)
+    #: (out, n_states + n_inputs), flat layout only: the layer also takes the scaled network input r0,
+    #: W r + W_in r0 + b (a skip connection from the input, e.g. the inputs joined after the convolutions)
+    input_weight: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -120,12 +124,14 @@ class NetworkDescription:
     def evaluate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} in physical units for batches x (B, n_fields, n_nodes), u (B, n_inputs)."""
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        r = self.network_input(x, u)
+        r = r0 = self.network_input(x, u)
         for layer in self.layers:
             if layer.kind == "conv1d":
                 r = conv1d(r, layer.weight, layer.bias)
             else:
                 r = r.reshape(len(r), -1) @ layer.weight.T + layer.bias
+            if layer.input_weight is not None:
+                r = r + r0 @ layer.input_weight.T
             if layer.activation is not None:
                 r = layer.activation.numpy(r)
         out = self.scaling.unscale_x(r.reshape(len(r), *self.state_shape))
