@@ -85,8 +85,9 @@ def mlp(activation: str):
 
 def conv_net(inputs: str):
     """A Conv1d network in the two-input layout, padding keeping the length, SiLU and tanh. The inputs enter
-    the first convolution's channels either broadcast over the nodes (`expand`, as the picnn does) or
-    through a linear map added to the convolution ("inject")."""
+    the first convolution's channels broadcast over the nodes (`expand`, as the picnn does), or through
+    a linear map added to the convolution ("inject"), or are joined to the flattened convolutions
+    before the output layer ("concat", a skip connection from the network input)."""
     import torch
 
     x, u, x_next = plant_data()
@@ -94,18 +95,21 @@ def conv_net(inputs: str):
     class UserCNN(torch.nn.Module):
         def __init__(self):
             super().__init__()
-            broadcast = inputs == "broadcast"
-            self.conv1 = torch.nn.Conv1d(N_FIELDS + (N_U if broadcast else 0), 4, 3, padding=1)
-            self.inject = None if broadcast else torch.nn.Linear(N_U, 4 * N_NODES)
+            self.conv1 = torch.nn.Conv1d(N_FIELDS + (N_U if inputs == "broadcast" else 0), 4, 3, padding=1)
+            self.inject = torch.nn.Linear(N_U, 4 * N_NODES) if inputs == "inject" else None
             self.conv2 = torch.nn.Conv1d(4, 3, 3)
-            self.out = torch.nn.Linear(3 * (N_NODES - 2), N_X)
+            self.out = torch.nn.Linear(3 * (N_NODES - 2) + (N_U if inputs == "concat" else 0), N_X)
 
         def forward(self, x, u):
-            if self.inject is None:
+            if inputs == "broadcast":
                 h = self.conv1(torch.cat([x, u[:, :, None].expand(-1, -1, N_NODES)], dim=1))
-            else:
+            elif inputs == "inject":
                 h = self.conv1(x) + self.inject(u).reshape(-1, 4, N_NODES)
+            else:
+                h = self.conv1(x)
             h = torch.tanh(self.conv2(torch.nn.functional.silu(h))).flatten(1)
+            if inputs == "concat":
+                h = torch.cat([h, u], dim=1)
             return self.out(h).reshape(-1, N_FIELDS, N_NODES)
 
     torch.manual_seed(0)
@@ -117,7 +121,7 @@ def user_mlp(request):
     return request.param, mlp(request.param)
 
 
-@pytest.fixture(scope="module", params=["broadcast", "inject"])
+@pytest.fixture(scope="module", params=["broadcast", "inject", "concat"])
 def user_cnn(request):
     return conv_net(request.param)
 
@@ -334,10 +338,13 @@ def test_an_unsupported_operator_is_named_with_the_supported_list():
     assert "supported operators: Gemm, MatMul" in message and "Tanh" in message
 
 
-def test_a_skip_connection_is_refused():
+def test_a_skip_connection_from_the_network_input_is_read():
+    """The input joined again after a hidden layer: the last layer takes it through its input weight."""
     import torch
 
-    class Skip(torch.nn.Module):
+    from surrogate_nmpc.surrogates import from_torch
+
+    class InputSkip(torch.nn.Module):
         def __init__(self):
             super().__init__()
             self.a, self.b = torch.nn.Linear(N_X + N_U, 8), torch.nn.Linear(8 + N_X + N_U, N_X)
@@ -345,11 +352,33 @@ def test_a_skip_connection_is_refused():
         def forward(self, v):
             return self.b(torch.cat([torch.tanh(self.a(v)), v], 1))
 
+    torch.manual_seed(0)
+    module = InputSkip().double()
+    surrogate = from_torch(module, PLANT)
+    x, u, _ = plant_data(10, seed=6)
+    np.testing.assert_allclose(surrogate.predict(x, u), module_output(module, x, u), rtol=0, atol=1e-12)
+    assert [layer.input_weight is not None for layer in surrogate.description().layers] == [False, True]
+    assert_derivatives_match(PLANT, surrogate)
+
+
+def test_a_skip_between_hidden_layers_is_refused():
+    import torch
+
     from surrogate_nmpc.surrogates import from_torch
 
+    class HiddenSkip(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.b = torch.nn.Linear(N_X + N_U, 8), torch.nn.Linear(8, 8)
+            self.c = torch.nn.Linear(16, N_X)
+
+        def forward(self, v):
+            h1 = torch.tanh(self.a(v))
+            return self.c(torch.cat([torch.tanh(self.b(h1)), h1], 1))
+
     with pytest.raises(UnsupportedNetworkError) as exc_info:
-        from_torch(Skip().double(), PLANT)
-    assert "joins the outputs of layers [0, 1] (a skip connection)" in one_line(exc_info)
+        from_torch(HiddenSkip().double(), PLANT)
+    assert "takes the output of layer 1 where layer 2 came after it" in one_line(exc_info)
 
 
 def test_modules_that_do_not_fit_the_plant_or_the_reader_are_refused():
@@ -483,3 +512,15 @@ def test_the_reader_agrees_with_onnx_runtime_on_a_hand_written_graph(tmp_path):
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     (out,) = session.run(None, {"v": np.concatenate([x.reshape(5, -1), u], axis=1).astype(np.float32)})
     np.testing.assert_allclose(surrogate.predict(x, u), out.reshape(x.shape), rtol=1e-5, atol=1e-5)
+
+
+def test_export_refuses_a_network_with_a_skip_connection(user_mlp, tmp_path):
+    """OMLT's reader takes a Gemm/activation chain: a residual output cannot be written as one."""
+    from surrogate_nmpc.errors import UnsupportedModelError
+    from surrogate_nmpc.surrogates import from_torch
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+
+    surrogate = from_torch(user_mlp[1], PLANT, residual=True)
+    with pytest.raises(UnsupportedModelError, match="skip connection from its input"):
+        export_onnx(surrogate.description(), tmp_path / "out.onnx")
+    assert not (tmp_path / "out.onnx").exists()

@@ -35,6 +35,16 @@ def _as_tensor(a):
     return torch.as_tensor(np.asarray(a, dtype=float), dtype=torch.float64)
 
 
+def _per_step(tangents, P):
+    """Tangents (n_dirs, ...) repeated for each of P steps: (P n_dirs, ...)."""
+    return tangents.expand(P, *tangents.shape).reshape(P * len(tangents), *tangents.shape[1:])
+
+
+def _input_weight(layer):
+    """The layer's weight on the network input (a skip connection), as a tensor, or None."""
+    return None if layer.input_weight is None else _as_tensor(layer.input_weight)
+
+
 class DenseNetwork(torch.nn.Module):
     """The network of a flat, dense-only `NetworkDescription` (`dense_equivalent()`), as plain matrix products.
 
@@ -52,12 +62,15 @@ class DenseNetwork(torch.nn.Module):
         self.out_lo, self.out_hi = _as_tensor(s.x_lo.ravel()), _as_tensor(s.x_hi.ravel())
         self.weights = [_as_tensor(layer.weight) for layer in description.layers]
         self.biases = [_as_tensor(layer.bias) for layer in description.layers]
+        self.input_weights = [_input_weight(layer) for layer in description.layers]
         self.activations = [layer.activation for layer in description.layers]
 
     def forward(self, x, u):
-        r = to_unit(torch.cat([x.flatten(1), u], dim=1), self.lo, self.hi)
-        for w, b, act in zip(self.weights, self.biases, self.activations):
+        r = r0 = to_unit(torch.cat([x.flatten(1), u], dim=1), self.lo, self.hi)
+        for w, b, w_in, act in zip(self.weights, self.biases, self.input_weights, self.activations):
             r = r @ w.T + b
+            if w_in is not None:
+                r = r + r0 @ w_in.T
             if act is not None:
                 r = act.torch(r)
         out = from_unit(r, self.out_lo, self.out_hi).reshape(-1, *self.state_shape)
@@ -152,6 +165,7 @@ class StepDerivatives:
             (layer.kind, _as_tensor(layer.weight), _as_tensor(layer.bias), layer.activation)
             for layer in description.layers
         ]
+        self.input_weights = [_input_weight(layer) for layer in description.layers]
         self.input_tangents = self._input_tangents()
         self.compression = Compression(self._patterns())
         seed = self.compression.seed.T @ self.input_tangents.reshape(self.n_z, -1)
@@ -179,9 +193,13 @@ class StepDerivatives:
     def _patterns(self):
         """Which pre-activations of each layer every input direction can move: the tangents'
         structure, propagated with the weights' magnitudes so that no terms cancel."""
-        pattern, patterns = (self.input_tangents != 0).double(), []
-        for kind, weight, _, _ in self.layers:
-            pattern = (self._linear(kind, weight.abs(), pattern) > 0).double()
+        pattern = r0 = (self.input_tangents != 0).double()
+        patterns = []
+        for (kind, weight, _, _), w_in in zip(self.layers, self.input_weights):
+            moved = self._linear(kind, weight.abs(), pattern)
+            if w_in is not None:
+                moved = moved + r0 @ w_in.abs().T
+            pattern = (moved > 0).double()
             patterns.append(pattern.reshape(self.n_z, -1).numpy().astype(bool))
         return patterns
 
@@ -206,16 +224,19 @@ class StepDerivatives:
         x, u = z[:, : self.n_x].reshape(P, *self.state_shape), z[:, self.n_x :]
         r = self._input(x, u)
         n_dirs = compression.n_colours
-        tangents = self.seed_tangents.expand(P, *self.seed_tangents.shape).reshape(
-            P * n_dirs, *self.seed_tangents.shape[1:]
-        )
+        tangents = r0_tangents = _per_step(self.seed_tangents, P)
+        r0 = r
         record = []
-        for i, (kind, weight, bias, activation) in enumerate(self.layers):
+        for i, ((kind, weight, bias, activation), w_in) in enumerate(zip(self.layers, self.input_weights)):
             shape = r.shape[1:]
             zhat = self._linear(kind, weight, r) + (bias[:, None] if kind == "conv1d" else bias)
             if i == compression.n_layers and n_dirs != self.n_z:
                 tangents, n_dirs = compression.expand(tangents, P), self.n_z
+                r0_tangents = _per_step(self.input_tangents, P)
             t_hat = self._linear(kind, weight, tangents)
+            if w_in is not None:  # the network input's term, in the same (compressed or not) directions
+                zhat = zhat + r0 @ w_in.T
+                t_hat = t_hat + r0_tangents @ w_in.T
             record.append((zhat, shape, t_hat))
             if activation is None:
                 r, tangents = zhat, t_hat

@@ -45,10 +45,10 @@ def onnx_model(description: NetworkDescription):
     """The dense equivalent of the network as a Gemm/activation chain over scaled units."""
     from onnx import TensorProto, helper, numpy_helper
 
-    if description.residual:
+    if description.residual or any(layer.input_weight is not None for layer in description.layers):
         raise UnsupportedModelError(
-            "export: a residual network (x_{k+1} = x_k + N(x_k, u_k)) needs a skip connection from the input, "
-            "which a Gemm/activation chain (what OMLT reads) cannot hold"
+            "export: the network has a skip connection from its input (a residual output or a layer that "
+            "takes the input again), which a Gemm/activation chain (what OMLT reads) cannot hold"
         )
     net = description.dense_equivalent()
     initializers, nodes, r = [], [], "x"

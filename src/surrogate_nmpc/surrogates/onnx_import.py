@@ -1,18 +1,21 @@
 """An ONNX graph of a feed-forward network read into the library's layer description.
 
 The graph is evaluated symbolically: every tensor is held as an affine function of the output of
-the last activation (or of the network input), as a stack of rows — row 0 its constant part, row
-1 + i its coefficient of entry i — with the ONNX batch dimension standing for the rows. An affine
+the last activation and of the network input, as a stack of rows — row 0 its constant part, then
+its coefficient of each entry of that output, then of each entry of the input — with the ONNX
+batch dimension standing for the rows. An affine
 node (Gemm, MatMul, Conv, Add or Mul by a constant, Reshape, ...) is then its own numpy
 computation on that stack (the constant row gets the bias, the other rows do not), and an
 activation closes one dense layer of the description. So whatever mix of normalizations,
 reshapes, convolutions and concatenations a module writes between two activations becomes one
 exact affine map, computed in float64.
 
-What this reads: a chain — each activation's input depends only on the previous activation's
-output (or on the network input, before the first). Skip connections, products of two network
-values and every other operator are refused in one line naming the node. Conv layers become
-dense (banded) layers; the embeddings write and differentiate only their nonzero weights.
+What this reads: a chain — each activation's input depends on the previous activation's output
+and, if need be, on the network input again (a skip connection from the input, such as the plant
+inputs joined after the convolutions: the layer's `input_weight`). Skips between hidden layers,
+products of two network values and every other operator are refused in one line naming the node.
+Conv layers become dense (banded) layers; the embeddings write and differentiate only their
+nonzero weights.
 
 Input layouts (plant units): "flat" — one input (batch, n_states + n_inputs), the state flattened
 fields x nodes row-major, then the inputs; "two-input" — the state (batch, fields, nodes) and the
@@ -66,7 +69,8 @@ SUPPORTED_OPS = (*AFFINE_OPS, *CONSTANT_OPS, *ACTIVATION_OPS)
 
 @dataclass(eq=False)
 class _Affine:
-    """values[0] + sum_i values[1 + i] * h_i over the output h of layer `base` (0: the network input)."""
+    """values[0] + sum_i values[1 + i] h_i + sum_j values[1 + n_h + j] v_j: affine in the output h of
+    layer `base` and in the network input v (for base 0, h is v and those rows are not repeated)."""
 
     base: int
     values: np.ndarray
@@ -88,7 +92,9 @@ class _Reader:
 
         self.graph = model.graph
         self.n = n_states + n_inputs
-        self.layers: list[tuple[np.ndarray, np.ndarray, Activation | None]] = []
+        #: per layer: (W on the previous layer's output, W_in on the network input or None, bias, activation)
+        self.layers: list[tuple[np.ndarray, np.ndarray | None, np.ndarray, Activation | None]] = []
+        self.widths = [self.n]  # of each base's values: the network input, then each layer's output
         self.values: dict[str, object] = {
             t.name: numpy_helper.to_array(t).astype(np.float64) for t in self.graph.initializer
         }
@@ -100,18 +106,37 @@ class _Reader:
 
     # ---- layers ------------------------------------------------------------------------------
     def _layer(self, pre: _Affine, activation, where: str) -> _Affine:
-        """Close a layer act(W h + b) on the previous layer's output h; its output is the new base."""
-        if pre.base != len(self.layers):
-            raise UnsupportedNetworkError(
-                f"{where} takes the output of layer {pre.base} while layer {len(self.layers)} came after it "
-                "(a skip connection or parallel branch); only chains of layers are read"
-            )
+        """Close a layer act(W h + W_in v + b) on the previous layer's output h (and the network input v);
+        its output is the new base."""
+        pre = self._lift(pre, len(self.layers), where)
         shape = pre.values.shape[1:]
         width = int(np.prod(shape))
         rows = pre.values.reshape(len(pre.values), width)
-        self.layers.append((rows[1:].T.copy(), rows[0].copy(), activation))
-        identity = np.concatenate([np.zeros((1, width)), np.eye(width)])
-        return _Affine(len(self.layers), identity.reshape(1 + width, *shape))
+        n_h = self.widths[pre.base]
+        weight, input_weight = rows[1 : 1 + n_h].T.copy(), rows[1 + n_h :].T.copy()
+        self.layers.append((weight, input_weight if input_weight.any() else None, rows[0].copy(), activation))
+        self.widths.append(width)
+        identity = np.concatenate([np.zeros((1, width)), np.eye(width), np.zeros((self.n, width))])
+        return _Affine(len(self.layers), identity.reshape(len(identity), *shape))
+
+    def _lift(self, value: _Affine, base: int, where: str) -> _Affine:
+        """`value` written over layer `base`'s output: the same value if it is, one of the network input
+        with zero coefficients on that output; anything else is a skip between hidden layers."""
+        if value.base == base:
+            return value
+        if value.base != 0:
+            raise UnsupportedNetworkError(
+                f"{where} takes the output of layer {value.base} where layer {base} came after it (a skip "
+                "connection between hidden layers or a parallel branch); only chains of layers, with skips "
+                "from the network input, are read"
+            )
+        zeros = np.zeros((self.widths[base], *value.values.shape[1:]))
+        return _Affine(base, np.concatenate([value.values[:1], zeros, value.values[1:]]))
+
+    def _common_base(self, values, where):
+        """The affine `values` written over one base: the latest layer among theirs."""
+        base = max(v.base for v in values)
+        return [self._lift(v, base, where) for v in values]
 
     def _affine(self, value, where: str) -> _Affine | np.ndarray:
         if isinstance(value, _Activated):
@@ -266,11 +291,7 @@ class _Reader:
                 raise UnsupportedNetworkError(
                     f"{where} multiplies two values computed from the input (not an affine map)"
                 )
-            if left.base != right.base:
-                raise UnsupportedNetworkError(
-                    f"{where} combines the outputs of layers {left.base} and {right.base} "
-                    "(a skip connection); only chains of layers are read"
-                )
+            left, right = self._common_base([left, right], where)
             if left.values.ndim != right.values.ndim:
                 raise UnsupportedNetworkError(f"{where} adds tensors of different ranks")
             return _Affine(left.base, fn(left.values, right.values))
@@ -304,22 +325,17 @@ class _Reader:
         ndim = affine[0].values.ndim
         if axis % ndim == 0:
             raise UnsupportedNetworkError(f"{where} concatenates along the batch dimension (axis 0)")
-        bases = {a.base for a in affine}
-        if len(bases) > 1:
-            raise UnsupportedNetworkError(
-                f"{where} joins the outputs of layers {sorted(bases)} (a skip connection); "
-                "only chains of layers are read"
-            )
-        rows = len(affine[0].values)
+        lifted = self._common_base(affine, where)
+        rows, values = len(lifted[0].values), iter(lifted)
         parts = []
         for a in args:
             if isinstance(a, _Affine):
-                parts.append(a.values)
+                parts.append(next(values).values)
             elif len(a) == 1:  # a constant block: in the constant row only
                 parts.append(np.concatenate([a, np.zeros((rows - 1, *a.shape[1:]))]))
             else:
                 raise UnsupportedNetworkError(f"{where} joins a constant with a batch size of its own")
-        return _Affine(bases.pop(), np.concatenate(parts, axis=axis))
+        return _Affine(max(a.base for a in affine), np.concatenate(parts, axis=axis))
 
     def _squeeze(self, where, op, value, axes):
         if not isinstance(value, _Affine):
@@ -458,24 +474,26 @@ def _check_declared_shape(graph_input, expected: tuple[int, ...]):
 
 
 def _scaled_description(layers, plant, residual: bool) -> NetworkDescription:
-    """The layers in the description's units: the first takes the inputs scaled to [-1, 1] over the
-    plant's box, the last gives the output in those units (`Scaling`), both folded into the weights."""
+    """The layers in the description's units: what takes the network input v takes it scaled to
+    [-1, 1] over the plant's box (v = mid + half r0), and the last layer gives the output in those
+    units (`Scaling`), both folded into the weights."""
     scaling = Scaling.from_plant(plant)
     lo = np.concatenate([scaling.x_lo.ravel(), scaling.u_lo])
     hi = np.concatenate([scaling.x_hi.ravel(), scaling.u_hi])
     mid, half = (lo + hi) / 2, (hi - lo) / 2
     out_mid = (scaling.x_lo.ravel() + scaling.x_hi.ravel()) / 2
     out_half = (scaling.x_hi.ravel() - scaling.x_lo.ravel()) / 2
-    folded = [list(layer) for layer in layers]
-    weight, bias, _ = folded[0]
-    folded[0][0], folded[0][1] = weight * half, bias + weight @ mid  # v = mid + half * r0
-    weight, bias, _ = folded[-1]
-    folded[-1][0], folded[-1][1] = weight / out_half[:, None], (bias - out_mid) / out_half
+    folded = []
+    for index, (weight, input_weight, bias, activation) in enumerate(layers):
+        if index == 0:
+            weight, bias = weight * half, bias + weight @ mid
+        if input_weight is not None:
+            input_weight, bias = input_weight * half, bias + input_weight @ mid
+        if index == len(layers) - 1:
+            bias = (bias - out_mid) / out_half
+            weight = weight / out_half[:, None]
+            input_weight = None if input_weight is None else input_weight / out_half[:, None]
+        folded.append(Layer("dense", weight, bias, activation, input_weight))
     return NetworkDescription(
-        "flat",
-        tuple(plant.state_shape),
-        plant.n_inputs,
-        tuple(Layer("dense", w, b, act) for w, b, act in folded),
-        scaling,
-        residual=residual,
+        "flat", tuple(plant.state_shape), plant.n_inputs, tuple(folded), scaling, residual=residual
     )
