@@ -47,7 +47,11 @@ class ECEConfig(ComponentConfig):
 def omlt_network(description):
     """An OMLT NetworkDefinition of a flat, dense-only NetworkDescription, with its [-1, 1] scaling,
     and each of its layers' `Activation` (None: linear) by the id of the OMLT layer, which holds only
-    the activation's name: the formulations write every activation, alpha included, from these."""
+    the activation's name: the formulations write every activation, alpha included, from these; and,
+    by the same ids, the input weight W_in (out, n_states + n_inputs) of each layer that also takes the
+    scaled network input (`Layer.input_weight`). That skip connection is no OMLT edge: OMLT and the
+    formulations find a layer's input as its single predecessor, so the chain stays a chain and the
+    formulations add W_in times the input layer's values themselves."""
     from omlt import OffsetScaling
     from omlt.neuralnet import NetworkDefinition
     from omlt.neuralnet.layer import DenseLayer, InputLayer
@@ -68,7 +72,7 @@ def omlt_network(description):
     )
     previous = InputLayer([len(lo)])
     net.add_layer(previous)
-    activations = {}
+    activations, input_weights = {}, {}
     for layer in description.layers:
         n_out, n_in = layer.weight.shape
         dense = DenseLayer(
@@ -81,8 +85,10 @@ def omlt_network(description):
         net.add_layer(dense)
         net.add_edge(previous, dense)
         activations[id(dense)] = layer.activation
+        if layer.input_weight is not None:
+            input_weights[id(dense)] = np.asarray(layer.input_weight, dtype=float)
         previous = dense
-    return net, activations
+    return net, activations, input_weights
 
 
 class ECEFormulation(StepFormulation):
@@ -91,13 +97,13 @@ class ECEFormulation(StepFormulation):
 
     def __init__(self, description, full_space: bool, initialize: bool):
         self.description, self.full_space, self.initialize = description, full_space, initialize
-        self.net, self.activations = omlt_network(description)
+        self.net, self.activations, self.input_weights = omlt_network(description)
 
     def omlt_formulation(self):
         from .omlt_layers import full_space_formulation, reduced_space_formulation
 
         build = full_space_formulation if self.full_space else reduced_space_formulation
-        return build(self.net, self.activations)
+        return build(self.net, self.activations, self.input_weights)
 
     def block_variables(self, block):
         """The block's variables in the order of `values` (inputs, scaled inputs, layers, outputs;
@@ -123,6 +129,8 @@ class ECEFormulation(StepFormulation):
         layers, r = [], scaled
         for layer in d.layers:
             pre = r @ layer.weight.T + layer.bias
+            if layer.input_weight is not None:  # the skip connection from the network input
+                pre = pre + scaled @ layer.input_weight.T
             r = layer.activation.numpy(pre) if layer.activation else pre
             layers.append((pre, r))
         return inputs, scaled, layers
@@ -276,10 +284,14 @@ class OMLTEmbedding(Embedding):
                 _, lower, upper = groups[index + 1]
                 got = values[bounds[index + 1] : bounds[index + 2]]
                 activation = formulation.activations[id(layer)] or "linear"
+                skip = formulation.input_weights.get(id(layer))
+                sizes = f"{layer.input_size[0]}" + (
+                    "" if skip is None else f" + {skip.shape[1]} from the input"
+                )
                 self._raise_if(
                     _violation(got, post[0], post[0]) if lower is None else _violation(got, lower, upper),
                     tol,
-                    f"layer {index + 1} of {len(layers)} ({layer.input_size[0]} -> {layer.output_size[0]}, {activation})",
+                    f"layer {index + 1} of {len(layers)} ({sizes} -> {layer.output_size[0]}, {activation})",
                 )
             self._raise_if(
                 _violation(values[: bounds[1]], *groups[0][1:]),
@@ -329,7 +341,11 @@ class ECEReducedSpace(OMLTEmbedding):
         backend derives symbolically costs about one sweep of the step's expression graph (one term per
         nonzero weight) per input direction: steps x weights x inputs terms. Memory and build time grow
         with it (docs/benchmarks.md, "ECE-RS build size", has the measured bytes per term)."""
-        weights = sum(int(np.count_nonzero(layer.weight)) for layer in description.layers)
+        weights = sum(
+            int(np.count_nonzero(layer.weight))
+            + (0 if layer.input_weight is None else int(np.count_nonzero(layer.input_weight)))
+            for layer in description.layers
+        )
         inputs = description.layers[0].weight.shape[1]
         terms = steps * weights * inputs
         if terms > self.config.max_hessian_terms:

@@ -10,6 +10,10 @@ formulation machinery (`_supported_default_layer_constraints`), as are our activ
 reduced space has no such hook, so the reduced formulation is ours, with the same block layout
 (`layer[id].zhat`, `layer[id].z`). Both take each layer's `Activation` from a mapping of OMLT
 layers (`ece.omlt_network`): an OMLT layer holds only its activation's name, not its parameter.
+A layer may also take the scaled network input (a skip connection, `Layer.input_weight`): its
+input weights come in a second mapping by the same ids, and its rows add W_in times the values the
+first layer reads (the input layer's z in full space, the scaled inputs in reduced space); the
+network stays a chain for OMLT, which finds a layer's input as its single predecessor.
 """
 
 from __future__ import annotations
@@ -30,20 +34,42 @@ def _predecessor(net, layer):
     return previous
 
 
-def _rows(layer):
-    """(W shaped (out, in), bias, the nonzero columns of each row)."""
+def _input_layer(net):
+    (first,) = list(net.input_layers)
+    return first
+
+
+def _rows(net, layer, input_weights, values):
+    """(W shaped (out, in), bias, the nonzero columns of each row, the in values W multiplies), where
+    `values(omlt_layer)` are the values a layer gives its successor. A layer with an input weight
+    W_in takes the input layer's values as well: W is [W, W_in] over both, or W + W_in where its
+    predecessor is the input layer itself (one term per input, and tighter bounds)."""
     weight = np.asarray(layer.weights, dtype=float).T
-    return weight, np.asarray(layer.biases, dtype=float), [np.flatnonzero(row) for row in weight]
+    previous = _predecessor(net, layer)
+    inputs = values(previous)
+    skip = (input_weights or {}).get(id(layer))
+    if skip is not None:
+        first = _input_layer(net)
+        if previous is first:
+            weight = weight + skip
+        else:
+            weight = np.concatenate([weight, skip], axis=1)
+            inputs = [*inputs, *values(first)]
+    return weight, np.asarray(layer.biases, dtype=float), [np.flatnonzero(row) for row in weight], inputs
 
 
-def sparse_full_space_dense_layer(net_block, net, layer_block, layer):
-    """zhat_j = sum over nonzero w_ji of w_ji z_i + b_j, with zhat bounded by interval arithmetic."""
+def sparse_full_space_dense_layer(net_block, net, layer_block, layer, input_weights=None):
+    """zhat_j = sum over nonzero w_ji of w_ji z_i + b_j (plus, with an input weight, the nonzero
+    w_in_ji times the input layer's z_i), with zhat bounded by interval arithmetic."""
     import pyomo.environ as pyo
     from pyomo.core.expr.numeric_expr import LinearExpression, MonomialTermExpression
 
-    previous = _predecessor(net, layer)
-    inputs = [net_block.layer[id(previous)].z[index] for index in previous.output_indexes]
-    weight, bias, rows = _rows(layer)
+    weight, bias, rows, inputs = _rows(
+        net,
+        layer,
+        input_weights,
+        lambda previous: [net_block.layer[id(previous)].z[index] for index in previous.output_indexes],
+    )
     lo = np.array([-np.inf if v.lb is None else v.lb for v in inputs])
     hi = np.array([np.inf if v.ub is None else v.ub for v in inputs])
     out_lo, out_hi = interval_affine(weight, bias, lo, hi)
@@ -58,9 +84,12 @@ def sparse_full_space_dense_layer(net_block, net, layer_block, layer):
     layer_block.dense_layer = pyo.Constraint(layer.output_indexes, rule=rule)
 
 
-def full_space_formulation(net, activations):
+def full_space_formulation(net, activations, input_weights=None):
     """OMLT's full-space formulation with the sparse dense layer and our activation constraints
-    (`omlt_activations`; `activations`: id of an OMLT layer -> its `Activation`) in place of OMLT's."""
+    (`omlt_activations`; `activations`: id of an OMLT layer -> its `Activation`) in place of OMLT's;
+    `input_weights`: id of an OMLT layer -> its input weight, for the layers that have one."""
+    from functools import partial
+
     from omlt.neuralnet import FullSpaceSmoothNNFormulation
     from omlt.neuralnet.layer import DenseLayer
 
@@ -71,7 +100,7 @@ def full_space_formulation(net, activations):
         def _supported_default_layer_constraints(self):
             return {
                 **super()._supported_default_layer_constraints(),
-                DenseLayer: sparse_full_space_dense_layer,
+                DenseLayer: partial(sparse_full_space_dense_layer, input_weights=input_weights),
             }
 
         def _supported_default_activation_constraints(self):
@@ -84,9 +113,10 @@ def full_space_formulation(net, activations):
     return SparseFullSpaceSmoothNNFormulation(net)
 
 
-def reduced_space_formulation(net, activations):
+def reduced_space_formulation(net, activations, input_weights=None):
     """The network as nested expressions over the scaled inputs, nonzero weights only, each
-    activation written by `Activation.pyomo` (`activations`: id of an OMLT layer -> `Activation`)."""
+    activation written by `Activation.pyomo` (`activations`: id of an OMLT layer -> `Activation`;
+    `input_weights`: id of an OMLT layer -> its input weight, for the layers that have one)."""
     import pyomo.environ as pyo
     from omlt.formulation import _PyomoFormulation, _setup_scaled_inputs_outputs
     from pyomo.core.expr.numeric_expr import SumExpression
@@ -114,10 +144,16 @@ def reduced_space_formulation(net, activations):
             values = [block.scaled_inputs[index] for index in first.output_indexes]
             block.layer[id(first)].z = pyo.Expression(range(len(values)), rule=lambda b, i: values[i])
             for layer in layers[1:]:
-                weight, bias, rows = _rows(layer)
+                weight, bias, rows, z_in = _rows(
+                    net,
+                    layer,
+                    input_weights,
+                    lambda previous: [
+                        block.layer[id(previous)].z[i] for i in range(len(previous.output_indexes))
+                    ],
+                )
                 activation = activations[id(layer)]
                 layer_block = block.layer[id(layer)]
-                z_in = [block.layer[id(_predecessor(net, layer))].z[i] for i in range(weight.shape[1])]
                 layer_block.zhat = pyo.Expression(
                     range(len(rows)),
                     rule=lambda b, j: SumExpression(
