@@ -122,18 +122,9 @@ class ECEFormulation(StepFormulation):
 
     def forward(self, x, u):
         """(inputs, scaled inputs, [(pre-activation, activation) per layer]) for batches x, u."""
-        d = self.description
         x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        inputs = np.concatenate([x.reshape(len(x), -1), u], axis=1)
-        scaled = d.network_input(x, u)
-        layers, r = [], scaled
-        for layer in d.layers:
-            pre = r @ layer.weight.T + layer.bias
-            if layer.input_weight is not None:  # the skip connection from the network input
-                pre = pre + scaled @ layer.input_weight.T
-            r = layer.activation.numpy(pre) if layer.activation else pre
-            layers.append((pre, r))
-        return inputs, scaled, layers
+        scaled, layers = self.description.layer_values(x, u)
+        return np.concatenate([x.reshape(len(x), -1), u], axis=1), scaled, layers
 
     def values(self, x, u):
         """Every block variable's value, per step (rows) for batches x, u."""
@@ -223,8 +214,6 @@ class OMLTEmbedding(Embedding):
             aux.append(formulation.block_variables(m.ece[k]))
         r = np.concatenate([x.reshape(steps, -1), u], axis=1)
         out = x_next.reshape(steps, -1)
-        if description.residual:  # the block gives x_{k+1} - x_k
-            out = out - x.reshape(steps, -1)
         m.ece_inputs = pyo.Constraint(
             range(steps), range(r.shape[1]), rule=lambda m, k, i: m.ece[k].inputs[i] == r[k, i]
         )

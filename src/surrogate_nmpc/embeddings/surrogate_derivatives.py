@@ -54,7 +54,6 @@ class DenseNetwork(torch.nn.Module):
 
     def __init__(self, description):
         super().__init__()
-        self.residual = description.residual
         self.state_shape = tuple(description.state_shape)
         s = description.scaling
         self.lo = _as_tensor(np.concatenate([s.x_lo.ravel(), s.u_lo]))
@@ -73,8 +72,7 @@ class DenseNetwork(torch.nn.Module):
                 r = r + r0 @ w_in.T
             if act is not None:
                 r = act.torch(r)
-        out = from_unit(r, self.out_lo, self.out_hi).reshape(-1, *self.state_shape)
-        return out + x if self.residual else out
+        return from_unit(r, self.out_lo, self.out_hi).reshape(-1, *self.state_shape)
 
 
 class Compression:
@@ -269,8 +267,6 @@ class StepDerivatives:
         z = self.stacked(x, u)
         _, tangents, _ = self._forward(z)
         jac = tangents.reshape(len(z), self.n_z, self.n_x).transpose(1, 2) * self.out_scale[:, None]
-        if self.description.residual:  # x_{k+1} = x_k + N(x_k, u_k)
-            jac[:, :, : self.n_x] += torch.eye(self.n_x, dtype=torch.float64)
         return jac.numpy()
 
     def hessians(self, x, u, multipliers) -> np.ndarray:

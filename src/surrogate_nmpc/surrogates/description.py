@@ -14,7 +14,7 @@ Conventions (`to_unit`, `from_unit` and `conv1d` below write them once, for nump
   (out_channels, in_channels, kernel), stride 1, no padding), a dense layer of the flat layout plus
   W_in r0 where it also takes the network input (`input_weight`); a conv output is flattened channel by
   channel before the next dense layer; the last layer has no activation and its output is reshaped
-  to (n_fields, n_nodes), unscaled, and (`residual`) added to x_k.
+  to (n_fields, n_nodes) and unscaled.
 """
 
 from __future__ import annotations
@@ -110,8 +110,6 @@ class NetworkDescription:
     n_inputs: int
     layers: tuple[Layer, ...]
     scaling: Scaling
-    #: the network gives x_{k+1} - x_k: the step adds x_k to its output (a skip connection no layer holds)
-    residual: bool = False
 
     def network_input(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """r0 for states (B, n_fields, n_nodes) and inputs (B, n_inputs), scaled."""
@@ -121,21 +119,26 @@ class NetworkDescription:
         n_nodes = self.state_shape[1]
         return np.concatenate([xs, np.repeat(us[:, :, None], n_nodes, axis=2)], axis=1)
 
-    def evaluate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """x_{k+1} in physical units for batches x (B, n_fields, n_nodes), u (B, n_inputs)."""
-        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
-        r = r0 = self.network_input(x, u)
+    def layer_values(self, x: np.ndarray, u: np.ndarray):
+        """r0 and every layer's (pre-activation, output) for batches x (B, n_fields, n_nodes), u (B, n_inputs):
+        the forward pass every formulation's values and checks are taken from."""
+        r = r0 = self.network_input(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
+        layers = []
         for layer in self.layers:
             if layer.kind == "conv1d":
-                r = conv1d(r, layer.weight, layer.bias)
+                pre = conv1d(r, layer.weight, layer.bias)
             else:
-                r = r.reshape(len(r), -1) @ layer.weight.T + layer.bias
+                pre = r.reshape(len(r), -1) @ layer.weight.T + layer.bias
             if layer.input_weight is not None:
-                r = r + r0 @ layer.input_weight.T
-            if layer.activation is not None:
-                r = layer.activation.numpy(r)
-        out = self.scaling.unscale_x(r.reshape(len(r), *self.state_shape))
-        return out + x if self.residual else out
+                pre = pre + r0 @ layer.input_weight.T
+            r = pre if layer.activation is None else layer.activation.numpy(pre)
+            layers.append((pre, r))
+        return r0, layers
+
+    def evaluate(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_{k+1} in physical units for batches x (B, n_fields, n_nodes), u (B, n_inputs)."""
+        out = self.layer_values(x, u)[1][-1][1]
+        return self.scaling.unscale_x(out.reshape(len(out), *self.state_shape))
 
     def dense_equivalent(self) -> NetworkDescription:
         """The same function with only dense layers and the flat input layout of an FNN."""

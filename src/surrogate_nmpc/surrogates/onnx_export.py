@@ -45,7 +45,7 @@ def onnx_model(description: NetworkDescription):
     """The dense equivalent of the network as a Gemm/activation chain over scaled units."""
     from onnx import TensorProto, helper, numpy_helper
 
-    if description.residual or any(layer.input_weight is not None for layer in description.layers):
+    if any(layer.input_weight is not None for layer in description.layers):
         raise UnsupportedModelError(
             "export: the network has a skip connection from its input (a residual output or a layer that "
             "takes the input again), which a Gemm/activation chain (what OMLT reads) cannot hold"

@@ -457,7 +457,16 @@ def describe_onnx(
             f"the output has {int(np.prod(out.values.shape[1:]))} values per batch row; plant {plant.NAME!r} "
             f"has {n_x} states ({n_fields} fields x {n_nodes} nodes)"
         )
-    return _scaled_description(reader.layers, plant, residual)
+    if residual:  # x_{k+1} = x_k + the graph's output: the output layer also takes x_k from the input
+        weight, input_weight, bias, activation = reader.layers[-1]
+        identity = np.eye(n_x, n_x + n_u)
+        reader.layers[-1] = (
+            weight,
+            identity if input_weight is None else input_weight + identity,
+            bias,
+            activation,
+        )
+    return _scaled_description(reader.layers, plant)
 
 
 def _check_declared_shape(graph_input, expected: tuple[int, ...]):
@@ -473,7 +482,7 @@ def _check_declared_shape(graph_input, expected: tuple[int, ...]):
         )
 
 
-def _scaled_description(layers, plant, residual: bool) -> NetworkDescription:
+def _scaled_description(layers, plant) -> NetworkDescription:
     """The layers in the description's units: what takes the network input v takes it scaled to
     [-1, 1] over the plant's box (v = mid + half r0), and the last layer gives the output in those
     units (`Scaling`), both folded into the weights."""
@@ -494,6 +503,4 @@ def _scaled_description(layers, plant, residual: bool) -> NetworkDescription:
             weight = weight / out_half[:, None]
             input_weight = None if input_weight is None else input_weight / out_half[:, None]
         folded.append(Layer("dense", weight, bias, activation, input_weight))
-    return NetworkDescription(
-        "flat", tuple(plant.state_shape), plant.n_inputs, tuple(folded), scaling, residual=residual
-    )
+    return NetworkDescription("flat", tuple(plant.state_shape), plant.n_inputs, tuple(folded), scaling)
