@@ -2,7 +2,6 @@
 what the module computes, runs in every embedding, has exact structured derivatives, and what cannot be
 read is refused in one line naming the part."""
 
-import importlib.util
 import warnings
 
 import numpy as np
@@ -13,6 +12,7 @@ from test_embeddings import assert_derivatives_match
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import ConfigError, ModelFileError, UnsupportedNetworkError
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
+from surrogate_nmpc.surrogates.activations import NAMES
 from surrogate_nmpc.testing import SHORT_HORIZON
 
 pytestmark = needs("torch", "onnx")
@@ -135,8 +135,9 @@ def module_output(module, x, u, layout="flat"):
     return out.numpy().reshape(x.shape)
 
 
-def export(module, path, layout="flat", dtype=None):
-    """The module as an ONNX file, the way a user writes one (the TorchScript exporter)."""
+def export(module, path, layout="flat", dtype=None, dynamic=True):
+    """The module as an ONNX file, the way a user writes one (the TorchScript exporter); `dynamic`: the
+    batch size left free (dynamic_axes), else fixed at the example's 1 (torch's default)."""
     import torch
 
     if dtype is not None:
@@ -156,7 +157,7 @@ def export(module, path, layout="flat", dtype=None):
             str(path),
             dynamo=False,
             input_names=names,
-            dynamic_axes={n: {0: "batch"} for n in names},
+            dynamic_axes={n: {0: "batch"} for n in names} if dynamic else None,
         )
     return path
 
@@ -219,36 +220,69 @@ def test_a_float32_module_is_read_in_float64_and_checked_to_float32_precision(us
     )
 
 
-def test_every_embedding_runs_a_closed_loop_on_a_user_network(user_mlp, tmp_path):
-    """3 steps on each embedding without a failed solve, and the same applied inputs: the same NLP
-    (single shooting: the same optimum) solved to the solvers' tolerances."""
+def run_everywhere(surrogates: dict, tmp_path, combinations=COMBINATIONS, steps=3):
+    """3-step closed loops of each surrogate on each combination: none with a failed solve, and the same
+    applied inputs everywhere (the same NLP, or for single shooting the same optimum, solved to the
+    solvers' tolerances)."""
     from conftest import read_jsonl
 
+    moves = {}
+    for label, surrogate in surrogates.items():
+        for embedding, backend, transcriber in combinations:
+            config = {
+                "plant": {"name": "b1", "options": SHORT_HORIZON},
+                "embedding": embedding,
+                "backend": backend,
+                "transcriber": transcriber,
+                "steps": steps,
+            }
+            out = tmp_path / f"{label}-{embedding}-{backend}"
+            summary = build(config, surrogate=surrogate).run(out)
+            assert summary["completed"] and summary["n_failed"] == 0, (label, embedding, summary["failure"])
+            moves[label, embedding, backend] = np.array(
+                [step["u"] for step in read_jsonl(out / "steps.jsonl")]
+            )
+    u_lo, u_hi = PLANT.input_bounds()
+    reference = next(iter(moves.values()))
+    for run, applied in moves.items():
+        np.testing.assert_allclose(
+            applied, reference, rtol=0, atol=1e-3 * (u_hi - u_lo).max(), err_msg=str(run)
+        )
+    return moves
+
+
+def test_every_embedding_runs_a_closed_loop_on_a_user_network(user_mlp, tmp_path):
+    """The module through from_torch and its ONNX file, in every embedding."""
     from surrogate_nmpc.surrogates import from_torch
 
     _, module = user_mlp
+    from_module = from_torch(module, PLANT)
+    from_file = onnx_surrogate(export(module, tmp_path / "user.onnx"))
+    run_everywhere({"module": from_module, "file": from_file}, tmp_path)
+    assert from_module.bound_model()["source"] == "torch module UserMLP"
+
+
+@pytest.mark.parametrize("activation", NAMES)
+def test_the_structured_derivatives_are_exact_for_every_activation(activation):
+    """An untrained module of each activation (leaky_relu and elu with alpha other than the defaults)."""
+    import torch
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    act = {
+        "tanh": torch.nn.Tanh(),
+        "sigmoid": torch.nn.Sigmoid(),
+        "softplus": torch.nn.Softplus(),
+        "relu": torch.nn.ReLU(),
+        "leaky_relu": torch.nn.LeakyReLU(0.2),
+        "elu": torch.nn.ELU(0.7),
+        "silu": torch.nn.SiLU(),
+    }[activation]
+    torch.manual_seed(0)
+    module = torch.nn.Sequential(torch.nn.Linear(N_X + N_U, 12), act, torch.nn.Linear(12, N_X)).double()
     surrogate = from_torch(module, PLANT)
-    moves = {}
-    for embedding, backend, transcriber in COMBINATIONS:
-        config = {
-            "plant": {"name": "b1", "options": SHORT_HORIZON},
-            "embedding": embedding,
-            "backend": backend,
-            "transcriber": transcriber,
-            "surrogate": surrogate,
-            "steps": 3,
-        }
-        out = tmp_path / f"{embedding}-{backend}"
-        summary = build(config).run(out)
-        assert summary["completed"] and summary["n_failed"] == 0, (embedding, backend, summary["failure"])
-        assert summary["config"]["surrogate"]["model"]["source"] == "torch module UserMLP"
-        moves[embedding, backend] = np.array([step["u"] for step in read_jsonl(out / "steps.jsonl")])
-    u_lo, u_hi = PLANT.input_bounds()
-    reference = moves[COMBINATIONS[0][:2]]
-    for combination, applied in moves.items():
-        np.testing.assert_allclose(
-            applied, reference, rtol=0, atol=1e-3 * (u_hi - u_lo).max(), err_msg=str(combination)
-        )
+    assert surrogate.description().layers[0].activation.name == activation
+    assert_derivatives_match(PLANT, surrogate)
 
 
 def test_the_structured_derivatives_of_a_user_network_are_exact(user_mlp):
@@ -276,21 +310,13 @@ def test_a_conv1d_network_in_the_two_input_layout(user_cnn, tmp_path):
     expected = module_output(user_cnn, x, u, layout="two-input")
     from_module = from_torch(user_cnn, PLANT, layout="two-input")
     path = export(user_cnn, tmp_path / "cnn.onnx", layout="two-input")
-    with warnings.catch_warnings(record=True) as caught:  # ONNX Runtime has no float64 Conv
-        warnings.simplefilter("always")
+    with warnings.catch_warnings():  # ONNX Runtime has no float64 Conv: ONNX's reference evaluator checks it
+        warnings.simplefilter("error")
         from_file = onnx_surrogate(path, state_input="state", control_input="control")
-    if importlib.util.find_spec("onnxruntime"):
-        assert any("ONNX Runtime cannot run the graph" in str(w.message) for w in caught)
     for surrogate in (from_module, from_file):
         np.testing.assert_allclose(surrogate.predict(x, u), expected, rtol=0, atol=1e-12)
     assert_derivatives_match(PLANT, from_module)
-    for embedding in ("efe", "ece-fs"):
-        loop = build(
-            {"plant": {"name": "b1", "options": SHORT_HORIZON}, "embedding": embedding, "steps": 3},
-            surrogate=from_module,
-        )
-        summary = loop.run(tmp_path / embedding)
-        assert summary["completed"] and summary["n_failed"] == 0, summary["failure"]
+    run_everywhere({"module": from_module}, tmp_path)
 
 
 def test_batch_normalization_in_eval_mode_is_read_as_the_affine_map_it_is():
@@ -524,3 +550,88 @@ def test_export_refuses_a_network_with_a_skip_connection(user_mlp, tmp_path):
     with pytest.raises(UnsupportedModelError, match="skip connection from its input"):
         export_onnx(surrogate.description(), tmp_path / "out.onnx")
     assert not (tmp_path / "out.onnx").exists()
+
+
+def test_files_with_a_fixed_batch_size_and_computed_shapes_are_read(user_mlp, tmp_path):
+    """torch's default export fixes the batch at the example's size; a view(h.size(0), -1) writes Shape
+    and Gather nodes: both read, and the first is still checked against ONNX Runtime point by point."""
+    import torch
+
+    _, module = user_mlp
+    x, u, _ = plant_data(10, seed=7)
+    fixed = onnx_surrogate(export(module, tmp_path / "fixed.onnx", dynamic=False))
+    np.testing.assert_allclose(fixed.predict(x, u), module_output(module, x, u), rtol=0, atol=1e-12)
+
+    class Viewed(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.b = torch.nn.Linear(N_X + N_U, 8), torch.nn.Linear(8, N_X)
+
+        def forward(self, v):
+            h = torch.tanh(self.a(v)).reshape(v.size(0), 2, 4)
+            return self.b(h.view(h.size(0), -1))
+
+    viewed = Viewed().double()
+    surrogate = onnx_surrogate(export(viewed, tmp_path / "viewed.onnx"))
+    np.testing.assert_allclose(surrogate.predict(x, u), module_output(viewed, x, u), rtol=0, atol=1e-12)
+
+
+def test_slices_and_activations_of_activations_are_read():
+    """v[:, :n_x] + net(v) (a residual written inside the module: a Slice and a skip from the input), and
+    SiLU of a tanh output (the Sigmoid/Mul pattern on an activation's output)."""
+    import torch
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    class Inside(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.a, self.b = torch.nn.Linear(N_X + N_U, 8), torch.nn.Linear(8, N_X)
+
+        def forward(self, v):
+            return v[:, :N_X] + self.b(torch.nn.functional.silu(torch.tanh(self.a(v))))
+
+    torch.manual_seed(0)
+    module = Inside().double()
+    surrogate = from_torch(module, PLANT)
+    x, u, _ = plant_data(10, seed=8)
+    np.testing.assert_allclose(surrogate.predict(x, u), module_output(module, x, u), rtol=0, atol=1e-12)
+    assert [str(layer.activation) for layer in surrogate.description().layers] == ["tanh", "silu", "None"]
+
+
+def test_a_two_input_module_read_as_flat_and_a_tall_2d_convolution_are_refused(user_cnn):
+    import torch
+
+    from surrogate_nmpc.surrogates import from_torch
+
+    with pytest.raises(UnsupportedNetworkError, match="layout='two-input'"):
+        from_torch(user_cnn, PLANT)
+
+    class Tall(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.c = torch.nn.Conv2d(1, 2, (1, 3))
+            self.out = torch.nn.Linear(2 * 2 * ((N_X + N_U) // 2 - 2), N_X)  # 2 channels x 2 rows x 4
+
+        def forward(self, v):
+            h = torch.tanh(self.c(v.reshape(-1, 1, 2, (N_X + N_U) // 2)))
+            return self.out(h.flatten(1))
+
+    with pytest.raises(UnsupportedNetworkError) as exc_info:
+        from_torch(Tall().double(), PLANT)
+    assert "a 2-D convolution is read on inputs of height 1, not 2" in one_line(exc_info)
+
+
+def test_a_swish_with_another_alpha_is_refused():
+    from onnx import TensorProto, helper
+
+    from surrogate_nmpc.surrogates.onnx_import import describe_onnx
+
+    graph = helper.make_graph(
+        [helper.make_node("Swish", ["v"], ["h"], alpha=2.0), helper.make_node("Identity", ["h"], ["y"])],
+        "swish",
+        [helper.make_tensor_value_info("v", TensorProto.DOUBLE, ["batch", N_X + N_U])],
+        [helper.make_tensor_value_info("y", TensorProto.DOUBLE, ["batch", N_X])],
+    )
+    with pytest.raises(UnsupportedNetworkError, match="Swish with alpha = 2"):
+        describe_onnx(helper.make_model(graph), PLANT)

@@ -754,6 +754,36 @@ def test_omlt_reads_the_export_and_its_formulation_computes_the_network(tmp_path
 
 
 @needs("onnx", "onnxruntime", "omlt")
+def test_a_relu_network_exports_as_relu_nodes_omlt_reads(tmp_path):
+    import onnx
+    from omlt.io import load_onnx_neural_network_with_bounds
+
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
+
+    plant = IsothermalPFRPlant()
+    network = tiny_network(plant, "pinn", "relu")
+    path = export_onnx(network.describe(), tmp_path / "relu.onnx")
+    assert {n.op_type for n in onnx.load(str(path)).graph.node} == {"Gemm", "Relu"}
+    layers = list(load_onnx_neural_network_with_bounds(str(path)).layers)[1:]
+    assert [layer.activation for layer in layers] == ["relu", "relu", "linear"]
+    assert max_difference_to_torch(path, network, plant) < 1e-9
+
+
+@needs("onnx")
+@pytest.mark.parametrize("activation", ["leaky_relu", "elu", "silu"])
+def test_export_refuses_what_omlt_cannot_read(tmp_path, activation):
+    from surrogate_nmpc.errors import UnsupportedModelError
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+
+    network = tiny_network(IsothermalPFRPlant(), "pinn", activation)
+    with pytest.raises(
+        UnsupportedModelError, match=f"uses {activation}.*takes only tanh, sigmoid, softplus, relu"
+    ):
+        export_onnx(network.describe(), tmp_path / "out.onnx")
+    assert not (tmp_path / "out.onnx").exists()
+
+
+@needs("onnx", "onnxruntime", "omlt")
 def test_softplus_exports_as_softplus_nodes_for_omlt_and_onnx_runtime_checks_them_expanded(tmp_path):
     import onnx
 

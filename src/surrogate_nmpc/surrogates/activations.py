@@ -6,7 +6,7 @@ its range over an interval (bounds of full-space variables), its ONNX operator, 
 twice continuously differentiable. `alpha` is
 the parameter of the parameterized ones (LeakyReLU's negative slope, ELU's scale); the others
 ignore it. The piecewise-linear ones (relu, leaky_relu) and elu are not C2: their derivatives
-are the ones on each side (at exactly 0 the right-hand one), and their curvature is 0 except
+are the ones on each side (at exactly 0 the left-hand one, as torch's), and their curvature is 0 except
 elu's on the negative side; an interior-point solver gets them as they are (docs/surrogates.md).
 
 torch is imported inside functions only: plugin listing and numpy-only code import this module.
@@ -104,8 +104,8 @@ class Activation:
             s = torch.sigmoid(z)
             return s, s * (1 - s)
         if self.name in ("relu", "leaky_relu"):
-            slope = torch.where(z > 0, 1.0, 0.0 if self.name == "relu" else a).to(z.dtype)
-            return slope, torch.zeros_like(z)
+            negative = torch.zeros_like(z) if self.name == "relu" else torch.full_like(z, a)
+            return torch.where(z > 0, torch.ones_like(z), negative), torch.zeros_like(z)
         if self.name == "elu":
             e = a * torch.exp(torch.clamp(z, max=0.0))
             return torch.where(z > 0, torch.ones_like(z), e), torch.where(z > 0, torch.zeros_like(z), e)

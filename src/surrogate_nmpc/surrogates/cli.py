@@ -301,7 +301,9 @@ def _export(args) -> int:
     onnx_path = check_writable_file(args.onnx, "--onnx")
     plant, surrogate = _bound_surrogate(args)
     if not isinstance(surrogate, NeuralSurrogate):
-        raise ConfigError(f"surrogate {surrogate.NAME!r} has no layer description to export")
+        raise ConfigError(
+            f"export writes the networks this library trains (pinn, picnn); surrogate {surrogate.NAME!r} is not one"
+        )
     path = export_onnx(surrogate.description(), onnx_path)
     wrote = f"wrote {path}, {path}{BOUNDS_SUFFIX} and {path}{SCALING_SUFFIX}"
     if not modules_available("onnxruntime"):

@@ -111,54 +111,86 @@ class OnnxSurrogate(Surrogate):
         self._check(model, plant, source)
 
     def _check(self, model, plant, source):
-        """The reading against the module itself (from_torch) or ONNX Runtime (a file)."""
+        """The reading against the module itself (from_torch) or the graph run by ONNX Runtime (a file),
+        state by state relative to the state's range."""
         rng = np.random.default_rng(0)
         s = self._description.scaling
         x = rng.uniform(s.x_lo, s.x_hi, (CHECK_POINTS, *plant.state_shape))
         u = rng.uniform(s.u_lo, s.u_hi, (CHECK_POINTS, plant.n_inputs))
         if self._reference is not None:
             expected, rtol, against = self._reference(x, u), self._reference_rtol, "the torch module"
-        elif self.config.check_runtime and modules_available("onnxruntime"):
-            expected, rtol = self._runtime_output(model, x, u, source)
-            against = "ONNX Runtime"
+        elif self.config.check_runtime:
+            expected, rtol, against = self._graph_output(model, x, u, source)
             if expected is None:
                 return
         else:
             return
-        got = self._description.evaluate(x, u)
-        gap, scale = np.abs(got - expected).max(), 1.0 + np.abs(expected).max()
-        if not gap <= rtol * scale:
+        gap = np.abs(self._description.evaluate(x, u) - expected).max(axis=0) / (s.x_hi - s.x_lo)
+        if not gap.max() <= rtol:
+            field, node = np.unravel_index(np.argmax(gap), gap.shape)
             raise UnsupportedNetworkError(
-                f"surrogate 'onnx' from {source}: the network as read differs from {against} by {gap:.3g} at "
-                f"random points in the training box (tolerance {rtol * scale:.3g}); the graph does something "
-                "the reader does not capture"
+                f"surrogate 'onnx' from {source}: the network as read differs from {against} by {gap.max():.3g} "
+                f"of the state's range (field {plant.FIELDS[field]!r}, node {node}; tolerance {rtol:g}) at random "
+                "points in the training box; the graph does something the reader does not capture"
             )
 
-    def _runtime_output(self, model, x, u, source):
-        """x_{k+1} by ONNX Runtime, and the tolerance for the graph's float type; None if it cannot run it."""
-        import onnxruntime
-
-        try:
-            session = onnxruntime.InferenceSession(
-                model.SerializeToString(), providers=["CPUExecutionProvider"]
-            )
-        except Exception as exc:  # e.g. no float64 kernel for an operator
-            warnings.warn(
-                f"surrogate 'onnx' from {source}: ONNX Runtime cannot run the graph, so the agreement "
-                f"check is skipped ({str(exc).splitlines()[0]})",
-                stacklevel=3,
-            )
-            return None, None
-        inputs = session.get_inputs()
-        float32 = any(i.type == "tensor(float)" for i in inputs)
+    def _graph_output(self, model, x, u, source):
+        """(x_{k+1} by running the graph, the tolerance for its float type, what ran it): ONNX Runtime, or
+        ONNX's reference evaluator where Runtime has no kernel (float64 Conv); one point per run, so a
+        graph exported with a fixed batch size runs too. (None, ...) with a warning if neither runs it."""
+        float32 = any(i.type.tensor_type.elem_type == 1 for i in model.graph.input)
         dtype = np.float32 if float32 else np.float64
         c = self.config
         if c.state_input is None:
-            feeds = {inputs[0].name: np.concatenate([x.reshape(len(x), -1), u], axis=1).astype(dtype)}
+            name = next(
+                i.name for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}
+            )
+            feeds = [
+                {name: np.concatenate([xi.reshape(1, -1), ui[None]], axis=1).astype(dtype)}
+                for xi, ui in zip(x, u)
+            ]
         else:
-            feeds = {c.state_input: x.astype(dtype), c.control_input: u.astype(dtype)}
-        out = np.asarray(session.run(None, feeds)[0], dtype=float).reshape(x.shape)
-        return (out + x if c.residual else out), (CHECK_RTOL_FLOAT32 if float32 else CHECK_RTOL)
+            feeds = [
+                {c.state_input: xi[None].astype(dtype), c.control_input: ui[None].astype(dtype)}
+                for xi, ui in zip(x, u)
+            ]
+        reasons = []
+        for against, run in self._graph_runners(model):
+            try:
+                out = np.concatenate([np.asarray(run(feed), dtype=float).reshape(1, -1) for feed in feeds])
+            except Exception as exc:  # no kernel for an operator, a batch size fixed at another value, ...
+                reasons.append(
+                    f"{against}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"
+                )
+                continue
+            out = out.reshape(x.shape)
+            return (out + x if c.residual else out), (CHECK_RTOL_FLOAT32 if float32 else CHECK_RTOL), against
+        warnings.warn(
+            f"surrogate 'onnx' from {source}: nothing here runs the graph, so the agreement check is skipped "
+            f"({'; '.join(reasons)})",
+            stacklevel=4,
+        )
+        return None, None, None
+
+    @staticmethod
+    def _graph_runners(model):
+        """(name, feed -> first output) of what can run the graph here, fastest first."""
+        if modules_available("onnxruntime"):
+            import onnxruntime
+
+            def runtime(feed, session=[]):  # noqa: B006 - the session, made on the first call
+                if not session:
+                    session.append(
+                        onnxruntime.InferenceSession(
+                            model.SerializeToString(), providers=["CPUExecutionProvider"]
+                        )
+                    )
+                return session[0].run(None, feed)[0]
+
+            yield "ONNX Runtime", runtime
+        from onnx.reference import ReferenceEvaluator
+
+        yield "ONNX's reference evaluator", lambda feed: ReferenceEvaluator(model).run(None, feed)[0]
 
     def _bound(self):
         if self._description is None:
@@ -233,8 +265,13 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
                 module, example, buffer, dynamo=False, input_names=names, output_names=["x_next"]
             )
     except Exception as exc:
+        hint = (
+            "; a module taking (x, u) needs layout='two-input'"
+            if layout == "flat" and "positional argument" in str(exc)
+            else ""
+        )
         raise UnsupportedNetworkError(
-            f"from_torch: torch.onnx.export cannot trace {name}: {str(exc).splitlines()[0]}"
+            f"from_torch: torch.onnx.export cannot trace {name}: {str(exc).splitlines()[0]}{hint}"
         ) from None
     config = OnnxSurrogateConfig(
         residual=residual, **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {})

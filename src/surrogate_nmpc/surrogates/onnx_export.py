@@ -23,28 +23,29 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UnsupportedModelError
-from .activations import DEFAULT_ALPHA, ONNX_OPS
+from .activations import ONNX_OPS
 from .description import NetworkDescription
 
 OPSET = 17
 BOUNDS_SUFFIX, SCALING_SUFFIX = ".bounds.json", ".scaling.json"
 
 
-def _activation_nodes(helper, activation, z, r, name):
-    """The nodes of r = act(z): its ONNX operator, or x * Sigmoid(x) for silu (ONNX has no SiLU)."""
-    if activation.name == "silu":
-        return [
-            helper.make_node("Sigmoid", [z], [f"{z}_sigmoid"], name=f"{name}_sigmoid"),
-            helper.make_node("Mul", [z, f"{z}_sigmoid"], [r], name=name),
-        ]
-    alpha = {"alpha": activation.alpha} if activation.name in DEFAULT_ALPHA else {}
-    return [helper.make_node(ONNX_OPS[activation.name], [z], [r], name=name, **alpha)]
+#: the activations OMLT's ONNX reader takes (its `_ACTIVATION_OP_TYPES`, less LogSoftmax)
+OMLT_ACTIVATIONS = ("tanh", "sigmoid", "softplus", "relu")
 
 
 def onnx_model(description: NetworkDescription):
     """The dense equivalent of the network as a Gemm/activation chain over scaled units."""
     from onnx import TensorProto, helper, numpy_helper
 
+    unreadable = sorted(
+        {str(a) for layer in description.layers if (a := layer.activation) and a.name not in OMLT_ACTIVATIONS}
+    )
+    if unreadable:
+        raise UnsupportedModelError(
+            f"export: the network uses {', '.join(unreadable)}; OMLT's ONNX reader takes only "
+            f"{', '.join(OMLT_ACTIVATIONS)} activations"
+        )
     if any(layer.input_weight is not None for layer in description.layers):
         raise UnsupportedModelError(
             "export: the network has a skip connection from its input (a residual output or a layer that "
@@ -66,7 +67,7 @@ def onnx_model(description: NetworkDescription):
         r = z
         if layer.activation is not None:
             r = f"r{i + 1}"
-            nodes += _activation_nodes(helper, layer.activation, z, r, f"act{i}")
+            nodes.append(helper.make_node(ONNX_OPS[layer.activation.name], [z], [r], name=f"act{i}"))
     n_states = int(np.prod(net.state_shape))
     graph = helper.make_graph(
         nodes,

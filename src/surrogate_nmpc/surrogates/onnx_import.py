@@ -53,6 +53,10 @@ AFFINE_OPS = (
     "Constant",
     "Expand",
     "Tile",
+    "Slice",
+    "Cast",
+    "Shape",
+    "Gather",
 )
 #: computed on constants only: the shape arithmetic exporters write for expand() and repeat()
 CONSTANT_OPS = {
@@ -61,7 +65,6 @@ CONSTANT_OPS = {
     ),
     "Equal": np.equal,
     "Where": np.where,
-    "Cast": lambda v: v,
 }
 ACTIVATION_OPS = {op: name for name, op in ONNX_OPS.items()} | {"Silu": "silu", "Swish": "silu"}
 SUPPORTED_OPS = (*AFFINE_OPS, *CONSTANT_OPS, *ACTIVATION_OPS)
@@ -192,15 +195,35 @@ class _Reader:
             if op == "ConstantOfShape" and "value" in attrs:
                 return CONSTANT_OPS[op](*args, float(numpy_helper.to_array(attrs["value"]).ravel()[0]))
             return np.asarray(CONSTANT_OPS[op](*args), dtype=np.float64)
+        if op == "Swish" and attrs.get("alpha", 1.0) != 1.0:
+            raise UnsupportedNetworkError(
+                f"{where}: Swish with alpha = {attrs['alpha']:g} (only x * sigmoid(x))"
+            )
         if op in ACTIVATION_OPS:
-            activation = Activation(ACTIVATION_OPS[op], attrs.get("alpha"))
+            name = ACTIVATION_OPS[op]
+            activation = Activation(name, attrs.get("alpha") if name in ("leaky_relu", "elu") else None)
             pre = self._affine(args[0], where)
             if not isinstance(pre, _Affine):  # of a constant: a constant
                 return activation.numpy(pre)
             return _Activated(pre, activation, node.name or where)
         if op == "Mul" and (silu := self._silu(args)) is not None:
             return silu
+        if op == "Shape":  # of a value: the batch read as 1, as every other node reads it
+            shape = getattr(args[0], "pre", args[0])
+            shape = (1, *shape.values.shape[1:]) if isinstance(shape, _Affine) else np.shape(shape)
+            return np.asarray(shape[attrs.get("start", 0) : attrs.get("end")], dtype=np.float64)
         args = [a if a is None else self._affine(a, where) for a in args]
+        if op == "Cast":
+            if attrs.get("to") not in (1, 10, 11, 16):  # float, float16, double, bfloat16
+                raise UnsupportedNetworkError(
+                    f"{where}: a cast to a non-float type is read on constants only"
+                )
+            return args[0] if isinstance(args[0], _Affine) else np.asarray(args[0], dtype=np.float64)
+        if op == "Gather":
+            data, indices = (self._constant(a, where, "its data and indices") for a in args[:2])
+            return np.take(data, indices.astype(int), axis=attrs.get("axis", 0))
+        if op == "Slice":
+            return self._slice(where, *args)
         if op == "Gemm":
             a, b = args[0], args[1]
             c = args[2] if len(args) > 2 else None
@@ -260,7 +283,7 @@ class _Reader:
                 isinstance(b, _Activated)
                 and b.activation.name == "sigmoid"
                 and b.output is None
-                and a is b.pre
+                and (a.output if isinstance(a, _Activated) else a) is b.pre
             ):
                 return _Activated(b.pre, Activation("silu"), b.node)
         return None
@@ -345,6 +368,23 @@ class _Reader:
         fn = np.expand_dims if op == "Unsqueeze" else np.squeeze
         return _Affine(value.base, fn(value.values, tuple(axes)))
 
+    def _slice(self, where, value, starts, ends, axes=None, steps=None):
+        """Slice with constant bounds (ONNX's rules, negative and out-of-range bounds clipped by Python's),
+        never along the batch of a value computed from the input."""
+        starts, ends = (self._constant(a, where, "its bounds").astype(np.int64) for a in (starts, ends))
+        rank = np.ndim(value.values if isinstance(value, _Affine) else value)
+        axes = range(len(starts)) if axes is None else self._constant(axes, where, "its axes").astype(int)
+        steps = [1] * len(starts) if steps is None else self._constant(steps, where, "its steps").astype(int)
+        index = [slice(None)] * rank
+        for axis, start, end, step in zip(axes, starts, ends, steps):
+            axis %= rank
+            if axis == 0 and isinstance(value, _Affine):
+                raise UnsupportedNetworkError(f"{where} slices the batch dimension (axis 0)")
+            index[axis] = slice(int(start), int(min(end, np.iinfo(np.int64).max)), int(step))
+        if isinstance(value, _Affine):
+            return _Affine(value.base, value.values[tuple(index)])
+        return value[tuple(index)]
+
     @staticmethod
     def _broadcast(where, op, value, shape):
         """Expand (broadcast to `shape`) or Tile (repeat `shape` times), never along the batch."""
@@ -397,6 +437,12 @@ class _Reader:
         dilation = attrs.get("dilations", [1] * (weight.ndim - 2))[-1]
         left, right = (pads[1], pads[3]) if two_d else (pads[0], pads[1])
         kernel = weight[:, :, 0] if two_d else weight
+
+        height = np.shape(x.values if isinstance(x, _Affine) else x)[2] if two_d else 1
+        if height != 1:
+            raise UnsupportedNetworkError(
+                f"{where}: a 2-D convolution is read on inputs of height 1, not {height}"
+            )
 
         def conv(v):
             v = v[:, :, 0] if two_d else v
