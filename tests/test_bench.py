@@ -191,6 +191,90 @@ def test_grid_keeps_only_compatible_combinations_and_select_filters(registry):
         select(cases, ["nothing*"], None)
 
 
+def test_grid_ids_are_short_readable_folder_names_and_cases_keep_the_full_options(registry):
+    """Issue 17: an id embedded every option value (`pinn-model=train_pinn_hx-counterflow-pinn.json`)."""
+    from surrogate_nmpc.bench.matrix import FOLDER_NAME, BenchCase
+
+    long_a, long_b = "models/train_pinn_hx-counterflow-pinn.json", "models/other-pinn.json"
+    matrix = matrix_from_dict(
+        {
+            "name": "ids",
+            "grid": [
+                {
+                    "plants": ["b1"],
+                    "surrogates": [
+                        {"name": "pinn", "options": {"model": long_a}},
+                        {"name": "pinn", "options": {"model": long_b}},
+                    ],
+                    "embeddings": ["efe", {"name": "efe", "options": {"derivatives": "dense"}}],
+                    "backends": ["casadi-ipopt"],
+                },
+                {  # the same model in one list: nothing to tell apart, so the id leaves it out
+                    "plants": ["b1"],
+                    "surrogates": [{"name": "pinn", "options": {"model": long_a}}],
+                    "embeddings": ["efe"],
+                    "backends": ["scipy-slsqp"],
+                    "transcribers": [{"name": "shooting", "options": {"derivatives": "finite-difference"}}],
+                },
+                {  # the same combination as the first case of the first grid: numbered
+                    "plants": ["b1"],
+                    "surrogates": [{"name": "pinn", "options": {"model": long_b}}],
+                    "embeddings": ["efe"],
+                    "backends": ["casadi-ipopt"],
+                },
+            ],
+        },
+        "test",
+    )
+    cases = expand(matrix, registry)
+    assert [c.id for c in cases] == [
+        "b1-pinn-model.1-efe-casadi-ipopt-direct",
+        "b1-pinn-model.1-efe-derivatives=dense-casadi-ipopt-direct",
+        "b1-pinn-model.2-efe-casadi-ipopt-direct",
+        "b1-pinn-model.2-efe-derivatives=dense-casadi-ipopt-direct",
+        "b1-pinn-efe-scipy-slsqp-shooting-derivatives=finite-difference",
+        "b1-pinn-efe-casadi-ipopt-direct",
+    ]
+    assert all(FOLDER_NAME.fullmatch(c.id) for c in cases)
+    # the full option set is in the case (cases.json and case.json are its model_dump)
+    assert cases[2].experiment["surrogate"] == {"name": "pinn", "options": {"model": long_b}}
+    assert cases[4].transcriber == "shooting" and cases[4].approach == "shooting"
+    # a generated id that is made twice gets a number, an explicit one is still refused
+    again = matrix_from_dict({"name": "x", "case": [{"plant": "b1"}, {"plant": "b1"}]}, "x.toml")
+    assert [c.id for c in expand(again, registry)] == ["b1-mechanistic-direct", "b1-mechanistic-direct-2"]
+    # records written before cases named their transcriber still load
+    old = cases[0].model_dump(mode="json")
+    del old["transcriber"]
+    assert BenchCase.model_validate(old).transcriber == "direct"
+
+
+def test_the_baseline_is_the_marked_case_else_the_first_mechanistic_direct_case_on_the_default_backend(
+    registry,
+):
+    dae = {"id": "dae", "plant": "b1", "backend": "pyomo-cyipopt", "transcriber": "direct-dae"}
+    grid = {"plants": ["b1"], "backends": ["pyomo-cyipopt", "casadi-ipopt"]}
+
+    def baselines(data):
+        return [
+            c.id for c in expand(matrix_from_dict({"name": "m", **data}, "m.toml"), registry) if c.baseline
+        ]
+
+    # the [[case]] comes first but is direct-dae: the grid's casadi-ipopt direct case is the baseline
+    assert baselines({"case": [dae], "grid": [grid]}) == ["b1-mechanistic-casadi-ipopt-direct"]
+    # no case on the default backend: the first mechanistic direct one; none at all: direct-dae
+    assert baselines({"case": [dae], "grid": [{**grid, "backends": ["pyomo-cyipopt"]}]}) == [
+        "b1-mechanistic-pyomo-cyipopt-direct"
+    ]
+    assert baselines({"case": [dae]}) == ["dae"]
+    # marked on a case, or on a grid (its first case of the plant)
+    assert baselines({"case": [{**dae, "baseline": True}], "grid": [grid]}) == ["dae"]
+    assert baselines({"case": [dae], "grid": [{**grid, "baseline": True}]}) == [
+        "b1-mechanistic-pyomo-cyipopt-direct"
+    ]
+    with pytest.raises(ConfigError, match="plant 'b1' has more than one baseline: dae, "):
+        baselines({"case": [{**dae, "baseline": True}], "grid": [{**grid, "baseline": True}]})
+
+
 def test_bad_matrices_are_refused_with_the_reason(tmp_path, registry):
     with pytest.raises(ConfigError, match="unknown bench 'b9'"):
         load_matrix("b9")
@@ -223,9 +307,14 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     table, ratios = (out / "table3.md").read_text().split("\n\n", 1)
     rows = [line for line in table.splitlines() if line.startswith("| b1 |")]
     assert len(rows) == 3
-    # explicit cases come first, so the pyomo.dae case is the baseline; it carries the paper's figures
-    assert "| pyomo.dae |" in rows[0] and "| 1461 |" in rows[0] and "| 1.00x |" in rows[0]
-    assert "| pyomo-cyipopt |  | pyomo.dae |" in ratios  # the two pyomo-cyipopt rows compared
+    # explicit cases come first, but the baseline is the mechanistic direct case on the default
+    # backend (issue 17: the pyomo.dae case was), and every row names its transcriber
+    assert "| pyomo.dae | pyomo-cyipopt | direct-dae |" in rows[0] and "| 1461 |" in rows[0]
+    assert "| 1.00x |" not in rows[0]
+    assert "| casadi-ipopt | direct |" in rows[1] and "| 1.00x |" in rows[1]
+    assert "| pyomo-cyipopt | direct |" in rows[2]
+    # the two pyomo-cyipopt rows compared, their transcribers named
+    assert "| pyomo-cyipopt | (direct) | pyomo.dae (direct-dae) |" in ratios, ratios
     csv_lines = (out / "table3.csv").read_text().splitlines()
     assert len(csv_lines) == 4 and csv_lines[0].startswith("benchmark,approach,model")
     for fig in ("fig9_solve_time_b1.png", "fig10_tracking_b1.png", "fig11_trajectory_distance_b1.png"):

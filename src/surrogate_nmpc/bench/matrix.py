@@ -19,11 +19,17 @@
     backend = "pyomo-cyipopt"
     paper = { avg_s = 1.180, first_s = 12.299, variables = 15120 }
 
-A combination is identified by its `id` (its folder in the bench output); grid cases get one made of
-their component names and options. Ids and the matrix `name` (the default output folder) must be
-single folder names: letters, digits, `-`, `_`, `.` and `=`, not `.` or `..`. The baseline of each plant
-(the row that ratios refer to) is the case marked `baseline = true`, else its first mechanistic
-direct-transcription case.
+A combination is identified by its `id` (its folder in the bench output); a case without one gets
+one made of its component names and their short options (`derivatives=exact`): an option whose value
+is long or a path (a model file) is left out, or, where entries of the same component in one grid list
+differ in it, written as its position among them (`model.2`); an id made twice gets `-2`, `-3`. The full
+options are in each case's `experiment` in `cases.json`. Ids and the matrix `name` (the default
+output folder) must be single folder names: letters, digits, `-`, `_`, `.` and `=`, not `.` or `..`.
+
+The baseline of each plant (the row that ratios refer to) is the case marked `baseline = true` (on a
+`[[grid]]`: its first case of that plant), else its first mechanistic case with the `direct`
+transcriber on the default backend (casadi-ipopt, or no backend named), else its first mechanistic
+`direct` case, else its first mechanistic direct-transcription case of any transcriber.
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_core import PydanticCustomError
 
-from ..assembly import check_compatible, is_compatible
+from ..assembly import PREFERRED_BACKENDS, check_compatible, is_compatible
 from ..config import ComponentChoice, describe_validation_error, load_config_file, tomllib
 from ..errors import ConfigError, IncompatibleCombinationError, UnknownPluginError
 from ..registry import Registry
@@ -46,6 +52,8 @@ BUILTIN_MATRICES = ("b1", "b2", "b3")
 #: what a case id or matrix name may be made of: it becomes a folder (grid ids carry `option=value`)
 FOLDER_CHARACTERS = "A-Za-z0-9_.=-"
 FOLDER_NAME = re.compile(f"[{FOLDER_CHARACTERS}]+")
+#: an option value longer than this (once made folder-safe) is not written into a generated id
+ID_VALUE_CHARS = 20
 
 
 def _choice(value):
@@ -94,6 +102,7 @@ class CaseSpec(BaseModel):
 class GridSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    baseline: bool = Field(False, description="this grid's first case of each plant is that plant's baseline")
     plants: list[ComponentChoice]
     surrogates: list[ComponentChoice | None] = [None]
     embeddings: list[ComponentChoice] = [ComponentChoice(name="mechanistic")]
@@ -127,6 +136,7 @@ class BenchCase(BaseModel):
     model: str
     variant: str
     backend: str | None
+    transcriber: str = "direct"  # default: cases.json written before the field existed
     experiment: dict[str, Any]
     paper: PaperFigures | None
     baseline: bool
@@ -142,15 +152,39 @@ def approach_label(embedding: str, transcriber: str) -> str:
     return embedding.upper() if embedding in ("ece-fs", "ece-rs", "efe") else embedding
 
 
-def _slug(choice: ComponentChoice | None) -> str:
+def _safe(text: str) -> str:
+    return re.sub(f"[^{FOLDER_CHARACTERS}]+", "_", text)
+
+
+def _short_value(value) -> str | None:
+    """An option value as it reads in an id, or None where it is too long for one (a path, a table)."""
+    if isinstance(value, dict | list) or (
+        isinstance(value, str) and re.search(r"[/\\]|\.[A-Za-z]\w*$", value)
+    ):
+        return None
+    text = _safe(str(value))
+    return text if len(text) <= ID_VALUE_CHARS else None
+
+
+def _slug(choice: ComponentChoice | None, siblings: list[ComponentChoice | None] = ()) -> str:
+    """A component's part of a generated id: its name and short options. A long option is left out,
+    or where `siblings` (the entries of its grid list) of the same name differ in it, numbered."""
     if choice is None:
         return ""
-    options = "-".join(f"{k}={v}" for k, v in sorted(choice.options.items()))
-    return re.sub(f"[^{FOLDER_CHARACTERS}]+", "_", "-".join(filter(None, [choice.name, options])))
+    same = [c for c in siblings if c is not None and c.name == choice.name]
+    parts = [choice.name]
+    for key, value in sorted(choice.options.items()):
+        short = _short_value(value)
+        if short is not None:
+            parts.append(f"{key}={short}")
+            continue
+        values = list(dict.fromkeys(repr(c.options.get(key)) for c in same))
+        if len(values) > 1:
+            parts.append(f"{key}.{values.index(repr(value)) + 1}")
+    return _safe("-".join(parts))
 
 
-def _case(spec: CaseSpec, matrix: BenchMatrix) -> BenchCase:
-    parts = [spec.plant, spec.surrogate, spec.embedding, spec.backend, spec.transcriber]
+def _case(spec: CaseSpec, matrix: BenchMatrix, generated_id: str) -> BenchCase:
     experiment = {
         "plant": spec.plant.model_dump(),
         "embedding": spec.embedding.model_dump(),
@@ -163,12 +197,13 @@ def _case(spec: CaseSpec, matrix: BenchMatrix) -> BenchCase:
     if matrix.steps is not None:
         experiment["steps"] = matrix.steps
     return BenchCase(
-        id=spec.id or "-".join(filter(None, map(_slug, parts))),
+        id=spec.id or generated_id,
         plant=spec.plant.name,
         approach=approach_label(spec.embedding.name, spec.transcriber.name),
         model=spec.surrogate.name.upper() if spec.surrogate else "mechanistic",
         variant=spec.variant,
         backend=spec.backend.name if spec.backend else None,
+        transcriber=spec.transcriber.name,
         experiment=experiment,
         paper=spec.paper,
         baseline=spec.baseline,
@@ -179,16 +214,24 @@ def _case(spec: CaseSpec, matrix: BenchMatrix) -> BenchCase:
 def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
     """The matrix's cases in order: explicit ones as written, grid ones where the combination is compatible.
     A grid naming an unknown component, or with no compatible combination at all, is an error."""
-    specs = list(matrix.case)
+    # (spec, id made of its parts, grid it came from)
+    specs: list[tuple[CaseSpec, str, GridSpec | None]] = [
+        (
+            spec,
+            _generated_id([spec.plant, spec.surrogate, spec.embedding, spec.backend, spec.transcriber]),
+            None,
+        )
+        for spec in matrix.case
+    ]
     for i, grid in enumerate(matrix.grid):
         where = f"bench matrix {matrix.name!r}: grid.{i}"
-        combinations = list(
-            itertools.product(grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers)
-        )
+        lists = [grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers]
+        combinations = list(itertools.product(*lists))
         if not combinations:
             raise ConfigError(f"{where}: one of its lists is empty, so it has no combination")
         compatible = 0
-        for plant, surrogate, embedding, backend, transcriber in combinations:
+        for combination in combinations:
+            plant, surrogate, embedding, backend, transcriber = combination
             named = {"plant": plant, "embedding": embedding, "backend": backend, "transcriber": transcriber}
             if surrogate is not None:
                 named["surrogate"] = surrogate
@@ -197,30 +240,62 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
             except UnknownPluginError as exc:
                 raise ConfigError(f"{where}: {exc}") from None
             if is_compatible(classes):
-                specs.append(CaseSpec(**named))
+                specs.append((CaseSpec(**named), _generated_id(combination, lists), grid))
                 compatible += 1
         if not compatible:
             try:
                 check_compatible(registry, classes)  # the last combination tried explains why
             except IncompatibleCombinationError as exc:
                 raise ConfigError(f"{where}: none of its combinations is compatible, e.g. {exc}") from None
-    cases = [_case(spec, matrix) for spec in specs]
-    seen: dict[str, int] = {}
-    for case in cases:
-        seen[case.id] = seen.get(case.id, 0) + 1
-    duplicated = sorted(i for i, n in seen.items() if n > 1)
+    explicit = [spec.id for spec, _, _ in specs if spec.id]
+    duplicated = sorted(i for i in set(explicit) if explicit.count(i) > 1)
     if duplicated:
         raise ConfigError(
             f"bench matrix {matrix.name!r}: case ids used more than once: {', '.join(duplicated)}"
         )
+    taken, cases = set(explicit), []
+    for spec, generated, _ in specs:
+        if not spec.id:
+            n, unique = 1, generated
+            while unique in taken:
+                n += 1
+                unique = f"{generated}-{n}"
+            generated = unique
+            taken.add(generated)
+        cases.append(_case(spec, matrix, generated))
+    _mark_baselines(matrix, cases, [grid for _, _, grid in specs])
+    return cases
+
+
+def _generated_id(parts, lists=None) -> str:
+    lists = lists or [()] * len(parts)
+    return "-".join(filter(None, (_slug(part, siblings) for part, siblings in zip(parts, lists))))
+
+
+def _mark_baselines(matrix: BenchMatrix, cases: list[BenchCase], grids: list[GridSpec | None]) -> None:
+    """One baseline per plant: the one marked (a grid's mark: its first case of the plant), else the
+    first mechanistic `direct` case on the default backend (see the module's docstring)."""
+    marked_grids = set()
+    for case, grid in zip(cases, grids):
+        if grid is not None and grid.baseline and (id(grid), case.plant) not in marked_grids:
+            marked_grids.add((id(grid), case.plant))
+            case.baseline = True
     for plant in dict.fromkeys(c.plant for c in cases):
         own = [c for c in cases if c.plant == plant]
-        if not any(c.baseline for c in own):
-            for c in own:
-                if c.approach == "direct transcription":
-                    c.baseline = True
-                    break
-    return cases
+        marked = [c.id for c in own if c.baseline]
+        if len(marked) > 1:
+            raise ConfigError(
+                f"bench matrix {matrix.name!r}: plant {plant!r} has more than one baseline: {', '.join(marked)}"
+            )
+        if marked:
+            continue
+        mechanistic = [c for c in own if c.approach == "direct transcription" and c.model == "mechanistic"]
+        direct = [c for c in mechanistic if c.transcriber == "direct"]
+        default = [c for c in direct if c.backend in (None, PREFERRED_BACKENDS[0])]
+        for choice in (default, direct, mechanistic):
+            if choice:
+                choice[0].baseline = True
+                break
 
 
 def matrix_from_dict(data: dict[str, Any], where: str) -> BenchMatrix:

@@ -26,6 +26,7 @@ TABLE_COLUMNS = (
     ("model", "model"),
     ("variant", "variant"),
     ("backend", "backend"),
+    ("transcriber", "transcriber"),
     ("avg_s", "avg s/solve"),
     ("first_s", "first solve s"),
     ("variables", "variables"),
@@ -72,6 +73,7 @@ class BenchRecords:
             "model": self.case.model,
             "variant": self.case.variant,
             "backend": backend or "",
+            "transcriber": self.case.transcriber,
             "avg_s": stats["solve_time_avg_s"],
             "first_s": stats["solve_time_first_s"],
             "variables": summary.get("n_variables"),
@@ -149,7 +151,8 @@ def markdown_table(rows: list[dict]) -> str:
 
 def variant_ratios(rows: list[dict]) -> list[dict]:
     """Rows of the same benchmark, approach, model and backend compared with the first of them
-    (structured vs dense EFE, initialized vs cold ECE, exact vs finite-difference shooting)."""
+    (structured vs dense EFE, initialized vs cold ECE, exact vs finite-difference shooting, direct vs
+    direct-dae). A row's transcriber is named beside its variant where the two rows' differ."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault((row["benchmark"], row["approach"], row["model"], row["backend"]), []).append(row)
@@ -157,14 +160,20 @@ def variant_ratios(rows: list[dict]) -> list[dict]:
     for (plant, approach, model, backend), group in groups.items():
         reference = group[0]
         for other in group[1:]:
+            variant, against = other["variant"], reference["variant"]
+            if other.get("transcriber") != reference.get("transcriber"):
+                variant, against = (
+                    " ".join(filter(None, [r["variant"], f"({r.get('transcriber')})"]))
+                    for r in (other, reference)
+                )
             ratios.append(
                 {
                     "benchmark": plant,
                     "approach": approach,
                     "model": model,
                     "backend": backend,
-                    "variant": other["variant"],
-                    "reference": reference["variant"],
+                    "variant": variant,
+                    "reference": against,
                     "avg_ratio": _ratio(other["avg_s"], reference["avg_s"]),
                     "first_ratio": _ratio(other["first_s"], reference["first_s"]),
                 }
@@ -205,11 +214,15 @@ def trajectory_distance(a: np.ndarray, b: np.ndarray, factor: np.ndarray) -> np.
 
 
 def _label(rec: BenchRecords) -> str:
+    """'mechanistic / direct transcription / pyomo-cyipopt / direct-dae': the transcriber always
+    (direct and direct-dae runs are otherwise alike), unless the approach already names it."""
     parts = [rec.case.model, rec.case.approach]
     if rec.case.variant:
         parts.append(rec.case.variant)
     if rec.case.backend:
         parts.append(rec.case.backend)
+    if rec.case.transcriber != rec.case.approach:
+        parts.append(rec.case.transcriber)
     return " / ".join(parts)
 
 
