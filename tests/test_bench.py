@@ -642,3 +642,37 @@ def test_ctrl_c_before_the_bench_wrote_anything_exits_130(tmp_path, capsys, monk
     matrix.write_text('name = "m"\nsteps = 1\n' + OK_CASE)
     code, err = bench_main(capsys, str(matrix), "--out", str(tmp_path / "out"))
     assert code == 130 and err[-1].startswith("interrupted"), err
+
+
+@needs("matplotlib")
+def test_the_tracking_figure_marks_a_monitored_output_and_draws_no_setpoint_for_it(tmp_path, monkeypatch):
+    from surrogate_nmpc.bench import report
+    from surrogate_nmpc.results import write_json
+
+    matrix = matrix_from_dict(
+        {
+            "name": "m",
+            "steps": 2,
+            "case": [{"id": "mon", "plant": {"name": "b2", "options": {"weight_t_out": 0}}}],
+        },
+        "m.toml",
+    )
+    (case,) = expand(matrix, load_registry())
+    out = tmp_path / "out"
+    build(case.experiment).run(out / case.id)
+    write_json(out / "cases.json", [case.model_dump(mode="json")])
+    figures = {}
+
+    def keep(fig, path):
+        figures[path.name] = fig
+        return path
+
+    monkeypatch.setattr(report, "_save", keep)
+    write_report(out)
+    c_out, t_out = figures["fig10_tracking_b2.png"].axes
+    assert [line.get_label() for line in c_out.lines][0] == "setpoint"
+    assert "setpoint" not in [line.get_label() for line in t_out.lines]
+    assert t_out.get_ylabel().endswith("(monitored)")
+    assert any("monitored only" in text.get_text() for text in t_out.get_legend().get_texts())
+    legend = [text.get_text() for text in c_out.get_legend().get_texts()]
+    assert "mechanistic / direct transcription / direct" in legend, legend  # the transcriber is named

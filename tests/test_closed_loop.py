@@ -181,3 +181,36 @@ def test_interrupted_run_keeps_its_steps_and_says_so(tmp_path):
         build({"plant": "b1", "steps": 10}).run(tmp_path, on_step=interrupt)
     assert len(read_jsonl(tmp_path / "steps.jsonl")) == 3
     assert json.loads((tmp_path / "summary.json").read_text())["completed"] == "interrupted"
+
+
+def test_the_summary_records_the_state_after_the_last_step(tmp_path):
+    """Issue 17: steps.jsonl holds each step's state at its start, so the last state was nowhere."""
+    summary = build({"plant": "b1", "steps": 3}).run(tmp_path)
+    last = read_jsonl(tmp_path / "steps.jsonl")[-1]
+    plant = IsothermalPFRPlant()
+    expected = plant.simulate(np.asarray(last["x"]), np.asarray(last["u"]))
+    np.testing.assert_allclose(summary["final_state"], expected, rtol=0, atol=1e-12)
+    assert summary["final_t"] == pytest.approx(3 * plant.config.dt)
+    # resumed with no step left to make, the final state is the same
+    again = build({"plant": "b1", "steps": 3}).run(tmp_path, resume=True)
+    np.testing.assert_allclose(again["final_state"], expected, rtol=0, atol=1e-12)
+
+
+def test_the_shooting_backends_summary_names_its_solver(tmp_path):
+    summary = build({"plant": "b1", "steps": 1, "transcriber": "shooting", "backend": "scipy-slsqp"}).run(
+        tmp_path
+    )
+    import scipy
+
+    assert (
+        summary["solver"]["solver"].startswith("SLSQP")
+        and summary["solver"]["scipy_version"] == scipy.__version__
+    )
+    assert summary["solver"]["options"]["maxiter"] == 100
+
+
+def test_an_output_with_weight_zero_is_monitored_not_tracked(tmp_path):
+    """Issue 17: a monitored output (weight 0) got an ISE and a setpoint line, read as failed tracking."""
+    summary = build({"plant": {"name": "b2", "options": {"weight_t_out": 0}}, "steps": 2}).run(tmp_path)
+    assert set(summary["ise"]) == {"C_out"} and summary["monitored_outputs"] == ["T_out"]
+    assert summary["plant"]["monitored_outputs"] == ["T_out"] and summary["plant"]["output_weights"][1] == 0

@@ -89,6 +89,8 @@ class ClosedLoop:
             x, u_prev = plant.initial_state(), plant.initial_input()
         guess = problem.initial_guess(x, u_prev)
         fallback_plan = None
+        self.final_state = None  # the running summary has none
+        final = x  # the state after the last recorded step (None while a step's is not known yet)
         ended, failure = RunEnd.COMPLETED, None
         with interrupt_on_signals():
             try:
@@ -130,6 +132,7 @@ class ClosedLoop:
                         message=None if result.status.success else (result.message or result.status.value),
                     )
                     recorder.record(step)
+                    final = None
                     if on_step is not None:
                         on_step(step)
                     x = plant.simulate(x, u)
@@ -137,7 +140,7 @@ class ClosedLoop:
                         raise PlantSimulationError(
                             f"step {k}: the plant state became non-finite under input {u.tolist()}"
                         )
-                    u_prev = u
+                    final, u_prev = x, u
             except KeyboardInterrupt:
                 ended = RunEnd.INTERRUPTED
                 raise
@@ -145,11 +148,19 @@ class ClosedLoop:
                 ended, failure = RunEnd.FAILED, str(exc)
                 raise
             finally:
+                self.final_state = None if final is None else np.asarray(final, dtype=float).tolist()
                 summary = recorder.finish(ended, failure)
         return summary
 
+    def monitored_outputs(self) -> list[str]:
+        """Outputs with tracking weight 0: recorded, not tracked."""
+        weights = np.asarray(self.plant.output_weights(), dtype=float)
+        return [name for name, w in zip(self.plant.OUTPUTS, weights) if w == 0]
+
     def summary(self, steps, ended: RunEnd, failure: str | None = None) -> dict:
         exp = self.experiment
+        monitored = self.monitored_outputs()
+        final_state = getattr(self, "final_state", None)
         return {
             "config": exp.resolved,
             "completed": ended,
@@ -158,12 +169,19 @@ class ClosedLoop:
             "n_constraints": self.problem.n_constraints,
             "build_time_s": self.build_time_s,
             "peak_rss_mb": peak_rss_mb(),
-            **summarize(steps, self.plant.OUTPUTS, self.plant.config.dt),
-            "solver": self.problem.solver_info(),
+            **summarize(steps, self.plant.OUTPUTS, self.plant.config.dt, monitored),
+            # the state after the last step (steps.jsonl holds each step's state at its start), at
+            # t = n_steps * dt; None while running, or where the last step's plant simulation failed
+            "final_state": final_state,
+            "final_t": len(steps) * self.plant.config.dt if final_state is not None else None,
+            # a shooting problem leaves it to its backend, which holds the solver
+            "solver": self.problem.solver_info() or getattr(exp.backend, "solver_info", dict)(),
             "plant": {
                 "fields": list(self.plant.FIELDS),
                 "inputs": list(self.plant.INPUTS),
                 "outputs": list(self.plant.OUTPUTS),
+                "output_weights": np.asarray(self.plant.output_weights(), dtype=float).tolist(),
+                "monitored_outputs": monitored,
                 "units": self.plant.UNITS,
                 "state_bounds": [b.tolist() for b in self.plant.state_bounds()],
                 "input_bounds": [b.tolist() for b in self.plant.input_bounds()],

@@ -265,14 +265,18 @@ def read_steps(out_dir: str | Path) -> list[dict[str, Any]]:
     return [data for _, data in read_step_lines(out_dir)]
 
 
-def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any]:
-    """Timing and tracking figures of a run (first solve apart: it has no warm start)."""
+def summarize(steps: list[StepRecord], output_names, dt: float, monitored=()) -> dict[str, Any]:
+    """Timing and tracking figures of a run (first solve apart: it has no warm start).
+
+    `monitored` outputs (weight 0: recorded, not tracked) get no ISE: their distance to a setpoint
+    the controller never aims at is no tracking error."""
     times = [s.solve_time_s for s in steps]
     later = times[1:]
-    ise = {name: 0.0 for name in output_names}
+    ise = {name: 0.0 for name in output_names if name not in monitored}
     for s in steps:
         for name, y, sp in zip(output_names, s.y, s.setpoint):
-            ise[name] += (y - sp) ** 2 * dt
+            if name in ise:
+                ise[name] += (y - sp) ** 2 * dt
     nan = math.nan
     return {
         "n_steps": len(steps),
@@ -285,4 +289,5 @@ def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any
         if (counts := [s.iterations for s in steps if s.iterations is not None])
         else nan,
         "ise": ise,
+        "monitored_outputs": [name for name in output_names if name in monitored],
     }

@@ -26,6 +26,16 @@ class SLSQPBackend(ShootingBackend):
     DESCRIPTION = "scipy.optimize.minimize(method='SLSQP') for single shooting"
     Config = SLSQPConfig
 
+    def solver_info(self):
+        import scipy
+
+        c = self.config
+        return {
+            "solver": "SLSQP (scipy.optimize.minimize)",
+            "scipy_version": scipy.__version__,
+            "options": {"ftol": c.ftol, "maxiter": c.maxiter, "eps": c.finite_difference_step},
+        }
+
     def minimize(self, problem, initial):
         c = self.config
         constraint = {"type": "ineq", "fun": problem.constraints}

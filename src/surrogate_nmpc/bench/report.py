@@ -278,6 +278,7 @@ class _PlantFigures:
         self.info = _plant_info(group)
         self.units = self.info.get("units", {})
         self.t_unit = self.units.get("t", "time")
+        self.monitored = set(self.info.get("monitored_outputs", []))  # absent from older records
         self.base = next((r for r in group if r.case.baseline), None)
         self.direct = [r for r in group if r.case.approach != "shooting"]
         self.shooting = [r for r in group if r.case.approach == "shooting"]
@@ -317,17 +318,25 @@ class _PlantFigures:
             for j, output in enumerate(outputs):
                 ax = axes[j, 0]
                 ref = max(runs, key=lambda r: len(r.steps))
-                ax.step(
-                    [s["t"] for s in ref.steps],
-                    [s["setpoint"][j] for s in ref.steps],
-                    where="post",
-                    color="black",
-                    linestyle=":",
-                    label="setpoint",
-                )
+                monitored = output in self.monitored
+                if (
+                    not monitored
+                ):  # a monitored output's setpoint is never aimed at: drawing it reads as failed tracking
+                    ax.step(
+                        [s["t"] for s in ref.steps],
+                        [s["setpoint"][j] for s in ref.steps],
+                        where="post",
+                        color="black",
+                        linestyle=":",
+                        label="setpoint",
+                    )
                 for i, rec in enumerate(runs):
                     ax.plot([s["t"] for s in rec.steps], [s["y"][j] for s in rec.steps], **_style(i, rec))
-                ax.set_ylabel(f"{output} [{self.units.get(output, '-')}]")
+                unit = self.units.get(output, "-")
+                ax.set_ylabel(f"{output} [{unit}]" + (" (monitored)" if monitored else ""))
+                if monitored:
+                    ax.plot([], [], " ", label=f"{output} monitored only (weight 0): no setpoint, no ISE")
+                    _legend(ax)
                 ax.grid(True, alpha=0.3)
             axes[0, 0].set_title(
                 f"{self.plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else "")

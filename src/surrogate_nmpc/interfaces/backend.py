@@ -106,6 +106,11 @@ class CompiledNLP(ABC):
 class NLPBackend(Component):
     """Base of every backend; subclass `AlgebraicNLPBackend` or `ShootingBackend`."""
 
+    def solver_info(self) -> dict[str, Any]:
+        """Solver name, version and options, recorded in the run summary where the transcribed
+        problem gives none (a shooting problem: its backend holds the solver)."""
+        return {}
+
 
 class AlgebraicNLPBackend(NLPBackend):
     """A modelling layer that holds the whole transcribed problem and an NLP solver for it."""
