@@ -676,3 +676,28 @@ def test_the_tracking_figure_marks_a_monitored_output_and_draws_no_setpoint_for_
     assert any("monitored only" in text.get_text() for text in t_out.get_legend().get_texts())
     legend = [text.get_text() for text in c_out.get_legend().get_texts()]
     assert "mechanistic / direct transcription / direct" in legend, legend  # the transcriber is named
+
+
+@needs("pyomo", "cyipopt", "omlt", "torch")
+def test_a_build_refused_for_its_size_leaves_a_summary_and_a_one_line_message(tmp_path, registry):
+    matrix = matrix_from_dict(
+        {
+            "name": "big",
+            "steps": 2,
+            "case": [
+                {
+                    "id": "rs",
+                    "plant": "b1",
+                    "surrogate": "pinn",
+                    "embedding": {"name": "ece-rs", "options": {"max_hessian_terms": 10}},
+                    "backend": "pyomo-cyipopt",
+                }
+            ],
+        },
+        "test",
+    )
+    outcome = run_bench(expand(matrix, registry), tmp_path / "out", registry, progress=False)["rs"]
+    summary = json.loads((tmp_path / "out" / "rs" / "summary.json").read_text())
+    assert summary["completed"] == "failed" and "symbolic Hessian" in summary["failure"]
+    assert outcome["state"] == "failed" and outcome["message"] == summary["failure"]
+    assert "Traceback" not in (tmp_path / "out" / "rs" / "log.txt").read_text()

@@ -206,3 +206,35 @@ def test_closed_loops_with_an_input_skip_of_full_and_reduced_space_agree(tmp_pat
         inputs[embedding] = steps_array(records, "u")
     gap = np.abs(inputs["ece-fs"] - inputs["ece-rs"]).max() / (u_hi - u_lo).min()
     assert gap < 1e-4
+
+
+def test_reduced_space_default_limit_is_what_fits_in_the_available_memory(monkeypatch):
+    """Issue 17: the fixed 1e8 let 7.0e7 terms through to a build that died with std::bad_alloc."""
+    from surrogate_nmpc.embeddings import ece
+    from surrogate_nmpc.errors import ProblemTooLargeError
+
+    description = hand_made_description()
+    surrogate = DescribedSurrogate(description)
+    weights = sum(
+        np.count_nonzero(layer.weight)
+        + (0 if layer.input_weight is None else np.count_nonzero(layer.input_weight))
+        for layer in description.layers
+    )
+    embedding = ece.ECEReducedSpace(ece.ECEReducedSpace.Config())
+    assert embedding.config.max_hessian_terms is None
+    # memory for exactly 100 steps' Hessian at the measured bytes per term, of which the limit takes 80 %
+    fits = 100 * weights * N_IN * ece.BYTES_PER_HESSIAN_TERM / ece.HESSIAN_MEMORY_SHARE
+    monkeypatch.setattr(ece, "available_memory_bytes", lambda: fits)
+    embedding.refuse_if_too_large(description, surrogate, 100)
+    with pytest.raises(
+        ProblemTooLargeError, match=r"80% of the .* GiB available; set max_hessian_terms"
+    ) as refused:
+        embedding.refuse_if_too_large(description, surrogate, 101)
+    assert len(str(refused.value).splitlines()) == 1
+    # where the platform says nothing, 16 GiB is assumed; a limit that is set is the limit
+    monkeypatch.setattr(ece, "available_memory_bytes", lambda: None)
+    assert embedding.hessian_term_limit()[0] == pytest.approx(0.8 * 16 * 2**30 / 300)
+    assert (
+        ece.ECEReducedSpace(ece.ECEReducedSpace.Config(max_hessian_terms=5.0)).hessian_term_limit()[0] == 5.0
+    )
+    assert ece.available_memory_bytes is not None

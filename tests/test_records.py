@@ -281,6 +281,42 @@ def test_running_out_of_memory_while_building_says_what_was_built(monkeypatch):
         ClosedLoop(experiment)
 
 
+@pytest.mark.parametrize(
+    "failure",
+    [MemoryError(), RuntimeError('Error in Function::factory for "nlp_hess_l" [MXFunction]: std::bad_alloc')],
+)
+def test_an_allocation_failure_during_a_build_is_one_line_with_a_summary_on_disk(
+    tmp_path, capsys, monkeypatch, failure
+):
+    """Issue 17: CasADi's std::bad_alloc came out as a raw traceback and left no run folder."""
+    from surrogate_nmpc.cli import main
+    from surrogate_nmpc.transcribers.direct import DirectTranscriber
+
+    def exhausted(*args):
+        raise failure
+
+    monkeypatch.setattr(DirectTranscriber, "build", exhausted)
+    out = tmp_path / "run"
+    assert main(["run", "b1", "--steps", "3", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ran out of memory building b1 / mechanistic" in err[0], err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["completed"] == "failed" and summary["failure"] in err[0]
+    assert summary["n_steps"] == 0 and summary["config"]["plant"]["name"] == "b1"
+    assert not (out / "steps.jsonl").exists()
+
+
+def test_a_runtime_error_that_is_no_allocation_failure_is_not_called_one(monkeypatch):
+    from surrogate_nmpc.transcribers.direct import DirectTranscriber
+
+    def broken(*args):
+        raise RuntimeError("something else")
+
+    monkeypatch.setattr(DirectTranscriber, "build", broken)
+    with pytest.raises(RuntimeError, match="something else"):
+        build({"plant": "b1"})
+
+
 def test_a_resume_killed_before_its_first_new_step_keeps_every_recorded_step(tmp_path, monkeypatch):
     """The recorded steps are never rewritten on resume: a kill at any moment keeps them."""
     from surrogate_nmpc import results

@@ -156,10 +156,11 @@ def _run(args) -> int:
     from .assembly import assemble
     from .config import experiment_config
     from .controller import ClosedLoop
+    from .errors import ProblemTooLargeError
     from .output_lock import OutputLock
     from .paths import check_writable_dir
     from .plugins import load_registry
-    from .results import prepare_run_folder
+    from .results import prepare_run_folder, record_build_failure
 
     config = experiment_config(_experiment_dict(args))
     experiment = assemble(config, load_registry())
@@ -173,7 +174,11 @@ def _run(args) -> int:
             f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "
             f"on {experiment.resolved['backend']['name']} for plant {experiment.plant.NAME} ..."
         )
-        loop = ClosedLoop(experiment)
+        try:
+            loop = ClosedLoop(experiment)
+        except ProblemTooLargeError as exc:  # refused or out of memory: the folder says so too
+            record_build_failure(out_dir, getattr(exc, "summary", None))
+            raise
         n_steps = experiment.resolved["steps"]
         say(
             f"built in {loop.build_time_s:.3f} s: {loop.problem.n_variables} variables, "

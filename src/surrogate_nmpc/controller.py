@@ -35,12 +35,24 @@ class ClosedLoop:
         self.experiment = experiment
         self.plant = experiment.plant
         start = time.perf_counter()
+        out_of_memory = False
         try:
             self.problem = experiment.transcriber.build(
                 experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
             )
-        except MemoryError:
-            raise ProblemTooLargeError(out_of_memory_message(experiment)) from None
+        except ProblemTooLargeError as exc:  # refused before it was built (e.g. ece-rs's size estimate)
+            exc.summary = build_failure_summary(experiment, str(exc), time.perf_counter() - start)
+            raise
+        except (MemoryError, RuntimeError) as exc:
+            if not is_allocation_failure(exc):
+                raise
+            out_of_memory = (
+                True  # raised below, once the half-built problem is released with this frame's exception
+            )
+        if out_of_memory:
+            error = ProblemTooLargeError(out_of_memory_message(experiment))
+            error.summary = build_failure_summary(experiment, str(error), time.perf_counter() - start)
+            raise error
         self.build_time_s = time.perf_counter() - start
 
     def run(
@@ -187,6 +199,29 @@ class ClosedLoop:
                 "input_bounds": [b.tolist() for b in self.plant.input_bounds()],
             },
         }
+
+
+def is_allocation_failure(exc: BaseException) -> bool:
+    """Python's MemoryError, or C++'s std::bad_alloc as CasADi (and other extensions) raise it."""
+    return isinstance(exc, MemoryError) or (isinstance(exc, RuntimeError) and "bad_alloc" in str(exc))
+
+
+def build_failure_summary(experiment: Experiment, failure: str, build_time_s: float) -> dict:
+    """The summary of a run whose problem could not be built: no steps, `completed = failed` and why
+    (`record_build_failure` writes it)."""
+    return {
+        "config": experiment.resolved,
+        "completed": RunEnd.FAILED,
+        "failure": failure,
+        "n_variables": None,
+        "n_constraints": None,
+        "build_time_s": build_time_s,
+        "peak_rss_mb": peak_rss_mb(),
+        **summarize([], experiment.plant.OUTPUTS, experiment.plant.config.dt),
+        "final_state": None,
+        "final_t": None,
+        "solver": {},
+    }
 
 
 def out_of_memory_message(experiment: Experiment) -> str:

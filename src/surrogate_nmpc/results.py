@@ -217,6 +217,18 @@ def prepare_run_folder(
     return steps
 
 
+def record_build_failure(out_dir: str | Path, summary: dict | None) -> bool:
+    """Write the summary of a run that failed to build (`ProblemTooLargeError.summary`) into `out_dir`,
+    unless the folder holds recorded steps (a run resumed or replaced keeps its records). Returns
+    whether it was written."""
+    out_dir = Path(out_dir)
+    if summary is None or count_lines(out_dir / STEPS_FILE):
+        return False
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / SUMMARY_FILE, summary)
+    return True
+
+
 def write_json(path: Path, data) -> None:
     """Write a JSON file whole or not at all (a reader never sees half of it, a kill leaves the old one)."""
     tmp = path.with_suffix(".tmp")

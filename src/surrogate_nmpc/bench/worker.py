@@ -65,6 +65,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         return 130
     except SurrogateNMPCError as exc:
+        from ..results import record_build_failure
+
+        record_build_failure(case_dir, getattr(exc, "summary", None))  # a build that ran out of memory
         print(f"error: {exc}", file=sys.stderr, flush=True)
         return 2
     print(f"ended: {summary['completed']} after {summary['n_steps']} steps", flush=True)

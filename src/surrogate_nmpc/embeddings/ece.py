@@ -304,12 +304,41 @@ class ECEFullSpace(OMLTEmbedding):
     FULL_SPACE = True
 
 
+#: memory of ece-rs's symbolic Hessian per term, measured on Benchmarks 1 and 2 (docs/benchmarks.md,
+#: "ECE-RS build size")
+BYTES_PER_HESSIAN_TERM = 300
+#: the share of the available memory the default limit lets the Hessian take (the model, the
+#: translation and the solver need the rest)
+HESSIAN_MEMORY_SHARE = 0.8
+#: the memory assumed where the platform tells none
+ASSUMED_MEMORY_BYTES = 16 * 2**30
+
+
+def available_memory_bytes() -> float | None:
+    """Memory a new allocation can have now: MemAvailable from /proc/meminfo, else the physical memory
+    (None where the platform says neither)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        import os
+
+        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 class ECEReducedSpaceConfig(ECEConfig):
-    max_hessian_terms: float = Field(
-        1e8,
+    max_hessian_terms: float | None = Field(
+        None,
         gt=0,
-        description="refuse to build when the estimated symbolic Hessian of the nested rows is larger "
-        "(docs/benchmarks.md gives the sizes and costs measured on Benchmarks 2 and 3)",
+        description="refuse to build when the estimated symbolic Hessian of the nested rows is larger; "
+        f"default: what fits in {HESSIAN_MEMORY_SHARE:.0%} of the memory available at build time at "
+        f"{BYTES_PER_HESSIAN_TERM} bytes per term (docs/benchmarks.md, 'ECE-RS build size')",
     )
 
 
@@ -337,10 +366,30 @@ class ECEReducedSpace(OMLTEmbedding):
         )
         inputs = description.layers[0].weight.shape[1]
         terms = steps * weights * inputs
-        if terms > self.config.max_hessian_terms:
+        limit, why = self.hessian_term_limit()
+        if terms > limit:
             raise ProblemTooLargeError(
                 f"{self.NAME} with surrogate {surrogate.NAME!r}: {steps} steps of {weights:,} nonzero weights over "
-                f"{inputs} inputs make a symbolic Hessian of about {terms:.2g} terms (limit max_hessian_terms = "
-                f"{self.config.max_hessian_terms:.2g}; roughly 300 bytes each, {terms * 300 / 2**30:,.0f} GiB). "
+                f"{inputs} inputs make a symbolic Hessian of about {terms:.2g} terms, "
+                f"{terms * BYTES_PER_HESSIAN_TERM / 2**30:,.1f} GiB at {BYTES_PER_HESSIAN_TERM} bytes each "
+                f"(limit {limit:.2g} terms: {why}). "
                 "Use ece-fs (a variable per neuron keeps every row small) or efe for this network, or raise the limit."
             )
+
+    def hessian_term_limit(self) -> tuple[float, str]:
+        """The largest estimate built, and what it stands for: `max_hessian_terms` where set, else what
+        fits in HESSIAN_MEMORY_SHARE of the memory available now."""
+        if self.config.max_hessian_terms is not None:
+            return self.config.max_hessian_terms, "max_hessian_terms"
+        available = available_memory_bytes()
+        if available is None:  # the platform does not say: assume a 16 GiB machine
+            available = ASSUMED_MEMORY_BYTES
+            return (
+                HESSIAN_MEMORY_SHARE * available / BYTES_PER_HESSIAN_TERM,
+                f"{HESSIAN_MEMORY_SHARE:.0%} of an assumed 16 GiB (the available memory is unknown here); "
+                "set max_hessian_terms to change it",
+            )
+        return (
+            HESSIAN_MEMORY_SHARE * available / BYTES_PER_HESSIAN_TERM,
+            f"{HESSIAN_MEMORY_SHARE:.0%} of the {available / 2**30:.1f} GiB available; set max_hessian_terms to change it",
+        )
