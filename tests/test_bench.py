@@ -242,10 +242,11 @@ def test_grid_ids_are_short_readable_folder_names_and_cases_keep_the_full_option
     # a generated id that is made twice gets a number, an explicit one is still refused
     again = matrix_from_dict({"name": "x", "case": [{"plant": "b1"}, {"plant": "b1"}]}, "x.toml")
     assert [c.id for c in expand(again, registry)] == ["b1-mechanistic-direct", "b1-mechanistic-direct-2"]
-    # records written before cases named their transcriber still load
-    old = cases[0].model_dump(mode="json")
-    del old["transcriber"]
-    assert BenchCase.model_validate(old).transcriber == "direct"
+    # records written before cases named their transcriber still load, with the experiment's
+    for case, transcriber in ((cases[0], "direct"), (cases[4], "shooting")):
+        old = case.model_dump(mode="json")
+        del old["transcriber"]
+        assert BenchCase.model_validate(old).transcriber == transcriber
 
 
 def test_the_baseline_is_the_marked_case_else_the_first_mechanistic_direct_case_on_the_default_backend(

@@ -40,7 +40,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from ..assembly import PREFERRED_BACKENDS, check_compatible, is_compatible
@@ -136,11 +136,21 @@ class BenchCase(BaseModel):
     model: str
     variant: str
     backend: str | None
-    transcriber: str = "direct"  # default: cases.json written before the field existed
+    transcriber: str = "direct"
     experiment: dict[str, Any]
     paper: PaperFigures | None
     baseline: bool
     time_limit_s: float | None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _transcriber_of_older_records(cls, data):
+        """cases.json written before cases named their transcriber: it is in the experiment."""
+        if isinstance(data, dict) and "transcriber" not in data:
+            choice = (data.get("experiment") or {}).get("transcriber")
+            if isinstance(choice, dict) and isinstance(choice.get("name"), str):
+                data = {**data, "transcriber": choice["name"]}
+        return data
 
 
 def approach_label(embedding: str, transcriber: str) -> str:
