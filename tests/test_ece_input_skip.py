@@ -233,8 +233,7 @@ def test_reduced_space_default_limit_is_what_fits_in_the_available_memory(monkey
     assert len(str(refused.value).splitlines()) == 1
     # where the platform says nothing, 16 GiB is assumed; a limit that is set is the limit
     monkeypatch.setattr(ece, "available_memory_bytes", lambda: None)
-    assert embedding.hessian_term_limit()[0] == pytest.approx(0.8 * 16 * 2**30 / 300)
+    assert embedding.hessian_term_limit()[0] == pytest.approx(0.8 * 16 * 2**30 / ece.BYTES_PER_HESSIAN_TERM)
     assert (
         ece.ECEReducedSpace(ece.ECEReducedSpace.Config(max_hessian_terms=5.0)).hessian_term_limit()[0] == 5.0
     )
-    assert ece.available_memory_bytes is not None

@@ -304,9 +304,10 @@ class ECEFullSpace(OMLTEmbedding):
     FULL_SPACE = True
 
 
-#: memory of ece-rs's symbolic Hessian per term, measured on Benchmarks 1 and 2 (docs/benchmarks.md,
-#: "ECE-RS build size")
-BYTES_PER_HESSIAN_TERM = 300
+#: memory of an ece-rs build per term of its symbolic Hessian: above the 304 and 345 bytes each further
+#: term cost on the PICNNs of Benchmarks 2 and 1, and the 373 and 394 of their whole builds at P = 10
+#: and 40 (docs/benchmarks.md, "ECE-RS build size")
+BYTES_PER_HESSIAN_TERM = 400
 #: the share of the available memory the default limit lets the Hessian take (the model, the
 #: translation and the solver need the rest)
 HESSIAN_MEMORY_SHARE = 0.8
