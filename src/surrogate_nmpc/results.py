@@ -217,6 +217,18 @@ def prepare_run_folder(
     return steps
 
 
+def record_build_failure(out_dir: str | Path, summary: dict | None) -> bool:
+    """Write the summary of a run that failed to build (`ProblemTooLargeError.summary`) into `out_dir`,
+    unless the folder holds recorded steps (a run resumed or replaced keeps its records). Returns
+    whether it was written."""
+    out_dir = Path(out_dir)
+    if summary is None or count_lines(out_dir / STEPS_FILE):
+        return False
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / SUMMARY_FILE, summary)
+    return True
+
+
 def write_json(path: Path, data) -> None:
     """Write a JSON file whole or not at all (a reader never sees half of it, a kill leaves the old one)."""
     tmp = path.with_suffix(".tmp")
@@ -265,14 +277,18 @@ def read_steps(out_dir: str | Path) -> list[dict[str, Any]]:
     return [data for _, data in read_step_lines(out_dir)]
 
 
-def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any]:
-    """Timing and tracking figures of a run (first solve apart: it has no warm start)."""
+def summarize(steps: list[StepRecord], output_names, dt: float, monitored=()) -> dict[str, Any]:
+    """Timing and tracking figures of a run (first solve apart: it has no warm start).
+
+    `monitored` outputs (weight 0: recorded, not tracked) get no ISE: their distance to a setpoint
+    the controller never aims at is no tracking error."""
     times = [s.solve_time_s for s in steps]
     later = times[1:]
-    ise = {name: 0.0 for name in output_names}
+    ise = {name: 0.0 for name in output_names if name not in monitored}
     for s in steps:
         for name, y, sp in zip(output_names, s.y, s.setpoint):
-            ise[name] += (y - sp) ** 2 * dt
+            if name in ise:
+                ise[name] += (y - sp) ** 2 * dt
     nan = math.nan
     return {
         "n_steps": len(steps),
@@ -285,4 +301,5 @@ def summarize(steps: list[StepRecord], output_names, dt: float) -> dict[str, Any
         if (counts := [s.iterations for s in steps if s.iterations is not None])
         else nan,
         "ise": ise,
+        "monitored_outputs": [name for name in output_names if name in monitored],
     }

@@ -26,6 +26,7 @@ TABLE_COLUMNS = (
     ("model", "model"),
     ("variant", "variant"),
     ("backend", "backend"),
+    ("transcriber", "transcriber"),
     ("avg_s", "avg s/solve"),
     ("first_s", "first solve s"),
     ("variables", "variables"),
@@ -72,6 +73,7 @@ class BenchRecords:
             "model": self.case.model,
             "variant": self.case.variant,
             "backend": backend or "",
+            "transcriber": self.case.transcriber,
             "avg_s": stats["solve_time_avg_s"],
             "first_s": stats["solve_time_first_s"],
             "variables": summary.get("n_variables"),
@@ -149,7 +151,8 @@ def markdown_table(rows: list[dict]) -> str:
 
 def variant_ratios(rows: list[dict]) -> list[dict]:
     """Rows of the same benchmark, approach, model and backend compared with the first of them
-    (structured vs dense EFE, initialized vs cold ECE, exact vs finite-difference shooting)."""
+    (structured vs dense EFE, initialized vs cold ECE, exact vs finite-difference shooting, direct vs
+    direct-dae). A row's transcriber is named beside its variant where the two rows' differ."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault((row["benchmark"], row["approach"], row["model"], row["backend"]), []).append(row)
@@ -157,14 +160,20 @@ def variant_ratios(rows: list[dict]) -> list[dict]:
     for (plant, approach, model, backend), group in groups.items():
         reference = group[0]
         for other in group[1:]:
+            variant, against = other["variant"], reference["variant"]
+            if other.get("transcriber") != reference.get("transcriber"):
+                variant, against = (
+                    " ".join(filter(None, [r["variant"], f"({r.get('transcriber')})"]))
+                    for r in (other, reference)
+                )
             ratios.append(
                 {
                     "benchmark": plant,
                     "approach": approach,
                     "model": model,
                     "backend": backend,
-                    "variant": other["variant"],
-                    "reference": reference["variant"],
+                    "variant": variant,
+                    "reference": against,
                     "avg_ratio": _ratio(other["avg_s"], reference["avg_s"]),
                     "first_ratio": _ratio(other["first_s"], reference["first_s"]),
                 }
@@ -205,11 +214,15 @@ def trajectory_distance(a: np.ndarray, b: np.ndarray, factor: np.ndarray) -> np.
 
 
 def _label(rec: BenchRecords) -> str:
+    """'mechanistic / direct transcription / pyomo-cyipopt / direct-dae': the transcriber always
+    (direct and direct-dae runs are otherwise alike), unless the approach already names it."""
     parts = [rec.case.model, rec.case.approach]
     if rec.case.variant:
         parts.append(rec.case.variant)
     if rec.case.backend:
         parts.append(rec.case.backend)
+    if rec.case.transcriber != rec.case.approach:
+        parts.append(rec.case.transcriber)
     return " / ".join(parts)
 
 
@@ -265,6 +278,7 @@ class _PlantFigures:
         self.info = _plant_info(group)
         self.units = self.info.get("units", {})
         self.t_unit = self.units.get("t", "time")
+        self.monitored = set(self.info.get("monitored_outputs", []))  # absent from older records
         self.base = next((r for r in group if r.case.baseline), None)
         self.direct = [r for r in group if r.case.approach != "shooting"]
         self.shooting = [r for r in group if r.case.approach == "shooting"]
@@ -304,17 +318,25 @@ class _PlantFigures:
             for j, output in enumerate(outputs):
                 ax = axes[j, 0]
                 ref = max(runs, key=lambda r: len(r.steps))
-                ax.step(
-                    [s["t"] for s in ref.steps],
-                    [s["setpoint"][j] for s in ref.steps],
-                    where="post",
-                    color="black",
-                    linestyle=":",
-                    label="setpoint",
-                )
+                monitored = output in self.monitored
+                if (
+                    not monitored
+                ):  # a monitored output's setpoint is never aimed at: drawing it reads as failed tracking
+                    ax.step(
+                        [s["t"] for s in ref.steps],
+                        [s["setpoint"][j] for s in ref.steps],
+                        where="post",
+                        color="black",
+                        linestyle=":",
+                        label="setpoint",
+                    )
                 for i, rec in enumerate(runs):
                     ax.plot([s["t"] for s in rec.steps], [s["y"][j] for s in rec.steps], **_style(i, rec))
-                ax.set_ylabel(f"{output} [{self.units.get(output, '-')}]")
+                unit = self.units.get(output, "-")
+                ax.set_ylabel(f"{output} [{unit}]" + (" (monitored)" if monitored else ""))
+                if monitored:
+                    ax.plot([], [], " ", label=f"{output} monitored only (weight 0): no setpoint, no ISE")
+                    _legend(ax)
                 ax.grid(True, alpha=0.3)
             axes[0, 0].set_title(
                 f"{self.plant}: setpoint tracking" + (" (single shooting)" if "shooting" in name else "")
