@@ -22,9 +22,12 @@ class ArrayOps:
     sqrt: Callable[[Any], Any]
     concat: Callable[[Sequence[Any]], Any]  # along the last axis
     stack: Callable[[Sequence[Any]], Any]  # new axis before the last (fields axis)
-    #: the modelling layer's own spatial derivative d(field)/dz given the inlet value, when it has
-    #: one (pyomo.dae's DerivativeVar); None = the physics' own finite difference
-    ddz: Callable[[Any, Any, float], Any] | None = None
+    #: an array shaped like the given one with every entry the given number (a constant inlet)
+    full_like: Callable[[Any, float], Any]
+    #: the modelling layer's own upwind difference of a field along the flow, given the inlet value, the
+    #: grid spacing and the direction (+1, -1), when it has one (pyomo.dae's DerivativeVar); None = the
+    #: physics' own finite difference (`physics.transport.upwind_difference`)
+    ddz: Callable[[Any, Any, float, int], Any] | None = None
 
 
 def _elementwise(fn: Callable[[Any], Any]) -> Callable[[Any], Any]:
@@ -44,6 +47,7 @@ def _object_ops(name: str, exp, log, sqrt) -> ArrayOps:
         sqrt=_elementwise(sqrt),
         concat=lambda arrays: np.concatenate([np.asarray(a, dtype=object) for a in arrays], axis=-1),
         stack=lambda arrays: np.stack([np.asarray(a, dtype=object) for a in arrays], axis=-2),
+        full_like=lambda array, value: np.full(np.shape(array), float(value), dtype=object),
     )
 
 
@@ -54,6 +58,7 @@ NUMPY_OPS = ArrayOps(
     sqrt=np.sqrt,
     concat=lambda arrays: np.concatenate(arrays, axis=-1),
     stack=lambda arrays: np.stack(arrays, axis=-2),
+    full_like=lambda array, value: np.full(np.shape(array), value, dtype=np.result_type(array, float)),
 )
 
 
@@ -67,6 +72,7 @@ def _torch_ops() -> ArrayOps:
         sqrt=torch.sqrt,
         concat=lambda arrays: torch.cat(list(arrays), dim=-1),
         stack=lambda arrays: torch.stack(list(arrays), dim=-2),
+        full_like=lambda array, value: torch.full_like(array, float(value)),
     )
 
 

@@ -10,14 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .ops import ArrayOps
+from .transport import upwind_difference
 
-
-def upwind_difference(field, inlet, dz: float, ops: ArrayOps):
-    """(f_v - f_{v-1}) / dz with f_0 = inlet; `inlet` is shaped (..., 1)."""
-    if ops.ddz is not None:
-        return ops.ddz(field, inlet, dz)
-    upstream = ops.concat([inlet, field[..., :-1]])
-    return (field - upstream) / dz
+__all__ = ["IsothermalPFR", "NonIsothermalPFR", "upwind_difference"]
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .ops import ArrayOps
-from .pfr import upwind_difference
+from .transport import upwind_difference
 
 SPECIES = ("CH4", "H2O", "H2", "CO", "CO2")
 CH4, H2O, H2, CO, CO2 = range(5)

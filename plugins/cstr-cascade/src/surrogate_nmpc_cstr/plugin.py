@@ -11,7 +11,7 @@ from pydantic import Field
 
 from surrogate_nmpc import PlantConfig, hookimpl
 from surrogate_nmpc.interfaces.plant import setpoint_schedule
-from surrogate_nmpc.physics.pfr import upwind_difference
+from surrogate_nmpc.physics.transport import upwind_difference
 from surrogate_nmpc.plants.simulation import MethodOfLinesPlant
 
 
