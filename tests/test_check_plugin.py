@@ -92,7 +92,15 @@ def broken_registry():
 def test_a_plant_whose_physics_differs_off_numpy_fails_those_checks_only(broken_registry):
     results = {r.name: r for r in check_component("plant", "b1-numpy-only", broken_registry)}
     failed = {name for name, r in results.items() if r.passed is False}
-    assert failed == {f"physics agrees on {library} arrays" for library in ("torch", "casadi", "pyomo")}
+    # the transcriptions refuse it too: the guard compares what each one constrains with the numpy residual
+    assert failed == {f"physics agrees on {library} arrays" for library in ("torch", "casadi", "pyomo")} | {
+        "direct-dae's step equations agree with step_residual",
+        "short mechanistic closed loop has no failed solve",
+    }
+    assert results["short mechanistic closed loop has no failed solve"].detail.startswith(
+        "PhysicsMismatchError: the mechanistic step equations on casadi arrays disagree with the step_residual "
+        "of plant 'b1-numpy-only': field 'C' at node"
+    )
     assert "the casadi residual differs from numpy's by" in results["physics agrees on casadi arrays"].detail
     assert all(r.passed for name, r in results.items() if name not in failed)
 

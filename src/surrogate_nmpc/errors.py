@@ -73,3 +73,8 @@ class RecordError(SurrogateNMPCError):
 
 class ProblemTooLargeError(SurrogateNMPCError):
     """A problem whose build would not fit in memory: refused before it is built, or when memory ran out."""
+
+
+class PhysicsMismatchError(SurrogateNMPCError):
+    """What a transcription constrains is not the plant's own step residual (e.g. a spatial derivative
+    stated in the other direction): refused at build time, naming the field and node."""

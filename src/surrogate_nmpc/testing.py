@@ -7,7 +7,8 @@ pytest is not installed. Different code paths are compared within tolerances, ra
 from a fixed seed, and nothing is timed.
 
 - plant: the physics gives the numpy residuals on torch, CasADi and Pyomo arrays at random states
-  inside the bounds; the initial state and input lie inside the bounds; setpoints, outputs and
+  inside the bounds; direct-dae's step equations (pyomo.dae's derivatives in place of the plant's upwind
+  differences) equal the numpy residuals at random points; the initial state and input lie inside the bounds; setpoints, outputs and
   weights have their shapes; `predict_step` solves the step residual and stays close to `simulate`;
   a short mechanistic closed loop on the default backend has no failed solve.
 - surrogate, on every registered plant it binds to: `predict` gives the same states batched and one
@@ -29,9 +30,10 @@ import numpy as np
 
 from .assembly import compatible_combinations
 from .config import validate_options
-from .errors import ConfigError, SurrogateNMPCError
+from .errors import ConfigError, PhysicsMismatchError, SurrogateNMPCError
 from .interfaces import KINDS
-from .physics.ops import NUMPY_OPS
+from .physics.ops import NUMPY_OPS, ops_named
+from .transcribers.guard import GUARD_POINTS, stated_on
 
 #: the plant's closed loop predicts at most this far: a short build, yet every block of the NLP is built once,
 #: the input held after the single free move included
@@ -350,6 +352,23 @@ def _plant_checks(registry, entry) -> list[Check]:
 
         return check
 
+    def dae_statement():
+        _require("pyomo")
+        from .errors import IncompatibleCombinationError
+        from .interfaces.plant import Plant
+        from .transcribers.dae import check_dae_statement
+
+        p = plant()
+        if type(p).accumulation is not Plant.accumulation:
+            raise CheckSkipped("direct-dae does not apply: the plant has its own accumulation")
+        try:
+            worst = check_dae_statement(p)
+        except IncompatibleCombinationError as exc:
+            raise CheckSkipped(f"direct-dae does not apply: {_one_line(exc)}") from None
+        except PhysicsMismatchError as exc:
+            raise CheckFailed(str(exc)) from None
+        return f"largest difference {worst:.2g} of a field's largest residual at {GUARD_POINTS} random points"
+
     def predicted_step():
         """The plant, its initial state, an input moved 5 % of its range from the initial one (away from the nearer
         bound, so that the state moves) and predict_step's next state."""
@@ -405,6 +424,7 @@ def _plant_checks(registry, entry) -> list[Check]:
         "physics agrees on torch arrays": physics("torch", _torch_residuals),
         "physics agrees on casadi arrays": physics("casadi", _casadi_residuals),
         "physics agrees on pyomo arrays": physics("pyomo", _pyomo_residuals),
+        "direct-dae's step equations agree with step_residual": dae_statement,
         "predict_step solves the step residual": predict_step_solves,
         "predict_step agrees with the simulator": predict_step_agrees,
         "short mechanistic closed loop has no failed solve": closed_loop,
@@ -422,37 +442,14 @@ def _torch_residuals(plant, x_next, x, u):
 
 def _casadi_residuals(plant, x_next, x, u):
     """The residual traced once on SX symbols, evaluated at each point."""
-    import casadi as ca
-
-    symbols = [ca.SX.sym(name, a[0].size) for name, a in (("x_next", x_next), ("x", x), ("u", u))]
-    arrays = [
-        np.array(ca.vertsplit(s), dtype=object).reshape(a[0].shape) for s, a in zip(symbols, (x_next, x, u))
-    ]
-    residual = ca.Function("residual", symbols, [ca.vertcat(*np.ravel(plant.step_residual(*arrays)))])
-    return np.stack(
-        [np.asarray(residual(*(a.ravel() for a in point))).reshape(x[0].shape) for point in zip(x_next, x, u)]
-    )
+    stated = stated_on(plant, ops_named("casadi"))
+    return np.stack([stated(*point) for point in zip(x_next, x, u)])
 
 
 def _pyomo_residuals(plant, x_next, x, u):
     """The residual written once on Pyomo variables, evaluated with the variables set to each point."""
-    import pyomo.environ as pyo
-
-    model = pyo.ConcreteModel()
-    variables, arrays = [], []
-    for name, a in (("x_next", x_next), ("x", x), ("u", u)):
-        var = pyo.Var(range(a[0].size))
-        model.add_component(name, var)
-        variables.append(var)
-        arrays.append(np.array([var[i] for i in range(a[0].size)], dtype=object).reshape(a[0].shape))
-    expression = np.asarray(plant.step_residual(*arrays), dtype=object)
-    values = []
-    for point in zip(x_next, x, u):
-        for var, a in zip(variables, point):
-            for i, value in enumerate(a.ravel()):
-                var[i].set_value(float(value))
-        values.append(np.vectorize(pyo.value, otypes=[float])(expression))
-    return np.stack(values)
+    stated = stated_on(plant, ops_named("pyomo"))
+    return np.stack([stated(*point) for point in zip(x_next, x, u)])
 
 
 # ---- surrogates --------------------------------------------------------------------------------

@@ -1,10 +1,14 @@
-"""The transcribed PDE itself as the step model: backward-Euler residuals as equality constraints."""
+"""The transcribed PDE itself as the step model: backward-Euler residuals as equality constraints.
+
+At build time the residual as the backend's expressions is compared with the plant's numpy step residual
+at a few random points (`transcribers.guard`): a plant whose physics differs off numpy is refused."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ..interfaces.embedding import Embedding, RolloutModel
+from ..transcribers.guard import compare_with_step_residual, stated_on
 
 
 class MechanisticEmbedding(Embedding):
@@ -17,6 +21,9 @@ class MechanisticEmbedding(Embedding):
         builder.add_step_equalities(
             "pde_step", lambda xn, xk, uk: plant.step_residual(xn, xk, uk, ops).ravel(), x_next, x, u
         )
+        stated = stated_on(plant, ops)  # the guard: the backend's expressions are the numpy physics
+        if stated is not None:
+            compare_with_step_residual(plant, stated, f"the mechanistic step equations on {ops.name} arrays")
 
     def predict_step(self, plant, surrogate, x, u):
         return plant.predict_step(x, u)

@@ -2,8 +2,11 @@
 
 States are Vars over (t, z) `ContinuousSet`s, their time and space derivatives `DerivativeVar`s,
 both discretized by pyomo.dae's backward finite differences; the PDE is the plant's own `rhs`
-(physics written once) with pyomo.dae's spatial derivative substituted for the physics' finite
-difference (`ArrayOps.ddz`), and the inlet as the z_0 boundary value.
+(physics written once) with pyomo.dae's spatial derivative substituted for the physics' upwind
+difference (`ArrayOps.ddz`) in the direction the plant writes it, and the inlet as the boundary value
+(z_0 for a field flowing toward higher z, z_{n+1} for one flowing the other way). At build time the
+stated step equations are compared with the plant's own numpy step residual at a few random points
+(`guard.py`): a mismatch is refused naming the field and node.
 
 With `eliminate_derivatives` (default) the derivative variables and the z_0 boundary values are
 substituted by their discretization formulas before solving, which gives exactly the NLP of the
@@ -49,23 +52,80 @@ def _solved_for(constraint, var):
     return -rest / coef
 
 
-class DaeProblem(DirectProblem):
-    def __init__(self, plant, embedding, backend, surrogate, config: DaeConfig):
-        if type(plant).accumulation is not Plant.accumulation:
-            raise IncompatibleCombinationError(
-                f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation"
-            )
-        self.config = config
-        super().__init__(plant, embedding, backend, surrogate)
+def _grid_spacing(plant) -> float:
+    try:
+        return plant.grid_spacing
+    except NotImplementedError:
+        raise IncompatibleCombinationError(
+            f"transcriber 'direct-dae' needs the plant's grid spacing: plant {plant.NAME!r} does not declare "
+            "`grid_spacing` (the Δz of its uniform grid, inlet at z_0 = 0)"
+        ) from None
 
-    def state_variables(self, builder, lb, ub):
+
+def _field_of(plant, rows: dict, field) -> int:
+    """The state field (index) whose entries `field` holds."""
+    entries = np.asarray(field, dtype=object)
+    places = [rows.get(id(e)) for e in entries.ravel()] if entries.ndim == 1 else [None]
+    fields = {p[0] for p in places if p is not None}
+    if None in places or len(fields) != 1:
+        raise IncompatibleCombinationError(
+            f"transcriber 'direct-dae' states pyomo.dae's d/dz of state fields only: plant {plant.NAME!r} "
+            "gives upwind_difference something else (write it on a state field, x[..., f, :], with "
+            "direction=-1 for a field that flows toward lower node index)"
+        )
+    return fields.pop()
+
+
+def flow_directions(plant) -> dict[int, int]:
+    """Field index -> the direction (+1, -1) its upwind difference is written in, read from one evaluation
+    of the plant's `rhs` on Pyomo variables."""
+    import pyomo.environ as pyo
+
+    from ..physics.ops import ops_named
+
+    m = pyo.ConcreteModel()
+    m.x, m.u = pyo.Var(range(plant.n_states)), pyo.Var(range(plant.n_inputs))
+    x = np.array([m.x[i] for i in range(plant.n_states)], dtype=object).reshape(plant.state_shape)
+    u = np.array([m.u[j] for j in range(plant.n_inputs)], dtype=object)
+    rows = {id(entry): (f, v) for (f, v), entry in np.ndenumerate(x)}
+    directions: dict[int, int] = {}
+
+    def record(field, inlet, dz, direction):
+        f = _field_of(plant, rows, field)
+        if directions.setdefault(f, direction) != direction:
+            raise IncompatibleCombinationError(
+                f"transcriber 'direct-dae' states one flow direction per field: plant {plant.NAME!r} writes "
+                f"field {plant.FIELDS[f]!r} with upwind differences in both directions"
+            )
+        return np.asarray(field, dtype=object)
+
+    plant.rhs(x, u, dataclasses.replace(ops_named("pyomo"), ddz=record))
+    return directions
+
+
+class DaeStatement:
+    """The plant's PDE stated with pyomo.dae on `builder.model` over P steps.
+
+    Nodes z_1..z_n lie at v Δz; a field flowing toward higher z takes its inlet at z_0 = 0 and
+    pyomo.dae's backward difference at its node; a field flowing toward lower z (written with
+    `upwind_difference(..., direction=-1)`) takes its inlet at z_{n+1} and minus the backward difference
+    at the next point, (f_v - f_{v+1}) / Δz, which is pyomo.dae's forward difference at its node. The
+    point z_{n+1} exists only when some field flows that way."""
+
+    def __init__(self, plant, builder, P: int, eliminate: bool):
+        self.plant, self.builder, self.P, self.eliminate = plant, builder, P, eliminate
+        self.dz = _grid_spacing(plant)
+        self.directions = flow_directions(plant)
+
+    def state_variables(self, lb, ub):
         import pyomo.environ as pyo
         from pyomo.dae import ContinuousSet, DerivativeVar
 
-        plant, m = self.plant, builder.model
-        dt, dz = plant.config.dt, plant.grid_spacing
+        plant, m, n = self.plant, self.builder.model, self.plant.n_nodes
+        dt, dz = plant.config.dt, self.dz
+        n_points = n + 2 if -1 in self.directions.values() else n + 1
         m.dae_t = ContinuousSet(initialize=[k * dt for k in range(self.P + 1)])
-        m.dae_z = ContinuousSet(initialize=[v * dz for v in range(plant.n_nodes + 1)])
+        m.dae_z = ContinuousSet(initialize=[v * dz for v in range(n_points)])
         self.states, self.ddt, self.ddz = [], [], []
         for name in plant.FIELDS:
             state = pyo.Var(m.dae_t, m.dae_z)
@@ -77,56 +137,102 @@ class DaeProblem(DirectProblem):
             self.ddz.append(m.component(f"dae_d{name}dz"))
         discretize = pyo.TransformationFactory("dae.finite_difference")
         discretize.apply_to(m, wrt=m.dae_t, nfe=self.P, scheme="BACKWARD")
-        discretize.apply_to(m, wrt=m.dae_z, nfe=plant.n_nodes, scheme="BACKWARD")
+        discretize.apply_to(m, wrt=m.dae_z, nfe=n_points - 1, scheme="BACKWARD")
         self.t_points, self.z_points = list(m.dae_t), list(m.dae_z)
         x = np.empty((self.P + 1, *plant.state_shape), dtype=object)
         for k, t in enumerate(self.t_points):
             for f, state in enumerate(self.states):
-                for v, z in enumerate(self.z_points[1:]):
+                for v, z in enumerate(self.z_points[1 : n + 1]):
                     entry = state[t, z]
                     entry.setlb(None if not np.isfinite(lb[k, f, v]) else float(lb[k, f, v]))
                     entry.setub(None if not np.isfinite(ub[k, f, v]) else float(ub[k, f, v]))
                     x[k, f, v] = entry
-        return builder.register_variable("x", x)
-
-    def add_step_model(self, builder, x, u_steps):
-        import pyomo.environ as pyo
-        from pyomo.core.expr.visitor import replace_expressions
-
-        m, eliminate = builder.model, self.config.eliminate_derivatives
-        where = {}  # id(state entry) -> (field, t, z)
+        self.where = {}  # id(state entry) -> (field, t, index of z)
         for f, state in enumerate(self.states):
             for t, z in state:
-                where[id(state[t, z])] = (f, t, z)
-        boundary = []
+                self.where[id(state[t, z])] = (f, t, self.z_points.index(z))
+        return x
 
-        def derivative(deriv, f, t, z, inlet=None):
-            dv = deriv[f][t, z]
-            if not eliminate:
-                return dv
-            expr = _solved_for(m.component(f"{deriv[f].name}_disc_eq")[t, z], dv)
-            if inlet is not None and z == self.z_points[1]:  # the upwind neighbour of z_1 is the inlet
-                expr = replace_expressions(expr, {id(self.states[f][t, self.z_points[0]]): inlet})
-            return expr
+    def _derivative(self, deriv, f, t, z, boundary=None, eliminate=True):
+        """deriv[f] at (t, z), or its discretization formula with the state at `boundary` = (z, value) replaced."""
+        from pyomo.core.expr.visitor import replace_expressions
 
-        def ddz(field, inlet, dz):
-            out = np.empty(field.shape, dtype=object)
+        dv = deriv[f][t, z]
+        if not eliminate:
+            return dv
+        expr = _solved_for(self.builder.model.component(f"{deriv[f].name}_disc_eq")[t, z], dv)
+        if boundary is not None:
+            expr = replace_expressions(expr, {id(self.states[f][t, boundary[0]]): boundary[1]})
+        return expr
+
+    def step_rows(self, x, u_steps, k: int, eliminate: bool, boundary_rows: list | None = None):
+        """d(state)/dt - rhs at t_{k+1}, flat; pyomo.dae's derivatives (or their formulas, `eliminate`) in it."""
+        plant, n = self.plant, self.plant.n_nodes
+        t = self.t_points[k + 1]
+
+        def ddz(field, inlet, dz, direction):
+            out = np.empty(np.shape(field), dtype=object)
             for v, entry in enumerate(field):
-                f, t, z = where[id(entry)]
-                out[v] = derivative(self.ddz, f, t, z, inlet[0])
-                if not eliminate and v == 0:
-                    boundary.append(self.states[f][t, self.z_points[0]] - inlet[0])
+                f, t_entry, zi = self.where[id(entry)]
+                boundary_z = self.z_points[0] if direction == 1 else self.z_points[n + 1]
+                at = self.z_points[zi] if direction == 1 else self.z_points[zi + 1]
+                upwind_of_boundary = zi == (1 if direction == 1 else n)
+                d = self._derivative(
+                    self.ddz,
+                    f,
+                    t_entry,
+                    at,
+                    (boundary_z, inlet[0]) if upwind_of_boundary else None,
+                    eliminate,
+                )
+                out[v] = d if direction == 1 else -d
+                if boundary_rows is not None and upwind_of_boundary:
+                    boundary_rows.append(self.states[f][t_entry, boundary_z] - inlet[0])
             return out
 
-        ops = dataclasses.replace(builder.ops, ddz=ddz)
-        rows = []
-        for k in range(self.P):
-            t = self.t_points[k + 1]
-            dxdt = np.array(
-                [[derivative(self.ddt, f, t, z) for z in self.z_points[1:]] for f in range(len(self.states))],
-                dtype=object,
+        ops = dataclasses.replace(self.builder.ops, ddz=ddz)
+        dxdt = np.array(
+            [
+                [self._derivative(self.ddt, f, t, z, eliminate=eliminate) for z in self.z_points[1 : n + 1]]
+                for f in range(len(self.states))
+            ],
+            dtype=object,
+        )
+        return (dxdt - plant.rhs(x[k + 1], u_steps[k], ops)).ravel()
+
+    def check(self, x, u_steps) -> float:
+        """The first step's equations, derivatives substituted by their formulas (what the NLP constrains,
+        with or without elimination), against the plant's numpy step residual at a few random points."""
+        import pyomo.environ as pyo
+
+        from .guard import compare_with_step_residual
+
+        rows = self.step_rows(x, u_steps, 0, eliminate=True)
+        entries = [*x[1].ravel(), *x[0].ravel(), *np.ravel(u_steps[0])]
+        saved = [e.value for e in entries]
+
+        def stated(x_next, x_now, u):
+            for e, value in zip(entries, [*x_next.ravel(), *x_now.ravel(), *u.ravel()]):
+                e.set_value(float(value), skip_validation=True)
+            return np.array([pyo.value(r) for r in rows], dtype=float)
+
+        try:
+            return compare_with_step_residual(
+                self.plant,
+                stated,
+                "direct-dae's step equations",
+                hint="; a field flowing toward lower node index is written upwind_difference(..., direction=-1)",
             )
-            rows.append((dxdt - self.plant.rhs(x[k + 1], u_steps[k], ops)).ravel())
+        finally:
+            for e, value in zip(entries, saved):
+                e.set_value(value, skip_validation=True)
+
+    def add_step_model(self, x, u_steps):
+        import pyomo.environ as pyo
+
+        m, eliminate = self.builder.model, self.eliminate
+        boundary = None if eliminate else []
+        rows = [self.step_rows(x, u_steps, k, eliminate, boundary) for k in range(self.P)]
         index = [(k, i) for k, r in enumerate(rows) for i in range(len(r))]
         m.dae_pde = pyo.Constraint(index, rule=lambda m, k, i: rows[k][i] == 0)
         if eliminate:
@@ -134,6 +240,37 @@ class DaeProblem(DirectProblem):
                 m.component(f"{deriv.name}_disc_eq").deactivate()
         else:
             m.dae_inlet = pyo.Constraint(range(len(boundary)), rule=lambda m, i: boundary[i] == 0)
+        self.check(x, u_steps)
+
+
+def check_dae_statement(plant) -> float:
+    """The comparison direct-dae makes at build time, on a one-step statement of `plant` (no solver needed)."""
+    from ..backends.pyomo_model import PyomoBuilder
+
+    builder = PyomoBuilder()
+    statement = DaeStatement(plant, builder, 1, eliminate=True)
+    shape = (2, *plant.state_shape)
+    x = statement.state_variables(np.full(shape, -np.inf), np.full(shape, np.inf))
+    u = builder.variable("u", (1, plant.n_inputs))
+    return statement.check(x, u)
+
+
+class DaeProblem(DirectProblem):
+    def __init__(self, plant, embedding, backend, surrogate, config: DaeConfig):
+        if type(plant).accumulation is not Plant.accumulation:
+            raise IncompatibleCombinationError(
+                f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation"
+            )
+        _grid_spacing(plant)
+        self.config = config
+        super().__init__(plant, embedding, backend, surrogate)
+
+    def state_variables(self, builder, lb, ub):
+        self.statement = DaeStatement(self.plant, builder, self.P, self.config.eliminate_derivatives)
+        return builder.register_variable("x", self.statement.state_variables(lb, ub))
+
+    def add_step_model(self, builder, x, u_steps):
+        self.statement.add_step_model(x, u_steps)
 
 
 class DaeTranscriber(Transcriber):
