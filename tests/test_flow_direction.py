@@ -269,3 +269,20 @@ def test_an_upwind_difference_of_something_but_a_state_field_is_refused_on_direc
     assert flow_directions(CounterFlow()) == {0: 1, 1: -1}
     with pytest.raises(IncompatibleCombinationError, match="states pyomo.dae's d/dz of state fields only"):
         flow_directions(Scaled())
+
+
+def test_the_guard_passes_the_same_numbers_and_names_the_worst_entry():
+    from surrogate_nmpc.transcribers.guard import compare_with_step_residual, guard_points
+
+    plant = CounterFlow()
+    points = guard_points(plant)
+    exact = lambda xn, x, u: plant.step_residual(xn, x, u, NUMPY_OPS)  # noqa: E731
+    assert compare_with_step_residual(plant, exact, "the same numbers") == 0.0
+
+    def off_at_node_4(xn, x, u):
+        r = exact(xn, x, u).copy()
+        r[0, 4] += 1.0
+        return r
+
+    with pytest.raises(PhysicsMismatchError, match="field 'T_h' at node 4 differs by"):
+        compare_with_step_residual(plant, off_at_node_4, "a stated step", points)

@@ -61,10 +61,13 @@ def compare_with_step_residual(
     got = np.stack(
         [np.asarray(stated(a, b, c), dtype=float).reshape(plant.state_shape) for a, b, c in zip(xn, x, u)]
     )
-    per_field = np.abs(reference).max(axis=(0, 2))
+    finite = np.where(np.isfinite(reference), np.abs(reference), 0.0)
+    per_field = finite.max(axis=(0, 2))
     scale = np.maximum(per_field, max(1e-12 * per_field.max(), np.finfo(float).tiny))
     relative = np.abs(got - reference) / scale[None, :, None]
-    relative = np.where(np.isnan(relative), np.inf, relative)
+    # where both are the same non-finite value (outside where the physics is defined) they agree
+    same = (got == reference) | (np.isnan(got) & np.isnan(reference))
+    relative = np.where(same, 0.0, np.where(np.isnan(relative), np.inf, relative))
     worst = float(relative.max())
     if not worst <= GUARD_RTOL:
         k, f, v = (int(i) for i in np.unravel_index(np.argmax(relative), relative.shape))
