@@ -629,6 +629,69 @@ def test_a_plant_without_a_shipped_model_says_how_to_get_one():
         bound("pinn", Other())
 
 
+def test_a_model_trained_on_other_physics_is_refused_in_one_line_unless_allowed(tmp_path):
+    from surrogate_nmpc.surrogates.neural import PINNSurrogate
+
+    _, meta = saved_tiny_model(tmp_path, IsothermalPFRPlant())
+    other = IsothermalPFRPlant(IsothermalPFRPlant.Config(k=2.0, length=2.0))
+    with pytest.raises(ModelFileError) as refused:
+        bound("pinn", other, meta)
+    message = str(refused.value)
+    assert "\n" not in message and "trained on other physics of plant 'b1'" in message
+    assert "length = 1.0 (the plant has length = 2.0), k = 1.0 (the plant has k = 2.0)" in message
+    assert "allow_config_mismatch = true" in message
+    # the controller's options never block a model: horizons, weights, setpoints, bounds
+    controller = IsothermalPFRPlant.Config(
+        prediction_horizon=5, control_horizon=2, weight_c_out=3.0, c_out_setpoint=0.5, c_bounds=(0.05, 1.2)
+    )
+    assert "config_mismatch" not in bound("pinn", IsothermalPFRPlant(controller), meta).bound_model()
+    allowed = PINNSurrogate(PINNSurrogate.Config(model=str(meta), allow_config_mismatch=True))
+    allowed.bind(other)
+    assert allowed.bound_model()["config_mismatch"] == {"length": [1.0, 2.0], "k": [1.0, 2.0]}
+
+
+def test_a_model_file_without_the_plant_config_record_still_loads_checked_on_dt(tmp_path):
+    _, meta = saved_tiny_model(tmp_path, IsothermalPFRPlant())
+    _edit_metadata(meta, lambda d: d["plant"].pop("config"))  # as files of earlier versions
+    bound("pinn", IsothermalPFRPlant(IsothermalPFRPlant.Config(k=2.0)), meta)
+    with pytest.raises(ModelFileError, match=r"dt = 0\.1 \(the plant has dt = 0\.05\)"):
+        bound("pinn", IsothermalPFRPlant(IsothermalPFRPlant.Config(dt=0.05)), meta)
+    # a record that lacks an option added since compares that option at its default
+    _edit_metadata(meta, lambda d: d["plant"].update(config={"dt": 0.1, "n_nodes": 10, "length": 1.0}))
+    bound("pinn", IsothermalPFRPlant(), meta)
+    with pytest.raises(ModelFileError, match=r"k = 1\.0 \(the plant has k = 3\.0\)"):
+        bound("pinn", IsothermalPFRPlant(IsothermalPFRPlant.Config(k=3.0)), meta)
+
+
+@pytest.mark.parametrize("name", ["b1-pinn", "b1-picnn", "b2-pinn", "b2-picnn", "b3-picnn"])
+def test_shipped_models_record_the_plant_config_they_were_trained_on(name):
+    from importlib.resources import files
+
+    from surrogate_nmpc.surrogates.model_file import physics_differences, read_model
+
+    model = read_model(Path(str(files("surrogate_nmpc") / "models" / f"{name}.json")))
+    plant = plant_named(name.split("-")[0])
+    assert set(model.metadata["plant"]["config"]) == set(type(plant.config).model_fields)
+    assert physics_differences(model.metadata["plant"]["config"], plant) == {}
+
+
+def test_every_plant_option_is_physics_or_a_declared_controller_option():
+    from surrogate_nmpc.interfaces.plant import PlantConfig
+
+    assert IsothermalPFRPlant.Config().physics_options() == {
+        "dt": 0.1,
+        "n_nodes": 10,
+        "length": 1.0,
+        "k": 1.0,
+    }
+    assert "kinetics" in SteamReformerPlant.Config().physics_options()
+    assert "weight_t_out" not in NonIsothermalPFRPlant.Config().physics_options()
+    with pytest.raises(TypeError, match="CONTROLLER_FIELDS names no option weight_typo"):
+
+        class Typo(PlantConfig):
+            CONTROLLER_FIELDS = PlantConfig.CONTROLLER_FIELDS | {"weight_typo"}
+
+
 def test_a_surrogate_used_before_binding_says_so():
     from surrogate_nmpc.errors import NotBoundError
     from surrogate_nmpc.surrogates.neural import PINNSurrogate

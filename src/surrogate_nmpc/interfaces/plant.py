@@ -22,12 +22,31 @@ def setpoint_schedule(k: int, changes: list[tuple[int, float]], initial: float) 
 
 
 class PlantConfig(ComponentConfig):
-    """NMPC settings every plant has; plants add their physical constants."""
+    """NMPC settings every plant has; plants add their physical constants.
+
+    The options split in two. *Controller* options (named in `CONTROLLER_FIELDS`: horizons, weights,
+    setpoints, bounds, initial values) shape the control problem but not the plant's step. Every
+    other option is *physics*: it changes the step (constants, dt, the grid), so a surrogate trained
+    with other values of it is refused (`physics_options`). A plant adds its own controller options
+    to the set; an option it does not declare counts as physics, the safe side.
+    """
+
+    #: options that never change the step x_k -> x_{k+1}; every other option is physics
+    CONTROLLER_FIELDS: ClassVar[frozenset[str]] = frozenset(
+        {"prediction_horizon", "control_horizon", "n_steps"}
+    )
 
     dt: float = Field(gt=0, description="sampling time")
     prediction_horizon: int = Field(gt=0, description="P, steps predicted by the controller")
     control_horizon: int = Field(gt=0, description="M, free input moves; inputs are held after M")
     n_steps: int = Field(gt=0, description="closed-loop steps of the benchmark")
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs):
+        super().__pydantic_init_subclass__(**kwargs)
+        unknown = sorted(cls.CONTROLLER_FIELDS - set(cls.model_fields))
+        if unknown:  # a typo would quietly make that option physics, or hide a removed one
+            raise TypeError(f"{cls.__name__}.CONTROLLER_FIELDS names no option {', '.join(unknown)}")
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -49,6 +68,11 @@ class PlantConfig(ComponentConfig):
                     f"{name}: the lower bound {value[0]!r} is above the upper bound {value[1]!r}"
                 )
         return self
+
+    def physics_options(self) -> dict:
+        """The options that change the step (all but `CONTROLLER_FIELDS`), as JSON values."""
+        values = self.model_dump(mode="json")
+        return {name: values[name] for name in type(self).model_fields if name not in self.CONTROLLER_FIELDS}
 
 
 class Plant(Component):

@@ -18,6 +18,19 @@ from .simulation import MethodOfLinesPlant
 
 
 class B1Config(PlantConfig):
+    CONTROLLER_FIELDS = PlantConfig.CONTROLLER_FIELDS | {
+        "c_bounds",
+        "c_in_bounds",
+        "flow_bounds",
+        "c_initial",
+        "u_initial",
+        "c_out_setpoint",
+        "setpoint_changes",
+        "weight_c_out",
+        "weight_c_in",
+        "weight_flow",
+    }
+
     dt: float = Field(0.1, gt=0)
     prediction_horizon: int = Field(40, gt=0)
     control_horizon: int = Field(10, gt=0)
@@ -77,6 +90,13 @@ class IsothermalPFRPlant(GridPhysicsPlant, MethodOfLinesPlant):
 
 
 class B2Config(PlantConfig):
+    CONTROLLER_FIELDS = PlantConfig.CONTROLLER_FIELDS | {
+        *("c_bounds", "t_bounds", "c_in_bounds", "flow_bounds", "t_a_bounds", "t_in_bounds"),
+        *("u_initial", "c_out_setpoint", "c_out_setpoint_changes", "t_out_setpoint"),
+        *("t_out_setpoint_changes", "weight_c_out", "weight_t_out", "weight_c_in", "weight_flow"),
+        *("weight_t_a", "weight_t_in"),
+    }
+
     dt: float = Field(60.0, gt=0, description="s (our choice; the paper prints 0.1 s, see docs)")
     prediction_horizon: int = Field(40, gt=0)
     control_horizon: int = Field(10, gt=0)

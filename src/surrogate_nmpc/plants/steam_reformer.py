@@ -41,6 +41,15 @@ class XuFromentKinetics(ComponentConfig):
 
 
 class B3Config(PlantConfig):
+    # the bounds_* options set how the state bounds are computed: the box, not the step
+    CONTROLLER_FIELDS = PlantConfig.CONTROLLER_FIELDS | {
+        *("f_ch4_in_bounds", "f_h2o_in_bounds", "t_in_bounds", "u_initial"),
+        *("f_ch4_out_setpoint", "f_h2_out_setpoint", "f_h2_out_setpoint_changes", "f_co_out_setpoint"),
+        *("weight_f_ch4_out", "weight_f_h2_out", "weight_f_co_out"),
+        *("weight_f_ch4_in", "weight_f_h2o_in", "weight_t_in"),
+        *("bounds_grid_points", "bounds_margin_relative", "bounds_margin_absolute", "bounds_min_fraction"),
+    }
+
     dt: float = Field(0.004, gt=0, description="s (residence time about 0.015 s)")
     prediction_horizon: int = Field(30, gt=0)
     control_horizon: int = Field(10, gt=0)

@@ -5,7 +5,14 @@ metadata is JSON. A file is refused with a `ModelFileError` that says what is wr
 unreadable, when the weights are not the ones the metadata was written for (SHA-256), when its
 tensors do not have the shapes its architecture implies, when a weight or scaling value is NaN or
 infinite, or when it was trained for another surrogate or another plant discretization (plant
-name, fields, inputs, nodes, Δt).
+name, fields, inputs, nodes).
+
+A model file records the plant's full configuration (`plant.config`). Binding it to a plant whose
+*physics* options (`PlantConfig.physics_options`: constants, Δt, the grid; not horizons, weights,
+setpoints or bounds) differ is refused in one line naming every differing option, unless the
+caller allows it (the surrogate option `allow_config_mismatch`). An option the record lacks (added
+to the plant since the model was written) is compared at its default. Files written before the
+record existed carry only the name, fields, inputs, nodes and Δt: they still load, checked on those.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 from pydantic import TypeAdapter, ValidationError
+from pydantic_core import to_jsonable_python
 
 from ..errors import ConfigError, ModelFileError
 from ..version import __version__
@@ -39,7 +47,7 @@ def model_paths(path: str | Path) -> tuple[Path, Path]:
 
 
 def plant_signature(plant) -> dict:
-    """What a model must agree on with the plant it is bound to."""
+    """What a model must agree on with the plant it is bound to (Δt only where no config is recorded)."""
     return {
         "name": plant.NAME,
         "fields": list(plant.FIELDS),
@@ -47,6 +55,27 @@ def plant_signature(plant) -> dict:
         "n_nodes": plant.n_nodes,
         "dt": plant.config.dt,
     }
+
+
+#: entries of the signature that fix the network's shapes: never allowed to differ
+STRUCTURE = ("name", "fields", "inputs", "n_nodes")
+
+
+def physics_differences(recorded: dict, plant) -> dict[str, tuple]:
+    """{option: (recorded value, the plant's value)}, JSON values, for every physics option of the
+    plant that differs from the recorded config; an option the record lacks counts at its default."""
+    fields = type(plant.config).model_fields
+    differing = {}
+    for name, value in plant.config.physics_options().items():
+        if name in recorded:
+            stored = recorded[name]
+        elif fields[name].is_required():
+            stored = None
+        else:
+            stored = to_jsonable_python(fields[name].get_default(call_default_factory=True))
+        if stored != value:
+            differing[name] = (stored, value)
+    return differing
 
 
 def _sha256(path: Path) -> str:
@@ -96,19 +125,35 @@ class ModelFile:
     def n_inputs(self) -> int:
         return len(self.metadata["plant"]["inputs"])
 
-    def check_matches(self, surrogate: str, plant) -> None:
-        """Refuse a model trained for another surrogate kind, plant or discretization, naming the difference."""
+    def check_matches(self, surrogate: str, plant, allow_config_mismatch: bool = False) -> dict[str, tuple]:
+        """Refuse a model trained for another surrogate kind, plant or discretization, naming the
+        difference, or for other physics (unless allowed); returns the physics options that differ
+        ({option: (the model's value, the plant's value)}, empty when none does)."""
         if self.metadata["surrogate"] != surrogate:
             raise ModelFileError(
                 f"model {self.path} is a {self.metadata['surrogate']!r} model, not {surrogate!r}"
             )
         stored, wanted = self.metadata["plant"], plant_signature(plant)
-        for key, value in wanted.items():
-            if stored.get(key) != value:
+        for key in STRUCTURE:
+            if stored.get(key) != wanted[key]:
                 raise ModelFileError(
                     f"model {self.path} does not match plant {plant.NAME!r}: it was trained with "
-                    f"{key} = {stored.get(key)!r}, the plant has {key} = {value!r}"
+                    f"{key} = {stored.get(key)!r}, the plant has {key} = {wanted[key]!r}"
                 )
+        recorded = stored.get("config")
+        if isinstance(recorded, dict):
+            differing = physics_differences(recorded, plant)
+        elif stored.get("dt") != wanted["dt"]:  # a file from before the config was recorded
+            differing = {"dt": (stored.get("dt"), wanted["dt"])}
+        else:
+            differing = {}
+        if differing and not allow_config_mismatch:
+            listed = ", ".join(f"{k} = {a!r} (the plant has {k} = {b!r})" for k, (a, b) in differing.items())
+            raise ModelFileError(
+                f"model {self.path} was trained on other physics of plant {plant.NAME!r}: {listed}; "
+                "train a model for this configuration, or set the surrogate option allow_config_mismatch = true"
+            )
+        return differing
 
     def build_network(self):
         """The float64 torch module with the stored weights."""

@@ -1,7 +1,7 @@
 """The built-in surrogates `pinn` (FNN) and `picnn` (Conv1d), both trained on the physics residual only.
 
 Binding loads a model file (the shipped one for the plant unless `model` names another) and refuses
-one made for another surrogate or plant discretization. What later code uses:
+one made for another surrogate or plant discretization, or for other physics (`model_file`). What later code uses:
 - `predict(x, u)`: numpy in and out, batched, physical units;
 - `network`: the float64 torch module (x (B, fields, nodes), u (B, inputs)) -> x_next, scaling inside,
   for external-function embeddings and derivatives;
@@ -33,6 +33,11 @@ class NeuralSurrogateConfig(ComponentConfig):
         None,
         description="model file (.json or .safetensors, or their common stem); default: the shipped model for the plant",
     )
+    allow_config_mismatch: bool = Field(
+        False,
+        description="bind a model trained with other physics options of the plant (constants, dt); "
+        "the differences are recorded with the bound model",
+    )
     torch_threads: int | None = Field(
         1,
         ge=1,
@@ -54,6 +59,7 @@ class NeuralSurrogate(Surrogate):
         self.metadata: dict = {}
         self.plant = None
         self._model_path = None
+        self._config_mismatch: dict = {}
 
     @classmethod
     def available(cls):
@@ -72,13 +78,16 @@ class NeuralSurrogate(Surrogate):
                 f"`surrogate-nmpc train {plant.NAME} --surrogate {self.NAME}` and pass its file as option `model`"
             )
         model = read_model(path)
-        model.check_matches(self.NAME, plant)
+        self._config_mismatch = model.check_matches(self.NAME, plant, self.config.allow_config_mismatch)
         self.network, self.metadata, self.plant = model.build_network(), model.metadata, plant
         self._model_path = path
 
     def bound_model(self) -> dict:
         self._bound()
-        return {"file": str(self._model_path), "weights_sha256": self.metadata["weights"]["sha256"]}
+        bound = {"file": str(self._model_path), "weights_sha256": self.metadata["weights"]["sha256"]}
+        if self._config_mismatch:  # allowed by allow_config_mismatch: {option: [the model's, the plant's]}
+            bound["config_mismatch"] = {k: list(v) for k, v in self._config_mismatch.items()}
+        return bound
 
     def _bound(self):
         if self.network is None:

@@ -16,6 +16,12 @@ from surrogate_nmpc.plants.simulation import MethodOfLinesPlant
 
 
 class CascadeConfig(PlantConfig):
+    # options that do not change the step: a trained surrogate stays valid when they change
+    CONTROLLER_FIELDS = PlantConfig.CONTROLLER_FIELDS | {
+        *("c_bounds", "c_in_bounds", "flow_bounds", "u_initial", "c_out_setpoint", "setpoint_changes"),
+        *("weight_c_out", "weight_c_in", "weight_flow"),
+    }
+
     dt: float = Field(0.5, gt=0, description="min")
     prediction_horizon: int = Field(20, gt=0)
     control_horizon: int = Field(5, gt=0)
