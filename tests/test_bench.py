@@ -201,6 +201,21 @@ def test_bad_matrices_are_refused_with_the_reason(tmp_path, registry):
         expand(matrix_from_dict(twice, "x.toml"), registry)
 
 
+def test_relative_model_paths_in_a_matrix_file_are_read_from_its_folder(tmp_path, registry):
+    folder = tmp_path / "matrices"
+    folder.mkdir()
+    matrix = folder / "mine.toml"
+    matrix.write_text(
+        'name = "mine"\n[[case]]\nid = "rel"\nplant = "b1"\nembedding = "efe"\nbackend = "casadi-ipopt"\n'
+        'surrogate = { name = "pinn", options = { model = "models/b1-pinn.json" } }\n'
+        f'[[case]]\nid = "abs"\nplant = "b1"\nembedding = "efe"\nbackend = "casadi-ipopt"\n'
+        f'surrogate = {{ name = "pinn", options = {{ model = "{tmp_path / "elsewhere.json"}" }} }}\n'
+    )
+    cases = {c.id: c for c in expand(load_matrix(str(matrix)), registry)}
+    assert cases["rel"].experiment["surrogate"]["options"]["model"] == str(folder / "models" / "b1-pinn.json")
+    assert cases["abs"].experiment["surrogate"]["options"]["model"] == str(tmp_path / "elsewhere.json")
+
+
 @needs("pyomo", "cyipopt", "matplotlib")
 def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_them(tmp_path):
     matrix = tmp_path / "tiny.toml"

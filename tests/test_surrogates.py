@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import needs
+from conftest import fake_distribution, needs, pythonpath_with
 
 from surrogate_nmpc.errors import ConfigError, ModelFileError
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
@@ -1128,3 +1128,58 @@ def test_train_into_a_folder_with_an_old_pickled_checkpoint_needs_resume_or_over
     )
     assert status == 2 and "already holds a training run (checkpoint.pt)" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "checkpoint.pt"]
+
+
+PLUGGED_PLANT = """
+from surrogate_nmpc import hookimpl
+from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
+
+
+class PluggedPlant(IsothermalPFRPlant):
+    NAME = "plugged-b1"
+    MODELS = "plugged_models"
+
+
+@hookimpl
+def surrogate_nmpc_register_plants():
+    return [PluggedPlant]
+"""
+
+
+def test_a_plugin_shipped_model_is_found_by_name(tmp_path):
+    """A plugin's trained model in the plant's MODELS folder, beside its module, is the one `--surrogate
+    pinn` loads with no model file given, in a real installed-looking plugin."""
+    import os
+    import subprocess
+
+    from surrogate_nmpc.surrogates.model_file import save_model
+
+    site = tmp_path / "site"
+    site.mkdir()
+    fake_distribution(site, "plugged", "plugged_plant", PLUGGED_PLANT)
+
+    class PluggedPlant(IsothermalPFRPlant):  # the same plant, to write its model
+        NAME = "plugged-b1"
+
+    save_model(
+        site / "plugged_models" / "plugged-b1-pinn",
+        "pinn",
+        tiny_network(PluggedPlant(), "pinn"),
+        PluggedPlant(),
+        training={},
+        losses={},
+    )
+
+    def validate(*argv):  # in a fresh process, which finds the plugin as an installed one
+        return subprocess.run(
+            [sys.executable, "-m", "surrogate_nmpc.cli", "validate-surrogate", "plugged-b1", *argv],
+            capture_output=True,
+            text=True,
+            env={**os.environ, "PYTHONPATH": pythonpath_with(site)},
+        )
+
+    proc = validate("--surrogate", "pinn", "--samples", "10", "--rollouts", "1", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["model"] == str(site / "plugged_models" / "plugged-b1-pinn.json")
+    proc = validate("--surrogate", "picnn")
+    assert proc.returncode == 2 and f"none in {site / 'plugged_models'} or " in proc.stderr, proc.stderr

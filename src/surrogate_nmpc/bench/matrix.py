@@ -24,6 +24,9 @@ their component names and options. Ids and the matrix `name` (the default output
 single folder names: letters, digits, `-`, `_`, `.` and `=`, not `.` or `..`. The baseline of each plant
 (the row that ratios refer to) is the case marked `baseline = true`, else its first mechanistic
 direct-transcription case.
+
+In a matrix file, a relative surrogate `model` path is read from the matrix file's folder (the case
+id keeps the path as written); built-in matrices use the shipped models.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator
 from pydantic_core import PydanticCustomError
 
 from ..assembly import check_compatible, is_compatible
@@ -116,6 +119,8 @@ class BenchMatrix(BaseModel):
     case: list[CaseSpec] = []
 
     _safe_name = field_validator("name")(classmethod(lambda cls, v: _folder_name(v)))
+    #: the matrix file's folder, which relative model paths are read from (None: a built-in matrix)
+    _folder: Path | None = PrivateAttr(None)
 
 
 class BenchCase(BaseModel):
@@ -205,6 +210,8 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
             except IncompatibleCombinationError as exc:
                 raise ConfigError(f"{where}: none of its combinations is compatible, e.g. {exc}") from None
     cases = [_case(spec, matrix) for spec in specs]
+    for case in cases:
+        _resolve_model_path(case.experiment, matrix._folder)
     seen: dict[str, int] = {}
     for case in cases:
         seen[case.id] = seen.get(case.id, 0) + 1
@@ -221,6 +228,14 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
                     c.baseline = True
                     break
     return cases
+
+
+def _resolve_model_path(experiment: dict, folder: Path | None) -> None:
+    """A relative surrogate `model` option made absolute from the matrix file's folder."""
+    options = (experiment.get("surrogate") or {}).get("options") or {}
+    model = options.get("model")
+    if folder is not None and isinstance(model, str) and not Path(model).expanduser().is_absolute():
+        options["model"] = str((folder / Path(model).expanduser()).resolve())
 
 
 def matrix_from_dict(data: dict[str, Any], where: str) -> BenchMatrix:
@@ -244,7 +259,9 @@ def load_matrix(name_or_path: str) -> BenchMatrix:
         raise ConfigError(
             f"unknown bench {name_or_path!r}: name a built-in benchmark ({', '.join(BUILTIN_MATRICES)}) or a TOML matrix file"
         )
-    return matrix_from_dict(load_config_file(path), str(path))
+    matrix = matrix_from_dict(load_config_file(path), str(path))
+    matrix._folder = path.resolve().parent
+    return matrix
 
 
 def select(cases: list[BenchCase], only: list[str] | None, skip: list[str] | None) -> list[BenchCase]:

@@ -95,6 +95,10 @@ class Plant(Component):
     UNITS: ClassVar[dict[str, str]] = {}
     #: each output is the state at (field index, node index)
     OUTPUT_NODES: ClassVar[tuple[tuple[int, int], ...]] = ()
+    #: the folder of the plant's shipped surrogate models, relative to the folder of the module that
+    #: defines the class: `<MODELS>/<NAME>-<surrogate>.json` (and its `.safetensors`) is what
+    #: `--surrogate pinn` loads when no model file is given (`surrogates.neural.shipped_model`)
+    MODELS: ClassVar[str | None] = "models"
 
     config: PlantConfig
 

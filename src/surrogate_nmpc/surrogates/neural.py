@@ -1,7 +1,9 @@
 """The built-in surrogates `pinn` (FNN) and `picnn` (Conv1d), both trained on the physics residual only.
 
 Binding loads a model file (the shipped one for the plant unless `model` names another) and refuses
-one made for another surrogate or plant discretization, or for other physics (`model_file`). What later code uses:
+one made for another surrogate or plant discretization, or for other physics (`model_file`). A
+plant's shipped models are looked for in its own folder first (`Plant.MODELS`, next to the module
+that defines the plant class: how a plugin ships them), then in the library's `models/`. What later code uses:
 - `predict(x, u)`: numpy in and out, batched, physical units;
 - `network`: the float64 torch module (x (B, fields, nodes), u (B, inputs)) -> x_next, scaling inside,
   for external-function embeddings and derivatives;
@@ -10,6 +12,7 @@ one made for another surrogate or plant discretization, or for other physics (`m
 
 from __future__ import annotations
 
+import sys
 from importlib.resources import files
 from pathlib import Path
 from typing import ClassVar
@@ -23,9 +26,27 @@ from ..interfaces.surrogate import Surrogate, batched
 from .architecture import CNNArchitecture, FNNArchitecture
 
 
-def shipped_model(plant_name: str, surrogate: str) -> Path:
-    """Where the package keeps its trained model for a plant (may not exist)."""
-    return Path(str(files("surrogate_nmpc") / "models" / f"{plant_name}-{surrogate}.json"))
+def model_folders(plant) -> list[Path]:
+    """Where the shipped models of a plant (a Plant, its class, or a name) are looked for, in order:
+    the plant's `MODELS` folder (relative to the folder of the module defining its class), then the
+    library's own `models/`."""
+    folders = []
+    if not isinstance(plant, str):
+        cls = plant if isinstance(plant, type) else type(plant)
+        module = sys.modules.get(cls.__module__)
+        where = getattr(module, "__file__", None)
+        if where and getattr(cls, "MODELS", None):
+            folders.append(Path(where).parent / cls.MODELS)
+    library = Path(str(files("surrogate_nmpc") / "models"))
+    return [*(f for f in folders if f != library), library]
+
+
+def shipped_model(plant, surrogate: str) -> Path:
+    """The shipped model file of a plant (a Plant, its class, or a name) for a surrogate: the first of
+    `model_folders` that holds `<plant>-<surrogate>.json`, else where the library would keep it (may not exist)."""
+    name = plant if isinstance(plant, str) else plant.NAME
+    candidates = [folder / f"{name}-{surrogate}.json" for folder in model_folders(plant)]
+    return next((path for path in candidates if path.is_file()), candidates[-1])
 
 
 class NeuralSurrogateConfig(ComponentConfig):
@@ -66,15 +87,16 @@ class NeuralSurrogate(Surrogate):
         return modules_available("torch", "safetensors", hint="pip install 'surrogate-nmpc[torch]'")
 
     def model_path(self, plant) -> Path:
-        return Path(self.config.model) if self.config.model else shipped_model(plant.NAME, self.NAME)
+        return Path(self.config.model) if self.config.model else shipped_model(plant, self.NAME)
 
     def bind(self, plant) -> None:
         from .model_file import read_model
 
         path = self.model_path(plant)
         if self.config.model is None and not path.is_file():
+            looked = " or ".join(str(f) for f in model_folders(plant))
             raise ModelFileError(
-                f"no shipped {self.NAME} model for plant {plant.NAME!r}: train one with "
+                f"no shipped {self.NAME} model for plant {plant.NAME!r} (none in {looked}): train one with "
                 f"`surrogate-nmpc train {plant.NAME} --surrogate {self.NAME}` and pass its file as option `model`"
             )
         model = read_model(path)
