@@ -87,3 +87,37 @@ def test_sigterm_stops_a_run_cleanly_with_its_records(tmp_path):
     assert proc.returncode == 130, err
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["completed"] == "interrupted" and summary["n_steps"] == len(read_jsonl(steps)) >= 3
+
+
+def test_run_takes_plant_options_and_a_one_off_model_file_on_the_command_line(tmp_path):
+    from surrogate_nmpc.cli import _experiment_dict, build_parser
+    from surrogate_nmpc.errors import ConfigError
+
+    cfg = tmp_path / "exp.toml"
+    cfg.write_text('[plant]\nname = "b1"\n[plant.options]\nk = 3\n')
+    parser = build_parser()
+    args = parser.parse_args(
+        ["run", "--config", str(cfg), "--surrogate", "pinn", "--surrogate-model", "m/b1-pinn.json"]
+        + [
+            "--set",
+            "plant.options.k=2",
+            "--set",
+            "plant.options.setpoint_changes=[[5, 0.3]]",
+            "--set",
+            "steps=4",
+        ]
+    )
+    data = _experiment_dict(args)
+    assert data["plant"] == {"name": "b1", "options": {"k": 2, "setpoint_changes": [[5, 0.3]]}}
+    assert (
+        data["surrogate"] == {"name": "pinn", "options": {"model": "m/b1-pinn.json"}} and data["steps"] == 4
+    )
+    args = parser.parse_args(["run", "b1", "--surrogate-model", "m.json"])
+    try:
+        _experiment_dict(args)
+    except ConfigError as exc:
+        assert "--surrogate-model needs a surrogate" in str(exc)
+    else:
+        raise AssertionError("a model file without a surrogate was taken")
+    proc = run_cli("run", "b1", "--set", "plant.options.k=fast", "--steps", "1", "--out", str(tmp_path / "o"))
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "plant.options.k:" in proc.stderr

@@ -78,20 +78,10 @@ def _list_combinations(registry, as_json: bool) -> int:
     return 0
 
 
-def _key_value(item: str, flag: str) -> tuple[str, object]:
-    """KEY=VALUE with VALUE as JSON where it parses (numbers, true, lists), else the string."""
-    key, sep, value = item.partition("=")
-    if not sep or not key:
-        raise ConfigError(f"{flag} {item!r}: write KEY=VALUE")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
 def _check_plugin(args) -> int:
     """Run `surrogate_nmpc.testing`'s checks on one installed component, a line per check as it ends;
     exit status 1 when one failed."""
+    from .config import key_value
     from .errors import UnknownPluginError
     from .plugins import load_registry
     from .testing import component_checks
@@ -112,7 +102,7 @@ def _check_plugin(args) -> int:
             f"{args.name!r} is the name of components of several kinds ({', '.join(kinds)}): choose one with --kind"
         )
     failed = False
-    options = dict(_key_value(item, "--option") for item in args.option or [])
+    options = dict(key_value(item, "--option") for item in args.option or [])
     checks = component_checks(
         kinds[0], args.name, registry, plant=args.plant, surrogate=args.surrogate, options=options
     )
@@ -125,7 +115,7 @@ def _check_plugin(args) -> int:
 
 
 def _experiment_dict(args) -> dict:
-    from .config import load_config_file
+    from .config import apply_settings, load_config_file
 
     data = load_config_file(args.config) if args.config else {}
     for kind in KINDS:
@@ -140,6 +130,11 @@ def _experiment_dict(args) -> dict:
         )
     if args.steps is not None:
         data["steps"] = args.steps
+    if args.surrogate_model is not None:
+        if "surrogate" not in data:
+            raise ConfigError("--surrogate-model needs a surrogate: name one with --surrogate (e.g. pinn)")
+        apply_settings(data, [f"surrogate.options.model={json.dumps(args.surrogate_model)}"])
+    apply_settings(data, args.set or [])
     if "plant" not in data:
         raise ConfigError(
             "name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table"
@@ -330,6 +325,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--transcriber", help="default: direct")
     rp.add_argument("--surrogate", help="trained surrogate (for surrogate embeddings)")
+    rp.add_argument(
+        "--surrogate-model",
+        metavar="PATH",
+        help="the surrogate's model file, for a one-off model (the surrogate option `model`)",
+    )
+    rp.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="an option by its dotted key in the experiment file, e.g. --set plant.options.k=2 "
+        "(repeatable; VALUE read as JSON where it parses, else a string; applied after --config)",
+    )
     rp.add_argument("--steps", type=int, help="closed-loop steps (default: the benchmark's)")
     rp.add_argument("--out", help="output folder (default: runs/<combination>)")
     rp.add_argument("--config", help="TOML experiment file; command-line options override it")

@@ -14,6 +14,7 @@ A component may also be given by name alone: `embedding = "mechanistic"`.
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -103,3 +104,36 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {str(path)!r} does not exist") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+
+
+def key_value(item: str, flag: str) -> tuple[str, Any]:
+    """KEY=VALUE with VALUE as JSON where it parses (numbers, true, lists), else the string."""
+    key, sep, value = item.partition("=")
+    if not sep or not key:
+        raise ConfigError(f"{flag} {item!r}: write KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def apply_settings(data: dict[str, Any], items: list[str], flag: str = "--set") -> dict[str, Any]:
+    """`--set KEY=VALUE` items written into an experiment dict: a dotted KEY (`plant.options.k=2`,
+    `steps=10`) names a table path, created where missing; a component given by name alone
+    (`plant = "b1"`) becomes a table. Returns `data`, changed in place."""
+    for item in items:
+        key, value = key_value(item, flag)
+        parts = key.split(".")
+        if not all(parts):
+            raise ConfigError(f"{flag} {item!r}: {key!r} is not a dotted key such as plant.options.k")
+        node = data
+        for depth, part in enumerate(parts[:-1]):
+            child = node.get(part, {})
+            if depth == 0 and part in KINDS and isinstance(child, str):
+                child = {"name": child}
+            if not isinstance(child, dict):
+                raise ConfigError(f"{flag} {item!r}: {'.'.join(parts[: depth + 1])} is not a table")
+            node[part] = child
+            node = child
+        node[parts[-1]] = value
+    return data
