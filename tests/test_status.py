@@ -42,7 +42,7 @@ def test_members_are_the_strings_records_hold_and_print_as_them():
     assert json.dumps({"state": CaseState.MEMORY_LIMIT}) == '{"state": "memory limit"}'
     assert f"{RunEnd.TIME_LIMIT}" == "time limit" and str(SolveStatus.OPTIMAL) == "optimal"
     assert [c for c in CaseState if c.is_problem] == [CaseState.FAILED, CaseState.CRASHED]
-    assert [e.value for e in TrainingEnd] == ["completed", "interrupted", "non-finite loss"]
+    assert [e.value for e in TrainingEnd] == ["completed", "interrupted", "non-finite loss", "time limit"]
 
 
 def test_a_run_end_is_read_from_new_and_from_earlier_summaries():

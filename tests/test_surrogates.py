@@ -866,6 +866,13 @@ def run_cli(capsys, *argv):
     return status, out, err
 
 
+def trained_metadata(capsys, *argv) -> dict:
+    """`train` run with `argv` (which names its --out), checked to succeed: its b1-pinn.json, read."""
+    status, _, err = run_cli(capsys, *argv)
+    assert status == 0, err
+    return json.loads((Path(argv[argv.index("--out") + 1]) / "b1-pinn.json").read_text())
+
+
 def output_names(folder):
     """The names of the files in `folder`, a checkpoint's tensor file (named by its hash) as `checkpoint-<sha>.safetensors`."""
     names = [
@@ -1027,13 +1034,11 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
 
 def test_cli_trains_per_layer_widths(tmp_path, capsys):
     out = tmp_path / "run"
-    status, _, err = run_cli(
+    meta = trained_metadata(
         capsys,
         *("train", "b1", "--surrogate", "pinn", "--width", "6,4", "--samples", "200", "--batch-size", "100"),
         *("--epochs", "2", "--threads", "1", "--quiet", "--out", str(out)),
     )
-    assert status == 0, err
-    meta = json.loads((out / "b1-pinn.json").read_text())
     assert meta["architecture"]["hidden_layers"] == 2 and meta["architecture"]["width"] == [6, 4]
     assert " --hidden-layers 2 --width 6,4 " in meta["training"]["command"]  # as the flag takes it back
     network = bound("pinn", IsothermalPFRPlant(), out / "b1-pinn.json").network
@@ -1128,6 +1133,100 @@ def test_train_into_a_folder_with_an_old_pickled_checkpoint_needs_resume_or_over
     )
     assert status == 2 and "already holds a training run (checkpoint.pt)" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "checkpoint.pt"]
+
+
+def tiny_train(out, *flags) -> list[str]:
+    """`train b1 --surrogate pinn` with a one-layer network of 4 neurons into `out`, and `flags`."""
+    tiny = ["--hidden-layers", "1", "--width", "4", "--threads", "1", "--batch-size", "100"]
+    return ["train", "b1", "--surrogate", "pinn", *tiny, "--out", str(out), *flags]
+
+
+def test_train_time_limit_stops_after_an_epoch_and_writes_the_best_model(tmp_path, capsys):
+    out = tmp_path / "run"
+    flags = tiny_train(out, "--samples", "300")
+    status, _, err = run_cli(capsys, *flags, "--quick", "--time-limit", "0.001")
+    assert status == 0, err
+    assert "--quick: --epochs 100 --lr-step 10\n" in err  # what the preset set (--samples was given)
+    assert "time limit after 1 epochs" in err
+    meta = json.loads((out / "b1-pinn.json").read_text())
+    training = meta["training"]
+    assert training["stop_reason"] == "time limit" and training["time_limit_s"] == 0.001
+    assert (training["epochs_run"], training["epochs"], training["lr_step"]) == (1, 100, 10)
+    assert "--epochs 100" in training["command"] and "--time-limit 0.001" in training["command"]
+    assert (out / "checkpoint.json").is_file()
+    bound("pinn", IsothermalPFRPlant(), out / "b1-pinn.json")
+    # resumed with another budget: the time limit, like --epochs, may change
+    status, _, err = run_cli(capsys, *flags, "--quick", "--resume", "--epochs", "3", "--time-limit", "600")
+    assert status == 0 and "completed after 3 epochs" in err, err
+
+
+def test_train_and_validate_take_plant_options_and_the_model_records_them(tmp_path, capsys):
+    out = tmp_path / "run"
+    meta = trained_metadata(
+        capsys,
+        *tiny_train(out, "--samples", "200", "--epochs", "2", "--quiet"),
+        *("--set", "plant.options.k=2.5", "--set", "plant.options.prediction_horizon=17"),
+        *("--state-range", "C=0.2,0.6", "--input-range", "F=0.25,0.75"),
+    )
+    assert meta["plant"]["config"]["k"] == 2.5 and meta["plant"]["config"]["prediction_horizon"] == 17
+    assert meta["training"]["state_ranges"] == {"C": [0.2, 0.6]}
+    assert meta["training"]["input_ranges"] == {"F": [0.25, 0.75]}
+    assert "--set plant.options.k=2.5 " in meta["training"]["command"]
+    assert "--state-range C=0.2,0.6 --input-range F=0.25,0.75 " in meta["training"]["command"]
+    model = str(out / "b1-pinn.json")
+    validate = ("validate-surrogate", "b1", "--surrogate", "pinn", "--model", model, "--samples", "20")
+    validate += ("--rollouts", "1", "--json")
+    status, _, err = run_cli(capsys, *validate)  # the default plant has k = 1
+    assert status == 2 and err.count("\n") == 1 and "k = 2.5 (the plant has k = 1.0)" in err, err
+    status, stdout, err = run_cli(capsys, *validate, "--set", "plant.options.k=2.5")
+    assert status == 0 and json.loads(stdout)["model"] == model, err
+    status, stdout, err = run_cli(capsys, *validate, "--allow-config-mismatch")
+    assert status == 0, err
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--set", "plant.options.nope=1"], "plant.options.nope: unknown option (value 1)"),
+        (["--set", "plant.options.k=fast"], "plant.options.k: Input should be a valid number"),
+        (["--set", "steps=3"], "--set steps: this command takes plant options only"),
+        (["--set", "plant.options.k"], "--set 'plant.options.k': write KEY=VALUE"),
+        (["--state-range", "C=0.2"], "--state-range 'C=0.2': write NAME=LO,HI"),
+        (["--input-range", "Q=0,1"], "sampling range for 'Q': plant 'b1' has no input of that name"),
+        (["--state-range", "C=0.5,0.2"], "C: the range needs finite low < high"),
+    ],
+)
+def test_bad_plant_options_and_ranges_are_one_line_errors(tmp_path, capsys, flags, message):
+    status, _, err = run_cli(capsys, *tiny_train(tmp_path / "run", "--samples", "20", "--quiet", *flags))
+    assert status == 2 and err.count("\n") == 1 and message in err, err
+
+
+def test_sampling_ranges_from_a_toml_table_replace_a_field_s_bounds(tmp_path):
+    import torch
+
+    from surrogate_nmpc.surrogates.physics_loss import level_mix_samples, uniform_samples
+    from surrogate_nmpc.surrogates.training import TrainingConfig, sampling_box
+
+    plant = NonIsothermalPFRPlant()
+    config = TrainingConfig(state_ranges={"T": (305.0, 310.0)}, input_ranges={"F": (2.0, 3.0)})
+    box = sampling_box(plant, config)
+    for sampler in (uniform_samples, level_mix_samples):
+        x, u = sampler(plant, 500, torch.Generator().manual_seed(0), box=box)
+        assert 305.0 <= x[:, 1].min() and x[:, 1].max() <= 310.0  # every node of T
+        assert 0.2 <= x[:, 0].min() and x[:, 0].max() <= 1.9 and x[:, 0].max() > 1.5  # C keeps its bounds
+        assert 2.0 <= u[:, 1].min() and u[:, 1].max() <= 3.0 and u[:, 3].min() < 305.0
+
+    from argparse import Namespace
+
+    from surrogate_nmpc.surrogates.cli import _sampling_ranges
+
+    ranges = tmp_path / "ranges.toml"
+    ranges.write_text("[sampling.state]\nT = [305, 310]\nC = [0.5, 1.0]\n[sampling.input]\nF = [2, 3]\n")
+    args = Namespace(ranges=str(ranges), state_range=["C=0.3,0.4"], input_range=None)
+    assert _sampling_ranges(args) == {
+        "state_ranges": {"T": [305, 310], "C": (0.3, 0.4)},
+        "input_ranges": {"F": [2, 3]},
+    }
 
 
 PLUGGED_PLANT = """

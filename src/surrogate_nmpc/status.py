@@ -104,6 +104,8 @@ class TrainingEnd(_Vocabulary):
     """Stopped by Ctrl-C, SIGTERM or SIGHUP; the best model so far and a checkpoint are written."""
     NON_FINITE = "non-finite loss"
     """An epoch's loss was not finite; the best model before it is kept."""
+    TIME_LIMIT = "time limit"
+    """Stopped after the epoch that passed its time budget; the best model so far and a checkpoint are written."""
 
 
 #: Ipopt's ApplicationReturnStatus codes (what cyipopt reports as `info["status"]`) by name

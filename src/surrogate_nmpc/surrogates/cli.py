@@ -35,12 +35,67 @@ TRAINING_FLAGS = (
 )
 
 
+#: what `train --quick` sets unless given: a first model in minutes rather than hours (the lr schedule
+#: keeps its shape: ten decays over the run, as the defaults' 1000 epochs with a step of 100)
+QUICK = {"samples": 10_000, "epochs": 100, "lr_step": 10}
+
+TRAIN_DESCRIPTION = (
+    "Train a physics-informed surrogate: the plant's backward-Euler residual is the loss, no data. "
+    "The defaults (100000 samples, 1000 epochs) take minutes for Benchmark 1 but hours on 2 CPU cores "
+    "for a larger plant: --quick sets "
+    + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items())
+    + " (explicit flags win), and --time-limit stops at a budget with the best model written."
+)
+
+
+def _add_plant_options(parser) -> None:
+    parser.add_argument(
+        "--set",
+        action="append",
+        metavar="plant.options.NAME=VALUE",
+        help="a plant option, as `run --set` takes it, e.g. --set plant.options.k=2 (repeatable; "
+        "VALUE read as JSON where it parses, else a string)",
+    )
+
+
 def add_subcommands(sub) -> None:
     tp = sub.add_parser(
-        "train", help="train a physics-informed surrogate (the plant's residual is the loss; no data)"
+        "train",
+        help="train a physics-informed surrogate (the plant's residual is the loss; no data)",
+        description=TRAIN_DESCRIPTION,
     )
     tp.add_argument("plant", help="plant name, e.g. b1 or b2")
     tp.add_argument("--surrogate", required=True, help="pinn or picnn")
+    _add_plant_options(tp)
+    tp.add_argument(
+        "--quick",
+        action="store_true",
+        help="a quick preset: " + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items()),
+    )
+    tp.add_argument(
+        "--time-limit",
+        type=float,
+        metavar="SECONDS",
+        help="stop after the epoch that passes this budget, keeping the best model and writing it (and the checkpoint)",
+    )
+    tp.add_argument(
+        "--state-range",
+        action="append",
+        metavar="FIELD=LO,HI",
+        help="sample every node of this state field in [LO, HI] instead of its state bounds (repeatable)",
+    )
+    tp.add_argument(
+        "--input-range",
+        action="append",
+        metavar="INPUT=LO,HI",
+        help="sample this input in [LO, HI] instead of its bounds (repeatable)",
+    )
+    tp.add_argument(
+        "--ranges",
+        metavar="FILE.toml",
+        help="sampling ranges from a TOML file's [sampling.state] and [sampling.input] tables "
+        "(NAME = [LO, HI]); --state-range and --input-range override it",
+    )
     tp.add_argument("--samples", type=int, help="samples of the state and input boxes (default 100000)")
     tp.add_argument(
         "--sampling",
@@ -99,7 +154,8 @@ def add_subcommands(sub) -> None:
     tp.add_argument(
         "--init-from",
         metavar="MODEL",
-        help="start from this model's weights (same architecture and plant) with a new schedule: a warm restart",
+        help="start from this model's weights (same architecture and plant; its physics options may differ) "
+        "with a new schedule: a warm restart",
     )
     tp.add_argument(
         "--checkpoint-every",
@@ -116,7 +172,13 @@ def add_subcommands(sub) -> None:
     )
     vp.add_argument("plant")
     vp.add_argument("--surrogate", required=True)
+    _add_plant_options(vp)
     vp.add_argument("--model", help="model file (default: the shipped one)")
+    vp.add_argument(
+        "--allow-config-mismatch",
+        action="store_true",
+        help="validate a model trained with other physics options of the plant (the surrogate option)",
+    )
     vp.add_argument("--samples", type=int, help="one-step samples (default 10000)")
     vp.add_argument("--rollouts", type=int, help="open-loop rollouts (default 100)")
     vp.add_argument("--seed", type=int, help="default 12345")
@@ -130,6 +192,7 @@ def add_subcommands(sub) -> None:
     )
     ep.add_argument("plant")
     ep.add_argument("--surrogate", required=True)
+    _add_plant_options(ep)
     ep.add_argument("--model", help="model file (default: the shipped one)")
     ep.add_argument("--onnx", required=True, help="output .onnx file")
     ep.set_defaults(func=_export)
@@ -166,8 +229,57 @@ def _flag_value(value) -> str:
     return ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
 
 
+def _plant_options(items: list[str] | None) -> dict:
+    """The plant options of `--set plant.options.NAME=VALUE` items; any other key is a ConfigError."""
+    from ..config import apply_settings
+
+    data = apply_settings({}, items or [])
+    others = sorted(set(data) - {"plant"}) + sorted(
+        f"plant.{k}" for k in data.get("plant", {}) if k != "options"
+    )
+    if others:
+        raise ConfigError(
+            f"--set {others[0]}: this command takes plant options only (--set plant.options.NAME=VALUE)"
+        )
+    return data.get("plant", {}).get("options", {})
+
+
+def _ranges(items: list[str] | None, flag: str) -> dict:
+    """NAME=LO,HI items as {name: (lo, hi)}; anything else a one-line ConfigError naming the flag."""
+    ranges = {}
+    for item in items or []:
+        name, sep, values = item.partition("=")
+        parts = values.split(",")
+        try:
+            if not sep or not name or len(parts) != 2:
+                raise ValueError
+            ranges[name] = (float(parts[0]), float(parts[1]))
+        except ValueError:
+            raise ConfigError(f"{flag} {item!r}: write NAME=LO,HI, e.g. {flag} T=300,350") from None
+    return ranges
+
+
+def _sampling_ranges(args) -> dict:
+    """state_ranges and input_ranges from --ranges FILE, then --state-range / --input-range."""
+    from ..config import load_config_file
+
+    table = {}
+    if args.ranges:
+        table = load_config_file(args.ranges).get("sampling", {})
+        unknown = sorted(set(table) - {"state", "input"}) if isinstance(table, dict) else ["(not a table)"]
+        if unknown:
+            raise ConfigError(
+                f"{args.ranges}: [sampling] holds [sampling.state] and [sampling.input] tables only, not {unknown[0]}"
+            )
+    return {
+        "state_ranges": {**table.get("state", {}), **_ranges(args.state_range, "--state-range")},
+        "input_ranges": {**table.get("input", {}), **_ranges(args.input_range, "--input-range")},
+    }
+
+
 def _components(args):
-    """The plant (default options) and the surrogate class named on the command line, checked available."""
+    """The plant (its options from --set) and the surrogate class named on the command line, checked available."""
+    from ..config import validate_options
     from ..plugins import load_registry
 
     registry = load_registry()
@@ -181,14 +293,17 @@ def _components(args):
             raise UnavailablePluginError(
                 f"{kind} {entry.name!r} is not available here: {availability.reason}"
             )
-    return plant_entry.cls(), surrogate_entry.cls
+    options = validate_options(plant_entry.cls.Config, _plant_options(args.set), "plant.options")
+    return plant_entry.cls(options), surrogate_entry.cls
 
 
 def _bound_surrogate(args):
     from ..config import validate_options
 
     plant, cls = _components(args)
-    surrogate = cls(validate_options(cls.Config, _given(args, ("model",)), "surrogate.options"))
+    surrogate = cls(
+        validate_options(cls.Config, _given(args, ("model", "allow_config_mismatch")), "surrogate.options")
+    )
     surrogate.bind(plant)
     set_torch_threads(component_torch_threads(surrogate))
     return plant, surrogate
@@ -208,16 +323,29 @@ def _train(args) -> int:
     if not issubclass(cls, NeuralSurrogate):
         raise ConfigError(f"surrogate {cls.NAME!r} is not a network this command can train")
     architecture = validate_options(cls.ARCHITECTURE, _architecture_options(args), f"{cls.NAME} architecture")
-    config = validate_options(TrainingConfig, _given(args, TRAINING_FLAGS), "training")
+    given = _given(args, TRAINING_FLAGS)
+    preset = {k: v for k, v in QUICK.items() if k not in given} if args.quick else {}
+    config = validate_options(
+        TrainingConfig,
+        {
+            **preset,
+            **given,
+            **_sampling_ranges(args),
+            **({"time_limit_s": args.time_limit} if args.time_limit is not None else {}),
+        },
+        "training",
+    )
     set_torch_threads(args.threads)
     out = check_writable_dir(args.out or Path("runs") / f"train-{plant.NAME}-{cls.NAME}", "--out")
-    flags = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
     initial = None
     if args.init_from:
         from .model_file import read_model
 
         initial = read_model(args.init_from)
-        initial.check_matches(cls.NAME, plant)
+        initial.check_matches(cls.NAME, plant, allow_config_mismatch=True)  # only a starting point
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    if preset:
+        say("--quick: " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in preset.items()))
     checkpoint = out / CHECKPOINT_FILE
     if args.resume and args.overwrite:
         raise ConfigError(
@@ -242,23 +370,31 @@ def _train(args) -> int:
                 checkpoint_every=args.checkpoint_every,
                 initial=initial,
             )
-        if run.init_from:  # also when a warm restart was resumed: the model's weights came from there
-            flags["init_from"] = run.init_from
-        command = " ".join(
-            [
-                f"surrogate-nmpc train {plant.NAME} --surrogate {cls.NAME}",
-                *(f"--{k.replace('_', '-')} {_flag_value(v)}" for k, v in flags.items()),
-            ]
-        )
+        command = _command(plant, cls.NAME, _plant_options(args.set), architecture, config, run.init_from)
         paths = save_training(run, cls.NAME, plant, config, out, command=command)
     best = run.best
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     say(
         f"{run.stop_reason} after {len(run.history) - 1} epochs in {run.wall_time_s:.1f} s; best epoch {run.best_epoch}: "
         f"train loss {best['train_loss']:.3e}, test loss {best['test_loss']:.3e}"
     )
     say(f"wrote {paths['metadata']}, {paths['weights']}, {paths['csv']}, {paths['png']}")
     return EXIT_INTERRUPTED if run.stop_reason is TrainingEnd.INTERRUPTED else 0
+
+
+def _command(plant, surrogate: str, plant_options: dict, architecture, config, init_from) -> str:
+    """The `train` command line that gives this run again, every setting spelled out."""
+    words = [f"surrogate-nmpc train {plant.NAME} --surrogate {surrogate}"]
+    words += [f"--set plant.options.{k}={json.dumps(v)}" for k, v in plant_options.items()]
+    settings = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
+    for flag, key in (("--state-range", "state_ranges"), ("--input-range", "input_ranges")):
+        words += [f"{flag} {name}={lo!r},{hi!r}" for name, (lo, hi) in settings.pop(key).items()]
+    limit = settings.pop("time_limit_s")
+    words += [f"--{k.replace('_', '-')} {_flag_value(v)}" for k, v in settings.items()]
+    if limit is not None:
+        words.append(f"--time-limit {limit!r}")
+    if init_from:  # also when a warm restart was resumed: the model's weights came from there
+        words.append(f"--init-from {init_from}")
+    return " ".join(words)
 
 
 def _validate(args) -> int:

@@ -62,19 +62,25 @@ class PhysicsLoss:
         return (self.normalized_residual(inside, x, u).square() + outside.square()).mean()
 
 
-def uniform_samples(plant, n: int, generator, dtype=None, device="cpu"):
-    """n states uniform over the state box (every node independently) and n inputs over the input box."""
+def plant_box(plant) -> tuple:
+    """(x_lo, x_hi, u_lo, u_hi): the plant's state and input bounds, the default sampling box."""
+    return (*plant.state_bounds(), *plant.input_bounds())
+
+
+def uniform_samples(plant, n: int, generator, dtype=None, device="cpu", box=None):
+    """n states uniform over the state box (every node independently) and n inputs over the input box
+    (`box`, (x_lo, x_hi, u_lo, u_hi), in place of the plant's bounds where given)."""
     import torch
 
     dtype = dtype or torch.float64
-    bounds = [*plant.state_bounds(), *plant.input_bounds()]
+    bounds = plant_box(plant) if box is None else box
     x_lo, x_hi, u_lo, u_hi = (torch.as_tensor(b, dtype=dtype) for b in bounds)
     x = x_lo + (x_hi - x_lo) * torch.rand((n, *plant.state_shape), generator=generator, dtype=dtype)
     u = u_lo + (u_hi - u_lo) * torch.rand((n, plant.n_inputs), generator=generator, dtype=dtype)
     return x.to(device), u.to(device)
 
 
-def level_mix_samples(plant, n: int, generator, dtype=None, device="cpu"):
+def level_mix_samples(plant, n: int, generator, dtype=None, device="cpu", box=None):
     """Uniform samples pulled towards flat profiles: per field, level + r (uniform - level), level and r in U(0, 1).
 
     Uniform sampling never visits flat profiles (all ten nodes near 0.15 has probability ~1e-9),
@@ -84,9 +90,10 @@ def level_mix_samples(plant, n: int, generator, dtype=None, device="cpu"):
     """
     import torch
 
-    x, u = uniform_samples(plant, n, generator, dtype)
+    box = plant_box(plant) if box is None else box
+    x, u = uniform_samples(plant, n, generator, dtype, box=box)
     dtype = x.dtype
-    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in plant.state_bounds())
+    lo, hi = (torch.as_tensor(b, dtype=dtype) for b in box[:2])
     n_fields = plant.state_shape[0]
     level = torch.rand((n, n_fields, 1), generator=generator, dtype=dtype)
     amplitude = torch.rand((n, n_fields, 1), generator=generator, dtype=dtype)

@@ -8,6 +8,11 @@ and safetensors (`checkpoint.py`: nothing is unpickled), and `resume` continues 
 run had not stopped. `initial` starts a new run (fresh Adam state and learning-rate schedule) from
 a trained model's weights instead of a random draw: a warm restart, for when a finished run's
 schedule has decayed too far. Runs are reproducible for a given seed, device and thread count.
+
+`time_limit_s` stops a run after the epoch that passes the budget (counted from the call), keeping
+the best model and writing the checkpoint, as an interruption does; `state_ranges` and
+`input_ranges` sample a field or an input over another interval than the plant's bounds (the
+network's scaling stays the plant's box).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import ConfigError, TrainingError
 from ..status import TrainingEnd
@@ -52,6 +57,54 @@ class TrainingConfig(BaseModel):
     seed: int = 0
     device: str = "cpu"
     dtype: Literal["float64", "float32"] = "float64"
+    state_ranges: dict[str, tuple[float, float]] = Field(
+        default_factory=dict,
+        description="field -> (low, high): sample every node of that field there instead of over its state bounds",
+    )
+    input_ranges: dict[str, tuple[float, float]] = Field(
+        default_factory=dict,
+        description="input -> (low, high): sample that input there instead of over its bounds",
+    )
+    time_limit_s: float | None = Field(
+        None,
+        gt=0,
+        description="stop after the epoch that passes this many seconds of the run; the best model is kept",
+    )
+
+    @field_validator("state_ranges", "input_ranges")
+    @classmethod
+    def _ordered(cls, ranges):
+        for name, (lo, hi) in ranges.items():
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"{name}: the range needs finite low < high (got {lo!r}, {hi!r})")
+        return ranges
+
+
+#: options that may change when a run is resumed from its checkpoint
+RESUMABLE = {"epochs", "time_limit_s"}
+
+
+def sampling_box(plant, config: TrainingConfig) -> tuple:
+    """(x_lo, x_hi, u_lo, u_hi) the samples are drawn from: the plant's bounds, with the ranges of
+    `config` in place of a field's (every node) or an input's; a name the plant lacks is a ConfigError."""
+    import numpy as np
+
+    from .physics_loss import plant_box
+
+    x_lo, x_hi, u_lo, u_hi = (np.array(b, dtype=float) for b in plant_box(plant))
+    for names, ranges, lo, hi, what in (
+        (plant.FIELDS, config.state_ranges, x_lo, x_hi, "state field"),
+        (plant.INPUTS, config.input_ranges, u_lo, u_hi, "input"),
+    ):
+        for name, (low, high) in ranges.items():
+            if name not in names:
+                raise ConfigError(
+                    f"sampling range for {name!r}: plant {plant.NAME!r} has no {what} of that name "
+                    f"(its {what}s: {', '.join(names)})"
+                )
+            index = names.index(name)
+            lo[index], hi[index] = low, high
+    return x_lo, x_hi, u_lo, u_hi
 
 
 @dataclass
@@ -77,17 +130,17 @@ def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) ->
     mine = {
         "plant": plant.NAME,
         "architecture": architecture.model_dump(),
-        **config.model_dump(exclude={"epochs"}),
+        **config.model_dump(mode="json", exclude=RESUMABLE),
     }
     try:
         saved = {
-            **TrainingConfig().model_dump(),
+            **TrainingConfig().model_dump(mode="json"),
             **state["config"],
         }  # settings added since the checkpoint take their defaults
         theirs = {
             "plant": state["plant"],
             "architecture": state["architecture"],
-            **{k: v for k, v in saved.items() if k != "epochs"},
+            **{k: v for k, v in saved.items() if k not in RESUMABLE},
         }
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"cannot resume from {path}: missing or malformed entry {exc}") from None
@@ -95,7 +148,7 @@ def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) ->
     if differing:
         raise ConfigError(
             f"cannot resume from {path}: it was trained with other settings ({', '.join(differing)}); "
-            "resume with the same options (only --epochs may change)"
+            "resume with the same options (only --epochs and --time-limit may change)"
         )
     return state, tensors
 
@@ -131,7 +184,7 @@ def _samples(plant, config: TrainingConfig, generator, dtype, progress: bool):
     from .physics_loss import SAMPLERS
     from .validation import reachable_states
 
-    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype)
+    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype, box=sampling_box(plant, config))
     n_reached = round(config.samples * config.trajectory_fraction)
     if n_reached:
         x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
@@ -218,7 +271,7 @@ class _Training:
             {
                 "plant": self.plant.NAME,
                 "architecture": self.architecture.model_dump(),
-                "config": self.config.model_dump(),
+                "config": self.config.model_dump(mode="json"),
                 "optimizer_param_groups": adam["param_groups"],
                 "schedule": self.schedule.state_dict(),
                 "history": self.history,
@@ -282,7 +335,9 @@ def train(
     from .network import SurrogateNetwork
     from .physics_loss import PhysicsLoss
 
+    started = time.perf_counter()  # the time limit counts from here: sampling takes part of it
     n_train = _check_settings(config, checkpoint, resume, initial)
+    sampling_box(plant, config)  # a range naming no field or input is refused before any work
     dtype, device = getattr(torch, config.dtype), torch.device(config.device)
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     if resume:  # before any sampling, so that an unusable checkpoint is refused at once
@@ -350,6 +405,13 @@ def train(
             )
             if epoch % checkpoint_every == 0:
                 run.save(checkpoint)
+            if (
+                config.time_limit_s is not None
+                and epoch < config.epochs
+                and time.perf_counter() - started >= config.time_limit_s
+            ):
+                stop_reason = TrainingEnd.TIME_LIMIT
+                break
     except KeyboardInterrupt:
         stop_reason = TrainingEnd.INTERRUPTED
     finally:
