@@ -1180,8 +1180,11 @@ def test_train_and_validate_take_plant_options_and_the_model_records_them(tmp_pa
     assert status == 2 and err.count("\n") == 1 and "k = 2.5 (the plant has k = 1.0)" in err, err
     status, stdout, err = run_cli(capsys, *validate, "--set", "plant.options.k=2.5")
     assert status == 0 and json.loads(stdout)["model"] == model, err
-    status, stdout, err = run_cli(capsys, *validate, "--allow-config-mismatch")
+    status, stdout, err = run_cli(capsys, *validate, "--allow-config-mismatch", "--state-range", "C=0.2,0.6")
     assert status == 0, err
+    assert json.loads(stdout)["settings"]["state_ranges"] == {"C": [0.2, 0.6]}  # the one-step samples'
+    status, _, err = run_cli(capsys, *validate, "--set", "plant.options.k=2.5", "--input-range", "Q=0,1")
+    assert status == 2 and "plant 'b1' has no input of that name" in err, err
 
 
 @pytest.mark.parametrize(
@@ -1205,11 +1208,11 @@ def test_sampling_ranges_from_a_toml_table_replace_a_field_s_bounds(tmp_path):
     import torch
 
     from surrogate_nmpc.surrogates.physics_loss import level_mix_samples, uniform_samples
-    from surrogate_nmpc.surrogates.training import TrainingConfig, sampling_box
+    from surrogate_nmpc.surrogates.training import TrainingConfig
 
     plant = NonIsothermalPFRPlant()
     config = TrainingConfig(state_ranges={"T": (305.0, 310.0)}, input_ranges={"F": (2.0, 3.0)})
-    box = sampling_box(plant, config)
+    box = config.box(plant)
     for sampler in (uniform_samples, level_mix_samples):
         x, u = sampler(plant, 500, torch.Generator().manual_seed(0), box=box)
         assert 305.0 <= x[:, 1].min() and x[:, 1].max() <= 310.0  # every node of T

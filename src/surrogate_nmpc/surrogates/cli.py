@@ -58,6 +58,28 @@ def _add_plant_options(parser) -> None:
     )
 
 
+def _add_sampling_ranges(parser, samples: str) -> None:
+    parser.add_argument(
+        "--state-range",
+        action="append",
+        metavar="FIELD=LO,HI",
+        help=f"draw the {samples} of every node of this state field from [LO, HI] instead of its state "
+        "bounds (repeatable)",
+    )
+    parser.add_argument(
+        "--input-range",
+        action="append",
+        metavar="INPUT=LO,HI",
+        help=f"draw the {samples} of this input from [LO, HI] instead of its bounds (repeatable)",
+    )
+    parser.add_argument(
+        "--ranges",
+        metavar="FILE.toml",
+        help="sampling ranges from a TOML file's [sampling.state] and [sampling.input] tables "
+        "(NAME = [LO, HI]); --state-range and --input-range override it",
+    )
+
+
 def add_subcommands(sub) -> None:
     tp = sub.add_parser(
         "train",
@@ -78,24 +100,7 @@ def add_subcommands(sub) -> None:
         metavar="SECONDS",
         help="stop after the epoch that passes this budget, keeping the best model and writing it (and the checkpoint)",
     )
-    tp.add_argument(
-        "--state-range",
-        action="append",
-        metavar="FIELD=LO,HI",
-        help="sample every node of this state field in [LO, HI] instead of its state bounds (repeatable)",
-    )
-    tp.add_argument(
-        "--input-range",
-        action="append",
-        metavar="INPUT=LO,HI",
-        help="sample this input in [LO, HI] instead of its bounds (repeatable)",
-    )
-    tp.add_argument(
-        "--ranges",
-        metavar="FILE.toml",
-        help="sampling ranges from a TOML file's [sampling.state] and [sampling.input] tables "
-        "(NAME = [LO, HI]); --state-range and --input-range override it",
-    )
+    _add_sampling_ranges(tp, "training samples")
     tp.add_argument("--samples", type=int, help="samples of the state and input boxes (default 100000)")
     tp.add_argument(
         "--sampling",
@@ -179,6 +184,7 @@ def add_subcommands(sub) -> None:
         action="store_true",
         help="validate a model trained with other physics options of the plant (the surrogate option)",
     )
+    _add_sampling_ranges(vp, "one-step samples")
     vp.add_argument("--samples", type=int, help="one-step samples (default 10000)")
     vp.add_argument("--rollouts", type=int, help="open-loop rollouts (default 100)")
     vp.add_argument("--seed", type=int, help="default 12345")
@@ -404,7 +410,11 @@ def _validate(args) -> int:
     from .validation import ValidationConfig, validate
 
     plant, surrogate = _bound_surrogate(args)
-    config = validate_options(ValidationConfig, _given(args, ("samples", "rollouts", "seed")), "validation")
+    config = validate_options(
+        ValidationConfig,
+        {**_given(args, ("samples", "rollouts", "seed")), **_sampling_ranges(args)},
+        "validation",
+    )
 
     def step(x, u):  # through the public interface, so any registered surrogate can be validated
         return torch.from_numpy(surrogate.predict(x.numpy(), u.numpy()))

@@ -18,7 +18,12 @@ domain is unbounded — see exactly the plain residual loss.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from pydantic import BaseModel, Field, field_validator
+
+from ..errors import ConfigError
 
 #: samples of the box used to measure the range of a non-trivial accumulated quantity
 RANGE_SAMPLES = 4096
@@ -65,6 +70,45 @@ class PhysicsLoss:
 def plant_box(plant) -> tuple:
     """(x_lo, x_hi, u_lo, u_hi): the plant's state and input bounds, the default sampling box."""
     return (*plant.state_bounds(), *plant.input_bounds())
+
+
+class SamplingRanges(BaseModel):
+    """Intervals that replace a state field's (every node) or an input's bounds in the sampling box:
+    where training samples, and validation draws its one-step samples."""
+
+    state_ranges: dict[str, tuple[float, float]] = Field(
+        default_factory=dict,
+        description="field -> (low, high): sample every node of that field there instead of over its state bounds",
+    )
+    input_ranges: dict[str, tuple[float, float]] = Field(
+        default_factory=dict,
+        description="input -> (low, high): sample that input there instead of over its bounds",
+    )
+
+    @field_validator("state_ranges", "input_ranges")
+    @classmethod
+    def _ordered(cls, ranges):
+        for name, (lo, hi) in ranges.items():
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"{name}: the range needs finite low < high (got {lo!r}, {hi!r})")
+        return ranges
+
+    def box(self, plant) -> tuple:
+        """(x_lo, x_hi, u_lo, u_hi): the plant's bounds with these ranges in place; a name the plant
+        lacks is a ConfigError."""
+        x_lo, x_hi, u_lo, u_hi = (np.array(b, dtype=float) for b in plant_box(plant))
+        for names, ranges, lo, hi, what in (
+            (plant.FIELDS, self.state_ranges, x_lo, x_hi, "state field"),
+            (plant.INPUTS, self.input_ranges, u_lo, u_hi, "input"),
+        ):
+            for name, (low, high) in ranges.items():
+                if name not in names:
+                    raise ConfigError(
+                        f"sampling range for {name!r}: plant {plant.NAME!r} has no {what} of that name "
+                        f"(its {what}s: {', '.join(names)})"
+                    )
+                lo[names.index(name)], hi[names.index(name)] = low, high
+        return x_lo, x_hi, u_lo, u_hi
 
 
 def uniform_samples(plant, n: int, generator, dtype=None, device="cpu", box=None):

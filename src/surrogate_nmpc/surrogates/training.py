@@ -24,14 +24,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import ConfigDict, Field
 
 from ..errors import ConfigError, TrainingError
 from ..status import TrainingEnd
 from .checkpoint import load_checkpoint, save_checkpoint
+from .physics_loss import SamplingRanges
 
 
-class TrainingConfig(BaseModel):
+class TrainingConfig(SamplingRanges):
     model_config = ConfigDict(extra="forbid")
 
     samples: int = Field(100_000, ge=2, description="samples of the state and input boxes")
@@ -57,54 +58,15 @@ class TrainingConfig(BaseModel):
     seed: int = 0
     device: str = "cpu"
     dtype: Literal["float64", "float32"] = "float64"
-    state_ranges: dict[str, tuple[float, float]] = Field(
-        default_factory=dict,
-        description="field -> (low, high): sample every node of that field there instead of over its state bounds",
-    )
-    input_ranges: dict[str, tuple[float, float]] = Field(
-        default_factory=dict,
-        description="input -> (low, high): sample that input there instead of over its bounds",
-    )
     time_limit_s: float | None = Field(
         None,
         gt=0,
         description="stop after the epoch that passes this many seconds of the run; the best model is kept",
     )
 
-    @field_validator("state_ranges", "input_ranges")
-    @classmethod
-    def _ordered(cls, ranges):
-        for name, (lo, hi) in ranges.items():
-            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(f"{name}: the range needs finite low < high (got {lo!r}, {hi!r})")
-        return ranges
-
 
 #: options that may change when a run is resumed from its checkpoint
 RESUMABLE = {"epochs", "time_limit_s"}
-
-
-def sampling_box(plant, config: TrainingConfig) -> tuple:
-    """(x_lo, x_hi, u_lo, u_hi) the samples are drawn from: the plant's bounds, with the ranges of
-    `config` in place of a field's (every node) or an input's; a name the plant lacks is a ConfigError."""
-    import numpy as np
-
-    from .physics_loss import plant_box
-
-    x_lo, x_hi, u_lo, u_hi = (np.array(b, dtype=float) for b in plant_box(plant))
-    for names, ranges, lo, hi, what in (
-        (plant.FIELDS, config.state_ranges, x_lo, x_hi, "state field"),
-        (plant.INPUTS, config.input_ranges, u_lo, u_hi, "input"),
-    ):
-        for name, (low, high) in ranges.items():
-            if name not in names:
-                raise ConfigError(
-                    f"sampling range for {name!r}: plant {plant.NAME!r} has no {what} of that name "
-                    f"(its {what}s: {', '.join(names)})"
-                )
-            index = names.index(name)
-            lo[index], hi[index] = low, high
-    return x_lo, x_hi, u_lo, u_hi
 
 
 @dataclass
@@ -184,7 +146,7 @@ def _samples(plant, config: TrainingConfig, generator, dtype, progress: bool):
     from .physics_loss import SAMPLERS
     from .validation import reachable_states
 
-    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype, box=sampling_box(plant, config))
+    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype, box=config.box(plant))
     n_reached = round(config.samples * config.trajectory_fraction)
     if n_reached:
         x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
@@ -337,7 +299,7 @@ def train(
 
     started = time.perf_counter()  # the time limit counts from here: sampling takes part of it
     n_train = _check_settings(config, checkpoint, resume, initial)
-    sampling_box(plant, config)  # a range naming no field or input is refused before any work
+    config.box(plant)  # a range naming no field or input is refused before any work
     dtype, device = getattr(torch, config.dtype), torch.device(config.device)
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     if resume:  # before any sampling, so that an unusable checkpoint is refused at once

@@ -13,12 +13,15 @@ Two checks, every error divided by its field's range (from `plant.state_bounds()
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
 from ..errors import PlantSimulationError
+from .physics_loss import SamplingRanges
 
 
-class ValidationConfig(BaseModel):
+class ValidationConfig(SamplingRanges):
+    """`state_ranges` / `input_ranges` change where the one-step samples are drawn (not the rollouts)."""
+
     model_config = ConfigDict(extra="forbid")
 
     samples: int = Field(10_000, ge=1, description="fresh uniform samples for the one-step check")
@@ -217,6 +220,7 @@ def validate(plant, network, config: ValidationConfig | None = None) -> dict:
     from .physics_loss import PhysicsLoss, uniform_samples
 
     config = config or ValidationConfig()
+    config.box(plant)  # a range naming no field or input is refused before any work
     generator = torch.Generator().manual_seed(config.seed)
     lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in plant.state_bounds())
     span = hi - lo
@@ -225,7 +229,7 @@ def validate(plant, network, config: ValidationConfig | None = None) -> dict:
         return e.square().mean(dim=dims).sqrt()
 
     with torch.no_grad():
-        x, u = uniform_samples(plant, config.samples, generator)
+        x, u = uniform_samples(plant, config.samples, generator, box=config.box(plant))
         predicted = network(x, u)
         residual = PhysicsLoss(plant).normalized_residual(predicted, x, u)
         error = (predicted - mechanistic_step(plant, x, u)) / span
