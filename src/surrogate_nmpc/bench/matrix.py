@@ -30,6 +30,9 @@ The baseline of each plant (the row that ratios refer to) is the case marked `ba
 `[[grid]]`: its first case of that plant), else its first mechanistic case with the `direct`
 transcriber on the default backend (casadi-ipopt, or no backend named), else its first mechanistic
 `direct` case, else its first mechanistic direct-transcription case of any transcriber.
+
+In a matrix file, a relative surrogate `model` path is read from the matrix file's folder (the case
+id keeps the path as written); built-in matrices use the shipped models.
 """
 
 from __future__ import annotations
@@ -40,7 +43,15 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
 from ..assembly import PREFERRED_BACKENDS, check_compatible, is_compatible
@@ -125,6 +136,8 @@ class BenchMatrix(BaseModel):
     case: list[CaseSpec] = []
 
     _safe_name = field_validator("name")(classmethod(lambda cls, v: _folder_name(v)))
+    #: the matrix file's folder, which relative model paths are read from (None: a built-in matrix)
+    _folder: Path | None = PrivateAttr(None)
 
 
 class BenchCase(BaseModel):
@@ -273,6 +286,8 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
             generated = unique
             taken.add(generated)
         cases.append(_case(spec, matrix, generated))
+    for case in cases:
+        _resolve_model_path(case.experiment, matrix._folder)
     _mark_baselines(matrix, cases, [grid for _, _, grid in specs])
     return cases
 
@@ -308,6 +323,14 @@ def _mark_baselines(matrix: BenchMatrix, cases: list[BenchCase], grids: list[Gri
                 break
 
 
+def _resolve_model_path(experiment: dict, folder: Path | None) -> None:
+    """A relative surrogate `model` option made absolute from the matrix file's folder."""
+    options = (experiment.get("surrogate") or {}).get("options") or {}
+    model = options.get("model")
+    if folder is not None and isinstance(model, str) and not Path(model).expanduser().is_absolute():
+        options["model"] = str((folder / Path(model).expanduser()).resolve())
+
+
 def matrix_from_dict(data: dict[str, Any], where: str) -> BenchMatrix:
     try:
         return BenchMatrix.model_validate(data)
@@ -329,7 +352,9 @@ def load_matrix(name_or_path: str) -> BenchMatrix:
         raise ConfigError(
             f"unknown bench {name_or_path!r}: name a built-in benchmark ({', '.join(BUILTIN_MATRICES)}) or a TOML matrix file"
         )
-    return matrix_from_dict(load_config_file(path), str(path))
+    matrix = matrix_from_dict(load_config_file(path), str(path))
+    matrix._folder = path.resolve().parent
+    return matrix
 
 
 def select(cases: list[BenchCase], only: list[str] | None, skip: list[str] | None) -> list[BenchCase]:

@@ -8,6 +8,11 @@ and safetensors (`checkpoint.py`: nothing is unpickled), and `resume` continues 
 run had not stopped. `initial` starts a new run (fresh Adam state and learning-rate schedule) from
 a trained model's weights instead of a random draw: a warm restart, for when a finished run's
 schedule has decayed too far. Runs are reproducible for a given seed, device and thread count.
+
+`time_limit_s` stops a run after the epoch that passes the budget (counted from the call), keeping
+the best model and writing the checkpoint, as an interruption does; `state_ranges` and
+`input_ranges` sample a field or an input over another interval than the plant's bounds (the
+network's scaling stays the plant's box).
 """
 
 from __future__ import annotations
@@ -19,14 +24,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
 from ..errors import ConfigError, TrainingError
 from ..status import TrainingEnd
 from .checkpoint import load_checkpoint, save_checkpoint
+from .physics_loss import SamplingRanges
 
 
-class TrainingConfig(BaseModel):
+class TrainingConfig(SamplingRanges):
     model_config = ConfigDict(extra="forbid")
 
     samples: int = Field(100_000, ge=2, description="samples of the state and input boxes")
@@ -52,6 +58,15 @@ class TrainingConfig(BaseModel):
     seed: int = 0
     device: str = "cpu"
     dtype: Literal["float64", "float32"] = "float64"
+    time_limit_s: float | None = Field(
+        None,
+        gt=0,
+        description="stop after the epoch that passes this many seconds of the run; the best model is kept",
+    )
+
+
+#: options that may change when a run is resumed from its checkpoint
+RESUMABLE = {"epochs", "time_limit_s"}
 
 
 @dataclass
@@ -77,17 +92,17 @@ def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) ->
     mine = {
         "plant": plant.NAME,
         "architecture": architecture.model_dump(),
-        **config.model_dump(exclude={"epochs"}),
+        **config.model_dump(mode="json", exclude=RESUMABLE),
     }
     try:
         saved = {
-            **TrainingConfig().model_dump(),
+            **TrainingConfig().model_dump(mode="json"),
             **state["config"],
         }  # settings added since the checkpoint take their defaults
         theirs = {
             "plant": state["plant"],
             "architecture": state["architecture"],
-            **{k: v for k, v in saved.items() if k != "epochs"},
+            **{k: v for k, v in saved.items() if k not in RESUMABLE},
         }
     except (KeyError, TypeError, ValueError) as exc:
         raise ConfigError(f"cannot resume from {path}: missing or malformed entry {exc}") from None
@@ -95,7 +110,7 @@ def _load_checkpoint(path: Path, architecture, config: TrainingConfig, plant) ->
     if differing:
         raise ConfigError(
             f"cannot resume from {path}: it was trained with other settings ({', '.join(differing)}); "
-            "resume with the same options (only --epochs may change)"
+            "resume with the same options (only --epochs and --time-limit may change)"
         )
     return state, tensors
 
@@ -131,7 +146,7 @@ def _samples(plant, config: TrainingConfig, generator, dtype, progress: bool):
     from .physics_loss import SAMPLERS
     from .validation import reachable_states
 
-    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype)
+    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype, box=config.box(plant))
     n_reached = round(config.samples * config.trajectory_fraction)
     if n_reached:
         x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
@@ -218,7 +233,7 @@ class _Training:
             {
                 "plant": self.plant.NAME,
                 "architecture": self.architecture.model_dump(),
-                "config": self.config.model_dump(),
+                "config": self.config.model_dump(mode="json"),
                 "optimizer_param_groups": adam["param_groups"],
                 "schedule": self.schedule.state_dict(),
                 "history": self.history,
@@ -282,7 +297,9 @@ def train(
     from .network import SurrogateNetwork
     from .physics_loss import PhysicsLoss
 
+    started = time.perf_counter()  # the time limit counts from here: sampling takes part of it
     n_train = _check_settings(config, checkpoint, resume, initial)
+    config.box(plant)  # a range naming no field or input is refused before any work
     dtype, device = getattr(torch, config.dtype), torch.device(config.device)
     checkpoint = Path(checkpoint) if checkpoint is not None else None
     if resume:  # before any sampling, so that an unusable checkpoint is refused at once
@@ -350,6 +367,13 @@ def train(
             )
             if epoch % checkpoint_every == 0:
                 run.save(checkpoint)
+            if (
+                config.time_limit_s is not None
+                and epoch < config.epochs
+                and time.perf_counter() - started >= config.time_limit_s
+            ):
+                stop_reason = TrainingEnd.TIME_LIMIT
+                break
     except KeyboardInterrupt:
         stop_reason = TrainingEnd.INTERRUPTED
     finally:
