@@ -27,7 +27,8 @@ LAYERS = (
     ("backends",),
     ("embeddings", "transcribers"),
     ("config", "registry", "plugins", "assembly", "controller"),
-    ("", "cli", "surrogates.cli", "bench", "testing"),  # "": the package itself (its public API)
+    # "": the package itself (its public API); plant_api re-exports what a plant plugin imports
+    ("", "plant_api", "cli", "surrogates.cli", "bench", "testing"),
 )
 RANK = {prefix: rank for rank, prefixes in enumerate(LAYERS) for prefix in prefixes}
 

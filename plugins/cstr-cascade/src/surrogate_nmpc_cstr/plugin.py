@@ -9,10 +9,13 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from surrogate_nmpc import PlantConfig, hookimpl
-from surrogate_nmpc.interfaces.plant import setpoint_schedule
-from surrogate_nmpc.physics.transport import upwind_difference
-from surrogate_nmpc.plants.simulation import MethodOfLinesPlant
+from surrogate_nmpc.plant_api import (
+    MethodOfLinesPlant,
+    PlantConfig,
+    hookimpl,
+    setpoint_schedule,
+    upwind_difference,
+)
 
 
 class CascadeConfig(PlantConfig):
