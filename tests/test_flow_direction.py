@@ -7,94 +7,16 @@ import types
 import numpy as np
 import pytest
 from conftest import needs
-from pydantic import Field
+from counterflow_plant import CounterFlow  # examples/, the worked example of docs/writing-plugins.md
 
-from surrogate_nmpc import PlantConfig, build, hookimpl
+from surrogate_nmpc import Plant, build, hookimpl
 from surrogate_nmpc.errors import IncompatibleCombinationError, PhysicsMismatchError
 from surrogate_nmpc.physics.ops import NUMPY_OPS, ops_named
 from surrogate_nmpc.physics.transport import upwind_difference
-from surrogate_nmpc.plants.simulation import BackwardEulerPlant
 from surrogate_nmpc.plugins import load_registry
 from surrogate_nmpc.testing import check_component, closed_loop_differences
 
 pytestmark = needs("pyomo", "casadi", "cyipopt")
-
-
-class ExchangerConfig(PlantConfig):
-    dt: float = Field(0.25, gt=0, description="s")
-    prediction_horizon: int = Field(6, gt=0)
-    control_horizon: int = Field(2, gt=0)
-    n_steps: int = Field(4, gt=0)
-    n_nodes: int = Field(10, ge=2)
-    length: float = Field(1.0, gt=0, description="m")
-    ua_hot: float = Field(1.0, gt=0, description="1/s")
-    ua_cold: float = Field(1.0, gt=0, description="1/s")
-    t_cold_in: float = Field(290.0, description="K")
-
-
-class CounterFlow(BackwardEulerPlant):
-    """A double-pipe heat exchanger: the hot side flows toward higher z (inlet before node 0), the cold side
-    toward lower z (inlet after the last node, at a fixed temperature); the cold outlet at node 0 is controlled."""
-
-    NAME = "test-counterflow"
-    DESCRIPTION = "counter-current double-pipe heat exchanger (test plant)"
-    Config = ExchangerConfig
-    FIELDS = ("T_h", "T_c")
-    INPUTS = ("v_hot", "v_cold", "T_h_in")
-    OUTPUTS = ("T_c_out",)
-    UNITS = {"T_h": "K", "T_c": "K", "v_hot": "m/s", "v_cold": "m/s", "T_h_in": "K", "T_c_out": "K"}
-    OUTPUT_NODES = ((1, 0),)
-
-    config: ExchangerConfig
-
-    @property
-    def n_nodes(self):
-        return self.config.n_nodes
-
-    @property
-    def grid_spacing(self):
-        return self.config.length / self.config.n_nodes
-
-    def cold_convection(self, t_c, ops):
-        return upwind_difference(t_c, self.config.t_cold_in, self.grid_spacing, ops, direction=-1)
-
-    def rhs(self, x, u, ops):
-        c, dz = self.config, self.grid_spacing
-        t_h, t_c = x[..., 0, :], x[..., 1, :]
-        v_h, v_c, t_h_in = u[..., 0:1], u[..., 1:2], u[..., 2:3]
-        exchange = t_h - t_c
-        return ops.stack(
-            [
-                -v_h * upwind_difference(t_h, t_h_in, dz, ops) - c.ua_hot * exchange,
-                -v_c * self.cold_convection(t_c, ops) + c.ua_cold * exchange,
-            ]
-        )
-
-    def state_bounds(self):
-        return np.full(self.state_shape, 270.0), np.full(self.state_shape, 400.0)
-
-    def input_bounds(self):
-        return np.array([0.5, 0.5, 330.0]), np.array([2.0, 2.0, 380.0])
-
-    def initial_input(self):
-        return np.array([1.0, 1.0, 350.0])
-
-    def initial_state(self):
-        """The steady state under the initial input: rhs is linear in the state, so one linear solve."""
-        u, shape = self.initial_input(), self.state_shape
-        zero = np.zeros(shape)
-        offset = self.rhs(zero, u, NUMPY_OPS).ravel()
-        columns = [self.rhs(e.reshape(shape), u, NUMPY_OPS).ravel() - offset for e in np.eye(self.n_states)]
-        return np.linalg.solve(np.array(columns).T, -offset).reshape(shape)
-
-    def setpoint(self, k):
-        return np.array([self.initial_state()[1, 0] + 3.0])
-
-    def output_weights(self):
-        return np.array([1.0])
-
-    def input_move_weights(self):
-        return np.array([1.0, 1.0, 1e-2])
 
 
 class FlippedHelper(CounterFlow):
@@ -118,7 +40,7 @@ class NoGridSpacing(CounterFlow):
 
     @property
     def grid_spacing(self):
-        return super(CounterFlow, self).grid_spacing
+        return Plant.grid_spacing.fget(self)  # the default, which declares none
 
     def cold_convection(self, t_c, ops):
         return upwind_difference(
@@ -190,10 +112,10 @@ def test_full_like_on_every_ops():
 
 # ---- the counter-current plant on every transcriber -------------------------------------------------------
 def test_a_counter_current_plant_gives_one_closed_loop_on_every_transcriber(registry, tmp_path):
-    plant = registry.get("plant", "test-counterflow").cls()
-    reference = _records(_loop(registry, "test-counterflow", "direct", "casadi-ipopt"), tmp_path, "direct")
-    dae = _records(_loop(registry, "test-counterflow", "direct-dae", "pyomo-cyipopt"), tmp_path, "dae")
-    shooting = _records(_loop(registry, "test-counterflow", "shooting", "scipy-slsqp"), tmp_path, "shooting")
+    plant = registry.get("plant", "hx-counterflow").cls()
+    reference = _records(_loop(registry, "hx-counterflow", "direct", "casadi-ipopt"), tmp_path, "direct")
+    dae = _records(_loop(registry, "hx-counterflow", "direct-dae", "pyomo-cyipopt"), tmp_path, "dae")
+    shooting = _records(_loop(registry, "hx-counterflow", "shooting", "scipy-slsqp"), tmp_path, "shooting")
     assert max(closed_loop_differences(plant, dae, reference)) < 1e-6
     assert max(closed_loop_differences(plant, shooting, reference)) < 2e-3  # SLSQP stops sooner
     # the controller moves toward the setpoint (3 K above the start): the loop is not trivially equal
@@ -201,11 +123,11 @@ def test_a_counter_current_plant_gives_one_closed_loop_on_every_transcriber(regi
 
 
 def test_direct_dae_without_elimination_states_the_reversed_inlet(registry, tmp_path):
-    plant = registry.get("plant", "test-counterflow").cls()
-    reference = _records(_loop(registry, "test-counterflow", "direct", "casadi-ipopt"), tmp_path, "direct")
+    plant = registry.get("plant", "hx-counterflow").cls()
+    reference = _records(_loop(registry, "hx-counterflow", "direct", "casadi-ipopt"), tmp_path, "direct")
     loop = _loop(
         registry,
-        "test-counterflow",
+        "hx-counterflow",
         {"name": "direct-dae", "options": {"eliminate_derivatives": False}},
         "pyomo-cyipopt",
     )
@@ -226,9 +148,9 @@ def test_the_flipped_helper_is_refused_on_direct_dae_naming_field_and_node(regis
     )
     assert "direction=-1" in message
     # on direct the plant's own arrays are the NLP: it runs and agrees with the counter-current plant
-    plant = registry.get("plant", "test-counterflow").cls()
+    plant = registry.get("plant", "hx-counterflow").cls()
     flipped = _records(_loop(registry, "test-counterflow-flipped", "direct", "casadi-ipopt"), tmp_path, "f")
-    reference = _records(_loop(registry, "test-counterflow", "direct", "casadi-ipopt"), tmp_path, "r")
+    reference = _records(_loop(registry, "hx-counterflow", "direct", "casadi-ipopt"), tmp_path, "r")
     assert max(closed_loop_differences(plant, flipped, reference)) < 1e-9
 
 
@@ -238,7 +160,7 @@ def test_check_plugin_runs_the_guard(registry):
     assert results[name].passed is False
     assert "field 'T_c' at node" in results[name].detail
     assert all(r.passed for n, r in results.items() if n != name), [r.line for r in results.values()]
-    results = {r.name: r for r in check_component("plant", "test-counterflow", registry)}
+    results = {r.name: r for r in check_component("plant", "hx-counterflow", registry)}
     assert all(r.passed for r in results.values()), [r.line for r in results.values()]
 
 
