@@ -32,7 +32,8 @@ def test_the_bring_your_own_network_matrix_is_a_bench_matrix(registry):
     for case in cases:
         surrogate = case.experiment.get("surrogate")
         if surrogate is not None:
-            assert surrogate == {"name": "onnx", "options": {"model": "examples/user-b1.onnx"}}
+            # written "user-b1.onnx": a relative model path is read from the matrix file's folder
+            assert surrogate == {"name": "onnx", "options": {"model": str(EXAMPLES / "user-b1.onnx")}}
         steps, unavailable = preflight(case, registry)  # options checked, nothing built
         assert steps == 100 or unavailable, (case.id, unavailable)
 
