@@ -22,8 +22,9 @@ class ArrayOps:
     sqrt: Callable[[Any], Any]
     concat: Callable[[Sequence[Any]], Any]  # along the last axis
     stack: Callable[[Sequence[Any]], Any]  # new axis before the last (fields axis)
-    #: an array shaped like the given one with every entry the given number (a constant inlet)
-    full_like: Callable[[Any, float], Any]
+    #: an array shaped like the given one with every entry the given number (a constant inlet); the
+    #: default writes it as array * 0 + value, which every array type takes
+    full_like: Callable[[Any, float], Any] = staticmethod(lambda array, value: array * 0 + value)
     #: the modelling layer's own upwind difference of a field along the flow, given the inlet value, the
     #: grid spacing and the direction (+1, -1), when it has one (pyomo.dae's DerivativeVar); None = the
     #: physics' own finite difference (`physics.transport.upwind_difference`)

@@ -58,7 +58,7 @@ def _grid_spacing(plant) -> float:
     except NotImplementedError:
         raise IncompatibleCombinationError(
             f"transcriber 'direct-dae' needs the plant's grid spacing: plant {plant.NAME!r} does not declare "
-            "`grid_spacing` (the Δz of its uniform grid, inlet at z_0 = 0)"
+            "`grid_spacing` (the Δz of its uniform grid)"
         ) from None
 
 
@@ -244,9 +244,11 @@ class DaeStatement:
 
 
 def check_dae_statement(plant) -> float:
-    """The comparison direct-dae makes at build time, on a one-step statement of `plant` (no solver needed)."""
+    """The comparison direct-dae makes at build time, on a one-step statement of `plant` (no solver needed);
+    a plant direct-dae cannot state is refused as the transcriber refuses it."""
     from ..backends.pyomo_model import PyomoBuilder
 
+    _check_statable(plant)
     builder = PyomoBuilder()
     statement = DaeStatement(plant, builder, 1, eliminate=True)
     shape = (2, *plant.state_shape)
@@ -255,13 +257,18 @@ def check_dae_statement(plant) -> float:
     return statement.check(x, u)
 
 
+def _check_statable(plant) -> None:
+    """What direct-dae needs of a plant: the time derivative on the state itself, and a grid spacing."""
+    if type(plant).accumulation is not Plant.accumulation:
+        raise IncompatibleCombinationError(
+            f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation"
+        )
+    _grid_spacing(plant)
+
+
 class DaeProblem(DirectProblem):
     def __init__(self, plant, embedding, backend, surrogate, config: DaeConfig):
-        if type(plant).accumulation is not Plant.accumulation:
-            raise IncompatibleCombinationError(
-                f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation"
-            )
-        _grid_spacing(plant)
+        _check_statable(plant)
         self.config = config
         super().__init__(plant, embedding, backend, surrogate)
 
