@@ -683,9 +683,9 @@ def test_the_tracking_figure_marks_a_monitored_output_and_draws_no_setpoint_for_
         figures[path.name] = fig
         return path
 
-    monkeypatch.setattr(report, "_save", keep)
+    monkeypatch.setattr(report, "save_figure", keep)
     write_report(out)
-    c_out, t_out = figures["fig10_tracking_b2.png"].axes
+    c_out, t_out = figures["fig10_tracking_b2.png"].axes[:2]  # then the inputs
     assert [line.get_label() for line in c_out.lines][0] == "setpoint"
     assert "setpoint" not in [line.get_label() for line in t_out.lines]
     assert t_out.get_ylabel().endswith("(monitored)")
