@@ -213,6 +213,10 @@ def _run(args) -> int:
                 progress.close()
     if not args.quiet:
         _print_summary(summary, out_dir)
+    if getattr(args, "plot", False):
+        from .plots import plot_runs
+
+        say(f"figures: {', '.join(str(p) for p in plot_runs([out_dir]))}")
     return 0
 
 
@@ -269,6 +273,28 @@ def _report(args) -> int:
         print(note, file=sys.stderr)
     print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
     return 0
+
+
+def _add_plot_subcommand(sub) -> None:
+    """`surrogate-nmpc plot RUN_DIR [RUN_DIR ...] [--out DIR]`: PNGs of one or several runs."""
+
+    def plot(args) -> int:
+        from .plots import plot_runs
+
+        written = plot_runs(args.runs, args.out)
+        print(f"written: {', '.join(str(p) for p in written)}")
+        return 0
+
+    pp = sub.add_parser(
+        "plot",
+        help="draw a run's outputs with setpoints, inputs with bounds and solve times (several runs overlaid)",
+        epilog="example: surrogate-nmpc plot runs/b1-a runs/b1-b --out figures/",
+    )
+    pp.add_argument("runs", nargs="+", metavar="RUN_DIR", help="folders written by `surrogate-nmpc run`")
+    pp.add_argument(
+        "--out", help="folder for the PNGs (default: the run's folder; required for several runs)"
+    )
+    pp.set_defaults(func=plot)
 
 
 def _print_summary(summary: dict, out_dir: Path) -> None:
@@ -356,6 +382,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="replace the run recorded in --out (it is kept until the new run records its first step)",
     )
+    rp.add_argument(
+        "--plot", action="store_true", help="draw the run's figures into --out at the end (as `plot`)"
+    )
     rp.set_defaults(func=_run)
 
     bp = sub.add_parser(
@@ -404,6 +433,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("dir", help="a folder written by `surrogate-nmpc bench`")
     rep.add_argument("--no-figures", action="store_true", help="tables only")
     rep.set_defaults(func=_report)
+    _add_plot_subcommand(sub)
     add_surrogate_subcommands(sub)
     return parser
 

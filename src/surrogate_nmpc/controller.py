@@ -20,7 +20,7 @@ from .assembly import Experiment
 from .errors import ConfigError, PlantSimulationError, ProblemTooLargeError, SolveError
 from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
-from .results import RunRecorder, StepRecord, combination_label, prepare_run_folder, summarize
+from .results import RunRecorder, StepRecord, combination_label, prepare_run_folder, provenance, summarize
 from .status import RunEnd
 
 
@@ -173,6 +173,7 @@ class ClosedLoop:
         exp = self.experiment
         monitored = self.monitored_outputs()
         final_state = getattr(self, "final_state", None)
+        solver = self.problem.solver_info() or getattr(exp.backend, "solver_info", dict)()
         return {
             "config": exp.resolved,
             "completed": ended,
@@ -187,7 +188,8 @@ class ClosedLoop:
             "final_state": final_state,
             "final_t": len(steps) * self.plant.config.dt if final_state is not None else None,
             # a shooting problem leaves it to its backend, which holds the solver
-            "solver": self.problem.solver_info() or getattr(exp.backend, "solver_info", dict)(),
+            "solver": solver,
+            "provenance": provenance(solver),
             "plant": {
                 "fields": list(self.plant.FIELDS),
                 "inputs": list(self.plant.INPUTS),
@@ -221,6 +223,7 @@ def build_failure_summary(experiment: Experiment, failure: str, build_time_s: fl
         "final_state": None,
         "final_t": None,
         "solver": {},
+        "provenance": provenance(),
     }
 
 

@@ -106,11 +106,13 @@ class RunRecorder:
         self._write(step)
 
     def finish(self, ended: RunEnd, failure: str | None = None) -> dict[str, Any]:
-        """Close the steps file and write the final summary (not when nothing replaced the earlier run)."""
+        """Close the steps file and write the final summary and `steps.csv` (not when nothing replaced
+        the earlier run)."""
         summary = self.summary_of(self.steps, ended, failure)
         if self._fh is not None:
             self._fh.close()
             write_json(self.out_dir / SUMMARY_FILE, summary)
+            write_steps_csv(self.out_dir, [asdict(s) for s in self.steps], summary.get("plant") or {})
         return summary
 
 
@@ -303,3 +305,149 @@ def summarize(steps: list[StepRecord], output_names, dt: float, monitored=()) ->
         "ise": ise,
         "monitored_outputs": [name for name in output_names if name in monitored],
     }
+
+
+# --- provenance -------------------------------------------------------------------------------
+
+#: the distributions whose versions a summary records (those installed; none is imported to read it)
+PROVENANCE_PACKAGES = ("numpy", "scipy", "torch", "casadi", "pyomo", "omlt", "onnxruntime", "cyipopt")
+
+
+def _cpu_model() -> str | None:
+    """The CPU's model name (Linux's /proc/cpuinfo, else `platform.processor()`)."""
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.lower().startswith(("model name", "hardware")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or None
+
+
+def provenance(solver: dict | None = None) -> dict[str, Any]:
+    """What produced a run: versions (library, Python, the installed numerical packages, Ipopt as the
+    run's solver reported it), the machine and the command line. Versions are read with
+    `importlib.metadata`, so no heavy module is imported for them."""
+    import os
+    import platform
+    import sys
+    from importlib import metadata
+
+    from .version import __version__
+
+    packages = {}
+    for name in PROVENANCE_PACKAGES:
+        try:
+            packages[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    solver = solver or {}
+    return {
+        "surrogate_nmpc": __version__,
+        "python": platform.python_version(),
+        "packages": packages,
+        "ipopt": solver.get("ipopt_version"),
+        "machine": {
+            "platform": platform.platform(),
+            "cores": os.cpu_count(),
+            "cpu": _cpu_model(),
+        },
+        "command": list(sys.argv),
+    }
+
+
+# --- records for analysis -------------------------------------------------------------------------
+
+STEPS_CSV = "steps.csv"
+
+
+def step_columns(plant: dict, n_outputs: int, n_inputs: int) -> list[str]:
+    """Flat column names of a step: `y:<output>`, `setpoint:<output>`, `u:<input>` (positions where the
+    summary names none)."""
+    outputs = list(plant.get("outputs") or [str(i) for i in range(n_outputs)])
+    inputs = list(plant.get("inputs") or [str(i) for i in range(n_inputs)])
+    return (
+        ["k", "t"]
+        + [f"y:{name}" for name in outputs]
+        + [f"setpoint:{name}" for name in outputs]
+        + [f"u:{name}" for name in inputs]
+        + ["solve_time_s", "iterations", "status", "objective", "fallback", "message"]
+    )
+
+
+def flat_steps(steps: list[dict], plant: dict) -> tuple[list[str], list[list]]:
+    """(columns, rows) of a run's steps, one scalar per cell (the state `x` is left to the JSONL)."""
+    first = steps[0] if steps else {"y": [], "u": []}
+    columns = step_columns(plant, len(first["y"]), len(first["u"]))
+    rows = [
+        [s["k"], s["t"], *s["y"], *s["setpoint"], *s["u"]]
+        + [
+            s["solve_time_s"],
+            s["iterations"],
+            s["status"],
+            s["objective"],
+            s.get("fallback"),
+            s.get("message"),
+        ]
+        for s in steps
+    ]
+    return columns, rows
+
+
+def write_steps_csv(out_dir: str | Path, steps: list[dict], plant: dict) -> Path:
+    """Write `steps.csv` beside `steps.jsonl`: the same steps as flat columns, for spreadsheets."""
+    import csv
+
+    path = Path(out_dir) / STEPS_CSV
+    columns, rows = flat_steps(steps, plant)
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", encoding="utf-8", newline="") as fh:
+        writer = csv.writer(fh, lineterminator="\n")
+        writer.writerow(columns)
+        writer.writerows([["" if v is None else v for v in row] for row in rows])
+    tmp.replace(path)
+    return path
+
+
+def _pandas():
+    try:
+        import pandas
+    except ImportError:
+        raise ImportError(
+            "load_run and load_bench need pandas: pip install 'surrogate-nmpc[analysis]'"
+        ) from None
+    return pandas
+
+
+def load_run(out_dir: str | Path):
+    """The steps of the run recorded in `out_dir` as a pandas DataFrame, one row per step: `k`, `t`,
+    `y:<output>`, `setpoint:<output>`, `u:<input>`, `solve_time_s`, `iterations`, `status`,
+    `objective`, `fallback`, `message` and `x` (the measured state, fields x nodes, as nested lists).
+    The run's summary is `df.attrs["summary"]`. Needs pandas (`pip install 'surrogate-nmpc[analysis]'`)."""
+    pd = _pandas()
+    out_dir = Path(out_dir)
+    summary = read_json(out_dir / SUMMARY_FILE)
+    steps = read_steps(out_dir)
+    if summary is None and not steps:
+        raise RecordError(f"{out_dir} holds no run ({STEPS_FILE} and {SUMMARY_FILE} are missing)")
+    summary = summary or {}
+    columns, rows = flat_steps(steps, summary.get("plant") or {})
+    frame = pd.DataFrame(rows, columns=columns)
+    frame["x"] = [s["x"] for s in steps]
+    frame.attrs["summary"] = summary
+    return frame
+
+
+def load_bench(out_dir: str | Path):
+    """A bench's table (the rows of table3.csv, one per combination, with `id`) as a pandas DataFrame,
+    rebuilt from the records in `out_dir`. Needs pandas."""
+    pd = _pandas()
+    from .bench.report import load_records, table_rows
+
+    records = load_records(out_dir)
+    rows = table_rows(records)
+    for rec, row in zip(records, rows):
+        row["id"] = rec.case.id
+    return pd.DataFrame(rows)
