@@ -82,3 +82,92 @@ def test_run_plot_and_plot_write_the_figures(five_steps, tmp_path, capsys):
 def test_plot_of_a_folder_without_steps_is_one_line(tmp_path, capsys):
     assert main(["plot", str(tmp_path)]) == 2
     assert "holds no recorded steps" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def small_bench(tmp_path_factory):
+    """A baseline run, a copy of it stopped early by its time limit with its input a little off, and a
+    combination that never started."""
+    from surrogate_nmpc import build
+    from surrogate_nmpc.bench.matrix import expand, matrix_from_dict
+    from surrogate_nmpc.plugins import load_registry
+    from surrogate_nmpc.results import write_json
+
+    matrix = matrix_from_dict(
+        {
+            "name": "m",
+            "steps": 4,
+            "case": [
+                {"id": "base", "plant": "b1", "baseline": True},
+                {"id": "short", "plant": "b1", "variant": "short"},
+                {"id": "never", "plant": "b1", "variant": "never"},
+            ],
+        },
+        "m.toml",
+    )
+    base, short, never = expand(matrix, load_registry())
+    out = tmp_path_factory.mktemp("bench")
+    build(base.experiment).run(out / base.id)
+    steps = read_jsonl(out / base.id / "steps.jsonl")[:2]
+    for s in steps:
+        s["u"] = [u + 1e-3 for u in s["u"]]
+    (out / short.id).mkdir()
+    (out / short.id / "steps.jsonl").write_text("".join(json.dumps(s) + "\n" for s in steps))
+    summary = json.loads((out / base.id / "summary.json").read_text())
+    write_json(out / short.id / "summary.json", {**summary, "completed": "time limit"})
+    write_json(out / "cases.json", [c.model_dump(mode="json") for c in (base, short, never)])
+    return out
+
+
+def test_load_bench_gives_the_table_with_case_ids(small_bench):
+    pytest.importorskip("pandas")
+    from surrogate_nmpc.results import load_bench
+
+    table = load_bench(small_bench)
+    assert list(table["id"]) == ["base", "short", "never"]
+    assert list(table["steps"]) == [4, 2, 0]
+
+
+def test_bench_figures_mark_early_stops_leave_unstarted_runs_out_and_floor_the_distance_axis(
+    small_bench, monkeypatch
+):
+    from surrogate_nmpc.bench import report
+
+    figures = {}
+
+    def keep(fig, path):
+        figures[path.name] = fig
+        return path
+
+    monkeypatch.setattr(report, "save_figure", keep)
+    report.write_report(small_bench)
+    tracking = figures["fig10_tracking_b1.png"]
+    # C_out, C_out minus the mechanistic run, then the inputs C_in and F with their bounds
+    assert [ax.get_ylabel().split(" [")[0] for ax in tracking.axes] == [
+        "C_out",
+        "C_out - mechanistic",
+        "C_in",
+        "F",
+    ]
+    legend = [t.get_text() for t in tracking.axes[0].get_legend().get_texts()]
+    assert any("short" in label and "(time limit after 2 steps)" in label for label in legend), legend
+    assert not any("never" in label for label in legend), legend
+    assert "bounds" in [line.get_label() for line in tracking.axes[2].lines]
+    # the colours of the two runs differ, and no run is drawn like the setpoint change
+    styles = [
+        (line.get_color(), line.get_marker())
+        for line in tracking.axes[0].lines
+        if "direct" in line.get_label()
+    ]
+    assert len(set(styles)) == len(styles) == 2
+    distance = figures["fig11_trajectory_distance_b1.png"]
+    top = max(max(line.get_ydata()) for line in distance.axes[1].lines)
+    assert distance.axes[1].get_ylim()[0] >= top * 10.0 ** -(report.DISTANCE_DECADES + 1)
+
+
+def test_the_distance_floor_is_six_decades_below_the_largest_and_never_below_1e_16():
+    from surrogate_nmpc.bench.report import DISTANCE_FLOOR, distance_floor
+
+    assert distance_floor([0.0, 1e-3, 1e-20]) == pytest.approx(1e-9)
+    assert distance_floor([0.0, 0.0]) == DISTANCE_FLOOR
+    assert distance_floor([]) == DISTANCE_FLOOR
