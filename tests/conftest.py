@@ -42,3 +42,16 @@ def fake_distribution(site, name, module, source=None):
     (dist / "entry_points.txt").write_text(f"[surrogate_nmpc]\n{name} = {module}\n")
     if source is not None:
         (site / f"{module}.py").write_text(source)
+
+
+def assert_loads_no_heavy_library(code: str) -> None:
+    """Run `code` in a fresh interpreter and fail if it imported torch, CasADi, Pyomo or OMLT."""
+    import subprocess
+    import sys
+
+    check = (
+        f"{code}\nimport sys\n"
+        "heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'casadi', 'pyomo', 'omlt')]\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", check], check=True, capture_output=True)

@@ -1,12 +1,11 @@
 """Plugin loading: built-ins, entry points, broken plugins, duplicates, autoload switch, listings."""
 
 import json
-import subprocess
 import sys
 import types
 
 import pytest
-from conftest import fake_distribution
+from conftest import assert_loads_no_heavy_library, fake_distribution
 from test_cli import run_cli
 
 from surrogate_nmpc import hookimpl
@@ -205,12 +204,7 @@ def test_list_plugins_json(capsys):
 
 
 def test_list_plugins_imports_no_heavy_library():
-    code = (
-        "import sys; from surrogate_nmpc.cli import main; main(['list-plugins']);"
-        "heavy = [m for m in sys.modules if m.split('.')[0] in ('torch', 'casadi', 'pyomo', 'omlt')];"
-        "assert not heavy, heavy"
-    )
-    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    assert_loads_no_heavy_library("from surrogate_nmpc.cli import main; main(['list-plugins'])")
 
 
 def test_unavailable_component_is_listed_with_its_reason(capsys):

@@ -1,11 +1,39 @@
 """surrogate_nmpc: neural-network surrogates in nonlinear model predictive control.
 
-Public API: the five component interfaces, the plugin `hookimpl` marker, and helpers to assemble
-and run a closed loop from a configuration.
+Public API, all importable from here (importing it loads no torch, CasADi or Pyomo; they load with
+the components that need them):
+
+- `Controller`: one NMPC controller for your own loop (`u = ctrl.step(x_measured)`);
+  `ClosedLoop` / `build` / `run`: the controller against the plant's simulator, every step recorded.
+- The five component interfaces a plugin implements: `Plant`, `Surrogate`, `Embedding`,
+  `NLPBackend` (`AlgebraicNLPBackend`, `ShootingBackend`), `Transcriber`; `hookimpl` marks the
+  hooks that register them.
+- The configuration models: `ExperimentConfig` (what a TOML file or dict holds), `ComponentConfig`
+  (a component's options), `PlantConfig` (a plant's NMPC settings).
+- `from_torch`: a torch module trained elsewhere as a surrogate.
+- The errors, all subclasses of `SurrogateNMPCError`.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
+from .config import ExperimentConfig
+from .controller import ClosedLoop, Controller, ControlPlan, SolveRecord, _assemble
+from .errors import (
+    ConfigError,
+    ControllerInputError,
+    IncompatibleCombinationError,
+    ModelFileError,
+    PlantSimulationError,
+    ProblemTooLargeError,
+    SolveError,
+    SurrogateNMPCError,
+    UnavailablePluginError,
+    UnknownPluginError,
+    UnsupportedNetworkError,
+)
 from .hookspecs import hookimpl
 from .interfaces import (
     AlgebraicNLPBackend,
@@ -26,53 +54,71 @@ from .interfaces import (
     TranscribedProblem,
     Transcriber,
 )
+from .registry import Registry
+from .surrogates import from_torch
 from .version import __version__
 
 
-def build(config, registry=None, **instances):
+def build(
+    config: ExperimentConfig | dict[str, Any], registry: Registry | None = None, **instances: Any
+) -> ClosedLoop:
     """Assemble a ClosedLoop from an ExperimentConfig or a dict shaped like one (the problem is built once).
 
     A component may be given as an instance, as a keyword (`surrogate=from_torch(module, plant)`) or in
-    place of its choice in the dict; it is checked like a named one and used as it is."""
-    from .assembly import assemble
-    from .config import ExperimentConfig, experiment_config
-    from .controller import ClosedLoop
-    from .interfaces.component import Component
-    from .plugins import load_registry
-
-    if not isinstance(config, ExperimentConfig):
-        config = dict(config)
-        for kind, value in list(config.items()):
-            if isinstance(value, Component):
-                instances.setdefault(kind, config.pop(kind))
-        config = experiment_config(config)
-    return ClosedLoop(assemble(config, registry or load_registry(), instances))
+    place of its choice in the dict; it is checked like a named one and used as it is. Unknown
+    names, bad options, incompatible or unavailable components raise a `ConfigError` (or
+    `UnavailablePluginError`) before anything is built."""
+    return ClosedLoop(_assemble(config, registry, instances))
 
 
-def run(config, out_dir, n_steps=None, registry=None) -> dict:
-    """Build and run a closed loop; records go to `out_dir`, the summary is returned."""
+def run(
+    config: ExperimentConfig | dict[str, Any],
+    out_dir: str | Path,
+    n_steps: int | None = None,
+    registry: Registry | None = None,
+) -> dict:
+    """Build and run a closed loop; records go to `out_dir` (`steps.jsonl`, `summary.json`), the
+    summary is returned."""
     return build(config, registry).run(out_dir, n_steps)
 
 
 __all__ = [
     "AlgebraicNLPBackend",
-    "ShootingBackend",
-    "ShootingNLP",
     "Availability",
+    "ClosedLoop",
     "CompiledNLP",
     "ComponentConfig",
+    "ConfigError",
+    "ControlPlan",
+    "Controller",
+    "ControllerInputError",
     "Embedding",
+    "ExperimentConfig",
+    "IncompatibleCombinationError",
+    "ModelFileError",
     "NLPBackend",
     "Plan",
     "Plant",
     "PlantConfig",
+    "PlantSimulationError",
     "ProblemBuilder",
+    "ProblemTooLargeError",
+    "Registry",
+    "ShootingBackend",
+    "ShootingNLP",
+    "SolveError",
+    "SolveRecord",
     "SolveResult",
     "SolveStatus",
     "Surrogate",
+    "SurrogateNMPCError",
     "TranscribedProblem",
     "Transcriber",
+    "UnavailablePluginError",
+    "UnknownPluginError",
+    "UnsupportedNetworkError",
     "build",
+    "from_torch",
     "hookimpl",
     "run",
     "__version__",

@@ -32,6 +32,9 @@ else:  # pragma: no cover
 
 
 class ComponentChoice(BaseModel):
+    """One component of an experiment: its registered name and its options (checked against that
+    component's own `Config`)."""
+
     model_config = ConfigDict(extra="forbid")
 
     name: str
@@ -43,6 +46,11 @@ def _choice(value):
 
 
 class ExperimentConfig(BaseModel):
+    """A whole experiment, as a TOML file or a dict holds it: which plant, surrogate, embedding, backend
+    and transcriber (each a `ComponentChoice`, or a name alone), how many closed-loop steps, and what a
+    failed solve does. `build`, `Controller` and `surrogate-nmpc run` take it; unknown keys are errors.
+    The run's `summary.json` records it resolved (every option with its value)."""
+
     model_config = ConfigDict(extra="forbid")
 
     plant: ComponentChoice

@@ -1,9 +1,11 @@
-"""The one closed-loop controller: every combination runs through this loop, so timings compare.
+"""The one controller and the one closed loop: every combination runs through them, so timings compare.
 
-Per step: measure, solve (warm-started from the previous plan shifted by one step), apply u_0 to the
-plant, advance one sampling time. A failed solve is recorded with its status and the controller
-carries on with the previous plan shifted (or holds the last input). Nothing is rebuilt in the loop.
-A run can stop at a deadline between steps and be resumed later from its records.
+`Controller.step` is one NMPC step from a measured state, for a user's own loop; `ClosedLoop.run`
+steps that controller against the plant's simulator and records every step. Per step: measure,
+solve (warm-started from the previous plan shifted by one step), apply u_0 to the plant, advance one
+sampling time. A failed solve is recorded with its status and the controller carries on with the
+previous plan shifted (or holds the last input). Nothing is rebuilt in the loop. A run can stop at
+a deadline between steps and be resumed later from its records.
 """
 
 from __future__ import annotations
@@ -12,16 +14,20 @@ import resource
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .assembly import Experiment
-from .errors import ConfigError, PlantSimulationError, ProblemTooLargeError, SolveError
+from .config import ExperimentConfig
+from .errors import ConfigError, ControllerInputError, PlantSimulationError, ProblemTooLargeError, SolveError
 from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
+from .registry import Registry
 from .results import RunRecorder, StepRecord, combination_label, prepare_run_folder, summarize
-from .status import RunEnd
+from .status import RunEnd, SolveStatus
 
 
 def peak_rss_mb() -> float:
@@ -30,30 +36,257 @@ def peak_rss_mb() -> float:
     return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
 
-class ClosedLoop:
-    def __init__(self, experiment: Experiment):
+@dataclass(frozen=True)
+class SolveRecord:
+    """How the last `Controller.step` went: what the solver said and how the applied input was chosen."""
+
+    k: int
+    """The controller's step count when it solved (0 for the first step after `reset`)."""
+    status: SolveStatus
+    """How the NLP solve ended; `status.success` says whether its plan was applied."""
+    iterations: int | None
+    """Solver iterations; None where the solver reported none (e.g. it refused to start)."""
+    solve_time_s: float
+    """Wall-clock time of the solve, in seconds."""
+    objective: float | None
+    """The objective at the solution; None where it was not finite."""
+    message: str | None
+    """The solver's own word on a failed solve (None on success)."""
+    fallback: str | None
+    """How the input was chosen when the solve failed: "previous plan shifted" or "held last input";
+    None when the solve's own input was applied."""
+
+
+@dataclass(frozen=True)
+class ControlPlan:
+    """The last optimal plan over the horizon, from the measured state of its step on.
+
+    `u` is (M, n_inputs): the free input moves in the plant's input order (inputs are held after
+    M), within the input bounds; `x` is (P + 1, fields, nodes): the predicted states, `x[0]` the
+    measured one (None for a transcription that keeps no states); `y` is (P + 1, n_outputs): the
+    predicted controlled outputs of those states (None with `x`). Units are the plant's (`UNITS`)."""
+
+    u: np.ndarray
+    x: np.ndarray | None
+    y: np.ndarray | None
+
+
+def _assemble(config, registry, instances: dict[str, Any]) -> Experiment:
+    """The experiment of `build` and `Controller`: a config (or a dict shaped like one, components
+    given as instances in place of their choice) checked and assembled by the registry."""
+    from .assembly import assemble
+    from .config import experiment_config
+    from .interfaces.component import Component
+    from .plugins import load_registry
+
+    if not isinstance(config, ExperimentConfig):
+        config = dict(config)
+        for kind, value in list(config.items()):
+            if isinstance(value, Component):
+                instances.setdefault(kind, value)
+                config[kind] = {"name": value.NAME}  # its options are the instance's (`with_instances`)
+        config = experiment_config(config)
+    return assemble(config, registry or load_registry(), instances)
+
+
+def _build_problem(experiment: Experiment):
+    """The transcribed problem, built once; a problem too large is refused with a failure summary."""
+    start = time.perf_counter()
+    out_of_memory = False
+    try:
+        problem = experiment.transcriber.build(
+            experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
+        )
+    except ProblemTooLargeError as exc:  # refused before it was built (e.g. ece-rs's size estimate)
+        exc.summary = build_failure_summary(experiment, str(exc), time.perf_counter() - start)
+        raise
+    except (MemoryError, RuntimeError) as exc:
+        if not is_allocation_failure(exc):
+            raise
+        out_of_memory = (
+            True  # raised below, once the half-built problem is released with this frame's exception
+        )
+    if out_of_memory:
+        error = ProblemTooLargeError(out_of_memory_message(experiment))
+        error.summary = build_failure_summary(experiment, str(error), time.perf_counter() - start)
+        raise error
+    return problem, time.perf_counter() - start
+
+
+class Controller:
+    """One NMPC controller for your own loop: give it the measured state, apply the input it returns.
+
+        ctrl = Controller({"plant": "b1", "steps": 10})
+        x = ctrl.plant.initial_state()
+        for k in range(10):
+            u = ctrl.step(x)              # (n_inputs,), in the plant's input order, within bounds
+            x = my_simulator(x, u)        # one sampling time (plant.config.dt) under constant u
+
+    `config` is what `build` takes: an `ExperimentConfig` or a dict shaped like one, a component
+    given as an instance in place of its choice or as a keyword (`surrogate=from_torch(...)`); it is
+    assembled and checked the same way, and the problem is built once, here. Each `step` solves
+    warm-started from the previous plan shifted by one step, and on a failed solve falls back as the
+    closed loop does (the previous plan shifted, or the last input held), or raises `SolveError`
+    where `fail_on_solve_error` (the keyword, else the config's field) is true, as acados'
+    `fail_on_nonzero_status`. `ClosedLoop.run` steps this controller: one code path.
+
+    Attributes: `plant` (the plant component: shapes, bounds, units, `simulate`), `problem` (the
+    transcribed problem), `build_time_s`, `k` (steps since `reset`), `u_previous` (the input applied
+    last, (n_inputs,)), `plan` (the last optimal `ControlPlan`, None before one) and `last` (the last
+    step's `SolveRecord`, None before one).
+    """
+
+    def __init__(
+        self,
+        config: ExperimentConfig | dict[str, Any],
+        registry: Registry | None = None,
+        *,
+        fail_on_solve_error: bool | None = None,
+        **instances: Any,
+    ):
+        if fail_on_solve_error is not None:
+            if isinstance(config, ExperimentConfig):
+                config = config.model_copy(update={"fail_on_solve_error": bool(fail_on_solve_error)})
+            else:
+                config = {**config, "fail_on_solve_error": bool(fail_on_solve_error)}
+        self._setup(_assemble(config, registry, instances))
+
+    @classmethod
+    def from_experiment(cls, experiment: Experiment) -> Controller:
+        """A controller of components already assembled (what `ClosedLoop` holds)."""
+        controller = cls.__new__(cls)
+        controller._setup(experiment)
+        return controller
+
+    def _setup(self, experiment: Experiment) -> None:
         self.experiment = experiment
         self.plant = experiment.plant
-        start = time.perf_counter()
-        out_of_memory = False
+        self.problem, self.build_time_s = _build_problem(experiment)
+        self.reset()
+
+    @property
+    def fail_on_solve_error(self) -> bool:
+        """Whether a failed solve raises `SolveError` instead of falling back."""
+        return bool(self.experiment.resolved["fail_on_solve_error"])
+
+    def reset(self, u_previous: np.ndarray | None = None, k: int = 0) -> None:
+        """Forget the plan and the warm start: the next `step` starts from the initial guess (the
+        plant simulated under constant `u_previous`). `u_previous` is the input applied before that
+        step, (n_inputs,) (default: the plant's `initial_input()`); `k` the step count it is at (the
+        default setpoint is the plant's schedule at k)."""
+        plant = self.plant
+        if u_previous is None:
+            u_previous = plant.initial_input()
+        self.u_previous = self._vector(u_previous, plant.n_inputs, "u_previous", "inputs", plant.INPUTS)
+        self.k = int(k)
+        self.plan: ControlPlan | None = None
+        self.last: SolveRecord | None = None
+        self._guess = None
+        self._fallback_plan = None
+
+    def step(self, x_measured: np.ndarray, setpoint: np.ndarray | None = None) -> np.ndarray:
+        """The input to apply for the next sampling time (`plant.config.dt`), from the measured state.
+
+        `x_measured`: the plant state, (fields, nodes) as `plant.state_shape` or flat (n_states,),
+        finite, in the plant's units. `setpoint`: the controlled outputs' setpoints, (n_outputs,);
+        None takes the plant's schedule at this step (`plant.setpoint(k)`). Returns (n_inputs,) in
+        the plant's input order, clipped to the input bounds. A state or setpoint of the wrong shape,
+        or not finite, raises `ControllerInputError`; a failed solve falls back (see `last.fallback`)
+        or raises `SolveError` where `fail_on_solve_error`.
+        """
+        plant, problem = self.plant, self.problem
+        x = self._state(x_measured)
+        if setpoint is None:
+            setpoint = plant.setpoint(self.k)
+        setpoint = self._vector(setpoint, plant.n_outputs, "setpoint", "outputs", plant.OUTPUTS)
+        k, u_prev = self.k, self.u_previous
+        if self._guess is None:
+            self._guess = problem.initial_guess(x, u_prev)
+        result, plan = problem.solve(x, setpoint, u_prev, self._guess)
+        if take_request():  # the solver swallowed a Ctrl-C or SIGTERM raised in its callbacks
+            raise KeyboardInterrupt
+        fallback = None
+        if result.status.success:
+            u = plan.u[0]
+            self._guess = self._fallback_plan = problem.shift(plan)
+            self.plan = self._control_plan(plan)
+        elif self.fail_on_solve_error:
+            self.last = self._record(k, result, None)
+            raise SolveError(f"step {k}: solve failed with status {result.status.value} ({result.message})")
+        elif self._fallback_plan is not None:
+            u, fallback = self._fallback_plan.u[0], "previous plan shifted"
+            self._guess = self._fallback_plan = problem.shift(self._fallback_plan)
+        else:
+            u, fallback = u_prev, "held last input"
+            self._guess = problem.initial_guess(x, u_prev)
+        u = np.clip(np.asarray(u, dtype=float), *plant.input_bounds())
+        self.last = self._record(k, result, fallback)
+        self.u_previous, self.k = u, k + 1
+        return u.copy()
+
+    def _record(self, k: int, result, fallback: str | None) -> SolveRecord:
+        return SolveRecord(
+            k=k,
+            status=result.status,
+            iterations=result.iterations,
+            solve_time_s=result.solve_time_s,
+            objective=float(result.objective) if np.isfinite(result.objective) else None,
+            message=None if result.status.success else (result.message or result.status.value),
+            fallback=fallback,
+        )
+
+    def _control_plan(self, plan) -> ControlPlan:
+        x = None if plan.x is None else np.array(plan.x, dtype=float)
+        y = None if x is None else np.asarray(self.plant.outputs(x), dtype=float).T
+        return ControlPlan(u=np.array(plan.u, dtype=float), x=x, y=y)
+
+    def _state(self, x) -> np.ndarray:
+        plant = self.plant
+        shape = plant.state_shape
+        expected = f"a state of shape {shape} (or {plant.n_states} values) for plant {plant.NAME!r}"
         try:
-            self.problem = experiment.transcriber.build(
-                experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            raise ControllerInputError(f"x_measured: expected {expected}, got {type(x).__name__}") from None
+        if x.shape != shape:
+            if x.shape != (plant.n_states,):
+                raise ControllerInputError(f"x_measured: expected {expected}, got shape {x.shape}")
+            x = x.reshape(shape)
+        bad = np.argwhere(~np.isfinite(x))
+        if len(bad):
+            f, v = bad[0]
+            raise ControllerInputError(
+                f"x_measured: expected finite values, got {x[f, v]} for {plant.FIELDS[f]} at node {v}"
+                + (f" (and {len(bad) - 1} more)" if len(bad) > 1 else "")
             )
-        except ProblemTooLargeError as exc:  # refused before it was built (e.g. ece-rs's size estimate)
-            exc.summary = build_failure_summary(experiment, str(exc), time.perf_counter() - start)
-            raise
-        except (MemoryError, RuntimeError) as exc:
-            if not is_allocation_failure(exc):
-                raise
-            out_of_memory = (
-                True  # raised below, once the half-built problem is released with this frame's exception
-            )
-        if out_of_memory:
-            error = ProblemTooLargeError(out_of_memory_message(experiment))
-            error.summary = build_failure_summary(experiment, str(error), time.perf_counter() - start)
-            raise error
-        self.build_time_s = time.perf_counter() - start
+        return x
+
+    @staticmethod
+    def _vector(value, n: int, what: str, of: str, names) -> np.ndarray:
+        expected = f"{n} value{'s' if n != 1 else ''} ({', '.join(names)})"
+        try:
+            array = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ControllerInputError(f"{what}: expected {expected}, got {type(value).__name__}") from None
+        if array.ndim > 1 or array.size != n:
+            raise ControllerInputError(f"{what}: expected {expected}, got shape {array.shape}")
+        array = array.reshape(n)
+        if not np.all(np.isfinite(array)):
+            raise ControllerInputError(f"{what}: expected finite {of}, got {array.tolist()}")
+        return array
+
+
+class ClosedLoop:
+    """A controller and the plant's own simulator in a loop, every step recorded (`run`).
+
+    `plant`, `problem` and `build_time_s` are its controller's (`controller`)."""
+
+    def __init__(self, experiment: Experiment):
+        self.experiment = experiment
+        self.controller = Controller.from_experiment(experiment)
+        self.plant = self.controller.plant
+        self.problem = self.controller.problem
+        self.build_time_s = self.controller.build_time_s
 
     def run(
         self,
@@ -90,17 +323,15 @@ class ClosedLoop:
     def _run(
         self, recorder: RunRecorder, previous: list[StepRecord], n_steps: int, on_step, deadline
     ) -> dict:
-        plant, problem = self.plant, self.problem
-        fail_fast = self.experiment.resolved["fail_on_solve_error"]
-        u_lo, u_hi = plant.input_bounds()
+        plant, controller = self.plant, self.controller
         if previous:
             last = previous[-1]
             u_prev = np.asarray(last.u, dtype=float)
             x = plant.simulate(np.asarray(last.x, dtype=float), u_prev)
+            controller.reset(u_previous=u_prev, k=len(previous))
         else:
-            x, u_prev = plant.initial_state(), plant.initial_input()
-        guess = problem.initial_guess(x, u_prev)
-        fallback_plan = None
+            x = plant.initial_state()
+            controller.reset()
         self.final_state = None  # the running summary has none
         final = x  # the state after the last recorded step (None while a step's is not known yet)
         ended, failure = RunEnd.COMPLETED, None
@@ -111,24 +342,8 @@ class ClosedLoop:
                         ended = RunEnd.TIME_LIMIT
                         break
                     setpoint = plant.setpoint(k)
-                    result, plan = problem.solve(x, setpoint, u_prev, guess)
-                    if take_request():  # the solver swallowed a Ctrl-C or SIGTERM raised in its callbacks
-                        raise KeyboardInterrupt
-                    fallback = None
-                    if result.status.success:
-                        u = plan.u[0]
-                        guess = fallback_plan = problem.shift(plan)
-                    elif fail_fast:
-                        raise SolveError(
-                            f"step {k}: solve failed with status {result.status.value} ({result.message})"
-                        )
-                    elif fallback_plan is not None:
-                        u, fallback = fallback_plan.u[0], "previous plan shifted"
-                        guess = fallback_plan = problem.shift(fallback_plan)
-                    else:
-                        u, fallback = u_prev, "held last input"
-                        guess = problem.initial_guess(x, u_prev)
-                    u = np.clip(np.asarray(u, dtype=float), u_lo, u_hi)
+                    u = controller.step(x, setpoint)
+                    solved = controller.last
                     step = StepRecord(
                         k=k,
                         t=k * plant.config.dt,
@@ -136,12 +351,12 @@ class ClosedLoop:
                         x=x.tolist(),
                         y=plant.outputs(x).tolist(),
                         u=u.tolist(),
-                        solve_time_s=result.solve_time_s,
-                        iterations=result.iterations,
-                        status=result.status.value,
-                        objective=result.objective if np.isfinite(result.objective) else None,
-                        fallback=fallback,
-                        message=None if result.status.success else (result.message or result.status.value),
+                        solve_time_s=solved.solve_time_s,
+                        iterations=solved.iterations,
+                        status=solved.status.value,
+                        objective=solved.objective,
+                        fallback=solved.fallback,
+                        message=solved.message,
                     )
                     recorder.record(step)
                     final = None
@@ -152,7 +367,7 @@ class ClosedLoop:
                         raise PlantSimulationError(
                             f"step {k}: the plant state became non-finite under input {u.tolist()}"
                         )
-                    final, u_prev = x, u
+                    final = x
             except KeyboardInterrupt:
                 ended = RunEnd.INTERRUPTED
                 raise

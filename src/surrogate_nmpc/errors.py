@@ -78,3 +78,8 @@ class ProblemTooLargeError(SurrogateNMPCError):
 class PhysicsMismatchError(SurrogateNMPCError):
     """What a transcription constrains is not the plant's own step residual (e.g. a spatial derivative
     stated in the other direction): refused at build time, naming the field and node."""
+
+
+class ControllerInputError(SurrogateNMPCError, ValueError):
+    """A value given to `Controller.step` (a measured state, a setpoint, a previous input) of the wrong
+    shape or not finite; the message names the shape and the names expected."""
