@@ -143,3 +143,14 @@ def test_the_public_names_are_exported_documented_and_typed():
 
 def test_importing_the_library_loads_no_heavy_library():
     assert_loads_no_heavy_library("import surrogate_nmpc; from surrogate_nmpc import Controller, from_torch")
+
+
+def test_the_snippets_of_docs_api_run():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / "api.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(blocks) == 2
+    for block in blocks:
+        exec(compile(block, "docs/api.md", "exec"), {})
