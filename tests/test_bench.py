@@ -249,6 +249,40 @@ def test_grid_ids_are_short_readable_folder_names_and_cases_keep_the_full_option
         assert BenchCase.model_validate(old).transcriber == transcriber
 
 
+def test_rows_alike_but_for_a_model_file_are_told_apart_by_their_ids(tmp_path, registry):
+    """Two PINN rows with different model files had the same cells, legend and ratio label."""
+    from surrogate_nmpc.bench.report import table_rows, variant_ratios
+    from surrogate_nmpc.bench.runner import CASES_FILE
+
+    matrix = matrix_from_dict(
+        {
+            "name": "alike",
+            "grid": [
+                {
+                    "plants": ["b1"],
+                    "surrogates": [
+                        {"name": "pinn", "options": {"model": "a/pinn.json"}},
+                        {"name": "pinn", "options": {"model": "b/pinn.json"}},
+                    ],
+                    "embeddings": ["efe"],
+                    "backends": ["casadi-ipopt"],
+                }
+            ],
+        },
+        "test",
+    )
+    cases = expand(matrix, registry)
+    (tmp_path / CASES_FILE).write_text(json.dumps([c.model_dump(mode="json") for c in cases]))
+    records = load_records(tmp_path)
+    assert [r.label for r in records] == [f"PINN / EFE / casadi-ipopt / direct [{c.id}]" for c in cases]
+    rows = table_rows(records)
+    assert [row["id"] for row in rows] == [c.id for c in cases]
+    for row in rows:
+        row.update(avg_s=1.0, first_s=1.0)
+    (ratio,) = variant_ratios(rows)
+    assert (ratio["variant"], ratio["reference"]) == (cases[1].id, cases[0].id)
+
+
 def test_the_baseline_is_the_marked_case_else_the_first_mechanistic_direct_case_on_the_default_backend(
     registry,
 ):
@@ -321,7 +355,7 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     # scipy-slsqp needs the shooting transcriber: the grid left it out
     assert not (out / "b1-mechanistic-scipy-slsqp-direct").exists()
     table, ratios = (out / "table3.md").read_text().split("\n\n", 1)
-    rows = [line for line in table.splitlines() if line.startswith("| b1 |")]
+    rows = [line for line in table.splitlines() if " | b1 | " in line]
     assert len(rows) == 3
     # explicit cases come first, but the baseline is the mechanistic direct case on the default
     # backend (issue 17: the pyomo.dae case was), and every row names its transcriber
@@ -332,7 +366,7 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     # the two pyomo-cyipopt rows compared, their transcribers named
     assert "| pyomo-cyipopt | (direct) | pyomo.dae (direct-dae) |" in ratios, ratios
     csv_lines = (out / "table3.csv").read_text().splitlines()
-    assert len(csv_lines) == 4 and csv_lines[0].startswith("benchmark,approach,model")
+    assert len(csv_lines) == 4 and csv_lines[0].startswith("id,benchmark,approach,model")
     for fig in ("fig9_solve_time_b1.png", "fig10_tracking_b1.png", "fig11_trajectory_distance_b1.png"):
         assert (out / fig).stat().st_size > 10_000
     before = {name: (out / name).read_text() for name in ("table3.md", "table3.csv")}

@@ -446,8 +446,4 @@ def load_bench(out_dir: str | Path):
     pd = _pandas()
     from .bench.report import load_records, table_rows
 
-    records = load_records(out_dir)
-    rows = table_rows(records)
-    for rec, row in zip(records, rows):
-        row["id"] = rec.case.id
-    return pd.DataFrame(rows)
+    return pd.DataFrame(table_rows(load_records(out_dir)))

@@ -21,6 +21,7 @@ from .matrix import BenchCase
 from .runner import CASES_FILE, OUTCOME_FILE
 
 TABLE_COLUMNS = (
+    ("id", "id"),
     ("benchmark", "benchmark"),
     ("approach", "solution approach"),
     ("model", "model"),
@@ -56,6 +57,7 @@ class BenchRecords:
         self.outcome = read_json(folder / OUTCOME_FILE) or {"state": CaseState.NOT_RUN, "message": ""}
         self.summary = read_json(folder / SUMMARY_FILE) or {}
         self.steps = read_steps(folder)
+        self.label = _label(self.case)
 
     @property
     def solve_times(self) -> list[float]:
@@ -68,6 +70,7 @@ class BenchRecords:
         )  # the run's own figures, from its steps
         backend = self.case.backend or ((summary.get("config") or {}).get("backend") or {}).get("name")
         return {
+            "id": self.case.id,
             "benchmark": self.case.plant,
             "approach": self.case.approach,
             "model": self.case.model,
@@ -100,7 +103,12 @@ def load_records(out_dir: str | Path) -> list[BenchRecords]:
         raise ConfigError(
             f"{out_dir} holds no bench records ({CASES_FILE} is missing): run `surrogate-nmpc bench` into it first"
         )
-    return [BenchRecords(out_dir, case) for case in cases]
+    records = [BenchRecords(out_dir, case) for case in cases]
+    labels = [rec.label for rec in records]
+    for rec in records:  # runs alike but for a model file or an option: told apart by their ids
+        if labels.count(rec.label) > 1:
+            rec.label = f"{rec.label} [{rec.case.id}]"
+    return records
 
 
 def table_rows(records: list[BenchRecords]) -> list[dict]:
@@ -166,6 +174,8 @@ def variant_ratios(rows: list[dict]) -> list[dict]:
                     " ".join(filter(None, [r["variant"], f"({r.get('transcriber')})"]))
                     for r in (other, reference)
                 )
+            elif variant == against:  # alike but for a model file or an option: their ids say which
+                variant, against = other["id"], reference["id"]
             ratios.append(
                 {
                     "benchmark": plant,
@@ -213,16 +223,16 @@ def trajectory_distance(a: np.ndarray, b: np.ndarray, factor: np.ndarray) -> np.
     return np.sum(diff.reshape(n, -1) ** 2, axis=1)
 
 
-def _label(rec: BenchRecords) -> str:
+def _label(case) -> str:
     """'mechanistic / direct transcription / pyomo-cyipopt / direct-dae': the transcriber always
     (direct and direct-dae runs are otherwise alike), unless the approach already names it."""
-    parts = [rec.case.model, rec.case.approach]
-    if rec.case.variant:
-        parts.append(rec.case.variant)
-    if rec.case.backend:
-        parts.append(rec.case.backend)
-    if rec.case.transcriber != rec.case.approach:
-        parts.append(rec.case.transcriber)
+    parts = [case.model, case.approach]
+    if case.variant:
+        parts.append(case.variant)
+    if case.backend:
+        parts.append(case.backend)
+    if case.transcriber != case.approach:
+        parts.append(case.transcriber)
     return " / ".join(parts)
 
 
@@ -268,7 +278,7 @@ def series_style(index: int, label: str | None, linestyle: str = "-", n_points: 
 
 def _style(index: int, rec: BenchRecords) -> dict:
     """A distinct colour and marker per run and a line style per model; a run that stopped early says so."""
-    label = _label(rec)
+    label = rec.label
     stopped = _stopped_early(rec)
     if stopped:
         label += f" ({stopped} after {len(rec.steps)} steps)"
@@ -483,7 +493,7 @@ class _PlantFigures:
             self._mark_changes(ax)
         axes[0].set(
             ylabel="state distance (eq. 35) [-]",
-            title=f"{self.plant}: distance to {_label(base)} (values below {floors[0]:.0e} drawn at it)",
+            title=f"{self.plant}: distance to {base.label} (values below {floors[0]:.0e} drawn at it)",
         )
         axes[1].set(
             ylabel="input distance (eq. 36) [-]",
