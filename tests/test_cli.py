@@ -121,3 +121,101 @@ def test_run_takes_plant_options_and_a_one_off_model_file_on_the_command_line(tm
         raise AssertionError("a model file without a surrogate was taken")
     proc = run_cli("run", "b1", "--set", "plant.options.k=fast", "--steps", "1", "--out", str(tmp_path / "o"))
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "plant.options.k:" in proc.stderr
+
+
+def test_version_and_python_dash_m():
+    from surrogate_nmpc import __version__
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "surrogate_nmpc", "--version"], capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and proc.stdout.strip() == f"surrogate-nmpc {__version__}", proc.stderr
+
+
+def test_a_redirected_run_writes_a_few_plain_lines_and_quiet_none(tmp_path):
+    """stderr is a pipe here, not a terminal: no bar, no carriage returns, a line per ~10 %."""
+    proc = run_cli("run", "b1", "--steps", "30", "--out", str(tmp_path / "a"))
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert "\r" not in proc.stderr and len(lines) < 20, proc.stderr
+    assert any(line.startswith("closed loop: started (30 steps)") for line in lines)
+    assert lines[-1].startswith("closed loop: 30/30 steps") and lines[-1].endswith("done")
+    assert "average solve (after first)" in proc.stdout  # the result stays on stdout
+    quiet = run_cli("-q", "run", "b1", "--steps", "2", "--out", str(tmp_path / "b"))
+    assert quiet.returncode == 0 and quiet.stderr == "" and quiet.stdout == "", quiet.stderr
+
+
+def test_quiet_and_verbose_set_the_library_logger_level():
+    import logging
+
+    from surrogate_nmpc.cli import build_parser
+    from surrogate_nmpc.progress import configure_logging
+
+    logger = logging.getLogger("surrogate_nmpc")
+    parser = build_parser()
+    for argv, level in (
+        (["run", "b1"], logging.INFO),
+        (["-q", "run", "b1"], logging.WARNING),
+        (["run", "b1", "--quiet"], logging.WARNING),
+        (["run", "b1", "-v"], logging.DEBUG),
+        (["--verbose", "list-plugins"], logging.DEBUG),
+    ):
+        args = parser.parse_args(argv)
+        configure_logging(-1 if args.quiet else 1 if args.verbose else 0)
+        assert logger.level == level, argv
+    configure_logging(0)
+
+
+def _resolved(argv):
+    from surrogate_nmpc.assembly import check_experiment
+    from surrogate_nmpc.cli import _experiment_dict, build_parser
+    from surrogate_nmpc.config import experiment_config
+    from surrogate_nmpc.plugins import load_registry
+
+    checked = check_experiment(
+        experiment_config(_experiment_dict(build_parser().parse_args(argv))), load_registry()
+    )
+    return {kind: (entry.name, options.model_dump(mode="json")) for kind, (entry, options) in checked.items()}
+
+
+def test_set_values_are_read_as_toml_and_reach_the_resolved_config():
+    from surrogate_nmpc.config import parse_value
+
+    resolved = _resolved(
+        ["run", "b1"]
+        + ["--set", "plant.options.prediction_horizon=20", "--set", "backend.options.tol=1e-6"]
+        + ["--set", "backend.options.linear_solver=mumps", "--set", "plant.options.c_bounds=[0.2, 0.9]"]
+        + ["--set", 'backend.options.options={ "mu_init" = 0.01 }']
+    )
+    plant, backend = resolved["plant"][1], resolved["backend"][1]
+    assert plant["prediction_horizon"] == 20 and type(plant["prediction_horizon"]) is int
+    assert backend["tol"] == 1e-6 and type(backend["tol"]) is float
+    assert backend["linear_solver"] == "mumps" and plant["c_bounds"] == [0.2, 0.9]
+    assert backend["options"] == {"mu_init": 0.01}
+    assert [parse_value(t) for t in ("true", '"20"', "null", '{"a": 1}', "net.onnx", "2026-01-01")] == [
+        True,
+        "20",
+        None,
+        {"a": 1},
+        "net.onnx",
+        "2026-01-01",
+    ]
+
+
+def test_a_component_replaced_on_the_command_line_drops_the_files_options(tmp_path):
+    """`--backend casadi-ipopt` over a file's `pyomo-nl` table used to fail on `backend.options.solver`."""
+    cfg = tmp_path / "exp.toml"
+    cfg.write_text(
+        '[plant]\nname = "b1"\n[backend]\nname = "pyomo-nl"\noptions = { solver = "ipopt", tol = 1e-5 }\n'
+    )
+    resolved = _resolved(["run", "--config", str(cfg), "--backend", "casadi-ipopt"])
+    assert resolved["backend"] == ("casadi-ipopt", _resolved(["run", "b1"])["backend"][1])  # defaults
+    assert _resolved(["run", "--config", str(cfg), "--backend", "pyomo-nl"])["backend"][1]["tol"] == 1e-5
+    cfg.write_text(
+        '[plant]\nname = "b1"\n[embedding]\nname = "efe"\n'
+        '[surrogate]\nname = "pinn"\noptions = { model = "mine/b1-pinn.json" }\n'
+    )
+    resolved = _resolved(["run", "--config", str(cfg), "--surrogate", "picnn"])
+    assert resolved["surrogate"][0] == "picnn" and resolved["surrogate"][1]["model"] is None
+    same = _resolved(["run", "--config", str(cfg), "--surrogate", "pinn"])
+    assert same["surrogate"][1]["model"] == "mine/b1-pinn.json"

@@ -10,7 +10,9 @@ from pathlib import Path
 
 from .errors import ConfigError, SurrogateNMPCError
 from .interfaces import KINDS
+from .progress import add_verbosity, configure_logging, logger
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
+from .version import __version__
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -125,9 +127,12 @@ def _experiment_dict(args) -> dict:
         current = data.get(kind)
         if isinstance(current, dict) and current.get("name") == name:
             continue
-        data[kind] = (
-            {"name": name, "options": current.get("options", {})} if isinstance(current, dict) else name
-        )
+        if isinstance(current, dict) and current.get("options"):  # options of another component
+            logger.info(
+                f"--{kind.replace('_', '-')} {name} replaces the file's {kind} {current.get('name')!r}; "
+                f"its options are dropped ({', '.join(sorted(current['options']))})"
+            )
+        data[kind] = name
     if args.steps is not None:
         data["steps"] = args.steps
     if args.surrogate_model is not None:
@@ -139,7 +144,34 @@ def _experiment_dict(args) -> dict:
         raise ConfigError(
             "name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table"
         )
+    _name_defaults(data)
     return data
+
+
+def _name_defaults(data: dict) -> None:
+    """Options set for a component not named (`--set backend.options.tol=1e-6` alone) go to the one
+    used by default: the embedding's and transcriber's defaults, the backend `run` would choose."""
+    from .config import ExperimentConfig
+
+    for kind in ("embedding", "transcriber"):
+        table = data.get(kind)
+        if isinstance(table, dict) and "name" not in table:
+            table["name"] = ExperimentConfig.model_fields[kind].default.name
+    backend = data.get("backend")
+    if isinstance(backend, dict) and "name" not in backend:
+        from .assembly import default_backend
+        from .config import experiment_config
+        from .plugins import load_registry
+
+        registry = load_registry()
+        others = experiment_config({k: v for k, v in data.items() if k != "backend"})
+        entries = {
+            kind: registry.get(kind, choice.name)
+            for kind in KINDS
+            if kind != "backend" and (choice := getattr(others, kind)) is not None
+        }
+        backend["name"] = default_backend(registry, entries)
+        logger.debug(f"backend options without a backend name: they go to {backend['name']!r}")
 
 
 def _default_out_dir(resolved) -> Path:
@@ -160,7 +192,7 @@ def _run(args) -> int:
     config = experiment_config(_experiment_dict(args))
     experiment = assemble(config, load_registry())
     out_dir = check_writable_dir(args.out or _default_out_dir(experiment.resolved), "--out")
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    say = logger.info
     with OutputLock(out_dir, "run folder"):  # held from these checks to the last record
         done = len(
             prepare_run_folder(out_dir, experiment.resolved, resume=args.resume, overwrite=args.overwrite)
@@ -182,11 +214,9 @@ def _run(args) -> int:
 
         progress = None
         if not args.quiet:
-            from tqdm import tqdm
+            from .progress import progress_bar
 
-            progress = tqdm(
-                total=n_steps, unit="step", desc="closed loop", file=sys.stderr, dynamic_ncols=True
-            )
+            progress = progress_bar(total=n_steps, unit="step", desc="closed loop", dynamic_ncols=True)
 
         def on_step(step):
             if progress is not None:
@@ -290,6 +320,8 @@ def _print_summary(summary: dict, out_dir: Path) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="surrogate-nmpc", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    add_verbosity(parser)
     sub = parser.add_subparsers(dest="command", required=True)
 
     lp = sub.add_parser("list-plugins", help="list every registered component and whether it is available")
@@ -317,7 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--option",
         action="append",
         metavar="KEY=VALUE",
-        help="an option of the surrogate checked (repeatable; VALUE read as JSON where it parses), "
+        help="an option of the surrogate checked (repeatable; VALUE read as TOML or JSON where it parses), "
         "e.g. --option model=net.onnx",
     )
     cp.set_defaults(func=_check_plugin)
@@ -339,13 +371,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--set",
         action="append",
         metavar="KEY=VALUE",
-        help="an option by its dotted key in the experiment file, e.g. --set plant.options.k=2 "
-        "(repeatable; VALUE read as JSON where it parses, else a string; applied after --config)",
+        help="an option by its dotted key in the experiment file, e.g. --set backend.options.tol=1e-6 "
+        '(repeatable; VALUE read as a TOML value (1e-6, true, [1, 2], "text") where it parses, '
+        "else as JSON, else as a string; applied after --config and the component flags)",
     )
     rp.add_argument("--steps", type=int, help="closed-loop steps (default: the benchmark's)")
     rp.add_argument("--out", help="output folder (default: runs/<combination>)")
     rp.add_argument("--config", help="TOML experiment file; command-line options override it")
-    rp.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
+    add_verbosity(rp, "no progress or summary table; only warnings and errors on stderr")
     rp.add_argument(
         "--resume",
         action="store_true",
@@ -397,7 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)"
     )
     bp.add_argument("--no-figures", action="store_true", help="tables only")
-    bp.add_argument("--quiet", action="store_true", help="no progress or table output")
+    add_verbosity(bp, "no progress or table output; only warnings and errors on stderr")
     bp.set_defaults(func=_bench)
 
     rep = sub.add_parser("report", help="rebuild a bench's tables and figures from its records")
@@ -411,6 +444,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_logging(-1 if args.quiet else 1 if args.verbose else 0)
     try:
         return args.func(args)
     except SurrogateNMPCError as exc:

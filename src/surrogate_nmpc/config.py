@@ -14,6 +14,7 @@ A component may also be given by name alone: `embedding = "mechanistic"`.
 
 from __future__ import annotations
 
+import datetime
 import json
 import sys
 from pathlib import Path
@@ -106,15 +107,27 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
 
 
+def parse_value(text: str) -> Any:
+    """A command-line VALUE: a TOML value where it parses (`1e-6`, `20`, `true`, `[1, 2]`, `"text"`,
+    `{ a = 1 }`), else JSON (`null`, `{"a": 1}`), else the text itself (`ipopt`)."""
+    try:
+        value = tomllib.loads(f"value = {text}")["value"]
+    except tomllib.TOMLDecodeError:
+        pass
+    else:
+        return text if isinstance(value, (datetime.date, datetime.time)) else value  # dates: as written
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
 def key_value(item: str, flag: str) -> tuple[str, Any]:
-    """KEY=VALUE with VALUE as JSON where it parses (numbers, true, lists), else the string."""
+    """KEY=VALUE with VALUE read by `parse_value` (TOML, else JSON, else the string)."""
     key, sep, value = item.partition("=")
     if not sep or not key:
         raise ConfigError(f"{flag} {item!r}: write KEY=VALUE")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
+    return key.strip(), parse_value(value.strip())
 
 
 def apply_settings(data: dict[str, Any], items: list[str], flag: str = "--set") -> dict[str, Any]:

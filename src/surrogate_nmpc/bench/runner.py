@@ -26,6 +26,7 @@ from ..errors import ConfigError, SurrogateNMPCError, UnavailablePluginError
 from ..interrupts import interrupt_on_signals
 from ..output_lock import LOCK_FILE, OutputLock
 from ..paths import check_writable_dir
+from ..progress import logger
 from ..results import STEPS_FILE, SUMMARY_FILE, count_lines, read_json, write_json
 from ..status import CaseState, RunEnd, run_end
 from .matrix import BenchCase
@@ -233,17 +234,14 @@ def run_bench(
         outcomes: dict[str, dict] = {}
         pending = _still_to_run(planned, out_dir, outcomes, resume, time_limit_s, memory_limit_mb)
         if progress:
-            print(
-                f"bench: {len(cases)} combinations into {out_dir}/{f' (resuming: {len(pending)} to run)' if resume else ''}",
-                file=sys.stderr,
+            logger.info(
+                f"bench: {len(cases)} combinations into {out_dir}/{f' (resuming: {len(pending)} to run)' if resume else ''}"
             )
         bar = None
         if progress and pending:
-            from tqdm import tqdm
+            from ..progress import progress_bar
 
-            bar = tqdm(
-                total=len(pending), unit="combination", desc="bench", file=sys.stderr, dynamic_ncols=True
-            )
+            bar = progress_bar(total=len(pending), unit="combination", desc="bench", dynamic_ncols=True)
         try:
             _Workers(out_dir, outcomes, memory_limit_mb, bar).run(pending, jobs, kill_grace_s)
         finally:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 from ..errors import ConfigError, UnavailablePluginError
@@ -11,6 +10,7 @@ from ..interfaces.component import modules_available
 from ..output_lock import OutputLock
 from ..paths import check_writable_dir, check_writable_file
 from ..process import component_torch_threads, set_torch_threads
+from ..progress import add_verbosity, logger
 from ..status import TrainingEnd
 from .activations import NAMES
 from .neural import NeuralSurrogate
@@ -169,7 +169,7 @@ def add_subcommands(sub) -> None:
         metavar="EPOCHS",
         help="write <out>/checkpoint.json (and its tensors) this often, and when stopped (default 10)",
     )
-    tp.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_verbosity(tp, "no progress; only warnings and errors on stderr")
     tp.set_defaults(func=_train)
 
     vp = sub.add_parser(
@@ -349,7 +349,7 @@ def _train(args) -> int:
 
         initial = read_model(args.init_from)
         initial.check_matches(cls.NAME, plant, allow_config_mismatch=True)  # only a starting point
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    say = logger.info
     if preset:
         say("--quick: " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in preset.items()))
     checkpoint = out / CHECKPOINT_FILE

@@ -291,8 +291,8 @@ def train(
     and plant), or with `resume` from `checkpoint` (which is written every `checkpoint_every` epochs
     and when the run stops, if given)."""
     import torch
-    from tqdm import tqdm
 
+    from ..progress import progress_bar
     from .description import Scaling
     from .network import SurrogateNetwork
     from .physics_loss import PhysicsLoss
@@ -347,7 +347,7 @@ def train(
     run.start = time.perf_counter() - run.elapsed
 
     stop_reason, first_epoch = TrainingEnd.COMPLETED, len(run.history)
-    bar = tqdm(
+    bar = progress_bar(
         range(first_epoch, config.epochs + 1),
         desc=f"train {plant.NAME} {architecture.kind}",
         unit="epoch",

@@ -141,10 +141,11 @@ def _piecewise_constant_inputs(plant, n: int, steps: int, hold: int, generator, 
 def mechanistic_trajectories(plant, x0, u, progress: bool = False):
     """States (n, steps + 1, fields, nodes) of the backward-Euler model from x0 (n, ...) under inputs u (n, steps, n_inputs)."""
     import torch
-    from tqdm import tqdm
+
+    from ..progress import progress_bar
 
     step, states = BackwardEulerNewton(plant), [x0]
-    for k in tqdm(
+    for k in progress_bar(
         range(u.shape[1]), desc=f"simulate {plant.NAME}", unit="step", disable=not progress, leave=False
     ):
         states.append(step(states[-1], u[:, k]))
