@@ -219,3 +219,69 @@ def test_a_component_replaced_on_the_command_line_drops_the_files_options(tmp_pa
     assert resolved["surrogate"][0] == "picnn" and resolved["surrogate"][1]["model"] is None
     same = _resolved(["run", "--config", str(cfg), "--surrogate", "pinn"])
     assert same["surrogate"][1]["model"] == "mine/b1-pinn.json"
+
+
+def test_list_plugins_combinations_lists_only_what_the_assembler_accepts():
+    """The listing is `compatible_combinations` (the assembler's rule: capability tags and components'
+    refusals, so b3 with direct-dae is not listed; test_matrix.py builds every listed one on a short
+    horizon); a surrogate with no model for a plant is listed as unavailable, saying how to get one."""
+    from surrogate_nmpc.assembly import check_compatible, compatible_combinations
+    from surrogate_nmpc.plugins import load_registry
+    from surrogate_nmpc.surrogates.neural import shipped_model
+
+    registry = load_registry()
+    proc = run_cli("list-plugins", "--combinations", "--json")
+    assert proc.returncode == 0, proc.stderr
+    rows = json.loads(proc.stdout)
+    listed = {
+        tuple(r[k] for k in ("plant", "surrogate", "embedding", "backend", "transcriber")) for r in rows
+    }
+    assert listed == set(compatible_combinations(registry))
+    assert not [r for r in rows if r["plant"] == "b3" and r["transcriber"] == "direct-dae"]
+    for row in rows:
+        classes = {k: registry.get(k, row[k]).cls for k in registry.components if row.get(k)}
+        check_compatible(registry, classes)  # what build checks first: no refusal
+        if (
+            row["surrogate"] in ("pinn", "picnn")
+            and not shipped_model(row["plant"], row["surrogate"]).is_file()
+        ):
+            assert not row["available"]
+            assert f"no shipped {row['surrogate']} model for {row['plant']} (train one with" in row["reason"]
+    b3_pinn = [r for r in rows if r["plant"] == "b3" and r["surrogate"] == "pinn"]
+    assert b3_pinn and not any(r["available"] for r in b3_pinn)
+    assert any(r["available"] for r in rows if r["plant"] == "b1" and r["surrogate"] == "pinn")
+
+
+def test_every_subcommand_help_has_a_line_per_argument_and_an_example_that_parses(capsys):
+    import argparse
+    import shlex
+
+    from surrogate_nmpc.cli import build_parser
+
+    parser = build_parser()
+    (sub,) = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    assert {"list-plugins", "check-plugin", "run", "bench", "report", "train"} <= set(sub.choices)
+    for name, command in sub.choices.items():
+        undocumented = [a.dest for a in command._actions if not a.help]
+        assert not undocumented, (name, undocumented)
+        text = command.format_help()
+        for action in command._actions:
+            assert (action.option_strings[-1] if action.option_strings else action.dest) in text
+        example = command.epilog.split("example:", 1)[1].strip()
+        words = shlex.split(example)
+        assert words[:2] == ["surrogate-nmpc", name], example
+        parser.parse_args(words[1:])  # exits (SystemExit) on a bad example
+
+
+def test_list_plugins_options_shows_defaults_and_descriptions():
+    proc = run_cli("list-plugins", "--options", "casadi-ipopt")
+    assert proc.returncode == 0, proc.stderr
+    tol = next(line for line in proc.stdout.splitlines() if line.split()[:1] == ["tol"])
+    assert "1e-08" in tol and "Ipopt `tol`" in tol
+    rows = json.loads(run_cli("list-plugins", "--options", "b1", "--json").stdout)
+    (b1,) = rows
+    options = {o["option"]: o for o in b1["options"]}
+    assert b1["kind"] == "plant" and options["prediction_horizon"]["default"] == 40
+    assert options["k"]["description"] == "second-order rate constant"
+    missing = run_cli("list-plugins", "--options", "no-such")
+    assert missing.returncode == 2 and "no component is named 'no-such'" in missing.stderr

@@ -4,7 +4,9 @@ solves once on a short horizon, or is refused the way the library means to refus
 Test ids are the names of a combination joined, the surrogate left out where none is used
 (b1-pinn-efe-casadi-ipopt-direct). A combination with an unavailable part is skipped with that part's
 reason, and those too slow for the suite are listed in SLOW with theirs; the meta-test proves that the
-ids are the registry's combinations, each run, refused or skipped on purpose. Closed loops over whole runs
+ids are the registry's combinations, each run, refused or skipped on purpose. A combination a component
+refuses from the classes alone (direct-dae for a plant with its own accumulation) is not listed at all;
+NOT_LISTED checks that, and that `build` still refuses it. Closed loops over whole runs
 stay in the slow agreement tests of test_backends.py and test_embeddings.py.
 """
 
@@ -27,11 +29,15 @@ COMBINATIONS = list(compatible_combinations(REGISTRY))
 
 #: combinations refused by design, by id pattern: the error and what its message says
 REFUSED = {
-    "b3-*-direct-dae": (
+    "b3-picnn-ece-rs-*": (ProblemTooLargeError, "symbolic Hessian of about .* Use ece-fs"),
+}
+#: combinations a component refuses from the classes alone (`Component.refusal`): not listed, and `build`
+#: refuses them up front with this message
+NOT_LISTED = {
+    ("b3", None, "mechanistic", "pyomo-cyipopt", "direct-dae"): (
         ConfigError,
         "direct-dae' needs a plant whose time derivative acts on the state itself; 'b3'",
     ),
-    "b3-picnn-ece-rs-*": (ProblemTooLargeError, "symbolic Hessian of about .* Use ece-fs"),
 }
 #: combinations not built here, by id pattern, and why
 SLOW = {
@@ -129,3 +135,13 @@ def test_the_matrix_covers_every_compatible_combination_the_registry_lists(regis
     for pattern in (*REFUSED, *SLOW, *RUN_BY_CHECK_PLUGIN):
         assert any(fnmatch(i, pattern) for i in ids), f"{pattern!r} names no combination"
     assert all(SLOW.values())
+
+
+@pytest.mark.parametrize("combination", list(NOT_LISTED), ids=[combination_id(c) for c in NOT_LISTED])
+def test_a_combination_refused_by_a_component_is_not_listed_and_not_built(combination):
+    error, message = NOT_LISTED[combination]
+    assert combination_id(combination) not in {combination_id(c) for c in COMBINATIONS}
+    assert not any(fnmatch(combination_id(c), "b3-*-direct-dae") for c in COMBINATIONS)
+    choice = {kind: name for kind, name in zip(KINDS, combination) if name is not None}
+    with pytest.raises(error, match=message):
+        build({**choice, "plant": {"name": choice["plant"], "options": SHORT_HORIZON}}, REGISTRY)

@@ -30,8 +30,13 @@ def _unused_surrogate(classes: dict[str, type]) -> bool:
     )
 
 
+def refusals(classes: dict[str, type]) -> list[str]:
+    """What components say against the combination beyond capability tags (`Component.refusal`)."""
+    return [reason for c in classes.values() if (reason := c.refusal(classes))]
+
+
 def is_compatible(classes: dict[str, type]) -> bool:
-    return not missing_capabilities(classes) and not _unused_surrogate(classes)
+    return not missing_capabilities(classes) and not _unused_surrogate(classes) and not refusals(classes)
 
 
 def _describe(classes: dict[str, type]) -> str:
@@ -47,6 +52,7 @@ def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
         problems.append(
             f"{kind} {classes[kind].NAME!r} needs {', '.join(sorted(tags))}, which nothing in the combination provides"
         )
+    problems += refusals(classes)
     if _unused_surrogate(classes):
         problems.append(
             f"embedding {classes['embedding'].NAME!r} uses no surrogate, but surrogate {classes['surrogate'].NAME!r} was given"

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import sys
+import typing
 from pathlib import Path
 
 from .errors import ConfigError, SurrogateNMPCError
@@ -22,6 +23,8 @@ def _list_plugins(args) -> int:
     from .plugins import load_registry
 
     registry = load_registry()
+    if args.options:
+        return _list_options(registry, args.options, args.json)
     if args.combinations:
         return _list_combinations(registry, args.json)
     rows = []
@@ -59,14 +62,78 @@ def _list_plugins(args) -> int:
     return 0
 
 
+def _option_rows(config_cls) -> list[dict]:
+    """A component's options from its pydantic Config: name, type, default (JSON-ready) and description."""
+    from pydantic_core import PydanticUndefined
+
+    rows = []
+    for name, field in config_cls.model_fields.items():
+        if field.default is not PydanticUndefined:
+            default = field.default
+        elif field.default_factory is not None:
+            default = field.default_factory()
+        else:
+            default = "(required)"
+        annotation = field.annotation
+        kind = getattr(annotation, "__name__", None) if isinstance(annotation, type) else None
+        if typing.get_origin(annotation) is typing.Literal:
+            kind = "one of " + ", ".join(str(a) for a in typing.get_args(annotation))
+        rows.append(
+            {
+                "option": name,
+                "type": kind or str(annotation).replace("typing.", ""),
+                "default": json.loads(json.dumps(default, default=str)),
+                "description": field.description or "",
+            }
+        )
+    return rows
+
+
+def _list_options(registry, name: str, as_json: bool) -> int:
+    """The options of every component named `name` (a name may be taken in several kinds)."""
+    from .errors import UnknownPluginError
+
+    found = [(kind, registry.components[kind][name]) for kind in KINDS if name in registry.components[kind]]
+    if not found:
+        raise UnknownPluginError(f"no component is named {name!r} (see `surrogate-nmpc list-plugins`)")
+    described = [
+        {"kind": kind, "name": name, "description": e.cls.DESCRIPTION, "options": _option_rows(e.cls.Config)}
+        for kind, e in found
+    ]
+    if as_json:
+        print(json.dumps(described, indent=2))
+        return 0
+    for item in described:
+        print(f"{item['kind']} {item['name']}: {item['description']}".rstrip(": "))
+        rows = [[o["option"], o["type"], json.dumps(o["default"]), o["description"]] for o in item["options"]]
+        if not rows:
+            print("  (no options)")
+            continue
+        headers = ("option", "type", "default", "description")
+        widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+        print("  " + "  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip())
+        for row in rows:
+            print("  " + "  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+    return 0
+
+
 def _list_combinations(registry, as_json: bool) -> int:
-    """Every valid combination of the registered components, and whether all its parts are available here."""
+    """Every combination the assembler accepts (capability tags and components' refusals, the same
+    rule as `build`), and whether it can run here: all its parts available, and a model for the plant
+    where a surrogate needs one (a shipped model, else it is unavailable until one is trained)."""
     from .assembly import compatible_combinations
 
     rows = []
     for combo in compatible_combinations(registry):
         entries = [registry.get(kind, name) for kind, name in zip(KINDS, combo) if name is not None]
         missing = [f"{e.name}: {a.reason}" for e in entries for a in [e.availability()] if not a]
+        choice = dict(zip(KINDS, combo))
+        if choice.get("surrogate") is not None:
+            model = registry.get("surrogate", choice["surrogate"]).cls.model_for(
+                registry.get("plant", choice["plant"]).cls
+            )
+            if not model:
+                missing.append(f"{choice['surrogate']}: {model.reason}")
         rows.append({**dict(zip(KINDS, combo)), "available": not missing, "reason": "; ".join(missing)})
     if as_json:
         print(json.dumps(rows, indent=2))
@@ -324,17 +391,32 @@ def build_parser() -> argparse.ArgumentParser:
     add_verbosity(parser)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    lp = sub.add_parser("list-plugins", help="list every registered component and whether it is available")
+    lp = sub.add_parser(
+        "list-plugins",
+        help="list every registered component and whether it is available",
+        epilog="example:\n  surrogate-nmpc list-plugins --options casadi-ipopt",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     lp.add_argument(
         "--json", action="store_true", help="print a JSON list (kind, name, origin, available, reason)"
     )
     lp.add_argument(
-        "--combinations", action="store_true", help="list every valid combination of components instead"
+        "--combinations",
+        action="store_true",
+        help="list every combination the assembler accepts instead, and whether it can run here",
+    )
+    lp.add_argument(
+        "--options",
+        metavar="NAME",
+        help="show the options of component NAME instead: type, default and description",
     )
     lp.set_defaults(func=_list_plugins)
 
     cp = sub.add_parser(
-        "check-plugin", help="run the checks every component of its kind must pass on an installed one"
+        "check-plugin",
+        help="run the checks every component of its kind must pass on an installed one",
+        epilog="example:\n  surrogate-nmpc check-plugin cstr-cascade --kind plant",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     cp.add_argument("name", help="the component's name, as list-plugins shows it")
     cp.add_argument("--kind", choices=list(KINDS), help="needed only when the name is taken in several kinds")
@@ -354,7 +436,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     cp.set_defaults(func=_check_plugin)
 
-    rp = sub.add_parser("run", help="run one closed-loop NMPC experiment")
+    rp = sub.add_parser(
+        "run",
+        help="run one closed-loop NMPC experiment",
+        epilog="example:\n  surrogate-nmpc run b1 --surrogate pinn --embedding efe --steps 20 "
+        "--set backend.options.tol=1e-6",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     rp.add_argument("plant", nargs="?", help="plant name, e.g. b1 or b2")
     rp.add_argument("--embedding", help="default: mechanistic")
     rp.add_argument(
@@ -392,7 +480,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_run)
 
     bp = sub.add_parser(
-        "bench", help="run a benchmark matrix, each combination in its own process, and report it"
+        "bench",
+        help="run a benchmark matrix, each combination in its own process, and report it",
+        epilog="example:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench/b1-short",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bp.add_argument(
         "matrix", help="built-in benchmark (b1, b2, b3) or a TOML matrix file (see docs/benchmarks.md)"
@@ -433,7 +524,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_verbosity(bp, "no progress or table output; only warnings and errors on stderr")
     bp.set_defaults(func=_bench)
 
-    rep = sub.add_parser("report", help="rebuild a bench's tables and figures from its records")
+    rep = sub.add_parser(
+        "report",
+        help="rebuild a bench's tables and figures from its records",
+        epilog="example:\n  surrogate-nmpc report bench/b1 --no-figures",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     rep.add_argument("dir", help="a folder written by `surrogate-nmpc bench`")
     rep.add_argument("--no-figures", action="store_true", help="tables only")
     rep.set_defaults(func=_report)

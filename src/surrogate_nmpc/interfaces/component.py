@@ -86,6 +86,13 @@ class Component:
         extra = [tags for when, tags in cls.REQUIRES_WITH.items() if when in provided]
         return set(cls.REQUIRES).union(*extra)
 
+    @classmethod
+    def refusal(cls, classes: dict[str, type]) -> str | None:
+        """Why this component refuses the combination `classes` (kind -> class) beyond capability tags,
+        decided from the classes alone (nothing built), or None. The assembler and `list-plugins
+        --combinations` both use it, so a combination refused here is neither listed nor built."""
+        return None
+
     def __init__(self, config: ComponentConfig | None = None):
         self.config = config if config is not None else self.Config()
 

@@ -6,7 +6,7 @@ from abc import abstractmethod
 
 import numpy as np
 
-from .component import Component
+from .component import Availability, Component
 
 
 class Surrogate(Component):
@@ -21,6 +21,12 @@ class Surrogate(Component):
     @abstractmethod
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} for states shaped (..., n_fields, n_nodes) and inputs shaped (..., n_inputs)."""
+
+    @classmethod
+    def model_for(cls, plant_cls: type) -> Availability:
+        """Whether this surrogate has a model for plants of `plant_cls` without options (a shipped
+        model); if not, why and what to do. `list-plugins --combinations` shows it."""
+        return Availability(True)
 
     def bound_model(self) -> dict:
         """What identifies the trained model `bind` loaded (e.g. its file and the SHA-256 of its weights),

@@ -85,6 +85,7 @@ def add_subcommands(sub) -> None:
         "train",
         help="train a physics-informed surrogate (the plant's residual is the loss; no data)",
         description=TRAIN_DESCRIPTION,
+        epilog="example: surrogate-nmpc train b1 --surrogate pinn --quick --out runs/train-b1-pinn",
     )
     tp.add_argument("plant", help="plant name, e.g. b1 or b2")
     tp.add_argument("--surrogate", required=True, help="pinn or picnn")
@@ -173,10 +174,12 @@ def add_subcommands(sub) -> None:
     tp.set_defaults(func=_train)
 
     vp = sub.add_parser(
-        "validate-surrogate", help="one-step and 40-step rollout errors against the mechanistic model"
+        "validate-surrogate",
+        help="one-step and 40-step rollout errors against the mechanistic model",
+        epilog="example: surrogate-nmpc validate-surrogate b1 --surrogate pinn --samples 1000 --rollouts 10",
     )
-    vp.add_argument("plant")
-    vp.add_argument("--surrogate", required=True)
+    vp.add_argument("plant", help="plant name, e.g. b1 or b2")
+    vp.add_argument("--surrogate", required=True, help="pinn or picnn")
     _add_plant_options(vp)
     vp.add_argument("--model", help="model file (default: the shipped one)")
     vp.add_argument(
@@ -195,9 +198,10 @@ def add_subcommands(sub) -> None:
         "export",
         help="write a surrogate as an ONNX file (float64, scaled units) that OMLT reads, with its "
         "input bounds and scaling in OUT.onnx.bounds.json and OUT.onnx.scaling.json, and check it with ONNX Runtime",
+        epilog="example: surrogate-nmpc export b1 --surrogate pinn --onnx b1-pinn.onnx",
     )
-    ep.add_argument("plant")
-    ep.add_argument("--surrogate", required=True)
+    ep.add_argument("plant", help="plant name, e.g. b1 or b2")
+    ep.add_argument("--surrogate", required=True, help="pinn or picnn")
     _add_plant_options(ep)
     ep.add_argument("--model", help="model file (default: the shipped one)")
     ep.add_argument("--onnx", required=True, help="output .onnx file")

@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError
-from ..interfaces.component import ComponentConfig, modules_available
+from ..interfaces.component import Availability, ComponentConfig, modules_available
 from ..interfaces.surrogate import Surrogate, batched
 
 #: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
@@ -57,6 +57,10 @@ class OnnxSurrogate(Surrogate):
     Config = OnnxSurrogateConfig
 
     config: OnnxSurrogateConfig
+
+    @classmethod
+    def model_for(cls, plant_cls):
+        return Availability(False, "needs a user's ONNX file: option `model` (--surrogate-model PATH)")
 
     def __init__(
         self,

@@ -21,7 +21,7 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import ModelFileError, NotBoundError
-from ..interfaces.component import ComponentConfig, modules_available
+from ..interfaces.component import Availability, ComponentConfig, modules_available
 from ..interfaces.surrogate import Surrogate, batched
 from .architecture import CNNArchitecture, FNNArchitecture
 
@@ -85,6 +85,16 @@ class NeuralSurrogate(Surrogate):
     @classmethod
     def available(cls):
         return modules_available("torch", "safetensors", hint="pip install 'surrogate-nmpc[torch]'")
+
+    @classmethod
+    def model_for(cls, plant_cls):
+        if shipped_model(plant_cls, cls.NAME).is_file():
+            return Availability(True)
+        return Availability(
+            False,
+            f"no shipped {cls.NAME} model for {plant_cls.NAME} (train one with `surrogate-nmpc train "
+            f"{plant_cls.NAME} --surrogate {cls.NAME}` and pass it with --surrogate-model PATH)",
+        )
 
     def model_path(self, plant) -> Path:
         return Path(self.config.model) if self.config.model else shipped_model(plant, self.NAME)

@@ -255,12 +255,21 @@ def check_dae_statement(plant) -> float:
     return statement.check(x, u)
 
 
+def plant_refusal(plant_cls) -> str | None:
+    """Why direct-dae cannot state plants of `plant_cls`, read from the class alone, or None."""
+    if plant_cls is not None and plant_cls.accumulation is not Plant.accumulation:
+        return (
+            f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; "
+            f"{plant_cls.NAME!r} has its own accumulation"
+        )
+    return None
+
+
 class DaeProblem(DirectProblem):
     def __init__(self, plant, embedding, backend, surrogate, config: DaeConfig):
-        if type(plant).accumulation is not Plant.accumulation:
-            raise IncompatibleCombinationError(
-                f"transcriber 'direct-dae' needs a plant whose time derivative acts on the state itself; {plant.NAME!r} has its own accumulation"
-            )
+        refused = plant_refusal(type(plant))
+        if refused:
+            raise IncompatibleCombinationError(refused)
         _grid_spacing(plant)
         self.config = config
         super().__init__(plant, embedding, backend, surrogate)
@@ -281,6 +290,10 @@ class DaeTranscriber(Transcriber):
     Config = DaeConfig
     PROVIDES = frozenset({"direct-transcription"})
     REQUIRES = frozenset({"algebraic-nlp", "pyomo", "pde-model"})
+
+    @classmethod
+    def refusal(cls, classes):
+        return plant_refusal(classes.get("plant"))
 
     def build(self, plant, embedding, backend, surrogate=None):
         return DaeProblem(plant, embedding, backend, surrogate, self.config)
