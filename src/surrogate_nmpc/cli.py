@@ -349,11 +349,9 @@ def _bench(args) -> int:
     written = write_report(out_dir, figures=not args.no_figures)
     if not args.quiet:
         print((out_dir / "table3.md").read_text(encoding="utf-8"))
-        for note in written.get("missing", []):
-            print(note, file=sys.stderr)
-        print(
-            f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}", file=sys.stderr
-        )
+    for note in written.get("missing", []):
+        logger.warning(note)
+    logger.info(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
     bad = [o for o in outcomes.values() if CaseState(o["state"]).is_problem]
     return 1 if bad else 0
 
@@ -363,7 +361,7 @@ def _report(args) -> int:
 
     written = write_report(args.dir, figures=not args.no_figures)
     for note in written.get("missing", []):
-        print(note, file=sys.stderr)
+        logger.warning(note)
     print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
     return 0
 
