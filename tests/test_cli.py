@@ -285,3 +285,34 @@ def test_list_plugins_options_shows_defaults_and_descriptions():
     assert options["k"]["description"] == "second-order rate constant"
     missing = run_cli("list-plugins", "--options", "no-such")
     assert missing.returncode == 2 and "no component is named 'no-such'" in missing.stderr
+
+
+def test_plain_progress_logs_a_few_lines_and_routes_warnings(capsys):
+    import io
+    import logging
+    import warnings
+
+    from surrogate_nmpc.progress import PlainProgress, configure_logging, progress_bar
+
+    configure_logging(0)
+    assert isinstance(progress_bar(total=3, file=io.StringIO()), PlainProgress)  # not a terminal
+    capsys.readouterr()
+    bar = progress_bar(range(1000), desc="train b1 pinn", unit="epoch")
+    for _ in bar:
+        bar.set_postfix_str("loss 1e-3")
+    bar.close()
+    with warnings.catch_warnings():  # pytest records warnings itself: route them as the CLI does
+        warnings.simplefilter("always")
+        logging.captureWarnings(False)  # an earlier test's capture was undone by pytest's own
+        logging.captureWarnings(True)
+        warnings.warn("a library warning", UserWarning, stacklevel=1)
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert "\r" not in err and lines[0] == "train b1 pinn: started (1000 epochs)"
+    assert sum("train b1 pinn: " in line for line in lines) <= 12
+    assert any(line.startswith("train b1 pinn: 1000/1000 epochs") and line.endswith("done") for line in lines)
+    assert "UserWarning: a library warning" in err
+    configure_logging(-1)
+    progress_bar(total=5, desc="quiet").close()
+    assert capsys.readouterr().err == ""
+    configure_logging(0)

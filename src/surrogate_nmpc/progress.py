@@ -61,7 +61,7 @@ class PlainProgress:
         self.started = self._last_time = time.monotonic()
         self._last_n = initial
         self._closed = False
-        self._log(f"{desc}: started{f' ({total} {unit}s)' if total else ''}")
+        self._log(f"{desc}: started{f' ({self.total} {unit}s)' if self.total else ''}")
 
     def _log(self, message: str) -> None:
         if not self.disable:
