@@ -6,11 +6,14 @@ import argparse
 import contextlib
 import json
 import sys
+import typing
 from pathlib import Path
 
 from .errors import ConfigError, SurrogateNMPCError
 from .interfaces import KINDS
+from .progress import add_verbosity, configure_logging, logger
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
+from .version import __version__
 
 EXIT_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -20,6 +23,8 @@ def _list_plugins(args) -> int:
     from .plugins import load_registry
 
     registry = load_registry()
+    if args.options:
+        return _list_options(registry, args.options, args.json)
     if args.combinations:
         return _list_combinations(registry, args.json)
     rows = []
@@ -57,14 +62,78 @@ def _list_plugins(args) -> int:
     return 0
 
 
+def _option_rows(config_cls) -> list[dict]:
+    """A component's options from its pydantic Config: name, type, default (JSON-ready) and description."""
+    from pydantic_core import PydanticUndefined
+
+    rows = []
+    for name, field in config_cls.model_fields.items():
+        if field.default is not PydanticUndefined:
+            default = field.default
+        elif field.default_factory is not None:
+            default = field.default_factory()
+        else:
+            default = "(required)"
+        annotation = field.annotation
+        kind = getattr(annotation, "__name__", None) if isinstance(annotation, type) else None
+        if typing.get_origin(annotation) is typing.Literal:
+            kind = "one of " + ", ".join(str(a) for a in typing.get_args(annotation))
+        rows.append(
+            {
+                "option": name,
+                "type": kind or str(annotation).replace("typing.", ""),
+                "default": json.loads(json.dumps(default, default=str)),
+                "description": field.description or "",
+            }
+        )
+    return rows
+
+
+def _list_options(registry, name: str, as_json: bool) -> int:
+    """The options of every component named `name` (a name may be taken in several kinds)."""
+    from .errors import UnknownPluginError
+
+    found = [(kind, registry.components[kind][name]) for kind in KINDS if name in registry.components[kind]]
+    if not found:
+        raise UnknownPluginError(f"no component is named {name!r} (see `surrogate-nmpc list-plugins`)")
+    described = [
+        {"kind": kind, "name": name, "description": e.cls.DESCRIPTION, "options": _option_rows(e.cls.Config)}
+        for kind, e in found
+    ]
+    if as_json:
+        print(json.dumps(described, indent=2))
+        return 0
+    for item in described:
+        print(f"{item['kind']} {item['name']}: {item['description']}".rstrip(": "))
+        rows = [[o["option"], o["type"], json.dumps(o["default"]), o["description"]] for o in item["options"]]
+        if not rows:
+            print("  (no options)")
+            continue
+        headers = ("option", "type", "default", "description")
+        widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
+        print("  " + "  ".join(h.ljust(w) for h, w in zip(headers, widths)).rstrip())
+        for row in rows:
+            print("  " + "  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
+    return 0
+
+
 def _list_combinations(registry, as_json: bool) -> int:
-    """Every valid combination of the registered components, and whether all its parts are available here."""
+    """Every combination the assembler accepts (capability tags and components' refusals, the same
+    rule as `build`), and whether it can run here: all its parts available, and a model for the plant
+    where a surrogate needs one (a shipped model, else it is unavailable until one is trained)."""
     from .assembly import compatible_combinations
 
     rows = []
     for combo in compatible_combinations(registry):
         entries = [registry.get(kind, name) for kind, name in zip(KINDS, combo) if name is not None]
         missing = [f"{e.name}: {a.reason}" for e in entries for a in [e.availability()] if not a]
+        choice = dict(zip(KINDS, combo))
+        if choice.get("surrogate") is not None:
+            model = registry.get("surrogate", choice["surrogate"]).cls.model_for(
+                registry.get("plant", choice["plant"]).cls
+            )
+            if not model:
+                missing.append(f"{choice['surrogate']}: {model.reason}")
         rows.append({**dict(zip(KINDS, combo)), "available": not missing, "reason": "; ".join(missing)})
     if as_json:
         print(json.dumps(rows, indent=2))
@@ -125,9 +194,12 @@ def _experiment_dict(args) -> dict:
         current = data.get(kind)
         if isinstance(current, dict) and current.get("name") == name:
             continue
-        data[kind] = (
-            {"name": name, "options": current.get("options", {})} if isinstance(current, dict) else name
-        )
+        if isinstance(current, dict) and current.get("options"):  # options of another component
+            logger.info(
+                f"--{kind.replace('_', '-')} {name} replaces the file's {kind} {current.get('name')!r}; "
+                f"its options are dropped ({', '.join(sorted(current['options']))})"
+            )
+        data[kind] = name
     if args.steps is not None:
         data["steps"] = args.steps
     if args.surrogate_model is not None:
@@ -139,7 +211,34 @@ def _experiment_dict(args) -> dict:
         raise ConfigError(
             "name a plant (e.g. `surrogate-nmpc run b1`) or give --config FILE.toml with a [plant] table"
         )
+    _name_defaults(data)
     return data
+
+
+def _name_defaults(data: dict) -> None:
+    """Options set for a component not named (`--set backend.options.tol=1e-6` alone) go to the one
+    used by default: the embedding's and transcriber's defaults, the backend `run` would choose."""
+    from .config import ExperimentConfig
+
+    for kind in ("embedding", "transcriber"):
+        table = data.get(kind)
+        if isinstance(table, dict) and "name" not in table:
+            table["name"] = ExperimentConfig.model_fields[kind].default.name
+    backend = data.get("backend")
+    if isinstance(backend, dict) and "name" not in backend:
+        from .assembly import default_backend
+        from .config import experiment_config
+        from .plugins import load_registry
+
+        registry = load_registry()
+        others = experiment_config({k: v for k, v in data.items() if k != "backend"})
+        entries = {
+            kind: registry.get(kind, choice.name)
+            for kind in KINDS
+            if kind != "backend" and (choice := getattr(others, kind)) is not None
+        }
+        backend["name"] = default_backend(registry, entries)
+        logger.debug(f"backend options without a backend name: they go to {backend['name']!r}")
 
 
 def _default_out_dir(resolved) -> Path:
@@ -160,7 +259,7 @@ def _run(args) -> int:
     config = experiment_config(_experiment_dict(args))
     experiment = assemble(config, load_registry())
     out_dir = check_writable_dir(args.out or _default_out_dir(experiment.resolved), "--out")
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    say = logger.info
     with OutputLock(out_dir, "run folder"):  # held from these checks to the last record
         done = len(
             prepare_run_folder(out_dir, experiment.resolved, resume=args.resume, overwrite=args.overwrite)
@@ -182,11 +281,9 @@ def _run(args) -> int:
 
         progress = None
         if not args.quiet:
-            from tqdm import tqdm
+            from .progress import progress_bar
 
-            progress = tqdm(
-                total=n_steps, unit="step", desc="closed loop", file=sys.stderr, dynamic_ncols=True
-            )
+            progress = progress_bar(total=n_steps, unit="step", desc="closed loop", dynamic_ncols=True)
 
         def on_step(step):
             if progress is not None:
@@ -256,11 +353,9 @@ def _bench(args) -> int:
     written = write_report(out_dir, figures=not args.no_figures)
     if not args.quiet:
         print((out_dir / "table3.md").read_text(encoding="utf-8"))
-        for note in written.get("missing", []):
-            print(note, file=sys.stderr)
-        print(
-            f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}", file=sys.stderr
-        )
+    for note in written.get("missing", []):
+        logger.warning(note)
+    logger.info(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
     bad = [o for o in outcomes.values() if CaseState(o["state"]).is_problem]
     return 1 if bad else 0
 
@@ -270,7 +365,7 @@ def _report(args) -> int:
 
     written = write_report(args.dir, figures=not args.no_figures)
     for note in written.get("missing", []):
-        print(note, file=sys.stderr)
+        logger.warning(note)
     print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
     return 0
 
@@ -316,19 +411,36 @@ def _print_summary(summary: dict, out_dir: Path) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="surrogate-nmpc", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    add_verbosity(parser)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    lp = sub.add_parser("list-plugins", help="list every registered component and whether it is available")
+    lp = sub.add_parser(
+        "list-plugins",
+        help="list every registered component and whether it is available",
+        epilog="example:\n  surrogate-nmpc list-plugins --options casadi-ipopt",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     lp.add_argument(
         "--json", action="store_true", help="print a JSON list (kind, name, origin, available, reason)"
     )
     lp.add_argument(
-        "--combinations", action="store_true", help="list every valid combination of components instead"
+        "--combinations",
+        action="store_true",
+        help="list every combination the assembler accepts instead, and whether it can run here",
+    )
+    lp.add_argument(
+        "--options",
+        metavar="NAME",
+        help="show the options of component NAME instead: type, default and description",
     )
     lp.set_defaults(func=_list_plugins)
 
     cp = sub.add_parser(
-        "check-plugin", help="run the checks every component of its kind must pass on an installed one"
+        "check-plugin",
+        help="run the checks every component of its kind must pass on an installed one",
+        epilog="example:\n  surrogate-nmpc check-plugin cstr-cascade --kind plant",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     cp.add_argument("name", help="the component's name, as list-plugins shows it")
     cp.add_argument("--kind", choices=list(KINDS), help="needed only when the name is taken in several kinds")
@@ -343,12 +455,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--option",
         action="append",
         metavar="KEY=VALUE",
-        help="an option of the surrogate checked (repeatable; VALUE read as JSON where it parses), "
+        help="an option of the surrogate checked (repeatable; VALUE read as TOML or JSON where it parses), "
         "e.g. --option model=net.onnx",
     )
     cp.set_defaults(func=_check_plugin)
 
-    rp = sub.add_parser("run", help="run one closed-loop NMPC experiment")
+    rp = sub.add_parser(
+        "run",
+        help="run one closed-loop NMPC experiment",
+        epilog="example:\n  surrogate-nmpc run b1 --surrogate pinn --embedding efe --steps 20 "
+        "--set backend.options.tol=1e-6",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     rp.add_argument("plant", nargs="?", help="plant name, e.g. b1 or b2")
     rp.add_argument("--embedding", help="default: mechanistic")
     rp.add_argument(
@@ -365,13 +483,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--set",
         action="append",
         metavar="KEY=VALUE",
-        help="an option by its dotted key in the experiment file, e.g. --set plant.options.k=2 "
-        "(repeatable; VALUE read as JSON where it parses, else a string; applied after --config)",
+        help="an option by its dotted key in the experiment file, e.g. --set backend.options.tol=1e-6 "
+        '(repeatable; VALUE read as a TOML value (1e-6, true, [1, 2], "text") where it parses, '
+        "else as JSON, else as a string; applied after --config and the component flags)",
     )
     rp.add_argument("--steps", type=int, help="closed-loop steps (default: the benchmark's)")
     rp.add_argument("--out", help="output folder (default: runs/<combination>)")
     rp.add_argument("--config", help="TOML experiment file; command-line options override it")
-    rp.add_argument("--quiet", action="store_true", help="no progress bar or summary table")
+    add_verbosity(rp, "no progress or summary table; only warnings and errors on stderr")
     rp.add_argument(
         "--resume",
         action="store_true",
@@ -388,7 +507,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp.set_defaults(func=_run)
 
     bp = sub.add_parser(
-        "bench", help="run a benchmark matrix, each combination in its own process, and report it"
+        "bench",
+        help="run a benchmark matrix, each combination in its own process, and report it",
+        epilog="example:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench/b1-short",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bp.add_argument(
         "matrix", help="built-in benchmark (b1, b2, b3) or a TOML matrix file (see docs/benchmarks.md)"
@@ -426,10 +548,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)"
     )
     bp.add_argument("--no-figures", action="store_true", help="tables only")
-    bp.add_argument("--quiet", action="store_true", help="no progress or table output")
+    add_verbosity(bp, "no progress or table output; only warnings and errors on stderr")
     bp.set_defaults(func=_bench)
 
-    rep = sub.add_parser("report", help="rebuild a bench's tables and figures from its records")
+    rep = sub.add_parser(
+        "report",
+        help="rebuild a bench's tables and figures from its records",
+        epilog="example:\n  surrogate-nmpc report bench/b1 --no-figures",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     rep.add_argument("dir", help="a folder written by `surrogate-nmpc bench`")
     rep.add_argument("--no-figures", action="store_true", help="tables only")
     rep.set_defaults(func=_report)
@@ -441,6 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_logging(-1 if args.quiet else 1 if args.verbose else 0)
     try:
         return args.func(args)
     except SurrogateNMPCError as exc:
