@@ -121,7 +121,7 @@ def small_bench(tmp_path_factory):
 
 def test_load_bench_gives_the_table_with_case_ids(small_bench):
     pytest.importorskip("pandas")
-    from surrogate_nmpc.results import load_bench
+    from surrogate_nmpc.bench.report import load_bench
 
     table = load_bench(small_bench)
     assert list(table["id"]) == ["base", "short", "never"]

@@ -21,6 +21,7 @@ LAYERS = (
         "output_lock",
         "paths",
         "process",
+        "progress",
     ),
     ("interfaces", "hookspecs", "results"),
     ("plants", "surrogates"),

@@ -35,6 +35,10 @@ RUN = {"list-plugins", "run"}
 #: python blocks compiled only, by file and a line they hold, and why
 PYTHON_PARSE_ONLY = {
     ("bring-your-own-network.md", "from_torch(model,"): "needs the reader's own torch `model`",
+    (
+        "configuration.md",
+        "load_run(",
+    ): "reads the reader's own run and bench folders (test_analysis.py runs both loaders)",
 }
 
 

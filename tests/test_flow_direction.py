@@ -169,7 +169,7 @@ def test_a_plant_without_grid_spacing_is_refused_on_direct_dae_in_one_line(regis
         _loop(registry, "test-counterflow-no-grid", "direct-dae", "pyomo-cyipopt")
     assert str(info.value) == (
         "transcriber 'direct-dae' needs the plant's grid spacing: plant 'test-counterflow-no-grid' does not "
-        "declare `grid_spacing` (the Δz of its uniform grid, inlet at z_0 = 0)"
+        "declare `grid_spacing` (the Δz of its uniform grid)"
     )
     (result,) = [
         r

@@ -411,7 +411,8 @@ def write_steps_csv(out_dir: str | Path, steps: list[dict], plant: dict) -> Path
     return path
 
 
-def _pandas():
+def pandas_or_say_so():
+    """pandas, or a one-line ImportError saying how to install it (the `analysis` extra)."""
     try:
         import pandas
     except ImportError:
@@ -426,7 +427,7 @@ def load_run(out_dir: str | Path):
     `y:<output>`, `setpoint:<output>`, `u:<input>`, `solve_time_s`, `iterations`, `status`,
     `objective`, `fallback`, `message` and `x` (the measured state, fields x nodes, as nested lists).
     The run's summary is `df.attrs["summary"]`. Needs pandas (`pip install 'surrogate-nmpc[analysis]'`)."""
-    pd = _pandas()
+    pd = pandas_or_say_so()
     out_dir = Path(out_dir)
     summary = read_json(out_dir / SUMMARY_FILE)
     steps = read_steps(out_dir)
@@ -438,12 +439,3 @@ def load_run(out_dir: str | Path):
     frame["x"] = [s["x"] for s in steps]
     frame.attrs["summary"] = summary
     return frame
-
-
-def load_bench(out_dir: str | Path):
-    """A bench's table (the rows of table3.csv, one per combination, with `id`) as a pandas DataFrame,
-    rebuilt from the records in `out_dir`. Needs pandas."""
-    pd = _pandas()
-    from .bench.report import load_records, table_rows
-
-    return pd.DataFrame(table_rows(load_records(out_dir)))

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..results import SUMMARY_FILE, StepRecord, read_json, read_steps, summarize
+from ..results import SUMMARY_FILE, StepRecord, pandas_or_say_so, read_json, read_steps, summarize
 from ..status import CaseState
 from .matrix import BenchCase
 from .runner import CASES_FILE, OUTCOME_FILE
@@ -109,6 +109,13 @@ def load_records(out_dir: str | Path) -> list[BenchRecords]:
         if labels.count(rec.label) > 1:
             rec.label = f"{rec.label} [{rec.case.id}]"
     return records
+
+
+def load_bench(out_dir: str | Path):
+    """A bench's table (the rows of table3.csv, one per combination, with `id`) as a pandas DataFrame,
+    rebuilt from the records in `out_dir`. Needs pandas."""
+    pd = pandas_or_say_so()
+    return pd.DataFrame(table_rows(load_records(out_dir)))
 
 
 def table_rows(records: list[BenchRecords]) -> list[dict]:
