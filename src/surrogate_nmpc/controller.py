@@ -385,6 +385,7 @@ class ClosedLoop:
         return [name for name, w in zip(self.plant.OUTPUTS, weights) if w == 0]
 
     def summary(self, steps, ended: RunEnd, failure: str | None = None) -> dict:
+        """What `summary.json` holds for these steps and this ending (docs/configuration.md lists it)."""
         exp = self.experiment
         monitored = self.monitored_outputs()
         final_state = getattr(self, "final_state", None)

@@ -48,4 +48,6 @@ class Embedding(Component):
         """The same step model evaluated numerically, for initial guesses and warm starts."""
 
     def rollout_model(self, plant, surrogate) -> RolloutModel:
+        """The step model rolled out over a horizon with its input sensitivities, for single shooting
+        (embeddings that provide `rollout-model`)."""
         raise NotImplementedError(f"embedding {self.NAME!r} cannot drive single shooting")

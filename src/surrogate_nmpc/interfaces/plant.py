@@ -108,6 +108,8 @@ class Plant(Component):
         """d(accumulation)/dt at every node, shaped like `x`."""
 
     def accumulation(self, x, u, ops: ArrayOps):
+        """The quantity under d/dt at every node, shaped like x (..., n_fields, n_nodes): the state
+        itself unless the plant's balances accumulate something else (b3's molar holdups)."""
         return x
 
     def step_residual(self, x_next, x, u, ops: ArrayOps | None = None):
@@ -157,7 +159,8 @@ class Plant(Component):
         """Lower and upper input bounds, each shaped (n_inputs,)."""
 
     @abstractmethod
-    def initial_state(self) -> np.ndarray: ...
+    def initial_state(self) -> np.ndarray:
+        """The state the closed loop starts from, (n_fields, n_nodes) in the plant's units."""
 
     @abstractmethod
     def initial_input(self) -> np.ndarray:

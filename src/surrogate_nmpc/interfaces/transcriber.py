@@ -48,4 +48,6 @@ class Transcriber(Component):
     """Writes a plant's optimal control problem, with an embedding's step model, for a backend."""
 
     @abstractmethod
-    def build(self, plant, embedding, backend, surrogate=None) -> TranscribedProblem: ...
+    def build(self, plant, embedding, backend, surrogate=None) -> TranscribedProblem:
+        """The plant's optimal control problem over its horizon, its step model written by `embedding`
+        (from `surrogate` where it uses one), compiled by `backend`: built once, solved every step."""
