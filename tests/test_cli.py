@@ -2,10 +2,14 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
+import pytest
 from conftest import pythonpath_with, read_jsonl
+
+from surrogate_nmpc.errors import ConfigError
 
 
 def run_cli(*argv, pythonpath=None):
@@ -200,6 +204,24 @@ def test_set_values_are_read_as_toml_and_reach_the_resolved_config():
         "net.onnx",
         "2026-01-01",
     ]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--steps", "3", "--set", "steps=5"], "--steps 3 and --set steps=5 both set steps"),
+        (["--backend", "casadi-ipopt", "--set", "backend.name=pyomo-nl"], "--backend casadi-ipopt and --set"),
+        (
+            ["--surrogate", "pinn", "--surrogate-model", "a.json", "--set", "surrogate.options.model=b.json"],
+            "--surrogate-model a.json and --set surrogate.options.model=b.json both set",
+        ),
+    ],
+)
+def test_a_key_set_by_its_own_flag_and_by_set_is_refused(argv, message):
+    from surrogate_nmpc.cli import _experiment_dict, build_parser
+
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        _experiment_dict(build_parser().parse_args(["run", "b1", *argv]))
 
 
 def test_a_component_replaced_on_the_command_line_drops_the_files_options(tmp_path):

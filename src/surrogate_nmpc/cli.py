@@ -183,9 +183,28 @@ def _check_plugin(args) -> int:
     return 1 if failed else 0
 
 
+def _refuse_double_settings(args) -> None:
+    """A key set both by its own flag (`--steps 3`) and by `--set` (`--set steps=5`) is refused: which of
+    the two would win is not something to guess."""
+    from .config import key_value
+
+    flags = {
+        "steps": ("--steps", args.steps),
+        "surrogate.options.model": ("--surrogate-model", args.surrogate_model),
+    }
+    for kind in KINDS:
+        flags[kind] = flags[f"{kind}.name"] = (f"--{kind.replace('_', '-')}", getattr(args, kind))
+    for item in args.set or []:
+        key, _ = key_value(item, "--set")
+        flag, value = flags.get(key, (None, None))
+        if value is not None:
+            raise ConfigError(f"{flag} {value} and --set {item} both set {key}: give one of them")
+
+
 def _experiment_dict(args) -> dict:
     from .config import apply_settings, load_config_file
 
+    _refuse_double_settings(args)
     data = load_config_file(args.config) if args.config else {}
     for kind in KINDS:
         name = getattr(args, kind)
