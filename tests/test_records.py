@@ -383,6 +383,27 @@ def test_only_the_step_count_and_plugin_versions_may_change_on_resume():
     ]
 
 
+def test_a_run_recorded_before_a_component_gained_an_option_resumes_while_it_is_at_its_default(tmp_path):
+    """An upgrade that adds an option (the pinn's `allow_config_mismatch`) must not make every older run
+    folder refuse `--resume` with 'recorded (unset), now False'; a value other than the default does."""
+    build({"plant": "b1", "surrogate": "pinn", "embedding": "efe", "steps": 2}).run(tmp_path)
+    summary_file = tmp_path / "summary.json"
+    summary = json.loads(summary_file.read_text())
+    del summary["config"]["surrogate"]["options"]["allow_config_mismatch"]  # as written before it existed
+    summary_file.write_text(json.dumps(summary))
+    changed = {"name": "pinn", "options": {"allow_config_mismatch": True}}
+    with pytest.raises(
+        ConfigError, match=r"surrogate.options.allow_config_mismatch: recorded '\(unset\)', now True"
+    ):
+        build({"plant": "b1", "surrogate": changed, "embedding": "efe", "steps": 3}).run(
+            tmp_path, resume=True
+        )
+    resumed = build({"plant": "b1", "surrogate": "pinn", "embedding": "efe", "steps": 3}).run(
+        tmp_path, resume=True
+    )
+    assert resumed["n_steps"] == 3
+
+
 def test_ripopt_refuses_the_ipopt_options_it_does_not_take():
     pytest.importorskip("pyomo_ripopt")
     import shutil

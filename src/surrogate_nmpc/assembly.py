@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from .config import ComponentChoice, ExperimentConfig, validate_options
@@ -121,6 +121,28 @@ class Experiment:
     surrogate: Any
     config: ExperimentConfig
     resolved: dict[str, Any]
+    #: "<kind>.options.<name>" -> the option's default, as the resolved configuration writes it: a run
+    #: recorded before a component gained an option resumes when that option is at its default
+    option_defaults: dict[str, Any] = field(default_factory=dict)
+
+
+def option_defaults(components: dict[str, Any]) -> dict[str, Any]:
+    """The default of every option of the components that has one, in the JSON form records use."""
+    from pydantic import TypeAdapter
+
+    defaults = {}
+    for kind, component in components.items():
+        for name, info in type(component).Config.model_fields.items():
+            if info.is_required():
+                continue
+            try:
+                value = TypeAdapter(info.annotation).dump_python(
+                    info.get_default(call_default_factory=True), mode="json"
+                )
+            except Exception:  # a default pydantic cannot write as JSON: compared as recorded, never skipped
+                continue
+            defaults[f"{kind}.options.{name}"] = value
+    return defaults
 
 
 def default_backend(registry: Registry, entries: dict) -> str:
@@ -214,4 +236,5 @@ def assemble(
         surrogate=components.get("surrogate"),
         config=config,
         resolved=resolved,
+        option_defaults=option_defaults(components),
     )

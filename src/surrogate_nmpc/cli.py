@@ -281,7 +281,13 @@ def _run(args) -> int:
     say = logger.info
     with OutputLock(out_dir, "run folder"):  # held from these checks to the last record
         done = len(
-            prepare_run_folder(out_dir, experiment.resolved, resume=args.resume, overwrite=args.overwrite)
+            prepare_run_folder(
+                out_dir,
+                experiment.resolved,
+                resume=args.resume,
+                overwrite=args.overwrite,
+                defaults=experiment.option_defaults,
+            )
         )
         say(
             f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "

@@ -309,7 +309,11 @@ class ClosedLoop:
         """
         with OutputLock(out_dir, "run folder"):
             previous = prepare_run_folder(
-                out_dir, self.experiment.resolved, resume=resume, overwrite=overwrite
+                out_dir,
+                self.experiment.resolved,
+                resume=resume,
+                overwrite=overwrite,
+                defaults=self.experiment.option_defaults,
             )
             n_steps = n_steps or self.experiment.resolved["steps"]
             if len(previous) > n_steps:

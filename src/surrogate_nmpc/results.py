@@ -160,21 +160,29 @@ def _flatten(value, path: tuple[str, ...] = ()) -> dict[str, Any]:
     return out
 
 
-def config_differences(recorded: dict, current: dict) -> list[str]:
-    """'field: recorded X, now Y' for each setting in which two resolved configurations differ."""
+def config_differences(recorded: dict, current: dict, defaults: dict | None = None) -> list[str]:
+    """'field: recorded X, now Y' for each setting in which two resolved configurations differ; an
+    option the record lacks is no difference where it is now at its default (`defaults`, dotted
+    keys): the component gained it after the run was recorded."""
     a, b = (
         _flatten(json.loads(json.dumps(recorded))),
         _flatten(json.loads(json.dumps(current, default=_json_default))),
     )
+    defaults = _flatten(json.loads(json.dumps(defaults or {}, default=_json_default)))
     return [
         f"{key}: recorded {a.get(key, '(unset)')!r}, now {b.get(key, '(unset)')!r}"
         for key in sorted(set(a) | set(b))
         if a.get(key, "(unset)") != b.get(key, "(unset)")
+        and not (key not in a and key in defaults and b[key] == defaults[key])
     ]
 
 
 def prepare_run_folder(
-    out_dir: str | Path, resolved: dict, resume: bool = False, overwrite: bool = False
+    out_dir: str | Path,
+    resolved: dict,
+    resume: bool = False,
+    overwrite: bool = False,
+    defaults: dict | None = None,
 ) -> list[StepRecord]:
     """The steps a run into `out_dir` continues from; refuses to write over a recorded run unless
     told how (`resume`: continue it, only with the same configuration; `overwrite`: replace it)."""
@@ -199,7 +207,7 @@ def prepare_run_folder(
             f"cannot resume {out_dir}: its {SUMMARY_FILE} is missing or unreadable, so the configuration "
             "of its steps is unknown; --overwrite replaces the run"
         )
-    differences = config_differences(summary["config"], resolved)
+    differences = config_differences(summary["config"], resolved, defaults)
     if differences:
         raise ConfigError(
             f"cannot resume {out_dir}: it was recorded with another configuration ({'; '.join(differences)}); "
