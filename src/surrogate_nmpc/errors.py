@@ -5,6 +5,12 @@ class SurrogateNMPCError(Exception):
     """Base of every error the library raises on purpose."""
 
 
+def first_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception's message ('' when it has none): what a one-line
+    message quotes of an error raised by something else (a solver, an exporter)."""
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
+
+
 class ConfigError(SurrogateNMPCError):
     """A configuration value is missing, of the wrong type or out of range."""
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from .assembly import compatible_combinations
 from .config import validate_options
-from .errors import ConfigError, PhysicsMismatchError, SurrogateNMPCError
+from .errors import ConfigError, PhysicsMismatchError, SurrogateNMPCError, first_line
 from .interfaces import KINDS
 from .physics.ops import NUMPY_OPS, ops_named
 from .transcribers.guard import GUARD_POINTS, stated_on
@@ -121,7 +121,7 @@ class Check:
 
 
 def _one_line(exc: BaseException) -> str:
-    text = next((line.strip() for line in str(exc).splitlines() if line.strip()), "")
+    text = first_line(exc)
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 

@@ -20,7 +20,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError
+from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
 from ..interfaces.component import Availability, ComponentConfig, modules_available
 from ..interfaces.surrogate import Surrogate, batched
 
@@ -142,15 +142,15 @@ class OnnxSurrogate(Surrogate):
         """(x_{k+1} by running the graph, the tolerance for its float type, what ran it): ONNX Runtime, or
         ONNX's reference evaluator where Runtime has no kernel (float64 Conv); one point per run, so a
         graph exported with a fixed batch size runs too. (None, ...) with a warning if neither runs it."""
-        float32 = any(i.type.tensor_type.elem_type == 1 for i in model.graph.input)
+        from .onnx_import import graph_inputs
+
+        inputs = graph_inputs(model)
+        float32 = any(i.type.tensor_type.elem_type == 1 for i in inputs)
         dtype = np.float32 if float32 else np.float64
         c = self.config
         if c.state_input is None:
-            name = next(
-                i.name for i in model.graph.input if i.name not in {t.name for t in model.graph.initializer}
-            )
             feeds = [
-                {name: np.concatenate([xi.reshape(1, -1), ui[None]], axis=1).astype(dtype)}
+                {inputs[0].name: np.concatenate([xi.reshape(1, -1), ui[None]], axis=1).astype(dtype)}
                 for xi, ui in zip(x, u)
             ]
         else:
@@ -159,13 +159,12 @@ class OnnxSurrogate(Surrogate):
                 for xi, ui in zip(x, u)
             ]
         reasons = []
-        for against, run in self._graph_runners(model):
+        for against, make_runner in self._graph_runners(model):
             try:
+                run = make_runner()
                 out = np.concatenate([np.asarray(run(feed), dtype=float).reshape(1, -1) for feed in feeds])
             except Exception as exc:  # no kernel for an operator, a batch size fixed at another value, ...
-                reasons.append(
-                    f"{against}: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}"
-                )
+                reasons.append(f"{against}: {first_line(exc) or type(exc).__name__}")
                 continue
             out = out.reshape(x.shape)
             return (out + x if c.residual else out), (CHECK_RTOL_FLOAT32 if float32 else CHECK_RTOL), against
@@ -178,23 +177,27 @@ class OnnxSurrogate(Surrogate):
 
     @staticmethod
     def _graph_runners(model):
-        """(name, feed -> first output) of what can run the graph here, fastest first."""
+        """(name, a maker of feed -> first output) of what can run the graph here, fastest first; the
+        runner (a session, an evaluator) is made once, and making it may itself fail (no kernel)."""
         if modules_available("onnxruntime"):
-            import onnxruntime
 
-            def runtime(feed, session=[]):  # noqa: B006 - the session, made on the first call
-                if not session:
-                    session.append(
-                        onnxruntime.InferenceSession(
-                            model.SerializeToString(), providers=["CPUExecutionProvider"]
-                        )
-                    )
-                return session[0].run(None, feed)[0]
+            def runtime():
+                import onnxruntime
+
+                session = onnxruntime.InferenceSession(
+                    model.SerializeToString(), providers=["CPUExecutionProvider"]
+                )
+                return lambda feed: session.run(None, feed)[0]
 
             yield "ONNX Runtime", runtime
-        from onnx.reference import ReferenceEvaluator
 
-        yield "ONNX's reference evaluator", lambda feed: ReferenceEvaluator(model).run(None, feed)[0]
+        def reference():
+            from onnx.reference import ReferenceEvaluator
+
+            evaluator = ReferenceEvaluator(model)
+            return lambda feed: evaluator.run(None, feed)[0]
+
+        yield "ONNX's reference evaluator", reference
 
     def _bound(self):
         if self._description is None:
@@ -275,7 +278,7 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
             else ""
         )
         raise UnsupportedNetworkError(
-            f"from_torch: torch.onnx.export cannot trace {name}: {str(exc).splitlines()[0]}{hint}"
+            f"from_torch: torch.onnx.export cannot trace {name}: {first_line(exc)}{hint}"
         ) from None
     config = OnnxSurrogateConfig(
         residual=residual, **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {})

@@ -141,7 +141,8 @@ class _Reader:
         base = max(v.base for v in values)
         return [self._lift(v, base, where) for v in values]
 
-    def _affine(self, value, where: str) -> _Affine | np.ndarray:
+    def _affine(self, value) -> _Affine | np.ndarray:
+        """The value itself, or the output of the layer a pending activation closes (made once)."""
         if isinstance(value, _Activated):
             if value.output is None:
                 value.output = self._layer(value.pre, value.activation, f"node {value.node!r}")
@@ -163,7 +164,7 @@ class _Reader:
             except (ValueError, IndexError, KeyError) as exc:
                 raise UnsupportedNetworkError(f"{where} cannot be read: {exc}") from None
             self.values[node.output[0]] = out
-        return self._affine(self.values[output_name], "the output")
+        return self._affine(self.values[output_name])
 
     @staticmethod
     def _attributes(node) -> dict:
@@ -202,7 +203,7 @@ class _Reader:
         if op in ACTIVATION_OPS:
             name = ACTIVATION_OPS[op]
             activation = Activation(name, attrs.get("alpha") if name in ("leaky_relu", "elu") else None)
-            pre = self._affine(args[0], where)
+            pre = self._affine(args[0])
             if not isinstance(pre, _Affine):  # of a constant: a constant
                 return activation.numpy(pre)
             return _Activated(pre, activation, node.name or where)
@@ -212,7 +213,7 @@ class _Reader:
             shape = getattr(args[0], "pre", args[0])
             shape = (1, *shape.values.shape[1:]) if isinstance(shape, _Affine) else np.shape(shape)
             return np.asarray(shape[attrs.get("start", 0) : attrs.get("end")], dtype=np.float64)
-        args = [a if a is None else self._affine(a, where) for a in args]
+        args = [a if a is None else self._affine(a) for a in args]
         if op == "Cast":
             if attrs.get("to") not in (1, 10, 11, 16):  # float, float16, double, bfloat16
                 raise UnsupportedNetworkError(
@@ -457,6 +458,12 @@ class _Reader:
         return self._apply(where, conv, x, constants=(bias,))
 
 
+def graph_inputs(model) -> list:
+    """The graph's real inputs: those that are not initializers (older exporters list both)."""
+    initializers = {t.name for t in model.graph.initializer}
+    return [i for i in model.graph.input if i.name not in initializers]
+
+
 def describe_onnx(
     model, plant, *, residual: bool = False, state_input: str | None = None, control_input: str | None = None
 ) -> NetworkDescription:
@@ -466,15 +473,14 @@ def describe_onnx(
     and `control_input`, the two named inputs (batch, fields, nodes) and (batch, n_inputs)."""
     n_fields, n_nodes = plant.state_shape
     n_x, n_u = n_fields * n_nodes, plant.n_inputs
-    initializers = {t.name for t in model.graph.initializer}
-    graph_inputs = [i for i in model.graph.input if i.name not in initializers]
-    names = [i.name for i in graph_inputs]
+    inputs = graph_inputs(model)
+    names = [i.name for i in inputs]
     if (state_input is None) != (control_input is None):
         raise UnsupportedNetworkError(
             "give both state_input and control_input (the two-input layout), or neither"
         )
     if state_input is None:
-        if len(graph_inputs) != 1:
+        if len(inputs) != 1:
             raise UnsupportedNetworkError(
                 f"the graph has inputs {names}: the flat layout takes one input of {n_x + n_u} values "
                 "(states then inputs); name the state and control inputs for the two-input layout"
@@ -487,7 +493,7 @@ def describe_onnx(
                 f"the graph has inputs {names}; the two-input layout needs exactly {state_input!r} and {control_input!r}"
             )
         layout = {state_input: (0, (n_fields, n_nodes)), control_input: (n_x, (n_u,))}
-    for graph_input in graph_inputs:
+    for graph_input in inputs:
         _check_declared_shape(graph_input, layout[graph_input.name][1])
     if len(model.graph.output) != 1:
         raise UnsupportedNetworkError(
