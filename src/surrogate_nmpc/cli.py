@@ -364,6 +364,7 @@ def _bench(args) -> int:
             registry,
             resume=args.resume,
             jobs=args.jobs,
+            executor=args.executor,
             time_limit_s=args.time_limit,
             memory_limit_mb=args.memory_limit,
             progress=not args.quiet,
@@ -571,6 +572,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bp.add_argument(
         "--jobs", type=int, default=1, help="combinations run at once (default 1: timings do not compete)"
+    )
+    bp.add_argument(
+        "--executor",
+        default="local",
+        metavar="WHERE",
+        help="local (this machine, --jobs at a time), dask:ADDRESS (the workers of a running Dask scheduler, "
+        "one case per single-threaded worker) or dask-local:N (a Dask cluster of N workers started here); "
+        "the dask ones need surrogate-nmpc[dask]",
     )
     bp.add_argument("--no-figures", action="store_true", help="tables only")
     add_verbosity(bp, "no progress or table output; only warnings and errors on stderr")
