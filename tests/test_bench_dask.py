@@ -156,6 +156,55 @@ def test_a_worker_killed_mid_case_crashes_that_case_only_and_resume_runs_it(tmp_
     assert {case: json.loads((out / case / "bench.json").read_text()) for case in done} == done  # not re-run
 
 
+def test_ctrl_c_stops_a_dask_local_bench_with_its_records_and_resume_continues(tmp_path, gated):
+    """Ctrl-C reaches the bench's whole process group, its dask-local workers included: the running
+    case must still be stopped by the bench and send back its steps, and the cluster must close."""
+    hung = f"held{os.getpid()}"
+    matrix = tmp_path / "m.toml"
+    matrix.write_text(
+        'name = "m"\n'
+        + gated.toml_case("one")
+        + gated.toml_case(hung, free_solves=1, release=str(gated.release))
+    )
+    out = tmp_path / "out"
+    proc = gated.start(
+        str(matrix), "--out", str(out), "--steps", "3", "--executor", "dask-local:2", "--no-figures"
+    )
+
+    def mid_case() -> bool:
+        running = case_processes(hung)
+        return bool(running) and len(steps_of(Path(running[0].cmdline()[-1]))) >= 1
+
+    wait_for(mid_case, "the held case made a step", proc)
+    wait_for(lambda: (out / "one" / "bench.json").exists(), "the other case to finish", proc)
+    os.killpg(proc.pid, signal.SIGINT)
+    assert proc.wait(PATIENCE_S) == 130
+    outcome = json.loads((out / hung / "bench.json").read_text())
+    assert outcome["state"] == "interrupted" and steps_of(out / hung) == [0], outcome
+    assert json.loads((out / "one" / "bench.json").read_text())["state"] == "completed"
+    wait_for(lambda: not case_processes(hung), "the case's process to end", patience_s=60)
+    wait_for(lambda: not _alive_in_group(proc.pid), "the cluster to close with its bench", patience_s=60)
+
+    gated.release.touch()  # any executor continues it
+    resumed = bench_cli(
+        str(matrix), "--out", str(out), "--steps", "3", "--resume", "--no-figures", timeout=PATIENCE_S
+    )
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert steps_of(out / hung) == [0, 1, 2]
+
+
+def _alive_in_group(group: int) -> list:
+    """The processes of a process group that still run (an ended one may wait to be reaped)."""
+    import psutil
+
+    alive = []
+    for process in psutil.process_iter():
+        with contextlib.suppress(psutil.Error, ProcessLookupError):  # ended meanwhile
+            if os.getpgid(process.pid) == group and process.status() != psutil.STATUS_ZOMBIE:
+                alive.append(process)
+    return alive
+
+
 EXECUTOR_ERRORS = {
     "unknown": (
         ["--executor", "spark"],
