@@ -239,3 +239,30 @@ def test_without_dask_the_dask_executors_say_how_to_install_it(tmp_path, capsys,
     assert code == 2 and err == [
         "surrogate-nmpc: error: --executor dask-local:2 needs Dask's distributed scheduler: pip install 'surrogate-nmpc[dask]'"
     ], err
+
+
+def test_workers_with_several_threads_are_named_in_a_warning(caplog, monkeypatch):
+    """Cases on such a worker run side by side and their timings compete: the bench says so."""
+    from surrogate_nmpc.bench.dask_executor import _check_workers
+    from surrogate_nmpc.progress import logger
+
+    monkeypatch.setattr(logger, "propagate", True)  # an earlier CLI call in this process turned it off
+
+    class Scheduler:
+        def __init__(self, workers):
+            self.workers = workers
+
+        def scheduler_info(self):
+            return {"workers": self.workers}
+
+    with caplog.at_level("WARNING", logger="surrogate_nmpc"):
+        _check_workers(
+            Scheduler({"tcp://a:1": {"nthreads": 4}, "tcp://b:1": {"nthreads": 1}}), "tcp://s:8786"
+        )
+        assert "tcp://a:1 (4)" in caplog.text and "tcp://b:1" not in caplog.text
+        assert "--nthreads 1" in caplog.text
+        caplog.clear()
+        _check_workers(Scheduler({"tcp://b:1": {"nthreads": 1}}), "tcp://s:8786")
+        assert not caplog.text
+        _check_workers(Scheduler({}), "tcp://s:8786")
+        assert "has no workers yet" in caplog.text
