@@ -266,3 +266,29 @@ def test_workers_with_several_threads_are_named_in_a_warning(caplog, monkeypatch
         assert not caplog.text
         _check_workers(Scheduler({}), "tcp://s:8786")
         assert "has no workers yet" in caplog.text
+
+
+def test_a_task_that_fails_on_its_worker_is_a_crashed_case_with_the_reason(tmp_path, monkeypatch, registry):
+    """Say the library is missing on a worker: the task raises there, and the bench records why."""
+    from distributed import Client, LocalCluster
+
+    from surrogate_nmpc.bench import dask_executor
+    from surrogate_nmpc.bench.matrix import expand, matrix_from_dict
+
+    def missing(*args):
+        raise ModuleNotFoundError("No module named 'surrogate_nmpc'\nmore")
+
+    monkeypatch.setattr(dask_executor, "run_case_on_worker", missing)
+    (case,) = expand(matrix_from_dict({"name": "m", "case": [{"id": "x", "plant": "b1"}]}, "m"), registry)
+    (tmp_path / "x").mkdir()
+    outcomes = {}
+    with (
+        LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
+        dask_executor.run_on_dask(client, [(case, 2, None)], tmp_path, outcomes, None, 60.0, None)
+    assert outcomes["x"]["state"] == "crashed" and outcomes["x"]["steps"] == 0
+    assert outcomes["x"]["message"] == (
+        "the Dask task failed: ModuleNotFoundError: No module named 'surrogate_nmpc'"
+    )
+    assert json.loads((tmp_path / "x" / "bench.json").read_text())["state"] == "crashed"

@@ -244,10 +244,11 @@ def _record(future, case, n_steps, limit, out_dir: Path, outcomes: dict, bar) ->
     """A finished task's records into the case's folder; a task that failed (its worker died, the
     scheduler lost it) is recorded as crashed, with the reason, and the folder left as it was."""
     case_dir = out_dir / case.id
-    try:
+    if future.status == "finished":
         result = future.result()
-    except Exception as exc:
-        reason = f"{type(exc).__name__}: {first_line(exc)}"
+    else:  # erred (KilledWorker, an exception in the task), or cancelled or lost by the scheduler
+        exc = future.exception() if future.status == "error" else None
+        reason = f"{type(exc).__name__}: {first_line(exc)}" if exc else f"the scheduler {future.status} it"
         result = {"files": None, "outcome": {"message": f"the Dask task failed: {reason}"}}
     if result is None:  # told to stop before it began
         return
