@@ -220,6 +220,7 @@ EXECUTOR_ERRORS = {
 @pytest.mark.parametrize("error", EXECUTOR_ERRORS)
 def test_bad_executors_are_refused_in_one_line_before_anything_is_written(tmp_path, capsys, error):
     import dask
+    import distributed  # noqa: F401  its defaults loaded first, or leaving the `set` below would drop them
 
     argv, message = EXECUTOR_ERRORS[error]
     matrix = tmp_path / "m.toml"
