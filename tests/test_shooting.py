@@ -60,6 +60,43 @@ def test_exact_gradients_match_finite_differences_surrogates(surrogate):
     )
 
 
+def test_the_rollout_cache_never_serves_another_point():
+    """Objective and constraints at one point roll out once; any other point, however near, rolls out
+    again, and coming back to a point gives that point's values, not the last point's."""
+    loop = shooting_loop("finite-difference")
+    nlp, v = nlp_at_a_random_point(loop)
+    rollout, calls = loop.problem.rollout, []
+    rollout_once = rollout.rollout
+    rollout.rollout = lambda x0, u: calls.append(1) or rollout_once(x0, u)
+    near, far = v.copy(), np.clip(v + 0.1, nlp.lower, nlp.upper)
+    near[3] += 1e-9
+    f_v, c_v = nlp.objective(v), nlp.constraints(v)
+    assert len(calls) == 1
+    f_near, c_near = nlp.objective(near), nlp.constraints(near)
+    assert len(calls) == 2 and f_near != f_v and not np.array_equal(c_near, c_v)
+    f_far = nlp.objective(far)
+    assert f_far != pytest.approx(f_v, rel=1e-6)
+    assert nlp.objective(v) == f_v and np.array_equal(nlp.constraints(v), c_v)
+    assert nlp.objective(near) == f_near and len(calls) == 3
+    fresh, _ = nlp_at_a_random_point(loop)  # a new NLP at the same initial state: nothing cached
+    assert fresh.objective(far) == pytest.approx(f_far, rel=1e-12)
+
+
+def test_the_horizon_rollout_follows_the_plant_step_by_step():
+    """The shooting model of a method-of-lines plant (CVODES over the whole horizon in one call) is the
+    plant's own RK45 step, repeated, to far below the controller's tolerances."""
+    loop = shooting_loop()
+    plant = loop.plant
+    u_steps = np.random.default_rng(1).uniform(*plant.input_bounds(), (6, plant.n_inputs))
+    x = [plant.initial_state()]
+    for u in u_steps:
+        x.append(plant.simulate(x[-1], u))
+    np.testing.assert_allclose(loop.problem.rollout.rollout(x[0], u_steps), np.stack(x), rtol=0, atol=1e-7)
+    states, a, b = plant.simulate_horizon_with_sensitivities(x[0], u_steps)
+    assert a.shape == (6, 10, 10) and b.shape == (6, 10, 2)
+    np.testing.assert_allclose(states, np.stack(x), rtol=0, atol=1e-7)
+
+
 def test_finite_difference_mode_leaves_derivatives_to_the_solver():
     nlp, _ = nlp_at_a_random_point(shooting_loop("finite-difference"))
     assert nlp.gradient is None and nlp.constraints_jacobian is None

@@ -33,27 +33,21 @@ class MechanisticEmbedding(Embedding):
 
 
 class PlantRollout(RolloutModel):
-    """The plant's own simulator over the horizon; derivatives from its forward sensitivities."""
+    """The plant's own model over the horizon (`Plant.simulate_horizon`); derivatives from its per-step
+    forward sensitivities, chained: d x_{k+1}/d u_j = A_k d x_k/d u_j, plus B_k for j = k."""
 
     def __init__(self, plant):
         self.plant = plant
 
     def rollout(self, x0, u_steps):
-        xs = [np.asarray(x0, dtype=float)]
-        for u in u_steps:
-            xs.append(self.plant.simulate(xs[-1], u))
-        return np.stack(xs)
+        return self.plant.simulate_horizon(x0, u_steps)
 
     def rollout_jacobian(self, x0, u_steps):
         plant = self.plant
         steps, n, m = len(u_steps), plant.n_states, plant.n_inputs
-        xs = [np.asarray(x0, dtype=float)]
-        sens = np.zeros((n, steps, m))  # d x_k / d u_steps, carried forward
-        jac = np.zeros((steps + 1, n, steps, m))
-        for k, u in enumerate(u_steps):
-            x_next, a, b = plant.simulate_with_sensitivities(xs[-1], u)
-            sens = np.einsum("ij,jpm->ipm", a, sens)
-            sens[:, k, :] += b
-            jac[k + 1] = sens
-            xs.append(x_next)
-        return np.stack(xs), jac.reshape(steps + 1, *plant.state_shape, steps, m)
+        states, a, b = plant.simulate_horizon_with_sensitivities(x0, u_steps)
+        jac = np.zeros((steps + 1, n, steps, m))  # d x_k / d u_steps
+        for k in range(steps):
+            jac[k + 1, :, :k] = np.einsum("ij,jpm->ipm", a[k], jac[k, :, :k])
+            jac[k + 1, :, k] = b[k]
+        return states, jac.reshape(steps + 1, *plant.state_shape, steps, m)

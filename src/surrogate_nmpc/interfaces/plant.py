@@ -195,6 +195,29 @@ class Plant(Component):
         the Jacobians flattened to (n_states, n_states) and (n_states, n_inputs)."""
         raise NotImplementedError(f"plant {self.NAME!r} gives no simulation sensitivities")
 
+    def simulate_horizon(self, x0: np.ndarray, u_steps: np.ndarray) -> np.ndarray:
+        """The plant's model over a horizon (single shooting's rollout): x_0..x_P shaped (P+1, fields,
+        nodes) under inputs u_steps (P, n_inputs). `simulate` step by step unless the plant integrates
+        a whole horizon faster (method-of-lines plants: CVODES in one call)."""
+        xs = [np.asarray(x0, dtype=float)]
+        for u in u_steps:
+            xs.append(self.simulate(xs[-1], u))
+        return np.stack(xs)
+
+    def simulate_horizon_with_sensitivities(
+        self, x0: np.ndarray, u_steps: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`simulate_horizon` with every step's exact derivatives: (x_0..x_P, d x_{k+1}/d x_k shaped
+        (P, n_states, n_states), d x_{k+1}/d u_k shaped (P, n_states, n_inputs)), from
+        `simulate_with_sensitivities` step by step unless the plant does a whole horizon at once."""
+        xs, a, b = [np.asarray(x0, dtype=float)], [], []
+        for u in u_steps:
+            x_next, a_k, b_k = self.simulate_with_sensitivities(xs[-1], u)
+            xs.append(x_next)
+            a.append(a_k)
+            b.append(b_k)
+        return np.stack(xs), np.stack(a), np.stack(b)
+
     def predict_step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """One step of the discrete (backward Euler) model, solved numerically; used for initial guesses."""
         from ..numerics.steppers import solve_backward_euler_step  # scipy, only once a plant is stepped

@@ -1,5 +1,5 @@
-"""One sampling step of a plant's physics: the method of lines (RK45) and one backward-Euler step,
-and their forms with exact sensitivities.
+"""One sampling step of a plant's physics: the method of lines (RK45; CVODES over a whole horizon) and one
+backward-Euler step, and their forms with exact sensitivities.
 
 `plant` is anything with a plant's physics: `rhs`, `accumulation`, `step_residual`, `state_shape`,
 `n_states`, `n_inputs`, `config.dt` and `NAME` (for messages). Nothing from `interfaces` is
@@ -58,40 +58,85 @@ def solve_backward_euler_step(plant, x: np.ndarray, u: np.ndarray, tol: float = 
     return sol.x.reshape(shape)
 
 
-def method_of_lines_sensitivities(plant, rtol: float = 1e-10, atol: float = 1e-10):
-    """(x, u) -> (x_next, d x_next/d x, d x_next/d u): one step of the method-of-lines ODE with its exact
-    forward sensitivities. Built once (the caller keeps it): the ODE is traced from the physics.
+class MethodOfLinesHorizon:
+    """The method-of-lines ODE integrated by CVODES (in CasADi) over a whole horizon in one call, with or
+    without the exact derivatives of every step. Built once (the caller keeps it): the ODE is traced
+    from the physics, and each horizon length gets its `mapaccum` once.
 
-    CVODES (in CasADi) integrates the variational equations in C; with these tolerances it agrees
-    with the RK45 plant step far below the controller's tolerances, and it is several times faster
-    than integrating the sensitivities with solve_ivp.
+    Single shooting rolls the model out in every objective and constraint evaluation; one C++ call per
+    horizon instead of one RK45 `solve_ivp` in Python per step is what makes it cheap. The derivatives
+    A = d x_next/d x and B = d x_next/d u are integrated as states beside x (the variational equations
+    A' = f_x A, B' = f_x B + f_u, from A = I, B = 0), which costs about half of CasADi's own integrator
+    Jacobian. With these tolerances CVODES agrees with the RK45 plant step far below the controller's
+    tolerances.
     """
-    import casadi as ca
 
-    x_sym, u_sym = ca.SX.sym("x", plant.n_states), ca.SX.sym("u", plant.n_inputs)
-    xs = np.array(ca.vertsplit(x_sym), dtype=object).reshape(plant.state_shape)
-    us = np.array(ca.vertsplit(u_sym), dtype=object)
-    ode = ca.vertcat(*plant.rhs(xs, us, ops_named("casadi")).ravel())
-    integrator = ca.integrator(
-        "step",
-        "cvodes",
-        {"x": x_sym, "p": u_sym, "ode": ode},
-        0.0,
-        plant.config.dt,
-        {"reltol": rtol, "abstol": atol},
-    )
-    sensitivities = integrator.factory("step_sensitivities", ["x0", "p"], ["xf", "jac:xf:x0", "jac:xf:p"])
+    def __init__(self, plant, rtol: float = 1e-10, atol: float = 1e-10):
+        import casadi as ca
 
-    def step(x, u):
+        self.plant = plant
+        n, m = plant.n_states, plant.n_inputs
+        x_sym, u_sym = ca.SX.sym("x", n), ca.SX.sym("u", m)
+        xs = np.array(ca.vertsplit(x_sym), dtype=object).reshape(plant.state_shape)
+        us = np.array(ca.vertsplit(u_sym), dtype=object)
+        ode = ca.vertcat(*plant.rhs(xs, us, ops_named("casadi")).ravel())
+        a_sym, b_sym = ca.SX.sym("A", n, n), ca.SX.sym("B", n, m)
+        f_x, f_u = ca.jacobian(ode, x_sym), ca.jacobian(ode, u_sym)
+        options = {"reltol": rtol, "abstol": atol}
+        dt = plant.config.dt
+        step = ca.integrator("step", "cvodes", {"x": x_sym, "p": u_sym, "ode": ode}, 0.0, dt, options)
+        variational = ca.integrator(
+            "step_sensitivities",
+            "cvodes",
+            {
+                "x": ca.vertcat(x_sym, ca.vec(a_sym), ca.vec(b_sym)),
+                "p": u_sym,
+                "ode": ca.vertcat(ode, ca.vec(ca.mtimes(f_x, a_sym)), ca.vec(ca.mtimes(f_x, b_sym) + f_u)),
+            },
+            0.0,
+            dt,
+            options,
+        )
+        x, u = ca.MX.sym("x", n), ca.MX.sym("u", m)
+        z = variational(x0=ca.vertcat(x, ca.vec(ca.DM.eye(n)), ca.DM.zeros(n * m)), p=u)["xf"]
+        self._steps = {
+            False: ca.Function("step", [x, u], [step(x0=x, p=u)["xf"]]),
+            True: ca.Function(
+                "step_sensitivities",
+                [x, u],
+                [z[:n], ca.reshape(z[n : n + n * n], n, n), ca.reshape(z[n + n * n :], n, m)],
+            ),
+        }
+        self._horizons = {}  # (sensitivities, n_steps) -> the step's mapaccum over n_steps
+
+    def _call(self, sensitivities: bool, x0, u_steps):
+        u_steps = np.asarray(u_steps, dtype=float)
+        key = (sensitivities, len(u_steps))
+        if key not in self._horizons:
+            self._horizons[key] = self._steps[sensitivities].mapaccum(len(u_steps))
         try:
-            x_next, a, b = sensitivities(np.asarray(x, dtype=float).ravel(), np.asarray(u, dtype=float))
+            out = self._horizons[key](np.asarray(x0, dtype=float).ravel(), u_steps.T)
         except RuntimeError as exc:
             raise PlantSimulationError(
-                f"plant {plant.NAME}: CVODES with sensitivities failed over one step: {exc}"
+                f"plant {self.plant.NAME}: CVODES failed over the horizon: {exc}"
             ) from None
-        return np.asarray(x_next).reshape(plant.state_shape), np.asarray(a), np.asarray(b)
+        return [np.asarray(o) for o in (out if sensitivities else [out])]
 
-    return step
+    def states(self, x0, u_steps) -> np.ndarray:
+        """x_0..x_P, shaped (P+1, fields, nodes), under the inputs u_steps (P, n_inputs)."""
+        (x,) = self._call(False, x0, u_steps)
+        return np.concatenate([np.asarray(x0, dtype=float).reshape(1, -1), x.T]).reshape(
+            -1, *self.plant.state_shape
+        )
+
+    def sensitivities(self, x0, u_steps):
+        """(x_0..x_P, d x_{k+1}/d x_k shaped (P, n_states, n_states), d x_{k+1}/d u_k shaped (P, n_states, n_inputs))."""
+        n, m, steps = self.plant.n_states, self.plant.n_inputs, len(u_steps)
+        x, a, b = self._call(True, x0, u_steps)
+        states = np.concatenate([np.asarray(x0, dtype=float).reshape(1, -1), x.T])
+        a = a.reshape(n, steps, n).transpose(1, 0, 2)
+        b = b.reshape(n, steps, m).transpose(1, 0, 2)
+        return states.reshape(-1, *self.plant.state_shape), a, b
 
 
 def backward_euler_sensitivities(plant):

@@ -9,6 +9,7 @@ rule below turns it into the objective gradient and the constraint Jacobian.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from typing import Literal
 
 import numpy as np
@@ -57,23 +58,32 @@ class ShootingProblem(TranscribedProblem):
         return Plan(u=u, x=self.rollout.rollout(x0, held_inputs(u, self.P)))
 
     def _nlp(self, x0, setpoint, u_previous) -> ShootingNLP:
-        plant, cache = self.plant, {}
+        plant = self.plant
         weights_y, weights_u = plant.output_weights(), plant.input_move_weights()
         out_f = np.array([f for f, _ in plant.OUTPUT_NODES])
         out_v = np.array([v for _, v in plant.OUTPUT_NODES])
+        # rollouts by the exact bytes of v, the most recent last: SLSQP asks for the objective and the
+        # constraints at the same points, and its finite differences of the two step to the same
+        # n_variables points, so one rollout serves both (the +2: the base point and a line-search point)
+        cache: OrderedDict[bytes, dict] = OrderedDict()
+        cache_size = self.n_variables + 2
 
         def evaluate(v, derivatives=False):
             """(states, d states / d moves) at v; the derivatives only when asked (line searches need none)."""
             key = v.tobytes()
-            if cache.get("key") != key:
-                cache.clear()
-                cache.update(key=key, steps=held_inputs(self._moves(v), self.P))
-            if derivatives and "jac" not in cache:
-                cache["x"], jac = self.rollout.rollout_jacobian(x0, cache["steps"])
-                cache["jac"] = to_moves(jac, self.M)
-            if "x" not in cache:
-                cache["x"] = self.rollout.rollout(x0, cache["steps"])
-            return cache["x"], cache.get("jac")
+            entry = cache.get(key)
+            if entry is None:
+                entry = cache[key] = {"steps": held_inputs(self._moves(v), self.P)}
+                if len(cache) > cache_size:
+                    cache.popitem(last=False)
+            cache.move_to_end(key)
+            if derivatives and "jac" not in entry:
+                x, jac = self.rollout.rollout_jacobian(x0, entry["steps"])
+                entry.setdefault("x", x)  # a value already given at v stays the one given
+                entry["jac"] = to_moves(jac, self.M)
+            if "x" not in entry:
+                entry["x"] = self.rollout.rollout(x0, entry["steps"])
+            return entry["x"], entry.get("jac")
 
         def objective(v):
             x, _ = evaluate(v)
