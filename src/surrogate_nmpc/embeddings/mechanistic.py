@@ -5,9 +5,7 @@ at a few random points (`transcribers.guard`): a plant whose physics differs off
 
 from __future__ import annotations
 
-import numpy as np
-
-from ..interfaces.embedding import Embedding, RolloutModel
+from ..interfaces.embedding import Embedding, RolloutModel, chained_sensitivities
 from ..transcribers.guard import compare_with_step_residual, stated_on
 
 
@@ -34,7 +32,7 @@ class MechanisticEmbedding(Embedding):
 
 class PlantRollout(RolloutModel):
     """The plant's own model over the horizon (`Plant.simulate_horizon`); derivatives from its per-step
-    forward sensitivities, chained: d x_{k+1}/d u_j = A_k d x_k/d u_j, plus B_k for j = k."""
+    sensitivities, chained."""
 
     def __init__(self, plant):
         self.plant = plant
@@ -43,11 +41,5 @@ class PlantRollout(RolloutModel):
         return self.plant.simulate_horizon(x0, u_steps)
 
     def rollout_jacobian(self, x0, u_steps):
-        plant = self.plant
-        steps, n, m = len(u_steps), plant.n_states, plant.n_inputs
-        states, a, b = plant.simulate_horizon_with_sensitivities(x0, u_steps)
-        jac = np.zeros((steps + 1, n, steps, m))  # d x_k / d u_steps
-        for k in range(steps):
-            jac[k + 1, :, :k] = np.einsum("ij,jpm->ipm", a[k], jac[k, :, :k])
-            jac[k + 1, :, k] = b[k]
-        return states, jac.reshape(steps + 1, *plant.state_shape, steps, m)
+        states, a, b = self.plant.simulate_horizon_with_sensitivities(x0, u_steps)
+        return states, chained_sensitivities(a, b, self.plant.state_shape)

@@ -1,5 +1,6 @@
 """A torch surrogate rolled out over the horizon for single shooting; derivatives by reverse-mode
-autograd through the whole rollout (torch.func.jacrev). Import only inside methods (torch)."""
+autograd (torch.func.jacrev) of every step at once, chained over the horizon. Import only inside
+methods (torch)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import numpy as np
 import torch
 from torch.func import jacrev
 
-from ..interfaces.embedding import RolloutModel
+from ..interfaces.embedding import RolloutModel, chained_sensitivities
 
 
 class SurrogateRollout(RolloutModel):
@@ -29,8 +30,14 @@ class SurrogateRollout(RolloutModel):
             ).numpy()
 
     def rollout_jacobian(self, x0, u_steps):
-        x0 = torch.as_tensor(np.asarray(x0, dtype=float))
+        """One rollout, then every step's d x_{k+1}/d x_k and d x_{k+1}/d u_k in one reverse pass per state
+        over all P steps at once (rows are independent, so the Jacobian of the rows' sum is each row's),
+        chained: n_states backward passes in all, against one per entry of the whole rollout before."""
         u = torch.as_tensor(np.asarray(u_steps, dtype=float))
-        states = self._rollout(x0, u)
-        jac = jacrev(lambda v: self._rollout(x0, v))(u)  # (P+1, fields, nodes, P, n_inputs)
-        return states.detach().numpy(), jac.numpy()
+        with torch.no_grad():
+            states = self._rollout(torch.as_tensor(np.asarray(x0, dtype=float)), u)
+        a, b = jacrev(lambda x, v: self.network(x, v).sum(0), argnums=(0, 1))(states[:-1], u)
+        steps, n = len(u), int(np.prod(self.state_shape))  # a: (*shape, P, *shape); b: (*shape, P, m)
+        a = a.reshape(n, steps, n).permute(1, 0, 2).numpy()
+        b = b.reshape(n, steps, -1).permute(1, 0, 2).numpy()
+        return states.numpy(), chained_sensitivities(a, b, self.state_shape)

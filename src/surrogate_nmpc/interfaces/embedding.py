@@ -21,6 +21,18 @@ class RolloutModel(ABC):
         """The states and their exact derivatives d x_k / d u_steps[j], shaped (P+1, fields, nodes, P, n_inputs)."""
 
 
+def chained_sensitivities(a: np.ndarray, b: np.ndarray, state_shape) -> np.ndarray:
+    """A rollout's d x_k / d u_j, shaped (P+1, *state_shape, P, n_inputs), from every step's derivatives
+    a[k] = d x_{k+1}/d x_k (P, n_states, n_states) and b[k] = d x_{k+1}/d u_k (P, n_states, n_inputs):
+    d x_{k+1}/d u_j = a[k] d x_k/d u_j for j < k, and b[k] for j = k."""
+    steps, n, m = b.shape
+    jac = np.zeros((steps + 1, n, steps, m))
+    for k in range(steps):
+        jac[k + 1, :, :k] = np.einsum("ij,jpm->ipm", a[k], jac[k, :, :k])
+        jac[k + 1, :, k] = b[k]
+    return jac.reshape(steps + 1, *state_shape, steps, m)
+
+
 class StepFormulation:
     """What `Embedding.add_step_model` wrote into one NLP, kept by the transcriber: a formulation with
     variables of its own gives their initial values, so the embedding itself stays unchanged by a build."""
