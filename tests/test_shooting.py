@@ -51,13 +51,17 @@ def test_exact_gradients_match_finite_differences_mechanistic():
 @needs("torch", "safetensors")
 @pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
 def test_exact_gradients_match_finite_differences_surrogates(surrogate):
-    nlp, v = nlp_at_a_random_point(shooting_loop(surrogate=surrogate, embedding="efe"))
+    loop = shooting_loop(surrogate=surrogate, embedding="efe")
+    nlp, v = nlp_at_a_random_point(loop)
     fd = central_differences(nlp.objective, v)[0]
     np.testing.assert_allclose(nlp.gradient(v), fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
     fd_jac = central_differences(nlp.constraints, v)
     np.testing.assert_allclose(
         nlp.constraints_jacobian(v), fd_jac, rtol=1e-5, atol=1e-6 * np.abs(fd_jac).max()
     )
+    after_a_line_search, _ = nlp_at_a_random_point(loop)  # the Jacobian starts from the cached rollout
+    after_a_line_search.objective(v)
+    np.testing.assert_allclose(after_a_line_search.gradient(v), fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
 
 
 def test_the_rollout_cache_never_serves_another_point():

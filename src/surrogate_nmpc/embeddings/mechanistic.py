@@ -32,7 +32,8 @@ class MechanisticEmbedding(Embedding):
 
 class PlantRollout(RolloutModel):
     """The plant's own model over the horizon (`Plant.simulate_horizon`); derivatives from its per-step
-    sensitivities, chained."""
+    sensitivities, chained (a method-of-lines plant integrates the states beside them, so given states
+    would save nothing)."""
 
     def __init__(self, plant):
         self.plant = plant
@@ -40,6 +41,6 @@ class PlantRollout(RolloutModel):
     def rollout(self, x0, u_steps):
         return self.plant.simulate_horizon(x0, u_steps)
 
-    def rollout_jacobian(self, x0, u_steps):
+    def rollout_jacobian(self, x0, u_steps, states=None):
         states, a, b = self.plant.simulate_horizon_with_sensitivities(x0, u_steps)
         return states, chained_sensitivities(a, b, self.plant.state_shape)

@@ -29,13 +29,16 @@ class SurrogateRollout(RolloutModel):
                 torch.as_tensor(np.asarray(u_steps, dtype=float)),
             ).numpy()
 
-    def rollout_jacobian(self, x0, u_steps):
-        """One rollout, then every step's d x_{k+1}/d x_k and d x_{k+1}/d u_k in one reverse pass per state
-        over all P steps at once (rows are independent, so the Jacobian of the rows' sum is each row's),
-        chained: n_states backward passes in all, against one per entry of the whole rollout before."""
+    def rollout_jacobian(self, x0, u_steps, states=None):
+        """The rollout (unless given), then every step's d x_{k+1}/d x_k and d x_{k+1}/d u_k in one reverse
+        pass per state over all P steps at once (rows are independent, so the Jacobian of the rows' sum
+        is each row's), chained: n_states backward passes, against one per entry of the rollout before."""
         u = torch.as_tensor(np.asarray(u_steps, dtype=float))
-        with torch.no_grad():
-            states = self._rollout(torch.as_tensor(np.asarray(x0, dtype=float)), u)
+        if states is None:
+            with torch.no_grad():
+                states = self._rollout(torch.as_tensor(np.asarray(x0, dtype=float)), u)
+        else:
+            states = torch.as_tensor(np.asarray(states, dtype=float))
         a, b = jacrev(lambda x, v: self.network(x, v).sum(0), argnums=(0, 1))(states[:-1], u)
         steps, n = len(u), int(np.prod(self.state_shape))  # a: (*shape, P, *shape); b: (*shape, P, m)
         a = a.reshape(n, steps, n).permute(1, 0, 2).numpy()

@@ -17,8 +17,13 @@ class RolloutModel(ABC):
         """States x_0..x_P, shaped (P+1, fields, nodes), under inputs u_steps (P, n_inputs)."""
 
     @abstractmethod
-    def rollout_jacobian(self, x0: np.ndarray, u_steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The states and their exact derivatives d x_k / d u_steps[j], shaped (P+1, fields, nodes, P, n_inputs)."""
+    def rollout_jacobian(
+        self, x0: np.ndarray, u_steps: np.ndarray, states: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The states and their exact derivatives d x_k / d u_steps[j], shaped (P+1, fields, nodes, P, n_inputs).
+
+        `states`: `rollout(x0, u_steps)` when the caller has it already (a line search evaluated the
+        point), which a model may use rather than roll out again."""
 
 
 def chained_sensitivities(a: np.ndarray, b: np.ndarray, state_shape) -> np.ndarray:

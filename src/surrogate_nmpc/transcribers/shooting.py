@@ -78,7 +78,7 @@ class ShootingProblem(TranscribedProblem):
                     cache.popitem(last=False)
             cache.move_to_end(key)
             if derivatives and "jac" not in entry:
-                x, jac = self.rollout.rollout_jacobian(x0, entry["steps"])
+                x, jac = self.rollout.rollout_jacobian(x0, entry["steps"], entry.get("x"))
                 entry.setdefault("x", x)  # a value already given at v stays the one given
                 entry["jac"] = to_moves(jac, self.M)
             if "x" not in entry:
