@@ -5,9 +5,7 @@ at a few random points (`transcribers.guard`): a plant whose physics differs off
 
 from __future__ import annotations
 
-import numpy as np
-
-from ..interfaces.embedding import Embedding, RolloutModel
+from ..interfaces.embedding import Embedding, RolloutModel, chained_sensitivities
 from ..transcribers.guard import compare_with_step_residual, stated_on
 
 
@@ -33,27 +31,16 @@ class MechanisticEmbedding(Embedding):
 
 
 class PlantRollout(RolloutModel):
-    """The plant's own simulator over the horizon; derivatives from its forward sensitivities."""
+    """The plant's own model over the horizon (`Plant.simulate_horizon`); derivatives from its per-step
+    sensitivities, chained (a method-of-lines plant integrates the states beside them, so given states
+    would save nothing)."""
 
     def __init__(self, plant):
         self.plant = plant
 
     def rollout(self, x0, u_steps):
-        xs = [np.asarray(x0, dtype=float)]
-        for u in u_steps:
-            xs.append(self.plant.simulate(xs[-1], u))
-        return np.stack(xs)
+        return self.plant.simulate_horizon(x0, u_steps)
 
-    def rollout_jacobian(self, x0, u_steps):
-        plant = self.plant
-        steps, n, m = len(u_steps), plant.n_states, plant.n_inputs
-        xs = [np.asarray(x0, dtype=float)]
-        sens = np.zeros((n, steps, m))  # d x_k / d u_steps, carried forward
-        jac = np.zeros((steps + 1, n, steps, m))
-        for k, u in enumerate(u_steps):
-            x_next, a, b = plant.simulate_with_sensitivities(xs[-1], u)
-            sens = np.einsum("ij,jpm->ipm", a, sens)
-            sens[:, k, :] += b
-            jac[k + 1] = sens
-            xs.append(x_next)
-        return np.stack(xs), jac.reshape(steps + 1, *plant.state_shape, steps, m)
+    def rollout_jacobian(self, x0, u_steps, states=None):
+        states, a, b = self.plant.simulate_horizon_with_sensitivities(x0, u_steps)
+        return states, chained_sensitivities(a, b, self.plant.state_shape)
