@@ -24,6 +24,23 @@ def read_jsonl(path):
         return [json.loads(line) for line in fh]
 
 
+def assert_report_rebuilds(out, names) -> None:
+    """`surrogate-nmpc report OUT` writes the bench tables `names` again, byte for byte, from the records."""
+    import subprocess
+    import sys
+
+    before = {name: (out / name).read_text() for name in names}
+    for name in before:
+        (out / name).unlink()
+    rep = subprocess.run(
+        [sys.executable, "-m", "surrogate_nmpc.cli", "report", str(out), "--no-figures"],
+        capture_output=True,
+        text=True,
+    )
+    assert rep.returncode == 0, rep.stderr
+    assert {name: (out / name).read_text() for name in before} == before
+
+
 def steps_array(steps, key):
     return np.array([s[key] for s in steps], dtype=float)
 

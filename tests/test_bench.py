@@ -1,6 +1,7 @@
 """The bench harness: matrices, isolated runs with time limits, resume, tables and figures, report."""
 
 import contextlib
+import csv
 import json
 import os
 import signal
@@ -11,10 +12,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import fake_distribution, needs, pythonpath_with, read_jsonl
+from conftest import assert_report_rebuilds, fake_distribution, needs, pythonpath_with, read_jsonl
 
 from surrogate_nmpc import build
-from surrogate_nmpc.bench.matrix import BUILTIN_MATRICES, expand, load_matrix, matrix_from_dict, select
+from surrogate_nmpc.bench.matrix import PAPER_MATRICES, expand, load_matrix, matrix_from_dict, select
 from surrogate_nmpc.bench.report import load_records, trajectory_distance, write_report
 from surrogate_nmpc.bench.runner import run_bench
 from surrogate_nmpc.cli import main
@@ -138,7 +139,7 @@ def gated(tmp_path, monkeypatch):
 
 
 def test_builtin_matrices_expand_to_runnable_cases(registry):
-    for name in BUILTIN_MATRICES:
+    for name in PAPER_MATRICES:  # the scaling sweeps: test_scaling.py
         cases = expand(load_matrix(name), registry)
         assert len({c.id for c in cases}) == len(cases)
         assert sum(c.baseline for c in cases) == 1
@@ -367,18 +368,17 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     assert "| pyomo-cyipopt | (direct) | pyomo.dae (direct-dae) |" in ratios, ratios
     csv_lines = (out / "table3.csv").read_text().splitlines()
     assert len(csv_lines) == 4 and csv_lines[0].startswith("id,benchmark,approach,model")
+    # ours / paper on the row with the paper's figures (issue 19), empty cells elsewhere
+    table = {row["id"]: row for row in csv.DictReader(csv_lines)}
+    dae = table["b1-dae"]
+    for ours, paper, ratio in (("avg_s", 0.120, "avg_vs_paper"), ("first_s", 0.273, "first_vs_paper")):
+        assert dae[ratio].endswith("x") and float(dae[ratio][:-1]) == pytest.approx(
+            float(dae[ours]) / paper, rel=1e-3, abs=0.006
+        )
+        assert all(row[ratio] == "" for id, row in table.items() if id != "b1-dae")
     for fig in ("fig9_solve_time_b1.png", "fig10_tracking_b1.png", "fig11_trajectory_distance_b1.png"):
         assert (out / fig).stat().st_size > 10_000
-    before = {name: (out / name).read_text() for name in ("table3.md", "table3.csv")}
-    for name in before:
-        (out / name).unlink()
-    rep = subprocess.run(
-        [sys.executable, "-m", "surrogate_nmpc.cli", "report", str(out), "--no-figures"],
-        capture_output=True,
-        text=True,
-    )
-    assert rep.returncode == 0, rep.stderr
-    assert {name: (out / name).read_text() for name in before} == before
+    assert_report_rebuilds(out, ("table3.md", "table3.csv"))
     # without --resume the folder is not overwritten
     again = bench_cli(str(matrix), "--out", str(out))
     assert again.returncode == 2 and "already holds bench results" in again.stderr

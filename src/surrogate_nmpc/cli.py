@@ -538,7 +538,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bp.add_argument(
-        "matrix", help="built-in benchmark (b1, b2, b3) or a TOML matrix file (see docs/benchmarks.md)"
+        "matrix",
+        help="built-in benchmark (b1, b2, b3), scaling sweep (scaling-b1, scaling-b2) or a TOML matrix file (see docs/benchmarks.md)",
     )
     bp.add_argument("--steps", type=int, help="closed-loop steps per combination (default: the benchmark's)")
     bp.add_argument(

@@ -10,6 +10,12 @@
     backends = ["casadi-ipopt", "pyomo-cyipopt"]
     transcribers = ["direct", { name = "shooting", options = { derivatives = "exact" } }]
 
+    [[sweep]]                           # the grid's combinations, once per value of one option
+    parameter = "plant.options.prediction_horizon"   # <component>.options.<option>, any component
+    values = [10, 20, 40]
+    plants = ["b1"]                     # the combinations: the lists of a [[grid]]
+    backends = ["casadi-ipopt"]
+
     [[case]]                            # one combination, with its own label and the paper's figures
     id = "b1-pinn-ece-fs-cold"
     variant = "cold start"
@@ -22,7 +28,9 @@
 A combination is identified by its `id` (its folder in the bench output); a case without one gets
 one made of its component names and their short options (`derivatives=exact`): an option whose value
 is long or a path (a model file) is left out, or, where entries of the same component in one grid list
-differ in it, written as its position among them (`model.2`); an id made twice gets `-2`, `-3`. The full
+differ in it, written as its position among them (`model.2`); a sweep's case adds `-<option>=<value>`
+to its combination's id (`b1-mechanistic-casadi-ipopt-direct-prediction_horizon=20`); an id made twice
+gets `-2`, `-3`. The full
 options are in each case's `experiment` in `cases.json`. Ids and the matrix `name` (the default
 output folder) must be single folder names: letters, digits, `-`, `_`, `.` and `=`, not `.` or `..`.
 
@@ -55,11 +63,15 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from ..assembly import PREFERRED_BACKENDS, check_compatible, is_compatible
-from ..config import ComponentChoice, describe_validation_error, load_config_file, tomllib
+from ..config import ComponentChoice, describe_validation_error, load_config_file, tomllib, validate_options
 from ..errors import ConfigError, IncompatibleCombinationError, UnknownPluginError
 from ..registry import Registry
 
-BUILTIN_MATRICES = ("b1", "b2", "b3")
+#: the built-in matrices of the reference study's Table 3, and the built-in scaling sweeps
+PAPER_MATRICES = ("b1", "b2", "b3")
+BUILTIN_MATRICES = (*PAPER_MATRICES, "scaling-b1", "scaling-b2")
+#: the components a sweep's dotted parameter may name (`plant.options.n_nodes`)
+SWEPT_KINDS = ("plant", "surrogate", "embedding", "backend", "transcriber")
 #: what a case id or matrix name may be made of: it becomes a folder (grid ids carry `option=value`)
 FOLDER_CHARACTERS = "A-Za-z0-9_.=-"
 FOLDER_NAME = re.compile(f"[{FOLDER_CHARACTERS}]+")
@@ -125,6 +137,30 @@ class GridSpec(BaseModel):
     )(classmethod(lambda cls, v: [_choice(item) for item in v]))
 
 
+class SweepSpec(GridSpec):
+    """A grid whose every compatible combination runs once per value of one option (how the cost grows)."""
+
+    parameter: str = Field(description="<component>.options.<option>, e.g. plant.options.prediction_horizon")
+    values: list[Any] = Field(min_length=1)
+
+    @field_validator("values")
+    @classmethod
+    def _scalars(cls, values):
+        """A value becomes part of a case id and a point on a scaling figure: no tables or lists."""
+        for value in values:
+            if not isinstance(value, bool | int | float | str):
+                raise PydanticCustomError("sweep_value", "each value must be a number, a string or a boolean")
+        return values
+
+
+class SweepPoint(BaseModel):
+    """Where a case sits in its sweep: its combination's id, the dotted parameter and its value here."""
+
+    combination: str
+    parameter: str
+    value: bool | int | float | str
+
+
 class BenchMatrix(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -133,6 +169,7 @@ class BenchMatrix(BaseModel):
     steps: int | None = Field(None, gt=0)
     time_limit_s: float | None = Field(None, gt=0)
     grid: list[GridSpec] = []
+    sweep: list[SweepSpec] = []
     case: list[CaseSpec] = []
 
     _safe_name = field_validator("name")(classmethod(lambda cls, v: _folder_name(v)))
@@ -154,6 +191,7 @@ class BenchCase(BaseModel):
     paper: PaperFigures | None
     baseline: bool
     time_limit_s: float | None
+    sweep: SweepPoint | None = None
 
     @model_validator(mode="before")
     @classmethod
@@ -207,7 +245,7 @@ def _slug(choice: ComponentChoice | None, siblings: list[ComponentChoice | None]
     return _safe("-".join(parts))
 
 
-def _case(spec: CaseSpec, matrix: BenchMatrix, generated_id: str) -> BenchCase:
+def _case(spec: CaseSpec, matrix: BenchMatrix, generated_id: str, sweep: SweepPoint | None) -> BenchCase:
     experiment = {
         "plant": spec.plant.model_dump(),
         "embedding": spec.embedding.model_dump(),
@@ -231,53 +269,58 @@ def _case(spec: CaseSpec, matrix: BenchMatrix, generated_id: str) -> BenchCase:
         paper=spec.paper,
         baseline=spec.baseline,
         time_limit_s=spec.time_limit_s or matrix.time_limit_s,
+        sweep=sweep,
     )
 
 
 def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
-    """The matrix's cases in order: explicit ones as written, grid ones where the combination is compatible.
-    A grid naming an unknown component, or with no compatible combination at all, is an error."""
-    # (spec, id made of its parts, grid it came from)
-    specs: list[tuple[CaseSpec, str, GridSpec | None]] = [
+    """The matrix's cases in order: explicit ones as written, grid ones where the combination is
+    compatible, then sweep ones (each compatible combination at each value). A grid or sweep naming an
+    unknown component, with no compatible combination at all, or a sweep whose parameter or value its
+    combinations refuse, is an error naming the table."""
+    # (spec, id made of its parts, grid it came from, its place in a sweep)
+    specs: list[tuple[CaseSpec, str, GridSpec | None, SweepPoint | None]] = [
         (
             spec,
             _generated_id([spec.plant, spec.surrogate, spec.embedding, spec.backend, spec.transcriber]),
+            None,
             None,
         )
         for spec in matrix.case
     ]
     for i, grid in enumerate(matrix.grid):
-        where = f"bench matrix {matrix.name!r}: grid.{i}"
-        lists = [grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers]
-        combinations = list(itertools.product(*lists))
-        if not combinations:
-            raise ConfigError(f"{where}: one of its lists is empty, so it has no combination")
-        compatible = 0
-        for combination in combinations:
-            plant, surrogate, embedding, backend, transcriber = combination
-            named = {"plant": plant, "embedding": embedding, "backend": backend, "transcriber": transcriber}
-            if surrogate is not None:
-                named["surrogate"] = surrogate
-            try:
-                classes = {kind: registry.get(kind, choice.name).cls for kind, choice in named.items()}
-            except UnknownPluginError as exc:
-                raise ConfigError(f"{where}: {exc}") from None
-            if is_compatible(classes):
-                specs.append((CaseSpec(**named), _generated_id(combination, lists), grid))
-                compatible += 1
-        if not compatible:
-            try:
-                check_compatible(registry, classes)  # the last combination tried explains why
-            except IncompatibleCombinationError as exc:
-                raise ConfigError(f"{where}: none of its combinations is compatible, e.g. {exc}") from None
-    explicit = [spec.id for spec, _, _ in specs if spec.id]
+        for named, combination_id, _ in _compatible(
+            grid, f"bench matrix {matrix.name!r}: grid.{i}", registry
+        ):
+            specs.append((CaseSpec(**named), combination_id, grid, None))
+    for i, sweep in enumerate(matrix.sweep):
+        where = f"bench matrix {matrix.name!r}: sweep.{i}"
+        kind, option = _swept_option(sweep.parameter, where)
+        for named, combination_id, classes in _compatible(sweep, where, registry):
+            if kind not in named:
+                raise ConfigError(f"{where}: {sweep.parameter}: combination {combination_id!r} has no {kind}")
+            config_cls = classes[kind].Config
+            if option not in config_cls.model_fields:
+                raise ConfigError(
+                    f"{where}: {sweep.parameter}: {kind} {named[kind].name!r} has no option {option!r} "
+                    f"(its options: {', '.join(sorted(config_cls.model_fields)) or 'none'})"
+                )
+            for value in sweep.values:
+                choice = ComponentChoice(
+                    name=named[kind].name, options={**named[kind].options, option: value}
+                )
+                validate_options(config_cls, choice.options, f"{where}: {kind}.options")
+                point = SweepPoint(combination=combination_id, parameter=sweep.parameter, value=value)
+                case_id = f"{combination_id}-{_safe(option)}={_safe(str(value))}"
+                specs.append((CaseSpec(**{**named, kind: choice}), case_id, sweep, point))
+    explicit = [spec.id for spec, _, _, _ in specs if spec.id]
     duplicated = sorted(i for i in set(explicit) if explicit.count(i) > 1)
     if duplicated:
         raise ConfigError(
             f"bench matrix {matrix.name!r}: case ids used more than once: {', '.join(duplicated)}"
         )
     taken, cases = set(explicit), []
-    for spec, generated, _ in specs:
+    for spec, generated, _, point in specs:
         if not spec.id:
             n, unique = 1, generated
             while unique in taken:
@@ -285,11 +328,49 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
                 unique = f"{generated}-{n}"
             generated = unique
             taken.add(generated)
-        cases.append(_case(spec, matrix, generated))
+        cases.append(_case(spec, matrix, generated, point))
     for case in cases:
         _resolve_model_path(case.experiment, matrix._folder)
-    _mark_baselines(matrix, cases, [grid for _, _, grid in specs])
+    _mark_baselines(matrix, cases, [grid for _, _, grid, _ in specs])
     return cases
+
+
+def _compatible(grid: GridSpec, where: str, registry: Registry) -> list[tuple[dict, str, dict]]:
+    """(components by kind, generated id, component classes by kind) of each compatible combination
+    of a grid's (or sweep's) lists; an unknown component, or no compatible combination, is an error."""
+    lists = [grid.plants, grid.surrogates, grid.embeddings, grid.backends, grid.transcribers]
+    combinations = list(itertools.product(*lists))
+    if not combinations:
+        raise ConfigError(f"{where}: one of its lists is empty, so it has no combination")
+    compatible = []
+    for combination in combinations:
+        plant, surrogate, embedding, backend, transcriber = combination
+        named = {"plant": plant, "embedding": embedding, "backend": backend, "transcriber": transcriber}
+        if surrogate is not None:
+            named["surrogate"] = surrogate
+        try:
+            classes = {kind: registry.get(kind, choice.name).cls for kind, choice in named.items()}
+        except UnknownPluginError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        if is_compatible(classes):
+            compatible.append((named, _generated_id(combination, lists), classes))
+    if not compatible:
+        try:
+            check_compatible(registry, classes)  # the last combination tried explains why
+        except IncompatibleCombinationError as exc:
+            raise ConfigError(f"{where}: none of its combinations is compatible, e.g. {exc}") from None
+    return compatible
+
+
+def _swept_option(parameter: str, where: str) -> tuple[str, str]:
+    """(component kind, option name) of a sweep's dotted parameter, `plant.options.n_nodes`."""
+    parts = parameter.split(".")
+    if len(parts) != 3 or parts[0] not in SWEPT_KINDS or parts[1] != "options" or not parts[2]:
+        raise ConfigError(
+            f"{where}: parameter {parameter!r} must read <component>.options.<option> "
+            f"(component one of {', '.join(SWEPT_KINDS)}), e.g. plant.options.prediction_horizon"
+        )
+    return parts[0], parts[2]
 
 
 def _generated_id(parts, lists=None) -> str:
@@ -339,7 +420,7 @@ def matrix_from_dict(data: dict[str, Any], where: str) -> BenchMatrix:
 
 
 def load_matrix(name_or_path: str) -> BenchMatrix:
-    """A built-in matrix by benchmark name (b1, b2) or a TOML file of the format above."""
+    """A built-in matrix by name (b1, b2, b3, scaling-b1, scaling-b2) or a TOML file of the format above."""
     if name_or_path in BUILTIN_MATRICES:
         text = (
             resources.files(__package__)

@@ -19,6 +19,15 @@ from ..results import SUMMARY_FILE, StepRecord, pandas_or_say_so, read_json, rea
 from ..status import CaseState
 from .matrix import BenchCase
 from .runner import CASES_FILE, OUTCOME_FILE
+from .scaling import (
+    SCALING_COLUMNS,
+    completed,
+    curves,
+    fitted_slope,
+    markdown_slopes,
+    scaling_rows,
+    slope_cell,
+)
 
 TABLE_COLUMNS = (
     ("id", "id"),
@@ -39,6 +48,8 @@ TABLE_COLUMNS = (
     ("paper_avg_s", "paper avg s"),
     ("paper_first_s", "paper first s"),
     ("paper_variables", "paper variables"),
+    ("avg_vs_paper", "avg ours / paper"),
+    ("first_vs_paper", "first ours / paper"),
     ("vs_baseline", "avg / mechanistic"),
     ("state", "state"),
 )
@@ -57,7 +68,7 @@ class BenchRecords:
         self.outcome = read_json(folder / OUTCOME_FILE) or {"state": CaseState.NOT_RUN, "message": ""}
         self.summary = read_json(folder / SUMMARY_FILE) or {}
         self.steps = read_steps(folder)
-        self.label = _label(self.case)
+        self.label = case_label(self.case)
 
     @property
     def solve_times(self) -> list[float]:
@@ -88,6 +99,9 @@ class BenchRecords:
             "paper_avg_s": paper.avg_s if paper else None,
             "paper_first_s": paper.first_s if paper else None,
             "paper_variables": paper.variables if paper else None,
+            # our time over the paper's (its machine, its software): how far the reproduction is from it
+            "avg_vs_paper": _ratio(stats["solve_time_avg_s"], paper.avg_s) if paper else None,
+            "first_vs_paper": _ratio(stats["solve_time_first_s"], paper.first_s) if paper else None,
             "vs_baseline": None,
             "state": self.outcome["state"],
             "message": self.outcome.get("message", ""),
@@ -140,7 +154,7 @@ def _ratio(value: float, reference: float) -> float:
     return value / reference if reference and not math.isnan(reference) else math.nan
 
 
-def _cell(key: str, value) -> str:
+def format_cell(key: str, value) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return ""
     if key in ("avg_s", "first_s", "paper_avg_s", "paper_first_s"):
@@ -149,15 +163,16 @@ def _cell(key: str, value) -> str:
         return f"{value:.1f}" if key == "iterations" else f"{value:.2f}"
     if key == "peak_rss_mb":
         return f"{value:.0f}"
-    if key == "vs_baseline":
+    if key in ("vs_baseline", "avg_vs_paper", "first_vs_paper"):
         return f"{value:.2f}x"
     return str(value)
 
 
-def markdown_table(rows: list[dict]) -> str:
-    lines = ["| " + " | ".join(title for _, title in TABLE_COLUMNS) + " |", "|" + "---|" * len(TABLE_COLUMNS)]
+def markdown_table(rows: list[dict], columns=TABLE_COLUMNS) -> str:
+    """`columns` ((key, title), ..., ("state", ...)) of each row; a case that did not complete says why in its last cell."""
+    lines = ["| " + " | ".join(title for _, title in columns) + " |", "|" + "---|" * len(columns)]
     for row in rows:
-        cells = [_cell(key, row[key]) for key, _ in TABLE_COLUMNS]
+        cells = [format_cell(key, row[key]) for key, _ in columns]
         if CaseState(row["state"]) is not CaseState.COMPLETED and row["message"]:
             cells[-1] = f"{row['state']}: {row['message']}".replace("|", "/")
         lines.append("| " + " | ".join(cells) + " |")
@@ -206,17 +221,17 @@ def markdown_ratios(ratios: list[dict]) -> str:
     for r in ratios:
         lines.append(
             f"| {r['benchmark']} | {r['approach']} | {r['model']} | {r['backend']} | {r['variant']} | "
-            f"{r['reference'] or '-'} | {_cell('vs_baseline', r['avg_ratio'])} | {_cell('vs_baseline', r['first_ratio'])} |"
+            f"{r['reference'] or '-'} | {format_cell('vs_baseline', r['avg_ratio'])} | {format_cell('vs_baseline', r['first_ratio'])} |"
         )
     return "\n".join(lines) + "\n"
 
 
-def csv_table(rows: list[dict]) -> str:
+def csv_table(rows: list[dict], columns=TABLE_COLUMNS) -> str:
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow([key for key, _ in TABLE_COLUMNS] + ["message"])
+    writer.writerow([key for key, _ in columns] + ["message"])
     for row in rows:
-        writer.writerow([_cell(key, row[key]) for key, _ in TABLE_COLUMNS] + [row["message"]])
+        writer.writerow([format_cell(key, row[key]) for key, _ in columns] + [row["message"]])
     return buffer.getvalue()
 
 
@@ -230,7 +245,7 @@ def trajectory_distance(a: np.ndarray, b: np.ndarray, factor: np.ndarray) -> np.
     return np.sum(diff.reshape(n, -1) ** 2, axis=1)
 
 
-def _label(case) -> str:
+def case_label(case) -> str:
     """'mechanistic / direct transcription / pyomo-cyipopt / direct-dae': the transcriber always
     (direct and direct-dae runs are otherwise alike), unless the approach already names it."""
     parts = [case.model, case.approach]
@@ -535,8 +550,46 @@ def save_figure(fig, path: Path) -> Path:
     return path
 
 
+def write_scaling_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
+    """scaling_<plant>_<option>.png for each plant and swept parameter (see `scaling`): log-log average
+    solve time against the value, one line per combination through its completed cases."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = {rec.case.sweep.combination: case_label(rec.case) for rec in records if rec.case.sweep}
+    written = []
+    for (plant, parameter), group in curves(scaling_rows(records)).items():
+        done = {combination: completed(own) for combination, own in group.items()}
+        if not any(done.values()):
+            continue
+        option = parameter.rsplit(".", 1)[-1]
+        fig, ax = plt.subplots(figsize=(10, 5))
+        for i, (combination, points) in enumerate(done.items()):
+            if not points:
+                ax.plot([], [], " ", label=f"{labels[combination]}: no completed case")
+                continue
+            values, times = [r["value"] for r in points], [r["avg_s"] for r in points]
+            slope = slope_cell(fitted_slope(values, times)) or "n/a"
+            ax.loglog(values, times, **series_style(i, f"{labels[combination]} (slope {slope})"))
+        ticks = sorted({r["value"] for points in done.values() for r in points})
+        ax.set_xticks(ticks, [str(v) for v in ticks])
+        ax.minorticks_off()
+        ax.set(
+            xlabel=option,
+            ylabel="average NMPC solve wall-clock [s]",
+            title=f"{plant}: solve time against {option} (log-log; slope fitted by least squares)",
+        )
+        ax.grid(True, which="both", alpha=0.3)
+        legend(ax)
+        written.append(save_figure(fig, out_dir / f"scaling_{plant}_{option}.png"))
+    return written
+
+
 def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Path]]:
-    """Write table3.md, table3.csv and the figures into `out_dir` from the records there."""
+    """Write table3.md, table3.csv and the figures into `out_dir` from the records there, and for a
+    bench with sweeps scaling.md, scaling.csv and the scaling figures."""
     out_dir = Path(out_dir)
     records = load_records(out_dir)
     rows = table_rows(records)
@@ -550,11 +603,17 @@ def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Pa
     (out_dir / "table3.md").write_text(text, encoding="utf-8")
     (out_dir / "table3.csv").write_text(csv_table(rows), encoding="utf-8")
     written = {"tables": [out_dir / "table3.md", out_dir / "table3.csv"], "figures": []}
+    swept = scaling_rows(records)
+    if swept:
+        scaling_text = markdown_table(swept, SCALING_COLUMNS) + "\n" + markdown_slopes(swept)
+        (out_dir / "scaling.md").write_text(scaling_text, encoding="utf-8")
+        (out_dir / "scaling.csv").write_text(csv_table(swept, SCALING_COLUMNS), encoding="utf-8")
+        written["tables"] += [out_dir / "scaling.md", out_dir / "scaling.csv"]
     if figures:
         try:
             import matplotlib  # noqa: F401
         except ImportError:
             written["missing"] = ["figures need matplotlib: pip install 'surrogate-nmpc[bench]'"]
         else:
-            written["figures"] = write_figures(records, out_dir)
+            written["figures"] = write_figures(records, out_dir) + write_scaling_figures(records, out_dir)
     return written

@@ -1,0 +1,122 @@
+"""How the cost grows: the rows, curves and fitted slopes of a bench's `[[sweep]]` cases, from its
+records alone (`report` writes the files from them).
+
+`scaling.csv` and `scaling.md` hold one row per swept case (its combination, the option and its
+value, problem size, solve times, iterations, build time, peak memory, and how it ended, so that a case that
+could not be built at a value is a row with the reason); `scaling.md` adds each combination's fitted
+slope. `scaling_<plant>_<option>.png` draws the average solve time against the value on log-log axes,
+one line per combination. The slope is the least-squares slope of log(avg solve) on log(value) over
+the combination's completed cases: 1 means the time grows in proportion to the value, 2 with its square.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..status import CaseState
+
+SCALING_COLUMNS = (
+    ("combination", "combination"),
+    ("parameter", "parameter"),
+    ("value", "value"),
+    ("variables", "variables"),
+    ("constraints", "constraints"),
+    ("avg_s", "avg s/solve"),
+    ("first_s", "first solve s"),
+    ("iterations", "iterations/solve"),
+    ("build_s", "build s"),
+    ("peak_rss_mb", "peak MB"),
+    ("steps", "steps"),
+    ("state", "state"),
+)
+
+
+def scaling_rows(records) -> list[dict]:
+    """One row per swept case of a bench's records (`report.BenchRecords`), in the bench's order, each
+    its table row with the sweep's columns; empty when the bench has no sweep."""
+    rows = []
+    for rec in records:
+        point = rec.case.sweep
+        if point is None:
+            continue
+        rows.append(
+            {
+                **rec.row(),
+                "combination": point.combination,
+                "parameter": point.parameter,
+                "value": point.value,
+                "constraints": rec.summary.get("n_constraints"),
+            }
+        )
+    return rows
+
+
+def fitted_slope(values, times) -> float:
+    """The least-squares slope of log(time) on log(value); NaN with fewer than two distinct values."""
+    points = [(v, t) for v, t in zip(values, times) if v > 0 and t > 0 and math.isfinite(t)]
+    if len({v for v, _ in points}) < 2:
+        return math.nan
+    x, y = np.log([v for v, _ in points]), np.log([t for _, t in points])
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def completed(rows: list[dict]) -> list[dict]:
+    """The rows a curve is drawn through: completed cases with a numeric value."""
+    return [
+        r
+        for r in rows
+        if CaseState(r["state"]) is CaseState.COMPLETED
+        and isinstance(r["value"], int | float)
+        and not isinstance(r["value"], bool)
+    ]
+
+
+def curves(rows: list[dict]) -> dict[tuple, dict[str, list[dict]]]:
+    """{(plant, parameter): {combination: its rows}}, in the bench's order."""
+    curves: dict[tuple, dict[str, list[dict]]] = {}
+    for row in rows:
+        group = curves.setdefault((row["benchmark"], row["parameter"]), {})
+        group.setdefault(row["combination"], []).append(row)
+    return curves
+
+
+def slopes(rows: list[dict]) -> list[dict]:
+    """Each combination's fitted slopes of the average and the first solve, per plant and parameter."""
+    fitted = []
+    for (plant, parameter), group in curves(rows).items():
+        for combination, own in group.items():
+            done = completed(own)
+            values = [r["value"] for r in done]
+            fitted.append(
+                {
+                    "benchmark": plant,
+                    "parameter": parameter,
+                    "combination": combination,
+                    "values": ", ".join(str(v) for v in values) or "none completed",
+                    "avg_slope": fitted_slope(values, [r["avg_s"] for r in done]),
+                    "first_slope": fitted_slope(values, [r["first_s"] for r in done]),
+                }
+            )
+    return fitted
+
+
+def slope_cell(value: float) -> str:
+    return "" if math.isnan(value) else f"{value:.2f}"
+
+
+def markdown_slopes(rows: list[dict]) -> str:
+    """The table of `slopes`, under the one-row-per-case table in scaling.md."""
+    lines = [
+        "Fitted slopes (least squares of log solve time on log value, completed cases only):",
+        "",
+        "| benchmark | parameter | combination | values fitted | avg slope | first-solve slope |",
+        "|---|---|---|---|---|---|",
+    ]
+    for s in slopes(rows):
+        lines.append(
+            f"| {s['benchmark']} | {s['parameter']} | {s['combination']} | {s['values']} | "
+            f"{slope_cell(s['avg_slope'])} | {slope_cell(s['first_slope'])} |"
+        )
+    return "\n".join(lines) + "\n"

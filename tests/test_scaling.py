@@ -1,0 +1,169 @@
+"""Scaling sweeps: `[[sweep]]` tables expand to one case per (combination, value), bad ones are refused
+in one line naming the table, and a swept bench writes scaling.csv/.md and its log-log figure, which
+`report` rebuilds from the records."""
+
+import csv
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import assert_report_rebuilds, needs
+
+from surrogate_nmpc.bench.matrix import expand, load_matrix, matrix_from_dict
+from surrogate_nmpc.bench.scaling import fitted_slope
+from surrogate_nmpc.cli import main
+from surrogate_nmpc.errors import ConfigError
+
+#: P in 3 values for 2 combinations (control horizons 2 and 4, so that P = 4 is allowed), on the
+#: backend whose workers start fastest
+TINY_SWEEP = """
+name = "tiny-sweep"
+steps = 2
+
+[[sweep]]
+parameter = "plant.options.prediction_horizon"
+values = [4, 6, 8]
+plants = [{ name = "b1", options = { control_horizon = 2 } }, { name = "b1", options = { control_horizon = 4 } }]
+backends = ["casadi-ipopt"]
+"""
+
+SWEEP = {
+    "parameter": "plant.options.prediction_horizon",
+    "values": [10, 20],
+    "plants": ["b1"],
+    "backends": ["casadi-ipopt"],
+}
+
+
+def test_a_sweep_is_one_case_per_combination_and_value_with_its_own_id(registry):
+    grid = {**SWEEP, "surrogates": [None, "pinn"], "embeddings": ["mechanistic", "efe"]}
+    cases = expand(matrix_from_dict({"name": "s", "sweep": [grid]}, "s.toml"), registry)
+    assert [c.id for c in cases] == [
+        "b1-mechanistic-casadi-ipopt-direct-prediction_horizon=10",
+        "b1-mechanistic-casadi-ipopt-direct-prediction_horizon=20",
+        "b1-pinn-efe-casadi-ipopt-direct-prediction_horizon=10",
+        "b1-pinn-efe-casadi-ipopt-direct-prediction_horizon=20",
+    ]
+    assert [c.experiment["plant"]["options"]["prediction_horizon"] for c in cases] == [10, 20, 10, 20]
+    assert [(c.sweep.combination, c.sweep.value) for c in cases[2:]] == [
+        ("b1-pinn-efe-casadi-ipopt-direct", 10),
+        ("b1-pinn-efe-casadi-ipopt-direct", 20),
+    ]
+    assert [c.baseline for c in cases] == [True, False, False, False]
+
+
+def test_the_builtin_scaling_matrices_sweep_horizon_and_nodes_for_every_strategy(registry):
+    strategies = {
+        ("direct transcription", "mechanistic"),
+        *((approach, model) for approach in ("EFE", "ECE-FS", "ECE-RS") for model in ("PINN", "PICNN")),
+    }
+    for plant in ("b1", "b2"):
+        cases = expand(load_matrix(f"scaling-{plant}"), registry)
+        assert len({c.id for c in cases}) == len(cases)
+        for option, values in (("prediction_horizon", [10, 20, 40, 80]), ("n_nodes", [10, 20, 40])):
+            swept = [c for c in cases if c.sweep.parameter == f"plant.options.{option}"]
+            assert {(c.approach, c.model) for c in swept} == strategies
+            for strategy in strategies:
+                own = [c for c in swept if (c.approach, c.model) == strategy]
+                assert [c.sweep.value for c in own] == values, (plant, option, strategy)
+
+
+BAD_SWEEPS = {
+    "unknown option": (
+        {"parameter": "plant.options.horizon"},
+        "sweep.0: plant.options.horizon: plant 'b1' has no option 'horizon'",
+    ),
+    "not a component option": (
+        {"parameter": "plant.horizon"},
+        "sweep.0: parameter 'plant.horizon' must read <component>.options.<option>",
+    ),
+    "component not in the combination": (
+        {"parameter": "surrogate.options.model"},
+        "sweep.0: surrogate.options.model: combination 'b1-mechanistic-casadi-ipopt-direct' has no surrogate",
+    ),
+    "empty values": ({"values": []}, "sweep.0.values: List should have at least 1 item"),
+    "value of the wrong type": (
+        {"values": [10, "long"]},
+        "sweep.0: plant.options.prediction_horizon: Input should be a valid integer",
+    ),
+    "value out of range": (
+        {"values": [10, -1]},
+        "sweep.0: plant.options.prediction_horizon: Input should be greater than 0",
+    ),
+    "value the plant refuses": (
+        {"values": [5]},
+        "sweep.0: plant.options: Value error, control_horizon (10) cannot exceed prediction_horizon (5)",
+    ),
+    "a table as value": (
+        {"values": [{"a": 1}]},
+        "sweep.0.values: each value must be a number, a string or a boolean",
+    ),
+}
+
+
+@pytest.mark.parametrize("bad", BAD_SWEEPS)
+def test_bad_sweep_tables_are_refused_in_one_line_naming_the_table(registry, bad):
+    change, message = BAD_SWEEPS[bad]
+    with pytest.raises(ConfigError) as refused:
+        expand(matrix_from_dict({"name": "m", "sweep": [{**SWEEP, **change}]}, "m.toml"), registry)
+    assert message in str(refused.value) and "\n" not in str(refused.value), str(refused.value)
+
+
+def test_a_bad_sweep_stops_the_bench_before_anything_runs(tmp_path, capsys):
+    matrix = tmp_path / "m.toml"
+    matrix.write_text(TINY_SWEEP.replace("prediction_horizon", "prediction_horizn"))
+    out = tmp_path / "out"
+    code = main(["bench", str(matrix), "--out", str(out), "--quiet", "--no-figures"])
+    err = capsys.readouterr().err.splitlines()
+    assert (
+        code == 2
+        and len(err) == 1
+        and "sweep.0: plant.options.prediction_horizn: plant 'b1' has no option" in err[0]
+    ), err
+    assert not out.exists()
+
+
+def test_the_fitted_slope_is_the_power_of_the_growth():
+    values = np.array([10, 20, 40, 80])
+    assert fitted_slope(values, 0.003 * values**1.5) == pytest.approx(1.5)
+    assert fitted_slope(values, 0.2 + 0 * values) == pytest.approx(0.0, abs=1e-12)
+    assert np.isnan(fitted_slope([10], [0.1])) and np.isnan(fitted_slope([10, 10], [0.1, 0.2]))
+    # a case without a solve time (NaN) is left out of the fit
+    assert fitted_slope([10, 20, 40], [1.0, 4.0, float("nan")]) == pytest.approx(2.0)
+
+
+@needs("matplotlib")
+def test_a_tiny_sweep_writes_its_scaling_table_and_figure_and_report_rebuilds_them(tmp_path):
+    matrix = tmp_path / "sweep.toml"
+    matrix.write_text(TINY_SWEEP)
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "surrogate_nmpc.cli", "bench", str(matrix), "--out", str(out), "--jobs", "2"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with (out / "scaling.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert (
+        len(rows) == 6 and {r["state"] for r in rows} == {"completed"} and {r["steps"] for r in rows} == {"2"}
+    )
+    combinations = list(dict.fromkeys(r["combination"] for r in rows))
+    assert combinations == [
+        "b1-control_horizon=2-mechanistic-casadi-ipopt-direct",
+        "b1-control_horizon=4-mechanistic-casadi-ipopt-direct",
+    ]
+    for combination in combinations:
+        own = [r for r in rows if r["combination"] == combination]
+        assert [r["value"] for r in own] == ["4", "6", "8"]
+        # the problem grows with the horizon, both in variables and in constraints
+        for key in ("variables", "constraints"):
+            sizes = [int(r[key]) for r in own]
+            assert sizes == sorted(sizes) and len(set(sizes)) == 3, (key, sizes)
+        assert all(float(r["avg_s"]) > 0 and float(r["first_s"]) > 0 for r in own)
+    text = (out / "scaling.md").read_text()
+    slopes = [line for line in text.splitlines() if "| 4, 6, 8 |" in line]
+    assert len(slopes) == 2 and all(line.rstrip(" |").split("|")[-1].strip() for line in slopes), slopes
+    assert (out / "scaling_b1_prediction_horizon.png").stat().st_size > 10_000
+    assert_report_rebuilds(out, ("scaling.md", "scaling.csv", "table3.md", "table3.csv"))
