@@ -167,3 +167,30 @@ def test_a_tiny_sweep_writes_its_scaling_table_and_figure_and_report_rebuilds_th
     assert len(slopes) == 2 and all(line.rstrip(" |").split("|")[-1].strip() for line in slopes), slopes
     assert (out / "scaling_b1_prediction_horizon.png").stat().st_size > 10_000
     assert_report_rebuilds(out, ("scaling.md", "scaling.csv", "table3.md", "table3.csv"))
+
+
+def test_slopes_fit_every_case_with_an_average_and_name_the_combinations_without_one():
+    from surrogate_nmpc.bench.scaling import markdown_slopes
+
+    def row(combination, value, avg_s, state="completed"):
+        return {
+            "benchmark": "b1",
+            "parameter": "plant.options.n_nodes",
+            "combination": combination,
+            "value": value,
+            "avg_s": avg_s,
+            "first_s": 2 * avg_s,
+            "state": state,
+        }
+
+    rows = [
+        row("grows", 10, 0.1),
+        row("grows", 20, 0.4),
+        row("grows", 40, 1.6, state="time limit"),  # stopped after two steps: its average still counts
+        row("cannot-build", 10, 0.1),
+        row("cannot-build", 20, float("nan"), state="failed"),
+        row("never-built", 20, float("nan"), state="failed"),
+    ]
+    text = markdown_slopes(rows)
+    assert "| b1 | plant.options.n_nodes | grows | 10, 20, 40 | 2.00 | 2.00 |" in text
+    assert "| cannot-build | 10 |  |  |" in text and "| never-built | none measured |  |  |" in text

@@ -21,12 +21,13 @@ from .matrix import BenchCase
 from .runner import CASES_FILE, OUTCOME_FILE
 from .scaling import (
     SCALING_COLUMNS,
-    completed,
     curves,
     fitted_slope,
     markdown_slopes,
+    measured,
     scaling_rows,
     slope_cell,
+    stopped_early,
 )
 
 TABLE_COLUMNS = (
@@ -552,7 +553,8 @@ def save_figure(fig, path: Path) -> Path:
 
 def write_scaling_figures(records: list[BenchRecords], out_dir: Path) -> list[Path]:
     """scaling_<plant>_<option>.png for each plant and swept parameter (see `scaling`): log-log average
-    solve time against the value, one line per combination through its completed cases."""
+    solve time against the value, one line per combination through its measured cases, a cross on
+    those stopped early."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -561,25 +563,28 @@ def write_scaling_figures(records: list[BenchRecords], out_dir: Path) -> list[Pa
     labels = {rec.case.sweep.combination: case_label(rec.case) for rec in records if rec.case.sweep}
     written = []
     for (plant, parameter), group in curves(scaling_rows(records)).items():
-        done = {combination: completed(own) for combination, own in group.items()}
+        done = {combination: measured(own) for combination, own in group.items()}
         if not any(done.values()):
             continue
         option = parameter.rsplit(".", 1)[-1]
-        fig, ax = plt.subplots(figsize=(10, 5))
+        fig, ax = plt.subplots(figsize=(13, 5))
         for i, (combination, points) in enumerate(done.items()):
             if not points:
-                ax.plot([], [], " ", label=f"{labels[combination]}: no completed case")
+                ax.plot([], [], " ", label=f"{labels[combination]}: no case with an average solve time")
                 continue
             values, times = [r["value"] for r in points], [r["avg_s"] for r in points]
             slope = slope_cell(fitted_slope(values, times)) or "n/a"
-            ax.loglog(values, times, **series_style(i, f"{labels[combination]} (slope {slope})"))
+            style = series_style(i, f"{labels[combination]} (slope {slope})")
+            ax.loglog(values, times, **style)
+            for row in filter(stopped_early, points):
+                mark_stop(ax, [row["value"]], [row["avg_s"]], style)
         ticks = sorted({r["value"] for points in done.values() for r in points})
         ax.set_xticks(ticks, [str(v) for v in ticks])
         ax.minorticks_off()
         ax.set(
             xlabel=option,
             ylabel="average NMPC solve wall-clock [s]",
-            title=f"{plant}: solve time against {option} (log-log; slope fitted by least squares)",
+            title=f"{plant}: solve time against {option} (x: stopped early)",
         )
         ax.grid(True, which="both", alpha=0.3)
         legend(ax)

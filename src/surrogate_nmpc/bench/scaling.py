@@ -6,7 +6,7 @@ value, problem size, solve times, iterations, build time, peak memory, and how i
 could not be built at a value is a row with the reason); `scaling.md` adds each combination's fitted
 slope. `scaling_<plant>_<option>.png` draws the average solve time against the value on log-log axes,
 one line per combination. The slope is the least-squares slope of log(avg solve) on log(value) over
-the combination's completed cases: 1 means the time grows in proportion to the value, 2 with its square.
+the combination's cases with an average solve time (see `measured`): 1 means the time grows in proportion to the value, 2 with its square.
 """
 
 from __future__ import annotations
@@ -62,15 +62,22 @@ def fitted_slope(values, times) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
-def completed(rows: list[dict]) -> list[dict]:
-    """The rows a curve is drawn through: completed cases with a numeric value."""
+def measured(rows: list[dict]) -> list[dict]:
+    """The rows a curve is drawn and fitted through: a numeric value and an average solve time, so at
+    least two steps (the average leaves out the first solve). A case its time limit stopped after two
+    steps counts: its solves are as long as a completed case's would be (`stopped_early` marks it)."""
     return [
         r
         for r in rows
-        if CaseState(r["state"]) is CaseState.COMPLETED
-        and isinstance(r["value"], int | float)
+        if isinstance(r["value"], int | float)
         and not isinstance(r["value"], bool)
+        and isinstance(r["avg_s"], float)
+        and math.isfinite(r["avg_s"])
     ]
+
+
+def stopped_early(row: dict) -> bool:
+    return CaseState(row["state"]) is not CaseState.COMPLETED
 
 
 def curves(rows: list[dict]) -> dict[tuple, dict[str, list[dict]]]:
@@ -87,14 +94,14 @@ def slopes(rows: list[dict]) -> list[dict]:
     fitted = []
     for (plant, parameter), group in curves(rows).items():
         for combination, own in group.items():
-            done = completed(own)
+            done = measured(own)
             values = [r["value"] for r in done]
             fitted.append(
                 {
                     "benchmark": plant,
                     "parameter": parameter,
                     "combination": combination,
-                    "values": ", ".join(str(v) for v in values) or "none completed",
+                    "values": ", ".join(str(v) for v in values) or "none measured",
                     "avg_slope": fitted_slope(values, [r["avg_s"] for r in done]),
                     "first_slope": fitted_slope(values, [r["first_s"] for r in done]),
                 }
@@ -109,7 +116,8 @@ def slope_cell(value: float) -> str:
 def markdown_slopes(rows: list[dict]) -> str:
     """The table of `slopes`, under the one-row-per-case table in scaling.md."""
     lines = [
-        "Fitted slopes (least squares of log solve time on log value, completed cases only):",
+        "Fitted slopes (least squares of log solve time on log value, over the cases with an average solve time; "
+        "a case stopped early by its time limit counts where it has one):",
         "",
         "| benchmark | parameter | combination | values fitted | avg slope | first-solve slope |",
         "|---|---|---|---|---|---|",
