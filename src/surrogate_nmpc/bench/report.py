@@ -599,7 +599,8 @@ def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Pa
     records = load_records(out_dir)
     rows = table_rows(records)
     text = markdown_table(rows)
-    ratios = variant_ratios(rows)
+    # a sweep's cases differ in its option alone: scaling.md compares them
+    ratios = variant_ratios([row for rec, row in zip(records, rows) if rec.case.sweep is None])
     if ratios:
         text += (
             "\nSame approach, model and backend, measured in this run (ratio = this variant / the other):\n\n"
