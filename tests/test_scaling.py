@@ -194,3 +194,29 @@ def test_slopes_fit_every_case_with_an_average_and_name_the_combinations_without
     text = markdown_slopes(rows)
     assert "| b1 | plant.options.n_nodes | grows | 10, 20, 40 | 2.00 | 2.00 |" in text
     assert "| cannot-build | 10 |  |  |" in text and "| never-built | none measured |  |  |" in text
+
+
+@needs("matplotlib")
+def test_a_sweep_over_the_grid_draws_every_figure_comparing_only_runs_on_the_same_grid(tmp_path, registry):
+    """Runs of one plant on 4 and 6 nodes, the baseline on 4: the distance figure (states compared node
+    by node) leaves the other grid out instead of failing, and the scaling figure is drawn."""
+    from surrogate_nmpc import build
+    from surrogate_nmpc.bench.report import load_records, write_figures, write_scaling_figures
+    from surrogate_nmpc.results import write_json
+
+    matrix = {
+        "name": "grid",
+        "steps": 2,
+        "sweep": [{**SWEEP, "parameter": "plant.options.n_nodes", "values": [4, 6]}],
+        "case": [
+            {"id": "base", "plant": {"name": "b1", "options": {"prediction_horizon": 12, "n_nodes": 4}}}
+        ],
+    }
+    matrix["sweep"][0]["plants"] = [{"name": "b1", "options": {"prediction_horizon": 12}}]
+    cases = expand(matrix_from_dict(matrix, "grid.toml"), registry)
+    for case in cases:
+        build(case.experiment).run(tmp_path / case.id)
+    write_json(tmp_path / "cases.json", [c.model_dump(mode="json") for c in cases])
+    records = load_records(tmp_path)
+    drawn = {p.name for p in write_figures(records, tmp_path) + write_scaling_figures(records, tmp_path)}
+    assert {"fig11_trajectory_distance_b1.png", "scaling_b1_n_nodes.png"} <= drawn

@@ -488,7 +488,9 @@ class _PlantFigures:
     def distance(self) -> list[Path]:
         """Fig. 11: distance of state and input trajectories to the mechanistic run."""
         base, info = self.base, self.info
-        others = [r for r in self.group if r is not base]
+        # runs on another grid (a sweep of n_nodes) have other states: no distance to the baseline's
+        shape = np.shape(base.steps[0]["x"]) if base is not None else None
+        others = [r for r in self.group if r is not base and np.shape(r.steps[0]["x"]) == shape]
         if base is None or not info.get("state_bounds") or not others:
             return []
         x_lo, x_hi = (np.asarray(b) for b in info["state_bounds"])
