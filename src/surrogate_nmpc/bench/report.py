@@ -582,7 +582,7 @@ def write_scaling_figures(records: list[BenchRecords], out_dir: Path) -> list[Pa
                 mark_stop(ax, [row["value"]], [row["avg_s"]], style)
         ticks = sorted({r["value"] for points in done.values() for r in points})
         ax.set_xticks(ticks, [str(v) for v in ticks])
-        ax.minorticks_off()
+        ax.tick_params(axis="x", which="minor", bottom=False, labelbottom=False)  # the values are the ticks
         ax.set(
             xlabel=option,
             ylabel="average NMPC solve wall-clock [s]",
