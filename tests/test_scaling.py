@@ -220,3 +220,16 @@ def test_a_sweep_over_the_grid_draws_every_figure_comparing_only_runs_on_the_sam
     records = load_records(tmp_path)
     drawn = {p.name for p in write_figures(records, tmp_path) + write_scaling_figures(records, tmp_path)}
     assert {"fig11_trajectory_distance_b1.png", "scaling_b1_n_nodes.png"} <= drawn
+
+
+def test_the_sweep_example_in_the_docs_expands(registry):
+    from pathlib import Path
+
+    import tomllib
+
+    text = (Path(__file__).parents[1] / "docs" / "benchmarks.md").read_text()
+    example = text.split("## Scaling", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    cases = expand(matrix_from_dict(tomllib.loads(example), "docs"), registry)
+    assert len(cases) == 8 and "b1-pinn-efe-pyomo-cyipopt-direct-prediction_horizon=20" in {
+        c.id for c in cases
+    }
