@@ -24,8 +24,9 @@ def read_jsonl(path):
         return [json.loads(line) for line in fh]
 
 
-def assert_report_rebuilds(out, names) -> None:
-    """`surrogate-nmpc report OUT` writes the bench tables `names` again, byte for byte, from the records."""
+def assert_report_rebuilds(out, names, figures: bool = False) -> None:
+    """`surrogate-nmpc report OUT` writes the bench tables `names` again, byte for byte, from the records
+    (and the figures, with `figures`)."""
     import subprocess
     import sys
 
@@ -33,7 +34,14 @@ def assert_report_rebuilds(out, names) -> None:
     for name in before:
         (out / name).unlink()
     rep = subprocess.run(
-        [sys.executable, "-m", "surrogate_nmpc.cli", "report", str(out), "--no-figures"],
+        [
+            sys.executable,
+            "-m",
+            "surrogate_nmpc.cli",
+            "report",
+            str(out),
+            *([] if figures else ["--no-figures"]),
+        ],
         capture_output=True,
         text=True,
     )

@@ -139,7 +139,18 @@ def test_a_tiny_sweep_writes_its_scaling_table_and_figure_and_report_rebuilds_th
     matrix.write_text(TINY_SWEEP)
     out = tmp_path / "out"
     proc = subprocess.run(
-        [sys.executable, "-m", "surrogate_nmpc.cli", "bench", str(matrix), "--out", str(out), "--jobs", "2"],
+        [
+            sys.executable,
+            "-m",
+            "surrogate_nmpc.cli",
+            "bench",
+            str(matrix),
+            "--out",
+            str(out),
+            "--jobs",
+            "2",
+            "--no-figures",
+        ],
         capture_output=True,
         text=True,
     )
@@ -165,8 +176,9 @@ def test_a_tiny_sweep_writes_its_scaling_table_and_figure_and_report_rebuilds_th
     text = (out / "scaling.md").read_text()
     slopes = [line for line in text.splitlines() if "| 4, 6, 8 |" in line]
     assert len(slopes) == 2 and all(line.rstrip(" |").split("|")[-1].strip() for line in slopes), slopes
+    # the bench wrote no figures: `report` draws them, and writes the same tables again
+    assert_report_rebuilds(out, ("scaling.md", "scaling.csv", "table3.md", "table3.csv"), figures=True)
     assert (out / "scaling_b1_prediction_horizon.png").stat().st_size > 10_000
-    assert_report_rebuilds(out, ("scaling.md", "scaling.csv", "table3.md", "table3.csv"))
 
 
 def test_slopes_fit_every_case_with_an_average_and_name_the_combinations_without_one():
