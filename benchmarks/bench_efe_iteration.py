@@ -3,13 +3,14 @@
 Run on demand: `python benchmarks/bench_efe_iteration.py [--cases b1:pinn:casadi-ipopt ...] [--steps N]`.
 Each case runs a short closed loop of the EFE embedding (the benchmark's own horizon) with Ipopt's
 timing statistics switched on, and times, summed over every solve and divided by the iterations:
-- torch: `StepDerivatives` values, Jacobians and Hessians (the network and its derivatives, with the
-  numpy <-> torch conversions at its edges);
-- equations: the rest of `HorizonEquations` (splitting y into steps, filling the sparsity patterns);
+- torch: `StepDerivatives` forward pass (values and tangents), Jacobians and Hessians (the network
+  and its derivatives in torch);
+- equations: the rest of `HorizonEquations` (y into steps, numpy <-> torch, the sparsity patterns);
 - callbacks: what the modelling layer spends around the equations (casadi-ipopt: the nlp_g, nlp_jac_g
   and nlp_hess_l Functions' wall time less the equations'; pyomo-cyipopt: Ipopt's "Function
   Evaluations" less the equations', i.e. PyNumero and the grey box);
-- factorization: Ipopt's LinearSystem(Symbolic)Factorization and BackSolve;
+- KKT solves: Ipopt's PDSystemSolverTotal (MUMPS factorizations and back-solves of the Newton
+  system; Ipopt's own LinearSystemFactorization entry stays 0 with MUMPS);
 - Ipopt rest: the solve's wall time less all of the above.
 The wrappers add a little time of their own; compare rows, not digits.
 """
@@ -53,9 +54,8 @@ def run_case(plant, surrogate, backend, steps):
         patched.append((cls, name, original))
         setattr(cls, name, timed(totals, key, original))
 
-    for name in ("values", "values_and_jacobians", "jacobians", "hessians"):
-        if hasattr(surrogate_derivatives.StepDerivatives, name):
-            patch(surrogate_derivatives.StepDerivatives, name, "torch")
+    for name in ("forward", "jacobians", "hessians"):
+        patch(surrogate_derivatives.StepDerivatives, name, "torch")
     for name in ("residuals", "jacobian", "hessian"):
         patch(efe.HorizonEquations, name, "equations")
     solve = casadi_ipopt.CasadiNLP.solve
@@ -94,11 +94,6 @@ def run_case(plant, surrogate, backend, steps):
         wall[name.strip()] += float(seconds)
     iterations = sum(int(n) for n in re.findall(r"Number of Iterations\.*:\s+(\d+)", log))
     solve_s = wall["OverallAlgorithm"]
-    factor = (
-        wall["LinearSystemFactorization"]
-        + wall["LinearSystemSymbolicFactorization"]
-        + wall["LinearSystemBackSolve"]
-    )
     equations = totals["equations"] - totals["torch"]
     if backend == "casadi-ipopt":
         callbacks = totals["casadi functions"] - totals["equations"]
@@ -108,7 +103,7 @@ def run_case(plant, surrogate, backend, steps):
         "torch": totals["torch"],
         "equations": equations,
         "callbacks": callbacks,
-        "factorization": factor,
+        "KKT solves": wall["PDSystemSolverTotal"],
     }
     parts["Ipopt rest"] = solve_s - sum(parts.values())
     return iterations, solve_s, parts
@@ -130,7 +125,7 @@ def main(argv=None):
         f"machine: {platform.machine()}, python {platform.python_version()}, torch {torch.__version__} "
         f"({torch.get_num_threads()} threads); sums over {args.steps} solves / Ipopt iterations"
     )
-    names = ["torch", "equations", "callbacks", "factorization", "Ipopt rest"]
+    names = ["torch", "equations", "callbacks", "KKT solves", "Ipopt rest"]
     print(f"{'case':28} {'iters':>5} {'ms/iter':>8} " + " ".join(f"{n + ' ms':>15}" for n in names))
     for case in args.cases:
         plant, surrogate, backend = case.split(":")

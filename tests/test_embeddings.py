@@ -5,7 +5,7 @@ import pytest
 from conftest import needs, read_jsonl, steps_array
 
 from surrogate_nmpc import build
-from surrogate_nmpc.errors import FormulationMismatchError, IncompatibleCombinationError
+from surrogate_nmpc.errors import ConfigError, FormulationMismatchError, IncompatibleCombinationError
 
 pytestmark = needs("torch", "safetensors", "pyomo", "casadi", "cyipopt", "omlt")
 
@@ -183,6 +183,53 @@ def test_structured_derivatives_equal_dense_on_the_benchmark_3_picnn():
         lam = rng.normal(size=structured.n_equations)
         np.testing.assert_allclose(structured.jacobian(y), dense.jacobian(y), rtol=0, atol=1e-10)
         np.testing.assert_allclose(structured.hessian(y, lam), dense.hessian(y, lam), rtol=0, atol=1e-10)
+
+
+def test_the_efe_cache_never_returns_another_points_values():
+    """One forward pass per point is cached under the bytes of y (the Hessian also under the multipliers'):
+    moving the point, moving it back, changing only the multipliers, and overwriting y in place (CasADi
+    reuses its buffers) each give what a fresh evaluation gives; on the explicitly named cpu device."""
+    from surrogate_nmpc.embeddings.efe import EFEConfig, EFEEmbedding, HorizonEquations
+    from surrogate_nmpc.plugins import load_registry
+
+    registry = load_registry()
+    plant = registry.get("plant", "b1").cls()
+    sur = registry.get("surrogate", "pinn").cls()
+    sur.bind(plant)
+    d = EFEEmbedding(EFEConfig(device="cpu")).derivatives(plant, sur)
+    assert d.device.type == "cpu"
+    cached = HorizonEquations(d, 3, 2)
+    rng = np.random.default_rng(2)
+    lo, hi = plant.state_bounds()
+    u_lo, u_hi = plant.input_bounds()
+    y0, y1 = (
+        np.concatenate(
+            [rng.uniform(lo, hi, (4, *plant.state_shape)).ravel(), rng.uniform(u_lo, u_hi, (2, 2)).ravel()]
+        )
+        for _ in range(2)
+    )
+    lam0, lam1 = rng.normal(size=(2, cached.n_equations))
+    buffer = y0.copy()
+    sequence = [(y0, lam0), (y1, lam0), (y0, lam0), (y0, lam1), (buffer, lam1)]
+    for k, (y, lam) in enumerate(sequence):
+        if k == 4:
+            buffer[:] = y1  # the same array, now holding another point
+        fresh = HorizonEquations(d, 3, 2)
+        got = cached.residuals(y), cached.jacobian(y), cached.hessian(y, lam), cached.residuals(y)
+        want = fresh.residuals(y), fresh.jacobian(y), fresh.hessian(y, lam), fresh.residuals(y)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(g, w, rtol=0, atol=1e-12)
+    # the points differ enough for a stale entry to show
+    assert np.abs(cached.residuals(y0) - cached.residuals(y1)).max() > 1e-3
+    assert np.abs(cached.hessian(y0, lam0) - cached.hessian(y0, lam1)).max() > 1e-3
+    with pytest.raises(ValueError, match="read-only"):
+        cached.jacobian(y0)[0] = 0.0
+
+
+@pytest.mark.skipif("__import__('torch').cuda.is_available()", reason="this machine has CUDA")
+def test_efe_on_cuda_without_cuda_is_refused_in_one_line():
+    with pytest.raises(ConfigError, match="device 'cuda': this torch build has no CUDA device available"):
+        loop_for("b1", "pinn", "efe", "casadi-ipopt", device="cuda")
 
 
 # ---- compatibility ----------------------------------------------------------------------------

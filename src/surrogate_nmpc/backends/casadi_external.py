@@ -20,26 +20,41 @@ def _triplet(casadi, n_rows, n_cols, rows, cols):
     return sparsity, np.asarray(mapping, dtype=int)
 
 
-def make_callbacks(equations, name: str):
-    """(residual, jacobian, hessian) CasADi callbacks of one set of external equations."""
+def make_callbacks(equations, name: str, index, n_variables: int):
+    """(residual, jacobian, hessian) CasADi callbacks of one set of external equations whose inputs are
+    the entries `index` of the NLP's variable vector (length `n_variables`).
+
+    The callbacks take the whole vector and give the Jacobian (n_equations x n_variables) and the upper
+    triangle of the Hessian (n_variables x n_variables) in the NLP's own columns, so the NLP adds them
+    as they are (no selection products per call); they write into CasADi's buffers directly."""
     import casadi as ca
 
-    n_y, n_r = equations.n_inputs, equations.n_equations
-    jac_sp, jac_map = _triplet(ca, n_r, n_y, *equations.jacobian_structure())
-    h_rows, h_cols = equations.hessian_structure()
-    hess_sp, hess_map = _triplet(ca, n_y, n_y, h_cols, h_rows)  # upper triangle (CasADi's hess_lag is triu)
-
-    def scatter(sparsity, mapping, values):
-        nz = np.empty(sparsity.nnz())
-        nz[mapping] = values
-        return ca.DM(sparsity, nz)
+    index = np.asarray(index, dtype=int)
+    n_r = equations.n_equations
+    j_rows, j_cols = equations.jacobian_structure()
+    jac_sp, jac_map = _triplet(ca, n_r, n_variables, j_rows, index[j_cols])
+    y_rows, y_cols = equations.hessian_structure()
+    h_rows, h_cols = index[y_rows], index[y_cols]
+    # upper triangle (CasADi's hess_lag is triu): a lower entry (r >= c) of y is (min, max) in the NLP;
+    # an input given twice folds an off-diagonal pair of y onto the NLP's diagonal, where it counts twice
+    hess_sp, hess_map = _triplet(
+        ca, n_variables, n_variables, np.minimum(h_rows, h_cols), np.maximum(h_rows, h_cols)
+    )
+    folded = np.where((y_rows != y_cols) & (h_rows == h_cols), 2.0, 1.0)
+    hess_weight = None if (folded == 1.0).all() else folded
 
     class Evaluator(ca.Callback):
-        """A callback with dense vector inputs of the given sizes and one output of the given sparsity."""
+        """A callback with dense vector inputs of the given sizes and one output of the given sparsity,
+        whose nonzeros `evaluate` returns in the order `mapping` puts into CasADi's (entries that share
+        a nonzero, from an input given twice, are summed, each times `weight`)."""
 
-        def __init__(self, fname, input_sizes, output_sparsity, evaluate):
+        def __init__(self, fname, input_sizes, output_sparsity, mapping, evaluate, weight=None):
             ca.Callback.__init__(self)
-            self.input_sizes, self.output_sparsity, self.evaluate = input_sizes, output_sparsity, evaluate
+            self.input_sizes, self.output_sparsity = input_sizes, output_sparsity
+            self.mapping, self.evaluate, self.weight = mapping, evaluate, weight
+            self.summed = mapping is not None and (
+                weight is not None or len(np.unique(mapping)) < len(mapping)
+            )
             self.construct(fname, {})
 
         def get_n_in(self):
@@ -54,17 +69,30 @@ def make_callbacks(equations, name: str):
         def get_sparsity_out(self, i):
             return self.output_sparsity
 
-        def eval(self, arg):
-            return [self.evaluate(*(np.asarray(a).ravel() for a in arg))]
+        def has_eval_buffer(self):
+            return True
 
-    jacobian = Evaluator(
-        f"{name}_jac", (n_y,), jac_sp, lambda y: scatter(jac_sp, jac_map, equations.jacobian(y))
-    )
+        def eval_buffer(self, arg, res):
+            out = np.frombuffer(res[0], dtype=np.float64)
+            values = self.evaluate(*(np.frombuffer(a, dtype=np.float64) for a in arg))
+            if self.mapping is None:
+                out[:] = values
+            elif self.summed:
+                weights = values if self.weight is None else values * self.weight
+                out[:] = np.bincount(self.mapping, weights=weights, minlength=len(out))
+            else:
+                out[self.mapping] = values
+            return 0
+
+    n = n_variables
+    jacobian = Evaluator(f"{name}_jac", (n,), jac_sp, jac_map, lambda w: equations.jacobian(w[index]))
     hessian = Evaluator(
         f"{name}_hess",
-        (n_y, n_r),
+        (n, n_r),
         hess_sp,
-        lambda y, lam: scatter(hess_sp, hess_map, equations.hessian(y, lam)),
+        hess_map,
+        lambda w, lam: equations.hessian(w[index], lam),
+        hess_weight,
     )
 
     class Residual(Evaluator):
@@ -74,19 +102,21 @@ def make_callbacks(equations, name: str):
             return nadj == 1
 
         def get_reverse(self, nadj, fname, inames, onames, opts):
-            y, out, adj = ca.MX.sym("y", n_y), ca.MX.sym("out", n_r), ca.MX.sym("adj", n_r)
-            return ca.Function(fname, [y, out, adj], [ca.mtimes(jacobian(y).T, adj)], inames, onames, opts)
+            w, out, adj = ca.MX.sym("w", n), ca.MX.sym("out", n_r), ca.MX.sym("adj", n_r)
+            return ca.Function(
+                fname, [w, out, adj], [ca.densify(ca.mtimes(jacobian(w).T, adj))], inames, onames, opts
+            )
 
-    residual = Residual(name, (n_y,), ca.Sparsity.dense(n_r, 1), lambda y: ca.DM(equations.residuals(y)))
+    residual = Residual(name, (n,), ca.Sparsity.dense(n_r, 1), None, lambda w: equations.residuals(w[index]))
     return residual, jacobian, hessian
 
 
 def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
     """The NLP and its derivative Functions when external equations are present.
 
-    `externals`: list of (equations, input indices into w, callbacks). Returns the MX NLP dict and the
-    nlpsol options that hand over grad_f, jac_g and hess_lag; the caller keeps the callbacks alive
-    (CasADi holds no Python references to them).
+    `externals`: list of (equations, callbacks) with callbacks from `make_callbacks` on this NLP's
+    variables. Returns the MX NLP dict and the nlpsol options that hand over grad_f, jac_g and
+    hess_lag; the caller keeps the callbacks alive (CasADi holds no Python references to them).
     """
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
     sigma, lam_alg = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
@@ -99,22 +129,16 @@ def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
         [ca.triu(ca.hessian(sigma * f_sx + ca.dot(lam_alg, g_sx), w_sx)[0])],
     )
     w, p = ca.MX.sym("x", n), ca.MX.sym("p", n_p)
-    m_ext = sum(eq.n_equations for eq, _, _ in externals)
+    m_ext = sum(eq.n_equations for eq, _ in externals)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_ext)
     f, g_a, grad, jac_a = algebraic(w, p)
     g_parts, jac_parts = [g_a], [jac_a]
     hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
     row = m_alg
-    for equations, index, (residual, jacobian, hessian) in externals:
-        select = ca.DM(
-            ca.Sparsity.triplet(len(index), n, list(range(len(index))), [int(i) for i in index]), 1.0
-        )
-        y = ca.mtimes(select, w)
-        g_parts.append(residual(y))
-        jac_parts.append(ca.mtimes(jacobian(y), select))
-        upper = hessian(y, lam_g[row : row + equations.n_equations])
-        full = upper + upper.T - ca.diag(ca.diag(upper))
-        hess = hess + ca.triu(ca.mtimes(select.T, ca.mtimes(full, select)))
+    for equations, (residual, jacobian, hessian) in externals:
+        g_parts.append(residual(w))
+        jac_parts.append(jacobian(w))
+        hess = hess + hessian(w, lam_g[row : row + equations.n_equations])
         row += equations.n_equations
     g = ca.vertcat(*g_parts)
     options = {

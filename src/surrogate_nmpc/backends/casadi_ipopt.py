@@ -131,13 +131,16 @@ class CasadiNLP(CompiledNLP):
 
             position = {e.element_hash(): i for i, e in enumerate(ca.vertsplit(w))}
             externals = [
-                (eq, np.array([position[e.element_hash()] for e in entries]), make_callbacks(eq, name))
+                (
+                    eq,
+                    make_callbacks(eq, name, [position[e.element_hash()] for e in entries], self.n_variables),
+                )
                 for name, eq, entries in builder.externals
             ]
-            self._callbacks = [cb for *_, cbs in externals for cb in cbs]  # CasADi holds no Python references
+            self._callbacks = [cb for _, cbs in externals for cb in cbs]  # CasADi holds no Python references
             nlp, derivative_options = external_nlp_functions(ca, w, p, builder.objective, g, externals)
             opts.update(derivative_options)
-            self.n_constraints += sum(eq.n_equations for eq, _, _ in externals)
+            self.n_constraints += sum(eq.n_equations for eq, _ in externals)
         self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
 
     def solve(self, parameters, initial):

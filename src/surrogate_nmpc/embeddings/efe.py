@@ -25,10 +25,19 @@ class EFEConfig(ComponentConfig):
         "structured",
         description="structured: batched per-step blocks; dense: the paper's full jacrev/hessian",
     )
+    device: str = Field(
+        "cpu",
+        description="torch device of the derivative evaluation (cpu, cuda, cuda:N); results return as float64",
+    )
 
 
 class HorizonEquations(ExternalEquations):
-    """x_{k+1} - F(x_k, u_{min(k, M-1)}) for k < P, over y = (x_0..x_P flat, u_0..u_{M-1} flat)."""
+    """x_{k+1} - F(x_k, u_{min(k, M-1)}) for k < P, over y = (x_0..x_P flat, u_0..u_{M-1} flat).
+
+    Ipopt asks for the values, the Jacobian and the Hessian at one point, and for the values again
+    within its derivative calls: the structured path does one forward pass per point, which gives
+    the values and the Jacobian and keeps what the Hessian needs, and caches them under the exact
+    bytes of y (the Hessian also under the multipliers' bytes). Returned arrays are read-only."""
 
     def __init__(self, derivatives, horizon: int, moves: int, dense: bool = False):
         import torch
@@ -41,39 +50,53 @@ class HorizonEquations(ExternalEquations):
         x_cols = steps[:, None] * nx + np.arange(nx)  # (P, nx): columns of x_k
         u_cols = (P + 1) * nx + np.minimum(steps, M - 1)[:, None] * nu + np.arange(nu)
         self.z_cols = np.concatenate([x_cols, u_cols], axis=1)  # (P, nz): columns of z_k = (x_k, u_k)
+        self.next_cols = x_cols + nx  # (P, nx): columns of x_{k+1}
         rows = steps[:, None] * nx + np.arange(nx)  # (P, nx)
         nz = nx + nu
         # Jacobian: +I on x_{k+1}, then -dF/dz_k as a dense (nx, nz) block per step
         self._jac = (
             np.concatenate([rows.ravel(), np.repeat(rows.ravel(), nz)]),
-            np.concatenate([(x_cols + nx).ravel(), np.tile(self.z_cols, (1, nx)).reshape(P, nx, nz).ravel()]),
+            np.concatenate(
+                [self.next_cols.ravel(), np.tile(self.z_cols, (1, nx)).reshape(P, nx, nz).ravel()]
+            ),
         )
         # Hessian: lower triangles of the per-step (nz, nz) blocks; u_{M-1} is shared by the held steps,
         # so blocks overlap there and are summed into one pattern
         ii, jj = np.tril_indices(nz)
         r = np.maximum(self.z_cols[:, ii], self.z_cols[:, jj]).ravel()
         c = np.minimum(self.z_cols[:, ii], self.z_cols[:, jj]).ravel()
-        keys, self._hess_slot = np.unique(r * self.n_inputs + c, return_inverse=True)
+        keys, hess_slot = np.unique(r * self.n_inputs + c, return_inverse=True)
         self._hess = (keys // self.n_inputs, keys % self.n_inputs)
-        self._tril = (ii, jj)
+        device = derivatives.device
+        self._tril = torch.as_tensor(ii * nz + jj, device=device)
+        self._hess_slot = torch.as_tensor(hess_slot.ravel(), device=device)
+        self._point = self._hessian = (None, None)  # (key, cached results)
 
-    def _split(self, y):
-        y = np.asarray(y, dtype=float)
-        x = y[: (self.P + 1) * self.nx].reshape(self.P + 1, *self.d.state_shape)
-        moves = y[(self.P + 1) * self.nx :].reshape(self.M, self.nu)
-        return x, moves[np.minimum(np.arange(self.P), self.M - 1)]
+    def _evaluate(self, y):
+        """(residuals, Jacobian values, forward pass) at y, computed once per point."""
+        y = np.ascontiguousarray(y, dtype=float)
+        key = y.tobytes()
+        if self._point[0] != key:
+            d = self.d
+            forward = d.forward(d.tensor(y[self.z_cols]))
+            residuals = (y[self.next_cols] - forward.values.cpu().numpy()).ravel()
+            jacobian = np.empty(len(self._jac[0]))
+            jacobian[: self.n_equations] = 1.0
+            jacobian[self.n_equations :] = (-d.jacobians(forward)).reshape(-1).cpu().numpy()
+            residuals.flags.writeable = jacobian.flags.writeable = False
+            self._point = (key, (residuals, jacobian, forward))
+        return self._point[1]
 
     def _residual_torch(self, y):
         """The whole residual vector as one torch function of y (for the dense reference)."""
         torch = self.torch
         x = y[: (self.P + 1) * self.nx].reshape(self.P + 1, *self.d.state_shape)
         moves = y[(self.P + 1) * self.nx :].reshape(self.M, self.nu)
-        u = moves[torch.as_tensor(np.minimum(np.arange(self.P), self.M - 1))]
+        u = moves[torch.as_tensor(np.minimum(np.arange(self.P), self.M - 1), device=y.device)]
         return (x[1:] - self.d.network(x[:-1], u)).reshape(-1)
 
     def residuals(self, y):
-        x, u = self._split(y)
-        return (x[1:].reshape(self.P, -1) - self.d.values(x[:-1], u)).ravel()
+        return self._evaluate(y)[0]
 
     def jacobian_structure(self):
         return self._jac
@@ -82,9 +105,7 @@ class HorizonEquations(ExternalEquations):
         if self.dense:
             full = self.d.dense_jacobian(self._residual_torch, y)
             return full[self._jac]
-        x, u = self._split(y)
-        blocks = self.d.jacobians(x[:-1], u)  # (P, nx, nz)
-        return np.concatenate([np.ones(self.P * self.nx), -blocks.ravel()])
+        return self._evaluate(y)[1]
 
     def hessian_structure(self):
         return self._hess
@@ -92,10 +113,18 @@ class HorizonEquations(ExternalEquations):
     def hessian(self, y, multipliers):
         if self.dense:
             return self.d.dense_hessian(self._residual_torch, y, multipliers)[self._hess]
-        x, u = self._split(y)
-        blocks = self.d.hessians(x[:-1], u, np.asarray(multipliers, dtype=float).reshape(self.P, self.nx))
-        lower = -blocks[:, self._tril[0], self._tril[1]].ravel()  # the residual is x_{k+1} - F
-        return np.bincount(self._hess_slot, weights=lower, minlength=len(self._hess[0]))
+        multipliers = np.ascontiguousarray(multipliers, dtype=float)
+        forward = self._evaluate(y)[2]
+        key = (self._point[0], multipliers.tobytes())
+        if self._hessian[0] != key:
+            d = self.d
+            blocks = d.hessians(forward, d.tensor(multipliers.reshape(self.P, self.nx)))
+            lower = -blocks.reshape(self.P, -1)[:, self._tril].reshape(-1)  # the residual is x_{k+1} - F
+            summed = lower.new_zeros(len(self._hess[0])).index_add_(0, self._hess_slot, lower)
+            values = summed.cpu().numpy()
+            values.flags.writeable = False
+            self._hessian = (key, values)
+        return self._hessian[1]
 
 
 def _unique_rows(rows):
@@ -120,9 +149,10 @@ class EFEEmbedding(Embedding):
     config: EFEConfig
 
     def derivatives(self, plant, surrogate):
+        from ..surrogates.device import torch_device
         from .surrogate_derivatives import StepDerivatives
 
-        return StepDerivatives(surrogate.description())
+        return StepDerivatives(surrogate.description(), torch_device(self.config.device))
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)

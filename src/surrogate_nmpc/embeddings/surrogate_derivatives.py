@@ -17,6 +17,8 @@ This is many times cheaper than `vmap(jacrev)` / `vmap(hessian)` of the step, wh
 reverse passes through a Conv1d fall back to slow loops. `dense_*` differentiate the whole
 horizon at once with `torch.func` (the reference study's way) and are the reference the
 structured results are checked against.
+One `forward` pass gives the values and all that the Jacobian and the Hessian need (Ipopt asks for
+all three at one point); the tensors live on `device`, and only the results cross back to numpy.
 
 Imports torch at module level: import this module only inside methods.
 """
@@ -31,8 +33,8 @@ from ..numerics.sparsity import greedy_colouring, shared_rows
 from ..surrogates.description import conv1d, from_unit, to_unit
 
 
-def _as_tensor(a):
-    return torch.as_tensor(np.asarray(a, dtype=float), dtype=torch.float64)
+def _as_tensor(a, device=None):
+    return torch.as_tensor(np.asarray(a, dtype=float), dtype=torch.float64, device=device)
 
 
 def _per_step(tangents, P):
@@ -40,9 +42,9 @@ def _per_step(tangents, P):
     return tangents.expand(P, *tangents.shape).reshape(P * len(tangents), *tangents.shape[1:])
 
 
-def _input_weight(layer):
+def _input_weight(layer, device=None):
     """The layer's weight on the network input (a skip connection), as a tensor, or None."""
-    return None if layer.input_weight is None else _as_tensor(layer.input_weight)
+    return None if layer.input_weight is None else _as_tensor(layer.input_weight, device)
 
 
 class DenseNetwork(torch.nn.Module):
@@ -52,16 +54,16 @@ class DenseNetwork(torch.nn.Module):
     derivatives batch under `vmap` (the sliding-window `unfold` of a Conv1d has no batching rule for
     its backward pass and falls back to a slow loop)."""
 
-    def __init__(self, description):
+    def __init__(self, description, device=None):
         super().__init__()
         self.state_shape = tuple(description.state_shape)
         s = description.scaling
-        self.lo = _as_tensor(np.concatenate([s.x_lo.ravel(), s.u_lo]))
-        self.hi = _as_tensor(np.concatenate([s.x_hi.ravel(), s.u_hi]))
-        self.out_lo, self.out_hi = _as_tensor(s.x_lo.ravel()), _as_tensor(s.x_hi.ravel())
-        self.weights = [_as_tensor(layer.weight) for layer in description.layers]
-        self.biases = [_as_tensor(layer.bias) for layer in description.layers]
-        self.input_weights = [_input_weight(layer) for layer in description.layers]
+        self.lo = _as_tensor(np.concatenate([s.x_lo.ravel(), s.u_lo]), device)
+        self.hi = _as_tensor(np.concatenate([s.x_hi.ravel(), s.u_hi]), device)
+        self.out_lo, self.out_hi = _as_tensor(s.x_lo.ravel(), device), _as_tensor(s.x_hi.ravel(), device)
+        self.weights = [_as_tensor(layer.weight, device) for layer in description.layers]
+        self.biases = [_as_tensor(layer.bias, device) for layer in description.layers]
+        self.input_weights = [_input_weight(layer, device) for layer in description.layers]
         self.activations = [layer.activation for layer in description.layers]
 
     def forward(self, x, u):
@@ -83,8 +85,9 @@ class Compression:
     layer, so every entry of a compressed tangent belongs to one direction. Compression stops at
     the first layer where it would keep more than half of the directions (a dense layer keeps all)."""
 
-    def __init__(self, patterns: list[np.ndarray]):
+    def __init__(self, patterns: list[np.ndarray], device=None):
         n_z = len(patterns[0])
+        self.device = device
         self.colours, self.n_layers = np.arange(n_z), 0
         conflicts = np.zeros((n_z, n_z), dtype=bool)
         for pattern in patterns:
@@ -94,15 +97,14 @@ class Compression:
                 break
             self.colours, self.n_layers = colours, self.n_layers + 1
         self.n_colours = int(self.colours.max()) + 1
-        self.seed = torch.zeros((n_z, self.n_colours), dtype=torch.float64)
+        self.seed = torch.zeros((n_z, self.n_colours), dtype=torch.float64, device=device)
         self.seed[np.arange(n_z), self.colours] = 1.0
         self.blocks = [self._blocks(pattern) for pattern in patterns[: self.n_layers]]
         self.hessian_pairs = [self._pairs(sets) for _, sets in self.blocks]
         if self.n_layers:
-            self.mask = torch.as_tensor(patterns[self.n_layers - 1], dtype=torch.float64)
+            self.mask = torch.as_tensor(patterns[self.n_layers - 1], dtype=torch.float64, device=device)
 
-    @staticmethod
-    def _blocks(pattern):
+    def _blocks(self, pattern):
         """The rows of one layer grouped by the set of directions that move them (for a conv layer:
         the channels of one node), padded to one size with an extra zero row; and those sets."""
         n_rows = pattern.shape[1]
@@ -111,7 +113,7 @@ class Compression:
         rows = np.full((len(sets), max(len(m) for m in members)), n_rows)
         for b, m in enumerate(members):
             rows[b, : len(m)] = m
-        return torch.as_tensor(rows), sets
+        return torch.as_tensor(rows, device=self.device), sets
 
     def _pairs(self, sets):
         """Where each block's (colour, colour) product goes in the (direction, direction) Hessian."""
@@ -121,7 +123,10 @@ class Compression:
             c = self.colours[d]
             src.append(((b * nc + c[:, None]) * nc + c[None, :]).ravel())
             dst.append((d[:, None] * n_z + d[None, :]).ravel())
-        return torch.as_tensor(np.concatenate(src)), torch.as_tensor(np.concatenate(dst))
+        return (
+            torch.as_tensor(np.concatenate(src), device=self.device),
+            torch.as_tensor(np.concatenate(dst), device=self.device),
+        )
 
     def _by_block(self, layer, values):
         """values (P, n, rows) -> (P, blocks, n, block size), the padding row zero."""
@@ -144,31 +149,45 @@ class Compression:
         hess.view(P, -1).index_add_(1, dst, products.reshape(P, -1)[:, src])
 
 
+class StepForward:
+    """One point's forward pass, kept for its Jacobians and Hessian: the outputs `values` (P, n_x), the
+    input tangents pushed to the output `tangents`, and per layer the pre-activations' tangents with
+    the activation's slope and curvature there."""
+
+    def __init__(self, values, tangents, layers):
+        self.values, self.tangents, self.layers = values, tangents, layers
+
+
 class StepDerivatives:
     """F(x (B, fields, nodes), u (B, inputs)) -> x_next for a `NetworkDescription`, with its exact
-    per-step Jacobians and Hessians computed layer by layer in float64."""
+    per-step Jacobians and Hessians computed layer by layer in float64, on `device`."""
 
-    def __init__(self, description):
-        self.description = description
-        self.network = DenseNetwork(description.dense_equivalent())  # for the dense reference
+    def __init__(self, description, device="cpu"):
+        self.description, self.device = description, torch.device(device)
+        device = self.device
+        self.network = DenseNetwork(description.dense_equivalent(), device)  # for the dense reference
         self.state_shape = tuple(description.state_shape)
         self.n_x = int(np.prod(self.state_shape))
         self.n_u = description.n_inputs
         self.n_z = self.n_x + self.n_u
         s = description.scaling
-        self.x_lo, self.x_hi = _as_tensor(s.x_lo), _as_tensor(s.x_hi)
-        self.u_lo, self.u_hi = _as_tensor(s.u_lo), _as_tensor(s.u_hi)
-        self.out_scale = ((self.x_hi - self.x_lo) / 2).reshape(-1)
+        self.x_lo, self.x_hi = _as_tensor(s.x_lo, device), _as_tensor(s.x_hi, device)
+        self.u_lo, self.u_hi = _as_tensor(s.u_lo, device), _as_tensor(s.u_hi, device)
+        self.out_lo, self.out_hi = self.x_lo.reshape(-1), self.x_hi.reshape(-1)
+        self.out_scale = (self.out_hi - self.out_lo) / 2
         self.layers = [
-            (layer.kind, _as_tensor(layer.weight), _as_tensor(layer.bias), layer.activation)
+            (layer.kind, _as_tensor(layer.weight, device), _as_tensor(layer.bias, device), layer.activation)
             for layer in description.layers
         ]
-        self.input_weights = [_input_weight(layer) for layer in description.layers]
+        self.input_weights = [_input_weight(layer, device) for layer in description.layers]
         self.input_tangents = self._input_tangents()
-        self.compression = Compression(self._patterns())
+        self.compression = Compression(self._patterns(), device)
         seed = self.compression.seed.T @ self.input_tangents.reshape(self.n_z, -1)
         self.seed_tangents = seed.reshape(-1, *self.input_tangents.shape[1:])
-        self._cache = (None, None)
+
+    def tensor(self, a):
+        """A numpy array as a float64 tensor on this device (a copy: CasADi's buffers are read-only)."""
+        return torch.from_numpy(np.array(a, dtype=float)).to(self.device)
 
     def _input(self, x, u):
         """The network input r0 of states (B, fields, nodes) and inputs (B, n_u)."""
@@ -179,7 +198,7 @@ class StepDerivatives:
 
     def _input_tangents(self):
         """d r0 / d z for every direction of z = (x flat, u): shaped (n_z, *r0 shape)."""
-        eye = torch.eye(self.n_z, dtype=torch.float64)
+        eye = torch.eye(self.n_z, dtype=torch.float64, device=self.device)
         x_dirs = eye[:, : self.n_x].reshape(self.n_z, *self.state_shape)
         u_dirs = eye[:, self.n_x :]
         xs = 2 * x_dirs / (self.x_hi - self.x_lo)
@@ -198,7 +217,7 @@ class StepDerivatives:
             if w_in is not None:
                 moved = moved + r0 @ w_in.abs().T
             pattern = (moved > 0).double()
-            patterns.append(pattern.reshape(self.n_z, -1).numpy().astype(bool))
+            patterns.append(pattern.reshape(self.n_z, -1).cpu().numpy().astype(bool))
         return patterns
 
     @staticmethod
@@ -212,19 +231,15 @@ class StepDerivatives:
             return torch.nn.functional.conv_transpose1d(g, weight)
         return (g @ weight).reshape(-1, *input_shape)
 
-    def _forward(self, z):
-        """Pre-activations, input shapes and pre-activation tangents of every layer, for z (P, n_z);
-        the last evaluation is cached (Ipopt asks for the Jacobian and the Hessian at the same point)."""
-        key = z.numpy().tobytes()
-        if self._cache[0] == key:
-            return self._cache[1]
+    @torch.no_grad()
+    def forward(self, z) -> StepForward:
+        """The forward pass at z (P, n_z) on this device, with everything the Jacobians and the Hessian need."""
         P, compression = len(z), self.compression
         x, u = z[:, : self.n_x].reshape(P, *self.state_shape), z[:, self.n_x :]
-        r = self._input(x, u)
+        r = r0 = self._input(x, u)
         n_dirs = compression.n_colours
         tangents = r0_tangents = _per_step(self.seed_tangents, P)
-        r0 = r
-        record = []
+        layers = []
         for i, ((kind, weight, bias, activation), w_in) in enumerate(zip(self.layers, self.input_weights)):
             shape = r.shape[1:]
             zhat = self._linear(kind, weight, r) + (bias[:, None] if kind == "conv1d" else bias)
@@ -235,63 +250,51 @@ class StepDerivatives:
             if w_in is not None:  # the network input's term, in the same (compressed or not) directions
                 zhat = zhat + r0 @ w_in.T
                 t_hat = t_hat + r0_tangents @ w_in.T
-            record.append((zhat, shape, t_hat))
             if activation is None:
-                r, tangents = zhat, t_hat
+                r, tangents, slope, curvature = zhat, t_hat, None, None
             else:
-                slope = activation.derivatives(zhat)[0]
+                slope, curvature = activation.derivatives(zhat)
                 r = activation.torch(zhat)
                 tangents = (t_hat.reshape(P, n_dirs, -1) * slope.reshape(P, 1, -1)).reshape(t_hat.shape)
+            layers.append((shape, t_hat, slope, curvature))
         if n_dirs != self.n_z:
             tangents = compression.expand(tangents, P)
-        result = (r, tangents, record)
-        self._cache = (key, result)
-        return result
+        values = from_unit(r.reshape(P, -1), self.out_lo, self.out_hi)
+        return StepForward(values, tangents, layers)
 
-    def stacked(self, x, u):
-        """z_k = (x_k flat, u_k) for every step, as one (P, n_x + n_u) tensor."""
-        x, u = _as_tensor(x), _as_tensor(u)
-        return torch.cat([x.reshape(len(x), -1), u.reshape(len(u), -1)], dim=1)
+    def jacobians(self, forward: StepForward):
+        """d x_{k+1} / d (x_k, u_k) for every step, a (P, n_x, n_x + n_u) tensor."""
+        P = len(forward.values)
+        return forward.tangents.reshape(P, self.n_z, self.n_x).transpose(1, 2) * self.out_scale[:, None]
 
-    def values(self, x, u) -> np.ndarray:
-        """x_{k+1} for every step, shaped (P, n_x)."""
-        with torch.no_grad():
-            return (
-                self.network(_as_tensor(x).reshape(-1, *self.state_shape), _as_tensor(u))
-                .reshape(len(x), -1)
-                .numpy()
-            )
-
-    def jacobians(self, x, u) -> np.ndarray:
-        """d x_{k+1} / d (x_k, u_k) for every step, shaped (P, n_x, n_x + n_u)."""
-        z = self.stacked(x, u)
-        _, tangents, _ = self._forward(z)
-        jac = tangents.reshape(len(z), self.n_z, self.n_x).transpose(1, 2) * self.out_scale[:, None]
-        return jac.numpy()
-
-    def hessians(self, x, u, multipliers) -> np.ndarray:
-        """d^2 (lambda_k . x_{k+1}) / d (x_k, u_k)^2 for every step, shaped (P, n_z, n_z)."""
-        z = self.stacked(x, u)
-        P = len(z)
-        _, _, record = self._forward(z)
-        g = (_as_tensor(multipliers).reshape(P, -1) * self.out_scale).reshape(P, *record[-1][0].shape[1:])
-        hess = torch.zeros((P, self.n_z, self.n_z), dtype=torch.float64)
-        compression = self.compression
+    @torch.no_grad()
+    def hessians(self, forward: StepForward, multipliers):
+        """d^2 (lambda_k . x_{k+1}) / d (x_k, u_k)^2 for every step, a (P, n_z, n_z) tensor; `multipliers`
+        (P, n_x) a tensor on this device."""
+        P, compression = len(multipliers), self.compression
+        g = (multipliers.reshape(P, -1) * self.out_scale).reshape(P, *forward.tangents.shape[1:])
+        hess = torch.zeros((P, self.n_z, self.n_z), dtype=torch.float64, device=self.device)
+        dense_t, dense_w = [], []  # uncompressed layers: one batched product for all of them
         for i in reversed(range(len(self.layers))):
-            (kind, weight, _, activation), (zhat, shape, t_hat) = self.layers[i], record[i]
-            if activation is not None:
-                slope, curvature = activation.derivatives(zhat)
+            kind, weight = self.layers[i][:2]
+            shape, t_hat, slope, curvature = forward.layers[i]
+            if slope is not None:
                 weights = (g * curvature).reshape(P, -1)
                 if i < compression.n_layers:
                     compression.add_hessian_term(
                         i, t_hat.reshape(P, compression.n_colours, -1), weights, hess
                     )
                 else:
-                    t = t_hat.reshape(P, self.n_z, -1)
-                    hess += (t * weights[:, None, :]) @ t.transpose(1, 2)
+                    dense_t.append(t_hat.reshape(P, self.n_z, -1))
+                    dense_w.append(weights)
                 g = g * slope
-            g = self._linear_transpose(kind, weight, g, shape)
-        return hess.numpy()
+            if i:
+                g = self._linear_transpose(kind, weight, g, shape)
+        if dense_t:
+            t = torch.cat(dense_t, dim=2) if len(dense_t) > 1 else dense_t[0]
+            w = torch.cat(dense_w, dim=1) if len(dense_w) > 1 else dense_w[0]
+            hess += (t * w[:, None, :]) @ t.transpose(1, 2)
+        return hess
 
     # ---- the paper's way: derivatives of the whole horizon's residual vector --------------
     #: directions per vectorized pass: bounds the reference's memory (Benchmark 3 at P = 30 would
@@ -300,17 +303,17 @@ class StepDerivatives:
 
     def dense_jacobian(self, residual, y) -> np.ndarray:
         """jacrev of residual(y) over the full variable vector y."""
-        return jacrev(residual, chunk_size=self.DENSE_CHUNK)(_as_tensor(y)).numpy()
+        return jacrev(residual, chunk_size=self.DENSE_CHUNK)(self.tensor(y)).cpu().numpy()
 
     def dense_hessian(self, residual, y, multipliers) -> np.ndarray:
         """The Hessian of lambda . residual over all of y, a chunk of rows at a time (forward over reverse)."""
-        lam, y = _as_tensor(multipliers), _as_tensor(y)
+        lam, y = self.tensor(multipliers), self.tensor(y)
         gradient = grad(lambda v: torch.dot(lam, residual(v)))
         rows = vmap(lambda direction: jvp(gradient, (y,), (direction,))[1])
         n, chunks = len(y), []
         for start in range(0, n, self.DENSE_CHUNK):
-            index = torch.arange(start, min(start + self.DENSE_CHUNK, n))
-            directions = torch.zeros((len(index), n), dtype=torch.float64)
-            directions[torch.arange(len(index)), index] = 1.0
+            index = torch.arange(start, min(start + self.DENSE_CHUNK, n), device=self.device)
+            directions = torch.zeros((len(index), n), dtype=torch.float64, device=self.device)
+            directions[torch.arange(len(index), device=self.device), index] = 1.0
             chunks.append(rows(directions))
-        return torch.cat(chunks).numpy()
+        return torch.cat(chunks).cpu().numpy()

@@ -29,6 +29,7 @@ from pydantic import ConfigDict, Field
 from ..errors import ConfigError, TrainingError
 from ..status import TrainingEnd
 from .checkpoint import load_checkpoint, save_checkpoint
+from .device import torch_device
 from .physics_loss import SamplingRanges
 
 
@@ -122,10 +123,7 @@ def _prefixed(tensors: dict, prefix: str) -> dict:
 
 def _check_settings(config: TrainingConfig, checkpoint, resume: bool, initial) -> int:
     """What a run cannot start with, refused before any work; returns the number of training samples."""
-    import torch
-
-    if config.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device {config.device!r}: this torch build has no CUDA device available")
+    torch_device(config.device)
     n_train = config.samples - max(1, round(config.samples * config.test_fraction))
     if n_train < 1:
         raise ConfigError(
