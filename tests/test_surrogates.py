@@ -1315,3 +1315,20 @@ def test_a_plugin_shipped_model_is_found_by_name(tmp_path):
     assert json.loads(proc.stdout)["model"] == str(site / "plugged_models" / "plugged-b1-pinn.json")
     proc = validate("--surrogate", "picnn")
     assert proc.returncode == 2 and f"none in {site / 'plugged_models'} or " in proc.stderr, proc.stderr
+
+
+def test_a_device_torch_cannot_use_is_refused_in_one_line():
+    """The one check behind training's and EFE's `device`: cpu passes; cuda without CUDA and a
+    name torch does not know are refused with what was asked for."""
+    import torch
+
+    from surrogate_nmpc.surrogates.device import torch_device
+
+    assert torch_device("cpu").type == "cpu"
+    if not torch.cuda.is_available():
+        with pytest.raises(
+            ConfigError, match="^device 'cuda:0': this torch build has no CUDA device available$"
+        ):
+            torch_device("cuda:0")
+    with pytest.raises(ConfigError, match="^device 'gpu': not a torch device"):
+        torch_device("gpu")

@@ -221,9 +221,11 @@ class StepDerivatives:
         return patterns
 
     @staticmethod
-    def _linear(kind, weight, r):
-        """The layer's linear map (no bias) on a batch r."""
-        return conv1d(r, weight) if kind == "conv1d" else r.flatten(1) @ weight.T
+    def _linear(kind, weight, r, bias=None):
+        """The layer's affine map on a batch r (linear only where bias is None)."""
+        if kind == "conv1d":
+            return conv1d(r, weight, bias)
+        return r.flatten(1) @ weight.T if bias is None else torch.addmm(bias, r.flatten(1), weight.T)
 
     @staticmethod
     def _linear_transpose(kind, weight, g, input_shape):
@@ -242,7 +244,7 @@ class StepDerivatives:
         layers = []
         for i, ((kind, weight, bias, activation), w_in) in enumerate(zip(self.layers, self.input_weights)):
             shape = r.shape[1:]
-            zhat = self._linear(kind, weight, r) + (bias[:, None] if kind == "conv1d" else bias)
+            zhat = self._linear(kind, weight, r, bias)
             if i == compression.n_layers and n_dirs != self.n_z:
                 tangents, n_dirs = compression.expand(tangents, P), self.n_z
                 r0_tangents = _per_step(self.input_tangents, P)
@@ -253,8 +255,7 @@ class StepDerivatives:
             if activation is None:
                 r, tangents, slope, curvature = zhat, t_hat, None, None
             else:
-                slope, curvature = activation.derivatives(zhat)
-                r = activation.torch(zhat)
+                r, slope, curvature = activation.with_derivatives(zhat)
                 tangents = (t_hat.reshape(P, n_dirs, -1) * slope.reshape(P, 1, -1)).reshape(t_hat.shape)
             layers.append((shape, t_hat, slope, curvature))
         if n_dirs != self.n_z:

@@ -87,31 +87,37 @@ class Activation:
             return torch.where(z > 0, z, a * torch.expm1(torch.clamp(z, max=0.0)))
         return z * torch.sigmoid(z)  # silu
 
-    def derivatives(self, z):
-        """(slope, curvature) at the pre-activation z, torch tensors."""
+    def with_derivatives(self, z):
+        """(value, slope, curvature) at the pre-activation z, torch tensors; tanh and sigmoid share
+        one evaluation among the three (the EFE forward pass needs all of them)."""
         import torch
 
         a = self.alpha
         if self.name == "tanh":
             t = torch.tanh(z)
             slope = 1 - t * t
-            return slope, -2 * t * slope
+            return t, slope, -2 * t * slope
         if self.name == "sigmoid":
             s = torch.sigmoid(z)
             slope = s * (1 - s)
-            return slope, slope * (1 - 2 * s)
+            return s, slope, slope * (1 - 2 * s)
+        value = self.torch(z)
         if self.name == "softplus":
             s = torch.sigmoid(z)
-            return s, s * (1 - s)
+            return value, s, s * (1 - s)
         if self.name in ("relu", "leaky_relu"):
             negative = torch.zeros_like(z) if self.name == "relu" else torch.full_like(z, a)
-            return torch.where(z > 0, torch.ones_like(z), negative), torch.zeros_like(z)
+            return value, torch.where(z > 0, torch.ones_like(z), negative), torch.zeros_like(z)
         if self.name == "elu":
             e = a * torch.exp(torch.clamp(z, max=0.0))
-            return torch.where(z > 0, torch.ones_like(z), e), torch.where(z > 0, torch.zeros_like(z), e)
+            return (
+                value,
+                torch.where(z > 0, torch.ones_like(z), e),
+                torch.where(z > 0, torch.zeros_like(z), e),
+            )
         s = torch.sigmoid(z)  # silu
         slope = s * (1 + z * (1 - s))
-        return slope, s * (1 - s) * (2 + z * (1 - 2 * s))
+        return value, slope, s * (1 - s) * (2 + z * (1 - 2 * s))
 
     # ---- Pyomo (explicit constraints) ---------------------------------------------------------
     def pyomo(self, z, positive=None):
