@@ -5,7 +5,8 @@ y = (x_0..x_P, u_0..u_{M-1}), are handed to the backend as `ExternalEquations`: 
 box on Pyomo backends, CasADi callbacks on casadi-ipopt. `derivatives = "structured"` evaluates all
 steps in one batched torch call and fills the block-sparse Jacobian and the block-diagonal Hessian
 from per-step blocks, computed layer by layer (`surrogate_derivatives`); `"dense"` differentiates the whole residual vector over all of y, as the
-reference study did, and gives the same numbers slower.
+reference study did, and gives the same numbers slower. `device` says where the torch side runs
+(a GPU with `cuda`); Ipopt always receives float64 numpy arrays.
 """
 
 from __future__ import annotations
