@@ -3,6 +3,7 @@
 from ..hookspecs import hookimpl
 from .casadi_ipopt import CasadiIpoptBackend
 from .pynumero import PyNumeroBackend
+from .pyomo_casadi import PyomoCasadiBackend
 from .pyomo_cyipopt import PyomoCyipoptBackend
 from .pyomo_nl import PyomoNLBackend
 from .scipy_slsqp import SLSQPBackend
@@ -10,4 +11,11 @@ from .scipy_slsqp import SLSQPBackend
 
 @hookimpl
 def surrogate_nmpc_register_backends():
-    return [CasadiIpoptBackend, PyomoCyipoptBackend, PyomoNLBackend, PyNumeroBackend, SLSQPBackend]
+    return [
+        CasadiIpoptBackend,
+        PyomoCyipoptBackend,
+        PyomoCasadiBackend,
+        PyomoNLBackend,
+        PyNumeroBackend,
+        SLSQPBackend,
+    ]

@@ -29,10 +29,8 @@ def make_callbacks(equations, name: str):
     h_rows, h_cols = equations.hessian_structure()
     hess_sp, hess_map = _triplet(ca, n_y, n_y, h_cols, h_rows)  # upper triangle (CasADi's hess_lag is triu)
 
-    def scatter(sparsity, mapping, values):
-        nz = np.empty(sparsity.nnz())
-        nz[mapping] = values
-        return ca.DM(sparsity, nz)
+    def scatter(sparsity, mapping, values):  # entries given twice (a grey box's two Hessians) are summed
+        return ca.DM(sparsity, np.bincount(mapping, weights=values, minlength=sparsity.nnz()))
 
     class Evaluator(ca.Callback):
         """A callback with dense vector inputs of the given sizes and one output of the given sparsity."""
@@ -81,45 +79,50 @@ def make_callbacks(equations, name: str):
     return residual, jacobian, hessian
 
 
-def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
+def external_nlp_functions(
+    ca, w_sx, p_sx, f_sx, g_sx, externals, jacobian=None, hessian=None, exact_hessian=True
+):
     """The NLP and its derivative Functions when external equations are present.
 
-    `externals`: list of (equations, input indices into w, callbacks). Returns the MX NLP dict and the
-    nlpsol options that hand over grad_f, jac_g and hess_lag; the caller keeps the callbacks alive
+    `externals`: list of (equations, input indices into w, callbacks). `jacobian` (of g_sx) and
+    `hessian` ((sigma, lam, the symmetric Hessian of sigma f + lam . g)) are the algebraic part's where
+    the caller has them already, else CasADi's. Returns the MX NLP dict and the nlpsol options that hand
+    over grad_f, jac_g and, with `exact_hessian`, hess_lag; the caller keeps the callbacks alive
     (CasADi holds no Python references to them).
     """
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
-    sigma, lam_alg = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
-    algebraic = ca.Function(
-        "algebraic", [w_sx, p_sx], [f_sx, g_sx, ca.gradient(f_sx, w_sx), ca.jacobian(g_sx, w_sx)]
-    )
-    hess_alg = ca.Function(
-        "hess_alg",
-        [w_sx, p_sx, sigma, lam_alg],
-        [ca.triu(ca.hessian(sigma * f_sx + ca.dot(lam_alg, g_sx), w_sx)[0])],
-    )
+    if jacobian is None:
+        jacobian = ca.jacobian(g_sx, w_sx)
+    algebraic = ca.Function("algebraic", [w_sx, p_sx], [f_sx, g_sx, ca.gradient(f_sx, w_sx), jacobian])
     w, p = ca.MX.sym("x", n), ca.MX.sym("p", n_p)
     m_ext = sum(eq.n_equations for eq, _, _ in externals)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_ext)
     f, g_a, grad, jac_a = algebraic(w, p)
-    g_parts, jac_parts = [g_a], [jac_a]
-    hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
-    row = m_alg
-    for equations, index, (residual, jacobian, hessian) in externals:
+    g_parts, jac_parts, selections = [g_a], [jac_a], []
+    for _, index, (residual, jac_external, _) in externals:
         select = ca.DM(
             ca.Sparsity.triplet(len(index), n, list(range(len(index))), [int(i) for i in index]), 1.0
         )
         y = ca.mtimes(select, w)
         g_parts.append(residual(y))
-        jac_parts.append(ca.mtimes(jacobian(y), select))
-        upper = hessian(y, lam_g[row : row + equations.n_equations])
-        full = upper + upper.T - ca.diag(ca.diag(upper))
-        hess = hess + ca.triu(ca.mtimes(select.T, ca.mtimes(full, select)))
-        row += equations.n_equations
-    g = ca.vertcat(*g_parts)
+        jac_parts.append(ca.mtimes(jac_external(y), select))
+        selections.append((select, y))
     options = {
         "grad_f": ca.Function("nlp_grad_f", [w, p], [f, grad]),
-        "jac_g": ca.Function("nlp_jac_g", [w, p], [g, ca.vertcat(*jac_parts)]),
-        "hess_lag": ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess]),
+        "jac_g": ca.Function("nlp_jac_g", [w, p], [ca.vertcat(*g_parts), ca.vertcat(*jac_parts)]),
     }
-    return {"x": w, "p": p, "f": f, "g": g}, options
+    if exact_hessian:
+        if hessian is None:
+            sigma, lam = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
+            hessian = (sigma, lam, ca.hessian(sigma * f_sx + ca.dot(lam, g_sx), w_sx)[0])
+        sigma, lam, lagrangian_hessian = hessian
+        hess_alg = ca.Function("hess_alg", [w_sx, p_sx, sigma, lam], [ca.triu(lagrangian_hessian)])
+        hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
+        row = m_alg
+        for (equations, _, (_, _, hess_external)), (select, y) in zip(externals, selections):
+            upper = hess_external(y, lam_g[row : row + equations.n_equations])
+            full = upper + upper.T - ca.diag(ca.diag(upper))
+            hess = hess + ca.triu(ca.mtimes(select.T, ca.mtimes(full, select)))
+            row += equations.n_equations
+        options["hess_lag"] = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess])
+    return {"x": w, "p": p, "f": f, "g": ca.vertcat(*g_parts)}, options

@@ -1,24 +1,28 @@
-"""A Pyomo model compiled into evaluators of f, ∇f, g, ∂g/∂w and ∇²L with fixed sparsity.
+"""A Pyomo model compiled once into CasADi SX (f, g, ∂g/∂w, ∇²L) with fixed sparsity, for both Pyomo
+Ipopt backends: pyomo-cyipopt evaluates it through numeric callbacks, pyomo-casadi hands it to nlpsol.
 
 Algebraic constraints and the objective go through `PyomoToCasadi` (exact SX derivatives), except
 linear constraints with numeric coefficients: their coefficients are read off the Pyomo
 expressions once, giving both the SX row (one dot product) and the Jacobian row. CasADi's
 symbolic Jacobian costs one sweep of the whole graph per colour, and the linear rows of a
 full-space network (one per neuron, as wide as the previous layer) need hundreds of colours where
-the rest need a few. PyNumero `ExternalGreyBoxBlock`s contribute rows evaluated by their own model: equality
+the rest need a few. PyNumero `ExternalGreyBoxBlock`s become `ExternalEquations` (equality
 constraints c(in) = 0 and outputs out − h(in) = 0, with their Jacobians and, where the model
-provides them, Hessians. Sparsity patterns of grey boxes come from their `declared_structures()` where they
-have one (the library's own), else from one evaluation at compile time, and must not change
-(PyNumero assumes the same).
+provides them, Hessians) whose rows follow the algebraic ones.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
 from ..errors import UnsupportedModelError
+from ..interfaces.backend import CompiledNLP, ExternalEquations, SolveResult
+from ..status import ipopt_status
+from .ipopt_options import reported_iterations
 from .pyomo_to_casadi import PyomoToCasadi, numeric_linear_terms
 
 
@@ -181,24 +185,136 @@ class ModelContents:
         return len(self.constraints) + gb_rows
 
 
+_NO_PATTERN = (np.zeros(0, dtype=int), np.zeros(0, dtype=int))
+
+
+def _pattern_of(matrix) -> tuple[np.ndarray, np.ndarray]:
+    coo = matrix.tocoo()
+    return coo.row.astype(int), coo.col.astype(int)
+
+
+def _concatenated(parts, dtype=float) -> np.ndarray:
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=dtype)
+
+
+class GreyBoxEquations(ExternalEquations):
+    """A PyNumero grey box as external equations r(y) = 0 over y = (inputs, outputs): its equality
+    constraints c(in) = 0, then out − h(in) = 0. Both Pyomo Ipopt backends take every grey box in this
+    one form. The sparsity patterns come from one evaluation at compile time and must not change
+    (PyNumero assumes the same); a model without Hessian methods has `has_hessian` False."""
+
+    def __init__(self, block):
+        model = block.get_external_model()
+        if model.has_objective():
+            raise UnsupportedModelError(f"grey box {block.name}: grey-box objectives are not supported")
+        self.block, self.model, self.name = block, model, block.name
+        self.n_in, self.n_eq, self.n_out = (
+            len(block.inputs),
+            model.n_equality_constraints(),
+            model.n_outputs(),
+        )
+        self.n_inputs, self.n_equations = self.n_in + self.n_out, self.n_eq + self.n_out
+        self.has_hessian = (self.n_eq == 0 or hasattr(model, "evaluate_hessian_equality_constraints")) and (
+            self.n_out == 0 or hasattr(model, "evaluate_hessian_outputs")
+        )
+        model.set_input_values(
+            np.array([0.0 if v.value is None else v.value for v in block.inputs.values()], dtype=float)
+        )
+        self.jac_eq = (
+            _pattern_of(model.evaluate_jacobian_equality_constraints()) if self.n_eq else _NO_PATTERN
+        )
+        self.jac_out = _pattern_of(model.evaluate_jacobian_outputs()) if self.n_out else _NO_PATTERN
+        self.hess_eq = self.hess_out = _NO_PATTERN
+        if self.has_hessian and self.n_eq:
+            model.set_equality_constraint_multipliers(np.zeros(self.n_eq))
+            self.hess_eq = _pattern_of(model.evaluate_hessian_equality_constraints())
+        if self.has_hessian and self.n_out:
+            model.set_output_constraint_multipliers(np.zeros(self.n_out))
+            self.hess_out = _pattern_of(model.evaluate_hessian_outputs())
+
+    def _values_in(self, matrix, pattern):
+        coo = matrix.tocoo()
+        if coo.nnz != len(pattern[0]) or not (
+            np.array_equal(coo.row, pattern[0]) and np.array_equal(coo.col, pattern[1])
+        ):
+            raise UnsupportedModelError(
+                f"grey box {self.name}: the sparsity pattern changed between evaluations"
+            )
+        return coo.data
+
+    def residuals(self, y):
+        self.model.set_input_values(y[: self.n_in])
+        parts = []
+        if self.n_eq:
+            parts.append(np.asarray(self.model.evaluate_equality_constraints(), dtype=float))
+        if self.n_out:
+            parts.append(y[self.n_in :] - np.asarray(self.model.evaluate_outputs(), dtype=float))
+        return _concatenated(parts)
+
+    def jacobian_structure(self):
+        rows = [self.jac_eq[0], self.n_eq + np.arange(self.n_out), self.n_eq + self.jac_out[0]]
+        cols = [self.jac_eq[1], self.n_in + np.arange(self.n_out), self.jac_out[1]]
+        return np.concatenate(rows), np.concatenate(cols)
+
+    def jacobian(self, y):
+        self.model.set_input_values(y[: self.n_in])
+        parts = []
+        if self.n_eq:
+            parts.append(self._values_in(self.model.evaluate_jacobian_equality_constraints(), self.jac_eq))
+        if self.n_out:
+            parts += [
+                np.ones(self.n_out),
+                -self._values_in(self.model.evaluate_jacobian_outputs(), self.jac_out),
+            ]
+        return _concatenated(parts)
+
+    def hessian_structure(self):
+        rows = np.concatenate([self.hess_eq[0], self.hess_out[0]])
+        cols = np.concatenate([self.hess_eq[1], self.hess_out[1]])
+        return np.maximum(rows, cols), np.minimum(rows, cols)  # the lower triangle, whichever PyNumero gave
+
+    def hessian(self, y, multipliers):
+        self.model.set_input_values(y[: self.n_in])
+        parts = []
+        if self.has_hessian and self.n_eq:
+            self.model.set_equality_constraint_multipliers(multipliers[: self.n_eq])
+            parts.append(self._values_in(self.model.evaluate_hessian_equality_constraints(), self.hess_eq))
+        if self.has_hessian and self.n_out:
+            self.model.set_output_constraint_multipliers(multipliers[self.n_eq :])
+            parts.append(-self._values_in(self.model.evaluate_hessian_outputs(), self.hess_out))
+        return _concatenated(parts)
+
+
 @dataclass
-class _GreyBox:
-    block: object
-    model: object
-    inputs: np.ndarray  # w indices of the inputs
-    outputs: np.ndarray  # w indices of the outputs
-    row0: int  # first row of this block in g
-    n_eq: int
-    n_out: int
-    has_hessian: bool
-    jac_eq: tuple | None = None  # (rows, cols) in block-local input numbering
-    jac_out: tuple | None = None
-    hess_eq: tuple | None = None
-    hess_out: tuple | None = None
+class External:
+    """External equations in the compiled NLP: over the entries `index` of w, giving rows from `row0`."""
+
+    equations: ExternalEquations
+    index: np.ndarray
+    row0: int
+
+    @property
+    def has_hessian(self) -> bool:
+        return getattr(self.equations, "has_hessian", True)
+
+
+def external_of(block, index) -> External:
+    """A grey box as external equations; the library's own (`pyomo_model.grey_box_model`) gives back the
+    `ExternalEquations` it wraps, evaluated without PyNumero's sparse matrices in between."""
+    model = block.get_external_model()
+    equations = getattr(model, "external_equations", None)
+    if not isinstance(equations, ExternalEquations):
+        equations = GreyBoxEquations(block)
+    variables = [*block.inputs.values(), *block.outputs.values()]
+    return External(equations, np.array([index[id(v)] for v in variables], dtype=int), 0)
 
 
 class CompiledPyomoModel:
-    """Built once per controller; parameters (mutable Params, fixed Vars) are re-read at every solve."""
+    """One compilation shared by both Pyomo Ipopt backends: the algebraic part as CasADi SX in w and p
+    (objective `f`, rows `g`, their Jacobian `jac_g`, the Hessian `hess_lag` of sigma f + lam . g),
+    bounds, and the grey boxes as external equations whose rows follow the algebraic ones.
+    pyomo-cyipopt evaluates it through numeric callbacks (built on first use), pyomo-casadi hands
+    the SX to nlpsol. Parameters (mutable Params, fixed Vars) are re-read at every solve."""
 
     def __init__(self, model, first_variables=()):
         import casadi as ca
@@ -212,22 +328,25 @@ class CompiledPyomoModel:
         tr = PyomoToCasadi(self.variables, self.parameters)
         objective = contents.objective
         sense = 1.0 if objective.sense == pyo.minimize else -1.0
-        f = sense * tr.translate(objective.expr, objective.name)
+        self.w, self.p = tr.w, tr.p
+        self.f = sense * tr.translate(objective.expr, objective.name)
         rows, lbg, ubg, linear, nonlinear_rows = self._algebraic_rows(contents.constraints, tr, index)
         self.n_algebraic = len(rows)
-        jacobian, hessian = self._algebraic_functions(tr, f, rows, linear, nonlinear_rows)
-        self.grey_boxes: list[_GreyBox] = []
+        self.g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+        self._derivatives(rows, linear, nonlinear_rows)
+        self.externals: list[External] = []
         row = self.n_algebraic  # grey boxes: rows after the algebraic ones
         for block in contents.grey_boxes:
-            gb = self._grey_box(block, index, row)
-            self.grey_boxes.append(gb)
-            row += gb.n_eq + gb.n_out
-            lbg += [0.0] * (gb.n_eq + gb.n_out)
-            ubg += [0.0] * (gb.n_eq + gb.n_out)
+            external = external_of(block, index)
+            external.row0 = row
+            self.externals.append(external)
+            n_rows = external.equations.n_equations
+            row += n_rows
+            lbg += [0.0] * n_rows
+            ubg += [0.0] * n_rows
         self.m = row
         self.lbg, self.ubg = np.array(lbg, dtype=float), np.array(ubg, dtype=float)
-        self.exact_hessian = all(gb.has_hessian for gb in self.grey_boxes)
-        self.jacobian_structure, self.hessian_structure = self._structures(jacobian, hessian)
+        self.exact_hessian = all(e.has_hessian for e in self.externals)
         self.lbx = np.array([-np.inf if v.lb is None else v.lb for v in self.variables], dtype=float)
         self.ubx = np.array([np.inf if v.ub is None else v.ub for v in self.variables], dtype=float)
 
@@ -273,24 +392,13 @@ class CompiledPyomoModel:
                         ubg.append(np.inf if is_lower else 0.0)
         return rows, lbg, ubg, linear, nonlinear_rows
 
-    def _algebraic_functions(self, tr, f, rows, linear, nonlinear_rows):
-        """CasADi functions of f, ∇f, g, the nonlinear rows' Jacobian and the lower Hessian of the
-        Lagrangian; returns the (rows, columns) of the algebraic Jacobian and of that Hessian."""
+    def _derivatives(self, rows, linear, nonlinear_rows):
+        """`jac_g`: the linear rows' coefficients as constants and CasADi's Jacobian of the other rows
+        only; `hess_lag` (symmetric, in `sigma` and `lam`): the linear rows add nothing to it."""
         ca = self.ca
-        g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+        w = self.w
         g_nonlinear = ca.vertcat(*(rows[i] for i in nonlinear_rows)) if nonlinear_rows else ca.SX(0, 1)
-        w, p = tr.w, tr.p
-        sigma = ca.SX.sym("sigma")
-        lam = ca.SX.sym("lam", len(rows))
         jac = ca.jacobian(g_nonlinear, w)
-        lam_nonlinear = lam[nonlinear_rows] if nonlinear_rows else ca.SX(0, 1)
-        hess = ca.tril(ca.hessian(sigma * f + ca.dot(lam_nonlinear, g_nonlinear), w)[0])
-        self._f = ca.Function("f", [w, p], [f])
-        self._grad = ca.Function("grad_f", [w, p], [ca.gradient(f, w)])
-        self._g = ca.Function("g", [w, p], [g])
-        self._jac = ca.Function("jac_g", [w, p], [jac])
-        self._hess = ca.Function("hess_l", [w, p, sigma, lam], [hess])
-        self._linear_jacobian = np.asarray(linear[2], dtype=float)
         jr, jc = jac.sparsity().get_triplet()
         jr = np.concatenate(
             [
@@ -299,146 +407,116 @@ class CompiledPyomoModel:
             ]
         )
         jc = np.concatenate([np.asarray(linear[1], dtype=int), np.asarray(jc, dtype=int)])
-        hr, hc = hess.sparsity().get_triplet()
-        return (jr, jc), (np.asarray(hr, dtype=int), np.asarray(hc, dtype=int))
+        sparsity, mapping = ca.Sparsity.triplet(len(rows), self.n, jr.tolist(), jc.tolist(), True)
+        triplet_values = ca.vertcat(ca.DM(np.asarray(linear[2], dtype=float).reshape(-1, 1)), jac.nz[:])
+        order = np.empty(len(mapping), dtype=int)
+        order[np.asarray(mapping, dtype=int)] = np.arange(len(mapping))
+        self.jac_g = ca.SX(sparsity, triplet_values[order.tolist()])
+        self.sigma, self.lam = ca.SX.sym("sigma"), ca.SX.sym("lam", len(rows))
+        lam_nonlinear = self.lam[nonlinear_rows] if nonlinear_rows else ca.SX(0, 1)
+        self.hess_lag = ca.hessian(self.sigma * self.f + ca.dot(lam_nonlinear, g_nonlinear), w)[0]
 
-    def _structures(self, jacobian, hessian):
-        """The (rows, columns) of the whole Jacobian and lower Hessian: the algebraic part's, then each grey box's."""
-        jac_rows, jac_cols = [jacobian[0]], [jacobian[1]]
-        hess_rows, hess_cols = [hessian[0]], [hessian[1]]
-        for gb in self.grey_boxes:
-            if gb.n_eq:
-                jac_rows.append(gb.row0 + gb.jac_eq[0])
-                jac_cols.append(gb.inputs[gb.jac_eq[1]])
-            if gb.n_out:
-                out_rows = gb.row0 + gb.n_eq + np.arange(gb.n_out)
-                jac_rows += [out_rows, gb.row0 + gb.n_eq + gb.jac_out[0]]
-                jac_cols += [gb.outputs, gb.inputs[gb.jac_out[1]]]
-            if gb.has_hessian:
-                for pattern in (gb.hess_eq, gb.hess_out):
-                    if pattern is not None:
-                        r, c = gb.inputs[pattern[0]], gb.inputs[pattern[1]]
-                        hess_rows.append(np.maximum(r, c))
-                        hess_cols.append(np.minimum(r, c))
-        return (np.concatenate(jac_rows), np.concatenate(jac_cols)), (
-            np.concatenate(hess_rows),
-            np.concatenate(hess_cols),
+    # ---- numeric evaluation (pyomo-cyipopt's callbacks) ------------------------------------
+    @functools.cached_property
+    def _functions(self):
+        ca, w, p = self.ca, self.w, self.p
+        hess_lower = ca.tril(self.hess_lag)
+        return SimpleNamespace(
+            f=ca.Function("f", [w, p], [self.f]),
+            grad=ca.Function("grad_f", [w, p], [ca.gradient(self.f, w)]),
+            g=ca.Function("g", [w, p], [self.g]),
+            jac=ca.Function("jac_g", [w, p], [self.jac_g]),
+            hess=ca.Function("hess_l", [w, p, self.sigma, self.lam], [hess_lower]),
+            hess_sparsity=hess_lower.sparsity(),
         )
 
-    # ---- grey boxes -----------------------------------------------------------------------
-    def _grey_box(self, block, index, row0) -> _GreyBox:
-        """A grey box whose rows start at `row0`, with its sparsity patterns."""
-        ext = block.get_external_model()
-        if ext.has_objective():
-            raise UnsupportedModelError(f"grey box {block.name}: grey-box objectives are not supported")
-        gb = _GreyBox(
-            block=block,
-            model=ext,
-            inputs=np.array([index[id(v)] for v in block.inputs.values()], dtype=int),
-            outputs=np.array([index[id(v)] for v in block.outputs.values()], dtype=int),
-            row0=row0,
-            n_eq=ext.n_equality_constraints(),
-            n_out=ext.n_outputs(),
-            has_hessian=(
-                ext.n_equality_constraints() == 0 or hasattr(ext, "evaluate_hessian_equality_constraints")
-            )
-            and (ext.n_outputs() == 0 or hasattr(ext, "evaluate_hessian_outputs")),
-        )
-        self._structure_of(gb)
-        return gb
+    @functools.cached_property
+    def jacobian_structure(self):
+        """The (rows, columns) of the whole Jacobian: the algebraic part's, then each grey box's."""
+        jr, jc = self.jac_g.sparsity().get_triplet()
+        rows, cols = [np.asarray(jr, dtype=int)], [np.asarray(jc, dtype=int)]
+        for e in self.externals:
+            r, c = e.equations.jacobian_structure()
+            rows.append(e.row0 + np.asarray(r, dtype=int))
+            cols.append(e.index[np.asarray(c, dtype=int)])
+        return np.concatenate(rows), np.concatenate(cols)
 
-    def _structure_of(self, gb: _GreyBox) -> None:
-        # the library's own grey boxes (pyomo_model.grey_box_model) declare their patterns
-        declared = getattr(gb.model, "declared_structures", None)
-        if declared is not None and gb.n_out == 0:
-            jacobian, hessian = declared()
-            gb.jac_eq = tuple(np.asarray(a, dtype=int) for a in jacobian)
-            gb.hess_eq = tuple(np.asarray(a, dtype=int) for a in hessian) if gb.has_hessian else None
-            return
-        gb.model.set_input_values(
-            np.array([v.value if v.value is not None else 0.0 for v in gb.block.inputs.values()], dtype=float)
-        )
-        if gb.n_eq:
-            j = gb.model.evaluate_jacobian_equality_constraints().tocoo()
-            gb.jac_eq = (j.row.astype(int), j.col.astype(int))
-        if gb.n_out:
-            j = gb.model.evaluate_jacobian_outputs().tocoo()
-            gb.jac_out = (j.row.astype(int), j.col.astype(int))
-        if gb.has_hessian:
-            if gb.n_eq:
-                gb.model.set_equality_constraint_multipliers(np.zeros(gb.n_eq))
-                h = gb.model.evaluate_hessian_equality_constraints().tocoo()
-                gb.hess_eq = (h.row.astype(int), h.col.astype(int))
-            if gb.n_out:
-                gb.model.set_output_constraint_multipliers(np.zeros(gb.n_out))
-                h = gb.model.evaluate_hessian_outputs().tocoo()
-                gb.hess_out = (h.row.astype(int), h.col.astype(int))
+    @functools.cached_property
+    def hessian_structure(self):
+        """The (rows, columns) of the lower Hessian of the Lagrangian: the algebraic part's, then each grey box's."""
+        hr, hc = self._functions.hess_sparsity.get_triplet()
+        rows, cols = [np.asarray(hr, dtype=int)], [np.asarray(hc, dtype=int)]
+        for e in self.externals:
+            local_rows, local_cols = e.equations.hessian_structure()
+            r, c = e.index[np.asarray(local_rows, dtype=int)], e.index[np.asarray(local_cols, dtype=int)]
+            rows.append(np.maximum(r, c))
+            cols.append(np.minimum(r, c))
+        return np.concatenate(rows), np.concatenate(cols)
 
-    @staticmethod
-    def _values_in(matrix, pattern, name):
-        coo = matrix.tocoo()
-        if coo.nnz != len(pattern[0]) or not (
-            np.array_equal(coo.row, pattern[0]) and np.array_equal(coo.col, pattern[1])
-        ):
-            raise UnsupportedModelError(f"grey box {name}: the sparsity pattern changed between evaluations")
-        return coo.data
-
-    # ---- evaluation -----------------------------------------------------------------------
     def parameter_values(self) -> np.ndarray:
         from pyomo.core.expr.numvalue import value
 
         return np.array([value(q) for q in self.parameters], dtype=float)
 
     def objective(self, w, p):
-        return float(self._f(w, p))
+        return float(self._functions.f(w, p))
 
     def gradient(self, w, p):
-        return np.asarray(self._grad(w, p)).ravel()
+        return np.asarray(self._functions.grad(w, p)).ravel()
 
     def constraints(self, w, p):
-        parts = [np.asarray(self._g(w, p)).ravel()]
-        for gb in self.grey_boxes:
-            gb.model.set_input_values(w[gb.inputs])
-            if gb.n_eq:
-                parts.append(np.asarray(gb.model.evaluate_equality_constraints(), dtype=float))
-            if gb.n_out:
-                parts.append(w[gb.outputs] - np.asarray(gb.model.evaluate_outputs(), dtype=float))
+        parts = [np.asarray(self._functions.g(w, p)).ravel()]
+        parts += [np.asarray(e.equations.residuals(w[e.index]), dtype=float) for e in self.externals]
         return np.concatenate(parts)
 
     def jacobian(self, w, p):
-        parts = [self._linear_jacobian, np.asarray(self._jac(w, p).nonzeros(), dtype=float)]
-        for gb in self.grey_boxes:
-            gb.model.set_input_values(w[gb.inputs])
-            if gb.n_eq:
-                parts.append(
-                    self._values_in(
-                        gb.model.evaluate_jacobian_equality_constraints(), gb.jac_eq, gb.block.name
-                    )
-                )
-            if gb.n_out:
-                parts += [
-                    np.ones(gb.n_out),
-                    -self._values_in(gb.model.evaluate_jacobian_outputs(), gb.jac_out, gb.block.name),
-                ]
+        parts = [np.asarray(self._functions.jac(w, p).nonzeros(), dtype=float)]
+        parts += [np.asarray(e.equations.jacobian(w[e.index]), dtype=float) for e in self.externals]
         return np.concatenate(parts)
 
     def hessian(self, w, p, lagrange, obj_factor):
-        parts = [
-            np.asarray(self._hess(w, p, obj_factor, lagrange[: self.n_algebraic]).nonzeros(), dtype=float)
-        ]
-        for gb in self.grey_boxes:
-            gb.model.set_input_values(w[gb.inputs])
-            if gb.n_eq:
-                gb.model.set_equality_constraint_multipliers(lagrange[gb.row0 : gb.row0 + gb.n_eq])
-                parts.append(
-                    self._values_in(
-                        gb.model.evaluate_hessian_equality_constraints(), gb.hess_eq, gb.block.name
-                    )
-                )
-            if gb.n_out:
-                start = gb.row0 + gb.n_eq
-                gb.model.set_output_constraint_multipliers(lagrange[start : start + gb.n_out])
-                parts.append(
-                    -self._values_in(gb.model.evaluate_hessian_outputs(), gb.hess_out, gb.block.name)
-                )
+        parts = [np.asarray(self._functions.hess(w, p, obj_factor, lagrange[: self.n_algebraic]).nonzeros())]
+        for e in self.externals:
+            multipliers = lagrange[e.row0 : e.row0 + e.equations.n_equations]
+            parts.append(np.asarray(e.equations.hessian(w[e.index], multipliers), dtype=float))
         return np.concatenate(parts)
+
+
+class CompiledPyomoNLP(CompiledNLP):
+    """What both Pyomo Ipopt backends share: one compilation, the start point (the builder's blocks
+    packed over the last successful solution, clipped to the bounds), the parameters re-read at every
+    solve, Ipopt's options (a limited-memory Hessian where a grey box has none) and the result."""
+
+    def __init__(self, builder, config):
+        self.builder, self.config = builder, config
+        self.compiled = CompiledPyomoModel(builder.model, builder.builder_variable_data())
+        self.n_variables, self.n_constraints = self.compiled.n, self.compiled.m
+        self.layout = builder.variable_layout()  # the builder's blocks come first in the compiled vector
+        self.last = np.array(
+            [0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float
+        )
+
+    def ipopt_options(self) -> dict:
+        opts = dict(self.config.ipopt_options())
+        if not self.compiled.exact_hessian:
+            opts.setdefault("hessian_approximation", "limited-memory")
+        return opts
+
+    def start(self, parameters, initial) -> tuple[np.ndarray, np.ndarray]:
+        """The start point and the parameter vector of a solve."""
+        self.builder.set_parameters(parameters)
+        c = self.compiled
+        return np.clip(self.layout.pack(initial, base=self.last), c.lbx, c.ubx), c.parameter_values()
+
+    def result(self, status_name, w, objective, iterations, elapsed) -> SolveResult:
+        status = ipopt_status(status_name)
+        if status.success:
+            self.last = np.asarray(w, dtype=float)
+        return SolveResult(
+            status=status,
+            values=self.layout.unpack(w),
+            objective=float(objective),
+            iterations=reported_iterations(status_name, iterations),
+            solve_time_s=elapsed,
+            message=status_name,
+        )

@@ -11,10 +11,11 @@ import time
 import numpy as np
 from pydantic import Field
 
-from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult
+from ..interfaces.backend import AlgebraicNLPBackend
 from ..interfaces.component import Availability, modules_available
-from ..status import ipopt_status, ipopt_status_name
-from .ipopt_options import IpoptConfig, check_ipopt_options, reported_iterations
+from ..status import ipopt_status_name
+from .ipopt_options import IpoptConfig, check_ipopt_options
+from .pyomo_compile import CompiledPyomoNLP
 from .pyomo_model import PyomoBuilder
 
 
@@ -87,17 +88,9 @@ class _IpoptProblem:
         return True
 
 
-class CyipoptNLP(CompiledNLP):
+class CyipoptNLP(CompiledPyomoNLP):
     def __init__(self, builder: PyomoBuilder, config: CyipoptConfig):
-        from .pyomo_compile import CompiledPyomoModel
-
-        self.builder, self.config = builder, config
-        self.compiled = CompiledPyomoModel(builder.model, builder.builder_variable_data())
-        self.n_variables, self.n_constraints = self.compiled.n, self.compiled.m
-        self.layout = builder.variable_layout()  # the builder's blocks come first in the compiled vector
-        self.last = np.array(
-            [0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float
-        )
+        super().__init__(builder, config)
         self.multipliers = None
         self._callbacks, self._problem = self._make_problem()
 
@@ -108,22 +101,14 @@ class CyipoptNLP(CompiledNLP):
         c = self.compiled
         callbacks = _IpoptProblem(c, c.parameter_values())
         problem = cyipopt.Problem(n=c.n, m=c.m, problem_obj=callbacks, lb=c.lbx, ub=c.ubx, cl=c.lbg, cu=c.ubg)
-        for key, value in self._options().items():
+        for key, value in self.ipopt_options().items():
             problem.add_option(key, value)
         return callbacks, problem
 
-    def _options(self):
-        opts = dict(self.config.ipopt_options())
-        if not self.compiled.exact_hessian:
-            opts.setdefault("hessian_approximation", "limited-memory")
-        return opts
-
     def solve(self, parameters, initial):
-        self.builder.set_parameters(parameters)
-        c = self.compiled
-        w0 = np.clip(self.layout.pack(initial, base=self.last), c.lbx, c.ubx)
+        w0, p = self.start(parameters, initial)
         callbacks, problem = self._callbacks, self._problem
-        callbacks.p, callbacks.iterations = c.parameter_values(), None
+        callbacks.p, callbacks.iterations = p, None
         kwargs = {}
         if self.config.warm_start_multipliers and self.multipliers is not None:
             problem.add_option("warm_start_init_point", "yes")
@@ -132,19 +117,10 @@ class CyipoptNLP(CompiledNLP):
         w, info = problem.solve(w0, **kwargs)
         elapsed = time.perf_counter() - start
         status_name = ipopt_status_name(int(info["status"]))
-        status = ipopt_status(status_name)
-        if status.success:
-            self.last = np.asarray(w, dtype=float)
+        result = self.result(status_name, w, info["obj_val"], callbacks.iterations, elapsed)
+        if result.status.success:
             self.multipliers = (info["mult_g"], info["mult_x_L"], info["mult_x_U"])
-        values = self.layout.unpack(w)
-        return SolveResult(
-            status=status,
-            values=values,
-            objective=float(info["obj_val"]),
-            iterations=reported_iterations(status_name, callbacks.iterations),
-            solve_time_s=elapsed,
-            message=status_name,
-        )
+        return result
 
     def solver_info(self):
         import cyipopt
@@ -153,7 +129,7 @@ class CyipoptNLP(CompiledNLP):
             "solver": "ipopt (cyipopt, Pyomo compiled to CasADi, no ASL)",
             "ipopt_version": ".".join(map(str, cyipopt.IPOPT_VERSION)),
             "cyipopt_version": cyipopt.__version__,
-            "ipopt_options": self._options(),
+            "ipopt_options": self.ipopt_options(),
             "exact_hessian": self.compiled.exact_hessian,
         }
 

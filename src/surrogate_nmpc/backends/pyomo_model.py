@@ -114,6 +114,7 @@ def grey_box_model(equations, name: str):
 
     class EquationsGreyBox(ExternalGreyBoxModel):
         def __init__(self):
+            self.external_equations = equations  # what the library's Pyomo backends evaluate directly
             self.y = np.zeros(equations.n_inputs)
             self.multipliers = np.zeros(equations.n_equations)
             self.jac_rows, self.jac_cols = equations.jacobian_structure()
@@ -127,11 +128,6 @@ def grey_box_model(equations, name: str):
 
         def output_names(self):
             return []
-
-        def declared_structures(self):
-            """The Jacobian and Hessian patterns as the equations declare them, so that compiling needs
-            no evaluation (for a dense reference one evaluation can take minutes)."""
-            return (self.jac_rows, self.jac_cols), (self.hess_rows, self.hess_cols)
 
         def set_input_values(self, input_values):
             self.y = np.asarray(input_values, dtype=float)
