@@ -1,4 +1,6 @@
-"""A PyNumero grey box solved by the ASL-free pyomo-cyipopt backend equals the same problem written algebraically."""
+"""A PyNumero grey box (equality constraints and an output) solved by the ASL-free Pyomo backends, cyipopt's
+Ipopt through numeric callbacks and the casadi wheel's through CasADi callbacks, equals the same problem
+written algebraically."""
 
 import numpy as np
 import pytest
@@ -68,10 +70,13 @@ def _grey_box_model_class(with_hessian: bool):
     return Circle
 
 
-def _solve(builder, config=None):
-    from surrogate_nmpc.backends.pyomo_cyipopt import CyipoptConfig, CyipoptNLP
+def _solve(builder, backend="pyomo-cyipopt"):
+    from surrogate_nmpc.backends.pyomo_casadi import PyomoCasadiBackend
+    from surrogate_nmpc.backends.pyomo_cyipopt import PyomoCyipoptBackend
 
-    nlp = CyipoptNLP(builder, config or CyipoptConfig())
+    nlp = {"pyomo-cyipopt": PyomoCyipoptBackend, "pyomo-casadi": PyomoCasadiBackend}[backend]().compile(
+        builder
+    )
     return nlp, nlp.solve({}, {"v": np.array([1.0, 1.0])})
 
 
@@ -94,8 +99,9 @@ def algebraic_optimum():
     return _solve(builder)
 
 
+@pytest.mark.parametrize("backend", ["pyomo-cyipopt", "pyomo-casadi"])
 @pytest.mark.parametrize("with_hessian", [True, False])
-def test_grey_box_optimum_equals_algebraic(with_hessian):
+def test_grey_box_optimum_equals_algebraic(with_hessian, backend):
     import pyomo.environ as pyo
     from pyomo.contrib.pynumero.interfaces.external_grey_box import ExternalGreyBoxBlock
 
@@ -109,10 +115,11 @@ def test_grey_box_optimum_equals_algebraic(with_hessian):
     m.gb.inputs["b"].set_value(1.0)
     m.link = pyo.Constraint([0, 1], rule=lambda m, i: m.gb.inputs[["a", "b"][i]] == v[i])
     builder.set_objective(_objective(v[0], v[1], m.gb.outputs["y"]))
-    nlp, result = _solve(builder)
+    nlp, result = _solve(builder, backend)
     ref_nlp, ref = algebraic_optimum()
     assert result.status.success and ref.status.success
     assert nlp.compiled.exact_hessian is with_hessian
+    assert ("hessian_approximation" in nlp.solver_info()["ipopt_options"]) is not with_hessian
     assert nlp.n_constraints == 2 + 1 + 1  # links, circle, output
     tol = 1e-7 if with_hessian else 1e-5
     np.testing.assert_allclose(result.values["v"], ref.values["v"], atol=tol)

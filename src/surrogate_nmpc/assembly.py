@@ -13,7 +13,7 @@ from .process import component_torch_threads, set_torch_threads
 from .registry import Registry
 
 #: backends tried, in this order, when a configuration names none
-PREFERRED_BACKENDS = ("casadi-ipopt", "pyomo-cyipopt", "scipy-slsqp")
+PREFERRED_BACKENDS = ("casadi-ipopt", "pyomo-cyipopt", "pyomo-casadi", "scipy-slsqp")
 
 
 def missing_capabilities(classes: dict[str, type]) -> dict[str, set[str]]:

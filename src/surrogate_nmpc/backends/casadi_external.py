@@ -93,11 +93,16 @@ def external_nlp_functions(
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
     if jacobian is None:
         jacobian = ca.jacobian(g_sx, w_sx)
-    algebraic = ca.Function("algebraic", [w_sx, p_sx], [f_sx, g_sx, ca.gradient(f_sx, w_sx), jacobian])
+    # one Function per quantity Ipopt asks for: an SX Function computes all its outputs at every call
+    objective = ca.Function("objective", [w_sx, p_sx], [f_sx])
+    objective_gradient = ca.Function("objective_gradient", [w_sx, p_sx], [f_sx, ca.gradient(f_sx, w_sx)])
+    rows = ca.Function("rows", [w_sx, p_sx], [g_sx])
+    rows_jacobian = ca.Function("rows_jacobian", [w_sx, p_sx], [g_sx, jacobian])
     w, p = ca.MX.sym("x", n), ca.MX.sym("p", n_p)
     m_ext = sum(eq.n_equations for eq, _, _ in externals)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_ext)
-    f, g_a, grad, jac_a = algebraic(w, p)
+    f, grad = objective_gradient(w, p)
+    g_a, jac_a = rows_jacobian(w, p)
     g_parts, jac_parts, selections = [g_a], [jac_a], []
     for _, index, (residual, jac_external, _) in externals:
         select = ca.DM(
@@ -125,4 +130,5 @@ def external_nlp_functions(
             hess = hess + ca.triu(ca.mtimes(select.T, ca.mtimes(full, select)))
             row += equations.n_equations
         options["hess_lag"] = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess])
-    return {"x": w, "p": p, "f": f, "g": ca.vertcat(*g_parts)}, options
+    g_values = ca.vertcat(rows(w, p), *g_parts[1:])
+    return {"x": w, "p": p, "f": objective(w, p), "g": g_values}, options

@@ -86,6 +86,18 @@ def linear_form(expr, index: dict[int, int]):
     return coefs, constants
 
 
+def _bounded_expression(con):
+    """(lower, body, upper) of a constraint, read once: each of Pyomo's `lower`, `body` and `upper`
+    rebuilds all three (for `a == b` with variables on both sides, a new `a - b` expression)."""
+    from pyomo.core.expr.numvalue import as_numeric
+
+    try:
+        parts = con.to_bounded_expression()
+    except ValueError:  # a ranged constraint with a variable bound: the properties say what is wrong
+        parts = (con.lower, con.body, con.upper)
+    return tuple(None if x is None else as_numeric(x) for x in parts)
+
+
 class _LeafCollector:
     """Variables and parameters of expressions, visiting each expression node once across all of them.
 
@@ -166,10 +178,9 @@ class ModelContents:
             add(v, variables)
         collect(self.objective.expr)
         for con in self.constraints:
-            collect(con.body)
-            for side in (con.lower, con.upper):
-                if side is not None:
-                    collect(side)
+            for part in _bounded_expression(con):
+                if part is not None:
+                    collect(part)
         for gb in self.grey_boxes:
             for v in [*gb.inputs.values(), *gb.outputs.values()]:
                 add(v, variables)
@@ -329,7 +340,7 @@ class CompiledPyomoModel:
         objective = contents.objective
         sense = 1.0 if objective.sense == pyo.minimize else -1.0
         self.w, self.p = tr.w, tr.p
-        self.f = sense * tr.translate(objective.expr, objective.name)
+        self.f = sense * tr.translate(objective.expr, objective)
         rows, lbg, ubg, linear, nonlinear_rows = self._algebraic_rows(contents.constraints, tr, index)
         self.n_algebraic = len(rows)
         self.g = ca.vertcat(*rows) if rows else ca.SX(0, 1)
@@ -360,13 +371,14 @@ class CompiledPyomoModel:
         linear = ([], [], [])
         nonlinear_rows = []
         for con in constraints:
-            sides = [None if s is None else tr.translate(s, con.name) for s in (con.lower, con.upper)]
+            lower, con_body, upper = _bounded_expression(con)
+            sides = [None if s is None else tr.translate(s, con) for s in (lower, upper)]
             constant = [s is None or s.is_constant() for s in sides]
-            fixed_sides = all(s is None or not s.is_potentially_variable() for s in (con.lower, con.upper))
-            form = linear_form(con.body, index) if fixed_sides and (all(constant) or con.equality) else None
+            fixed_sides = all(s is None or not s.is_potentially_variable() for s in (lower, upper))
+            form = linear_form(con_body, index) if fixed_sides and (all(constant) or con.equality) else None
             if form is None:
                 nonlinear_rows.append(len(rows))
-                body = tr.translate(con.body, con.name)
+                body = tr.translate(con_body, con)
             else:  # a linear row: its SX is one dot product and its Jacobian row the coefficients
                 coefs, constants = form
                 cols = list(coefs)
@@ -375,7 +387,7 @@ class CompiledPyomoModel:
                 linear[2].extend(coefs.values())
                 body = ca.dot(ca.DM(list(coefs.values())), tr.w[cols]) if cols else ca.SX(0)
                 for factor, node in constants:
-                    body += factor * tr.translate(node, con.name)
+                    body += factor * tr.translate(node, con)
             if all(constant):
                 rows.append(body)
                 lbg.append(-np.inf if sides[0] is None else float(sides[0]))

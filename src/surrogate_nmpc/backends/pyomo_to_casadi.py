@@ -102,7 +102,7 @@ class PyomoToCasadi:
         self.unary = _unary_functions(ca)
         self._visitor = self._make_visitor()
 
-    def _leaf(self, obj, where: str):
+    def _leaf(self, obj, where):
         symbol = self.leaves.get(id(obj))
         if symbol is not None:
             return symbol
@@ -204,8 +204,9 @@ class PyomoToCasadi:
             f"{where}: cannot translate Pyomo expression node {type(node).__name__} to CasADi"
         )
 
-    def translate(self, expr, where: str = "expression"):
-        """The CasADi SX of one Pyomo expression; `where` names the component in errors."""
+    def translate(self, expr, where: Any = "expression"):
+        """The CasADi SX of one Pyomo expression; `where` (a component, or a string) names it in errors,
+        formatted only when one is raised (a component's name costs a walk up its parents)."""
         self._visitor.where = where
         result = _materialized(self._visitor.walk_expression(expr))
         return self.ca.SX(result) if isinstance(result, float) else result
