@@ -11,9 +11,11 @@ from surrogate_nmpc.testing import closed_loop_differences
 MATRIX = [
     ("casadi-ipopt", "direct"),
     ("pyomo-cyipopt", "direct"),
+    ("pyomo-casadi", "direct"),
     ("pyomo-nl", "direct"),
     ("pynumero", "direct"),
     ("pyomo-cyipopt", "direct-dae"),
+    ("pyomo-casadi", "direct-dae"),
     ("pyomo-nl", "direct-dae"),
 ]
 REFERENCE = ("casadi-ipopt", "direct")
@@ -88,7 +90,7 @@ def test_pynumero_reports_why_it_is_unavailable(registry):
 
 
 def test_backends_record_solver_version_and_options(registry, tmp_path):
-    for backend in ("casadi-ipopt", "pyomo-cyipopt", "pyomo-nl"):
+    for backend in ("casadi-ipopt", "pyomo-cyipopt", "pyomo-casadi", "pyomo-nl"):
         if not registry.get("backend", backend).availability():
             continue
         loop = build(
@@ -100,7 +102,7 @@ def test_backends_record_solver_version_and_options(registry, tmp_path):
         assert any(k.endswith("version") for k in info), info
 
 
-@pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])
+@pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt", "pyomo-casadi"])
 def test_mumps_ordering_reaches_ipopt_and_gives_the_same_solution(registry, backend):
     """A named MUMPS ordering becomes Ipopt's mumps_pivot_order; it changes the factorization, not the optimum."""
     plans = {}

@@ -226,6 +226,11 @@ LEFT_OUT = {
         "ece-rs",
         "pynumero",
     ): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    **{
+        (embedding, "pyomo-casadi"): "pyomo-cyipopt's compilation in another Ipopt; test_pyomo_casadi.py "
+        "compares its b1-pinn closed loop with pyomo-cyipopt's to 1e-6"
+        for embedding in ("efe", "ece-fs", "ece-rs")
+    },
     (
         "ece-fs",
         "pyomo-nl",
@@ -326,8 +331,9 @@ def test_nlp_sizes(surrogate, embedding):
 
 
 def test_compiling_the_efe_grey_box_evaluates_no_derivatives(monkeypatch):
-    """The grey box declares its patterns, so a build costs no Jacobian or Hessian evaluation (the dense
-    Benchmark 3 reference spent 192 s of its build on one); the first solve then evaluates them."""
+    """The Pyomo backends take the grey box's equations and their declared patterns, so a build costs no
+    Jacobian or Hessian evaluation (the dense Benchmark 3 reference spent 192 s of its build on one); the
+    first solve then evaluates them."""
     from surrogate_nmpc.embeddings.efe import HorizonEquations
 
     calls = []

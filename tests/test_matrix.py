@@ -50,6 +50,11 @@ SLOW = {
     "b3-*-scipy-slsqp-shooting": "9-13 s for one solve: every objective evaluation rolls the 250 states out through "
     "backward-Euler solves with sensitivities (test_b3.py checks those against finite differences)",
     "b3-mechanistic-pyomo-*-direct": "7-8 s to compile the 250-state Pyomo model; test_b3.py runs pyomo-cyipopt's closed loop (slow)",
+    # pyomo-casadi: pyomo-cyipopt's compilation solved by another Ipopt; each b1-pinn embedding and b1's
+    # mechanistic model run in closed loop against pyomo-cyipopt there, and its other rows here would
+    # repeat pyomo-cyipopt's
+    "*-pyomo-casadi-direct": "test_pyomo_casadi.py runs b1's mechanistic and b1-pinn closed loops against "
+    "pyomo-cyipopt; the other combinations compile as pyomo-cyipopt's, run here",
     "b3-picnn-efe-pyomo-cyipopt-direct": "6 s; b3-picnn-efe-casadi-ipopt-direct runs the same network here",
     "b2-*-ece-rs-pyomo-cyipopt-direct": "8-13 s for the reduced space's nested symbolic Hessian; test_embeddings.py runs "
     "b2-picnn's closed loop (slow) and b1-pinn's runs in test_check_plugin.py",
