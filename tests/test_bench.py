@@ -751,3 +751,57 @@ def test_a_build_refused_for_its_size_leaves_a_summary_and_a_one_line_message(tm
     assert summary["completed"] == "failed" and "symbolic Hessian" in summary["failure"]
     assert outcome["state"] == "failed" and outcome["message"] == summary["failure"]
     assert "Traceback" not in (tmp_path / "out" / "rs" / "log.txt").read_text()
+
+
+def test_rows_alike_but_for_the_backend_are_compared_with_each_other():
+    """pyomo-casadi's rows against pyomo-cyipopt's: the same model, variant and transcriber, another backend."""
+    from surrogate_nmpc.bench.report import backend_ratios, markdown_ratios
+
+    row = {"benchmark": "b1", "approach": "ECE-FS", "model": "PINN", "transcriber": "direct"}
+    rows = [
+        {
+            **row,
+            "variant": "forward-pass init",
+            "backend": "pyomo-cyipopt",
+            "avg_s": 2.0,
+            "first_s": 4.0,
+            "median_s": 2.0,
+        },
+        {
+            **row,
+            "variant": "cold start",
+            "backend": "pyomo-cyipopt",
+            "avg_s": 3.0,
+            "first_s": 9.0,
+            "median_s": 3.0,
+        },
+        {
+            **row,
+            "variant": "forward-pass init",
+            "backend": "pyomo-casadi",
+            "avg_s": 1.0,
+            "first_s": 3.0,
+            "median_s": 0.5,
+        },
+        {
+            **row,
+            "variant": "forward-pass init",
+            "backend": "pyomo-casadi",
+            "avg_s": 1.5,
+            "first_s": 3.0,
+            "median_s": 1.5,
+        },
+    ]
+    (ratio,) = [r for r in backend_ratios(rows) if r["avg_ratio"] == 0.5]
+    assert (ratio["backend"], ratio["reference"], ratio["variant"]) == (
+        "pyomo-casadi",
+        "pyomo-cyipopt",
+        "forward-pass init",
+    )
+    assert ratio["first_ratio"] == 0.75 and ratio["median_ratio"] == 0.25
+    assert (
+        len(backend_ratios(rows)) == 2
+    )  # the cold start has no other backend; same-backend rows are not compared
+    assert "| pyomo-casadi | forward-pass init | pyomo-cyipopt | 0.50x | 0.75x | 0.25x |" in markdown_ratios(
+        [ratio]
+    )

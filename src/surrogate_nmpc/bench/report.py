@@ -79,6 +79,7 @@ class BenchRecords:
             "transcriber": self.case.transcriber,
             "avg_s": stats["solve_time_avg_s"],
             "first_s": stats["solve_time_first_s"],
+            "median_s": stats["solve_time_median_s"],
             "variables": summary.get("n_variables"),
             "iterations": stats["iterations_avg"],
             "failed": stats["n_failed"],
@@ -193,20 +194,54 @@ def variant_ratios(rows: list[dict]) -> list[dict]:
                     "reference": against,
                     "avg_ratio": _ratio(other["avg_s"], reference["avg_s"]),
                     "first_ratio": _ratio(other["first_s"], reference["first_s"]),
+                    "median_ratio": _ratio(other.get("median_s"), reference.get("median_s")),
                 }
             )
     return ratios
 
 
+def backend_ratios(rows: list[dict]) -> list[dict]:
+    """Rows of the same benchmark, approach, model, variant and transcriber on different backends, each
+    compared with every earlier one (pyomo-casadi against pyomo-cyipopt: the same compiled model, another
+    Ipopt)."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        key = (row["benchmark"], row["approach"], row["model"], row["variant"], row.get("transcriber"))
+        groups.setdefault(key, []).append(row)
+    ratios = []
+    for group in groups.values():
+        for i, other in enumerate(group):
+            for reference in group[:i]:
+                if other["backend"] != reference["backend"]:
+                    ratios.append(_backend_ratio(other, reference))
+    return ratios
+
+
+def _backend_ratio(other: dict, reference: dict) -> dict:
+    return {
+        "benchmark": other["benchmark"],
+        "approach": other["approach"],
+        "model": other["model"],
+        "backend": other["backend"],
+        "variant": other["variant"] or "",
+        "reference": reference["backend"],
+        "avg_ratio": _ratio(other["avg_s"], reference["avg_s"]),
+        "first_ratio": _ratio(other["first_s"], reference["first_s"]),
+        "median_ratio": _ratio(other.get("median_s"), reference.get("median_s")),
+    }
+
+
 def markdown_ratios(ratios: list[dict]) -> str:
     lines = [
-        "| benchmark | approach | model | backend | variant | against | avg ratio | first-solve ratio |",
-        "|---|---|---|---|---|---|---|---|",
+        "| benchmark | approach | model | backend | variant | against | avg ratio | first-solve ratio | median ratio |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in ratios:
+        cells = [_cell("vs_baseline", r[key]) for key in ("avg_ratio", "first_ratio")]
+        cells.append(_cell("vs_baseline", r.get("median_ratio")))
         lines.append(
             f"| {r['benchmark']} | {r['approach']} | {r['model']} | {r['backend']} | {r['variant']} | "
-            f"{r['reference'] or '-'} | {_cell('vs_baseline', r['avg_ratio'])} | {_cell('vs_baseline', r['first_ratio'])} |"
+            f"{r['reference'] or '-'} | " + " | ".join(cells) + " |"
         )
     return "\n".join(lines) + "\n"
 
@@ -545,6 +580,13 @@ def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Pa
     if ratios:
         text += (
             "\nSame approach, model and backend, measured in this run (ratio = this variant / the other):\n\n"
+        )
+        text += markdown_ratios(ratios)
+    ratios = backend_ratios(rows)
+    if ratios:
+        text += (
+            "\nSame approach, model and variant on another backend, measured in this run "
+            "(ratio = this backend / the one it is against):\n\n"
         )
         text += markdown_ratios(ratios)
     (out_dir / "table3.md").write_text(text, encoding="utf-8")
