@@ -82,7 +82,8 @@ def make_callbacks(equations, name: str):
 def external_nlp_functions(
     ca, w_sx, p_sx, f_sx, g_sx, externals, jacobian=None, hessian=None, exact_hessian=True
 ):
-    """The NLP and its derivative Functions when external equations are present.
+    """The NLP and its derivative Functions: CasADi's exact derivatives of the algebraic part joined
+    with the external equations' own Jacobians and Hessians (none at all for a purely algebraic NLP).
 
     `externals`: list of (equations, input indices into w, callbacks). `jacobian` (of g_sx) and
     `hessian` ((sigma, lam, the symmetric Hessian of sigma f + lam . g)) are the algebraic part's where
