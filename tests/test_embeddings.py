@@ -187,7 +187,7 @@ def test_structured_derivatives_equal_dense_on_the_benchmark_3_picnn():
 
 # ---- compatibility ----------------------------------------------------------------------------
 def test_ece_needs_a_pyomo_backend_and_efe_external_functions():
-    with pytest.raises(IncompatibleCombinationError, match="backend: pynumero, pyomo-cyipopt"):
+    with pytest.raises(IncompatibleCombinationError, match="backend: pynumero, pyomo-casadi, pyomo-cyipopt"):
         loop_for("b1", "pinn", "ece-fs", "casadi-ipopt")
     with pytest.raises(IncompatibleCombinationError, match="efe' needs external-functions"):
         loop_for("b1", "pinn", "efe", "pyomo-nl")
