@@ -174,7 +174,7 @@ def test_an_embedding_with_another_step_model_fails_the_agreement_with_the_numbe
     )
     (result,) = check_component("embedding", "mechanistic", registry, plant="b2")
     assert result.line.startswith(
-        "PASS closed loop agrees with the mechanistic reference: b2-mechanistic-pyomo-cyipopt-direct against"
+        "PASS closed loop agrees with the mechanistic reference: b2-mechanistic-pyomo-casadi-direct against"
     )
 
 

@@ -55,6 +55,7 @@ SLOW = {
     # repeat pyomo-cyipopt's
     "*-pyomo-casadi-direct": "test_pyomo_casadi.py runs b1's mechanistic and b1-pinn closed loops against "
     "pyomo-cyipopt; the other combinations compile as pyomo-cyipopt's, run here",
+    "b1-pinn-ece-?s-pyomo-cyipopt-direct": "test_pyomo_casadi.py runs its closed loop (pyomo-casadi's reference)",
     "b3-picnn-efe-pyomo-cyipopt-direct": "6 s; b3-picnn-efe-casadi-ipopt-direct runs the same network here",
     "b2-*-ece-rs-pyomo-cyipopt-direct": "8-13 s for the reduced space's nested symbolic Hessian; test_embeddings.py runs "
     "b2-picnn's closed loop (slow) and b1-pinn's runs in test_check_plugin.py",
@@ -65,8 +66,8 @@ SLOW = {
 #: whose check runs them (a plant's mechanistic loop, the agreement check of an embedding); 1-4 s each
 RUN_BY_CHECK_PLUGIN = {
     "b3-mechanistic-casadi-ipopt-direct": ("plant", "b3"),
-    "b1-pinn-ece-fs-pyomo-cyipopt-direct": ("embedding", "ece-fs"),
-    "b1-pinn-ece-rs-pyomo-cyipopt-direct": ("embedding", "ece-rs"),
+    "b1-pinn-ece-fs-pyomo-casadi-direct": ("embedding", "ece-fs"),
+    "b1-pinn-ece-rs-pyomo-casadi-direct": ("embedding", "ece-rs"),
 }
 
 
