@@ -234,7 +234,7 @@ def test_efe_on_cuda_without_cuda_is_refused_in_one_line():
 
 # ---- compatibility ----------------------------------------------------------------------------
 def test_ece_needs_a_pyomo_backend_and_efe_external_functions():
-    with pytest.raises(IncompatibleCombinationError, match="backend: pynumero, pyomo-cyipopt"):
+    with pytest.raises(IncompatibleCombinationError, match="backend: pynumero, pyomo-casadi, pyomo-cyipopt"):
         loop_for("b1", "pinn", "ece-fs", "casadi-ipopt")
     with pytest.raises(IncompatibleCombinationError, match="efe' needs external-functions"):
         loop_for("b1", "pinn", "efe", "pyomo-nl")
@@ -273,6 +273,11 @@ LEFT_OUT = {
         "ece-rs",
         "pynumero",
     ): "Pyomo's own cyipopt interface, as pyomo-cyipopt, but needing the pynumero_ASL library",
+    **{
+        (embedding, "pyomo-casadi"): "pyomo-cyipopt's compilation in another Ipopt; test_pyomo_casadi.py "
+        "compares its b1-pinn closed loop with pyomo-cyipopt's to 1e-6"
+        for embedding in ("efe", "ece-fs", "ece-rs")
+    },
     (
         "ece-fs",
         "pyomo-nl",
@@ -373,8 +378,9 @@ def test_nlp_sizes(surrogate, embedding):
 
 
 def test_compiling_the_efe_grey_box_evaluates_no_derivatives(monkeypatch):
-    """The grey box declares its patterns, so a build costs no Jacobian or Hessian evaluation (the dense
-    Benchmark 3 reference spent 192 s of its build on one); the first solve then evaluates them."""
+    """The Pyomo backends take the grey box's equations and their declared patterns, so a build costs no
+    Jacobian or Hessian evaluation (the dense Benchmark 3 reference spent 192 s of its build on one); the
+    first solve then evaluates them."""
     from surrogate_nmpc.embeddings.efe import HorizonEquations
 
     calls = []

@@ -111,39 +111,51 @@ def make_callbacks(equations, name: str, index, n_variables: int):
     return residual, jacobian, hessian
 
 
-def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
-    """The NLP and its derivative Functions when external equations are present.
+def external_nlp_functions(
+    ca, w_sx, p_sx, f_sx, g_sx, externals, jacobian=None, hessian=None, exact_hessian=True
+):
+    """The NLP and its derivative Functions: CasADi's exact derivatives of the algebraic part joined
+    with the external equations' own Jacobians and Hessians (none at all for a purely algebraic NLP).
 
     `externals`: list of (equations, callbacks) with callbacks from `make_callbacks` on this NLP's
-    variables. Returns the MX NLP dict and the nlpsol options that hand over grad_f, jac_g and
-    hess_lag; the caller keeps the callbacks alive (CasADi holds no Python references to them).
+    variables. `jacobian` (of g_sx) and `hessian` ((sigma, lam, the symmetric Hessian of
+    sigma f + lam . g)) are the algebraic part's where the caller has them already, else CasADi's.
+    Returns the MX NLP dict and the nlpsol options that hand over grad_f, jac_g and, with
+    `exact_hessian`, hess_lag; the caller keeps the callbacks alive (CasADi holds no Python
+    references to them).
     """
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
-    sigma, lam_alg = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
-    algebraic = ca.Function(
-        "algebraic", [w_sx, p_sx], [f_sx, g_sx, ca.gradient(f_sx, w_sx), ca.jacobian(g_sx, w_sx)]
-    )
-    hess_alg = ca.Function(
-        "hess_alg",
-        [w_sx, p_sx, sigma, lam_alg],
-        [ca.triu(ca.hessian(sigma * f_sx + ca.dot(lam_alg, g_sx), w_sx)[0])],
-    )
+    if jacobian is None:
+        jacobian = ca.jacobian(g_sx, w_sx)
+    # one Function per quantity Ipopt asks for: an SX Function computes all its outputs at every call
+    objective = ca.Function("objective", [w_sx, p_sx], [f_sx])
+    objective_gradient = ca.Function("objective_gradient", [w_sx, p_sx], [f_sx, ca.gradient(f_sx, w_sx)])
+    rows = ca.Function("rows", [w_sx, p_sx], [g_sx])
+    rows_jacobian = ca.Function("rows_jacobian", [w_sx, p_sx], [g_sx, jacobian])
     w, p = ca.MX.sym("x", n), ca.MX.sym("p", n_p)
     m_ext = sum(eq.n_equations for eq, _ in externals)
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_ext)
-    f, g_a, grad, jac_a = algebraic(w, p)
+    f, grad = objective_gradient(w, p)
+    g_a, jac_a = rows_jacobian(w, p)
     g_parts, jac_parts = [g_a], [jac_a]
-    hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
-    row = m_alg
-    for equations, (residual, jacobian, hessian) in externals:
+    for _, (residual, jac_external, _) in externals:
         g_parts.append(residual(w))
-        jac_parts.append(jacobian(w))
-        hess = hess + hessian(w, lam_g[row : row + equations.n_equations])
-        row += equations.n_equations
-    g = ca.vertcat(*g_parts)
+        jac_parts.append(jac_external(w))
     options = {
         "grad_f": ca.Function("nlp_grad_f", [w, p], [f, grad]),
-        "jac_g": ca.Function("nlp_jac_g", [w, p], [g, ca.vertcat(*jac_parts)]),
-        "hess_lag": ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess]),
+        "jac_g": ca.Function("nlp_jac_g", [w, p], [ca.vertcat(*g_parts), ca.vertcat(*jac_parts)]),
     }
-    return {"x": w, "p": p, "f": f, "g": g}, options
+    if exact_hessian:
+        if hessian is None:
+            sigma, lam = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
+            hessian = (sigma, lam, ca.hessian(sigma * f_sx + ca.dot(lam, g_sx), w_sx)[0])
+        sigma, lam, lagrangian_hessian = hessian
+        hess_alg = ca.Function("hess_alg", [w_sx, p_sx, sigma, lam], [ca.triu(lagrangian_hessian)])
+        hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
+        row = m_alg
+        for equations, (_, _, hess_external) in externals:
+            hess = hess + hess_external(w, lam_g[row : row + equations.n_equations])
+            row += equations.n_equations
+        options["hess_lag"] = ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [hess])
+    g_values = ca.vertcat(rows(w, p), *g_parts[1:])
+    return {"x": w, "p": p, "f": objective(w, p), "g": g_values}, options
