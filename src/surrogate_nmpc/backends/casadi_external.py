@@ -1,5 +1,6 @@
 """`ExternalEquations` inside a CasADi NLP: callbacks for values, Jacobian and Hessian, and the
-NLP's derivative functions assembled by hand so CasADi never differentiates a callback itself.
+NLP's derivative functions assembled by hand so CasADi never differentiates a callback itself
+(matrix equations, MX expressions of x, join them with derivatives from CasADi's AD).
 
 CasADi's own route to second derivatives of a callback (differentiating its Jacobian) is both slow
 and fragile; instead `grad_f`, `jac_g` and `hess_lag` are given to `nlpsol` as Functions that
@@ -81,12 +82,14 @@ def make_callbacks(equations, name: str):
     return residual, jacobian, hessian
 
 
-def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
-    """The NLP and its derivative Functions when external equations are present.
+def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals, matrices=()):
+    """The NLP and its derivative Functions when external equations or matrix equations are present.
 
-    `externals`: list of (equations, input indices into w, callbacks). Returns the MX NLP dict and the
-    nlpsol options that hand over grad_f, jac_g and hess_lag; the caller keeps the callbacks alive
-    (CasADi holds no Python references to them).
+    `externals`: list of (equations, input indices into w, callbacks); `matrices`: functions of the MX
+    vector x giving an MX column of residuals (`CasadiBuilder.add_matrix_equations`), differentiated
+    by CasADi's AD on their matrix graph. Returns the MX NLP dict (constraints: the SX ones, the
+    matrix ones, the external ones) and the nlpsol options that hand over grad_f, jac_g and hess_lag;
+    the caller keeps the callbacks alive (CasADi holds no Python references to them).
     """
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
     sigma, lam_alg = ca.SX.sym("sigma"), ca.SX.sym("lam", m_alg)
@@ -99,12 +102,19 @@ def external_nlp_functions(ca, w_sx, p_sx, f_sx, g_sx, externals):
         [ca.triu(ca.hessian(sigma * f_sx + ca.dot(lam_alg, g_sx), w_sx)[0])],
     )
     w, p = ca.MX.sym("x", n), ca.MX.sym("p", n_p)
+    g_mat = [part(w) for part in matrices]
+    m_mat = sum(int(g.numel()) for g in g_mat)
     m_ext = sum(eq.n_equations for eq, _, _ in externals)
-    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_ext)
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_mat + m_ext)
     f, g_a, grad, jac_a = algebraic(w, p)
     g_parts, jac_parts = [g_a], [jac_a]
     hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
     row = m_alg
+    for g_m in g_mat:
+        g_parts.append(g_m)
+        jac_parts.append(ca.jacobian(g_m, w))
+        hess = hess + ca.triu(ca.hessian(ca.dot(lam_g[row : row + g_m.numel()], g_m), w)[0])
+        row += int(g_m.numel())
     for equations, index, (residual, jacobian, hessian) in externals:
         select = ca.DM(
             ca.Sparsity.triplet(len(index), n, list(range(len(index))), [int(i) for i in index]), 1.0

@@ -2,6 +2,13 @@
 
 The problem is held as SX expressions: every step of a step model is traced once into a CasADi
 Function and called per step, and `nlpsol` derives exact sparse Jacobians and Hessians.
+
+Matrix equations (`CasadiBuilder.add_matrix_equations`, e.g. a network layer by layer with the steps
+as columns) stay MX: an MX Function called on SX arguments would be inlined as scalar SX and lose
+its matrix nodes. When any are present the NLP handed to `nlpsol` is built from MX symbols instead:
+the SX part becomes one Function called on them, the matrix equations are MX expressions of slices
+of x, and external callbacks sit beside them (`casadi_external.external_nlp_functions`). Without
+them the SX-only NLP is built as before.
 """
 
 from __future__ import annotations
@@ -69,6 +76,7 @@ class CasadiBuilder(ProblemBuilder):
         self.parameters: dict[str, dict] = {}
         self.constraints: list = []
         self.externals: list = []  # (name, equations, input entries)
+        self.matrix_equations: list = []  # (name, residual of MX matrices, input entry arrays)
         self.objective = None
 
     def _symbols(self, name, shape):
@@ -111,6 +119,28 @@ class CasadiBuilder(ProblemBuilder):
     def add_external_equations(self, name, equations, inputs):
         self.externals.append((name, equations, np.asarray(inputs, dtype=object).ravel()))
 
+    def add_matrix_equations(self, name, residual, *inputs):
+        """residual(*matrices) = 0, written in CasADi MX: each input, a 1-D or 2-D array of variable
+        entries, is handed over as one MX matrix of its shape (a 1-D one as a column), and every
+        entry of the MX residual returned is an equality. Derivatives come from CasADi's AD on the
+        matrix graph (matrix products), not from a scalar expansion."""
+        arrays = [np.atleast_1d(np.asarray(a, dtype=object)) for a in inputs]
+        self.matrix_equations.append((name, residual, arrays))
+
+
+def _matrix_part(ca, residual, indices):
+    """The residual of one matrix equation as a function of the MX vector x: each input's matrix
+    gathered from x by its entries' positions (column-major, as CasADi stores it)."""
+
+    def part(w):
+        matrices = []
+        for index in indices:
+            rows, cols = index.shape[0], (index.shape[1] if index.ndim == 2 else 1)
+            matrices.append(ca.reshape(w[index.reshape(rows, cols).T.ravel().tolist()], rows, cols))
+        return ca.vec(residual(*matrices))
+
+    return part
+
 
 class CasadiNLP(CompiledNLP):
     def __init__(self, builder: CasadiBuilder, config: IpoptConfig):
@@ -126,18 +156,27 @@ class CasadiNLP(CompiledNLP):
         self.n_variables, self.n_constraints = int(w.numel()), int(g.numel())
         opts = {"ipopt": config.ipopt_options(), "print_time": False}
         nlp = {"x": w, "p": p, "f": builder.objective, "g": g}
-        if builder.externals:
+        if builder.externals or builder.matrix_equations:
             from .casadi_external import external_nlp_functions, make_callbacks
 
             position = {e.element_hash(): i for i, e in enumerate(ca.vertsplit(w))}
+
+            def indices(entries):
+                return np.vectorize(lambda e: position[e.element_hash()], otypes=[int])(entries)
+
             externals = [
-                (eq, np.array([position[e.element_hash()] for e in entries]), make_callbacks(eq, name))
-                for name, eq, entries in builder.externals
+                (eq, indices(entries), make_callbacks(eq, name)) for name, eq, entries in builder.externals
             ]
             self._callbacks = [cb for *_, cbs in externals for cb in cbs]  # CasADi holds no Python references
-            nlp, derivative_options = external_nlp_functions(ca, w, p, builder.objective, g, externals)
+            matrices = [
+                _matrix_part(ca, residual, [indices(a) for a in arrays])
+                for _, residual, arrays in builder.matrix_equations
+            ]
+            nlp, derivative_options = external_nlp_functions(
+                ca, w, p, builder.objective, g, externals, matrices
+            )
             opts.update(derivative_options)
-            self.n_constraints += sum(eq.n_equations for eq, _, _ in externals)
+            self.n_constraints = int(nlp["g"].numel())
         self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
 
     def solve(self, parameters, initial):
@@ -172,7 +211,7 @@ class CasadiIpoptBackend(AlgebraicNLPBackend):
     NAME = "casadi-ipopt"
     DESCRIPTION = "CasADi SX model, exact sparse derivatives, Ipopt from the casadi wheel"
     Config = IpoptConfig
-    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"casadi", "external-functions"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"casadi", "external-functions", "matrix-equations"})
 
     @classmethod
     def available(cls):

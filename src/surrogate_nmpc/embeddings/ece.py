@@ -1,4 +1,5 @@
-"""Explicit constraint embedding (ECE): the surrogate written as algebraic constraints with OMLT.
+"""Explicit constraint embedding (ECE): the surrogate written as algebraic constraints, with OMLT on
+the Pyomo backends and as CasADi MX matrix equations on casadi-ipopt (`ece_casadi`).
 
 One OMLT block per step k models x_{k+1} = NN(x_k, u_k) (paper eq. 3), linked to the transcription's
 variables by equalities. Full space (`ece-fs`) gives every pre- and post-activation value its own
@@ -182,13 +183,18 @@ def _violation(values, lower, upper):
     return np.maximum(np.maximum(lower - values, values - upper), 0.0).max(initial=0.0)
 
 
+#: what a backend must provide for ECE: Pyomo models (OMLT blocks) or CasADi matrix equations
+ECE_BACKEND_TAGS = ("pyomo", "matrix-equations")
+
+
 class OMLTEmbedding(Embedding):
     """Shared by the full- and reduced-space ECE embeddings; `FULL_SPACE` picks the formulation (full space:
-    OMLT's with our sparse dense layer; reduced space: ours, see `omlt_layers`)."""
+    OMLT's with our sparse dense layer; reduced space: ours, see `omlt_layers`). On a builder that takes
+    matrix equations (casadi-ipopt) the same formulation is written in CasADi MX (`ece_casadi`)."""
 
     Config = ECEConfig
     PROVIDES = frozenset({"step-constraints"})
-    REQUIRES = frozenset({"surrogate", "pyomo", "direct-transcription"})
+    REQUIRES = frozenset({"surrogate", "direct-transcription"})
     FULL_SPACE: bool
 
     config: ECEConfig
@@ -197,11 +203,23 @@ class OMLTEmbedding(Embedding):
     def available(cls):
         return modules_available("omlt", "torch", hint="pip install 'surrogate-nmpc[omlt]'")
 
+    @classmethod
+    def refusal(cls, classes):
+        backend = classes.get("backend")
+        if backend is None or any(tag in backend.PROVIDES for tag in ECE_BACKEND_TAGS):
+            return None
+        return (
+            f"embedding {cls.NAME!r} needs a backend that provides {' or '.join(ECE_BACKEND_TAGS)} "
+            f"(OMLT blocks or CasADi MX), which backend {backend.NAME!r} does not"
+        )
+
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
+        description = surrogate.description().dense_equivalent()
+        if hasattr(builder, "add_matrix_equations"):
+            return self.add_matrix_step_model(builder, plant, surrogate, description, x_next, x, u)
         import pyomo.environ as pyo
         from omlt import OmltBlock
 
-        description = surrogate.description().dense_equivalent()
         self.refuse_if_too_large(description, surrogate, len(x))
         formulation = ECEFormulation(description, self.FULL_SPACE, self.config.initialize)
         if self.config.check_formulation:
@@ -223,6 +241,29 @@ class OMLTEmbedding(Embedding):
         builder.register_variable("ece_aux", np.array(aux, dtype=object))
         return formulation
 
+    def add_matrix_step_model(self, builder, plant, surrogate, description, x_next, x, u):
+        """The formulation as CasADi MX matrix equations (`ece_casadi`), checked before it is added."""
+        from .ece_casadi import CasadiECEFormulation
+
+        formulation = CasadiECEFormulation(
+            description, self.FULL_SPACE, self.config.initialize, self.NAME, SCALED_INPUT_BOUND
+        )
+        if self.config.check_formulation:
+            x_check, u_check, reference = self.check_points(plant, surrogate, description)
+            gaps = formulation.layer_gaps(x_check, u_check, reference)
+            for index, (gap, layer) in enumerate(zip(gaps, formulation.network.layers)):
+                n_out, n_in = layer.weight.shape
+                skip = (
+                    "" if layer.input_weight is None else f" + {layer.input_weight.shape[1]} from the input"
+                )
+                self._raise_if(
+                    gap,
+                    self.config.check_tolerance,
+                    f"layer {index + 1} of {len(gaps)} ({n_in}{skip} -> {n_out}, {layer.activation or 'linear'})",
+                )
+        formulation.add(builder, x_next, x, u)
+        return formulation
+
     def predict_step(self, plant, surrogate, x, u):
         return surrogate.predict(x, u)
 
@@ -230,25 +271,30 @@ class OMLTEmbedding(Embedding):
         """Full space has no size limit of its own (its rows are one neuron each)."""
 
     # ---- the formulation check ------------------------------------------------------------
-    def check(self, plant, surrogate, formulation: ECEFormulation, seed: int = 0):
+    def check_points(self, plant, surrogate, description, seed: int = 0):
+        """Random states and inputs inside the training box, and the torch network's x_{k+1} there, once
+        the numpy description is found to reproduce the torch network at them."""
+        s = description.scaling
+        rng = np.random.default_rng(seed)
+        n = self.config.check_points
+        x = rng.uniform(s.x_lo, s.x_hi, (n, *plant.state_shape))
+        u = rng.uniform(s.u_lo, s.u_hi, (n, plant.n_inputs))
+        reference = surrogate.predict(x, u)
+        self._raise_if(
+            np.abs(description.evaluate(x, u) - reference).max(),
+            self.config.check_tolerance,
+            "the network description (numpy layers) against the torch network",
+        )
+        return x, u, reference
+
+    def check(self, plant, surrogate, formulation: ECEFormulation):
         """Evaluate a scratch copy of the formulation at random inputs inside the training box and
         compare it with the torch network, layer by layer."""
         import pyomo.environ as pyo
         from omlt import OmltBlock
 
-        s = formulation.description.scaling
-        rng = np.random.default_rng(seed)
-        n = self.config.check_points
-        x = rng.uniform(s.x_lo, s.x_hi, (n, *plant.state_shape))
-        u = rng.uniform(s.u_lo, s.u_hi, (n, plant.n_inputs))
-        tol = self.config.check_tolerance
-        reference = surrogate.predict(x, u)
-        described = formulation.description.evaluate(x, u)
-        self._raise_if(
-            np.abs(described - reference).max(),
-            tol,
-            "the network description (numpy layers) against the torch network",
-        )
+        x, u, _ = self.check_points(plant, surrogate, formulation.description)
+        n, tol = len(x), self.config.check_tolerance
         m = pyo.ConcreteModel()
         m.block = OmltBlock()
         m.block.build_formulation(formulation.omlt_formulation())

@@ -6,6 +6,11 @@ box on Pyomo backends, CasADi callbacks on casadi-ipopt. `derivatives = "structu
 steps in one batched torch call and fills the block-sparse Jacobian and the block-diagonal Hessian
 from per-step blocks, computed layer by layer (`surrogate_derivatives`); `"dense"` differentiates the whole residual vector over all of y, as the
 reference study did, and gives the same numbers slower.
+
+`evaluator = "casadi"` evaluates the network in CasADi instead (`casadi_network`: every layer a
+matrix operation over all steps), for networks small enough that torch's per-call overhead
+dominates: on casadi-ipopt the equations are MX expressions of the NLP (derivatives by CasADi's AD,
+matrix products), on the Pyomo backends the grey box calls compiled CasADi Functions of them.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from ..interfaces.backend import ExternalEquations
 from ..interfaces.component import ComponentConfig
@@ -25,6 +30,19 @@ class EFEConfig(ComponentConfig):
         "structured",
         description="structured: batched per-step blocks; dense: the paper's full jacrev/hessian",
     )
+    evaluator: Literal["torch", "casadi"] = Field(
+        "torch",
+        description="torch: the network and its derivatives in torch; casadi: as CasADi MX matrix "
+        "expressions (on casadi-ipopt part of the NLP, elsewhere compiled Functions behind the grey box)",
+    )
+
+    @model_validator(mode="after")
+    def _derivatives_are_torch(self):
+        if self.evaluator == "casadi" and self.derivatives == "dense":
+            raise ValueError(
+                "derivatives = 'dense' is a torch evaluator option; evaluator 'casadi' takes none"
+            )
+        return self
 
 
 class HorizonEquations(ExternalEquations):
@@ -126,9 +144,25 @@ class EFEEmbedding(Embedding):
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)
-        equations = HorizonEquations(
-            self.derivatives(plant, surrogate), len(x), len(moves), self.config.derivatives == "dense"
-        )
+        if self.config.evaluator == "casadi":
+            from .casadi_network import MXNetwork, NetworkEquations
+
+            network = MXNetwork(surrogate.description())
+            if hasattr(builder, "add_matrix_equations"):
+                steps = len(x)
+                builder.add_matrix_equations(
+                    "efe",
+                    lambda xs, us, xn: xn - network.step(xs, us),
+                    x.reshape(steps, -1).T,
+                    u.T,
+                    x_next.reshape(steps, -1).T,
+                )
+                return
+            equations = NetworkEquations(network, len(x), len(moves))
+        else:
+            equations = HorizonEquations(
+                self.derivatives(plant, surrogate), len(x), len(moves), self.config.derivatives == "dense"
+            )
         inputs = np.concatenate([x[:1].ravel(), x_next.ravel(), moves.ravel()])
         builder.add_external_equations("efe", equations, inputs)
 

@@ -1,7 +1,7 @@
 """The activation functions a layer may use, each written once here for every form of the network.
 
 Per activation: its numpy value (the reference forward pass), its torch value and its slope and
-curvature (training, external-function derivatives), a Pyomo expression (explicit constraints),
+curvature (training, external-function derivatives), a Pyomo or CasADi expression (explicit constraints),
 its range over an interval (bounds of full-space variables), its ONNX operator, and whether it is
 twice continuously differentiable. `alpha` is
 the parameter of the parameterized ones (LeakyReLU's negative slope, ELU's scale); the others
@@ -113,7 +113,7 @@ class Activation:
         slope = s * (1 + z * (1 - s))
         return slope, s * (1 - s) * (2 + z * (1 - 2 * s))
 
-    # ---- Pyomo (explicit constraints) ---------------------------------------------------------
+    # ---- Pyomo and CasADi (explicit constraints) ---------------------------------------------
     def pyomo(self, z, positive=None):
         """The activation as one Pyomo expression of z. relu, leaky_relu and elu are smooth functions
         of z and `positive` = max(z, 0), which is by default written with abs() (reduced space; the
@@ -121,22 +121,32 @@ class Activation:
         max(z, 0) (full space: a complementarity, `embeddings.omlt_activations`)."""
         import pyomo.environ as pyo
 
+        return self._symbolic(z, positive, pyo.exp, pyo.tanh, pyo.log)
+
+    def casadi(self, z, positive=None):
+        """The same expression as `pyomo`, elementwise on a CasADi SX/MX matrix z (`positive` likewise)."""
+        import casadi as ca
+
+        return self._symbolic(z, positive, ca.exp, ca.tanh, ca.log)
+
+    def _symbolic(self, z, positive, exp, tanh, log):
+        """The formula `pyomo` and `casadi` share, written once over the modelling layer's functions."""
         a = self.alpha
         if self.name == "tanh":
-            return pyo.tanh(z)
+            return tanh(z)
         if self.name == "sigmoid":
-            return 1 / (1 + pyo.exp(-z))
+            return 1 / (1 + exp(-z))
         if self.name == "softplus":
-            return pyo.log(1 + pyo.exp(z))
+            return log(1 + exp(z))
         if self.name == "silu":
-            return z / (1 + pyo.exp(-z))
+            return z / (1 + exp(-z))
         if positive is None:
             positive = (z + abs(z)) / 2
         if self.name == "relu":
             return positive
         if self.name == "leaky_relu":
             return a * z + (1 - a) * positive
-        return positive + a * (pyo.exp(z - positive) - 1)  # elu: z - max(z, 0) = min(z, 0)
+        return positive + a * (exp(z - positive) - 1)  # elu: z - max(z, 0) = min(z, 0)
 
     def interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bounds of the activation over lo <= z <= hi (finite arrays), for a full-space formulation's

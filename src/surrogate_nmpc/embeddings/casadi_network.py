@@ -1,0 +1,121 @@
+"""A flat dense network as CasADi MX matrix expressions, the steps of a horizon as columns.
+
+Each layer is one matrix operation on an (n x P) matrix holding P steps: `mtimes` with its weight
+(a sparse DM: the dense equivalent of a Conv1d is banded and its zeros are not stored), the bias
+repeated over the columns, the activation elementwise (`Activation.casadi`), plus W_in r0 where the
+layer also takes the network input. CasADi's AD of such a graph is matrix products, so a Jacobian or
+Hessian costs a few sweeps over a handful of nodes, not a scalar expression per weight (the SX
+route, whose symbolic Hessian of B3's PICNN would not fit in memory).
+
+Used by the ECE formulations on casadi-ipopt (`ece_casadi`) and by EFE's casadi evaluator (`efe`):
+on casadi-ipopt as matrix equations of the NLP, on the Pyomo backends as compiled CasADi Functions
+behind the grey box (`NetworkEquations`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..interfaces.backend import ExternalEquations
+from ..surrogates.description import from_unit, to_unit
+
+
+def _columns(ca, vector, n_columns):
+    """A constant column repeated over n_columns (CasADi does not broadcast)."""
+    return ca.repmat(ca.DM(np.asarray(vector, dtype=float)), 1, n_columns)
+
+
+class MXNetwork:
+    """The network of a flat dense `NetworkDescription` (`dense_equivalent()`), layer by layer on MX."""
+
+    def __init__(self, description):
+        import casadi as ca
+
+        self.ca, self.description = ca, description.dense_equivalent()
+        s = self.description.scaling
+        self.n_x, self.n_u = int(np.prod(self.description.state_shape)), self.description.n_inputs
+        self.input_box = (np.concatenate([s.x_lo.ravel(), s.u_lo]), np.concatenate([s.x_hi.ravel(), s.u_hi]))
+        self.output_box = (s.x_lo.ravel(), s.x_hi.ravel())
+        self.layers = self.description.layers
+        self.weights = [self.matrix(layer.weight) for layer in self.layers]
+        self.input_weights = [
+            None if layer.input_weight is None else self.matrix(layer.input_weight) for layer in self.layers
+        ]
+
+    def matrix(self, weight):
+        """A weight as a CasADi DM holding its nonzeros only."""
+        return self.ca.sparsify(self.ca.DM(np.asarray(weight, dtype=float)))
+
+    def scaled_input(self, x, u):
+        """r0 (n_in x P) of states x (n_x x P) and inputs u (n_u x P), scaled to [-1, 1]."""
+        lo, hi = self.input_box
+        n = x.shape[1]
+        return to_unit(self.ca.vertcat(x, u), _columns(self.ca, lo, n), _columns(self.ca, hi, n))
+
+    def pre_activation(self, index, r, r0):
+        """Layer `index`'s W r + b (+ W_in r0) for the previous layer's values r (n x P)."""
+        ca = self.ca
+        z = ca.mtimes(self.weights[index], r) + _columns(ca, self.layers[index].bias, r.shape[1])
+        if self.input_weights[index] is not None:
+            z = z + ca.mtimes(self.input_weights[index], r0)
+        return z
+
+    def activate(self, index, z):
+        activation = self.layers[index].activation
+        return z if activation is None else activation.casadi(z)
+
+    def unscaled_output(self, out):
+        """The last layer's values (n_x x P) in physical units."""
+        lo, hi = self.output_box
+        n = out.shape[1]
+        return from_unit(out, _columns(self.ca, lo, n), _columns(self.ca, hi, n))
+
+    def layer_values(self, x, u):
+        """Every layer's activation values (n_l x P) for states x and inputs u, in order."""
+        r0 = r = self.scaled_input(x, u)
+        values = []
+        for index in range(len(self.layers)):
+            r = self.activate(index, self.pre_activation(index, r, r0))
+            values.append(r)
+        return values
+
+    def step(self, x, u):
+        """x_{k+1} (n_x x P) in physical units: the network on every column."""
+        return self.unscaled_output(self.layer_values(x, u)[-1])
+
+
+class NetworkEquations(ExternalEquations):
+    """x_{k+1} - F(x_k, u_{min(k, M-1)}) for k < P over y = (x_0..x_P flat, u_0..u_{M-1} flat), the
+    layout of EFE's `HorizonEquations`, as compiled CasADi Functions of the MX network: values,
+    the Jacobian and the lower triangle of the Hessian of multipliers . residuals, by CasADi's AD."""
+
+    def __init__(self, network: MXNetwork, horizon: int, moves: int):
+        ca = network.ca
+        P, M, nx, nu = horizon, moves, network.n_x, network.n_u
+        self.n_inputs, self.n_equations = (P + 1) * nx + M * nu, P * nx
+        y, lam = ca.MX.sym("y", self.n_inputs), ca.MX.sym("lam", self.n_equations)
+        x = ca.reshape(y[: (P + 1) * nx], nx, P + 1)
+        u = ca.reshape(y[(P + 1) * nx :], nu, M)[:, [min(k, M - 1) for k in range(P)]]
+        r = ca.vec(x[:, 1:] - network.step(x[:, :-1], u))
+        jacobian = ca.jacobian(r, y)
+        hessian = ca.tril(ca.hessian(ca.dot(lam, r), y)[0])
+        self._values = ca.Function("efe_values", [y], [r])
+        self._jacobian = ca.Function("efe_jacobian", [y], [jacobian])
+        self._hessian = ca.Function("efe_hessian", [y, lam], [hessian])
+        self._jac = tuple(np.asarray(i, dtype=int) for i in jacobian.sparsity().get_triplet())
+        self._hess = tuple(np.asarray(i, dtype=int) for i in hessian.sparsity().get_triplet())
+
+    def residuals(self, y):
+        return np.asarray(self._values(y)).ravel()
+
+    def jacobian_structure(self):
+        return self._jac
+
+    def jacobian(self, y):
+        return np.asarray(self._jacobian(y).nonzeros())
+
+    def hessian_structure(self):
+        return self._hess
+
+    def hessian(self, y, multipliers):
+        return np.asarray(self._hessian(y, multipliers).nonzeros())
