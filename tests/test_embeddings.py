@@ -186,9 +186,7 @@ def test_structured_derivatives_equal_dense_on_the_benchmark_3_picnn():
 
 
 # ---- compatibility ----------------------------------------------------------------------------
-def test_ece_needs_a_pyomo_backend_and_efe_external_functions():
-    with pytest.raises(IncompatibleCombinationError, match="backend: pynumero, pyomo-cyipopt"):
-        loop_for("b1", "pinn", "ece-fs", "casadi-ipopt")
+def test_efe_needs_external_functions_and_a_surrogate():
     with pytest.raises(IncompatibleCombinationError, match="efe' needs external-functions"):
         loop_for("b1", "pinn", "efe", "pyomo-nl")
     with pytest.raises(IncompatibleCombinationError, match="needs surrogate"):
@@ -203,12 +201,16 @@ COMBINATIONS = {
         ("efe", "casadi-ipopt"),
         ("ece-rs", "pyomo-cyipopt"),
         ("ece-fs", "pyomo-cyipopt"),
+        ("ece-rs", "casadi-ipopt"),
+        ("ece-fs", "casadi-ipopt"),
     ],
     "picnn": [
         ("efe", "pyomo-cyipopt"),
         ("efe", "casadi-ipopt"),
         ("ece-rs", "pyomo-cyipopt"),
         ("ece-fs", "pyomo-cyipopt"),
+        ("ece-rs", "casadi-ipopt"),
+        ("ece-fs", "casadi-ipopt"),
     ],
 }
 #: (embedding, backend) pairs that the registry allows under direct transcription but the closed loops above leave
@@ -235,12 +237,17 @@ LEFT_OUT = {
         "pyomo-nl",
     ): "ripopt ran out of memory on the reduced space's nested expressions (test_matrix.SLOW)",
 }
-#: NLP sizes (variables, constraints) of each embedding on Benchmark 1 with the shipped architectures
+#: NLP sizes (variables, constraints) of each embedding and backend on Benchmark 1 with the shipped architectures
+#: (on casadi-ipopt ECE has no input or output variables: ece-rs none of its own, ece-fs a ẑ and z per neuron)
 SIZES = {
-    ("pinn", "efe"): (430, 410),
-    ("pinn", "ece-rs"): (2190, 2170),
-    ("pinn", "ece-fs"): (14990, 14970),
-    ("picnn", "efe"): (430, 410),
+    ("pinn", "efe", "pyomo-cyipopt"): (430, 410),
+    ("pinn", "efe", "casadi-ipopt"): (430, 410),
+    ("pinn", "ece-rs", "pyomo-cyipopt"): (2190, 2170),
+    ("pinn", "ece-fs", "pyomo-cyipopt"): (14990, 14970),
+    ("pinn", "ece-rs", "casadi-ipopt"): (430, 410),
+    ("pinn", "ece-fs", "casadi-ipopt"): (11950, 11930),
+    ("picnn", "efe", "pyomo-cyipopt"): (430, 410),
+    ("picnn", "efe", "casadi-ipopt"): (430, 410),
 }
 
 
@@ -280,8 +287,8 @@ def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, plant_opt
             plant, surrogate, embedding, backend, steps, tmp_path / f"{embedding}-{backend}", plant_options
         )
         assert summary["n_failed"] == 0, (embedding, backend)
-        if (surrogate, embedding) in SIZES and plant == "b1" and not plant_options:
-            assert (summary["n_variables"], summary["n_constraints"]) == SIZES[surrogate, embedding]
+        if (surrogate, embedding, backend) in SIZES and plant == "b1" and not plant_options:
+            assert (summary["n_variables"], summary["n_constraints"]) == SIZES[surrogate, embedding, backend]
         u = steps_array(records, "u")
         if reference is None:
             reference = u

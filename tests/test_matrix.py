@@ -29,7 +29,7 @@ COMBINATIONS = list(compatible_combinations(REGISTRY))
 
 #: combinations refused by design, by id pattern: the error and what its message says
 REFUSED = {
-    "b3-picnn-ece-rs-*": (ProblemTooLargeError, "symbolic Hessian of about .* Use ece-fs"),
+    "b3-picnn-ece-rs-pyomo-*": (ProblemTooLargeError, "symbolic Hessian of about .* Use ece-fs"),
 }
 #: combinations a component refuses from the classes alone (`Component.refusal`): not listed, and `build`
 #: refuses them up front with this message
@@ -43,7 +43,7 @@ NOT_LISTED = {
 SLOW = {
     "*-ece-rs-pyomo-nl-direct": "ripopt reads the reduced-space network's nested expressions from the nl file: "
     "b1-pinn at P = 1 was killed near 10 GB resident, b1-picnn took 52 s per solve",
-    "b3-picnn-ece-fs-*": "Benchmark 3's full-space PICNN: 56 s to build and 63 s for one solve at P = 2 on pyomo-cyipopt "
+    "b3-picnn-ece-fs-pyomo-*": "Benchmark 3's full-space PICNN: 56 s to build and 63 s for one solve at P = 2 on pyomo-cyipopt "
     "(2 busy cores); docs/benchmarks.md has its bench run",
     # what follows takes 6-13 s on 2 busy cores, together a minute more than the suite may grow;
     # each is run elsewhere, as said

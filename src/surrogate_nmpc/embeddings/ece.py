@@ -249,18 +249,7 @@ class OMLTEmbedding(Embedding):
             description, self.FULL_SPACE, self.config.initialize, self.NAME, SCALED_INPUT_BOUND
         )
         if self.config.check_formulation:
-            x_check, u_check, reference = self.check_points(plant, surrogate, description)
-            gaps = formulation.layer_gaps(x_check, u_check, reference)
-            for index, (gap, layer) in enumerate(zip(gaps, formulation.network.layers)):
-                n_out, n_in = layer.weight.shape
-                skip = (
-                    "" if layer.input_weight is None else f" + {layer.input_weight.shape[1]} from the input"
-                )
-                self._raise_if(
-                    gap,
-                    self.config.check_tolerance,
-                    f"layer {index + 1} of {len(gaps)} ({n_in}{skip} -> {n_out}, {layer.activation or 'linear'})",
-                )
+            self.check_matrix(plant, surrogate, formulation)
         formulation.add(builder, x_next, x, u)
         return formulation
 
@@ -286,6 +275,20 @@ class OMLTEmbedding(Embedding):
             "the network description (numpy layers) against the torch network",
         )
         return x, u, reference
+
+    def check_matrix(self, plant, surrogate, formulation):
+        """The check of the CasADi MX formulation (`ece_casadi`): its residuals (full space) or values
+        (reduced space) at the forward pass of random inputs inside the training box, layer by layer."""
+        x, u, reference = self.check_points(plant, surrogate, formulation.description)
+        gaps = formulation.layer_gaps(x, u, reference)
+        for index, (gap, layer) in enumerate(zip(gaps, formulation.network.layers)):
+            n_out, n_in = layer.weight.shape
+            skip = "" if layer.input_weight is None else f" + {layer.input_weight.shape[1]} from the input"
+            self._raise_if(
+                gap,
+                self.config.check_tolerance,
+                f"layer {index + 1} of {len(gaps)} ({n_in}{skip} -> {n_out}, {layer.activation or 'linear'})",
+            )
 
     def check(self, plant, surrogate, formulation: ECEFormulation):
         """Evaluate a scratch copy of the formulation at random inputs inside the training box and
