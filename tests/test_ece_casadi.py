@@ -62,7 +62,9 @@ def test_full_space_on_casadi_refuses_the_relu_family_in_one_line():
 
     _, _, surrogate = bound("b1", "pinn")
     description = surrogate.description()
-    layers = tuple(replace(layer, activation=layer.activation and Activation("relu")) for layer in description.layers)
+    layers = tuple(
+        replace(layer, activation=layer.activation and Activation("relu")) for layer in description.layers
+    )
     relu = replace(description, layers=layers)
     with pytest.raises(UnsupportedNetworkError, match="ece-fs on casadi-ipopt: layer 1 uses relu") as error:
         CasadiECEFormulation(relu, True, True, "ece-fs", 1.5)
@@ -145,7 +147,9 @@ def _loop(embedding, backend, tmp_path, options=None, steps=2):
     )
     summary = loop.run(tmp_path / f"{embedding}-{backend}-{len(options or {})}")
     assert summary["n_failed"] == 0, (embedding, backend)
-    return loop, steps_array(read_jsonl(tmp_path / f"{embedding}-{backend}-{len(options or {})}" / "steps.jsonl"), "u")
+    return loop, steps_array(
+        read_jsonl(tmp_path / f"{embedding}-{backend}-{len(options or {})}" / "steps.jsonl"), "u"
+    )
 
 
 def test_mx_closed_loops_agree_with_efe(tmp_path):

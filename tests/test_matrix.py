@@ -45,6 +45,9 @@ SLOW = {
     "b1-pinn at P = 1 was killed near 10 GB resident, b1-picnn took 52 s per solve",
     "b3-picnn-ece-fs-pyomo-*": "Benchmark 3's full-space PICNN: 56 s to build and 63 s for one solve at P = 2 on pyomo-cyipopt "
     "(2 busy cores); docs/benchmarks.md has its bench run",
+    "b3-picnn-ece-*-casadi-ipopt-direct": "Benchmark 3's PICNN as CasADi MX at P = 2 on 2 busy cores: ece-rs 22 s to build "
+    "and 73 s for one solve, ece-fs 41 s and 321 s (CasADi's own loops over 250 directions of the banded conv "
+    "matrices); the bench row b3-picnn-ece-rs-casadi-ipopt runs the reduced space",
     # what follows takes 6-13 s on 2 busy cores, together a minute more than the suite may grow;
     # each is run elsewhere, as said
     "b3-*-scipy-slsqp-shooting": "9-13 s for one solve: every objective evaluation rolls the 250 states out through "
