@@ -7,6 +7,7 @@ from conftest import needs, read_jsonl, steps_array
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import ConfigError, FormulationMismatchError, UnsupportedNetworkError
+from surrogate_nmpc.surrogates.activations import NAMES
 
 pytestmark = needs("torch", "safetensors", "casadi", "omlt")
 
@@ -171,3 +172,27 @@ def test_mx_closed_loops_agree_with_efe(tmp_path):
         per_step = 2 * sum(hidden) if embedding == "ece-fs" else 0
         assert loop.problem.n_variables == (P + 1) * n_x + M * n_u + P * per_step
         assert loop.problem.n_constraints == loop.problem.n_variables - M * n_u
+
+
+@pytest.mark.parametrize("activation", NAMES)
+def test_mx_formulation_check_passes_for_every_activation(activation):
+    """`Activation.casadi` of each activation against the numpy forward pass, layer by layer (B1's PINN
+    weights with that activation; the reference is that network's numpy description)."""
+    from dataclasses import replace
+
+    from surrogate_nmpc.embeddings.ece import ECEFullSpace, ECEReducedSpace
+    from surrogate_nmpc.embeddings.ece_casadi import CasadiECEFormulation
+    from surrogate_nmpc.surrogates.activations import Activation
+
+    _, plant, surrogate = bound("b1", "pinn")
+    description = surrogate.description()
+    layers = tuple(
+        replace(layer, activation=layer.activation and Activation(activation)) for layer in description.layers
+    )
+    changed = replace(description, layers=layers)
+    network = type("Network", (), {"predict": staticmethod(changed.evaluate)})
+    for embedding in (ECEReducedSpace(), ECEFullSpace()):
+        if embedding.FULL_SPACE and not Activation(activation).smooth:
+            continue  # refused (test_full_space_on_casadi_refuses_the_relu_family_in_one_line)
+        formulation = CasadiECEFormulation(changed, embedding.FULL_SPACE, True, embedding.NAME, 1.5)
+        embedding.check_matrix(plant, network, formulation)
