@@ -1,5 +1,6 @@
 """`ExternalEquations` inside a CasADi NLP: callbacks for values, Jacobian and Hessian, and the
-NLP's derivative functions assembled by hand so CasADi never differentiates a callback itself.
+NLP's derivative functions assembled by hand so CasADi never differentiates a callback itself
+(matrix equations, MX expressions of x, join them with derivatives from CasADi's AD).
 
 CasADi's own route to second derivatives of a callback (differentiating its Jacobian) is both slow
 and fragile; instead `grad_f`, `jac_g` and `hess_lag` are given to `nlpsol` as Functions that
@@ -112,17 +113,19 @@ def make_callbacks(equations, name: str, index, n_variables: int):
 
 
 def external_nlp_functions(
-    ca, w_sx, p_sx, f_sx, g_sx, externals, jacobian=None, hessian=None, exact_hessian=True
+    ca, w_sx, p_sx, f_sx, g_sx, externals, matrices=(), jacobian=None, hessian=None, exact_hessian=True
 ):
     """The NLP and its derivative Functions: CasADi's exact derivatives of the algebraic part joined
-    with the external equations' own Jacobians and Hessians (none at all for a purely algebraic NLP).
+    with the matrix equations' and the external equations' (none at all for a purely algebraic NLP).
 
     `externals`: list of (equations, callbacks) with callbacks from `make_callbacks` on this NLP's
-    variables. `jacobian` (of g_sx) and `hessian` ((sigma, lam, the symmetric Hessian of
-    sigma f + lam . g)) are the algebraic part's where the caller has them already, else CasADi's.
-    Returns the MX NLP dict and the nlpsol options that hand over grad_f, jac_g and, with
-    `exact_hessian`, hess_lag; the caller keeps the callbacks alive (CasADi holds no Python
-    references to them).
+    variables; `matrices`: functions of the MX vector x giving an MX column of residuals
+    (`CasadiBuilder.add_matrix_equations`), differentiated by CasADi's AD on their matrix graph.
+    `jacobian` (of g_sx) and `hessian` ((sigma, lam, the symmetric Hessian of sigma f + lam . g)) are
+    the algebraic part's where the caller has them already, else CasADi's. Returns the MX NLP dict
+    (constraints: the SX ones, the matrix ones, the external ones) and the nlpsol options that hand
+    over grad_f, jac_g and, with `exact_hessian`, hess_lag; the caller keeps the callbacks alive
+    (CasADi holds no Python references to them).
     """
     n, n_p, m_alg = w_sx.numel(), p_sx.numel(), g_sx.numel()
     if jacobian is None:
@@ -133,11 +136,13 @@ def external_nlp_functions(
     rows = ca.Function("rows", [w_sx, p_sx], [g_sx])
     rows_jacobian = ca.Function("rows_jacobian", [w_sx, p_sx], [g_sx, jacobian])
     w, p = ca.MX.sym("x", n), ca.MX.sym("p", n_p)
+    g_mat = [part(w) for part in matrices]
+    m_mat = sum(int(g.numel()) for g in g_mat)
     m_ext = sum(eq.n_equations for eq, _ in externals)
-    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_ext)
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", m_alg + m_mat + m_ext)
     f, grad = objective_gradient(w, p)
     g_a, jac_a = rows_jacobian(w, p)
-    g_parts, jac_parts = [g_a], [jac_a]
+    g_parts, jac_parts = [g_a, *g_mat], [jac_a, *(ca.jacobian(g_m, w) for g_m in g_mat)]
     for _, (residual, jac_external, _) in externals:
         g_parts.append(residual(w))
         jac_parts.append(jac_external(w))
@@ -153,6 +158,9 @@ def external_nlp_functions(
         hess_alg = ca.Function("hess_alg", [w_sx, p_sx, sigma, lam], [ca.triu(lagrangian_hessian)])
         hess = hess_alg(w, p, lam_f, lam_g[:m_alg])
         row = m_alg
+        for g_m in g_mat:
+            hess = hess + ca.triu(ca.hessian(ca.dot(lam_g[row : row + g_m.numel()], g_m), w)[0])
+            row += int(g_m.numel())
         for equations, (_, _, hess_external) in externals:
             hess = hess + hess_external(w, lam_g[row : row + equations.n_equations])
             row += equations.n_equations
