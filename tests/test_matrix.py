@@ -61,7 +61,7 @@ SLOW = {
     "b1-pinn-ece-?s-pyomo-cyipopt-direct": "test_pyomo_casadi.py runs its closed loop (pyomo-casadi's reference)",
     "b3-picnn-efe-pyomo-cyipopt-direct": "6 s; b3-picnn-efe-casadi-ipopt-direct runs the same network here",
     "b2-*-ece-rs-pyomo-cyipopt-direct": "8-13 s for the reduced space's nested symbolic Hessian; test_embeddings.py runs "
-    "b2-picnn's closed loop (slow) and b1-pinn's runs in test_check_plugin.py",
+    "b2-picnn's closed loop (slow) and b1-pinn's runs in test_pyomo_casadi.py",
     "b1-picnn-ece-*-pyomo-cyipopt-direct": "4 s to build; test_embeddings.py builds it at P = 4 (test_nlp_sizes) and runs "
     "its 20-step closed loop (slow)",
 }
@@ -69,8 +69,8 @@ SLOW = {
 #: whose check runs them (a plant's mechanistic loop, the agreement check of an embedding); 1-4 s each
 RUN_BY_CHECK_PLUGIN = {
     "b3-mechanistic-casadi-ipopt-direct": ("plant", "b3"),
-    "b1-pinn-ece-fs-pyomo-casadi-direct": ("embedding", "ece-fs"),
-    "b1-pinn-ece-rs-pyomo-casadi-direct": ("embedding", "ece-rs"),
+    "b1-pinn-ece-fs-casadi-ipopt-direct": ("embedding", "ece-fs"),
+    "b1-pinn-ece-rs-casadi-ipopt-direct": ("embedding", "ece-rs"),
 }
 
 
