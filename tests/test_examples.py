@@ -12,6 +12,7 @@ import pytest
 from surrogate_nmpc.bench.matrix import expand, load_matrix
 from surrogate_nmpc.bench.runner import preflight
 from surrogate_nmpc.physics.ops import NUMPY_OPS
+from surrogate_nmpc.status import CaseState
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -34,8 +35,8 @@ def test_the_bring_your_own_network_matrix_is_a_bench_matrix(registry):
         if surrogate is not None:
             # written "user-b1.onnx": a relative model path is read from the matrix file's folder
             assert surrogate == {"name": "onnx", "options": {"model": str(EXAMPLES / "user-b1.onnx")}}
-        steps, unavailable = preflight(case, registry)  # options checked, nothing built
-        assert steps == 100 or unavailable, (case.id, unavailable)
+        plan = preflight(case, registry)  # options checked, nothing built
+        assert plan.steps == 100 or plan.state is CaseState.UNAVAILABLE, (case.id, plan)
 
 
 def test_the_example_scripts_compile(tmp_path):

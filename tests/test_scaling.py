@@ -245,3 +245,72 @@ def test_the_sweep_example_in_the_docs_expands(registry):
     assert len(cases) == 8 and "b1-pinn-efe-pyomo-cyipopt-direct-prediction_horizon=20" in {
         c.id for c in cases
     }
+
+
+#: the grid in 2 values for the mechanistic model and the shipped b1 PINN (trained for 10 nodes)
+NODES_SWEEP = """
+name = "nodes-sweep"
+steps = 2
+
+[[sweep]]
+parameter = "plant.options.n_nodes"
+values = [10, 20]
+plants = [{ name = "b1", options = { prediction_horizon = 4, control_horizon = 2 } }]
+backends = ["casadi-ipopt"]
+
+[[sweep]]
+parameter = "plant.options.n_nodes"
+values = [10, 20]
+plants = [{ name = "b1", options = { prediction_horizon = 4, control_horizon = 2 } }]
+surrogates = ["pinn"]
+embeddings = ["efe"]
+backends = ["casadi-ipopt"]
+"""
+
+
+def test_a_surrogate_swept_past_its_grid_is_a_not_applicable_row_and_the_bench_exits_0(tmp_path, capsys):
+    matrix = tmp_path / "nodes.toml"
+    matrix.write_text(NODES_SWEEP)
+    out = tmp_path / "out"
+    args = ["bench", str(matrix), "--out", str(out), "--jobs", "2", "--quiet", "--no-figures"]
+    assert main(args) == 0, capsys.readouterr().err[-3000:]
+    with (out / "scaling.csv").open() as fh:
+        rows = {(r["combination"], r["value"]): r for r in csv.DictReader(fh)}
+    plant = "b1-control_horizon=2-prediction_horizon=4"
+    mechanistic, pinn = f"{plant}-mechanistic-casadi-ipopt-direct", f"{plant}-pinn-efe-casadi-ipopt-direct"
+    assert {rows[mechanistic, v]["state"] for v in ("10", "20")} == {"completed"}
+    assert rows[pinn, "10"]["state"] == "completed"
+    assert (rows[pinn, "20"]["state"], rows[pinn, "20"]["message"]) == (
+        "not applicable",
+        "the pinn model was trained for n_nodes = 10, not 20",
+    )
+    assert (
+        "| not applicable: the pinn model was trained for n_nodes = 10, not 20 |"
+        in (out / "scaling.md").read_text()
+    )
+    assert "not applicable: the pinn model was trained for n_nodes = 10" in (out / "table3.md").read_text()
+    skipped = out / f"{pinn}-n_nodes=20"
+    assert sorted(p.name for p in skipped.iterdir()) == ["bench.json"]  # decided before anything ran
+    before = (skipped / "bench.json").read_text()
+    assert main([*args, "--resume"]) == 0
+    assert (skipped / "bench.json").read_text() == before
+    assert sorted(p.name for p in skipped.iterdir()) == ["bench.json"]
+
+
+def test_a_model_for_other_physics_is_not_applicable_unless_mismatch_is_allowed(registry):
+    from surrogate_nmpc.bench.runner import preflight
+    from surrogate_nmpc.status import CaseState
+
+    def plan(surrogate_options):
+        sweep = {
+            **SWEEP,
+            "parameter": "plant.options.k",
+            "values": [2.0],
+            "surrogates": [{"name": "pinn", "options": surrogate_options}],
+            "embeddings": ["efe"],
+        }
+        (case,) = expand(matrix_from_dict({"name": "s", "sweep": [sweep]}, "s.toml"), registry)
+        return preflight(case, registry)
+
+    assert plan({}) == (None, CaseState.NOT_APPLICABLE, "the pinn model was trained for k = 1.0, not 2.0")
+    assert plan({"allow_config_mismatch": True}).steps == 100

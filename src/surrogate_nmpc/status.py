@@ -86,6 +86,9 @@ class CaseState(_Vocabulary):
     """The bench was stopped while the case ran; `--resume` continues it."""
     UNAVAILABLE = "unavailable"
     """A component's dependency is missing here; nothing ran."""
+    NOT_APPLICABLE = "not applicable"
+    """Its parts do not fit this configuration (a surrogate model trained for another grid); decided
+    before anything ran, never run, its reason in `message`."""
     NOT_RUN = "not run"
     """No record of it in the bench folder (a report of a bench that did not reach it)."""
 

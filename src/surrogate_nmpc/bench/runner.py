@@ -31,19 +31,34 @@ CASES_FILE = "cases.json"
 FINAL_STATES = (CaseState.COMPLETED, CaseState.FAILED)
 
 
-def preflight(case: BenchCase, registry) -> tuple[int | None, str]:
-    """(closed-loop steps, '') when the case can run here, (None, why not) when a component it needs
-    is unavailable here; a case the matrix gets wrong (unknown name or option, incompatible parts,
-    bad steps) is a ConfigError naming it, so that a bench refuses it before anything runs.
-    Nothing is built."""
+class Plan(NamedTuple):
+    """What a bench does with a case: run its `steps`, or record `state` (unavailable, not applicable) and why."""
+
+    steps: int | None
+    state: CaseState | None = None
+    reason: str = ""
+
+
+def preflight(case: BenchCase, registry) -> Plan:
+    """The case's closed-loop steps when it can run here; unavailable when a component it needs is
+    unavailable here; not applicable when its surrogate's model was not made for its plant's
+    configuration (a sweep of n_nodes past the grid the model was trained on). A case the matrix gets
+    wrong (unknown name or option, incompatible parts, bad steps) is a ConfigError naming it, so that
+    a bench refuses it before anything runs. Nothing is built but the plant and surrogate objects."""
     try:
         config = experiment_config(case.experiment)
         checked = check_experiment(config, registry)
+        misfit = ""
+        if "surrogate" in checked:
+            (plant_entry, plant_options), (entry, options) = checked["plant"], checked["surrogate"]
+            misfit = entry.cls(options).misfit(plant_entry.cls(plant_options))
     except UnavailablePluginError as exc:
-        return None, str(exc)
+        return Plan(None, CaseState.UNAVAILABLE, str(exc))
     except SurrogateNMPCError as exc:
         raise ConfigError(f"bench case {case.id!r}: {exc}") from None
-    return config.steps or checked["plant"][1].n_steps, ""
+    if misfit:
+        return Plan(None, CaseState.NOT_APPLICABLE, misfit)
+    return Plan(config.steps or checked["plant"][1].n_steps)
 
 
 class Executor(NamedTuple):
@@ -142,7 +157,7 @@ def run_bench(
     asked_mb = memory_limit_mb
     if memory_limit_mb is None:
         memory_limit_mb = default_memory_limit_mb()
-    planned = [(case, *preflight(case, registry)) for case in cases]
+    planned = [(case, preflight(case, registry)) for case in cases]
     with OutputLock(out_dir, "bench folder"), interrupt_on_signals():
         if not resume and _holds_results(out_dir):
             raise ConfigError(
@@ -190,9 +205,9 @@ def _still_to_run(
     planned, out_dir: Path, outcomes: dict, resume: bool, time_limit_s, memory_limit_mb
 ) -> list[tuple]:
     """The (case, steps, time limit) left to run; the outcomes of the others (finished before, or
-    unavailable here) go into `outcomes`, and an unavailable one's into its folder too."""
+    unavailable here, or not applicable) go into `outcomes`, and those decided now into their folders too."""
     pending = []
-    for case, n_steps, why_not in planned:
+    for case, plan in planned:
         case_dir = out_dir / case.id
         limit = time_limit_s or case.time_limit_s
         prior = read_json(case_dir / OUTCOME_FILE) if resume else None
@@ -200,14 +215,14 @@ def _still_to_run(
             outcomes[case.id] = prior
             continue
         case_dir.mkdir(exist_ok=True)
-        if n_steps is None:
+        if plan.steps is None:
             outcomes[case.id] = {
                 "id": case.id,
-                "state": CaseState.UNAVAILABLE,
-                "message": why_not,
+                "state": plan.state,
+                "message": plan.reason,
                 "steps": count_steps(case_dir),
             }
             write_json(case_dir / OUTCOME_FILE, outcomes[case.id])
             continue
-        pending.append((case, n_steps, limit))
+        pending.append((case, plan.steps, limit))
     return pending

@@ -28,6 +28,12 @@ class Surrogate(Component):
         model); if not, why and what to do. `list-plugins --combinations` shows it."""
         return Availability(True)
 
+    def misfit(self, plant) -> str:
+        """Why the trained model these options name was not made for this configuration of `plant`
+        (another grid, other physics), in one line; '' when it was, or when `bind` would fail for
+        another reason (it says why). A bench records a misfit case as not applicable, unrun."""
+        return ""
+
     def bound_model(self) -> dict:
         """What identifies the trained model `bind` loaded (e.g. its file and the SHA-256 of its weights),
         recorded in the run's resolved configuration so that a run is never resumed on other weights."""

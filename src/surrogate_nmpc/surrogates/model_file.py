@@ -133,20 +133,13 @@ class ModelFile:
             raise ModelFileError(
                 f"model {self.path} is a {self.metadata['surrogate']!r} model, not {surrogate!r}"
             )
-        stored, wanted = self.metadata["plant"], plant_signature(plant)
-        for key in STRUCTURE:
-            if stored.get(key) != wanted[key]:
-                raise ModelFileError(
-                    f"model {self.path} does not match plant {plant.NAME!r}: it was trained with "
-                    f"{key} = {stored.get(key)!r}, the plant has {key} = {wanted[key]!r}"
-                )
-        recorded = stored.get("config")
-        if isinstance(recorded, dict):
-            differing = physics_differences(recorded, plant)
-        elif stored.get("dt") != wanted["dt"]:  # a file from before the config was recorded
-            differing = {"dt": (stored.get("dt"), wanted["dt"])}
-        else:
-            differing = {}
+        structure, differing = self._differences(plant)
+        if structure:  # the first entry that differs
+            key, (stored, wanted) = next(iter(structure.items()))
+            raise ModelFileError(
+                f"model {self.path} does not match plant {plant.NAME!r}: it was trained with "
+                f"{key} = {stored!r}, the plant has {key} = {wanted!r}"
+            )
         if differing and not allow_config_mismatch:
             listed = ", ".join(f"{k} = {a!r} (the plant has {k} = {b!r})" for k, (a, b) in differing.items())
             raise ModelFileError(
@@ -154,6 +147,35 @@ class ModelFile:
                 "train a model for this configuration, or set the surrogate option allow_config_mismatch = true"
             )
         return differing
+
+    def misfit(self, surrogate: str, plant, allow_config_mismatch: bool = False) -> str:
+        """Why this model, written for this surrogate and plant, cannot be bound to this configuration
+        of the plant (another grid, other physics unless allowed), in one line without the file's path;
+        '' when it fits, or when it is the wrong file altogether (another surrogate or plant: an error
+        of `check_matches`, not a configuration it was not trained for)."""
+        structure, physics = self._differences(plant)
+        if self.metadata["surrogate"] != surrogate or any(key != "n_nodes" for key in structure):
+            return ""
+        differing = {**structure, **({} if allow_config_mismatch else physics)}
+        return "; ".join(
+            f"the {surrogate} model was trained for {k} = {a!r}, not {b!r}" for k, (a, b) in differing.items()
+        )
+
+    def _differences(self, plant) -> tuple[dict[str, tuple], dict[str, tuple]]:
+        """({signature entry: (the model's, the plant's)} of the entries that fix the network's shapes,
+        {physics option: (the model's, the plant's)}) where they differ."""
+        stored, wanted = self.metadata["plant"], plant_signature(plant)
+        structure = {
+            key: (stored.get(key), wanted[key]) for key in STRUCTURE if stored.get(key) != wanted[key]
+        }
+        recorded = stored.get("config")
+        if isinstance(recorded, dict):
+            differing = physics_differences(recorded, plant)
+        elif stored.get("dt") != wanted["dt"]:  # a file from before the config was recorded
+            differing = {"dt": (stored.get("dt"), wanted["dt"])}
+        else:
+            differing = {}
+        return structure, {k: v for k, v in differing.items() if k not in structure}
 
     def build_network(self):
         """The float64 torch module with the stored weights."""

@@ -114,6 +114,15 @@ class NeuralSurrogate(Surrogate):
         self.network, self.metadata, self.plant = model.build_network(), model.metadata, plant
         self._model_path = path
 
+    def misfit(self, plant) -> str:
+        from .model_file import read_model
+
+        try:
+            model = read_model(self.model_path(plant))
+        except ModelFileError:  # missing or unreadable: `bind` says so
+            return ""
+        return model.misfit(self.NAME, plant, self.config.allow_config_mismatch)
+
     def bound_model(self) -> dict:
         self._bound()
         bound = {"file": str(self._model_path), "weights_sha256": self.metadata["weights"]["sha256"]}
