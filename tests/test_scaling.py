@@ -61,12 +61,19 @@ def test_the_builtin_scaling_matrices_sweep_horizon_and_nodes_for_every_strategy
     for plant in ("b1", "b2"):
         cases = expand(load_matrix(f"scaling-{plant}"), registry)
         assert len({c.id for c in cases}) == len(cases)
-        for option, values in (("prediction_horizon", [10, 20, 40, 80]), ("n_nodes", [10, 20, 40])):
+        for option, values in (("prediction_horizon", [10, 20, 40, 80]), ("n_nodes", [20, 40])):
             swept = [c for c in cases if c.sweep.parameter == f"plant.options.{option}"]
             assert {(c.approach, c.model) for c in swept} == strategies
             for strategy in strategies:
                 own = [c for c in swept if (c.approach, c.model) == strategy]
                 assert [c.sweep.value for c in own] == values, (plant, option, strategy)
+        # 10 nodes is the horizon sweep's case at the default P = 40, a point of both curves
+        for case in cases:
+            shared = case.sweep.value == 40 and case.sweep.parameter.endswith("prediction_horizon")
+            also = [(p.combination, p.parameter, p.value) for p in case.sweep.also]
+            assert also == ([(case.sweep.combination, "plant.options.n_nodes", 10)] if shared else []), (
+                case.id
+            )
 
 
 BAD_SWEEPS = {
@@ -247,14 +254,21 @@ def test_the_sweep_example_in_the_docs_expands(registry):
     }
 
 
-#: the grid in 2 values for the mechanistic model and the shipped b1 PINN (trained for 10 nodes)
+#: the mechanistic model at P = 4 and on 20 nodes (its 10 nodes: the P = 4 case), and the shipped b1
+#: PINN (trained for 10 nodes) on 10 and 20 nodes
 NODES_SWEEP = """
 name = "nodes-sweep"
 steps = 2
 
 [[sweep]]
+parameter = "plant.options.prediction_horizon"
+values = [4]
+plants = [{ name = "b1", options = { control_horizon = 2 } }]
+backends = ["casadi-ipopt"]
+
+[[sweep]]
 parameter = "plant.options.n_nodes"
-values = [10, 20]
+values = [20]
 plants = [{ name = "b1", options = { prediction_horizon = 4, control_horizon = 2 } }]
 backends = ["casadi-ipopt"]
 
@@ -279,6 +293,12 @@ def test_a_surrogate_swept_past_its_grid_is_a_not_applicable_row_and_the_bench_e
     plant = "b1-control_horizon=2-prediction_horizon=4"
     mechanistic, pinn = f"{plant}-mechanistic-casadi-ipopt-direct", f"{plant}-pinn-efe-casadi-ipopt-direct"
     assert {rows[mechanistic, v]["state"] for v in ("10", "20")} == {"completed"}
+    # 10 nodes at P = 4 is the horizon sweep's case: run once, a row of both curves
+    assert rows[mechanistic, "10"]["message"] == "the prediction_horizon = 4 case of its sweep"
+    assert (
+        rows[mechanistic, "10"]["avg_s"]
+        == rows["b1-control_horizon=2-mechanistic-casadi-ipopt-direct", "4"]["avg_s"]
+    )
     assert rows[pinn, "10"]["state"] == "completed"
     assert (rows[pinn, "20"]["state"], rows[pinn, "20"]["message"]) == (
         "not applicable",

@@ -154,11 +154,15 @@ class SweepSpec(GridSpec):
 
 
 class SweepPoint(BaseModel):
-    """Where a case sits in its sweep: its combination's id, the dotted parameter and its value here."""
+    """Where a case sits in its sweep: its combination's id, the dotted parameter and its value here;
+    `also`: the points of other sweeps that are this very experiment (a value left out of their list)."""
 
     combination: str
     parameter: str
     value: bool | int | float | str
+    also: list[SweepPoint] = []
+    #: every component's options at this point, defaults filled in (`_share_points` compares them)
+    _settings: dict = PrivateAttr(default_factory=dict)
 
 
 class BenchMatrix(BaseModel):
@@ -293,6 +297,9 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
             grid, f"bench matrix {matrix.name!r}: grid.{i}", registry
         ):
             specs.append((CaseSpec(**named), combination_id, grid, None))
+    curves: list[
+        tuple[str, str, str, str, dict, list]
+    ] = []  # (combination, parameter, kind, option, settings, values)
     for i, sweep in enumerate(matrix.sweep):
         where = f"bench matrix {matrix.name!r}: sweep.{i}"
         kind, option = _swept_option(sweep.parameter, where)
@@ -305,6 +312,9 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
                     f"{where}: {sweep.parameter}: {kind} {named[kind].name!r} has no option {option!r} "
                     f"(its options: {', '.join(sorted(config_cls.model_fields)) or 'none'})"
                 )
+            curves.append(
+                (combination_id, sweep.parameter, kind, option, _settings(named, classes), sweep.values)
+            )
             for value in sweep.values:
                 choice = ComponentChoice(
                     name=named[kind].name, options={**named[kind].options, option: value}
@@ -313,6 +323,7 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
                 point = SweepPoint(combination=combination_id, parameter=sweep.parameter, value=value)
                 case_id = f"{combination_id}-{_safe(option)}={_safe(str(value))}"
                 specs.append((CaseSpec(**{**named, kind: choice}), case_id, sweep, point))
+                point._settings = _settings({**named, kind: choice}, classes)
     explicit = [spec.id for spec, _, _, _ in specs if spec.id]
     duplicated = sorted(i for i in set(explicit) if explicit.count(i) > 1)
     if duplicated:
@@ -329,10 +340,35 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
             generated = unique
             taken.add(generated)
         cases.append(_case(spec, matrix, generated, point))
+    _share_points(curves, [point for _, _, _, point in specs if point is not None])
     for case in cases:
         _resolve_model_path(case.experiment, matrix._folder)
     _mark_baselines(matrix, cases, [grid for _, _, grid, _ in specs])
     return cases
+
+
+def _settings(named: dict, classes: dict) -> dict:
+    """Every component and all its options as it runs (defaults filled in): equal settings, one experiment."""
+    return {
+        kind: {
+            "name": choice.name,
+            **validate_options(classes[kind].Config, choice.options, kind).model_dump(mode="json"),
+        }
+        for kind, choice in named.items()
+    }
+
+
+def _share_points(curves: list[tuple], points: list[SweepPoint]) -> None:
+    """A sweep's case that is another sweep's experiment at a value left out of that sweep's list
+    (the grid sweep's default nodes, run by the horizon sweep at its default P) is that curve's point too."""
+    for combination, parameter, kind, option, settings, values in curves:
+        for point in points:
+            if point.parameter == parameter:
+                continue
+            value = point._settings[kind][option]
+            at_value = {**settings, kind: {**settings[kind], option: value}}
+            if value not in values and point._settings == at_value:
+                point.also.append(SweepPoint(combination=combination, parameter=parameter, value=value))
 
 
 def _compatible(grid: GridSpec, where: str, registry: Registry) -> list[tuple[dict, str, dict]]:

@@ -23,6 +23,7 @@ from .scaling import (
     SCALING_COLUMNS,
     curves,
     fitted_slope,
+    markdown_shared,
     markdown_slopes,
     measured,
     scaling_rows,
@@ -613,7 +614,9 @@ def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Pa
     written = {"tables": [out_dir / "table3.md", out_dir / "table3.csv"], "figures": []}
     swept = scaling_rows(records)
     if swept:
-        scaling_text = markdown_table(swept, SCALING_COLUMNS) + "\n" + markdown_slopes(swept)
+        scaling_text = (
+            markdown_table(swept, SCALING_COLUMNS) + "\n" + markdown_shared(swept) + markdown_slopes(swept)
+        )
         (out_dir / "scaling.md").write_text(scaling_text, encoding="utf-8")
         (out_dir / "scaling.csv").write_text(csv_table(swept, SCALING_COLUMNS), encoding="utf-8")
         written["tables"] += [out_dir / "scaling.md", out_dir / "scaling.csv"]

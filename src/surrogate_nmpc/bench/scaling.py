@@ -34,23 +34,49 @@ SCALING_COLUMNS = (
 
 
 def scaling_rows(records) -> list[dict]:
-    """One row per swept case of a bench's records (`report.BenchRecords`), in the bench's order, each
-    its table row with the sweep's columns; empty when the bench has no sweep."""
+    """One row per swept case of a bench's records (`report.BenchRecords`), each its table row with the
+    sweep's columns, curve by curve in the bench's order and by value along each; a case that is also
+    another sweep's point (`SweepPoint.also`) is a row of that curve too, its message naming the case.
+    Empty when the bench has no sweep."""
     rows = []
     for rec in records:
         point = rec.case.sweep
         if point is None:
             continue
-        rows.append(
-            {
-                **rec.row(),
-                "combination": point.combination,
-                "parameter": point.parameter,
-                "value": point.value,
-                "constraints": rec.summary.get("n_constraints"),
-            }
-        )
+        row = {**rec.row(), "constraints": rec.summary.get("n_constraints"), "own": True}
+        for at in (point, *point.also):
+            rows.append({**row, "combination": at.combination, "parameter": at.parameter, "value": at.value})
+        for shared in rows[len(rows) - len(point.also) :]:
+            same = f"the {_option(point.parameter)} = {point.value} case of its sweep"
+            shared.update(own=False, message="; ".join(filter(None, (same, row["message"]))))
+    order = list(dict.fromkeys(_curve(r) for r in rows if r["own"]))
+    rows.sort(key=lambda r: (order.index(_curve(r)), _numeric(r["value"])))
     return rows
+
+
+def _option(parameter: str) -> str:
+    return parameter.rpartition(".")[2]
+
+
+def _curve(row: dict) -> tuple:
+    return row["benchmark"], row["parameter"], row["combination"]
+
+
+def _numeric(value) -> float:
+    """A value's place along its curve: numbers by size, any other value where the bench put it."""
+    return value if isinstance(value, int | float) and not isinstance(value, bool) else 0.0
+
+
+def markdown_shared(rows: list[dict]) -> str:
+    """The note under scaling.md's table naming the rows that are another sweep's case ('' if none)."""
+    shared = [r for r in rows if not r["own"]]
+    if not shared:
+        return ""
+    listed = "; ".join(
+        f"{r['combination']} at {_option(r['parameter'])} = {r['value']}: {r['message'].split(';')[0]}"
+        for r in shared
+    )
+    return f"Rows that are the same run as a case of another sweep (run once, drawn on both curves): {listed}.\n\n"
 
 
 def fitted_slope(values, times) -> float:
