@@ -37,6 +37,7 @@ def test_members_are_the_strings_records_hold_and_print_as_them():
         "memory limit",
         "interrupted",
         "unavailable",
+        "not applicable",
         "not run",
     }
     assert json.dumps({"state": CaseState.MEMORY_LIMIT}) == '{"state": "memory limit"}'
