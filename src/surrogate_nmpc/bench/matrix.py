@@ -297,9 +297,7 @@ def expand(matrix: BenchMatrix, registry: Registry) -> list[BenchCase]:
             grid, f"bench matrix {matrix.name!r}: grid.{i}", registry
         ):
             specs.append((CaseSpec(**named), combination_id, grid, None))
-    curves: list[
-        tuple[str, str, str, str, dict, list]
-    ] = []  # (combination, parameter, kind, option, settings, values)
+    curves = []  # each sweep's (combination, parameter, kind, option, settings, values), for `_share_points`
     for i, sweep in enumerate(matrix.sweep):
         where = f"bench matrix {matrix.name!r}: sweep.{i}"
         kind, option = _swept_option(sweep.parameter, where)
@@ -363,7 +361,7 @@ def _share_points(curves: list[tuple], points: list[SweepPoint]) -> None:
     (the grid sweep's default nodes, run by the horizon sweep at its default P) is that curve's point too."""
     for combination, parameter, kind, option, settings, values in curves:
         for point in points:
-            if point.parameter == parameter:
+            if point.parameter == parameter or kind not in point._settings:
                 continue
             value = point._settings[kind][option]
             at_value = {**settings, kind: {**settings[kind], option: value}}
