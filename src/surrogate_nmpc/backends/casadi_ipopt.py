@@ -124,8 +124,7 @@ class CasadiNLP(CompiledNLP):
         self.lbx = np.concatenate([v["lb"].ravel() for v in builder.variables.values()])
         self.ubx = np.concatenate([v["ub"].ravel() for v in builder.variables.values()])
         self.n_variables, self.n_constraints = int(w.numel()), int(g.numel())
-        opts = {"ipopt": config.ipopt_options(), "print_time": False}
-        nlp = {"x": w, "p": p, "f": builder.objective, "g": g}
+        nlp, self._derivative_options = {"x": w, "p": p, "f": builder.objective, "g": g}, {}
         if builder.externals:
             from .casadi_external import external_nlp_functions, make_callbacks
 
@@ -135,10 +134,17 @@ class CasadiNLP(CompiledNLP):
                 for name, eq, entries in builder.externals
             ]
             self._callbacks = [cb for *_, cbs in externals for cb in cbs]  # CasADi holds no Python references
-            nlp, derivative_options = external_nlp_functions(ca, w, p, builder.objective, g, externals)
-            opts.update(derivative_options)
+            nlp, self._derivative_options = external_nlp_functions(ca, w, p, builder.objective, g, externals)
             self.n_constraints += sum(eq.n_equations for eq, _, _ in externals)
-        self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
+        self._nlp = nlp
+        self.set_ipopt_config(config)
+
+    def set_ipopt_config(self, config: IpoptConfig) -> None:
+        """Solve with these Ipopt options from now on, the problem kept (a benchmark compares
+        linear solvers on one build): CasADi fixes the options when it makes the solver."""
+        self.config = config
+        opts = {"ipopt": config.ipopt_options(), "print_time": False, **self._derivative_options}
+        self.solver = self.casadi.nlpsol("solver", "ipopt", self._nlp, opts)
 
     def solve(self, parameters, initial):
         x0 = np.clip(self.variables.pack(initial), self.lbx, self.ubx)

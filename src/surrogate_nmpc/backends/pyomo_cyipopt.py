@@ -99,6 +99,12 @@ class CyipoptNLP(CompiledNLP):
             [0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float
         )
         self.multipliers = None
+        self.set_ipopt_config(config)
+
+    def set_ipopt_config(self, config: CyipoptConfig) -> None:
+        """Solve with these Ipopt options from now on, the compiled model kept (a benchmark compares
+        linear solvers on one build): cyipopt cannot unset an option, so the problem is made anew."""
+        self.config = config
         self._callbacks, self._problem = self._make_problem()
 
     def _make_problem(self):
