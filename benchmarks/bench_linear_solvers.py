@@ -2,27 +2,29 @@
 
 Run on demand: `python benchmarks/bench_linear_solvers.py [--cases ID ...] [--repeats N] [--steps N]`.
 Each case is built once; the same compiled problem then runs `--steps` closed-loop steps under every
-linear-solver setting this Ipopt takes, the settings interleaved over `--repeats` repetitions so machine
-noise hits all alike; medians. Ratios are to MUMPS with Ipopt's automatic ordering (the library's
-default before issue 19); `*` marks the case's default now. Each setting first solves once untimed
-with MUMPS's report on, which gives the ordering MUMPS really used (an ordering not compiled into
-this MUMPS falls back to another). Cases whose backend, embedding or surrogate this installation
-lacks are skipped, so new backends (`pyomo-casadi`) and formulations join by adding a line to CASES.
+linear-solver setting this Ipopt takes, the settings interleaved over `--repeats` repetitions (each
+starting one setting later) so machine noise hits all alike; medians. Ratios are to MUMPS with its
+automatic ordering (the library's default before issue 19); `*` marks the case's default now. Each
+setting first solves once untimed with MUMPS's report on, which gives the ordering MUMPS really used
+(an ordering not compiled into this MUMPS falls back to another). Cases whose backend, embedding or
+surrogate this installation lacks are skipped, so new backends (`pyomo-casadi`) and formulations join
+by adding a line to CASES.
 """
 
 from __future__ import annotations
 
+import argparse
 import os
+import platform
+import re
+import statistics
+import tempfile
 
-# SPRAL wants these before the process starts its OpenMP runtime (casadi's Ipopt loads it)
-os.environ.setdefault("OMP_CANCELLATION", "TRUE")
-os.environ.setdefault("OMP_PROC_BIND", "TRUE")
+from surrogate_nmpc.backends.ipopt_options import SPRAL_ENVIRONMENT  # imports neither casadi nor torch
 
-import argparse  # noqa: E402
-import platform  # noqa: E402
-import re  # noqa: E402
-import statistics  # noqa: E402
-import tempfile  # noqa: E402
+# SPRAL reads these when the process starts its OpenMP runtime (casadi's Ipopt, torch): set them first
+for _name, _value in SPRAL_ENVIRONMENT.items():
+    os.environ.setdefault(_name, _value)
 
 #: case id -> configuration; a case this installation cannot build is skipped
 CASES = {
@@ -162,8 +164,11 @@ def main(argv=None):
             settings[label] = candidate
             ran[label] = effective_solver(nlp, loop, candidate)
         times = {label: {"first": [], "avg": [], "iters": []} for label in settings}
-        for _ in range(args.repeats):
-            for label, candidate in settings.items():
+        order = list(settings.items())
+        for repetition in range(
+            args.repeats
+        ):  # each repetition starts one setting later: no setting always first
+            for label, candidate in order[repetition % len(order) :] + order[: repetition % len(order)]:
                 nlp.set_ipopt_config(candidate)
                 with tempfile.TemporaryDirectory() as out:
                     summary = loop.run(out)

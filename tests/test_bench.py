@@ -361,7 +361,7 @@ def test_tiny_bench_writes_every_record_table_and_figure_and_report_rebuilds_the
     # backend (issue 17: the pyomo.dae case was), and every row names its transcriber
     assert "| pyomo.dae | pyomo-cyipopt | direct-dae |" in rows[0] and "| 1461 |" in rows[0]
     assert "| 1.00x |" not in rows[0]
-    assert "| casadi-ipopt | direct |" in rows[1] and "| 1.00x |" in rows[1]
+    assert "| casadi-ipopt | direct | mumps auto (MUMPS chooses) |" in rows[1] and "| 1.00x |" in rows[1]
     assert "| pyomo-cyipopt | direct |" in rows[2]
     # the two pyomo-cyipopt rows compared, their transcribers named
     assert "| pyomo-cyipopt | (direct) | pyomo.dae (direct-dae) |" in ratios, ratios

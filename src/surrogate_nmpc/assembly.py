@@ -168,11 +168,13 @@ def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, 
         entries["backend"] = registry.get("backend", choices["backend"].name)
     check_compatible(registry, {kind: e.cls for kind, e in entries.items()})
     checked = {}
+    names = {kind: choice.name for kind, choice in choices.items()}
     for kind in KINDS:
         if kind not in choices:
             continue
         entry = entries[kind]
-        options = validate_options(entry.cls.Config, choices[kind].options, f"{kind}.options")
+        given = {**entry.cls.Config.defaults_for(names), **choices[kind].options}  # the user's options win
+        options = validate_options(entry.cls.Config, given, f"{kind}.options")
         availability = entry.availability()
         if not availability:
             raise UnavailablePluginError(

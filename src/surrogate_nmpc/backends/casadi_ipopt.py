@@ -171,6 +171,7 @@ class CasadiNLP(CompiledNLP):
             "casadi_version": self.casadi.__version__,
             "ipopt_version": bundled_ipopt_version(),
             "ipopt_options": self.config.ipopt_options(),
+            "linear_solver": self.config.linear_solver_used(),
         }
 
 

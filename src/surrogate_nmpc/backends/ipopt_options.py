@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import warnings
 from contextlib import contextmanager
 from types import SimpleNamespace
 from typing import Literal, get_args
@@ -23,6 +24,12 @@ MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd
 
 
 LinearSolver = Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso", "spral"]
+
+#: embedding -> the linear-solver settings that solved its problems fastest, measured with
+#: benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers"); the user's options win
+FORMULATION_DEFAULTS: dict[str, dict[str, str]] = {
+    "mechanistic": {"linear_solver": "mumps", "mumps_ordering": "auto"},
+}
 
 
 class IpoptConfig(ComponentConfig):
@@ -40,6 +47,20 @@ class IpoptConfig(ComponentConfig):
     options: dict[str, int | float | str] = Field(
         default_factory=dict, description="any further Ipopt options, passed through unchanged"
     )
+
+    @classmethod
+    def defaults_for(cls, choices):
+        return FORMULATION_DEFAULTS.get(choices.get("embedding", ""), {})
+
+    def linear_solver_used(self) -> str:
+        """The linear solver (and MUMPS ordering) Ipopt is given, in words, for the run summary:
+        `options` counts, as it does for Ipopt."""
+        options = self.ipopt_options()
+        if options["linear_solver"] != "mumps":
+            return str(options["linear_solver"])
+        names = {code: name for name, code in MUMPS_ORDERINGS.items()}
+        ordering = names.get(options.get("mumps_pivot_order", MUMPS_ORDERINGS["auto"]), "user")
+        return f"mumps {ordering}" + (" (MUMPS chooses)" if ordering == "auto" else "")
 
     def ipopt_options(self) -> dict[str, int | float | str]:
         """The options as Ipopt names them."""
@@ -152,6 +173,17 @@ def available_linear_solvers(probe: str) -> list[str]:
     ]
 
 
+#: what SPRAL asks of the OpenMP runtime, read when the process starts it
+SPRAL_ENVIRONMENT = {"OMP_CANCELLATION": "TRUE", "OMP_PROC_BIND": "TRUE"}
+
+
+def spral_environment_missing() -> str:
+    """The SPRAL settings this process's environment lacks, as `NAME=VALUE` words ("" if none)."""
+    return " and ".join(
+        f"{k}={v}" for k, v in SPRAL_ENVIRONMENT.items() if os.environ.get(k, "").upper() != v
+    )
+
+
 def check_ipopt_options(options: dict, probe: str, backend: str) -> None:
     """Refuse, before anything is built, options that this Ipopt will not take.
 
@@ -161,6 +193,10 @@ def check_ipopt_options(options: dict, probe: str, backend: str) -> None:
     """
     problem = _probe(probe, tuple(sorted(options.items())))
     if problem is None:
+        if options.get("linear_solver") == "spral" and (missing := spral_environment_missing()):
+            warnings.warn(
+                f"backend {backend!r}: SPRAL wants {missing} set before the process starts", stacklevel=2
+            )
         return
     wanted = options.get("linear_solver", "mumps")
     if wanted not in BUILT_IN_LINEAR_SOLVERS and wanted not in (have := available_linear_solvers(probe)):

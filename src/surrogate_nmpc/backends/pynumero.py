@@ -62,6 +62,7 @@ class PyNumeroNLP(CompiledNLP):
         return {
             "solver": "ipopt (Pyomo cyipopt solver, PyNumero ASL)",
             "ipopt_options": self.config.ipopt_options(),
+            "linear_solver": self.config.linear_solver_used(),
         }
 
 

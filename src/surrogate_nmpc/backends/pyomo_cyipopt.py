@@ -160,6 +160,7 @@ class CyipoptNLP(CompiledNLP):
             "ipopt_version": ".".join(map(str, cyipopt.IPOPT_VERSION)),
             "cyipopt_version": cyipopt.__version__,
             "ipopt_options": self._options(),
+            "linear_solver": self.config.linear_solver_used(),
             "exact_hessian": self.compiled.exact_hessian,
         }
 

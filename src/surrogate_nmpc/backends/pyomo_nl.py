@@ -33,6 +33,11 @@ class PyomoNLConfig(IpoptConfig):
         "auto", description="auto: ipopt if an executable is on PATH, else ripopt"
     )
 
+    @classmethod
+    def defaults_for(cls, choices):
+        """None: ripopt takes no linear solver, and an ipopt executable's build was not measured."""
+        return {}
+
 
 def _ripopt_available() -> bool:
     return modules_available("pyomo_ripopt").ok

@@ -43,6 +43,12 @@ class ComponentConfig(BaseModel):
 
     _no_booleans = field_validator("*", mode="before")(classmethod(refuse_booleans_as_numbers))
 
+    @classmethod
+    def defaults_for(cls, choices: dict[str, str]) -> dict[str, Any]:
+        """Option values that suit the other components chosen (kind -> name), used for the options
+        the user leaves unset: an Ipopt backend's linear solver for the formulation, say."""
+        return {}
+
 
 @dataclass(frozen=True)
 class Availability:
