@@ -47,9 +47,12 @@ def test_a_formulation_default_reaches_ipopt_and_a_user_linear_solver_overrides_
         _banner_solver(chosen, capfd),
     )
     assert (ran_default, ran_chosen) == ("spral", "mumps")
-    np.testing.assert_allclose(
-        u_default, u_chosen, rtol=1e-6, atol=1e-8
-    )  # another factorization, the same optimum
+    # another factorization, the same optimum
+    np.testing.assert_allclose(u_default, u_chosen, rtol=1e-6, atol=1e-8)
+    # the bench's switch: the same build, solved with other options
+    chosen.problem.nlp.set_ipopt_config(defaulted.experiment.backend.config)
+    assert _banner_solver(chosen, capfd)[0] == "spral"
+    chosen.problem.nlp.set_ipopt_config(chosen.experiment.backend.config)
     summary = chosen.run(tmp_path / "run")
     assert summary["solver"]["linear_solver"] == "mumps auto (MUMPS chooses)"
     assert (
