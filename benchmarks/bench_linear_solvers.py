@@ -174,7 +174,7 @@ def main(argv=None):
                     summary = loop.run(out)
                 t = times[label]
                 t["first"].append(summary["solve_time_first_s"])
-                t["avg"].append(summary["solve_time_avg_s"] or summary["solve_time_first_s"])
+                t["avg"].append(summary["solve_time_avg_s"])  # NaN with --steps 1: no later step
                 t["iters"].append(summary["iterations_avg"])
         medians = {label: {k: statistics.median(v) for k, v in t.items()} for label, t in times.items()}
         reference = medians.get("mumps auto")

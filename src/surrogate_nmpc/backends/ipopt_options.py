@@ -29,6 +29,10 @@ LinearSolver = Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso
 #: benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers"); the user's options win
 FORMULATION_DEFAULTS: dict[str, dict[str, str]] = {
     "mechanistic": {"linear_solver": "mumps", "mumps_ordering": "auto"},
+    "ece-fs": {"linear_solver": "mumps", "mumps_ordering": "auto"},
+    "ece-rs": {"linear_solver": "mumps", "mumps_ordering": "auto"},
+    # Benchmark 3: QAMD (or AMD) halves the first solve against auto, which picks AMF there
+    "efe": {"linear_solver": "mumps", "mumps_ordering": "qamd"},
 }
 
 
