@@ -36,17 +36,11 @@ CASES = {
         for e in ("ece-fs", "ece-rs", "efe")
         for b in ("casadi-ipopt", "pyomo-casadi", "pyomo-cyipopt")
     },
-    "b3-picnn-efe-casadi-ipopt": {
-        "plant": "b3",
-        "surrogate": "picnn",
-        "embedding": "efe",
-        "backend": "casadi-ipopt",
-    },
-    "b3-picnn-efe-pyomo-cyipopt": {
-        "plant": "b3",
-        "surrogate": "picnn",
-        "embedding": "efe",
-        "backend": "pyomo-cyipopt",
+    # Benchmark 3: minutes per EFE solve on 2 cores; ECE-FS needs about 14 GB and 400 s per solve
+    **{
+        f"b3-picnn-{e}-{b}": {"plant": "b3", "surrogate": "picnn", "embedding": e, "backend": b}
+        for e in ("efe", "ece-fs")
+        for b in ("casadi-ipopt", "pyomo-casadi", "pyomo-cyipopt")
     },
 }
 
@@ -155,9 +149,8 @@ def main(argv=None):
         for label in args.settings:
             candidate = default.model_copy(update=SETTINGS[label])
             try:
-                type(loop.experiment.backend)(
-                    candidate
-                )  # the backend's option check, as a user's build does it
+                # the backend's option check, as a user's build does it
+                type(loop.experiment.backend)(candidate)
             except ConfigError as exc:
                 print(f"{case:34} {label:12} refused: {exc}", flush=True)
                 continue
@@ -165,9 +158,8 @@ def main(argv=None):
             ran[label] = effective_solver(nlp, loop, candidate)
         times = {label: {"first": [], "avg": [], "iters": []} for label in settings}
         order = list(settings.items())
-        for repetition in range(
-            args.repeats
-        ):  # each repetition starts one setting later: no setting always first
+        # each repetition starts one setting later: no setting always first
+        for repetition in range(args.repeats):
             for label, candidate in order[repetition % len(order) :] + order[: repetition % len(order)]:
                 nlp.set_ipopt_config(candidate)
                 with tempfile.TemporaryDirectory() as out:
