@@ -154,8 +154,7 @@ class CasadiNLP(CompiledNLP):
         self.lbx = np.concatenate([v["lb"].ravel() for v in builder.variables.values()])
         self.ubx = np.concatenate([v["ub"].ravel() for v in builder.variables.values()])
         self.n_variables, self.n_constraints = int(w.numel()), int(g.numel())
-        opts = {"ipopt": config.ipopt_options(), "print_time": False}
-        nlp = {"x": w, "p": p, "f": builder.objective, "g": g}
+        nlp, self._derivative_options = {"x": w, "p": p, "f": builder.objective, "g": g}, {}
         if builder.externals or builder.matrix_equations:
             from .casadi_external import external_nlp_functions, make_callbacks
 
@@ -173,12 +172,19 @@ class CasadiNLP(CompiledNLP):
                 _matrix_part(ca, residual, [indices(a) for a in arrays])
                 for _, residual, arrays in builder.matrix_equations
             ]
-            nlp, derivative_options = external_nlp_functions(
+            nlp, self._derivative_options = external_nlp_functions(
                 ca, w, p, builder.objective, g, externals, matrices
             )
-            opts.update(derivative_options)
             self.n_constraints = int(nlp["g"].numel())
-        self.solver = ca.nlpsol("solver", "ipopt", nlp, opts)
+        self._nlp = nlp
+        self.set_ipopt_config(config)
+
+    def set_ipopt_config(self, config: IpoptConfig) -> None:
+        """Solve with these Ipopt options from now on, the problem kept (a benchmark compares
+        linear solvers on one build): CasADi fixes the options when it makes the solver."""
+        self.config = config
+        opts = {"ipopt": config.ipopt_options(), "print_time": False, **self._derivative_options}
+        self.solver = self.casadi.nlpsol("solver", "ipopt", self._nlp, opts)
 
     def solve(self, parameters, initial):
         x0 = np.clip(self.variables.pack(initial), self.lbx, self.ubx)
@@ -205,6 +211,7 @@ class CasadiNLP(CompiledNLP):
             "casadi_version": self.casadi.__version__,
             "ipopt_version": bundled_ipopt_version(),
             "ipopt_options": self.config.ipopt_options(),
+            "linear_solver": self.config.linear_solver_used(),
         }
 
 

@@ -34,7 +34,7 @@ class PyomoCasadiNLP(CompiledPyomoNLP):
             for k, e in enumerate(c.externals)
         ]
         self._callbacks = [cb for *_, cbs in externals for cb in cbs]  # CasADi holds no Python references
-        nlp, derivative_options = external_nlp_functions(
+        self._nlp, self._derivative_options = external_nlp_functions(
             ca,
             c.w,
             c.p,
@@ -45,8 +45,14 @@ class PyomoCasadiNLP(CompiledPyomoNLP):
             hessian=(c.sigma, c.lam, c.hess_lag),
             exact_hessian=c.exact_hessian,
         )
-        options = {"ipopt": self.ipopt_options(), "print_time": False, **derivative_options}
-        self.solver = ca.nlpsol("pyomo", "ipopt", nlp, options)
+        self.set_ipopt_config(config)
+
+    def set_ipopt_config(self, config: IpoptConfig) -> None:
+        """Solve with these Ipopt options from now on, the compilation kept (a benchmark compares
+        linear solvers on one build): CasADi fixes the options when it makes the solver."""
+        self.config = config
+        options = {"ipopt": self.ipopt_options(), "print_time": False, **self._derivative_options}
+        self.solver = self.casadi.nlpsol("pyomo", "ipopt", self._nlp, options)
 
     def solve(self, parameters, initial):
         w0, p = self.start(parameters, initial)
@@ -66,6 +72,7 @@ class PyomoCasadiNLP(CompiledPyomoNLP):
             "casadi_version": self.casadi.__version__,
             "ipopt_version": bundled_ipopt_version(),
             "ipopt_options": self.ipopt_options(),
+            "linear_solver": self.config.linear_solver_used(),
             "exact_hessian": self.compiled.exact_hessian,
         }
 

@@ -92,6 +92,12 @@ class CyipoptNLP(CompiledPyomoNLP):
     def __init__(self, builder: PyomoBuilder, config: CyipoptConfig):
         super().__init__(builder, config)
         self.multipliers = None
+        self.set_ipopt_config(config)
+
+    def set_ipopt_config(self, config: CyipoptConfig) -> None:
+        """Solve with these Ipopt options from now on, the compiled model kept (a benchmark compares
+        linear solvers on one build): cyipopt cannot unset an option, so the problem is made anew."""
+        self.config = config
         self._callbacks, self._problem = self._make_problem()
 
     def _make_problem(self):
@@ -130,6 +136,7 @@ class CyipoptNLP(CompiledPyomoNLP):
             "ipopt_version": ".".join(map(str, cyipopt.IPOPT_VERSION)),
             "cyipopt_version": cyipopt.__version__,
             "ipopt_options": self.ipopt_options(),
+            "linear_solver": self.config.linear_solver_used(),
             "exact_hessian": self.compiled.exact_hessian,
         }
 
