@@ -805,3 +805,19 @@ def test_rows_alike_but_for_the_backend_are_compared_with_each_other():
     assert "| pyomo-casadi | forward-pass init | pyomo-cyipopt | 0.50x | 0.75x | 0.25x |" in markdown_ratios(
         [ratio]
     )
+
+
+def test_the_fastest_matrix_holds_every_paper_row_once_beside_our_fastest_combination(registry):
+    """`bench fastest` (issue 19): each Table 3 row of the three benchmarks appears once with the paper's
+    figures, on a combination of the same plant, approach and model, so "ours / paper" compares them."""
+    fastest = expand(load_matrix("fastest"), registry)
+    assert len({c.id for c in fastest}) == len(fastest)
+    assert sum(c.baseline for c in fastest) == 3  # one per plant
+    ours = sorted((c.experiment["plant"]["name"], c.approach, c.model, c.paper) for c in fastest if c.paper)
+    paper_rows = sorted(
+        (c.experiment["plant"]["name"], c.approach, c.model, c.paper)
+        for name in PAPER_MATRICES
+        for c in expand(load_matrix(name), registry)
+        if c.paper
+    )
+    assert ours == paper_rows

@@ -67,9 +67,9 @@ from ..config import ComponentChoice, describe_validation_error, load_config_fil
 from ..errors import ConfigError, IncompatibleCombinationError, UnknownPluginError
 from ..registry import Registry
 
-#: the built-in matrices of the reference study's Table 3, and the built-in scaling sweeps
+#: the built-in matrices of the reference study's Table 3; its rows against our fastest combinations; the scaling sweeps
 PAPER_MATRICES = ("b1", "b2", "b3")
-BUILTIN_MATRICES = (*PAPER_MATRICES, "scaling-b1", "scaling-b2")
+BUILTIN_MATRICES = (*PAPER_MATRICES, "fastest", "scaling-b1", "scaling-b2")
 #: the components a sweep's dotted parameter may name (`plant.options.n_nodes`)
 SWEPT_KINDS = ("plant", "surrogate", "embedding", "backend", "transcriber")
 #: what a case id or matrix name may be made of: it becomes a folder (grid ids carry `option=value`)
