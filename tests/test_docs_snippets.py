@@ -1,4 +1,4 @@
-"""Every fenced `bash`/`sh`/`python` block of README.md and docs/*.md is run or, where running it would
+"""Every fenced `bash`/`sh`/`shell`/`python` block of README.md and docs/*.md is run or, where running it would
 take minutes or needs what the docs leave to the reader, checked as far as it can be without that.
 
 What is *run* (in a temporary working folder, in this process):
@@ -39,6 +39,7 @@ PYTHON_PARSE_ONLY = {
         "configuration.md",
         "load_run(",
     ): "reads the reader's own run and bench folders (test_analysis.py runs both loaders)",
+    ("benchmarks.md", "SLURMCluster("): "needs dask-jobqueue and a SLURM cluster",
 }
 
 

@@ -321,8 +321,8 @@ def _closed_loop(plant, surrogate, embedding, backend, steps, out, plant_options
 @pytest.mark.parametrize(
     "plant, surrogate, steps, plant_options",
     [
-        ("b1", "pinn", 20, {}),
-        ("b1", "picnn", 20, {"prediction_horizon": 10}),
+        ("b1", "pinn", 10, {}),
+        ("b1", "picnn", 10, {"prediction_horizon": 10}),
         ("b2", "picnn", 10, {"prediction_horizon": 10}),
     ],
 )

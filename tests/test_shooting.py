@@ -130,9 +130,15 @@ def test_shooting_with_an_algebraic_backend_is_refused_with_the_valid_choices():
 
 def test_shooting_with_explicit_constraints_is_refused_with_the_valid_choices():
     with pytest.raises(
-        IncompatibleCombinationError, match=r"needs rollout-model.*embedding efe with backend scipy-slsqp"
+        IncompatibleCombinationError, match=r"needs rollout-model.*compatible choices are — embedding: efe"
     ):
-        shooting_loop(surrogate="pinn", embedding="ece-fs")
+        shooting_loop(surrogate="pinn", embedding="ece-fs", backend="scipy-slsqp")
+    # on a backend that takes ECE, the way out is the direct transcription
+    with pytest.raises(
+        IncompatibleCombinationError,
+        match=r"needs rollout-model.*compatible choices are — transcriber: direct",
+    ):
+        shooting_loop(surrogate="pinn", embedding="ece-fs", backend="casadi-ipopt")
 
 
 @pytest.mark.slow
