@@ -49,6 +49,19 @@ def assert_report_rebuilds(out, names, figures: bool = False) -> None:
     assert {name: (out / name).read_text() for name in before} == before
 
 
+def random_horizon_point(plant, steps: int, moves: int, seed: int = 0) -> np.ndarray:
+    """y = (x_0..x_P, u_0..u_{M-1}) of the horizon's external equations, uniform inside the plant's bounds."""
+    rng = np.random.default_rng(seed)
+    lo, hi = plant.state_bounds()
+    u_lo, u_hi = plant.input_bounds()
+    return np.concatenate(
+        [
+            rng.uniform(lo, hi, (steps + 1, *plant.state_shape)).ravel(),
+            rng.uniform(u_lo, u_hi, (moves, plant.n_inputs)).ravel(),
+        ]
+    )
+
+
 def steps_array(steps, key):
     return np.array([s[key] for s in steps], dtype=float)
 

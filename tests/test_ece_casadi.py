@@ -3,7 +3,7 @@ derivatives equal to torch's, closed loops that agree with the Pyomo and torch o
 
 import numpy as np
 import pytest
-from conftest import needs, read_jsonl, steps_array
+from conftest import needs, random_horizon_point, read_jsonl, steps_array
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import ConfigError, FormulationMismatchError, UnsupportedNetworkError
@@ -83,15 +83,8 @@ def test_casadi_evaluator_derivatives_equal_the_torch_ones(surrogate):
     steps, moves = 5, 2
     torch_eq = HorizonEquations(EFEEmbedding().derivatives(plant, sur), steps, moves)
     mx_eq = NetworkEquations(MXNetwork(sur.description()), steps, moves)
-    rng = np.random.default_rng(0)
-    lo, hi = plant.state_bounds()
-    u_lo, u_hi = plant.input_bounds()
-    y = np.concatenate(
-        [
-            rng.uniform(lo, hi, (steps + 1, *plant.state_shape)).ravel(),
-            rng.uniform(u_lo, u_hi, (moves, plant.n_inputs)).ravel(),
-        ]
-    )
+    y = random_horizon_point(plant, steps, moves)
+    rng = np.random.default_rng(1)
     lam = rng.normal(size=torch_eq.n_equations)
 
     def dense(structure, values, n_rows):

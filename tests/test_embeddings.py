@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import needs, read_jsonl, steps_array
+from conftest import needs, random_horizon_point, read_jsonl, steps_array
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import ConfigError, FormulationMismatchError, IncompatibleCombinationError
@@ -113,15 +113,8 @@ def assert_derivatives_match(plant, surrogate, steps=6, moves=3):
 
     d = EFEEmbedding().derivatives(plant, surrogate)
     structured, dense = HorizonEquations(d, steps, moves), HorizonEquations(d, steps, moves, dense=True)
-    rng = np.random.default_rng(0)
-    lo, hi = plant.state_bounds()
-    u_lo, u_hi = plant.input_bounds()
-    y = np.concatenate(
-        [
-            rng.uniform(lo, hi, (steps + 1, *plant.state_shape)).ravel(),
-            rng.uniform(u_lo, u_hi, (moves, plant.n_inputs)).ravel(),
-        ]
-    )
+    y = random_horizon_point(plant, steps, moves)
+    rng = np.random.default_rng(1)
     lam = rng.normal(size=structured.n_equations)
     np.testing.assert_allclose(structured.jacobian(y), dense.jacobian(y), rtol=0, atol=1e-10)
     np.testing.assert_allclose(structured.hessian(y, lam), dense.hessian(y, lam), rtol=0, atol=1e-10)
