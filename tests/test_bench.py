@@ -109,15 +109,21 @@ class Gated:
             f'backend = {{ name = "test-gated", options = {{ {inline} }} }}\n'
         )
 
-    def start(self, *argv) -> subprocess.Popen:
-        """A bench in its own session, as from a terminal of its own."""
-        with (self.tmp_path / f"bench-{len(self.started)}.log").open("w") as log:
-            process = subprocess.Popen(
-                [sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )
+    def start(self, *argv, hangup: signal.Handlers = signal.SIG_DFL) -> subprocess.Popen:
+        """A bench in its own session, as from a terminal of its own: SIGHUP at its default whatever
+        this test process inherited (a test run under `nohup` ignores it, and so would the bench),
+        or ignored (`hangup=signal.SIG_IGN`) as `nohup` starts it. A child inherits the disposition."""
+        previous = signal.signal(signal.SIGHUP, hangup)
+        try:
+            with (self.tmp_path / f"bench-{len(self.started)}.log").open("w") as log:
+                process = subprocess.Popen(
+                    [sys.executable, "-m", "surrogate_nmpc.cli", "bench", *argv],
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )
+        finally:
+            signal.signal(signal.SIGHUP, previous)
         self.started.append(process)
         return process
 
@@ -496,6 +502,21 @@ def test_resume_reruns_nothing_finished_and_completes_the_interrupted_combinatio
     outcome = json.loads((out / "second" / "bench.json").read_text())
     assert outcome["state"] == "completed" and outcome["steps_this_run"] == 10
     assert steps_of(out / "second") == list(range(12))
+
+
+def test_a_bench_started_with_nohup_outlives_a_hangup_and_completes(tmp_path, gated):
+    """`nohup` asks the bench to outlive its terminal: SIGHUP, ignored, changes nothing (the kernel
+    drops an ignored signal when it is sent, so the release below cannot come before it)."""
+    matrix = tmp_path / "m.toml"
+    matrix.write_text('name = "m"\n' + gated.toml_case("only", free_solves=2, release=str(gated.release)))
+    out = tmp_path / "out"
+    proc = gated.start(str(matrix), "--out", str(out), "--steps", "4", "--no-figures", hangup=signal.SIG_IGN)
+    wait_for(lambda: len(steps_of(out / "only")) >= 2, "the case made two steps", proc)
+    os.kill(proc.pid, signal.SIGHUP)
+    gated.release.touch()
+    assert proc.wait(PATIENCE_S) == 0
+    assert json.loads((out / "only" / "bench.json").read_text())["state"] == "completed"
+    assert steps_of(out / "only") == [0, 1, 2, 3]
 
 
 @pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="the test finds workers in /proc")
