@@ -861,6 +861,92 @@ def test_softplus_exports_as_softplus_nodes_for_omlt_and_onnx_runtime_checks_the
     np.testing.assert_allclose(omlt_outputs(path, x, u), torch_outputs(network, x, u), rtol=0, atol=1e-8)
 
 
+def onnx_surrogate(path, plant, **options):
+    from surrogate_nmpc.surrogates.imported import OnnxSurrogate
+
+    surrogate = OnnxSurrogate(OnnxSurrogate.Config(model=str(path), **options))
+    surrogate.bind(plant)
+    return surrogate
+
+
+@needs("onnx")
+@pytest.mark.parametrize("plant_name, kind", [(p, k) for p, k, _ in SHIPPED])
+def test_an_export_fed_back_as_an_onnx_surrogate_predicts_what_the_network_does(tmp_path, plant_name, kind):
+    """The file is in scaled units; its metadata names the scaling, so it is read in plant units."""
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+
+    plant = plant_named(plant_name)
+    surrogate = bound(kind, plant)
+    path = export_onnx(surrogate.description(), tmp_path / "model.onnx")
+    fed_back = onnx_surrogate(path, plant)
+    x, u = random_states_and_inputs(plant, n=20)
+    (x_lo, x_hi) = plant.state_bounds()
+    gap = np.abs(fed_back.predict(x, u) - surrogate.predict(x, u)) / (x_hi - x_lo)
+    assert gap.max() < 1e-9
+
+
+@needs("onnx")
+def test_an_export_fed_back_gives_the_closed_loop_of_the_network_it_was_exported_from(tmp_path):
+    from conftest import read_jsonl
+
+    from surrogate_nmpc import build
+    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+    from surrogate_nmpc.testing import SHORT_HORIZON
+
+    plant = IsothermalPFRPlant()
+    path = export_onnx(bound("pinn", plant).description(), tmp_path / "b1-pinn.onnx")
+    records = {}
+    for label, surrogate in (("pinn", "pinn"), ("onnx", {"name": "onnx", "options": {"model": str(path)}})):
+        config = {
+            "plant": {"name": "b1", "options": SHORT_HORIZON},
+            "embedding": "efe",
+            "surrogate": surrogate,
+        }
+        summary = build({**config, "steps": 3}).run(tmp_path / label)
+        assert summary["completed"] and summary["n_failed"] == 0, (label, summary["failure"])
+        records[label] = read_jsonl(tmp_path / label / "steps.jsonl")
+    (x_lo, x_hi), (u_lo, u_hi) = plant.state_bounds(), plant.input_bounds()
+    for key, span in (("x", x_hi - x_lo), ("u", u_hi - u_lo)):
+        pinn, fed_back = (np.array([step[key] for step in records[label]]) for label in ("pinn", "onnx"))
+        np.testing.assert_allclose(fed_back / span, pinn / span, rtol=0, atol=1e-6, err_msg=key)
+
+
+@needs("onnx")
+def test_an_export_whose_sidecars_are_missing_or_altered_is_refused(tmp_path):
+    import onnx
+
+    from surrogate_nmpc.surrogates.onnx_export import EXPORT_KEY, export_onnx
+
+    plant = IsothermalPFRPlant()
+    path = export_onnx(bound("pinn", plant).description(), tmp_path / "model.onnx")
+    scaling, bounds = Path(f"{path}.scaling.json"), Path(f"{path}.bounds.json")
+    with pytest.raises(ConfigError, match="is a surrogate-nmpc export.*residual.*do not apply"):
+        onnx_surrogate(path, plant, residual=True)
+    written = {file: file.read_text() for file in (scaling, bounds)}
+    altered = json.loads(written[scaling])
+    altered["factor_inputs"][0] *= 1.5
+    for file, text, message in (
+        (scaling, None, r"sidecar .*model\.onnx\.scaling\.json is missing; export writes the three files"),
+        (bounds, None, r"sidecar .*model\.onnx\.bounds\.json is missing"),
+        (scaling, json.dumps(altered), r"scaling\.json does not match what export wrote beside"),
+        (bounds, "[]", r"bounds\.json does not match"),
+        (scaling, "{not json", r"scaling\.json cannot be read as JSON"),
+    ):
+        if text is None:
+            file.unlink()
+        else:
+            file.write_text(text)
+        with pytest.raises(ModelFileError, match=f"^surrogate 'onnx': .*{message}") as refused:
+            onnx_surrogate(path, plant)
+        assert "\n" not in str(refused.value)
+        file.write_text(written[file])
+    model = onnx.load(str(path))
+    onnx.helper.set_model_props(model, {EXPORT_KEY: json.dumps({"format": 99, "scaling": {}})})
+    onnx.save(model, str(path))
+    with pytest.raises(ModelFileError, match="export of format 99; this version reads format 1"):
+        onnx_surrogate(path, plant)
+
+
 # ---- shipped models ----------------------------------------------------------------------------
 @pytest.mark.parametrize("plant_name, kind, bar", SHIPPED)
 def test_shipped_models_meet_the_accuracy_bars(plant_name, kind, bar):

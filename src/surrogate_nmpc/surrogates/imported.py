@@ -20,7 +20,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
+from ..errors import ConfigError, ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
 from ..interfaces.component import Availability, ComponentConfig, modules_available
 from ..interfaces.surrogate import Surrogate, batched
 
@@ -102,9 +102,20 @@ class OnnxSurrogate(Surrogate):
             model = onnx.load_from_string(data)
         except Exception as exc:  # protobuf's DecodeError and friends
             raise ModelFileError(f"surrogate 'onnx': {source} is not an ONNX model ({exc})") from None
+        from .onnx_export import in_plant_units
         from .onnx_import import describe_onnx
 
         c = self.config
+        try:  # a file `surrogate-nmpc export` wrote is in scaled units: read through its scaling
+            exported = in_plant_units(model, None if self._graph is not None else source)
+        except ModelFileError as exc:
+            raise ModelFileError(f"surrogate 'onnx': {exc}") from None
+        if exported is not model and (c.residual or c.state_input is not None):
+            raise ConfigError(
+                f"surrogate 'onnx': {source} is a surrogate-nmpc export (the next state from one flat "
+                "input); options residual, state_input and control_input do not apply to it"
+            )
+        model = exported
         try:
             description = describe_onnx(
                 model, plant, residual=c.residual, state_input=c.state_input, control_input=c.control_input

@@ -13,6 +13,12 @@ Next to `OUT.onnx` go the sidecars:
   of OMLT's `write_onnx_model_with_bounds`, read by `load_onnx_neural_network_with_bounds`;
 - `OUT.onnx.scaling.json`: `offset_inputs`, `factor_inputs`, `offset_outputs`, `factor_outputs`
   (lists), the keyword arguments of OMLT's `OffsetScaling`: scaled = (v - offset) / factor.
+
+The model also carries the scaling in its `metadata_props` (key `EXPORT_KEY`, with the format
+version), so the `onnx` surrogate recognises a file written here and reads it in plant units
+(`in_plant_units`): fed back, it is the network that was exported, not one that takes plant units
+as if they were scaled ones. The sidecars must be there and agree, so OMLT and the library read the
+same network.
 """
 
 from __future__ import annotations
@@ -22,12 +28,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UnsupportedModelError
+from ..errors import ModelFileError, UnsupportedModelError
 from .activations import ONNX_OPS
 from .description import NetworkDescription
 
 OPSET = 17
 BOUNDS_SUFFIX, SCALING_SUFFIX = ".bounds.json", ".scaling.json"
+#: the metadata_props key of an export: JSON {"format": EXPORT_FORMAT, "scaling": the scaling sidecar's dict}
+EXPORT_KEY, EXPORT_FORMAT = "surrogate_nmpc.export", 1
 
 
 #: the activations OMLT's ONNX reader takes (its `_ACTIVATION_OP_TYPES`, less LogSoftmax)
@@ -96,23 +104,140 @@ def offset_scaling(description: NetworkDescription) -> dict[str, list[float]]:
     }
 
 
+def scaled_input_bounds(n_inputs: int) -> list[dict]:
+    """The bounds sidecar: [-1, 1] for each input, in the format of OMLT's write_input_bounds for a
+    list of (lower, upper) pairs."""
+    return [{"key": i, "lower_bound": -1.0, "upper_bound": 1.0} for i in range(n_inputs)]
+
+
 def export_onnx(description: NetworkDescription, path: str | Path) -> Path:
     """Write `path` and its two sidecars (`path`.bounds.json, `path`.scaling.json); returns `path`."""
     import onnx
 
     model = onnx_model(description)
+    scaling = offset_scaling(description)
+    onnx.helper.set_model_props(
+        model, {EXPORT_KEY: json.dumps({"format": EXPORT_FORMAT, "scaling": scaling})}
+    )
     onnx.checker.check_model(model, full_check=True)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(path))
-    scaling = offset_scaling(description)
-    # the format of OMLT's write_input_bounds for a list of (lower, upper) pairs
-    bounds = [
-        {"key": i, "lower_bound": -1.0, "upper_bound": 1.0} for i in range(len(scaling["offset_inputs"]))
-    ]
+    bounds = scaled_input_bounds(len(scaling["offset_inputs"]))
     Path(f"{path}{BOUNDS_SUFFIX}").write_text(json.dumps(bounds))
     Path(f"{path}{SCALING_SUFFIX}").write_text(json.dumps(scaling, indent=1))
     return path
+
+
+def in_plant_units(model, path: str | Path | None):
+    """`model` itself, or, for a file `export_onnx` wrote (its `EXPORT_KEY` metadata), the same network
+    taking and giving plant units: the scaling written around the graph (Sub, Div before it; Mul, Add
+    after it), as OMLT's `OffsetScaling` applies it. `path` is where the model was read from (its
+    sidecars lie beside it); an export whose sidecars are missing or disagree with its metadata is
+    refused in one line, since OMLT would read another network from the same files."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    entry = next((p.value for p in model.metadata_props if p.key == EXPORT_KEY), None)
+    if entry is None:
+        return model
+    scaling = _recorded_scaling(entry, path)
+    _check_sidecars(path, scaling)
+    graph_in, graph_out = (
+        _single(model.graph.input, path, "input"),
+        _single(model.graph.output, path, "output"),
+    )
+    x, x_next = graph_in.name, graph_out.name
+    physical_in, physical_out = f"{x}_plant_units", f"{x_next}_plant_units"
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    graph = out.graph
+    graph.initializer.extend(
+        numpy_helper.from_array(np.asarray(value, dtype=np.float64), f"export_{name}")
+        for name, value in scaling.items()
+    )
+    nodes = list(graph.node)
+    del graph.node[:]
+    graph.node.extend(
+        [
+            helper.make_node(
+                "Sub", [physical_in, "export_offset_inputs"], [f"{x}_centred"], name="unscale_in"
+            ),
+            helper.make_node("Div", [f"{x}_centred", "export_factor_inputs"], [x], name="scale_in"),
+            *nodes,
+            helper.make_node(
+                "Mul", [x_next, "export_factor_outputs"], [f"{x_next}_spread"], name="unscale_out"
+            ),
+            helper.make_node(
+                "Add", [f"{x_next}_spread", "export_offset_outputs"], [physical_out], name="shift_out"
+            ),
+        ]
+    )
+    for values, name in ((graph.input, physical_in), (graph.output, physical_out)):
+        renamed = onnx.ValueInfoProto()
+        renamed.CopyFrom(values[0])
+        renamed.name = name
+        del values[:]
+        values.append(renamed)
+    return out
+
+
+def _recorded_scaling(entry: str, path) -> dict[str, list[float]]:
+    """The scaling in an export's metadata, checked to be what `export_onnx` writes."""
+    try:
+        record = json.loads(entry)
+        version, scaling = record["format"], record["scaling"]
+    except (ValueError, KeyError, TypeError):
+        raise ModelFileError(f"{path}: its {EXPORT_KEY} metadata is not what export writes") from None
+    if version != EXPORT_FORMAT:
+        raise ModelFileError(
+            f"{path} is a surrogate-nmpc export of format {version}; this version reads format {EXPORT_FORMAT}"
+        )
+    names = ("offset_inputs", "factor_inputs", "offset_outputs", "factor_outputs")
+    if not isinstance(scaling, dict) or sorted(scaling) != sorted(names):
+        raise ModelFileError(f"{path}: its {EXPORT_KEY} metadata has no scaling {', '.join(names)}")
+    return {name: scaling[name] for name in names}
+
+
+def _check_sidecars(path, scaling: dict[str, list[float]]):
+    """Both sidecars beside `path`, holding what `export_onnx` wrote with this scaling."""
+    bounds = scaled_input_bounds(len(scaling["offset_inputs"]))
+    for suffix, matches in (
+        (SCALING_SUFFIX, lambda found: _same_scaling(found, scaling)),
+        (BOUNDS_SUFFIX, lambda found: found == bounds),
+    ):
+        sidecar = None if path is None else Path(f"{path}{suffix}")
+        if sidecar is None or not sidecar.is_file():
+            raise ModelFileError(
+                f"{path or 'the graph'} is a surrogate-nmpc export (scaled units) but its sidecar "
+                f"{sidecar or suffix} is missing; export writes the three files together"
+            )
+        try:
+            found = json.loads(sidecar.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise ModelFileError(f"{sidecar} cannot be read as JSON ({exc})") from None
+        if not matches(found):
+            raise ModelFileError(
+                f"{sidecar} does not match what export wrote beside {path} (the sidecar of another "
+                "export, or edited); export the network again"
+            )
+
+
+def _same_scaling(found, expected: dict[str, list[float]]) -> bool:
+    """Whether a parsed scaling sidecar holds `expected`'s lists, to float64 rounding."""
+    try:
+        return found.keys() == expected.keys() and all(
+            np.shape(found[k]) == np.shape(v) and np.allclose(found[k], v, rtol=1e-12, atol=0)
+            for k, v in expected.items()
+        )
+    except (AttributeError, TypeError, ValueError):
+        return False
+
+
+def _single(values, path, what: str):
+    if len(values) != 1:
+        raise ModelFileError(f"{path}: an export has one graph {what}, this file has {len(values)}")
+    return values[0]
 
 
 def _softplus_expanded(model):
