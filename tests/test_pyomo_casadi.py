@@ -76,12 +76,12 @@ def test_pyomo_casadi_needs_only_pyomo_and_casadi(monkeypatch, registry):
 
 def test_pyomo_casadi_refuses_options_its_ipopt_does_not_take(registry):
     with pytest.raises(
-        ConfigError, match="backend 'pyomo-casadi': Ipopt refused the options: .*no_such_option"
-    ):
+        ConfigError, match="backend 'pyomo-casadi': Ipopt refused the options: "
+    ):  # a name passed through (backends/option_passthrough.py) with a value Ipopt does not take
         build(
             {
                 "plant": "b1",
-                "backend": {"name": "pyomo-casadi", "options": {"options": {"no_such_option": 1}}},
+                "backend": {"name": "pyomo-casadi", "options": {"options": {"mu_strategy": "sideways"}}},
             },
             registry,
         )

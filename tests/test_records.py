@@ -195,8 +195,12 @@ def test_an_unavailable_linear_solver_or_unknown_ipopt_option_is_refused_at_buil
         ConfigError, match=r"linear_solver 'ma57' is not available in this Ipopt; available: mumps"
     ):
         build({"plant": "b1", "backend": {"name": backend, "options": {"linear_solver": "ma57"}}})
-    with pytest.raises(ConfigError, match="Ipopt refused the options: .*foo_bar"):
+    with pytest.raises(ConfigError, match="'foo_bar' is not among the solver options passed through"):
         build({"plant": "b1", "backend": {"name": backend, "options": {"options": {"foo_bar": 1}}}})
+    with pytest.raises(ConfigError, match="Ipopt refused the options: "):
+        build(
+            {"plant": "b1", "backend": {"name": backend, "options": {"options": {"mu_strategy": "sideways"}}}}
+        )
 
 
 def test_iteration_counts_the_solver_did_not_report_are_recorded_as_none():

@@ -321,6 +321,8 @@ class ClosedLoop:
                     f"cannot resume {out_dir} for {n_steps} steps: it holds {len(previous)} already "
                     "(ask for as many or more, or --overwrite)"
                 )
+            if hasattr(self.problem, "log_into"):  # a plugin's need not derive from TranscribedProblem
+                self.problem.log_into(out_dir)  # the solver's own log file, where asked for
             recorder = RunRecorder(out_dir, self.summary, previous, replace=overwrite)
             return self._run(recorder, previous, n_steps, on_step, deadline)
 

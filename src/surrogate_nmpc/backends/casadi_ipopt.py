@@ -24,7 +24,7 @@ from ..interfaces.component import modules_available
 from ..numerics.blocks import BlockLayout
 from ..physics.ops import ops_named
 from ..status import ipopt_status
-from .ipopt_options import IpoptConfig, captured_stdout, check_ipopt_options, reported_iterations
+from .ipopt_options import IpoptConfig, IpoptLog, captured_stdout, check_ipopt_options, reported_iterations
 
 
 def _bounds(value, shape, default):
@@ -142,7 +142,7 @@ def _matrix_part(ca, residual, indices):
     return part
 
 
-class CasadiNLP(CompiledNLP):
+class CasadiNLP(IpoptLog, CompiledNLP):
     def __init__(self, builder: CasadiBuilder, config: IpoptConfig):
         ca = builder.casadi
         self.casadi, self.config = ca, config
@@ -183,7 +183,11 @@ class CasadiNLP(CompiledNLP):
         """Solve with these Ipopt options from now on, the problem kept (a benchmark compares
         linear solvers on one build): CasADi fixes the options when it makes the solver."""
         self.config = config
-        opts = {"ipopt": config.ipopt_options(), "print_time": False, **self._derivative_options}
+        opts = {
+            "ipopt": config.ipopt_options(self.log_folder),
+            "print_time": False,
+            **self._derivative_options,
+        }
         self.solver = self.casadi.nlpsol("solver", "ipopt", self._nlp, opts)
 
     def solve(self, parameters, initial):
@@ -210,7 +214,7 @@ class CasadiNLP(CompiledNLP):
             "solver": "ipopt (casadi nlpsol)",
             "casadi_version": self.casadi.__version__,
             "ipopt_version": bundled_ipopt_version(),
-            "ipopt_options": self.config.ipopt_options(),
+            "ipopt_options": self.config.ipopt_options(self.log_folder),
             "linear_solver": self.config.linear_solver_used(),
         }
 

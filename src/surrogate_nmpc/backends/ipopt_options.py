@@ -11,13 +11,16 @@ import sys
 import tempfile
 import warnings
 from contextlib import contextmanager
+from pathlib import Path
 from types import SimpleNamespace
-from typing import Literal, get_args
+from typing import ClassVar, Literal, get_args
 
-from pydantic import Field
+from pydantic import Field, field_validator
+from pydantic_core import PydanticCustomError
 
 from ..errors import ConfigError
 from ..interfaces.component import ComponentConfig
+from .option_passthrough import IPOPT_LOG, IPOPT_PASSED, refused_option
 
 #: MUMPS ICNTL(7) codes by name
 MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6, "auto": 7}
@@ -49,8 +52,20 @@ class IpoptConfig(ComponentConfig):
     print_level: int = Field(0, ge=0, le=12)
     max_wall_time: float | None = Field(None, gt=0, description="s; None = no limit")
     options: dict[str, int | float | str] = Field(
-        default_factory=dict, description="any further Ipopt options, passed through unchanged"
+        default_factory=dict,
+        description="further Ipopt options, passed through unchanged: those of "
+        "backends.option_passthrough (none names a file or a library)",
     )
+
+    #: the option names `options` may hold (`option_passthrough`)
+    PASSED_OPTIONS: ClassVar[frozenset[str]] = IPOPT_PASSED
+
+    @field_validator("options")
+    @classmethod
+    def _only_passed_options(cls, options):
+        if problem := refused_option(options, cls.PASSED_OPTIONS):
+            raise PydanticCustomError("solver_option", problem)
+        return options
 
     @classmethod
     def defaults_for(cls, choices):
@@ -66,8 +81,11 @@ class IpoptConfig(ComponentConfig):
         ordering = names.get(options.get("mumps_pivot_order", MUMPS_ORDERINGS["auto"]), "user")
         return f"mumps {ordering}" + (" (MUMPS chooses)" if ordering == "auto" else "")
 
-    def ipopt_options(self) -> dict[str, int | float | str]:
-        """The options as Ipopt names them."""
+    def ipopt_options(self, log_folder: Path | None = None) -> dict[str, int | float | str]:
+        """The options as Ipopt names them. No options file is read (`option_file_name`); the log
+        that `file_print_level` asks for goes to `IPOPT_LOG` in `log_folder` (none without one)."""
+        if problem := refused_option(self.options, self.PASSED_OPTIONS):  # a copy made unvalidated
+            raise ConfigError(f"backend options: {problem}")
         opts: dict[str, int | float | str] = {
             "tol": self.tol,
             "acceptable_tol": self.acceptable_tol,
@@ -81,7 +99,22 @@ class IpoptConfig(ComponentConfig):
         if self.max_wall_time is not None:
             opts["max_wall_time"] = self.max_wall_time
         opts.update(self.options)
+        opts["option_file_name"] = ""  # Ipopt's word for "read none", not even ./ipopt.opt
+        if "file_print_level" in self.options and log_folder is not None:
+            opts["output_file"] = str(Path(log_folder) / IPOPT_LOG)
         return opts
+
+
+class IpoptLog:
+    """What an Ipopt NLP does with its run folder (`CompiledNLP.log_into`): keeps it for the log
+    file, and makes its solver anew (`set_ipopt_config`) where the options ask for one."""
+
+    log_folder: Path | None = None
+
+    def log_into(self, folder) -> None:
+        self.log_folder = Path(folder)
+        if "file_print_level" in self.config.options:
+            self.set_ipopt_config(self.config)
 
 
 #: statuses with which Ipopt stops before its first iteration: it reported no iteration count

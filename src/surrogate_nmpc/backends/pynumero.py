@@ -14,7 +14,7 @@ from pathlib import Path
 from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult
 from ..interfaces.component import Availability, modules_available
 from ..status import pyomo_status
-from .ipopt_options import IpoptConfig
+from .ipopt_options import IpoptConfig, IpoptLog
 from .pyomo_compile import ModelContents
 from .pyomo_model import PyomoBuilder
 
@@ -28,16 +28,21 @@ def asl_available() -> bool:
     return ctypes.util.find_library("pynumero_ASL") is not None
 
 
-class PyNumeroNLP(CompiledNLP):
+class PyNumeroNLP(IpoptLog, CompiledNLP):
     def __init__(self, builder: PyomoBuilder, config: IpoptConfig):
         import pyomo.environ as pyo
 
-        self.pyo, self.builder, self.config = pyo, builder, config
-        self.solver = pyo.SolverFactory("cyipopt")
-        for key, value in config.ipopt_options().items():
-            self.solver.config.options[key] = value
+        self.pyo, self.builder = pyo, builder
+        self.set_ipopt_config(config)
         contents = ModelContents(builder.model, builder.builder_variable_data())
         self.n_variables, self.n_constraints = len(contents.variables), contents.n_rows
+
+    def set_ipopt_config(self, config: IpoptConfig) -> None:
+        """Solve with these Ipopt options from now on: a new Pyomo solver holds them."""
+        self.config = config
+        self.solver = self.pyo.SolverFactory("cyipopt")
+        for key, value in config.ipopt_options(self.log_folder).items():
+            self.solver.config.options[key] = value
 
     def solve(self, parameters, initial):
         self.builder.set_parameters(parameters)
@@ -61,7 +66,7 @@ class PyNumeroNLP(CompiledNLP):
     def solver_info(self):
         return {
             "solver": "ipopt (Pyomo cyipopt solver, PyNumero ASL)",
-            "ipopt_options": self.config.ipopt_options(),
+            "ipopt_options": self.config.ipopt_options(self.log_folder),
             "linear_solver": self.config.linear_solver_used(),
         }
 

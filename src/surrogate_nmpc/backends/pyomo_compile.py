@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import UnsupportedModelError
 from ..interfaces.backend import CompiledNLP, ExternalEquations, SolveResult
 from ..status import ipopt_status
-from .ipopt_options import reported_iterations
+from .ipopt_options import IpoptLog, reported_iterations
 from .pyomo_to_casadi import PyomoToCasadi, numeric_linear_terms
 
 
@@ -494,7 +494,7 @@ class CompiledPyomoModel:
         return np.concatenate(parts)
 
 
-class CompiledPyomoNLP(CompiledNLP):
+class CompiledPyomoNLP(IpoptLog, CompiledNLP):
     """What both Pyomo Ipopt backends share: one compilation, the start point (the builder's blocks
     packed over the last successful solution, clipped to the bounds), the parameters re-read at every
     solve, Ipopt's options (a limited-memory Hessian where a grey box has none) and the result."""
@@ -509,7 +509,7 @@ class CompiledPyomoNLP(CompiledNLP):
         )
 
     def ipopt_options(self) -> dict:
-        opts = dict(self.config.ipopt_options())
+        opts = dict(self.config.ipopt_options(self.log_folder))
         if not self.compiled.exact_hessian:
             opts.setdefault("hessian_approximation", "limited-memory")
         return opts

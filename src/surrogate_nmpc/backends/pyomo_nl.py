@@ -11,7 +11,7 @@ import shutil
 import tempfile
 import time
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 from pydantic import Field
 
@@ -19,12 +19,22 @@ from ..errors import ConfigError, UnavailablePluginError
 from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult
 from ..interfaces.component import Availability, modules_available
 from ..status import pyomo_status
-from .ipopt_options import IpoptConfig
+from .ipopt_options import IpoptConfig, IpoptLog
+from .option_passthrough import IPOPT_PASSED, RIPOPT_PASSED
 from .pyomo_compile import ModelContents
 from .pyomo_model import PyomoBuilder
 
-#: options ripopt does not understand (it warns and ignores them); not passed to it
-_RIPOPT_UNKNOWN = {"acceptable_tol", "linear_solver", "mumps_pivot_order", "sb"}
+#: options ripopt does not understand (it warns and ignores them; it reads no options file and writes
+#: no log file); not passed to it
+_RIPOPT_UNKNOWN = {
+    "acceptable_tol",
+    "linear_solver",
+    "mumps_pivot_order",
+    "sb",
+    "option_file_name",
+    "output_file",
+    "file_print_level",
+}
 _ITERATIONS = (re.compile(r"Number of Iterations\.*:\s*(\d+)"), re.compile(r"^iterations:\s*(\d+)", re.M))
 
 
@@ -32,6 +42,8 @@ class PyomoNLConfig(IpoptConfig):
     solver: Literal["auto", "ipopt", "ripopt"] = Field(
         "auto", description="auto: ipopt if an executable is on PATH, else ripopt"
     )
+
+    PASSED_OPTIONS: ClassVar[frozenset[str]] = IPOPT_PASSED | RIPOPT_PASSED
 
     @classmethod
     def defaults_for(cls, choices):
@@ -63,25 +75,41 @@ def resolve_solver(name: str) -> str:
     return name
 
 
-class PyomoNLNLP(CompiledNLP):
+class PyomoNLNLP(IpoptLog, CompiledNLP):
     def __init__(self, builder: PyomoBuilder, config: PyomoNLConfig):
         import pyomo.environ as pyo
 
-        self.pyo, self.builder, self.config = pyo, builder, config
+        self.pyo, self.builder = pyo, builder
         self.solver_name = resolve_solver(config.solver)
         if self.solver_name == "ripopt":
             import pyomo_ripopt  # noqa: F401  (registers 'ripopt' with SolverFactory)
-        self.solver = pyo.SolverFactory(self.solver_name)
-        self.options = {
-            k: v
-            for k, v in config.ipopt_options().items()
-            if not (self.solver_name == "ripopt" and k in _RIPOPT_UNKNOWN)
-        }
-        for key, value in self.options.items():
-            self.solver.options[key] = value
+        self._log_dir = Path(tempfile.mkdtemp(prefix="surrogate-nmpc-nl-"))
+        self.set_ipopt_config(config)
         contents = ModelContents(builder.model, builder.builder_variable_data())
         self.n_variables, self.n_constraints = len(contents.variables), contents.n_rows
-        self._log_dir = Path(tempfile.mkdtemp(prefix="surrogate-nmpc-nl-"))
+
+    def set_ipopt_config(self, config: PyomoNLConfig) -> None:
+        """Solve with these options from now on, held by a new Pyomo solver. The ipopt executable,
+        which runs in the working folder, is pointed at an empty options file in this problem's own
+        temporary folder, so that an ipopt.opt of the working folder is not read."""
+        self.config = config
+        self.solver = self.pyo.SolverFactory(self.solver_name)
+        self.options = {
+            k: v
+            for k, v in config.ipopt_options(self.log_folder).items()
+            if not (self.solver_name == "ripopt" and k in _RIPOPT_UNKNOWN)
+        }
+        if self.solver_name == "ipopt":
+            empty = self._log_dir / "no-options.opt"
+            empty.touch()
+            self.options["option_file_name"] = str(empty)
+            spaced = [f"{k} = {v!r}" for k, v in self.options.items() if isinstance(v, str) and " " in v]
+            if spaced:  # the run folder's path, say: its command line would read the rest as options
+                raise ConfigError(
+                    f"backend 'pyomo-nl': the ipopt executable cannot take {spaced[0]} (a path with a space)"
+                )
+        for key, value in self.options.items():
+            self.solver.options[key] = value
 
     def solve(self, parameters, initial):
         pyo = self.pyo

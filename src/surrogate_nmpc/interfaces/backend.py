@@ -102,6 +102,10 @@ class CompiledNLP(ABC):
         """Solver name, version and options, recorded in the run summary."""
         return {}
 
+    def log_into(self, folder) -> None:  # noqa: B027  (a hook: most solvers write no log file)
+        """The run's folder, where the solver writes its own log file if its options ask for one
+        (under a name the backend chooses, never one from the options); by default it writes none."""
+
 
 class NLPBackend(Component):
     """Base of every backend; subclass `AlgebraicNLPBackend` or `ShootingBackend`."""

@@ -43,6 +43,9 @@ class TranscribedProblem(ABC):
     def solver_info(self) -> dict[str, Any]:
         return {}
 
+    def log_into(self, folder) -> None:  # noqa: B027  (a hook: most solvers write no log file)
+        """The run's folder, for the solver's own log file (`CompiledNLP.log_into`)."""
+
 
 class Transcriber(Component):
     """Writes a plant's optimal control problem, with an embedding's step model, for a backend."""

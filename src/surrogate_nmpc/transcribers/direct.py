@@ -103,6 +103,10 @@ class DirectProblem(TranscribedProblem):
     def solver_info(self):
         return self.nlp.solver_info()
 
+    def log_into(self, folder):
+        if hasattr(self.nlp, "log_into"):  # a plugin's NLP need not derive from CompiledNLP
+            self.nlp.log_into(folder)
+
 
 class DirectTranscriber(Transcriber):
     NAME = "direct"
