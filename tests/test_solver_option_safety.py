@@ -14,7 +14,7 @@ import pytest
 from test_cli import run_cli
 
 from surrogate_nmpc import build
-from surrogate_nmpc.backends.option_passthrough import IPOPT_LOG, IPOPT_PASSED, IPOPT_REFUSED
+from surrogate_nmpc.backends.option_passthrough import IPOPT_LOG, IPOPT_PASSED, IPOPT_REFUSED, RIPOPT_PASSED
 from surrogate_nmpc.backends.pyomo_cyipopt import _ProbeProblem
 from surrogate_nmpc.errors import ConfigError
 
@@ -284,3 +284,17 @@ def test_the_ipopt_executable_reads_an_empty_options_file_of_its_own(tmp_path, m
     assert nlp.solver.options["output_file"] == str(tmp_path / "run" / IPOPT_LOG)
     with pytest.raises(ConfigError, match=r"cannot take output_file = .*a path with a space"):
         nlp.log_into(tmp_path / "my run")
+
+
+def test_the_ripopt_allowlist_is_ripopts_own_option_list():
+    pytest.importorskip("pyomo_ripopt")
+    from pyomo_ripopt.ripopt_solver import _bundled_binary
+
+    if _bundled_binary() is None:
+        pytest.skip("pyomo-ripopt without its bundled binary")
+    help_text = subprocess.run([_bundled_binary(), "--help"], capture_output=True, text=True).stdout
+    documented = set(re.findall(r"^\s+([a-z][a-z0-9_]+)=<", help_text, re.M))
+    assert "tol" in documented and RIPOPT_PASSED <= documented
+    assert (
+        documented - IPOPT_PASSED == RIPOPT_PASSED
+    )  # every ripopt option beyond Ipopt's names, each a number or word
