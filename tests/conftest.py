@@ -40,6 +40,7 @@ def assert_report_rebuilds(out, names, figures: bool = False) -> None:
             "surrogate_nmpc.cli",
             "report",
             str(out),
+            "--overwrite",  # the report's other tables are still there
             *([] if figures else ["--no-figures"]),
         ],
         capture_output=True,

@@ -89,37 +89,22 @@ def test_a_second_process_is_refused_while_the_first_holds_the_folder_and_admitt
     assert len(read_jsonl(out / "steps.jsonl")) == 2
 
 
-def test_a_sigterm_while_a_step_is_written_leaves_summary_and_file_in_agreement(tmp_path):
+def test_a_sigterm_while_a_step_is_written_leaves_summary_and_file_in_agreement(tmp_path, monkeypatch):
     """The signal arrives between counting a step and writing it (the old order): both must agree."""
     loop = build({"plant": "b1", "steps": 8})
-
-    class SignalOnFifthLine:
-        def __init__(self, fh):
-            self.fh, self.lines = fh, 0
-
-        def write(self, text):
-            self.lines += 1
-            if self.lines == 5:
-                os.kill(os.getpid(), signal.SIGTERM)
-            return self.fh.write(text)
-
-        def __getattr__(self, name):
-            return getattr(self.fh, name)
-
     from surrogate_nmpc import results
 
-    original = results.RunRecorder._open
+    original, lines = results.append_line, []
 
-    def open_wrapped(self):
-        original(self)
-        self._fh = SignalOnFifthLine(self._fh)
+    def signal_on_fifth_line(fd, path, line):
+        lines.append(line)
+        if len(lines) == 5:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return original(fd, path, line)
 
-    results.RunRecorder._open = open_wrapped
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            loop.run(tmp_path)
-    finally:
-        results.RunRecorder._open = original
+    monkeypatch.setattr(results, "append_line", signal_on_fifth_line)
+    with pytest.raises(KeyboardInterrupt):
+        loop.run(tmp_path)
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["completed"] == "interrupted"
     assert summary["n_steps"] == len(read_jsonl(tmp_path / "steps.jsonl")) == 5
@@ -431,7 +416,10 @@ def test_a_new_run_writes_its_summary_before_its_steps_file(tmp_path, monkeypatc
     monkeypatch.setattr(
         results,
         "write_json",
-        lambda path, data: (seen.append((tmp_path / "steps.jsonl").exists()), original(path, data)),
+        lambda path, data, **kw: (
+            seen.append((tmp_path / "steps.jsonl").exists()),
+            original(path, data, **kw),
+        ),
     )
     build({"plant": "b1", "steps": 1}).run(tmp_path)
     assert seen[0] is False

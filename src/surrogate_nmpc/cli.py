@@ -9,9 +9,10 @@ import sys
 import typing
 from pathlib import Path
 
-from .errors import ConfigError, SurrogateNMPCError
+from .errors import ConfigError, ExistingOutputError, SurrogateNMPCError
 from .interfaces import KINDS
 from .progress import add_verbosity, configure_logging, logger
+from .safe_writes import add_overwrite, is_disk_full
 from .surrogates.cli import add_subcommands as add_surrogate_subcommands
 from .version import __version__
 
@@ -338,7 +339,7 @@ def _run(args) -> int:
     if getattr(args, "plot", False):
         from .plots import plot_runs
 
-        say(f"figures: {', '.join(str(p) for p in plot_runs([out_dir]))}")
+        say(f"figures: {', '.join(str(p) for p in plot_runs([out_dir], overwrite=True))}")
     return 0
 
 
@@ -363,6 +364,7 @@ def _bench(args) -> int:
             out_dir,
             registry,
             resume=args.resume,
+            overwrite=args.overwrite,
             jobs=args.jobs,
             executor=args.executor,
             time_limit_s=args.time_limit,
@@ -371,12 +373,12 @@ def _bench(args) -> int:
         )
     except KeyboardInterrupt:
         try:
-            write_report(out_dir, figures=False)
+            write_report(out_dir, figures=False, overwrite=True)
         except ConfigError:  # interrupted before any record was written: there is nothing to report
             pass
         print(f"interrupted: records so far are kept in {out_dir}/; continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
-    written = write_report(out_dir, figures=not args.no_figures)
+    written = write_report(out_dir, figures=not args.no_figures, overwrite=True)
     if not args.quiet:
         print((out_dir / "table3.md").read_text(encoding="utf-8"))
     for note in written.get("missing", []):
@@ -389,7 +391,7 @@ def _bench(args) -> int:
 def _report(args) -> int:
     from .bench.report import write_report
 
-    written = write_report(args.dir, figures=not args.no_figures)
+    written = write_report(args.dir, figures=not args.no_figures, overwrite=args.overwrite)
     for note in written.get("missing", []):
         logger.warning(note)
     print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
@@ -402,7 +404,7 @@ def _add_plot_subcommand(sub) -> None:
     def plot(args) -> int:
         from .plots import plot_runs
 
-        written = plot_runs(args.runs, args.out)
+        written = plot_runs(args.runs, args.out, overwrite=args.overwrite)
         print(f"written: {', '.join(str(p) for p in written)}")
         return 0
 
@@ -410,11 +412,13 @@ def _add_plot_subcommand(sub) -> None:
         "plot",
         help="draw a run's outputs with setpoints, inputs with bounds and solve times (several runs overlaid)",
         epilog="example: surrogate-nmpc plot runs/b1-a runs/b1-b --out figures/",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     pp.add_argument("runs", nargs="+", metavar="RUN_DIR", help="folders written by `surrogate-nmpc run`")
     pp.add_argument(
         "--out", help="folder for the PNGs (default: the run's folder; required for several runs)"
     )
+    add_overwrite(pp, "replace the PNGs already in the folder")
     pp.set_defaults(func=plot)
 
 
@@ -522,10 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="continue the run recorded in --out after its last completed step (same configuration only)",
     )
-    rp.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace the run recorded in --out (it is kept until the new run records its first step)",
+    add_overwrite(
+        rp, "replace the run recorded in --out (it is kept until the new run records its first step)"
     )
     rp.add_argument(
         "--plot", action="store_true", help="draw the run's figures into --out at the end (as `plot`)"
@@ -559,6 +561,7 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument(
         "--resume", action="store_true", help="skip finished combinations, continue interrupted ones"
     )
+    add_overwrite(bp, "remove the results already in --out and run every combination afresh")
     bp.add_argument(
         "--time-limit",
         type=float,
@@ -594,6 +597,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("dir", help="a folder written by `surrogate-nmpc bench`")
     rep.add_argument("--no-figures", action="store_true", help="tables only")
+    add_overwrite(rep, "replace the tables and figures already in the folder")
     rep.set_defaults(func=_report)
     _add_plot_subcommand(sub)
     add_surrogate_subcommands(sub)
@@ -607,7 +611,14 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except SurrogateNMPCError as exc:
-        print(f"surrogate-nmpc: error: {exc}", file=sys.stderr)
+        message = exc.cli_message() if isinstance(exc, ExistingOutputError) else str(exc)
+        print(f"surrogate-nmpc: error: {message}", file=sys.stderr)
+        return EXIT_ERROR
+    except OSError as exc:  # a full disk met outside the library's writers (which say what they kept)
+        if not is_disk_full(exc):
+            raise
+        where = f" writing {exc.filename}" if exc.filename else ""
+        print(f"surrogate-nmpc: error: disk full{where} in `{args.command}`", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:  # Ctrl-C before a command's own handling starts (during a build, say)
         print("surrogate-nmpc: interrupted", file=sys.stderr)

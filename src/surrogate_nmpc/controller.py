@@ -22,11 +22,26 @@ import numpy as np
 
 from .assembly import Experiment
 from .config import ExperimentConfig
-from .errors import ConfigError, ControllerInputError, PlantSimulationError, ProblemTooLargeError, SolveError
+from .errors import (
+    ConfigError,
+    ControllerInputError,
+    DiskFullError,
+    PlantSimulationError,
+    ProblemTooLargeError,
+    SolveError,
+)
 from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
 from .registry import Registry
-from .results import RunRecorder, StepRecord, combination_label, prepare_run_folder, provenance, summarize
+from .results import (
+    DISK_FULL,
+    RunRecorder,
+    StepRecord,
+    combination_label,
+    prepare_run_folder,
+    provenance,
+    summarize,
+)
 from .status import RunEnd, SolveStatus
 
 
@@ -305,7 +320,9 @@ class ClosedLoop:
         after the last one, only with the configuration it was recorded with: the plant is advanced
         from that step's state and input, and the first new solve starts from the initial guess) or
         `overwrite` (replace it, once the first new step is recorded). The folder is locked while the
-        run writes. `deadline` is a `time.monotonic()` value checked between steps.
+        run writes. `deadline` is a `time.monotonic()` value checked between steps. A full disk
+        ends the run as interrupted (reason "disk full"; resumable) with a one-line `DiskFullError`
+        saying how many steps were kept.
         """
         with OutputLock(out_dir, "run folder"):
             previous = prepare_run_folder(
@@ -338,7 +355,7 @@ class ClosedLoop:
             controller.reset()
         self.final_state = None  # the running summary has none
         final = x  # the state after the last recorded step (None while a step's is not known yet)
-        ended, failure = RunEnd.COMPLETED, None
+        ended, failure, disk_full = RunEnd.COMPLETED, None, False
         with interrupt_on_signals():
             try:
                 for k in range(len(previous), n_steps):
@@ -372,6 +389,8 @@ class ClosedLoop:
                             f"step {k}: the plant state became non-finite under input {u.tolist()}"
                         )
                     final = x
+            except DiskFullError:  # resumable once there is room: the steps that fitted are kept
+                ended, failure, disk_full = RunEnd.INTERRUPTED, DISK_FULL, True
             except KeyboardInterrupt:
                 ended = RunEnd.INTERRUPTED
                 raise
@@ -380,7 +399,12 @@ class ClosedLoop:
                 raise
             finally:
                 self.final_state = None if final is None else np.asarray(final, dtype=float).tolist()
-                summary = recorder.finish(ended, failure)
+                try:
+                    summary = recorder.finish(ended, failure)
+                except DiskFullError:
+                    disk_full = True
+        if disk_full:
+            raise recorder.disk_full()
         return summary
 
     def monitored_outputs(self) -> list[str]:

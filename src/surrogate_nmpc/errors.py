@@ -89,3 +89,29 @@ class PhysicsMismatchError(SurrogateNMPCError):
 class ControllerInputError(SurrogateNMPCError, ValueError):
     """A value given to `Controller.step` (a measured state, a setpoint, a previous input) of the wrong
     shape or not finite; the message names the shape and the names expected."""
+
+
+class DiskFullError(SurrogateNMPCError):
+    """A write failed for want of space (ENOSPC) or quota (EDQUOT); the message names the folder and
+    what was kept (the earlier file, the steps recorded so far)."""
+
+
+class ExistingOutputError(ConfigError):
+    """A write target already holds a result that was not asked to be replaced. The message names
+    the Python keyword (`overwrite=True`); `cli_message` names the command-line flags instead
+    (`out_flag`: the one that chooses the target; None where the command has none)."""
+
+    def __init__(self, held: str, resume: str | None = None, out_flag: str | None = "--out"):
+        self.held, self.resume, self.out_flag = held, resume, out_flag
+        super().__init__(self._message(lambda name: f"{name}=True", out_flag and "another path"))
+
+    def cli_message(self) -> str:
+        return self._message(lambda name: f"--{name}", self.out_flag and f"another {self.out_flag}")
+
+    def _message(self, option, elsewhere: str | None) -> str:
+        ways = [f"pass {option('overwrite')} to replace it"]
+        if self.resume:
+            ways.append(f"{option('resume')} to {self.resume}")
+        if elsewhere:
+            ways.append(f"or choose {elsewhere}")
+        return f"{self.held}: {', '.join(ways)}"

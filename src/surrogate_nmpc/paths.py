@@ -1,4 +1,5 @@
-"""Checks that an output path can be written, made before any work so that a long run cannot fail at its end.
+"""Checks that an output path can be written, made before any work so that a long run cannot fail at its end,
+and that it is not the package's shipped models folder (`refuse_shipped`), which nothing writes.
 
 Both helpers probe by doing what the writer will do (create an entry in the folder, open the file
 for writing) instead of reading permission bits: as root `os.access` says yes to everything, while
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from importlib.resources import files
 from pathlib import Path
 
 from .errors import ConfigError
@@ -18,6 +20,7 @@ def check_writable_dir(path: str | Path, flag: str) -> Path:
     """`path` as a Path, if it is a folder (or can be made one) that this process can write into;
     otherwise a `ConfigError` naming `flag`, the path and the component that is in the way."""
     path = Path(path)
+    refuse_shipped(path, flag)
     _check_folder(path, flag, path)
     return path
 
@@ -29,6 +32,7 @@ def check_writable_file(path: str | Path, flag: str) -> Path:
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{flag} {path}: {path} is a folder, not a file")
+    refuse_shipped(path, flag)
     _check_folder(path.parent, flag, path)
     if os.path.lexists(path):
         try:  # append without writing: changes nothing, and fails where the write would
@@ -49,3 +53,20 @@ def _check_folder(folder: Path, flag: str, given: Path) -> None:
         os.rmdir(tempfile.mkdtemp(prefix=".write-check-", dir=existing))
     except OSError:
         raise ConfigError(f"{flag} {given}: {existing} is not writable") from None
+
+
+def shipped_models_folder() -> Path:
+    """The package's own `models/` folder: the shipped model files, which no command writes."""
+    return Path(str(files("surrogate_nmpc") / "models")).resolve()
+
+
+def refuse_shipped(path: str | Path, flag: str | None = None) -> None:
+    """A ConfigError for a path inside the package's shipped models folder, whatever `--overwrite` says."""
+    shipped = shipped_models_folder()
+    target = Path(path).resolve()
+    if target == shipped or shipped in target.parents:
+        where = f"{flag} {path}: " if flag else ""
+        raise ConfigError(
+            f"{where}{shipped} holds the models shipped with surrogate-nmpc, which nothing writes over "
+            "(--overwrite included); write elsewhere and name the file with --surrogate-model or the model option"
+        )

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .errors import ConfigError, RecordError
+from .errors import ConfigError, ExistingOutputError, RecordError
 from .results import SUMMARY_FILE, combination_label, read_json, read_steps
 
 PLOT_FILES = ("outputs.png", "inputs.png", "solve_time.png")
@@ -30,9 +30,10 @@ class _Run:
         return [s["t"] for s in self.steps]
 
 
-def plot_runs(run_dirs, out_dir: str | Path | None = None) -> list[Path]:
+def plot_runs(run_dirs, out_dir: str | Path | None = None, overwrite: bool = False) -> list[Path]:
     """Write outputs.png, inputs.png and solve_time.png of the runs in `run_dirs` into `out_dir`
-    (default: the run's own folder; required for several runs). Needs matplotlib."""
+    (default: the run's own folder; required for several runs), replacing those already there only
+    with `overwrite`. Needs matplotlib."""
     try:
         import matplotlib
     except ImportError:
@@ -58,6 +59,9 @@ def plot_runs(run_dirs, out_dir: str | Path | None = None) -> list[Path]:
             raise ConfigError("plotting several runs needs --out DIR for the figures")
         out_dir = runs[0].folder
     out_dir = Path(out_dir)
+    held = [name for name in PLOT_FILES if (out_dir / name).exists()]
+    if held and not overwrite:
+        raise ExistingOutputError(f"{out_dir} already holds figures ({', '.join(held)})")
     out_dir.mkdir(parents=True, exist_ok=True)
     if len({r.label for r in runs}) < len(runs):  # same combination twice: name them by folder
         for r in runs:

@@ -2,13 +2,16 @@
 
 Records are never lost to a second run: a folder that holds a run is continued (`resume`, only
 with the configuration it was recorded with) or replaced (`overwrite`, and only once the new run
-has recorded its first step), never written over by accident.
+has recorded its first step), never written over by accident. Nor to a failed write: every file is
+replaced whole (`safe_writes`), a step line is appended whole or not at all, and a full disk ends
+the run as interrupted, with the steps that fitted kept and the summary saying so.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import statistics
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -17,13 +20,16 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, RecordError
+from .errors import ConfigError, DiskFullError, ExistingOutputError, RecordError
 from .interfaces import KINDS
 from .interrupts import deferred_interrupts
+from .safe_writes import append_line, hold_room, write_text
 from .status import RunEnd, SolveStatus, run_end
 
 STEPS_FILE = "steps.jsonl"
 SUMMARY_FILE = "summary.json"
+DISK_FULL = "disk full"  # the reason of a run that a full disk interrupted
+RESERVE_FILE = ".summary-room"  # disk held while a run writes, for its final summary (RunRecorder)
 
 
 @dataclass
@@ -57,6 +63,7 @@ class RunRecorder:
     A step is written, flushed and counted with interrupts deferred, so a SIGTERM can never leave a
     summary and a file that disagree. With `replace`, an earlier run in the folder stays untouched
     until the first new step is recorded (a run whose first solve fails has wiped nothing).
+    `recorded` is what the summary on disk says (None until one was written).
     """
 
     def __init__(
@@ -70,9 +77,10 @@ class RunRecorder:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.summary_of = summary_of
         self.steps: list[StepRecord] = []
+        self.recorded: str | None = None
         self._previous = list(previous)
         self._replace = replace
-        self._fh = None
+        self._fd: int | None = None
         if not replace:
             self._open()
 
@@ -80,40 +88,67 @@ class RunRecorder:
         """Open `steps.jsonl` for the new steps, in an order that a kill at any moment leaves readable.
 
         A resumed run's steps stay where they are (only a line cut short by a kill is cut off). A new
-        or replacing run removes the earlier steps first, then writes its own summary, then starts the
-        steps file: the folder never holds steps without a summary, nor steps beside another run's."""
+        or replacing run writes its own summary, removing the earlier steps just before it takes the
+        place of the earlier summary, then starts the steps file: the folder never holds steps without
+        a summary, nor steps beside another run's, and a summary that cannot be written (a full disk)
+        leaves the earlier run as it was."""
         steps_path = self.out_dir / STEPS_FILE
         if self._previous:
             with steps_path.open("rb+") as fh:
                 fh.truncate(fh.read().rfind(b"\n") + 1)
             self.steps = list(self._previous)
-            mode = "a"
+            summary = self._write_summary(RunEnd.RUNNING, before_rename=None)
+            flags = os.O_APPEND
         else:
-            steps_path.unlink(missing_ok=True)
-            mode = "w"
-        write_json(self.out_dir / SUMMARY_FILE, self.summary_of(self.steps, RunEnd.RUNNING))
-        self._fh = steps_path.open(mode, encoding="utf-8")
+            summary = self._write_summary(
+                RunEnd.RUNNING, before_rename=lambda: steps_path.unlink(missing_ok=True)
+            )
+            flags = os.O_APPEND | os.O_CREAT | os.O_TRUNC
+        self._fd = os.open(steps_path, os.O_WRONLY | flags | getattr(os, "O_BINARY", 0), 0o666)
+        # room for the final summary, given up for it when the disk fills: the run still says how it ended
+        hold_room(self.out_dir / RESERVE_FILE, 4 * len(json.dumps(summary, default=_json_default)) + 2**16)
+
+    def _write_summary(self, ended: RunEnd, failure: str | None = None, before_rename=None) -> dict:
+        summary = self.summary_of(self.steps, ended, failure)
+        write_json(self.out_dir / SUMMARY_FILE, summary, before_rename=before_rename)
+        self.recorded = f"{ended}: {failure}" if failure else str(ended)
+        return summary
 
     def _write(self, step: StepRecord) -> None:
+        line = (json.dumps(asdict(step), default=_json_default) + "\n").encode("utf-8")
         with deferred_interrupts():
-            self._fh.write(json.dumps(asdict(step), default=_json_default) + "\n")
-            self._fh.flush()
+            append_line(self._fd, self.out_dir / STEPS_FILE, line)
             self.steps.append(step)
 
     def record(self, step: StepRecord) -> None:
-        if self._fh is None:
+        if self._fd is None:
             self._open()
         self._write(step)
 
     def finish(self, ended: RunEnd, failure: str | None = None) -> dict[str, Any]:
         """Close the steps file and write the final summary and `steps.csv` (not when nothing replaced
         the earlier run)."""
-        summary = self.summary_of(self.steps, ended, failure)
-        if self._fh is not None:
-            self._fh.close()
-            write_json(self.out_dir / SUMMARY_FILE, summary)
-            write_steps_csv(self.out_dir, [asdict(s) for s in self.steps], summary.get("plant") or {})
+        if self._fd is None:
+            return self.summary_of(self.steps, ended, failure)
+        os.close(self._fd)
+        self._fd = None
+        reserve = self.out_dir / RESERVE_FILE
+        try:
+            summary = self._write_summary(ended, failure)
+        except DiskFullError:  # the room held for it is given up, and the summary written there
+            reserve.unlink(missing_ok=True)
+            summary = self._write_summary(ended, failure)
+        reserve.unlink(missing_ok=True)
+        write_steps_csv(self.out_dir, [asdict(s) for s in self.steps], summary.get("plant") or {})
         return summary
+
+    def disk_full(self) -> DiskFullError:
+        """The one line of a run a full disk stopped: the folder, the steps kept, what the summary says."""
+        if self.recorded is None:
+            kept = "nothing was recorded and the folder holds what it held before"
+        else:
+            kept = f"{len(self.steps)} steps kept in {STEPS_FILE}; the summary says {self.recorded}"
+        return DiskFullError(f"disk full writing {self.out_dir}: {kept}")
 
 
 def describe_run(out_dir: str | Path) -> str | None:
@@ -195,10 +230,7 @@ def prepare_run_folder(
     if existing is None or overwrite:
         return []
     if not resume:
-        raise ConfigError(
-            f"{out_dir} already holds a run ({existing}): pass --resume to continue it, "
-            "--overwrite to replace it, or choose another --out"
-        )
+        raise ExistingOutputError(f"{out_dir} already holds a run ({existing})", resume="continue it")
     summary = read_json(out_dir / SUMMARY_FILE)
     if summary is None and not read_step_lines(out_dir):
         return []  # a steps file with no complete step and no summary: nothing was recorded
@@ -239,11 +271,10 @@ def record_build_failure(out_dir: str | Path, summary: dict | None) -> bool:
     return True
 
 
-def write_json(path: Path, data) -> None:
-    """Write a JSON file whole or not at all (a reader never sees half of it, a kill leaves the old one)."""
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n", encoding="utf-8")
-    tmp.replace(path)
+def write_json(path: Path, data, before_rename=None) -> None:
+    """Write a JSON file whole or not at all (a reader never sees half of it, a kill or a full disk
+    leaves the old one); `before_rename` as `safe_writes.write_files` takes it."""
+    write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n", before_rename=before_rename)
 
 
 def read_json(path: Path):
@@ -407,15 +438,15 @@ def flat_steps(steps: list[dict], plant: dict) -> tuple[list[str], list[list]]:
 def write_steps_csv(out_dir: str | Path, steps: list[dict], plant: dict) -> Path:
     """Write `steps.csv` beside `steps.jsonl`: the same steps as flat columns, for spreadsheets."""
     import csv
+    import io
 
     path = Path(out_dir) / STEPS_CSV
     columns, rows = flat_steps(steps, plant)
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", encoding="utf-8", newline="") as fh:
-        writer = csv.writer(fh, lineterminator="\n")
-        writer.writerow(columns)
-        writer.writerows([["" if v is None else v for v in row] for row in rows])
-    tmp.replace(path)
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    writer.writerows([["" if v is None else v for v in row] for row in rows])
+    write_text(path, buffer.getvalue())
     return path
 
 

@@ -31,7 +31,8 @@ from distributed import Client, Event, LocalCluster, Variable, get_worker
 
 from ..errors import ConfigError, first_line
 from ..progress import logger
-from ..results import write_json
+from ..results import RESERVE_FILE, write_json
+from ..safe_writes import write_bytes
 from ..status import CaseState
 from .matrix import BenchCase
 from .processes import (
@@ -67,7 +68,7 @@ def _files(folder: Path) -> dict[str, bytes]:
     return {
         str(path.relative_to(folder)): path.read_bytes()
         for path in sorted(folder.rglob("*"))
-        if path.is_file() and path.name != OUTCOME_FILE
+        if path.is_file() and path.name not in (OUTCOME_FILE, RESERVE_FILE)
     }
 
 
@@ -75,7 +76,7 @@ def _write_files(folder: Path, files: dict[str, bytes]) -> None:
     for name, data in files.items():
         path = folder / name
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(data)
+        write_bytes(path, data)
 
 
 class _Stop(Exception):

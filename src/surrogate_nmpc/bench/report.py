@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ExistingOutputError
 from ..results import SUMMARY_FILE, StepRecord, pandas_or_say_so, read_json, read_steps, summarize
+from ..safe_writes import write_figure, write_text
 from ..status import CaseState
 from .matrix import BenchCase
 from .runner import CASES_FILE, OUTCOME_FILE
@@ -584,7 +586,7 @@ def distance_floor(values: np.ndarray) -> float:
 
 def save_figure(fig, path: Path) -> Path:
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    write_figure(fig, path, dpi=120)
     import matplotlib.pyplot as plt
 
     plt.close(fig)
@@ -632,10 +634,18 @@ def write_scaling_figures(records: list[BenchRecords], out_dir: Path) -> list[Pa
     return written
 
 
-def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Path]]:
+#: the tables of a report: a folder holding one of them holds a report
+REPORT_TABLES = ("table3.md", "table3.csv", "scaling.md", "scaling.csv")
+
+
+def write_report(out_dir: str | Path, figures: bool = True, overwrite: bool = False) -> dict[str, list[Path]]:
     """Write table3.md, table3.csv and the figures into `out_dir` from the records there, and for a
-    bench with sweeps scaling.md, scaling.csv and the scaling figures."""
+    bench with sweeps scaling.md, scaling.csv and the scaling figures; a report already there is
+    replaced only with `overwrite`."""
     out_dir = Path(out_dir)
+    held = [name for name in REPORT_TABLES if (out_dir / name).exists()]
+    if held and not overwrite:
+        raise ExistingOutputError(f"{out_dir} already holds a report ({', '.join(held)})", out_flag=None)
     records = load_records(out_dir)
     rows = table_rows(records)
     text = markdown_table(rows)
@@ -653,16 +663,16 @@ def write_report(out_dir: str | Path, figures: bool = True) -> dict[str, list[Pa
             "(ratio = this backend / the one it is against):\n\n"
         )
         text += markdown_ratios(ratios)
-    (out_dir / "table3.md").write_text(text, encoding="utf-8")
-    (out_dir / "table3.csv").write_text(csv_table(rows), encoding="utf-8")
+    write_text(out_dir / "table3.md", text)
+    write_text(out_dir / "table3.csv", csv_table(rows))
     written = {"tables": [out_dir / "table3.md", out_dir / "table3.csv"], "figures": []}
     swept = scaling_rows(records)
     if swept:
         scaling_text = (
             markdown_table(swept, SCALING_COLUMNS) + "\n" + markdown_shared(swept) + markdown_slopes(swept)
         )
-        (out_dir / "scaling.md").write_text(scaling_text, encoding="utf-8")
-        (out_dir / "scaling.csv").write_text(csv_table(swept, SCALING_COLUMNS), encoding="utf-8")
+        write_text(out_dir / "scaling.md", scaling_text)
+        write_text(out_dir / "scaling.csv", csv_table(swept, SCALING_COLUMNS))
         written["tables"] += [out_dir / "scaling.md", out_dir / "scaling.csv"]
     if figures:
         try:

@@ -10,13 +10,14 @@ throughout, so a second bench on it is refused.
 from __future__ import annotations
 
 import importlib.util
+import shutil
 from contextlib import contextmanager
 from pathlib import Path
 from typing import NamedTuple
 
 from ..assembly import check_experiment
 from ..config import experiment_config
-from ..errors import ConfigError, SurrogateNMPCError, UnavailablePluginError
+from ..errors import ConfigError, ExistingOutputError, SurrogateNMPCError, UnavailablePluginError
 from ..interrupts import interrupt_on_signals
 from ..output_lock import LOCK_FILE, OutputLock
 from ..paths import check_writable_dir
@@ -113,6 +114,17 @@ def _holds_results(out_dir: Path) -> bool:
     return any(path.name != LOCK_FILE for path in out_dir.iterdir())
 
 
+def _clear(out_dir: Path) -> None:
+    """Remove a bench folder's results (its lock stays: this process holds it)."""
+    for path in out_dir.iterdir():
+        if path.name == LOCK_FILE:
+            continue
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        else:
+            path.unlink()
+
+
 def finished_before(prior: dict | None, time_limit_s: float | None, memory_limit_mb: float | None) -> bool:
     """Whether --resume leaves a combination alone: it completed or failed, or a limit stopped it
     that is no larger now (a larger one runs it on from its last step)."""
@@ -140,6 +152,7 @@ def run_bench(
     registry,
     *,
     resume: bool = False,
+    overwrite: bool = False,
     jobs: int = 1,
     executor: str = "local",
     time_limit_s: float | None = None,
@@ -149,9 +162,14 @@ def run_bench(
 ) -> dict[str, dict]:
     """Run `cases` into `out_dir` (one sub-folder each) on `executor` (see `parse_executor`); returns
     each case's outcome by id. `memory_limit_mb` (default `default_memory_limit_mb()` of the machine
-    that runs the case) applies to each combination's process.
+    that runs the case) applies to each combination's process. A folder that holds results is
+    continued with `resume`, or emptied first with `overwrite`, never written over otherwise.
     Everything the arguments and the matrix get wrong is refused before anything is written."""
     out_dir = check_writable_dir(out_dir, "--out")
+    if resume and overwrite:
+        raise ConfigError(
+            "--resume continues the bench in --out and --overwrite replaces it: give one of them"
+        )
     where = parse_executor(executor)
     check_limits(jobs, time_limit_s, memory_limit_mb, where)
     asked_mb = memory_limit_mb
@@ -160,9 +178,9 @@ def run_bench(
     planned = [(case, preflight(case, registry)) for case in cases]
     with OutputLock(out_dir, "bench folder"), interrupt_on_signals():
         if not resume and _holds_results(out_dir):
-            raise ConfigError(
-                f"{out_dir} already holds bench results: pass --resume to continue them, or choose another --out"
-            )
+            if not overwrite:
+                raise ExistingOutputError(f"{out_dir} already holds bench results", resume="continue them")
+            _clear(out_dir)
         with _cluster(where) as client:  # started (or reached) before anything is written
             _merge_cases(out_dir, cases)
             outcomes: dict[str, dict] = {}

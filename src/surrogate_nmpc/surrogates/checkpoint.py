@@ -6,7 +6,7 @@ moments, the random generator's state) are raw arrays behind a JSON header, and 
 is JSON. The JSON names its tensor file and that file's SHA-256, and the tensor file's name
 carries the hash: a save writes the new tensor file beside the old one, then replaces the JSON
 (each whole or not at all), then removes the old tensors, so a kill at any moment leaves a JSON
-that describes a complete tensor file. An old `checkpoint.pt` is refused without being opened.
+that describes a complete tensor file, and a full disk leaves the earlier checkpoint as it was. An old `checkpoint.pt` is refused without being opened.
 """
 
 from __future__ import annotations
@@ -15,8 +15,9 @@ import hashlib
 import json
 from pathlib import Path
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DiskFullError
 from ..results import write_json
+from ..safe_writes import disk_full, write_bytes
 
 FORMAT = "surrogate-nmpc-checkpoint"
 FORMAT_VERSION = 1
@@ -35,19 +36,26 @@ def save_checkpoint(path: Path, tensors: dict, info: dict) -> None:
     data = save({name: t.detach().cpu().contiguous() for name, t in tensors.items()})
     sha256 = hashlib.sha256(data).hexdigest()
     tensor_path = path.with_name(f"{path.stem}-{sha256[:16]}.safetensors")
-    tmp = tensor_path.with_suffix(".tmp")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp.write_bytes(data)
-    tmp.replace(tensor_path)
-    write_json(
-        path,
-        {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "tensors": {"file": tensor_path.name, "sha256": sha256},
-            **info,
-        },
-    )
+    new = not tensor_path.exists()  # else the earlier checkpoint's own tensors: never removed here
+    try:
+        write_bytes(tensor_path, data)
+        write_json(
+            path,
+            {
+                "format": FORMAT,
+                "format_version": FORMAT_VERSION,
+                "tensors": {"file": tensor_path.name, "sha256": sha256},
+                **info,
+            },
+        )
+    except BaseException as exc:
+        if new:
+            tensor_path.unlink(missing_ok=True)
+        if isinstance(exc, DiskFullError):
+            kept = "the earlier checkpoint is kept as it was" if path.exists() else "no checkpoint is left"
+            raise disk_full([path], kept) from None
+        raise
     for old in _tensor_files(path):
         if old != tensor_path:
             old.unlink(missing_ok=True)

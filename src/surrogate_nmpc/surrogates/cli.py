@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+import textwrap
 from pathlib import Path
 
-from ..errors import ConfigError, UnavailablePluginError
+from ..errors import ConfigError, ExistingOutputError, UnavailablePluginError
 from ..interfaces.component import modules_available
 from ..output_lock import OutputLock
 from ..paths import check_writable_dir, check_writable_file
 from ..process import component_torch_threads, set_torch_threads
 from ..progress import add_verbosity, logger
+from ..safe_writes import add_overwrite
 from ..status import TrainingEnd
 from .activations import NAMES
 from .neural import NeuralSurrogate
@@ -84,8 +87,9 @@ def add_subcommands(sub) -> None:
     tp = sub.add_parser(
         "train",
         help="train a physics-informed surrogate (the plant's residual is the loss; no data)",
-        description=TRAIN_DESCRIPTION,
+        description=textwrap.fill(TRAIN_DESCRIPTION, 100),
         epilog="example: surrogate-nmpc train b1 --surrogate pinn --quick --out runs/train-b1-pinn",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tp.add_argument("plant", help="plant name, e.g. b1 or b2")
     tp.add_argument("--surrogate", required=True, help="pinn or picnn")
@@ -154,9 +158,7 @@ def add_subcommands(sub) -> None:
         action="store_true",
         help="continue the run in --out from its checkpoint (same options; --epochs may grow)",
     )
-    tp.add_argument(
-        "--overwrite", action="store_true", help="start afresh in an --out that holds a training run"
-    )
+    add_overwrite(tp, "start afresh in an --out that holds a training run or a trained model, replacing them")
     tp.add_argument(
         "--init-from",
         metavar="MODEL",
@@ -199,12 +201,14 @@ def add_subcommands(sub) -> None:
         help="write a surrogate as an ONNX file (float64, scaled units) that OMLT reads, with its "
         "input bounds and scaling in OUT.onnx.bounds.json and OUT.onnx.scaling.json, and check it with ONNX Runtime",
         epilog="example: surrogate-nmpc export b1 --surrogate pinn --onnx b1-pinn.onnx",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ep.add_argument("plant", help="plant name, e.g. b1 or b2")
     ep.add_argument("--surrogate", required=True, help="pinn or picnn")
     _add_plant_options(ep)
     ep.add_argument("--model", help="model file (default: the shipped one)")
     ep.add_argument("--onnx", required=True, help="output .onnx file")
+    add_overwrite(ep, "replace the .onnx file and its sidecars if they exist")
     ep.set_defaults(func=_export)
 
 
@@ -323,7 +327,7 @@ def _train(args) -> int:
     from ..config import validate_options
     from ..interrupts import interrupt_on_signals
     from .checkpoint import PICKLED_SUFFIX
-    from .training import CHECKPOINT_FILE, TrainingConfig, save_training, train
+    from .training import CHECKPOINT_FILE, TrainingConfig, save_training, train, training_outputs
 
     if not modules_available("matplotlib"):
         raise UnavailablePluginError(
@@ -363,11 +367,12 @@ def _train(args) -> int:
         )
     # one trainer per folder: two would write over each other's checkpoint
     with OutputLock(out, "training folder"):
-        held = [p for p in (checkpoint, checkpoint.with_suffix(PICKLED_SUFFIX)) if p.exists()]
+        outputs = (checkpoint, checkpoint.with_suffix(PICKLED_SUFFIX))
+        outputs += tuple(training_outputs(out, plant.NAME, cls.NAME).values())
+        held = [p.name for p in outputs if p.exists()]
         if held and not (args.resume or args.overwrite):
-            raise ConfigError(
-                f"{out} already holds a training run ({held[0].name}): pass --resume to continue it, "
-                "--overwrite to start afresh over it, or choose another --out"
+            raise ExistingOutputError(
+                f"{out} already holds a training run ({', '.join(held)})", resume="continue it"
             )
         with interrupt_on_signals():  # SIGTERM, too, ends with the best model and a checkpoint written
             run = train(
@@ -381,7 +386,7 @@ def _train(args) -> int:
                 initial=initial,
             )
         command = _command(plant, cls.NAME, _plant_options(args.set), architecture, config, run.init_from)
-        paths = save_training(run, cls.NAME, plant, config, out, command=command)
+        paths = save_training(run, cls.NAME, plant, config, out, command=command, overwrite=True)
     best = run.best
     say(
         f"{run.stop_reason} after {len(run.history) - 1} epochs in {run.wall_time_s:.1f} s; best epoch {run.best_epoch}: "
@@ -444,17 +449,18 @@ def _validate(args) -> int:
 
 
 def _export(args) -> int:
-    from .onnx_export import BOUNDS_SUFFIX, SCALING_SUFFIX, export_onnx, max_difference_to_torch
+    from .onnx_export import BOUNDS_SUFFIX, SCALING_SUFFIX, export_onnx, export_paths, max_difference_to_torch
 
     if not modules_available("onnx"):
         raise UnavailablePluginError("export needs onnx: pip install 'surrogate-nmpc[onnx]'")
     onnx_path = check_writable_file(args.onnx, "--onnx")
+    export_paths(onnx_path, args.overwrite)  # refused before the surrogate is loaded
     plant, surrogate = _bound_surrogate(args)
     if not isinstance(surrogate, NeuralSurrogate):
         raise ConfigError(
             f"export writes the networks this library trains (pinn, picnn); surrogate {surrogate.NAME!r} is not one"
         )
-    path = export_onnx(surrogate.description(), onnx_path)
+    path = export_onnx(surrogate.description(), onnx_path, overwrite=True)
     wrote = f"wrote {path}, {path}{BOUNDS_SUFFIX} and {path}{SCALING_SUFFIX}"
     if not modules_available("onnxruntime"):
         print(f"{wrote} (not checked: onnxruntime is not installed)")

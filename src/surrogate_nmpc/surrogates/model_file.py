@@ -27,6 +27,7 @@ from pydantic import TypeAdapter, ValidationError
 from pydantic_core import to_jsonable_python
 
 from ..errors import ConfigError, ModelFileError
+from ..safe_writes import write_files
 from ..version import __version__
 from .architecture import Architecture
 from .description import Scaling
@@ -85,12 +86,13 @@ def _sha256(path: Path) -> str:
 def save_model(
     path: str | Path, surrogate: str, network, plant, training: dict, losses: dict
 ) -> tuple[Path, Path]:
-    """Write `network` (a SurrogateNetwork) as `<stem>.safetensors` + `<stem>.json`; returns both paths."""
-    from safetensors.numpy import save_file
+    """Write `network` (a SurrogateNetwork) as `<stem>.safetensors` + `<stem>.json`, both or neither
+    (the weights renamed into place first, the metadata that names their hash last); returns both paths."""
+    from safetensors.numpy import save
 
     weights_path, meta_path = model_paths(path)
     weights_path.parent.mkdir(parents=True, exist_ok=True)
-    save_file({k: np.ascontiguousarray(v) for k, v in network.tensors().items()}, str(weights_path))
+    weights = save({k: np.ascontiguousarray(v) for k, v in network.tensors().items()})
     metadata = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -98,12 +100,16 @@ def save_model(
         "architecture": network.architecture.model_dump(),
         "plant": {**plant_signature(plant), "config": plant.config.model_dump(mode="json")},
         "scaling": network.scaling.to_json(),
-        "weights": {"file": weights_path.name, "sha256": _sha256(weights_path), "dtype": "float64"},
+        "weights": {
+            "file": weights_path.name,
+            "sha256": hashlib.sha256(weights).hexdigest(),
+            "dtype": "float64",
+        },
         "training": training,
         "losses": losses,
         "library_version": __version__,
     }
-    meta_path.write_text(json.dumps(metadata, indent=1) + "\n", encoding="utf-8")
+    write_files({weights_path: weights, meta_path: (json.dumps(metadata, indent=1) + "\n").encode("utf-8")})
     return weights_path, meta_path
 
 

@@ -13,7 +13,6 @@ that defines the plant class: how a plugin ships them), then in the library's `m
 from __future__ import annotations
 
 import sys
-from importlib.resources import files
 from pathlib import Path
 from typing import ClassVar
 
@@ -23,6 +22,7 @@ from pydantic import Field
 from ..errors import ModelFileError, NotBoundError
 from ..interfaces.component import Availability, ComponentConfig, modules_available
 from ..interfaces.surrogate import Surrogate, batched
+from ..paths import shipped_models_folder
 from .architecture import CNNArchitecture, FNNArchitecture
 
 
@@ -37,8 +37,8 @@ def model_folders(plant) -> list[Path]:
         where = getattr(module, "__file__", None)
         if where and getattr(cls, "MODELS", None):
             folders.append(Path(where).parent / cls.MODELS)
-    library = Path(str(files("surrogate_nmpc") / "models"))
-    return [*(f for f in folders if f != library), library]
+    library = shipped_models_folder()
+    return [*(f for f in folders if f.resolve() != library), library]
 
 
 def shipped_model(plant, surrogate: str) -> Path:

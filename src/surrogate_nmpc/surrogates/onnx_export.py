@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UnsupportedModelError
+from ..errors import ExistingOutputError, UnsupportedModelError
+from ..safe_writes import write_files
 from .activations import ONNX_OPS
 from .description import NetworkDescription
 
@@ -96,23 +97,34 @@ def offset_scaling(description: NetworkDescription) -> dict[str, list[float]]:
     }
 
 
-def export_onnx(description: NetworkDescription, path: str | Path) -> Path:
-    """Write `path` and its two sidecars (`path`.bounds.json, `path`.scaling.json); returns `path`."""
+def export_paths(path: str | Path, overwrite: bool = False) -> list[Path]:
+    """The files an export to `path` writes, the graph and its two sidecars; an `ExistingOutputError`
+    where one of them exists already, unless `overwrite`."""
+    paths = [Path(path), Path(f"{path}{BOUNDS_SUFFIX}"), Path(f"{path}{SCALING_SUFFIX}")]
+    held = [p.name for p in paths if p.exists()]
+    if held and not overwrite:
+        raise ExistingOutputError(f"{paths[0]} already exists ({', '.join(held)})", out_flag="--onnx")
+    return paths
+
+
+def export_onnx(description: NetworkDescription, path: str | Path, overwrite: bool = False) -> Path:
+    """Write `path` and its two sidecars (`path`.bounds.json, `path`.scaling.json), the three or none,
+    replacing files already there only with `overwrite`; returns `path`."""
     import onnx
 
+    paths = export_paths(path, overwrite)
     model = onnx_model(description)
     onnx.checker.check_model(model, full_check=True)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(model, str(path))
+    paths[0].parent.mkdir(parents=True, exist_ok=True)
     scaling = offset_scaling(description)
     # the format of OMLT's write_input_bounds for a list of (lower, upper) pairs
     bounds = [
         {"key": i, "lower_bound": -1.0, "upper_bound": 1.0} for i in range(len(scaling["offset_inputs"]))
     ]
-    Path(f"{path}{BOUNDS_SUFFIX}").write_text(json.dumps(bounds))
-    Path(f"{path}{SCALING_SUFFIX}").write_text(json.dumps(scaling, indent=1))
-    return path
+    # onnx.save writes SerializeToString() (the graph is far below protobuf's 2 GB, no external data)
+    texts = (json.dumps(bounds), json.dumps(scaling, indent=1))
+    write_files(dict(zip(paths, [model.SerializeToString(), *(t.encode("utf-8") for t in texts)])))
+    return paths[0]
 
 
 def _softplus_expanded(model):

@@ -18,6 +18,7 @@ network's scaling stays the plant's box).
 from __future__ import annotations
 
 import csv
+import io
 import math
 import time
 from dataclasses import dataclass
@@ -26,7 +27,8 @@ from typing import Literal
 
 from pydantic import ConfigDict, Field
 
-from ..errors import ConfigError, TrainingError
+from ..errors import ConfigError, ExistingOutputError, TrainingError
+from ..safe_writes import write_figure, write_text
 from ..status import TrainingEnd
 from .checkpoint import load_checkpoint, save_checkpoint
 from .device import torch_device
@@ -389,6 +391,20 @@ def train(
     )
 
 
+def training_outputs(out_dir: str | Path, plant_name: str, surrogate: str) -> dict[str, Path]:
+    """What `save_training` writes into `out_dir`: weights, metadata, loss CSV and PNG."""
+    from .model_file import model_paths
+
+    stem = Path(out_dir) / f"{plant_name}-{surrogate}"
+    weights, metadata = model_paths(stem)
+    return {
+        "weights": weights,
+        "metadata": metadata,
+        "csv": stem.with_name(stem.name + "-losses.csv"),
+        "png": stem.with_name(stem.name + "-losses.png"),
+    }
+
+
 def save_training(
     run: TrainingRun,
     surrogate: str,
@@ -396,14 +412,18 @@ def save_training(
     config: TrainingConfig,
     out_dir: str | Path,
     command: str | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Path]:
-    """Model files, loss curves (CSV and PNG) under `out_dir`, all named `<plant>-<surrogate>...`."""
+    """Model files, loss curves (CSV and PNG) under `out_dir`, all named `<plant>-<surrogate>...`
+    (`training_outputs`); files already there are replaced only with `overwrite`."""
     import torch
 
     from .model_file import save_model
 
-    out_dir = Path(out_dir)
-    stem = out_dir / f"{plant.NAME}-{surrogate}"
+    paths = training_outputs(out_dir, plant.NAME, surrogate)
+    held = [p.name for p in paths.values() if p.exists()]
+    if held and not overwrite:
+        raise ExistingOutputError(f"{Path(out_dir)} already holds a trained model ({', '.join(held)})")
     training = {
         **config.model_dump(),
         "epochs_run": len(run.history) - 1,
@@ -415,17 +435,18 @@ def save_training(
         "command": command,
     }
     losses = {"train": run.best["train_loss"], "test": run.best["test_loss"]}
-    weights, metadata = save_model(stem, surrogate, run.network, plant, training, losses)
-    csv_path, png_path = stem.with_name(stem.name + "-losses.csv"), stem.with_name(stem.name + "-losses.png")
-    write_loss_curves(run.history, csv_path, png_path, f"{plant.NAME} {surrogate}: physics-informed loss")
-    return {"weights": weights, "metadata": metadata, "csv": csv_path, "png": png_path}
+    save_model(paths["metadata"], surrogate, run.network, plant, training, losses)
+    title = f"{plant.NAME} {surrogate}: physics-informed loss"
+    write_loss_curves(run.history, paths["csv"], paths["png"], title)
+    return paths
 
 
 def write_loss_curves(history: list[dict], csv_path: Path, png_path: Path, title: str) -> None:
-    with csv_path.open("w", newline="", encoding="utf-8") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(history[0]))
-        writer.writeheader()
-        writer.writerows(history)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(history[0]))
+    writer.writeheader()
+    writer.writerows(history)
+    write_text(csv_path, buffer.getvalue())
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -441,4 +462,4 @@ def write_loss_curves(history: list[dict], csv_path: Path, png_path: Path, title
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     figure.tight_layout()
-    figure.savefig(png_path)
+    write_figure(figure, png_path)
