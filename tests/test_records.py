@@ -214,6 +214,48 @@ def test_out_that_is_a_file_is_refused_before_the_build(tmp_path):
         assert f"--out {out}: {blocker} is a file, not a folder" in proc.stderr
 
 
+def strict_json(text: str):
+    """JSON as a strict parser reads it: NaN, Infinity and -Infinity are no JSON."""
+
+    def refuse(token):
+        raise ValueError(f"{token} is not JSON")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_summary_and_steps_are_strict_json_with_null_for_a_figure_that_has_no_value(tmp_path):
+    summary = build(
+        {"plant": {"name": "b1", "options": {"prediction_horizon": 4, "control_horizon": 2}}, "steps": 1}
+    ).run(tmp_path)
+    assert (
+        summary["solve_time_avg_s"] != summary["solve_time_avg_s"]
+    )  # NaN in Python: no step after the first
+    written = strict_json((tmp_path / "summary.json").read_text())
+    assert written["solve_time_avg_s"] is None and written["solve_time_median_s"] is None
+    assert written["solve_time_first_s"] == summary["solve_time_first_s"] and written["n_steps"] == 1
+    assert [strict_json(line)["k"] for line in (tmp_path / "steps.jsonl").read_text().splitlines()] == [0]
+
+
+def test_non_finite_numbers_anywhere_in_a_record_are_written_as_null(tmp_path):
+    import numpy as np
+
+    from surrogate_nmpc.results import write_json
+
+    data = {
+        "a": float("nan"),
+        "b": [1.5, float("inf"), np.float64("-inf")],
+        "c": np.array([np.nan, 2.0]),
+        "d": "NaN",
+    }
+    write_json(tmp_path / "x.json", data)
+    assert strict_json((tmp_path / "x.json").read_text()) == {
+        "a": None,
+        "b": [1.5, None, None],
+        "c": [None, 2.0],
+        "d": "NaN",
+    }
+
+
 def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
     site = tmp_path / "site"
     site.mkdir()

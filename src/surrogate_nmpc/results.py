@@ -50,6 +50,24 @@ def _json_default(value):
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
 
 
+def strict_json(data, **dump_options) -> str:
+    """`data` as strict JSON: a NaN or infinite number is written as null (no value: an average of no
+    steps, say), since `NaN` and `Infinity` are no JSON and strict parsers refuse them."""
+
+    def finite(value):
+        if isinstance(value, (np.ndarray, np.generic)):
+            value = _json_default(value)
+        if isinstance(value, float):
+            return value if math.isfinite(value) else None
+        if isinstance(value, dict):
+            return {key: finite(item) for key, item in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [finite(item) for item in value]
+        return value
+
+    return json.dumps(finite(data), allow_nan=False, default=_json_default, **dump_options)
+
+
 class RunRecorder:
     """Writes `steps.jsonl` line by line and `summary.json` (via `summary_of(steps, ended)`) when the
     run starts, and again however it ends.
@@ -96,7 +114,7 @@ class RunRecorder:
 
     def _write(self, step: StepRecord) -> None:
         with deferred_interrupts():
-            self._fh.write(json.dumps(asdict(step), default=_json_default) + "\n")
+            self._fh.write(strict_json(asdict(step)) + "\n")
             self._fh.flush()
             self.steps.append(step)
 
@@ -165,10 +183,10 @@ def config_differences(recorded: dict, current: dict, defaults: dict | None = No
     option the record lacks is no difference where it is now at its default (`defaults`, dotted
     keys): the component gained it after the run was recorded."""
     a, b = (
-        _flatten(json.loads(json.dumps(recorded))),
-        _flatten(json.loads(json.dumps(current, default=_json_default))),
+        _flatten(json.loads(strict_json(recorded))),
+        _flatten(json.loads(strict_json(current))),  # as the record would hold it
     )
-    defaults = _flatten(json.loads(json.dumps(defaults or {}, default=_json_default)))
+    defaults = _flatten(json.loads(strict_json(defaults or {})))
     return [
         f"{key}: recorded {a.get(key, '(unset)')!r}, now {b.get(key, '(unset)')!r}"
         for key in sorted(set(a) | set(b))
@@ -242,7 +260,7 @@ def record_build_failure(out_dir: str | Path, summary: dict | None) -> bool:
 def write_json(path: Path, data) -> None:
     """Write a JSON file whole or not at all (a reader never sees half of it, a kill leaves the old one)."""
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n", encoding="utf-8")
+    tmp.write_text(strict_json(data, indent=2) + "\n", encoding="utf-8")
     tmp.replace(path)
 
 
