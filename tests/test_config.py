@@ -118,3 +118,58 @@ def test_cli_prints_one_line_errors_without_traceback(argv, expected):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr
     assert lines[0].startswith("surrogate-nmpc: error: ") and expected in lines[0]
+
+
+@pytest.mark.parametrize(
+    "plant, options, message",
+    [
+        ("b1", {"c_bounds": [0.1, float("inf")]}, "plant.options.c_bounds.1: Input should be a finite number (got inf)"),
+        ("b1", {"flow_bounds": [float("nan"), 1.0]}, "plant.options.flow_bounds.0: Input should be a finite number (got nan)"),
+        ("b1", {"c_initial": float("nan")}, "plant.options.c_initial: Input should be a finite number (got nan)"),
+        ("b2", {"u_initial": [1.0, 2.2, float("-inf"), 305.0]}, "plant.options.u_initial.2: Input should be a finite number (got -inf)"),
+        ("b1", {"c_out_setpoint": float("inf")}, "plant.options.c_out_setpoint: Input should be a finite number (got inf)"),
+        (
+            "b1",
+            {"setpoint_changes": [[-5, 0.3]]},
+            "setpoint_changes: the change to 0.3 at step -5 is at a negative step; steps count from 0",
+        ),
+        (
+            "b1",
+            {"c_out_setpoint": 1.5},
+            "plant.options.c_out_setpoint: the setpoint from step 0 on, C_out = 1.5 is outside its bounds [0.1, 1]",
+        ),
+        (
+            "b1",
+            {"setpoint_changes": [[50, 0.05]]},
+            "plant.options.setpoint_changes: the setpoint from step 50 on, C_out = 0.05 is outside its bounds [0.1, 1]",
+        ),
+        (
+            "b2",
+            {"t_out_setpoint_changes": [[50, 330.0]]},
+            "plant.options.t_out_setpoint_changes: the setpoint from step 50 on, T_out = 330 is outside its bounds [300, 320]",
+        ),
+    ],
+)  # fmt: skip
+def test_non_finite_values_negative_change_steps_and_unreachable_setpoints_are_refused_at_config(
+    registry, plant, options, message
+):
+    config = experiment_config({"plant": {"name": plant, "options": options}})
+    with pytest.raises(ConfigError) as err:
+        assemble(config, registry)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_setpoint_change_after_the_last_step_is_not_refused(registry):
+    config = experiment_config(
+        {"plant": {"name": "b1", "options": {"setpoint_changes": [[50, 2.0]]}}, "steps": 10}
+    )
+    assert assemble(config, registry).plant.setpoint(60).tolist() == [2.0]  # never reached in 10 steps
+
+
+@pytest.mark.parametrize("value", ["yes", "true", 1, "no"])
+def test_fail_on_solve_error_takes_only_true_or_false(value):
+    with pytest.raises(
+        ConfigError, match=f"fail_on_solve_error: Input should be a valid boolean \\(got {value!r}\\)"
+    ):
+        experiment_config({"plant": "b1", "fail_on_solve_error": value})
+    assert experiment_config({"plant": "b1", "fail_on_solve_error": True}).fail_on_solve_error is True

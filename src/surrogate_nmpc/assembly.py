@@ -225,6 +225,7 @@ def assemble(
             "options": options.model_dump(mode="json"),
         }
     resolved["steps"] = config.steps or components["plant"].config.n_steps
+    components["plant"].check_setpoint_schedule(resolved["steps"])
     resolved["fail_on_solve_error"] = config.fail_on_solve_error
     if "surrogate" in components:
         components["surrogate"].bind(components["plant"])

@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator
 
 from .errors import ConfigError
 from .interfaces import KINDS
@@ -62,7 +62,7 @@ class ExperimentConfig(BaseModel):
     transcriber: ComponentChoice = ComponentChoice(name="direct")
     surrogate: ComponentChoice | None = None
     steps: int | None = Field(None, gt=0, description="closed-loop steps; default: the benchmark's")
-    fail_on_solve_error: bool = Field(
+    fail_on_solve_error: StrictBool = Field(
         False, description="stop at the first failed solve instead of falling back to the previous plan"
     )
 

@@ -6,8 +6,9 @@ from abc import abstractmethod
 from typing import ClassVar
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
+from ..errors import ConfigError
 from ..physics.ops import ArrayOps, ops_for
 from .component import Component, ComponentConfig
 
@@ -21,6 +22,14 @@ def setpoint_schedule(k: int, changes: list[tuple[int, float]], initial: float) 
     return value
 
 
+def _sets(option, k: int, value: float) -> bool:
+    """Whether a setpoint option (a number, or (step, value) changes) can give `value` at step k:
+    which option a message about that setpoint names."""
+    if isinstance(option, list):
+        return any(step <= k and new == value for step, new in option)
+    return isinstance(option, (int, float)) and not isinstance(option, bool) and option == value
+
+
 class PlantConfig(ComponentConfig):
     """NMPC settings every plant has; plants add their physical constants.
 
@@ -30,6 +39,9 @@ class PlantConfig(ComponentConfig):
     with other values of it is refused (`physics_options`). A plant adds its own controller options
     to the set; an option it does not declare counts as physics, the safe side.
     """
+
+    # a NaN or infinite bound, initial value or setpoint would only fail inside the solver
+    model_config = ConfigDict(allow_inf_nan=False)
 
     #: options that never change the step x_k -> x_{k+1}; every other option is physics
     CONTROLLER_FIELDS: ClassVar[frozenset[str]] = frozenset(
@@ -50,14 +62,22 @@ class PlantConfig(ComponentConfig):
 
     @model_validator(mode="after")
     def _consistent(self):
-        """A control horizon past the prediction horizon, or a (low, high) pair the wrong way round, is
-        refused: the controller would otherwise quietly use other values than the ones recorded."""
+        """A control horizon past the prediction horizon, a (low, high) pair the wrong way round, or a
+        setpoint change (`*setpoint_changes`: (step, value) pairs) at a negative step is refused: the
+        controller would otherwise quietly use other values than the ones recorded."""
         if self.control_horizon > self.prediction_horizon:
             raise ValueError(
                 f"control_horizon ({self.control_horizon}) cannot exceed prediction_horizon "
                 f"({self.prediction_horizon}): inputs are only free within the prediction"
             )
         for name, value in self:
+            if name.endswith("setpoint_changes") and isinstance(value, list):
+                for step, new in value:
+                    if step < 0:
+                        raise ValueError(
+                            f"{name}: the change to {new!r} at step {step} is at a negative step; "
+                            "steps count from 0"
+                        )
             if (
                 name.endswith("_bounds")
                 and isinstance(value, tuple)
@@ -169,6 +189,41 @@ class Plant(Component):
     @abstractmethod
     def setpoint(self, k: int) -> np.ndarray:
         """Setpoints of the controlled outputs at closed-loop step k."""
+
+    def output_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of the controlled outputs: the state bounds at their nodes."""
+        lo, hi = self.state_bounds()
+        return np.asarray(self.outputs(lo), dtype=float), np.asarray(self.outputs(hi), dtype=float)
+
+    def setpoint_outside_bounds(self, setpoint) -> tuple[int, str] | None:
+        """(output index, 'C_out = 1.5 is outside its bounds [0.1, 1]') for the first setpoint that
+        no state within the state bounds reaches; None when every one lies within the output bounds."""
+        lo, hi = self.output_bounds()
+        for j, (name, value, low, high) in enumerate(zip(self.OUTPUTS, setpoint, lo, hi)):
+            if not low <= value <= high:
+                return j, f"{name} = {value:g} is outside its bounds [{low:g}, {high:g}]"
+        return None
+
+    def check_setpoint_schedule(self, n_steps: int) -> None:
+        """Refuse a schedule (`setpoint(k)` for k < n_steps) with a setpoint outside the output
+        bounds, naming the plant option that sets it: the controller could never reach it."""
+        previous = None
+        for k in range(n_steps):
+            setpoint = np.asarray(self.setpoint(k), dtype=float)
+            if previous is not None and np.array_equal(setpoint, previous):
+                continue
+            previous = setpoint
+            outside = self.setpoint_outside_bounds(setpoint)
+            if outside is not None:
+                j, problem = outside
+                options = [
+                    name for name, value in self.config if "setpoint" in name and _sets(value, k, setpoint[j])
+                ]
+                where = f"plant.options.{options[0]}" if options else "plant.options"
+                raise ConfigError(
+                    f"{where}: the setpoint from step {k} on, {problem} (the state bounds at the "
+                    "output's node): setpoints must lie within the output bounds"
+                )
 
     @abstractmethod
     def output_weights(self) -> np.ndarray:
