@@ -112,6 +112,113 @@ def test_a_bad_state_or_setpoint_is_refused_in_one_line_naming_what_was_expected
     assert ctrl.k == 0 and ctrl.last is None  # nothing was solved
 
 
+def test_a_setpoint_outside_the_output_bounds_is_refused_in_one_line():
+    ctrl = Controller(b1())
+    with pytest.raises(ControllerInputError, match=r"setpoint: C_out = 1.5 is outside its bounds \[0.1, 1\]"):
+        ctrl.step(ctrl.plant.initial_state(), [1.5])
+    assert ctrl.k == 0 and ctrl.last is None
+
+
+@pytest.mark.parametrize("k", [-5, 2.5, True, "3"])
+def test_reset_takes_only_a_step_count(k):
+    ctrl = Controller(b1())
+    with pytest.raises(
+        ControllerInputError, match=f"k: expected a step count, a whole number >= 0, got {k!r}$"
+    ):
+        ctrl.reset(k=k)
+    ctrl.reset(k=np.int64(3))
+    assert ctrl.k == 3
+
+
+def test_a_step_while_another_runs_on_the_same_controller_is_refused_and_leaves_it_usable():
+    import threading
+
+    from surrogate_nmpc import ControllerInUseError
+
+    ctrl = Controller(b1())
+    x = ctrl.plant.initial_state()
+    solve, inside, release = ctrl.problem.solve, threading.Event(), threading.Event()
+
+    def held_solve(*args):  # the first step waits inside its solve until the test lets it go
+        inside.set()
+        release.wait()
+        return solve(*args)
+
+    ctrl.problem.solve = held_solve
+    first = threading.Thread(target=ctrl.step, args=(x,))
+    first.start()
+    inside.wait()
+    try:
+        for call in (lambda: ctrl.step(x), lambda: ctrl.reset()):
+            with pytest.raises(
+                ControllerInUseError, match=r"^Controller\.(step|reset) is not reentrant: "
+            ) as info:
+                call()
+            assert "\n" not in str(info.value) and "one controller per thread" in str(info.value)
+    finally:
+        release.set()
+        first.join()
+    ctrl.problem.solve = solve
+    assert ctrl.k == 1 and ctrl.last.status.success
+    assert ctrl.step(x).shape == (2,) and ctrl.k == 2  # free again once the first step returned
+
+
+THREADS = """
+import json, threading
+import numpy as np
+from surrogate_nmpc import Controller, ControllerInUseError
+ctrl = Controller({"plant": {"name": "b1", "options": {"prediction_horizon": 5, "control_horizon": 3}}})
+x = ctrl.plant.initial_state()
+results = [[], []]
+def loop(i):
+    for _ in range(4):
+        try:
+            results[i].append(ctrl.step(x).tolist())
+        except ControllerInUseError as exc:
+            results[i].append(str(exc))
+threads = [threading.Thread(target=loop, args=(i,)) for i in range(2)]
+for t in threads: t.start()
+for t in threads: t.join()
+print(json.dumps({"results": results, "k": ctrl.k, "bounds": [b.tolist() for b in ctrl.plant.input_bounds()]}))
+"""
+
+
+def test_two_threads_stepping_one_controller_get_inputs_or_a_clear_error_and_no_crash():
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", THREADS], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]  # it used to die with SIGSEGV or heap corruption
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    lo, hi = out["bounds"]
+    inputs = [r for rs in out["results"] for r in rs if isinstance(r, list)]
+    errors = [r for rs in out["results"] for r in rs if isinstance(r, str)]
+    assert all(len(u) == 2 and all(a <= v <= b for v, a, b in zip(u, lo, hi)) for u in inputs)
+    assert all(e.startswith("Controller.step is not reentrant: ") for e in errors)
+    assert len(inputs) == out["k"] >= 1 and len(inputs) + len(errors) == 8
+
+
+def test_the_controller_takes_a_plant_name_as_its_default_combination():
+    ctrl = Controller("b1")
+    resolved = ctrl.experiment.resolved
+    assert ctrl.plant.config == ctrl.plant.Config()  # the plant's default options
+    assert [resolved[kind]["name"] for kind in ("plant", "embedding", "transcriber")] == [
+        "b1",
+        "mechanistic",
+        "direct",
+    ]
+    with pytest.raises(
+        surrogate_nmpc.ConfigError,
+        match="expected an ExperimentConfig, a dict shaped like one or a plant's name such as 'b1', got int",
+    ):
+        Controller(42)
+    with pytest.raises(
+        surrogate_nmpc.ConfigError, match="fail_on_solve_error: expected true or false, got 'yes'"
+    ):
+        Controller("b1", fail_on_solve_error="yes")
+
+
 def test_the_controller_takes_a_config_as_build_does():
     from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
 

@@ -24,6 +24,7 @@ from .controller import ClosedLoop, Controller, ControlPlan, SolveRecord, _assem
 from .errors import (
     ConfigError,
     ControllerInputError,
+    ControllerInUseError,
     IncompatibleCombinationError,
     ModelFileError,
     PlantSimulationError,
@@ -92,6 +93,7 @@ __all__ = [
     "ControlPlan",
     "Controller",
     "ControllerInputError",
+    "ControllerInUseError",
     "Embedding",
     "ExperimentConfig",
     "IncompatibleCombinationError",

@@ -10,8 +10,10 @@ a deadline between steps and be resumed later from its records.
 
 from __future__ import annotations
 
+import contextlib
 import resource
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -22,7 +24,14 @@ import numpy as np
 
 from .assembly import Experiment
 from .config import ExperimentConfig
-from .errors import ConfigError, ControllerInputError, PlantSimulationError, ProblemTooLargeError, SolveError
+from .errors import (
+    ConfigError,
+    ControllerInputError,
+    ControllerInUseError,
+    PlantSimulationError,
+    ProblemTooLargeError,
+    SolveError,
+)
 from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
 from .registry import Registry
@@ -71,6 +80,19 @@ class ControlPlan:
     y: np.ndarray | None
 
 
+def _config_or_dict(config) -> ExperimentConfig | dict:
+    """What `build` and `Controller` take: an `ExperimentConfig`, a dict shaped like one, or a
+    plant's name alone (`"b1"`: that plant's default combination); anything else is refused."""
+    if isinstance(config, str):
+        return {"plant": config}
+    if not isinstance(config, (ExperimentConfig, dict)):
+        raise ConfigError(
+            "expected an ExperimentConfig, a dict shaped like one or a plant's name such as 'b1', "
+            f"got {type(config).__name__}"
+        )
+    return config
+
+
 def _assemble(config, registry, instances: dict[str, Any]) -> Experiment:
     """The experiment of `build` and `Controller`: a config (or a dict shaped like one, components
     given as instances in place of their choice) checked and assembled by the registry."""
@@ -79,6 +101,7 @@ def _assemble(config, registry, instances: dict[str, Any]) -> Experiment:
     from .interfaces.component import Component
     from .plugins import load_registry
 
+    config = _config_or_dict(config)
     if not isinstance(config, ExperimentConfig):
         config = dict(config)
         for kind, value in list(config.items()):
@@ -122,13 +145,15 @@ class Controller:
             u = ctrl.step(x)              # (n_inputs,), in the plant's input order, within bounds
             x = my_simulator(x, u)        # one sampling time (plant.config.dt) under constant u
 
-    `config` is what `build` takes: an `ExperimentConfig` or a dict shaped like one, a component
-    given as an instance in place of its choice or as a keyword (`surrogate=from_torch(...)`); it is
-    assembled and checked the same way, and the problem is built once, here. Each `step` solves
-    warm-started from the previous plan shifted by one step, and on a failed solve falls back as the
-    closed loop does (the previous plan shifted, or the last input held), or raises `SolveError`
-    where `fail_on_solve_error` (the keyword, else the config's field) is true, as acados'
-    `fail_on_nonzero_status`. `ClosedLoop.run` steps this controller: one code path.
+    `config` is what `build` takes: an `ExperimentConfig`, a dict shaped like one, or a plant's name
+    alone (`"b1"`: its default combination), a component given as an instance in place of its
+    choice or as a keyword (`surrogate=from_torch(...)`); it is assembled and checked the same way,
+    and the problem is built once, here. Each `step` solves warm-started from the previous plan
+    shifted by one step, and on a failed solve falls back as the closed loop does (the previous plan
+    shifted, or the last input held), or raises `SolveError` where `fail_on_solve_error` (the
+    keyword, else the config's field) is true, as acados' `fail_on_nonzero_status`. `ClosedLoop.run` steps this controller: one code path. One call at a
+    time: `step` or `reset` while another runs on the same controller (another thread) raises
+    `ControllerInUseError` at once; build one controller per thread.
 
     Attributes: `plant` (the plant component: shapes, bounds, units, `simulate`), `problem` (the
     transcribed problem), `build_time_s`, `k` (steps since `reset`), `u_previous` (the input applied
@@ -138,17 +163,20 @@ class Controller:
 
     def __init__(
         self,
-        config: ExperimentConfig | dict[str, Any],
+        config: ExperimentConfig | dict[str, Any] | str,
         registry: Registry | None = None,
         *,
         fail_on_solve_error: bool | None = None,
         **instances: Any,
     ):
         if fail_on_solve_error is not None:
+            if not isinstance(fail_on_solve_error, bool):
+                raise ConfigError(f"fail_on_solve_error: expected true or false, got {fail_on_solve_error!r}")
+            config = _config_or_dict(config)
             if isinstance(config, ExperimentConfig):
-                config = config.model_copy(update={"fail_on_solve_error": bool(fail_on_solve_error)})
+                config = config.model_copy(update={"fail_on_solve_error": fail_on_solve_error})
             else:
-                config = {**config, "fail_on_solve_error": bool(fail_on_solve_error)}
+                config = {**config, "fail_on_solve_error": fail_on_solve_error}
         self._setup(_assemble(config, registry, instances))
 
     @classmethod
@@ -162,7 +190,22 @@ class Controller:
         self.experiment = experiment
         self.plant = experiment.plant
         self.problem, self.build_time_s = _build_problem(experiment)
+        self._busy = threading.Lock()
         self.reset()
+
+    @contextlib.contextmanager
+    def _one_call(self, what: str):
+        """Hold the controller for one call, or refuse at once if another holds it: its plan, warm
+        start and step count are one loop's, and the solver's memory is not shared safely."""
+        if not self._busy.acquire(blocking=False):
+            raise ControllerInUseError(
+                f"Controller.{what} is not reentrant: another call on this controller is still running "
+                "(another thread?); step one controller from one loop, or build one controller per thread"
+            )
+        try:
+            yield
+        finally:
+            self._busy.release()
 
     @property
     def fail_on_solve_error(self) -> bool:
@@ -173,16 +216,19 @@ class Controller:
         """Forget the plan and the warm start: the next `step` starts from the initial guess (the
         plant simulated under constant `u_previous`). `u_previous` is the input applied before that
         step, (n_inputs,) (default: the plant's `initial_input()`); `k` the step count it is at (the
-        default setpoint is the plant's schedule at k)."""
-        plant = self.plant
-        if u_previous is None:
-            u_previous = plant.initial_input()
-        self.u_previous = self._vector(u_previous, plant.n_inputs, "u_previous", "inputs", plant.INPUTS)
-        self.k = int(k)
-        self.plan: ControlPlan | None = None
-        self.last: SolveRecord | None = None
-        self._guess = None
-        self._fallback_plan = None
+        default setpoint is the plant's schedule at k), a whole number ≥ 0."""
+        with self._one_call("reset"):
+            plant = self.plant
+            if u_previous is None:
+                u_previous = plant.initial_input()
+            if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+                raise ControllerInputError(f"k: expected a step count, a whole number >= 0, got {k!r}")
+            self.u_previous = self._vector(u_previous, plant.n_inputs, "u_previous", "inputs", plant.INPUTS)
+            self.k = int(k)
+            self.plan: ControlPlan | None = None
+            self.last: SolveRecord | None = None
+            self._guess = None
+            self._fallback_plan = None
 
     def step(self, x_measured: np.ndarray, setpoint: np.ndarray | None = None) -> np.ndarray:
         """The input to apply for the next sampling time (`plant.config.dt`), from the measured state.
@@ -191,14 +237,24 @@ class Controller:
         finite, in the plant's units. `setpoint`: the controlled outputs' setpoints, (n_outputs,);
         None takes the plant's schedule at this step (`plant.setpoint(k)`). Returns (n_inputs,) in
         the plant's input order, clipped to the input bounds. A state or setpoint of the wrong shape,
-        or not finite, raises `ControllerInputError`; a failed solve falls back (see `last.fallback`)
-        or raises `SolveError` where `fail_on_solve_error`.
+        or not finite, or a setpoint outside the output bounds (`plant.output_bounds()`), raises
+        `ControllerInputError`; a failed solve falls back (see `last.fallback`) or raises `SolveError`
+        where `fail_on_solve_error`.
         """
+        with self._one_call("step"):
+            return self._step(x_measured, setpoint)
+
+    def _step(self, x_measured, setpoint) -> np.ndarray:
         plant, problem = self.plant, self.problem
         x = self._state(x_measured)
         if setpoint is None:
             setpoint = plant.setpoint(self.k)
         setpoint = self._vector(setpoint, plant.n_outputs, "setpoint", "outputs", plant.OUTPUTS)
+        outside = plant.setpoint_outside_bounds(setpoint)
+        if outside is not None:
+            raise ControllerInputError(
+                f"setpoint: {outside[1]} (the state bounds at the output's node); setpoints must lie within them"
+            )
         k, u_prev = self.k, self.u_previous
         if self._guess is None:
             self._guess = problem.initial_guess(x, u_prev)

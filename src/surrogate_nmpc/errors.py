@@ -89,3 +89,9 @@ class PhysicsMismatchError(SurrogateNMPCError):
 class ControllerInputError(SurrogateNMPCError, ValueError):
     """A value given to `Controller.step` (a measured state, a setpoint, a previous input) of the wrong
     shape or not finite; the message names the shape and the names expected."""
+
+
+class ControllerInUseError(SurrogateNMPCError, RuntimeError):
+    """`Controller.step` (or `reset`) called while another call on the same controller is running
+    (another thread, or a callback inside the step): a controller is one loop's state, stepped one
+    call at a time."""
