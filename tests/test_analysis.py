@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import re
 import sys
 
 import pytest
@@ -82,6 +84,41 @@ def test_run_plot_and_plot_write_the_figures(five_steps, tmp_path, capsys):
 def test_plot_of_a_folder_without_steps_is_one_line(tmp_path, capsys):
     assert main(["plot", str(tmp_path)]) == 2
     assert "holds no recorded steps" in capsys.readouterr().err
+
+
+def test_load_run_and_plot_of_a_file_instead_of_a_run_folder_are_one_line(five_steps, capsys):
+    from surrogate_nmpc.errors import RecordError
+
+    summary = five_steps / "summary.json"
+    expected = (
+        f"{summary} is a file, not a run folder: give the folder that holds steps.jsonl and summary.json"
+    )
+    with pytest.raises(
+        RecordError, match=f"^{re.escape(expected)} \\(this file's folder, {re.escape(str(five_steps))}\\)$"
+    ):
+        load_run(summary)
+    assert main(["plot", str(summary)]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and err.count("\n") == 1
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="a folder that root cannot write either: /proc")
+def test_plot_into_a_read_only_folder_or_onto_a_file_is_one_line(five_steps, tmp_path, capsys):
+    blocker = tmp_path / "figures.png"
+    blocker.write_text("not a folder")
+    (tmp_path / "figs" / "inputs.png").mkdir(parents=True)
+    for out, message in (
+        ("/proc/figs", "--out /proc/figs: /proc is not writable"),
+        (str(blocker), f"--out {blocker}: {blocker} is a file, not a folder"),
+        (
+            str(tmp_path / "figs"),
+            f"--out {tmp_path / 'figs' / 'inputs.png'}: {tmp_path / 'figs' / 'inputs.png'} is a folder",
+        ),
+    ):
+        assert main(["plot", str(five_steps), "--out", out]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1 and "Traceback" not in err
+    assert blocker.read_text() == "not a folder" and not (tmp_path / "figs" / "outputs.png").exists()
 
 
 @pytest.fixture(scope="module")

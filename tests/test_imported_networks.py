@@ -190,6 +190,21 @@ def test_a_module_and_its_onnx_file_predict_what_the_module_computes(user_mlp, t
     assert from_file.bound_model()["onnx_sha256"]
 
 
+def test_from_torch_takes_a_plant_class_or_name_for_its_defaults_and_refuses_anything_else():
+    from surrogate_nmpc.surrogates import from_torch
+
+    module = mlp("tanh")
+    x, u, _ = plant_data(5, seed=2)
+    expected = from_torch(module, PLANT).predict(x, u)
+    for plant in (IsothermalPFRPlant, "b1"):
+        np.testing.assert_allclose(from_torch(module, plant).predict(x, u), expected, rtol=0, atol=1e-12)
+    with pytest.raises(
+        ConfigError,
+        match=r"^from_torch: plant must be a Plant instance, a Plant class or a plant's name such as 'b1', got int$",
+    ):
+        from_torch(module, 3)
+
+
 def test_a_float32_file_is_read_in_float64_and_checked_against_onnx_runtime(user_mlp, tmp_path):
     import copy
 

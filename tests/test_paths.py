@@ -82,3 +82,19 @@ def test_a_read_only_folder_or_file_is_refused(tmp_path):
         refused(check_writable_file, file, f"--out {file}: {file} is not writable")
     finally:
         folder.chmod(0o755)
+
+
+def test_a_name_longer_than_the_filesystem_allows_is_refused_naming_its_length(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    limit = os.pathconf(tmp_path, "PC_NAME_MAX")
+    long = "a" * (limit + 45)
+    message = f"the name aaaaaaaaaaaaaaaa... is {limit + 45} bytes, longer than the {limit} bytes a name may have here"
+    refused(check_writable_dir, long, f"--out {long}: {message}")
+    refused(check_writable_dir, f"runs/{long}/x", f"--out runs/{long}/x: {message}")
+    refused(
+        check_writable_file,
+        f"{long}.onnx",
+        f"--out {long}.onnx: {message.replace(str(limit + 45), str(limit + 50))}",
+    )
+    assert check_writable_dir("a" * limit, "--out").name == "a" * limit  # at the limit: accepted
+    assert list(tmp_path.iterdir()) == []

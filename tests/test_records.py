@@ -214,6 +214,16 @@ def test_out_that_is_a_file_is_refused_before_the_build(tmp_path):
         assert f"--out {out}: {blocker} is a file, not a folder" in proc.stderr
 
 
+def test_out_with_a_name_longer_than_the_filesystem_allows_is_one_line_before_the_build(tmp_path):
+    out = tmp_path / ("r" * 300) / "b1"
+    proc = run_cli("run", "b1", "--out", str(out))
+    assert proc.returncode == 2 and "building" not in proc.stderr and "Traceback" not in proc.stderr
+    assert (
+        proc.stderr.count("\n") == 1
+        and "the name rrrrrrrrrrrrrrrr... is 300 bytes, longer than" in proc.stderr
+    )
+
+
 def strict_json(text: str):
     """JSON as a strict parser reads it: NaN, Infinity and -Infinity are no JSON."""
 

@@ -1105,6 +1105,24 @@ def test_bad_per_layer_flags_are_one_line_errors(tmp_path, capsys, monkeypatch, 
     assert status == 2 and err.count("\n") == 1 and message in err, err
 
 
+@pytest.mark.parametrize("threads", ["0", "-2"])
+def test_train_with_fewer_than_one_thread_is_one_line_before_any_work(tmp_path, capsys, monkeypatch, threads):
+    from surrogate_nmpc.surrogates import training
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("training started with no thread")
+
+    monkeypatch.setattr(training, "train", no_work)
+    status, _, err = run_cli(
+        capsys, "train", "b1", "--surrogate", "pinn", "--threads", threads, "--out", str(tmp_path)
+    )
+    assert (
+        status == 2
+        and err
+        == f"surrogate-nmpc: error: --threads {threads}: torch needs at least 1 thread (leave it out for torch's choice)\n"
+    )
+
+
 @pytest.mark.parametrize(
     "command, flag, where, message",
     [

@@ -27,9 +27,9 @@ def check_writable_file(path: str | Path, flag: str) -> Path:
     `check_writable_dir` accepts (a writer may replace the file atomically), and writable itself
     if it exists already (or it may open it in place)."""
     path = Path(path)
+    _check_folder(path.parent, flag, path)
     if path.is_dir():
         raise ConfigError(f"{flag} {path}: {path} is a folder, not a file")
-    _check_folder(path.parent, flag, path)
     if os.path.lexists(path):
         try:  # append without writing: changes nothing, and fails where the write would
             os.close(os.open(path, os.O_WRONLY | os.O_APPEND | os.O_NONBLOCK))
@@ -45,6 +45,16 @@ def _check_folder(folder: Path, flag: str, given: Path) -> None:
         raise ConfigError(
             f"{flag} {given}: {existing} is {'a file' if existing.exists() else 'a broken link'}, not a folder"
         )
+    try:
+        name_max = os.pathconf(existing, "PC_NAME_MAX")
+    except (OSError, ValueError):  # no such limit reported (e.g. not POSIX): the write says
+        name_max = None
+    for name in given.relative_to(existing).parts if name_max else ():
+        if len(os.fsencode(name)) > name_max:
+            raise ConfigError(
+                f"{flag} {given}: the name {name[:16]}... is {len(os.fsencode(name))} bytes, longer than the "
+                f"{name_max} bytes a name may have here"
+            )
     try:
         os.rmdir(tempfile.mkdtemp(prefix=".write-check-", dir=existing))
     except OSError:

@@ -10,14 +10,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from .errors import ConfigError, RecordError
-from .results import SUMMARY_FILE, combination_label, read_json, read_steps
+from .paths import check_writable_dir, check_writable_file
+from .results import SUMMARY_FILE, combination_label, read_json, read_steps, run_folder
 
 PLOT_FILES = ("outputs.png", "inputs.png", "solve_time.png")
 
 
 class _Run:
     def __init__(self, folder: Path):
-        self.folder = folder
+        self.folder = run_folder(folder)
         self.summary = read_json(folder / SUMMARY_FILE) or {}
         self.steps = read_steps(folder)
         if not self.steps:
@@ -56,8 +57,12 @@ def plot_runs(run_dirs, out_dir: str | Path | None = None) -> list[Path]:
     if out_dir is None:
         if len(runs) > 1:
             raise ConfigError("plotting several runs needs --out DIR for the figures")
-        out_dir = runs[0].folder
-    out_dir = Path(out_dir)
+        out_dir, flag = runs[0].folder, "plot into the run's folder"
+    else:
+        out_dir, flag = Path(out_dir), "--out"
+    check_writable_dir(out_dir, flag)
+    for name in PLOT_FILES:  # a figure that cannot be written is refused before any is drawn
+        check_writable_file(out_dir / name, flag)
     out_dir.mkdir(parents=True, exist_ok=True)
     if len({r.label for r in runs}) < len(runs):  # same combination twice: name them by folder
         for r in runs:

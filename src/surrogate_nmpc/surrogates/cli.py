@@ -345,6 +345,10 @@ def _train(args) -> int:
         },
         "training",
     )
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(
+            f"--threads {args.threads}: torch needs at least 1 thread (leave it out for torch's choice)"
+        )
     set_torch_threads(args.threads)
     out = check_writable_dir(args.out or Path("runs") / f"train-{plant.NAME}-{cls.NAME}", "--out")
     initial = None

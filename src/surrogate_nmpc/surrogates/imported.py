@@ -20,8 +20,9 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
+from ..errors import ConfigError, ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
 from ..interfaces.component import Availability, ComponentConfig, modules_available
+from ..interfaces.plant import Plant
 from ..interfaces.surrogate import Surrogate, batched
 
 #: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
@@ -240,8 +241,22 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
     "two-input": module(x, u) with x (batch, fields, nodes), u (batch, n_inputs). Either returns
     x_{k+1} (or x_{k+1} - x_k with `residual`), n_states values per row, plant units. The module is
     read through its ONNX export, then compared with itself at random points (a float32 module to
-    the precision of float32; its weights are read exactly, in float64)."""
+    the precision of float32; its weights are read exactly, in float64). `plant` is a plant instance,
+    or a plant class or registered name (`"b1"`) for one with its default options (`build` binds the
+    surrogate again to the experiment's own plant)."""
     import torch
+
+    if isinstance(plant, str):
+        from ..plugins import load_registry
+
+        plant = load_registry().get("plant", plant).cls
+    if isinstance(plant, type) and issubclass(plant, Plant):
+        plant = plant()
+    if not isinstance(plant, Plant):
+        raise ConfigError(
+            "from_torch: plant must be a Plant instance, a Plant class or a plant's name such as 'b1', "
+            f"got {type(plant).__name__}"
+        )
 
     if not isinstance(module, torch.nn.Module):
         raise UnsupportedNetworkError(f"from_torch takes a torch.nn.Module, got {type(module).__name__}")
