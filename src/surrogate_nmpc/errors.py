@@ -115,3 +115,9 @@ class ExistingOutputError(ConfigError):
         if elsewhere:
             ways.append(f"or choose {elsewhere}")
         return f"{self.held}: {', '.join(ways)}"
+
+
+class ControllerInUseError(SurrogateNMPCError, RuntimeError):
+    """`Controller.step` (or `reset`) called while another call on the same controller is running
+    (another thread, or a callback inside the step): a controller is one loop's state, stepped one
+    call at a time."""

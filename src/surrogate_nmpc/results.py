@@ -56,6 +56,24 @@ def _json_default(value):
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
 
 
+def strict_json(data, **dump_options) -> str:
+    """`data` as strict JSON: a NaN or infinite number is written as null (no value: an average of no
+    steps, say), since `NaN` and `Infinity` are no JSON and strict parsers refuse them."""
+
+    def finite(value):
+        if isinstance(value, (np.ndarray, np.generic)):
+            value = _json_default(value)
+        if isinstance(value, float):
+            return value if math.isfinite(value) else None
+        if isinstance(value, dict):
+            return {key: finite(item) for key, item in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [finite(item) for item in value]
+        return value
+
+    return json.dumps(finite(data), allow_nan=False, default=_json_default, **dump_options)
+
+
 class RunRecorder:
     """Writes `steps.jsonl` line by line and `summary.json` (via `summary_of(steps, ended)`) when the
     run starts, and again however it ends.
@@ -106,7 +124,7 @@ class RunRecorder:
             flags = os.O_APPEND | os.O_CREAT | os.O_TRUNC
         self._fd = os.open(steps_path, os.O_WRONLY | flags | getattr(os, "O_BINARY", 0), 0o666)
         # room for the final summary, given up for it when the disk fills: the run still says how it ended
-        hold_room(self.out_dir / RESERVE_FILE, 4 * len(json.dumps(summary, default=_json_default)) + 2**16)
+        hold_room(self.out_dir / RESERVE_FILE, 4 * len(strict_json(summary)) + 2**16)
 
     def _write_summary(self, ended: RunEnd, failure: str | None = None, before_rename=None) -> dict:
         summary = self.summary_of(self.steps, ended, failure)
@@ -115,7 +133,7 @@ class RunRecorder:
         return summary
 
     def _write(self, step: StepRecord) -> None:
-        line = (json.dumps(asdict(step), default=_json_default) + "\n").encode("utf-8")
+        line = (strict_json(asdict(step)) + "\n").encode("utf-8")
         with deferred_interrupts():
             append_line(self._fd, self.out_dir / STEPS_FILE, line)
             self.steps.append(step)
@@ -200,10 +218,10 @@ def config_differences(recorded: dict, current: dict, defaults: dict | None = No
     option the record lacks is no difference where it is now at its default (`defaults`, dotted
     keys): the component gained it after the run was recorded."""
     a, b = (
-        _flatten(json.loads(json.dumps(recorded))),
-        _flatten(json.loads(json.dumps(current, default=_json_default))),
+        _flatten(json.loads(strict_json(recorded))),
+        _flatten(json.loads(strict_json(current))),  # as the record would hold it
     )
-    defaults = _flatten(json.loads(json.dumps(defaults or {}, default=_json_default)))
+    defaults = _flatten(json.loads(strict_json(defaults or {})))
     return [
         f"{key}: recorded {a.get(key, '(unset)')!r}, now {b.get(key, '(unset)')!r}"
         for key in sorted(set(a) | set(b))
@@ -273,8 +291,8 @@ def record_build_failure(out_dir: str | Path, summary: dict | None) -> bool:
 
 def write_json(path: Path, data, before_rename=None) -> None:
     """Write a JSON file whole or not at all (a reader never sees half of it, a kill or a full disk
-    leaves the old one); `before_rename` as `safe_writes.write_files` takes it."""
-    write_text(path, json.dumps(data, indent=2, default=_json_default) + "\n", before_rename=before_rename)
+    leaves the old one), as strict JSON; `before_rename` as `safe_writes.write_files` takes it."""
+    write_text(path, strict_json(data, indent=2) + "\n", before_rename=before_rename)
 
 
 def read_json(path: Path):
@@ -461,13 +479,24 @@ def pandas_or_say_so():
     return pandas
 
 
+def run_folder(path: str | Path) -> Path:
+    """`path` as a Path, refused in one line where it is a file: runs are read from their folder."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        hint = f" (this file's folder, {path.parent})" if path.name in (STEPS_FILE, SUMMARY_FILE) else ""
+        raise RecordError(
+            f"{path} is a file, not a run folder: give the folder that holds {STEPS_FILE} and {SUMMARY_FILE}{hint}"
+        )
+    return path
+
+
 def load_run(out_dir: str | Path):
     """The steps of the run recorded in `out_dir` as a pandas DataFrame, one row per step: `k`, `t`,
     `y:<output>`, `setpoint:<output>`, `u:<input>`, `solve_time_s`, `iterations`, `status`,
     `objective`, `fallback`, `message` and `x` (the measured state, fields x nodes, as nested lists).
     The run's summary is `df.attrs["summary"]`. Needs pandas (`pip install 'surrogate-nmpc[analysis]'`)."""
     pd = pandas_or_say_so()
-    out_dir = Path(out_dir)
+    out_dir = run_folder(out_dir)
     summary = read_json(out_dir / SUMMARY_FILE)
     steps = read_steps(out_dir)
     if summary is None and not steps:
