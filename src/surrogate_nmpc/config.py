@@ -103,16 +103,12 @@ def experiment_config(data: dict[str, Any]) -> ExperimentConfig:
         raise ConfigError(describe_validation_error(exc)) from None
 
 
-def load_config_file(path: str | Path) -> dict[str, Any]:
-    """Read a TOML experiment file as a dict (validated later, once CLI overrides are merged in)."""
-    path = Path(path)
-    try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+def load_config_file(path: str | Path, what: str = "config file") -> dict[str, Any]:
+    """Read a TOML experiment file as a dict (validated later, once CLI overrides are merged in);
+    `user_files.read_toml` refuses anything but a small regular UTF-8 TOML file in one line."""
+    from .user_files import read_toml
+
+    return read_toml(path, what)
 
 
 def parse_value(text: str) -> Any:

@@ -467,7 +467,7 @@ def load_matrix(name_or_path: str) -> BenchMatrix:
         raise ConfigError(
             f"unknown bench {name_or_path!r}: name a built-in benchmark ({', '.join(BUILTIN_MATRICES)}) or a TOML matrix file"
         )
-    matrix = matrix_from_dict(load_config_file(path), str(path))
+    matrix = matrix_from_dict(load_config_file(path, "bench matrix"), str(path))
     matrix._folder = path.resolve().parent
     return matrix
 

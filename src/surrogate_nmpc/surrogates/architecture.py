@@ -6,6 +6,7 @@ before anything is built, and the torch module is built from the same list.
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -21,6 +22,14 @@ ParameterShapes = list[tuple[str, tuple[int, ...], tuple[int, ...]]]
 #: one size for every layer, or one per layer (a list, which then also gives the number of layers)
 Sizes = int | list[int]
 
+#: the most layers and the widest layer (units or channels) a network may have: far above any surrogate
+#: worth embedding in an NLP, and low enough that a typo (`hidden_layers = 100000000`) is refused at once
+#: instead of a shape list of that length being built
+MAX_LAYERS = 1_000
+MAX_WIDTH = 100_000
+#: the most parameters a network may have (800 MB of float64 weights)
+MAX_PARAMETERS = 100_000_000
+
 
 def _check_sizes(value: Any) -> Any:
     """A positive integer, or a non-empty list of them (checked before pydantic's coercion, which
@@ -30,6 +39,8 @@ def _check_sizes(value: Any) -> Any:
         raise ValueError("an empty list gives no layers")
     if not all(isinstance(e, int) and not isinstance(e, bool) and e >= 1 for e in entries):
         raise ValueError("give a positive integer or a list of them, one per layer")
+    if len(entries) > MAX_LAYERS or max(entries) > MAX_WIDTH:
+        raise ValueError(f"at most {MAX_LAYERS} layers of at most {MAX_WIDTH} each")
     return value
 
 
@@ -64,7 +75,7 @@ class FNNArchitecture(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["fnn"] = "fnn"
-    hidden_layers: int = Field(6, ge=1)
+    hidden_layers: int = Field(6, ge=1, le=MAX_LAYERS)
     width: Sizes = 24
     activation: Activation = "tanh"
 
@@ -95,9 +106,9 @@ class CNNArchitecture(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["cnn"] = "cnn"
-    conv_layers: int = Field(2, ge=1)
+    conv_layers: int = Field(2, ge=1, le=MAX_LAYERS)
     channels: Sizes = 32
-    kernel_size: int = Field(4, ge=1)
+    kernel_size: int = Field(4, ge=1, le=MAX_WIDTH)
     activation: Activation = "tanh"
 
     _implied = model_validator(mode="before")(
@@ -131,6 +142,23 @@ class CNNArchitecture(BaseModel):
             )
         )
         return shapes
+
+
+def parameter_count(shapes: ParameterShapes) -> int:
+    """How many numbers the weights and biases of `shapes` hold."""
+    return sum(math.prod(w) + math.prod(b) for _, w, b in shapes)
+
+
+def checked_parameter_shapes(architecture, n_fields: int, n_nodes: int, n_inputs: int) -> ParameterShapes:
+    """The architecture's parameter shapes for a plant, refused (ConfigError) above `MAX_PARAMETERS`."""
+    shapes = architecture.parameter_shapes(n_fields, n_nodes, n_inputs)
+    count = parameter_count(shapes)
+    if count > MAX_PARAMETERS:
+        raise ConfigError(
+            f"the {architecture.kind} architecture has {count:,} parameters for this plant, more than the "
+            f"{MAX_PARAMETERS:,} allowed; use fewer or narrower layers"
+        )
+    return shapes
 
 
 Architecture = Annotated[FNNArchitecture | CNNArchitecture, Field(discriminator="kind")]

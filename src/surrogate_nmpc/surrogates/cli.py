@@ -275,7 +275,7 @@ def _sampling_ranges(args) -> dict:
 
     table = {}
     if args.ranges:
-        table = load_config_file(args.ranges).get("sampling", {})
+        table = load_config_file(args.ranges, "ranges file").get("sampling", {})
         unknown = sorted(set(table) - {"state", "input"}) if isinstance(table, dict) else ["(not a table)"]
         if unknown:
             raise ConfigError(

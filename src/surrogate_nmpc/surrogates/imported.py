@@ -23,6 +23,7 @@ from pydantic import Field, model_validator
 from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
 from ..interfaces.component import Availability, ComponentConfig, modules_available
 from ..interfaces.surrogate import Surrogate, batched
+from ..user_files import read_bytes
 
 #: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
 #: a float32 graph is compared to the precision of float32)
@@ -84,28 +85,29 @@ class OnnxSurrogate(Surrogate):
     def available(cls):
         return modules_available("onnx", hint="pip install 'surrogate-nmpc[onnx]'")
 
-    def _read_graph(self) -> tuple[bytes, str]:
+    def _read_graph(self) -> tuple[bytes, str, Path | None]:
+        """The graph's bytes, what they came from, and the folder its external data is read from
+        (None for a graph given as bytes)."""
         if self._graph is not None:
-            return self._graph, self._source
+            return self._graph, self._source, None
         if self.config.model is None:
             raise ModelFileError("surrogate 'onnx' needs option `model`: the path of a .onnx file")
         path = Path(self.config.model)
-        if not path.is_file():
-            raise ModelFileError(f"surrogate 'onnx': model file {str(path)!r} does not exist")
-        return path.read_bytes(), str(path)
+        return read_bytes(path, "surrogate 'onnx': model file", error=ModelFileError), str(path), path.parent
 
     def bind(self, plant) -> None:
         import onnx
 
-        data, source = self._read_graph()
+        data, source, folder = self._read_graph()
         try:
             model = onnx.load_from_string(data)
         except Exception as exc:  # protobuf's DecodeError and friends
             raise ModelFileError(f"surrogate 'onnx': {source} is not an ONNX model ({exc})") from None
-        from .onnx_import import describe_onnx
+        from .onnx_import import describe_onnx, load_tensor_data
 
         c = self.config
         try:
+            load_tensor_data(model, folder)
             description = describe_onnx(
                 model, plant, residual=c.residual, state_input=c.state_input, control_input=c.control_input
             )

@@ -27,8 +27,9 @@ from pydantic import TypeAdapter, ValidationError
 from pydantic_core import to_jsonable_python
 
 from ..errors import ConfigError, ModelFileError
+from ..user_files import MAX_TEXT_BYTES, checked_path, read_json
 from ..version import __version__
-from .architecture import Architecture
+from .architecture import MAX_PARAMETERS, Architecture, checked_parameter_shapes
 from .description import Scaling
 
 FORMAT = "surrogate-nmpc-model"
@@ -189,14 +190,15 @@ class ModelFile:
 
 
 def read_model(path: str | Path) -> ModelFile:
+    """The model file at `path`, checked before anything is allocated: metadata and weights are small
+    regular files (`user_files`), the architecture's sizes are within its caps, and the safetensors
+    header's tensors hold exactly the numbers the architecture implies; then the hash and the values."""
     weights_path, meta_path = model_paths(path)
     for p in (meta_path, weights_path):
-        if not p.is_file():
+        if not p.exists():
             raise ModelFileError(f"model file {p} does not exist")
-    try:
-        metadata = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelFileError(f"model metadata {meta_path} is not valid JSON: {exc}") from None
+    checked_path(weights_path, "model weights", 8 * MAX_PARAMETERS + MAX_TEXT_BYTES, ModelFileError)
+    metadata = read_json(meta_path, "model metadata", ModelFileError)
     if not isinstance(metadata, dict) or metadata.get("format") != FORMAT:
         raise ModelFileError(f'{meta_path} is not a surrogate-nmpc model file (no "format": "{FORMAT}")')
     if metadata.get("format_version") != FORMAT_VERSION:
@@ -212,7 +214,7 @@ def read_model(path: str | Path) -> ModelFile:
         architecture = _ARCHITECTURE.validate_python(metadata["architecture"])
         plant = metadata["plant"]
         shape, n_inputs = (len(plant["fields"]), plant["n_nodes"]), len(plant["inputs"])
-        expected = architecture.parameter_shapes(*shape, n_inputs)
+        expected = checked_parameter_shapes(architecture, *shape, n_inputs)
         scaling = Scaling.from_json(metadata["scaling"])
         sha256 = metadata["weights"]["sha256"]
     except ValidationError as exc:
@@ -229,28 +231,53 @@ def read_model(path: str | Path) -> ModelFile:
     for name in ("x_lo", "x_hi", "u_lo", "u_hi"):
         if not np.all(np.isfinite(getattr(scaling, name))):
             raise ModelFileError(f"{meta_path}: the scaling's {name} has NaN or infinite values")
+    # names, shapes and dtypes from the safetensors header, checked before the data is hashed or read
+    stored = _header_tensors(weights_path)
+    wanted = {
+        f"{name}.{part}": shape for name, w, b in expected for part, shape in (("weight", w), ("bias", b))
+    }
+    if set(stored) != set(wanted):
+        raise ModelFileError(
+            f"weights {weights_path} do not match the {architecture.kind} architecture in the metadata: "
+            f"missing {sorted(set(wanted) - set(stored))}, unexpected {sorted(set(stored) - set(wanted))}"
+        )
+    for name, needed in wanted.items():
+        if stored[name] != ("F64", needed):
+            raise ModelFileError(
+                f"weights {weights_path}: tensor {name} is {stored[name][0]} {stored[name][1]}, "
+                f"the architecture needs F64 (float64) {needed}"
+            )
     if _sha256(weights_path) != sha256:
         raise ModelFileError(
             f"weights {weights_path} are not the ones {meta_path.name} was written for (SHA-256 differs)"
         )
     tensors = _read_tensors(weights_path)
-    wanted = {
-        f"{name}.{part}": shape for name, w, b in expected for part, shape in (("weight", w), ("bias", b))
-    }
-    if set(tensors) != set(wanted):
-        raise ModelFileError(
-            f"weights {weights_path} do not match the {architecture.kind} architecture in the metadata: "
-            f"missing {sorted(set(wanted) - set(tensors))}, unexpected {sorted(set(tensors) - set(wanted))}"
-        )
-    for name, needed in wanted.items():
-        if tensors[name].shape != needed or tensors[name].dtype != np.float64:
-            raise ModelFileError(
-                f"weights {weights_path}: tensor {name} is {tensors[name].dtype} {tensors[name].shape}, "
-                f"the architecture needs float64 {needed}"
-            )
-        if not np.all(np.isfinite(tensors[name])):  # a matching hash only says the file is the one written
+    for name, tensor in tensors.items():
+        if tensor.shape != wanted[name] or tensor.dtype != np.float64:  # the header said otherwise
+            raise ModelFileError(f"weights {weights_path}: tensor {name} is not what its header says")
+        if not np.all(np.isfinite(tensor)):  # a matching hash only says the file is the one written
             raise ModelFileError(f"weights {weights_path}: tensor {name} has NaN or infinite values")
     return ModelFile(meta_path, metadata, architecture, scaling, tensors)
+
+
+def _header_tensors(weights_path: Path) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """{name: (dtype, shape)} of a safetensors file, from its header alone (an 8-byte little-endian
+    length, then that much JSON), so that a file whose tensors do not fit the architecture is refused
+    before its data is read."""
+    size = weights_path.stat().st_size
+    try:
+        with weights_path.open("rb") as fh:
+            length = int.from_bytes(fh.read(8), "little")
+            if not 0 < length <= min(size - 8, MAX_TEXT_BYTES):
+                raise ValueError(f"a header of {length:,} bytes in a file of {size:,}")
+            header = json.loads(fh.read(length))
+        return {
+            key: (str(entry["dtype"]), tuple(int(n) for n in entry["shape"]))
+            for key, entry in header.items()
+            if key != "__metadata__"
+        }
+    except (OSError, ValueError, TypeError, KeyError, AttributeError, RecursionError) as exc:
+        raise ModelFileError(f"weights {weights_path} are not a readable safetensors file: {exc}") from None
 
 
 def _read_tensors(weights_path: Path) -> dict[str, np.ndarray]:

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from .activations import Activation
-from .architecture import CNNArchitecture, FNNArchitecture
+from .architecture import CNNArchitecture, FNNArchitecture, checked_parameter_shapes
 from .description import Layer, NetworkDescription, Scaling, conv1d, from_unit, to_unit
 
 
@@ -33,7 +33,7 @@ class SurrogateNetwork(torch.nn.Module):
         self.scaling = scaling
         self.layout = "flat" if architecture.kind == "fnn" else "channels"
         self.layers = torch.nn.ModuleList()
-        for _name, weight_shape, _bias in architecture.parameter_shapes(*self.state_shape, n_inputs):
+        for _name, weight_shape, _bias in checked_parameter_shapes(architecture, *self.state_shape, n_inputs):
             if len(weight_shape) == 3:
                 out_channels, in_channels, kernel = weight_shape
                 self.layers.append(torch.nn.Conv1d(in_channels, out_channels, kernel, dtype=dtype))

@@ -25,12 +25,16 @@ residual network), n_states values per batch row in the same order, any shape.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from ..errors import UnsupportedNetworkError
+from ..user_files import checked_path
 from .activations import ONNX_OPS, Activation
+from .architecture import MAX_PARAMETERS
 from .description import Layer, NetworkDescription, Scaling
 
 AFFINE_OPS = (
@@ -456,6 +460,72 @@ class _Reader:
             return out[:, :, None] if two_d else out
 
         return self._apply(where, conv, x, constants=(bias,))
+
+
+#: the most values one initializer (or Constant) may claim: the cap on a whole network's parameters
+MAX_TENSOR_VALUES = MAX_PARAMETERS
+
+
+def _graph_tensors(graph):
+    """Every tensor stored in a graph: its initializers and its Constant nodes' values (subgraphs are
+    refused by the reader, so only the top level holds data that is read)."""
+    yield from graph.initializer
+    for node in graph.node:
+        for attribute in node.attribute:
+            if attribute.HasField("t"):
+                yield attribute.t
+
+
+def load_tensor_data(model, folder: Path | None) -> None:
+    """Check every stored tensor's claimed size before any is turned into an array, and read the data
+    of tensors kept in external files (`onnx.save_model(..., save_as_external_data=True)`) into the
+    model, in place.
+
+    A tensor may claim at most `MAX_TENSOR_VALUES` values. External data must lie in a regular file in
+    the model's own folder (or below it): a location that is absolute or goes up (`..`) is refused, as
+    is one outside `folder` once links are followed, or an offset and length outside the file. A graph
+    given as bytes (no folder) cannot have external data."""
+    from onnx import TensorProto, helper
+    from onnx.external_data_helper import ExternalDataInfo, uses_external_data
+
+    for tensor in _graph_tensors(model.graph):
+        dims = list(tensor.dims)
+        count = math.prod(dims)
+        if any(d < 0 for d in dims) or count > MAX_TENSOR_VALUES:
+            raise UnsupportedNetworkError(
+                f"tensor {tensor.name!r} claims dims {dims} ({count:.3g} values); at most "
+                f"{MAX_TENSOR_VALUES:,} values are read per tensor"
+            )
+        if not uses_external_data(tensor):
+            continue
+        info = ExternalDataInfo(tensor)
+        location = Path(info.location)
+        where = f"tensor {tensor.name!r} has its data in {info.location!r}"
+        if folder is None:
+            raise UnsupportedNetworkError(
+                f"{where}, but a graph given as bytes has no folder to read it from"
+            )
+        if not info.location or location.is_absolute() or ".." in location.parts:
+            raise UnsupportedNetworkError(
+                f"{where}: external data must be a relative path inside the model's folder (no absolute path, no '..')"
+            )
+        path = (folder / location).resolve()
+        if not path.is_relative_to(folder.resolve()):
+            raise UnsupportedNetworkError(f"{where}, which leads outside the model's folder")
+        itemsize = helper.tensor_dtype_to_np_dtype(tensor.data_type).itemsize
+        size = count * itemsize
+        length = size if info.length is None else info.length
+        offset = info.offset or 0
+        checked_path(path, f"{where}: the file", 2**63, UnsupportedNetworkError)  # only length is read
+        if length != size or path.stat().st_size < offset + length:
+            raise UnsupportedNetworkError(
+                f"{where}: offset {offset} and length {length} do not give the {size} bytes of {count} values"
+            )
+        with open(path, "rb") as fh:
+            fh.seek(offset)
+            tensor.raw_data = fh.read(length)
+        tensor.data_location = TensorProto.DEFAULT
+        del tensor.external_data[:]
 
 
 def graph_inputs(model) -> list:
