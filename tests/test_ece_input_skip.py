@@ -237,22 +237,3 @@ def test_reduced_space_default_limit_is_what_fits_in_the_available_memory(monkey
     assert (
         ece.ECEReducedSpace(ece.ECEReducedSpace.Config(max_hessian_terms=5.0)).hessian_term_limit()[0] == 5.0
     )
-
-
-@pytest.mark.parametrize("version", ["v2", "v1"])
-def test_a_control_group_memory_limit_is_what_the_guard_counts(tmp_path, version):
-    """In a container or a batch job the limit is the group's, less what it uses, not the host's memory."""
-    from surrogate_nmpc.embeddings.ece import _cgroup_memory_left
-
-    if version == "v2":
-        (tmp_path / "memory.max").write_text("1073741824\n")
-        (tmp_path / "memory.current").write_text("268435456\n")
-    else:
-        (tmp_path / "memory").mkdir()
-        (tmp_path / "memory" / "memory.limit_in_bytes").write_text("1073741824\n")
-        (tmp_path / "memory" / "memory.usage_in_bytes").write_text("268435456\n")
-    assert _cgroup_memory_left(str(tmp_path)) == 805306368.0
-    (tmp_path / ("memory.max" if version == "v2" else "memory/memory.limit_in_bytes")).write_text(
-        "max\n" if version == "v2" else f"{2**63 - 4096}\n"
-    )
-    assert _cgroup_memory_left(str(tmp_path)) is None

@@ -27,6 +27,7 @@ from .interrupts import interrupt_on_signals, take_request
 from .output_lock import OutputLock
 from .registry import Registry
 from .results import RunRecorder, StepRecord, combination_label, prepare_run_folder, provenance, summarize
+from .sizes import refuse_if_too_large
 from .status import RunEnd, SolveStatus
 
 
@@ -94,10 +95,11 @@ def _build_problem(experiment: Experiment):
     start = time.perf_counter()
     out_of_memory = False
     try:
+        refuse_if_too_large(experiment)  # the estimated NLP against the memory available, before building
         problem = experiment.transcriber.build(
             experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
         )
-    except ProblemTooLargeError as exc:  # refused before it was built (e.g. ece-rs's size estimate)
+    except ProblemTooLargeError as exc:  # refused before it was built (`sizes`, ece-rs's Hessian estimate)
         exc.summary = build_failure_summary(experiment, str(exc), time.perf_counter() - start)
         raise
     except (MemoryError, RuntimeError) as exc:

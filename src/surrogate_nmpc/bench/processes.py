@@ -22,6 +22,7 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 
+from ..memory import memory_limit_bytes
 from ..results import STEPS_FILE, SUMMARY_FILE, count_lines, read_json, write_json
 from ..status import CaseState, RunEnd, run_end
 from .matrix import BenchCase
@@ -35,11 +36,10 @@ STOP_GRACE_S = 10.0
 
 
 def default_memory_limit_mb() -> float | None:
-    """85 % of physical memory, or None where the platform does not say."""
-    try:
-        return 0.85 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
-    except (ValueError, OSError, AttributeError):
-        return None
+    """85 % of the memory this process's group may hold (`memory.memory_limit_bytes`: a container's or
+    batch job's limit, else the physical memory), or None where the platform does not say."""
+    limit = memory_limit_bytes()
+    return None if limit is None else 0.85 * limit / 2**20
 
 
 def resident_mb(pid: int) -> float | None:

@@ -26,6 +26,7 @@ from pydantic import Field
 from ..errors import FormulationMismatchError, ProblemTooLargeError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
+from ..memory import available_memory_bytes
 from .omlt_activations import has_positive_part
 
 #: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
@@ -362,47 +363,6 @@ BYTES_PER_HESSIAN_TERM = 400
 HESSIAN_MEMORY_SHARE = 0.8
 #: the memory assumed where the platform tells none
 ASSUMED_MEMORY_BYTES = 16 * 2**30
-
-
-def available_memory_bytes() -> float | None:
-    """Memory a new allocation can have now: MemAvailable from /proc/meminfo (else the physical memory),
-    or less where a container or batch job limits this process's control group (cgroup v2 memory.max,
-    v1 memory.limit_in_bytes, less what the group uses); None where the platform says nothing."""
-    host = None
-    try:
-        with open("/proc/meminfo", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    host = int(line.split()[1]) * 1024.0
-    except (OSError, ValueError, IndexError):
-        pass
-    if host is None:
-        try:
-            import os
-
-            host = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-        except (ValueError, OSError, AttributeError):
-            pass
-    group = _cgroup_memory_left()
-    return group if host is None else host if group is None else min(host, group)
-
-
-def _cgroup_memory_left(root: str = "/sys/fs/cgroup") -> float | None:
-    """The memory limit of this process's control group less its usage, None where there is no limit."""
-    from pathlib import Path
-
-    for limit_file, usage_file in (
-        ("memory.max", "memory.current"),
-        ("memory/memory.limit_in_bytes", "memory/memory.usage_in_bytes"),
-    ):
-        try:
-            limit = Path(root, limit_file).read_text().strip()
-            if limit == "max" or int(limit) >= 2**60:  # no limit (v1 writes a huge number)
-                return None
-            return max(float(int(limit) - int(Path(root, usage_file).read_text().strip())), 0.0)
-        except (OSError, ValueError):
-            continue
-    return None
 
 
 class ECEReducedSpaceConfig(ECEConfig):

@@ -48,6 +48,24 @@ class PlantConfig(ComponentConfig):
         if unknown:  # a typo would quietly make that option physics, or hide a removed one
             raise TypeError(f"{cls.__name__}.CONTROLLER_FIELDS names no option {', '.join(unknown)}")
 
+    #: the largest value of an option where a bound is natural: far past any NMPC problem solved online
+    #: (a 10,000-step horizon of the smallest plant is already gigabytes), so that a typo such as
+    #: prediction_horizon = 100000000 is refused at once, before the size estimate (`sizes`)
+    OPTION_CAPS: ClassVar[dict[str, int]] = {
+        "prediction_horizon": 10_000,
+        "control_horizon": 10_000,
+        "n_steps": 1_000_000,
+        "n_nodes": 10_000,
+    }
+
+    @model_validator(mode="after")
+    def _within_caps(self):
+        for name, cap in self.OPTION_CAPS.items():
+            value = getattr(self, name, None)
+            if isinstance(value, int) and value > cap:
+                raise ValueError(f"{name} = {value} is above its cap of {cap:,}")
+        return self
+
     @model_validator(mode="after")
     def _consistent(self):
         """A control horizon past the prediction horizon, or a (low, high) pair the wrong way round, is
