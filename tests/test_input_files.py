@@ -250,7 +250,7 @@ def test_an_initializer_claiming_1e12_values_is_refused_before_it_is_allocated(s
 
     rewrite(path, inflate)
     with pytest.raises(
-        UnsupportedNetworkError, match=r"claims dims \[1000000, 1000000\] \(1e\+12 values\)"
+        UnsupportedNetworkError, match=r"claims dims \[1000000, 1000000\] \(1e\+12 values;"
     ) as refused:
         onnx_bound(path)
     assert len(str(refused.value).splitlines()) == 1

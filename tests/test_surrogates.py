@@ -1016,7 +1016,7 @@ class _Payload:
             "checkpoint.pt",
             "checkpoints are now safetensors + JSON (checkpoint.json), and the old pickled format is not loaded",
         ),
-        ("checkpoint.json", "checkpoint.json: it is not valid JSON"),
+        ("checkpoint.json", "checkpoint.json' is not UTF-8 text"),
         ("checkpoint.safetensors", "checkpoint.safetensors is not a readable safetensors file"),
     ],
 )

@@ -12,11 +12,11 @@ that describes a complete tensor file. An old `checkpoint.pt` is refused without
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 from ..errors import ConfigError
 from ..results import write_json
+from ..user_files import read_bytes, read_json
 
 FORMAT = "surrogate-nmpc-checkpoint"
 FORMAT_VERSION = 1
@@ -67,9 +67,9 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
             )
         raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
     try:
-        info = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"cannot resume from {path}: it is not valid JSON ({exc})") from None
+        info = read_json(path, "checkpoint")
+    except ConfigError as exc:  # not a small regular UTF-8 JSON file
+        raise ConfigError(f"cannot resume from {path}: {exc}") from None
     if (
         not isinstance(info, dict)
         or info.get("format") != FORMAT
@@ -82,7 +82,7 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
         raise ConfigError(f"cannot resume from {path}: missing or malformed entry {exc}") from None
     if not tensor_path.is_file():
         raise ConfigError(f"cannot resume from {path}: its tensor file {tensor_path.name} does not exist")
-    data = tensor_path.read_bytes()
+    data = read_bytes(tensor_path, f"cannot resume from {path}: its tensor file")
     if hashlib.sha256(data).hexdigest() != sha256:
         raise ConfigError(
             f"cannot resume from {path}: {tensor_path.name} is not the tensor file it was written with (SHA-256 differs)"

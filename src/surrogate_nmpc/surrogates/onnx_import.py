@@ -462,7 +462,8 @@ class _Reader:
         return self._apply(where, conv, x, constants=(bias,))
 
 
-#: the most values one initializer (or Constant) may claim: the cap on a whole network's parameters
+#: the most values the stored tensors (initializers and Constants) of a graph may claim together: the
+#: cap on a network's parameters
 MAX_TENSOR_VALUES = MAX_PARAMETERS
 
 
@@ -481,20 +482,22 @@ def load_tensor_data(model, folder: Path | None) -> None:
     of tensors kept in external files (`onnx.save_model(..., save_as_external_data=True)`) into the
     model, in place.
 
-    A tensor may claim at most `MAX_TENSOR_VALUES` values. External data must lie in a regular file in
+    The tensors may claim at most `MAX_TENSOR_VALUES` values together. External data must lie in a regular file in
     the model's own folder (or below it): a location that is absolute or goes up (`..`) is refused, as
     is one outside `folder` once links are followed, or an offset and length outside the file. A graph
     given as bytes (no folder) cannot have external data."""
     from onnx import TensorProto, helper
     from onnx.external_data_helper import ExternalDataInfo, uses_external_data
 
+    total = 0
     for tensor in _graph_tensors(model.graph):
         dims = list(tensor.dims)
         count = math.prod(dims)
-        if any(d < 0 for d in dims) or count > MAX_TENSOR_VALUES:
+        total += count
+        if any(d < 0 for d in dims) or total > MAX_TENSOR_VALUES:
             raise UnsupportedNetworkError(
-                f"tensor {tensor.name!r} claims dims {dims} ({count:.3g} values); at most "
-                f"{MAX_TENSOR_VALUES:,} values are read per tensor"
+                f"tensor {tensor.name!r} claims dims {dims} ({count:.3g} values; {total:.3g} with the tensors "
+                f"before it); at most {MAX_TENSOR_VALUES:,} values are read"
             )
         if not uses_external_data(tensor):
             continue
