@@ -178,11 +178,12 @@ def estimate(plant, embedding: str, transcriber: str, description=None, options=
 
 
 def experiment_estimate(experiment) -> ProblemSize | None:
-    """`estimate` for an assembled experiment (`assembly.Experiment`)."""
-    surrogate = experiment.surrogate
-    description = None
-    if surrogate is not None and experiment.embedding.NAME != "mechanistic":
-        description = surrogate.description()
+    """`estimate` for an assembled experiment (`assembly.Experiment`); None also for a surrogate that
+    gives no layer description (`description()`, which the built-in network surrogates have)."""
+    describe = getattr(
+        experiment.surrogate, "description", None
+    )  # a network's layers; a plugin's may have none
+    description = describe() if describe is not None and experiment.embedding.NAME != "mechanistic" else None
     return estimate(
         experiment.plant,
         experiment.embedding.NAME,
