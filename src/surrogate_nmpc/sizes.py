@@ -78,8 +78,8 @@ class StepSize:
     hessian_nonzeros: int
 
 
-def layer_sizes(description) -> list[tuple[int, int, int, bool]]:
-    """(outputs, inputs, nonzero weights at most, nonlinear) of each layer of a network description as
+def layer_sizes(description) -> list[tuple[int, int, bool]]:
+    """(outputs, nonzero weights at most, nonlinear) of each layer of a network description as
     the dense layers of `dense_equivalent`, counted from the shapes alone (a conv layer's banded
     matrix is not built)."""
     n_fields, length = description.state_shape
@@ -90,16 +90,13 @@ def layer_sizes(description) -> list[tuple[int, int, int, bool]]:
         if layer.kind == "conv1d":
             out_channels, in_channels, kernel = layer.weight.shape
             out_length = length - kernel + 1
-            if index == 0:  # the inputs' channels are repeated over the nodes: one column each
-                columns, per_row = n_fields * length + n_inputs, n_fields * kernel + n_inputs
-            else:
-                columns, per_row = in_channels * length, in_channels * kernel
+            # the first layer's input channels are repeated over the nodes: one column each
+            per_row = n_fields * kernel + n_inputs if index == 0 else in_channels * kernel
             rows = out_channels * out_length
-            sizes.append((rows, columns, rows * per_row + skip, layer.activation is not None))
+            sizes.append((rows, rows * per_row + skip, layer.activation is not None))
             length = out_length
         else:
-            n_out, n_in = layer.weight.shape
-            sizes.append((n_out, n_in, layer.weight.size + skip, layer.activation is not None))
+            sizes.append((layer.weight.shape[0], layer.weight.size + skip, layer.activation is not None))
     return sizes
 
 
@@ -120,12 +117,12 @@ def surrogate_step(embedding: str, plant, description) -> StepSize:
     n_x, n_u = plant.n_states, plant.n_inputs
     n_in = n_x + n_u
     layers = layer_sizes(description)
-    weights = sum(nnz for _, _, nnz, _ in layers)
+    weights = sum(nnz for _, nnz, _ in layers)
     if embedding == "efe":  # x_{k+1} - NN(x_k, u_k): each row dense in the step's inputs
         return StepSize(0, n_x, n_x * (n_in + 1), n_in * (n_in + 1) // 2)
     if embedding == "ece-fs":
-        neurons = sum(rows for rows, _, _, _ in layers)
-        nonlinear = sum(rows for rows, _, _, act in layers if act)
+        neurons = sum(rows for rows, _, _ in layers)
+        nonlinear = sum(rows for rows, _, act in layers if act)
         # inputs, scaled inputs, the input layer's values, per layer its pre-activations, activations and
         # (relu family) positive parts, scaled outputs and outputs
         auxiliary = 3 * n_in + 3 * neurons + 2 * n_x
@@ -180,9 +177,7 @@ def estimate(plant, embedding: str, transcriber: str, description=None, options=
 def experiment_estimate(experiment) -> ProblemSize | None:
     """`estimate` for an assembled experiment (`assembly.Experiment`); None also for a surrogate that
     gives no layer description (`description()`, which the built-in network surrogates have)."""
-    describe = getattr(
-        experiment.surrogate, "description", None
-    )  # a network's layers; a plugin's may have none
+    describe = getattr(experiment.surrogate, "description", None)  # a plugin's surrogate may have none
     description = describe() if describe is not None and experiment.embedding.NAME != "mechanistic" else None
     return estimate(
         experiment.plant,
@@ -193,20 +188,21 @@ def experiment_estimate(experiment) -> ProblemSize | None:
     )
 
 
-def refuse_if_too_large(experiment, available: float | None = None) -> ProblemSize | None:
+def refuse_if_too_large(experiment) -> ProblemSize | None:
     """Raise ProblemTooLargeError, in one line with the estimate, the limit and what to lower, when the
-    experiment's NLP would take more than the memory available (`available`, bytes;
-    default: `memory.available_memory_bytes`, None where the platform does not say: then nothing is
-    refused). Returns the estimate (None where there is none)."""
+    experiment's NLP would take more than the memory available (`memory.available_memory_bytes`;
+    where the platform does not say, nothing is refused). Returns the estimate (None where there is
+    none)."""
     size = experiment_estimate(experiment)
     if size is None:
         return None
-    available = available_memory_bytes() if available is None else available
+    available = available_memory_bytes()
     if available is None or size.bytes <= available:
         return size
     cfg = experiment.plant.config
     raise ProblemTooLargeError(
         f"the NLP of {experiment.embedding.NAME} with {experiment.transcriber.NAME} would be too large: "
-        f"{size.describe()} (estimated), more than the {available / 2**30:,.1f} GiB available; lower plant.options.prediction_horizon (now {cfg.prediction_horizon}) or "
-        f"control_horizon ({cfg.control_horizon}), use a smaller grid or network, or a machine with more memory"
+        f"{size.describe()} (estimated), more than the {available / 2**30:,.1f} GiB available; "
+        f"lower plant.options.prediction_horizon (now {cfg.prediction_horizon}) or control_horizon "
+        f"({cfg.control_horizon}), use a smaller grid or network, or a machine with more memory"
     )
