@@ -22,12 +22,14 @@ LAYERS = (
         "paths",
         "process",
         "progress",
+        "memory",
+        "user_files",
     ),
     ("interfaces", "hookspecs", "results"),
     ("plants", "surrogates"),
     ("backends",),
     ("embeddings", "transcribers"),
-    ("config", "registry", "plugins", "assembly", "controller"),
+    ("config", "registry", "plugins", "assembly", "sizes", "controller"),
     # "": the package itself (its public API); plant_api re-exports what a plant plugin imports
     ("", "plant_api", "cli", "surrogates.cli", "bench", "testing"),
 )
