@@ -930,7 +930,7 @@ def test_an_export_whose_sidecars_are_missing_or_altered_is_refused(tmp_path):
         (bounds, None, r"sidecar .*model\.onnx\.bounds\.json is missing"),
         (scaling, json.dumps(altered), r"scaling\.json does not match what export wrote beside"),
         (bounds, "[]", r"bounds\.json does not match"),
-        (scaling, "{not json", r"scaling\.json cannot be read as JSON"),
+        (scaling, "{not json", r"scaling\.json' is not valid JSON"),
     ):
         if text is None:
             file.unlink()
@@ -1102,7 +1102,7 @@ class _Payload:
             "checkpoint.pt",
             "checkpoints are now safetensors + JSON (checkpoint.json), and the old pickled format is not loaded",
         ),
-        ("checkpoint.json", "checkpoint.json: it is not valid JSON"),
+        ("checkpoint.json", "checkpoint.json' is not UTF-8 text"),
         ("checkpoint.safetensors", "checkpoint.safetensors is not a readable safetensors file"),
     ],
 )

@@ -12,12 +12,12 @@ that describes a complete tensor file, and a full disk leaves the earlier checkp
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 from ..errors import ConfigError, DiskFullError
 from ..results import write_json
 from ..safe_writes import disk_full, write_bytes
+from ..user_files import read_bytes, read_json
 
 FORMAT = "surrogate-nmpc-checkpoint"
 FORMAT_VERSION = 1
@@ -75,9 +75,9 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
             )
         raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
     try:
-        info = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"cannot resume from {path}: it is not valid JSON ({exc})") from None
+        info = read_json(path, "checkpoint")
+    except ConfigError as exc:  # not a small regular UTF-8 JSON file
+        raise ConfigError(f"cannot resume from {path}: {exc}") from None
     if (
         not isinstance(info, dict)
         or info.get("format") != FORMAT
@@ -90,7 +90,7 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
         raise ConfigError(f"cannot resume from {path}: missing or malformed entry {exc}") from None
     if not tensor_path.is_file():
         raise ConfigError(f"cannot resume from {path}: its tensor file {tensor_path.name} does not exist")
-    data = tensor_path.read_bytes()
+    data = read_bytes(tensor_path, f"cannot resume from {path}: its tensor file")
     if hashlib.sha256(data).hexdigest() != sha256:
         raise ConfigError(
             f"cannot resume from {path}: {tensor_path.name} is not the tensor file it was written with (SHA-256 differs)"

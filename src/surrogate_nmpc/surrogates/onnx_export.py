@@ -30,6 +30,7 @@ import numpy as np
 
 from ..errors import ExistingOutputError, ModelFileError, UnsupportedModelError
 from ..safe_writes import write_files
+from ..user_files import read_json
 from .activations import ONNX_OPS
 from .description import NetworkDescription
 
@@ -224,10 +225,7 @@ def _check_sidecars(path, scaling: dict[str, list[float]]):
                 f"{path or 'the graph'} is a surrogate-nmpc export (scaled units) but its sidecar "
                 f"{sidecar or suffix} is missing; export writes the three files together"
             )
-        try:
-            found = json.loads(sidecar.read_text())
-        except (OSError, UnicodeDecodeError, ValueError) as exc:
-            raise ModelFileError(f"{sidecar} cannot be read as JSON ({exc})") from None
+        found = read_json(sidecar, "export sidecar", error=ModelFileError)
         if not matches(found):
             raise ModelFileError(
                 f"{sidecar} does not match what export wrote beside {path} (the sidecar of another "
