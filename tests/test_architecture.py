@@ -24,6 +24,7 @@ LAYERS = (
         "progress",
         "memory",
         "user_files",
+        "safe_writes",
     ),
     ("interfaces", "hookspecs", "results"),
     ("plants", "surrogates"),
