@@ -19,6 +19,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from . import surrogates
 from .config import ExperimentConfig
 from .controller import ClosedLoop, Controller, ControlPlan, SolveRecord, _assemble
 from .errors import (
@@ -55,8 +56,8 @@ from .interfaces import (
     TranscribedProblem,
     Transcriber,
 )
+from .plugins import load_registry
 from .registry import Registry
-from .surrogates import from_torch
 from .version import __version__
 
 
@@ -70,6 +71,15 @@ def build(
     names, bad options, incompatible or unavailable components raise a `ConfigError` (or
     `UnavailablePluginError`) before anything is built."""
     return ClosedLoop(_assemble(config, registry, instances))
+
+
+def from_torch(module: Any, plant: Any, **options: Any) -> Surrogate:
+    """A bound `onnx` surrogate of a feed-forward torch module for `plant` (an instance, a class, or a
+    registered name such as `"b1"` for that plant with its default options); `options` and the
+    layouts: `surrogates.imported.from_torch`."""
+    if isinstance(plant, str):
+        plant = load_registry().get("plant", plant).cls
+    return surrogates.from_torch(module, plant, **options)
 
 
 def run(

@@ -255,14 +255,10 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
     x_{k+1} (or x_{k+1} - x_k with `residual`), n_states values per row, plant units. The module is
     read through its ONNX export, then compared with itself at random points (a float32 module to
     the precision of float32; its weights are read exactly, in float64). `plant` is a plant instance,
-    or a plant class or registered name (`"b1"`) for one with its default options (`build` binds the
-    surrogate again to the experiment's own plant)."""
+    or a plant class for one with its default options (`build` binds the surrogate again to the
+    experiment's own plant); the package's `from_torch` also takes a registered name (`"b1"`)."""
     import torch
 
-    if isinstance(plant, str):
-        from ..plugins import load_registry
-
-        plant = load_registry().get("plant", plant).cls
     if isinstance(plant, type) and issubclass(plant, Plant):
         plant = plant()
     if not isinstance(plant, Plant):
