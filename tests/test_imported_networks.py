@@ -171,7 +171,7 @@ def onnx_surrogate(path, **options):
 
 
 def test_a_module_and_its_onnx_file_predict_what_the_module_computes(user_mlp, tmp_path):
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     activation, module = user_mlp
     x, u, _ = plant_data(20, seed=1)
@@ -191,7 +191,7 @@ def test_a_module_and_its_onnx_file_predict_what_the_module_computes(user_mlp, t
 
 
 def test_from_torch_takes_a_plant_class_or_name_for_its_defaults_and_refuses_anything_else():
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     module = mlp("tanh")
     x, u, _ = plant_data(5, seed=2)
@@ -224,7 +224,7 @@ def test_a_float32_module_is_read_in_float64_and_checked_to_float32_precision(us
 
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     _, module = user_mlp
     single = copy.deepcopy(module).to(torch.float32)
@@ -268,7 +268,7 @@ def run_everywhere(surrogates: dict, tmp_path, combinations=COMBINATIONS, steps=
 
 def test_every_embedding_runs_a_closed_loop_on_a_user_network(user_mlp, tmp_path):
     """The module through from_torch and its ONNX file, in every embedding."""
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     _, module = user_mlp
     from_module = from_torch(module, PLANT)
@@ -282,7 +282,7 @@ def test_the_structured_derivatives_are_exact_for_every_activation(activation):
     """An untrained module of each activation (leaky_relu and elu with alpha other than the defaults)."""
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     act = {
         "tanh": torch.nn.Tanh(),
@@ -301,7 +301,7 @@ def test_the_structured_derivatives_are_exact_for_every_activation(activation):
 
 
 def test_the_structured_derivatives_of_a_user_network_are_exact(user_mlp):
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     _, module = user_mlp
     assert_derivatives_match(PLANT, from_torch(module, PLANT))
@@ -309,7 +309,7 @@ def test_the_structured_derivatives_of_a_user_network_are_exact(user_mlp):
 
 def test_a_residual_network_adds_the_state(user_mlp):
     """residual=True: x_{k+1} = x_k + module(x_k, u_k), in predict and in the derivatives."""
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     _, module = user_mlp
     surrogate = from_torch(module, PLANT, residual=True)
@@ -319,7 +319,7 @@ def test_a_residual_network_adds_the_state(user_mlp):
 
 
 def test_a_conv1d_network_in_the_two_input_layout(user_cnn, tmp_path):
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     x, u, _ = plant_data(20, seed=1)
     expected = module_output(user_cnn, x, u, layout="two-input")
@@ -337,7 +337,7 @@ def test_a_conv1d_network_in_the_two_input_layout(user_cnn, tmp_path):
 def test_batch_normalization_in_eval_mode_is_read_as_the_affine_map_it_is():
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     torch.manual_seed(1)
     norm = torch.nn.BatchNorm1d(16)
@@ -370,7 +370,7 @@ def test_an_unsupported_operator_is_named_with_the_supported_list():
     module = torch.nn.Sequential(
         torch.nn.Linear(N_X + N_U, 8), torch.nn.GELU(), torch.nn.Linear(8, N_X)
     ).double()
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     with pytest.raises(UnsupportedNetworkError) as exc_info:
         from_torch(module, PLANT)
@@ -383,7 +383,7 @@ def test_a_skip_connection_from_the_network_input_is_read():
     """The input joined again after a hidden layer: the last layer takes it through its input weight."""
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     class InputSkip(torch.nn.Module):
         def __init__(self):
@@ -405,7 +405,7 @@ def test_a_skip_connection_from_the_network_input_is_read():
 def test_a_skip_between_hidden_layers_is_refused():
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     class HiddenSkip(torch.nn.Module):
         def __init__(self):
@@ -425,7 +425,7 @@ def test_a_skip_between_hidden_layers_is_refused():
 def test_modules_that_do_not_fit_the_plant_or_the_reader_are_refused():
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     with pytest.raises(UnsupportedNetworkError, match="takes a torch.nn.Module, got str"):
         from_torch("net.onnx", PLANT)
@@ -474,7 +474,7 @@ def test_bad_onnx_surrogate_options_and_files(tmp_path, user_mlp):
 
 
 def test_build_takes_a_surrogate_instance_only_where_it_fits(user_mlp):
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     surrogate = from_torch(user_mlp[1], PLANT)
     with pytest.raises(ConfigError, match="surrogate: expected a Surrogate instance, got IsothermalPFRPlant"):
@@ -557,8 +557,8 @@ def test_the_reader_agrees_with_onnx_runtime_on_a_hand_written_graph(tmp_path):
 
 def test_export_refuses_a_network_with_a_skip_connection(user_mlp, tmp_path):
     """OMLT's reader takes a Gemm/activation chain: a residual output cannot be written as one."""
+    from surrogate_nmpc import from_torch
     from surrogate_nmpc.errors import UnsupportedModelError
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
     from surrogate_nmpc.surrogates.onnx_export import export_onnx
 
     surrogate = from_torch(user_mlp[1], PLANT, residual=True)
@@ -596,7 +596,7 @@ def test_slices_and_activations_of_activations_are_read():
     SiLU of a tanh output (the Sigmoid/Mul pattern on an activation's output)."""
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     class Inside(torch.nn.Module):
         def __init__(self):
@@ -617,7 +617,7 @@ def test_slices_and_activations_of_activations_are_read():
 def test_a_two_input_module_read_as_flat_and_a_tall_2d_convolution_are_refused(user_cnn):
     import torch
 
-    from surrogate_nmpc import from_torch  # the package's: it also takes a registered name
+    from surrogate_nmpc import from_torch
 
     with pytest.raises(UnsupportedNetworkError, match="layout='two-input'"):
         from_torch(user_cnn, PLANT)
