@@ -47,6 +47,11 @@ class NoGridSpacing(CounterFlow):
             t_c, self.config.t_cold_in, self.config.length / self.config.n_nodes, ops, -1
         )
 
+    def setpoint(self, k):
+        """A fixed one: the example's comes from its steady state, whose physics reads the grid
+        spacing this plant lacks (the assembly checks the schedule against the bounds)."""
+        return np.array([340.0])
+
 
 @pytest.fixture(scope="module")
 def registry():
