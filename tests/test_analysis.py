@@ -13,7 +13,7 @@ from conftest import read_jsonl
 from test_cli import run_cli
 
 from surrogate_nmpc.cli import main
-from surrogate_nmpc.results import load_run
+from surrogate_nmpc.records.analysis import load_run
 
 
 @pytest.fixture(scope="module")
@@ -35,10 +35,10 @@ def test_the_summary_records_what_produced_the_run(five_steps):
 
 
 def test_provenance_imports_no_module_to_read_a_version():
-    from surrogate_nmpc import results
+    from surrogate_nmpc.records.provenance import provenance
 
     before = set(sys.modules)
-    results.provenance()
+    provenance()
     assert not {"torch", "pyomo", "omlt", "onnxruntime"} & (set(sys.modules) - before)
 
 
@@ -128,7 +128,7 @@ def small_bench(tmp_path_factory):
     from surrogate_nmpc import build
     from surrogate_nmpc.bench.matrix import expand, matrix_from_dict
     from surrogate_nmpc.plugins import load_registry
-    from surrogate_nmpc.results import write_json
+    from surrogate_nmpc.records.json_files import write_json
 
     matrix = matrix_from_dict(
         {
@@ -168,6 +168,7 @@ def test_load_bench_gives_the_table_with_case_ids(small_bench):
 def test_bench_figures_mark_early_stops_leave_unstarted_runs_out_and_floor_the_distance_axis(
     small_bench, monkeypatch
 ):
+    from surrogate_nmpc import plots
     from surrogate_nmpc.bench import report
 
     figures = {}
@@ -176,7 +177,7 @@ def test_bench_figures_mark_early_stops_leave_unstarted_runs_out_and_floor_the_d
         figures[path.name] = fig
         return path
 
-    monkeypatch.setattr(report, "save_figure", keep)
+    monkeypatch.setattr(plots, "save_figure", keep)
     report.write_report(small_bench)
     tracking = figures["fig10_tracking_b1.png"]
     # C_out, C_out minus the mechanistic run, then the inputs C_in and F with their bounds
@@ -199,11 +200,11 @@ def test_bench_figures_mark_early_stops_leave_unstarted_runs_out_and_floor_the_d
     assert len(set(styles)) == len(styles) == 2
     distance = figures["fig11_trajectory_distance_b1.png"]
     top = max(max(line.get_ydata()) for line in distance.axes[1].lines)
-    assert distance.axes[1].get_ylim()[0] >= top * 10.0 ** -(report.DISTANCE_DECADES + 1)
+    assert distance.axes[1].get_ylim()[0] >= top * 10.0 ** -(plots.DISTANCE_DECADES + 1)
 
 
 def test_the_distance_floor_is_six_decades_below_the_largest_and_never_below_1e_16():
-    from surrogate_nmpc.bench.report import DISTANCE_FLOOR, distance_floor
+    from surrogate_nmpc.plots import DISTANCE_FLOOR, distance_floor
 
     assert distance_floor([0.0, 1e-3, 1e-20]) == pytest.approx(1e-9)
     assert distance_floor([0.0, 0.0]) == DISTANCE_FLOOR

@@ -9,7 +9,7 @@ import pytest
 PACKAGE = "surrogate_nmpc"
 SOURCE = Path(__file__).resolve().parents[1] / "src" / PACKAGE
 
-#: lowest first; a module belongs to the longest prefix named here (`surrogates.cli` is command-line code)
+#: lowest first; a module belongs to the longest prefix named here
 LAYERS = (
     (
         "errors",
@@ -24,14 +24,15 @@ LAYERS = (
         "progress",
         "memory",
         "user_files",
+        "safe_writes",
     ),
-    ("interfaces", "hookspecs", "results"),
+    ("interfaces", "hookspecs", "records"),
     ("plants", "surrogates"),
     ("backends",),
     ("embeddings", "transcribers"),
     ("config", "registry", "plugins", "assembly", "sizes", "controller"),
     # "": the package itself (its public API); plant_api re-exports what a plant plugin imports
-    ("", "plant_api", "cli", "surrogates.cli", "bench", "testing"),
+    ("", "plant_api", "cli", "bench", "plots", "testing"),
 )
 RANK = {prefix: rank for rank, prefixes in enumerate(LAYERS) for prefix in prefixes}
 

@@ -16,10 +16,11 @@ from conftest import assert_report_rebuilds, fake_distribution, needs, pythonpat
 
 from surrogate_nmpc import build
 from surrogate_nmpc.bench.matrix import PAPER_MATRICES, expand, load_matrix, matrix_from_dict, select
-from surrogate_nmpc.bench.report import load_records, trajectory_distance, write_report
+from surrogate_nmpc.bench.report import load_records, write_report
 from surrogate_nmpc.bench.runner import run_bench
 from surrogate_nmpc.cli import main
 from surrogate_nmpc.errors import ConfigError
+from surrogate_nmpc.plots import trajectory_distance
 from surrogate_nmpc.plugins import DISABLE_AUTOLOAD_ENV, load_registry
 
 TINY = """
@@ -718,7 +719,7 @@ def test_ctrl_c_before_the_bench_wrote_anything_exits_130(tmp_path, capsys, monk
 @needs("matplotlib")
 def test_the_tracking_figure_marks_a_monitored_output_and_draws_no_setpoint_for_it(tmp_path, monkeypatch):
     from surrogate_nmpc.bench import report
-    from surrogate_nmpc.results import write_json
+    from surrogate_nmpc.records.json_files import write_json
 
     matrix = matrix_from_dict(
         {

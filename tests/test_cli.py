@@ -94,7 +94,8 @@ def test_sigterm_stops_a_run_cleanly_with_its_records(tmp_path):
 
 
 def test_run_takes_plant_options_and_a_one_off_model_file_on_the_command_line(tmp_path):
-    from surrogate_nmpc.cli import _experiment_dict, build_parser
+    from surrogate_nmpc.cli import build_parser
+    from surrogate_nmpc.cli.run import experiment_dict
     from surrogate_nmpc.errors import ConfigError
 
     cfg = tmp_path / "exp.toml"
@@ -111,14 +112,14 @@ def test_run_takes_plant_options_and_a_one_off_model_file_on_the_command_line(tm
             "steps=4",
         ]
     )
-    data = _experiment_dict(args)
+    data = experiment_dict(args)
     assert data["plant"] == {"name": "b1", "options": {"k": 2, "setpoint_changes": [[5, 0.3]]}}
     assert (
         data["surrogate"] == {"name": "pinn", "options": {"model": "m/b1-pinn.json"}} and data["steps"] == 4
     )
     args = parser.parse_args(["run", "b1", "--surrogate-model", "m.json"])
     try:
-        _experiment_dict(args)
+        experiment_dict(args)
     except ConfigError as exc:
         assert "--surrogate-model needs a surrogate" in str(exc)
     else:
@@ -172,12 +173,13 @@ def test_quiet_and_verbose_set_the_library_logger_level():
 
 def _resolved(argv):
     from surrogate_nmpc.assembly import check_experiment
-    from surrogate_nmpc.cli import _experiment_dict, build_parser
+    from surrogate_nmpc.cli import build_parser
+    from surrogate_nmpc.cli.run import experiment_dict
     from surrogate_nmpc.config import experiment_config
     from surrogate_nmpc.plugins import load_registry
 
     checked = check_experiment(
-        experiment_config(_experiment_dict(build_parser().parse_args(argv))), load_registry()
+        experiment_config(experiment_dict(build_parser().parse_args(argv))), load_registry()
     )
     return {kind: (entry.name, options.model_dump(mode="json")) for kind, (entry, options) in checked.items()}
 
@@ -218,10 +220,11 @@ def test_set_values_are_read_as_toml_and_reach_the_resolved_config():
     ],
 )
 def test_a_key_set_by_its_own_flag_and_by_set_is_refused(argv, message):
-    from surrogate_nmpc.cli import _experiment_dict, build_parser
+    from surrogate_nmpc.cli import build_parser
+    from surrogate_nmpc.cli.run import experiment_dict
 
     with pytest.raises(ConfigError, match=re.escape(message)):
-        _experiment_dict(build_parser().parse_args(["run", "b1", *argv]))
+        experiment_dict(build_parser().parse_args(["run", "b1", *argv]))
 
 
 def test_a_component_replaced_on_the_command_line_drops_the_files_options(tmp_path):

@@ -246,6 +246,17 @@ def test_the_public_names_are_exported_documented_and_typed():
         assert getattr(Controller, name).__annotations__, name
     assert Controller.step.__doc__ and surrogate_nmpc.ClosedLoop.run.__doc__
     assert (Path(surrogate_nmpc.__file__).parent / "py.typed").is_file()
+    private = [n for n in vars(surrogate_nmpc) if n.startswith("_") and not n.startswith("__")]
+    assert private == []  # the package exports what __all__ says, no helper of its modules
+
+
+def test_a_controller_of_an_assembled_experiment_takes_nothing_beside_it(registry):
+    from surrogate_nmpc.controller import assemble_experiment
+
+    experiment = assemble_experiment({"plant": "b1"}, registry)
+    assert Controller(experiment).experiment is experiment
+    with pytest.raises(surrogate_nmpc.ConfigError, match="assembled Experiment carries"):
+        Controller(experiment, fail_on_solve_error=True)
 
 
 def test_importing_the_library_loads_no_heavy_library():

@@ -18,7 +18,7 @@ from surrogate_nmpc.backends.ipopt_options import reported_iterations
 from surrogate_nmpc.config import experiment_config
 from surrogate_nmpc.errors import ConfigError, OutputInUseError, ProblemTooLargeError, RecordError, SolveError
 from surrogate_nmpc.output_lock import OutputLock
-from surrogate_nmpc.results import config_differences
+from surrogate_nmpc.records.run_folder import config_differences
 
 
 def test_run_into_a_folder_holding_a_run_is_refused_unless_resumed_or_overwritten(tmp_path):
@@ -92,9 +92,9 @@ def test_a_second_process_is_refused_while_the_first_holds_the_folder_and_admitt
 def test_a_sigterm_while_a_step_is_written_leaves_summary_and_file_in_agreement(tmp_path, monkeypatch):
     """The signal arrives between counting a step and writing it (the old order): both must agree."""
     loop = build({"plant": "b1", "steps": 8})
-    from surrogate_nmpc import results
+    from surrogate_nmpc.records import recorder
 
-    original, lines = results.append_line, []
+    original, lines = recorder.append_line, []
 
     def signal_on_fifth_line(fd, path, line):
         lines.append(line)
@@ -102,7 +102,7 @@ def test_a_sigterm_while_a_step_is_written_leaves_summary_and_file_in_agreement(
             os.kill(os.getpid(), signal.SIGTERM)
         return original(fd, path, line)
 
-    monkeypatch.setattr(results, "append_line", signal_on_fifth_line)
+    monkeypatch.setattr(recorder, "append_line", signal_on_fifth_line)
     with pytest.raises(KeyboardInterrupt):
         loop.run(tmp_path)
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -238,7 +238,7 @@ def test_summary_and_steps_are_strict_json_with_null_for_a_figure_that_has_no_va
 def test_non_finite_numbers_anywhere_in_a_record_are_written_as_null(tmp_path):
     import numpy as np
 
-    from surrogate_nmpc.results import write_json
+    from surrogate_nmpc.records.json_files import write_json
 
     data = {
         "a": float("nan"),
@@ -360,7 +360,7 @@ def test_a_runtime_error_that_is_no_allocation_failure_is_not_called_one(monkeyp
 
 def test_a_resume_killed_before_its_first_new_step_keeps_every_recorded_step(tmp_path, monkeypatch):
     """The recorded steps are never rewritten on resume: a kill at any moment keeps them."""
-    from surrogate_nmpc import results
+    from surrogate_nmpc.records import recorder
 
     build({"plant": "b1", "steps": 5}).run(tmp_path)
     before = (tmp_path / "steps.jsonl").read_text()
@@ -370,7 +370,7 @@ def test_a_resume_killed_before_its_first_new_step_keeps_every_recorded_step(tmp
     def killed(self, step):
         raise KeyboardInterrupt  # the kill arrives as the first line is about to be written
 
-    monkeypatch.setattr(results.RunRecorder, "_write", killed)
+    monkeypatch.setattr(recorder.RunRecorder, "_write", killed)
     with pytest.raises(KeyboardInterrupt):
         build({"plant": "b1", "steps": 8}).run(tmp_path, resume=True)
     assert (tmp_path / "steps.jsonl").read_text() == before
@@ -465,12 +465,12 @@ def test_a_run_killed_before_its_first_step_is_resumed_from_the_start(tmp_path, 
 
 def test_a_new_run_writes_its_summary_before_its_steps_file(tmp_path, monkeypatch):
     """A kill between the two leaves a summary and no steps: resumable, never steps without a summary."""
-    from surrogate_nmpc import results
+    from surrogate_nmpc.records import recorder
 
     seen = []
-    original = results.write_json
+    original = recorder.write_json
     monkeypatch.setattr(
-        results,
+        recorder,
         "write_json",
         lambda path, data, **kw: (
             seen.append((tmp_path / "steps.jsonl").exists()),
@@ -479,3 +479,25 @@ def test_a_new_run_writes_its_summary_before_its_steps_file(tmp_path, monkeypatc
     )
     build({"plant": "b1", "steps": 1}).run(tmp_path)
     assert seen[0] is False
+
+
+def test_a_step_record_holds_its_status_as_the_enum_written_and_read_back_as_its_value(tmp_path):
+    from surrogate_nmpc.records.run_folder import prepare_run_folder
+    from surrogate_nmpc.status import SolveStatus
+
+    loop, seen = build({"plant": "b1", "steps": 2}), []
+    loop.run(tmp_path, on_step=seen.append)
+    assert all(isinstance(step.status, SolveStatus) for step in seen)
+    lines = read_jsonl(tmp_path / "steps.jsonl")
+    assert [line["status"] for line in lines] == [step.status.value for step in seen]
+
+    def resumed():
+        return prepare_run_folder(
+            tmp_path, loop.experiment.resolved, resume=True, defaults=loop.experiment.option_defaults
+        )
+
+    assert [step.status for step in resumed()] == [step.status for step in seen]
+    lines[1]["status"] = "splendid"  # no status of the vocabulary
+    (tmp_path / "steps.jsonl").write_text("".join(json.dumps(line) + "\n" for line in lines))
+    with pytest.raises(RecordError, match="line 2 is not a step record .unknown status 'splendid'"):
+        resumed()

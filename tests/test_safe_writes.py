@@ -14,7 +14,7 @@ from surrogate_nmpc import build, safe_writes
 from surrogate_nmpc.cli import main
 from surrogate_nmpc.errors import DiskFullError, ExistingOutputError
 from surrogate_nmpc.paths import shipped_models_folder
-from surrogate_nmpc.results import RESERVE_FILE
+from surrogate_nmpc.records.recorder import RESERVE_FILE
 
 
 class FullDisk:
@@ -138,7 +138,7 @@ def test_a_full_disk_stops_a_run_in_one_line_with_the_steps_kept_and_an_honest_s
 def test_report_and_plot_replace_their_outputs_only_with_overwrite(tmp_path, monkeypatch, capsys):
     from surrogate_nmpc.bench.matrix import expand, matrix_from_dict
     from surrogate_nmpc.plugins import load_registry
-    from surrogate_nmpc.results import write_json
+    from surrogate_nmpc.records.json_files import write_json
 
     matrix = matrix_from_dict({"name": "m", "steps": 2, "case": [{"id": "c", "plant": "b1"}]}, "m.toml")
     (case,) = expand(matrix, load_registry())

@@ -220,8 +220,9 @@ def test_a_sweep_over_the_grid_draws_every_figure_comparing_only_runs_on_the_sam
     """Runs of one plant on 4 and 6 nodes, the baseline on 4: the distance figure (states compared node
     by node) leaves the other grid out instead of failing, and the scaling figure is drawn."""
     from surrogate_nmpc import build
-    from surrogate_nmpc.bench.report import load_records, write_figures, write_scaling_figures
-    from surrogate_nmpc.results import write_json
+    from surrogate_nmpc.bench.report import load_records
+    from surrogate_nmpc.plots import write_figures, write_scaling_figures
+    from surrogate_nmpc.records.json_files import write_json
 
     matrix = {
         "name": "grid",

@@ -3,6 +3,8 @@ is refused in one line; silly option values are capped in the configs."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from conftest import needs
@@ -37,10 +39,11 @@ def test_other_sizes_are_capped_in_the_plant_config(option, value):
         )
 
 
-def test_a_build_that_cannot_fit_is_refused_before_anything_is_built(registry, monkeypatch):
+def test_a_build_that_cannot_fit_is_refused_before_anything_is_built(registry, monkeypatch, tmp_path):
     """A horizon under the cap, on a machine with 1 GiB available: refused with the numbers, and the
     transcriber never starts (nothing is allocated)."""
     import surrogate_nmpc
+    from surrogate_nmpc.controller import build_into
     from surrogate_nmpc.transcribers.direct import DirectTranscriber
 
     monkeypatch.setattr(sizes, "available_memory_bytes", lambda: 2.0**30)
@@ -53,7 +56,10 @@ def test_a_build_that_cannot_fit_is_refused_before_anything_is_built(registry, m
     # (P + 1) 10 states and M = 10 moves of 2 inputs; 10 initial-state rows and P 10 step rows
     assert "100,030 variables, 100,010 constraints" in message
     assert "more than the 1.0 GiB available" in message and "prediction_horizon (now 10000)" in message
-    assert refused.value.summary["completed"] == "failed"  # the run's record says why
+    with pytest.raises(ProblemTooLargeError):  # built into a run folder, the run's record says why
+        build_into(assemble(experiment_config(config), registry), tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"] == "failed" and summary["failure"] == message and summary["n_steps"] == 0
 
 
 def test_every_built_in_combination_has_an_estimate(registry):

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from surrogate_nmpc.results import describe_run
+from surrogate_nmpc.records.run_folder import describe_run
 from surrogate_nmpc.status import (
     CaseState,
     RunEnd,

@@ -1231,7 +1231,8 @@ def test_train_with_fewer_than_one_thread_is_one_line_before_any_work(tmp_path, 
 def test_cli_refuses_an_output_it_cannot_write_before_any_work(
     tmp_path, capsys, monkeypatch, command, flag, where, message
 ):
-    from surrogate_nmpc.surrogates import cli, training
+    from surrogate_nmpc.cli import export
+    from surrogate_nmpc.surrogates import training
 
     if command == "export" and not importlib.util.find_spec("onnx"):
         pytest.skip("needs onnx")
@@ -1242,7 +1243,7 @@ def test_cli_refuses_an_output_it_cannot_write_before_any_work(
         raise AssertionError("work started before the output path was checked")
 
     monkeypatch.setattr(training, "train", no_work)
-    monkeypatch.setattr(cli, "_bound_surrogate", no_work)
+    monkeypatch.setattr(export, "bound_surrogate", no_work)
     file = tmp_path / "a.txt"
     file.write_text("not a folder")
     status, _, err = run_cli(capsys, command, "b1", "--surrogate", "pinn", flag, str(where(file)))
@@ -1355,12 +1356,12 @@ def test_sampling_ranges_from_a_toml_table_replace_a_field_s_bounds(tmp_path):
 
     from argparse import Namespace
 
-    from surrogate_nmpc.surrogates.cli import _sampling_ranges
+    from surrogate_nmpc.cli.surrogate_options import sampling_ranges
 
     ranges = tmp_path / "ranges.toml"
     ranges.write_text("[sampling.state]\nT = [305, 310]\nC = [0.5, 1.0]\n[sampling.input]\nF = [2, 3]\n")
     args = Namespace(ranges=str(ranges), state_range=["C=0.3,0.4"], input_range=None)
-    assert _sampling_ranges(args) == {
+    assert sampling_ranges(args) == {
         "state_ranges": {"T": [305, 310], "C": (0.3, 0.4)},
         "input_ranges": {"F": [2, 3]},
     }

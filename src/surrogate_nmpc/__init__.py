@@ -16,11 +16,8 @@ the components that need them):
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any
-
 from .config import ExperimentConfig
-from .controller import ClosedLoop, Controller, ControlPlan, SolveRecord, _assemble
+from .controller import ClosedLoop, Controller, ControlPlan, SolveRecord, build, run
 from .errors import (
     ConfigError,
     ControllerInputError,
@@ -58,30 +55,6 @@ from .interfaces import (
 from .registry import Registry
 from .surrogates import from_torch
 from .version import __version__
-
-
-def build(
-    config: ExperimentConfig | dict[str, Any], registry: Registry | None = None, **instances: Any
-) -> ClosedLoop:
-    """Assemble a ClosedLoop from an ExperimentConfig or a dict shaped like one (the problem is built once).
-
-    A component may be given as an instance, as a keyword (`surrogate=from_torch(module, plant)`) or in
-    place of its choice in the dict; it is checked like a named one and used as it is. Unknown
-    names, bad options, incompatible or unavailable components raise a `ConfigError` (or
-    `UnavailablePluginError`) before anything is built."""
-    return ClosedLoop(_assemble(config, registry, instances))
-
-
-def run(
-    config: ExperimentConfig | dict[str, Any],
-    out_dir: str | Path,
-    n_steps: int | None = None,
-    registry: Registry | None = None,
-) -> dict:
-    """Build and run a closed loop; records go to `out_dir` (`steps.jsonl`, `summary.json`), the
-    summary is returned."""
-    return build(config, registry).run(out_dir, n_steps)
-
 
 __all__ = [
     "AlgebraicNLPBackend",

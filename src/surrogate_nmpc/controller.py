@@ -11,8 +11,6 @@ a deadline between steps and be resumed later from its records.
 from __future__ import annotations
 
 import contextlib
-import resource
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,25 +32,15 @@ from .errors import (
     SolveError,
 )
 from .interrupts import interrupt_on_signals, take_request
+from .memory import peak_rss_mb
 from .output_lock import OutputLock
+from .records.recorder import DISK_FULL, RunRecorder
+from .records.run_folder import combination_label, prepare_run_folder, record_build_failure
+from .records.steps import StepRecord
+from .records.summary import RunSummary, run_summary
 from .registry import Registry
-from .results import (
-    DISK_FULL,
-    RunRecorder,
-    StepRecord,
-    combination_label,
-    prepare_run_folder,
-    provenance,
-    summarize,
-)
 from .sizes import refuse_if_too_large
 from .status import RunEnd, SolveStatus
-
-
-def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (ru_maxrss is KiB on Linux, bytes on macOS)."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10
 
 
 @dataclass(frozen=True)
@@ -91,8 +79,8 @@ class ControlPlan:
 
 
 def _config_or_dict(config) -> ExperimentConfig | dict:
-    """What `build` and `Controller` take: an `ExperimentConfig`, a dict shaped like one, or a
-    plant's name alone (`"b1"`: that plant's default combination); anything else is refused."""
+    """What `build` takes: an `ExperimentConfig`, a dict shaped like one, or a plant's name alone
+    (`"b1"`: that plant's default combination); anything else is refused."""
     if isinstance(config, str):
         return {"plant": config}
     if not isinstance(config, (ExperimentConfig, dict)):
@@ -103,9 +91,11 @@ def _config_or_dict(config) -> ExperimentConfig | dict:
     return config
 
 
-def _assemble(config, registry, instances: dict[str, Any]) -> Experiment:
+def assemble_experiment(
+    config: ExperimentConfig | dict[str, Any] | str, registry: Registry | None = None, **instances: Any
+) -> Experiment:
     """The experiment of `build` and `Controller`: a config (or a dict shaped like one, components
-    given as instances in place of their choice) checked and assembled by the registry."""
+    given as instances in place of their choice or as keywords) checked and assembled by the registry."""
     from .assembly import assemble
     from .config import experiment_config
     from .interfaces.component import Component
@@ -123,7 +113,8 @@ def _assemble(config, registry, instances: dict[str, Any]) -> Experiment:
 
 
 def _build_problem(experiment: Experiment):
-    """The transcribed problem, built once; a problem too large is refused with a failure summary."""
+    """The transcribed problem, built once; a problem too large (estimated before the build, or out of
+    memory during it) is refused with `ProblemTooLargeError`."""
     start = time.perf_counter()
     out_of_memory = False
     try:
@@ -131,9 +122,6 @@ def _build_problem(experiment: Experiment):
         problem = experiment.transcriber.build(
             experiment.plant, experiment.embedding, experiment.backend, experiment.surrogate
         )
-    except ProblemTooLargeError as exc:  # refused before it was built (`sizes`, ece-rs's Hessian estimate)
-        exc.summary = build_failure_summary(experiment, str(exc), time.perf_counter() - start)
-        raise
     except (MemoryError, RuntimeError) as exc:
         if not is_allocation_failure(exc):
             raise
@@ -141,9 +129,7 @@ def _build_problem(experiment: Experiment):
             True  # raised below, once the half-built problem is released with this frame's exception
         )
     if out_of_memory:
-        error = ProblemTooLargeError(out_of_memory_message(experiment))
-        error.summary = build_failure_summary(experiment, str(error), time.perf_counter() - start)
-        raise error
+        raise ProblemTooLargeError(out_of_memory_message(experiment))
     return problem, time.perf_counter() - start
 
 
@@ -159,7 +145,8 @@ class Controller:
     `config` is what `build` takes: an `ExperimentConfig`, a dict shaped like one, or a plant's name
     alone (`"b1"`: its default combination), a component given as an instance in place of its
     choice or as a keyword (`surrogate=from_torch(...)`); it is assembled and checked the same way,
-    and the problem is built once, here. Each `step` solves warm-started from the previous plan
+    and the problem is built once, here. An `Experiment` already assembled (`assemble_experiment`)
+    is taken as it is. Each `step` solves warm-started from the previous plan
     shifted by one step, and on a failed solve falls back as the closed loop does (the previous plan
     shifted, or the last input held), or raises `SolveError` where `fail_on_solve_error` (the
     keyword, else the config's field) is true, as acados' `fail_on_nonzero_status`. `ClosedLoop.run` steps this controller: one code path. One call at a
@@ -174,12 +161,29 @@ class Controller:
 
     def __init__(
         self,
-        config: ExperimentConfig | dict[str, Any] | str,
+        config: ExperimentConfig | dict[str, Any] | str | Experiment,
         registry: Registry | None = None,
         *,
         fail_on_solve_error: bool | None = None,
         **instances: Any,
     ):
+        if isinstance(config, Experiment):
+            if registry is not None or fail_on_solve_error is not None or instances:
+                raise ConfigError(
+                    "an assembled Experiment carries its registry, components and fail_on_solve_error: "
+                    "give them to assemble_experiment, or give Controller a config"
+                )
+            experiment = config
+        else:
+            experiment = self._assemble(config, registry, fail_on_solve_error, instances)
+        self.experiment = experiment
+        self.plant = experiment.plant
+        self.problem, self.build_time_s = _build_problem(experiment)
+        self._busy = threading.Lock()
+        self.reset()
+
+    @staticmethod
+    def _assemble(config, registry, fail_on_solve_error, instances) -> Experiment:
         if fail_on_solve_error is not None:
             if not isinstance(fail_on_solve_error, bool):
                 raise ConfigError(f"fail_on_solve_error: expected true or false, got {fail_on_solve_error!r}")
@@ -188,21 +192,7 @@ class Controller:
                 config = config.model_copy(update={"fail_on_solve_error": fail_on_solve_error})
             else:
                 config = {**config, "fail_on_solve_error": fail_on_solve_error}
-        self._setup(_assemble(config, registry, instances))
-
-    @classmethod
-    def from_experiment(cls, experiment: Experiment) -> Controller:
-        """A controller of components already assembled (what `ClosedLoop` holds)."""
-        controller = cls.__new__(cls)
-        controller._setup(experiment)
-        return controller
-
-    def _setup(self, experiment: Experiment) -> None:
-        self.experiment = experiment
-        self.plant = experiment.plant
-        self.problem, self.build_time_s = _build_problem(experiment)
-        self._busy = threading.Lock()
-        self.reset()
+        return assemble_experiment(config, registry, **instances)
 
     @contextlib.contextmanager
     def _one_call(self, what: str):
@@ -350,10 +340,12 @@ class ClosedLoop:
 
     def __init__(self, experiment: Experiment):
         self.experiment = experiment
-        self.controller = Controller.from_experiment(experiment)
+        self.controller = Controller(experiment)
         self.plant = self.controller.plant
         self.problem = self.controller.problem
         self.build_time_s = self.controller.build_time_s
+        #: the state after the last recorded step, for the summary (None while a step runs)
+        self.final_state: list | None = None
 
     def run(
         self,
@@ -428,7 +420,7 @@ class ClosedLoop:
                         u=u.tolist(),
                         solve_time_s=solved.solve_time_s,
                         iterations=solved.iterations,
-                        status=solved.status.value,
+                        status=solved.status,
                         objective=solved.objective,
                         fallback=solved.fallback,
                         message=solved.message,
@@ -459,46 +451,71 @@ class ClosedLoop:
                     disk_full = True
         if disk_full:
             raise recorder.disk_full()
-        return summary
+        return summary.as_dict()
 
-    def monitored_outputs(self) -> list[str]:
-        """Outputs with tracking weight 0: recorded, not tracked."""
-        weights = np.asarray(self.plant.output_weights(), dtype=float)
-        return [name for name, w in zip(self.plant.OUTPUTS, weights) if w == 0]
-
-    def summary(self, steps, ended: RunEnd, failure: str | None = None) -> dict:
-        """What `summary.json` holds for these steps and this ending (docs/configuration.md lists it)."""
+    def summary(self, steps: list[StepRecord], ended: RunEnd, failure: str | None = None) -> RunSummary:
+        """What `summary.json` holds for these steps and this ending."""
         exp = self.experiment
-        monitored = self.monitored_outputs()
-        final_state = getattr(self, "final_state", None)
+        # a shooting problem leaves the solver's description to its backend, which holds the solver
         solver = self.problem.solver_info() or getattr(exp.backend, "solver_info", dict)()
-        return {
-            "config": exp.resolved,
-            "completed": ended,
-            "failure": failure,
-            "n_variables": self.problem.n_variables,
-            "n_constraints": self.problem.n_constraints,
-            "build_time_s": self.build_time_s,
-            "peak_rss_mb": peak_rss_mb(),
-            **summarize(steps, self.plant.OUTPUTS, self.plant.config.dt, monitored),
-            # the state after the last step (steps.jsonl holds each step's state at its start), at
-            # t = n_steps * dt; None while running, or where the last step's plant simulation failed
-            "final_state": final_state,
-            "final_t": len(steps) * self.plant.config.dt if final_state is not None else None,
-            # a shooting problem leaves it to its backend, which holds the solver
-            "solver": solver,
-            "provenance": provenance(solver),
-            "plant": {
-                "fields": list(self.plant.FIELDS),
-                "inputs": list(self.plant.INPUTS),
-                "outputs": list(self.plant.OUTPUTS),
-                "output_weights": np.asarray(self.plant.output_weights(), dtype=float).tolist(),
-                "monitored_outputs": monitored,
-                "units": self.plant.UNITS,
-                "state_bounds": [b.tolist() for b in self.plant.state_bounds()],
-                "input_bounds": [b.tolist() for b in self.plant.input_bounds()],
-            },
-        }
+        return run_summary(
+            exp.resolved,
+            self.plant,
+            steps,
+            ended,
+            failure,
+            build_time_s=self.build_time_s,
+            n_variables=self.problem.n_variables,
+            n_constraints=self.problem.n_constraints,
+            final_state=self.final_state,
+            solver=solver,
+        )
+
+
+def build_into(experiment: Experiment, out_dir: str | Path) -> ClosedLoop:
+    """The closed loop of an assembled experiment that is to run into `out_dir`. A problem that cannot
+    be built (`ProblemTooLargeError`: refused by its size estimate, or out of memory building) leaves
+    the summary of a failed run there, saying why (unless the folder holds recorded steps), and is
+    raised."""
+    start = time.perf_counter()
+    try:
+        return ClosedLoop(experiment)
+    except ProblemTooLargeError as exc:
+        record_build_failure(
+            out_dir,
+            run_summary(
+                experiment.resolved,
+                experiment.plant,
+                [],
+                RunEnd.FAILED,
+                str(exc),
+                build_time_s=time.perf_counter() - start,
+            ),
+        )
+        raise
+
+
+def build(
+    config: ExperimentConfig | dict[str, Any], registry: Registry | None = None, **instances: Any
+) -> ClosedLoop:
+    """Assemble a ClosedLoop from an ExperimentConfig or a dict shaped like one (the problem is built once).
+
+    A component may be given as an instance, as a keyword (`surrogate=from_torch(module, plant)`) or in
+    place of its choice in the dict; it is checked like a named one and used as it is. Unknown
+    names, bad options, incompatible or unavailable components raise a `ConfigError` (or
+    `UnavailablePluginError`) before anything is built."""
+    return ClosedLoop(assemble_experiment(config, registry, **instances))
+
+
+def run(
+    config: ExperimentConfig | dict[str, Any],
+    out_dir: str | Path,
+    n_steps: int | None = None,
+    registry: Registry | None = None,
+) -> dict:
+    """Build and run a closed loop; records go to `out_dir` (`steps.jsonl`, `summary.json`), the
+    summary is returned."""
+    return build(config, registry).run(out_dir, n_steps)
 
 
 def is_allocation_failure(exc: BaseException) -> bool:
@@ -506,32 +523,14 @@ def is_allocation_failure(exc: BaseException) -> bool:
     return isinstance(exc, MemoryError) or (isinstance(exc, RuntimeError) and "bad_alloc" in str(exc))
 
 
-def build_failure_summary(experiment: Experiment, failure: str, build_time_s: float) -> dict:
-    """The summary of a run whose problem could not be built: no steps, `completed = failed` and why
-    (`record_build_failure` writes it)."""
-    return {
-        "config": experiment.resolved,
-        "completed": RunEnd.FAILED,
-        "failure": failure,
-        "n_variables": None,
-        "n_constraints": None,
-        "build_time_s": build_time_s,
-        "peak_rss_mb": peak_rss_mb(),
-        **summarize([], experiment.plant.OUTPUTS, experiment.plant.config.dt),
-        "final_state": None,
-        "final_t": None,
-        "solver": {},
-        "provenance": provenance(),
-    }
-
-
 def out_of_memory_message(experiment: Experiment) -> str:
     """What was being built when memory ran out, and what to try instead."""
     plant, resolved = experiment.plant, experiment.resolved
     names = combination_label(resolved)
     cfg = plant.config
+    peak = "" if (rss := peak_rss_mb()) is None else f" (peak {rss:.0f} MB resident)"
     return (
         f"ran out of memory building {names}: {cfg.prediction_horizon} prediction steps of {plant.n_states} states "
-        f"and {plant.n_inputs} inputs (peak {peak_rss_mb():.0f} MB resident); try a shorter prediction_horizon, "
+        f"and {plant.n_inputs} inputs{peak}; try a shorter prediction_horizon, "
         "the efe or ece-fs embedding, or a machine with more memory"
     )

@@ -1,10 +1,13 @@
-"""How much memory this process may use: the host's, or less where a container or batch job limits its
-control group. One place, read by every size check before a build (`sizes`, ECE-RS's Hessian guard)
-and by the bench's memory watch."""
+"""Memory, the one platform module that reads it: how much this process may use (the host's, or less
+where a container or batch job limits its control group) and how much a process holds (resident,
+peak). Read by every size check before a build (`sizes`, ECE-RS's Hessian guard), the bench's memory
+watch and the run summary; each probe says None (or 0) where its platform has no such source, so the
+package imports and runs where `resource` or /proc do not exist."""
 
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 #: (limit, usage) files of a control group: cgroup v2, then v1
@@ -65,3 +68,26 @@ def available_memory_bytes() -> float | None:
         host = physical_memory_bytes()
     group = cgroup_memory_left()
     return group if host is None else host if group is None else min(host, group)
+
+
+def resident_mb(pid: int) -> float | None:
+    """A process's resident memory in MiB, from /proc (None where there is no /proc, or it has ended)."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def peak_rss_mb() -> float | None:
+    """Peak resident memory of this process so far, in MiB (ru_maxrss is KiB on Linux, bytes on macOS);
+    None where the platform has no `resource` module (Windows)."""
+    try:
+        import resource
+    except ImportError:
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10

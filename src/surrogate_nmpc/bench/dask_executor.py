@@ -31,7 +31,8 @@ from distributed import Client, Event, LocalCluster, Variable, get_worker
 
 from ..errors import ConfigError, first_line
 from ..progress import logger
-from ..results import RESERVE_FILE, write_json
+from ..records.json_files import write_json
+from ..records.recorder import RESERVE_FILE
 from ..safe_writes import write_bytes
 from ..status import CaseState
 from .matrix import BenchCase

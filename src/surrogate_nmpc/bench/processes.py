@@ -22,8 +22,10 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 
-from ..memory import memory_limit_bytes
-from ..results import STEPS_FILE, SUMMARY_FILE, count_lines, read_json, write_json
+from ..memory import memory_limit_bytes, resident_mb
+from ..records.json_files import read_json, write_json
+from ..records.steps import STEPS_FILE, count_lines
+from ..records.summary import SUMMARY_FILE
 from ..status import CaseState, RunEnd, run_end
 from .matrix import BenchCase
 from .worker import CASE_FILE
@@ -40,18 +42,6 @@ def default_memory_limit_mb() -> float | None:
     batch job's limit, else the physical memory), or None where the platform does not say."""
     limit = memory_limit_bytes()
     return None if limit is None else 0.85 * limit / 2**20
-
-
-def resident_mb(pid: int) -> float | None:
-    """A process's resident memory from /proc (None where there is no /proc, or it has ended)."""
-    try:
-        with open(f"/proc/{pid}/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024
-    except (OSError, ValueError):
-        return None
-    return None
 
 
 def count_steps(case_dir: Path) -> int:

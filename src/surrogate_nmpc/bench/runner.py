@@ -22,7 +22,7 @@ from ..interrupts import interrupt_on_signals
 from ..output_lock import LOCK_FILE, OutputLock
 from ..paths import check_writable_dir
 from ..progress import logger
-from ..results import read_json, write_json
+from ..records.json_files import read_json, write_json
 from ..status import CaseState
 from .matrix import BenchCase
 from .processes import OUTCOME_FILE, Workers, count_steps, default_memory_limit_mb

@@ -53,21 +53,19 @@ def main(argv=None) -> int:
     case = json.loads((case_dir / CASE_FILE).read_text(encoding="utf-8"))
     deadline = started + case["time_limit_s"] if case.get("time_limit_s") else None
 
-    from .. import build
+    from ..controller import assemble_experiment, build_into
     from ..errors import SurrogateNMPCError
     from ..interrupts import interrupt_on_signals
 
     try:
         with interrupt_on_signals():
-            loop = build(case["experiment"])
+            # a problem too large to build leaves the summary of a failed run in the case's folder
+            loop = build_into(assemble_experiment(case["experiment"]), case_dir)
             print(f"built in {loop.build_time_s:.2f} s: {loop.problem.n_variables} variables", flush=True)
             summary = loop.run(case_dir, resume=True, deadline=deadline)
     except KeyboardInterrupt:
         return 130
     except SurrogateNMPCError as exc:
-        from ..results import record_build_failure
-
-        record_build_failure(case_dir, getattr(exc, "summary", None))  # a build that ran out of memory
         print(f"error: {exc}", file=sys.stderr, flush=True)
         return 2
     print(f"ended: {summary['completed']} after {summary['n_steps']} steps", flush=True)

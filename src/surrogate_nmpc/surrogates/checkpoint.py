@@ -15,7 +15,7 @@ import hashlib
 from pathlib import Path
 
 from ..errors import ConfigError, DiskFullError
-from ..results import write_json
+from ..records.json_files import write_json
 from ..safe_writes import disk_full, write_bytes
 from ..user_files import read_bytes, read_json
 

@@ -1,4 +1,4 @@
-"""Subcommands `train`, `validate-surrogate` and `export` of `surrogate-nmpc` (wired in by `cli.build_parser`)."""
+"""`surrogate-nmpc train`: a physics-informed surrogate trained on the plant's residual (no data)."""
 
 from __future__ import annotations
 
@@ -10,15 +10,22 @@ from pathlib import Path
 from ..errors import ConfigError, ExistingOutputError, UnavailablePluginError
 from ..interfaces.component import modules_available
 from ..output_lock import OutputLock
-from ..paths import check_writable_dir, check_writable_file
-from ..process import component_torch_threads, set_torch_threads
+from ..paths import check_writable_dir
+from ..process import set_torch_threads
 from ..progress import add_verbosity, logger
 from ..safe_writes import add_overwrite
 from ..status import TrainingEnd
-from .activations import NAMES
-from .neural import NeuralSurrogate
-
-EXIT_INTERRUPTED = 130
+from ..surrogates.activations import NAMES
+from ..surrogates.neural import NeuralSurrogate
+from .exit_status import EXIT_INTERRUPTED
+from .surrogate_options import (
+    add_plant_options,
+    add_sampling_ranges,
+    components,
+    given_options,
+    plant_options,
+    sampling_ranges,
+)
 
 #: hyperparameter flags -> architecture fields (each surrogate accepts those its ARCHITECTURE has)
 ARCHITECTURE_FLAGS = ("hidden_layers", "width", "conv_layers", "channels", "kernel_size", "activation")
@@ -51,39 +58,7 @@ TRAIN_DESCRIPTION = (
 )
 
 
-def _add_plant_options(parser) -> None:
-    parser.add_argument(
-        "--set",
-        action="append",
-        metavar="plant.options.NAME=VALUE",
-        help="a plant option, as `run --set` takes it, e.g. --set plant.options.k=2 (repeatable; "
-        "VALUE read as JSON where it parses, else a string)",
-    )
-
-
-def _add_sampling_ranges(parser, samples: str) -> None:
-    parser.add_argument(
-        "--state-range",
-        action="append",
-        metavar="FIELD=LO,HI",
-        help=f"draw the {samples} of every node of this state field from [LO, HI] instead of its state "
-        "bounds (repeatable)",
-    )
-    parser.add_argument(
-        "--input-range",
-        action="append",
-        metavar="INPUT=LO,HI",
-        help=f"draw the {samples} of this input from [LO, HI] instead of its bounds (repeatable)",
-    )
-    parser.add_argument(
-        "--ranges",
-        metavar="FILE.toml",
-        help="sampling ranges from a TOML file's [sampling.state] and [sampling.input] tables "
-        "(NAME = [LO, HI]); --state-range and --input-range override it",
-    )
-
-
-def add_subcommands(sub) -> None:
+def add_parser(sub) -> None:
     tp = sub.add_parser(
         "train",
         help="train a physics-informed surrogate (the plant's residual is the loss; no data)",
@@ -93,7 +68,7 @@ def add_subcommands(sub) -> None:
     )
     tp.add_argument("plant", help="plant name, e.g. b1 or b2")
     tp.add_argument("--surrogate", required=True, help="pinn or picnn")
-    _add_plant_options(tp)
+    add_plant_options(tp)
     tp.add_argument(
         "--quick",
         action="store_true",
@@ -105,7 +80,7 @@ def add_subcommands(sub) -> None:
         metavar="SECONDS",
         help="stop after the epoch that passes this budget, keeping the best model and writing it (and the checkpoint)",
     )
-    _add_sampling_ranges(tp, "training samples")
+    add_sampling_ranges(tp, "training samples")
     tp.add_argument("--samples", type=int, help="samples of the state and input boxes (default 100000)")
     tp.add_argument(
         "--sampling",
@@ -173,47 +148,7 @@ def add_subcommands(sub) -> None:
         help="write <out>/checkpoint.json (and its tensors) this often, and when stopped (default 10)",
     )
     add_verbosity(tp, "no progress; only warnings and errors on stderr")
-    tp.set_defaults(func=_train)
-
-    vp = sub.add_parser(
-        "validate-surrogate",
-        help="one-step and 40-step rollout errors against the mechanistic model",
-        epilog="example: surrogate-nmpc validate-surrogate b1 --surrogate pinn --samples 1000 --rollouts 10",
-    )
-    vp.add_argument("plant", help="plant name, e.g. b1 or b2")
-    vp.add_argument("--surrogate", required=True, help="pinn or picnn")
-    _add_plant_options(vp)
-    vp.add_argument("--model", help="model file (default: the shipped one)")
-    vp.add_argument(
-        "--allow-config-mismatch",
-        action="store_true",
-        help="validate a model trained with other physics options of the plant (the surrogate option)",
-    )
-    _add_sampling_ranges(vp, "one-step samples")
-    vp.add_argument("--samples", type=int, help="one-step samples (default 10000)")
-    vp.add_argument("--rollouts", type=int, help="open-loop rollouts (default 100)")
-    vp.add_argument("--seed", type=int, help="default 12345")
-    vp.add_argument("--json", action="store_true", help="print one JSON object")
-    vp.set_defaults(func=_validate)
-
-    ep = sub.add_parser(
-        "export",
-        help="write a surrogate as an ONNX file (float64, scaled units) that OMLT reads, with its "
-        "input bounds and scaling in OUT.onnx.bounds.json and OUT.onnx.scaling.json, and check it with ONNX Runtime",
-        epilog="example: surrogate-nmpc export b1 --surrogate pinn --onnx b1-pinn.onnx",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    ep.add_argument("plant", help="plant name, e.g. b1 or b2")
-    ep.add_argument("--surrogate", required=True, help="pinn or picnn")
-    _add_plant_options(ep)
-    ep.add_argument("--model", help="model file (default: the shipped one)")
-    ep.add_argument("--onnx", required=True, help="output .onnx file")
-    add_overwrite(ep, "replace the .onnx file and its sidecars if they exist")
-    ep.set_defaults(func=_export)
-
-
-def _given(args, names) -> dict:
-    return {name: getattr(args, name) for name in names if getattr(args, name, None) is not None}
+    tp.set_defaults(func=train)
 
 
 #: architecture flags that take one size or a comma-separated list of one per layer
@@ -231,7 +166,7 @@ def _sizes(text: str, flag: str) -> int | list[int]:
 
 
 def _architecture_options(args) -> dict:
-    options = _given(args, ARCHITECTURE_FLAGS)
+    options = given_options(args, ARCHITECTURE_FLAGS)
     for name in SIZE_FLAGS:
         if name in options:
             options[name] = _sizes(options[name], f"--{name.replace('_', '-')}")
@@ -243,108 +178,28 @@ def _flag_value(value) -> str:
     return ",".join(str(v) for v in value) if isinstance(value, list) else str(value)
 
 
-def _plant_options(items: list[str] | None) -> dict:
-    """The plant options of `--set plant.options.NAME=VALUE` items; any other key is a ConfigError."""
-    from ..config import apply_settings
-
-    data = apply_settings({}, items or [])
-    others = sorted(set(data) - {"plant"}) + sorted(
-        f"plant.{k}" for k in data.get("plant", {}) if k != "options"
-    )
-    if others:
-        raise ConfigError(
-            f"--set {others[0]}: this command takes plant options only (--set plant.options.NAME=VALUE)"
-        )
-    return data.get("plant", {}).get("options", {})
-
-
-def _ranges(items: list[str] | None, flag: str) -> dict:
-    """NAME=LO,HI items as {name: (lo, hi)}; anything else a one-line ConfigError naming the flag."""
-    ranges = {}
-    for item in items or []:
-        name, sep, values = item.partition("=")
-        parts = values.split(",")
-        try:
-            if not sep or not name or len(parts) != 2:
-                raise ValueError
-            ranges[name] = (float(parts[0]), float(parts[1]))
-        except ValueError:
-            raise ConfigError(f"{flag} {item!r}: write NAME=LO,HI, e.g. {flag} T=300,350") from None
-    return ranges
-
-
-def _sampling_ranges(args) -> dict:
-    """state_ranges and input_ranges from --ranges FILE, then --state-range / --input-range."""
-    from ..config import load_config_file
-
-    table = {}
-    if args.ranges:
-        table = load_config_file(args.ranges, "ranges file").get("sampling", {})
-        unknown = sorted(set(table) - {"state", "input"}) if isinstance(table, dict) else ["(not a table)"]
-        if unknown:
-            raise ConfigError(
-                f"{args.ranges}: [sampling] holds [sampling.state] and [sampling.input] tables only, not {unknown[0]}"
-            )
-    return {
-        "state_ranges": {**table.get("state", {}), **_ranges(args.state_range, "--state-range")},
-        "input_ranges": {**table.get("input", {}), **_ranges(args.input_range, "--input-range")},
-    }
-
-
-def _components(args):
-    """The plant (its options from --set) and the surrogate class named on the command line, checked available."""
-    from ..config import validate_options
-    from ..plugins import load_registry
-
-    registry = load_registry()
-    plant_entry, surrogate_entry = (
-        registry.get("plant", args.plant),
-        registry.get("surrogate", args.surrogate),
-    )
-    for kind, entry in (("plant", plant_entry), ("surrogate", surrogate_entry)):
-        availability = entry.availability()
-        if not availability:
-            raise UnavailablePluginError(
-                f"{kind} {entry.name!r} is not available here: {availability.reason}"
-            )
-    options = validate_options(plant_entry.cls.Config, _plant_options(args.set), "plant.options")
-    return plant_entry.cls(options), surrogate_entry.cls
-
-
-def _bound_surrogate(args):
-    from ..config import validate_options
-
-    plant, cls = _components(args)
-    surrogate = cls(
-        validate_options(cls.Config, _given(args, ("model", "allow_config_mismatch")), "surrogate.options")
-    )
-    surrogate.bind(plant)
-    set_torch_threads(component_torch_threads(surrogate))
-    return plant, surrogate
-
-
-def _train(args) -> int:
+def train(args) -> int:
     from ..config import validate_options
     from ..interrupts import interrupt_on_signals
-    from .checkpoint import PICKLED_SUFFIX
-    from .training import CHECKPOINT_FILE, TrainingConfig, save_training, train, training_outputs
+    from ..surrogates.checkpoint import PICKLED_SUFFIX
+    from ..surrogates.training import CHECKPOINT_FILE, TrainingConfig, save_training, train, training_outputs
 
     if not modules_available("matplotlib"):
         raise UnavailablePluginError(
             "train needs matplotlib for its loss curves: pip install 'surrogate-nmpc[train]'"
         )
-    plant, cls = _components(args)
+    plant, cls = components(args)
     if not issubclass(cls, NeuralSurrogate):
         raise ConfigError(f"surrogate {cls.NAME!r} is not a network this command can train")
     architecture = validate_options(cls.ARCHITECTURE, _architecture_options(args), f"{cls.NAME} architecture")
-    given = _given(args, TRAINING_FLAGS)
+    given = given_options(args, TRAINING_FLAGS)
     preset = {k: v for k, v in QUICK.items() if k not in given} if args.quick else {}
     config = validate_options(
         TrainingConfig,
         {
             **preset,
             **given,
-            **_sampling_ranges(args),
+            **sampling_ranges(args),
             **({"time_limit_s": args.time_limit} if args.time_limit is not None else {}),
         },
         "training",
@@ -357,7 +212,7 @@ def _train(args) -> int:
     out = check_writable_dir(args.out or Path("runs") / f"train-{plant.NAME}-{cls.NAME}", "--out")
     initial = None
     if args.init_from:
-        from .model_file import read_model
+        from ..surrogates.model_file import read_model
 
         initial = read_model(args.init_from)
         initial.check_matches(cls.NAME, plant, allow_config_mismatch=True)  # only a starting point
@@ -389,7 +244,7 @@ def _train(args) -> int:
                 checkpoint_every=args.checkpoint_every,
                 initial=initial,
             )
-        command = _command(plant, cls.NAME, _plant_options(args.set), architecture, config, run.init_from)
+        command = _command(plant, cls.NAME, plant_options(args.set), architecture, config, run.init_from)
         paths = save_training(run, cls.NAME, plant, config, out, command=command, overwrite=True)
     best = run.best
     say(
@@ -414,64 +269,3 @@ def _command(plant, surrogate: str, plant_options: dict, architecture, config, i
     if init_from:  # also when a warm restart was resumed: the model's weights came from there
         words.append(f"--init-from {init_from}")
     return " ".join(words)
-
-
-def _validate(args) -> int:
-    import torch
-
-    from ..config import validate_options
-    from .validation import ValidationConfig, validate
-
-    plant, surrogate = _bound_surrogate(args)
-    config = validate_options(
-        ValidationConfig,
-        {**_given(args, ("samples", "rollouts", "seed")), **_sampling_ranges(args)},
-        "validation",
-    )
-
-    def step(x, u):  # through the public interface, so any registered surrogate can be validated
-        return torch.from_numpy(surrogate.predict(x.numpy(), u.numpy()))
-
-    report = {
-        "surrogate": surrogate.NAME,
-        "model": str(surrogate.model_path(plant)),
-        **validate(plant, step, config),
-    }
-    if args.json:
-        print(json.dumps(report))
-        return 0
-    print(f"{surrogate.NAME} on plant {plant.NAME} ({report['model']}); errors divided by each field's range")
-    rows = ("one_step_rms", "one_step_max", "one_step_residual_rms", "rollout_rms", "rollout_max")
-    print("metric".ljust(22) + "".join(f.rjust(12) for f in plant.FIELDS))
-    for row in rows:
-        print(row.ljust(22) + "".join(f"{report[row][f]:12.3e}" for f in plant.FIELDS))
-    print(
-        f"rollouts: {config.rollouts} of the {report['rollouts_inside_bounds']} (of {report['rollouts_drawn']}) random input "
-        f"sequences that kept the mechanistic model inside the state bounds; {config.horizon} steps after {config.warmup} warm-up steps"
-    )
-    return 0
-
-
-def _export(args) -> int:
-    from .onnx_export import BOUNDS_SUFFIX, SCALING_SUFFIX, export_onnx, export_paths, max_difference_to_torch
-
-    if not modules_available("onnx"):
-        raise UnavailablePluginError("export needs onnx: pip install 'surrogate-nmpc[onnx]'")
-    onnx_path = check_writable_file(args.onnx, "--onnx")
-    export_paths(onnx_path, args.overwrite)  # refused before the surrogate is loaded
-    plant, surrogate = _bound_surrogate(args)
-    if not isinstance(surrogate, NeuralSurrogate):
-        raise ConfigError(
-            f"export writes the networks this library trains (pinn, picnn); surrogate {surrogate.NAME!r} is not one"
-        )
-    path = export_onnx(surrogate.description(), onnx_path, overwrite=True)
-    wrote = f"wrote {path}, {path}{BOUNDS_SUFFIX} and {path}{SCALING_SUFFIX}"
-    if not modules_available("onnxruntime"):
-        print(f"{wrote} (not checked: onnxruntime is not installed)")
-        return 0
-    difference = max_difference_to_torch(path, surrogate.network, plant)
-    print(
-        f"{wrote}; ONNX Runtime matches torch to {difference:.1e} "
-        "(max abs in physical units through the scaling file, 1000 random points)"
-    )
-    return 0
