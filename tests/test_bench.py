@@ -718,7 +718,7 @@ def test_ctrl_c_before_the_bench_wrote_anything_exits_130(tmp_path, capsys, monk
 
 @needs("matplotlib")
 def test_the_tracking_figure_marks_a_monitored_output_and_draws_no_setpoint_for_it(tmp_path, monkeypatch):
-    from surrogate_nmpc.bench import report
+    from surrogate_nmpc import plots
     from surrogate_nmpc.records.json_files import write_json
 
     matrix = matrix_from_dict(
@@ -739,7 +739,7 @@ def test_the_tracking_figure_marks_a_monitored_output_and_draws_no_setpoint_for_
         figures[path.name] = fig
         return path
 
-    monkeypatch.setattr(report, "save_figure", keep)
+    monkeypatch.setattr(plots, "save_figure", keep)
     write_report(out)
     c_out, t_out = figures["fig10_tracking_b2.png"].axes[:2]  # then the inputs
     assert [line.get_label() for line in c_out.lines][0] == "setpoint"

@@ -4,7 +4,7 @@ line cut short by a kill is dropped)."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +16,8 @@ STEPS_FILE = "steps.jsonl"
 
 @dataclass
 class StepRecord:
+    """One closed-loop step, as one line of `steps.jsonl` holds it."""
+
     k: int
     t: float
     setpoint: list[float]
@@ -32,9 +34,6 @@ class StepRecord:
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> StepRecord:
         """A step as `steps.jsonl` holds it; a ValueError names what is wrong with it."""
-        names = {f.name for f in fields(cls)}
-        if unknown := sorted(set(data) - names):
-            raise ValueError(f"unknown field {unknown[0]!r}")
         try:
             step = cls(**data)
         except TypeError as exc:
