@@ -44,7 +44,8 @@ def run_case(plant, surrogate, backend, steps):
     from surrogate_nmpc import build
     from surrogate_nmpc.backends import casadi_ipopt
     from surrogate_nmpc.backends.ipopt_options import captured_stdout
-    from surrogate_nmpc.embeddings import efe, surrogate_derivatives
+    from surrogate_nmpc.embeddings import efe
+    from surrogate_nmpc.networks import torch_eval
 
     totals = collections.Counter()
     patched = []
@@ -55,7 +56,7 @@ def run_case(plant, surrogate, backend, steps):
         setattr(cls, name, timed(totals, key, original))
 
     for name in ("forward", "jacobians", "hessians"):
-        patch(surrogate_derivatives.StepDerivatives, name, "torch")
+        patch(torch_eval.StepDerivatives, name, "torch")
     for name in ("residuals", "jacobian", "hessian"):
         patch(efe.HorizonEquations, name, "equations")
     solve = casadi_ipopt.CasadiNLP.solve

@@ -26,6 +26,8 @@ LAYERS = (
         "user_files",
     ),
     ("interfaces", "hookspecs", "results"),
+    # the networks apart from training and embedding: description, readers, writers, evaluators
+    ("networks",),
     ("plants", "surrogates"),
     ("backends",),
     ("embeddings", "transcribers"),
@@ -115,7 +117,16 @@ def test_no_module_imports_a_higher_layer():
 
 @pytest.mark.parametrize("low", ["interfaces", "physics", "numerics"])
 def test_the_interfaces_physics_and_numerics_import_no_implementation(low):
-    implementations = ("plants", "surrogates", "embeddings", "backends", "transcribers", "bench", "cli")
+    implementations = (
+        "plants",
+        "networks",
+        "surrogates",
+        "embeddings",
+        "backends",
+        "transcribers",
+        "bench",
+        "cli",
+    )
     graph = imports(module_level=False)
     found = [
         f"{m} imports {t}"

@@ -9,8 +9,8 @@ from conftest import needs, read_jsonl, steps_array
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import FormulationMismatchError
+from surrogate_nmpc.networks.activations import NAMES
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
-from surrogate_nmpc.surrogates.activations import NAMES
 
 pytestmark = needs("torch", "safetensors", "pyomo", "casadi", "cyipopt", "omlt")
 
@@ -24,8 +24,8 @@ def model_file(folder, activation, trained=False):
     the NMPC ill-posed)."""
     import torch
 
+    from surrogate_nmpc.networks.description import Scaling
     from surrogate_nmpc.surrogates.architecture import FNNArchitecture
-    from surrogate_nmpc.surrogates.description import Scaling
     from surrogate_nmpc.surrogates.model_file import save_model
     from surrogate_nmpc.surrogates.network import SurrogateNetwork
     from surrogate_nmpc.surrogates.training import TrainingConfig, train
@@ -73,12 +73,12 @@ def test_formulation_check_catches_another_alpha(tmp_path, monkeypatch, activati
 
     original = ece.omlt_network
 
-    def with_alpha(description):
+    def with_alpha(description, input_bound):
         layers = tuple(
             replace(layer, activation=layer.activation and replace(layer.activation, alpha=wrong))
             for layer in description.layers
         )
-        return original(replace(description, layers=layers))
+        return original(replace(description, layers=layers), input_bound)
 
     model = model_file(tmp_path, activation)
     monkeypatch.setattr(ece, "omlt_network", with_alpha)
@@ -92,9 +92,9 @@ def test_formulation_check_catches_a_wrong_complementarity(tmp_path, monkeypatch
     """A full space whose p - ẑ >= 0 lost its sign: only its inequality fails at the forward pass."""
     import pyomo.environ as pyo
 
-    from surrogate_nmpc.embeddings import omlt_activations
+    from surrogate_nmpc.networks import omlt_writer
 
-    original = omlt_activations.activation_constraint
+    original = omlt_writer.activation_constraint
 
     def with_p_below_zhat(activations):
         constrain = original(activations)
@@ -109,14 +109,14 @@ def test_formulation_check_catches_a_wrong_complementarity(tmp_path, monkeypatch
         return wrong
 
     model = model_file(tmp_path, "relu")
-    monkeypatch.setattr(omlt_activations, "activation_constraint", with_p_below_zhat)
+    monkeypatch.setattr(omlt_writer, "activation_constraint", with_p_below_zhat)
     with pytest.raises(FormulationMismatchError, match=r"layer 1 of 3 \(12 -> 8, relu\)"):
         check("ece-fs", model)
 
 
 def test_formulation_check_catches_a_bound_the_forward_pass_leaves(tmp_path, monkeypatch):
     """silu is not monotone: bounds taken at the ends of ẑ's interval cut off its minimum."""
-    from surrogate_nmpc.surrogates.activations import Activation
+    from surrogate_nmpc.networks.activations import Activation
 
     model = model_file(tmp_path, "silu")
     monkeypatch.setattr(Activation, "interval", lambda self, lo, hi: (self.numpy(lo), self.numpy(hi)))

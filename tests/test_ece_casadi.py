@@ -7,7 +7,7 @@ from conftest import needs, random_horizon_point, read_jsonl, steps_array
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import ConfigError, FormulationMismatchError, UnsupportedNetworkError
-from surrogate_nmpc.surrogates.activations import NAMES
+from surrogate_nmpc.networks.activations import NAMES
 
 pytestmark = needs("torch", "safetensors", "casadi", "omlt")
 
@@ -59,7 +59,7 @@ def test_full_space_on_casadi_refuses_the_relu_family_in_one_line():
     from dataclasses import replace
 
     from surrogate_nmpc.embeddings.ece_casadi import CasadiECEFormulation
-    from surrogate_nmpc.surrogates.activations import Activation
+    from surrogate_nmpc.networks.activations import Activation
 
     _, _, surrogate = bound("b1", "pinn")
     description = surrogate.description()
@@ -76,8 +76,8 @@ def test_full_space_on_casadi_refuses_the_relu_family_in_one_line():
 @pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
 def test_casadi_evaluator_derivatives_equal_the_torch_ones(surrogate):
     """EFE's compiled CasADi Functions give the residuals, Jacobian and Hessian of the torch path."""
-    from surrogate_nmpc.embeddings.casadi_network import MXNetwork, NetworkEquations
-    from surrogate_nmpc.embeddings.efe import EFEEmbedding, HorizonEquations
+    from surrogate_nmpc.embeddings.efe import EFEEmbedding, HorizonEquations, NetworkEquations
+    from surrogate_nmpc.networks.casadi_eval import MXNetwork
 
     _, plant, sur = bound("b1", surrogate)
     steps, moves = 5, 2
@@ -175,7 +175,7 @@ def test_mx_formulation_check_passes_for_every_activation(activation):
 
     from surrogate_nmpc.embeddings.ece import ECEFullSpace, ECEReducedSpace
     from surrogate_nmpc.embeddings.ece_casadi import CasadiECEFormulation
-    from surrogate_nmpc.surrogates.activations import Activation
+    from surrogate_nmpc.networks.activations import Activation
 
     _, plant, surrogate = bound("b1", "pinn")
     description = surrogate.description()

@@ -30,8 +30,8 @@ def sparse_random(rng, shape, scale):
 def hand_made_description(seed=0):
     """A flat 12 -> 8 tanh -> 8 relu -> 6 tanh -> 10 network for Benchmark 1 whose second and last
     layers also take the scaled network input."""
-    from surrogate_nmpc.surrogates.activations import Activation
-    from surrogate_nmpc.surrogates.description import Layer, NetworkDescription, Scaling
+    from surrogate_nmpc.networks.activations import Activation
+    from surrogate_nmpc.networks.description import Layer, NetworkDescription, Scaling
 
     rng = np.random.default_rng(seed)
     sizes = [N_IN, 8, 8, 6, 10]
@@ -112,7 +112,7 @@ def test_full_space_bounds_include_the_input_term():
     r0 = rng.uniform(-ece.SCALED_INPUT_BOUND, ece.SCALED_INPUT_BOUND, (200, N_IN))
     r0[:4] = np.sign(r0[:4]) * ece.SCALED_INPUT_BOUND  # corners
     s = description.scaling
-    from surrogate_nmpc.surrogates.description import from_unit
+    from surrogate_nmpc.networks.description import from_unit
 
     x = from_unit(r0[:, :10], s.x_lo.ravel(), s.x_hi.ravel()).reshape(-1, *PLANT.state_shape)
     u = from_unit(r0[:, 10:], s.u_lo, s.u_hi)
@@ -132,8 +132,8 @@ def test_formulation_check_catches_a_missing_input_weight(monkeypatch, embedding
 
     original = ece.omlt_network
 
-    def without_input_weights(description):
-        net, activations, input_weights = original(description)
+    def without_input_weights(description, input_bound):
+        net, activations, input_weights = original(description, input_bound)
         return net, activations, {k: np.zeros_like(w) for k, w in input_weights.items()}
 
     monkeypatch.setattr(ece, "omlt_network", without_input_weights)

@@ -54,12 +54,12 @@ def test_formulation_check_catches_a_dropped_bias(monkeypatch):
 
     original = ece.omlt_network
 
-    def without_bias_in_layer_2(description):
+    def without_bias_in_layer_2(description, input_bound):
         from dataclasses import replace
 
         layers = list(description.layers)
         layers[1] = replace(layers[1], bias=np.zeros_like(layers[1].bias))
-        return original(replace(description, layers=tuple(layers)))
+        return original(replace(description, layers=tuple(layers)), input_bound)
 
     monkeypatch.setattr(ece, "omlt_network", without_bias_in_layer_2)
     for embedding in ("ece-fs", "ece-rs"):

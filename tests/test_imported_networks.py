@@ -11,8 +11,8 @@ from test_embeddings import assert_derivatives_match
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import ConfigError, ModelFileError, UnsupportedNetworkError
+from surrogate_nmpc.networks.activations import NAMES
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
-from surrogate_nmpc.surrogates.activations import NAMES
 from surrogate_nmpc.testing import SHORT_HORIZON
 
 pytestmark = needs("torch", "onnx")
@@ -558,8 +558,8 @@ def test_the_reader_agrees_with_onnx_runtime_on_a_hand_written_graph(tmp_path):
 def test_export_refuses_a_network_with_a_skip_connection(user_mlp, tmp_path):
     """OMLT's reader takes a Gemm/activation chain: a residual output cannot be written as one."""
     from surrogate_nmpc.errors import UnsupportedModelError
+    from surrogate_nmpc.networks.onnx_writer import export_onnx
     from surrogate_nmpc.surrogates import from_torch
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx
 
     surrogate = from_torch(user_mlp[1], PLANT, residual=True)
     with pytest.raises(UnsupportedModelError, match="skip connection from its input"):
@@ -640,7 +640,7 @@ def test_a_two_input_module_read_as_flat_and_a_tall_2d_convolution_are_refused(u
 def test_a_swish_with_another_alpha_is_refused():
     from onnx import TensorProto, helper
 
-    from surrogate_nmpc.surrogates.onnx_import import describe_onnx
+    from surrogate_nmpc.networks.onnx_reader import describe_onnx
 
     graph = helper.make_graph(
         [helper.make_node("Swish", ["v"], ["h"], alpha=2.0), helper.make_node("Identity", ["h"], ["y"])],

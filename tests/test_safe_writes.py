@@ -279,7 +279,7 @@ def test_export_replaces_a_file_only_with_overwrite_and_a_full_disk_keeps_it(tmp
     assert main([*export, str(path), "--overwrite"]) == 0
     assert_no_temporaries(tmp_path)
 
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+    from surrogate_nmpc.networks.onnx_writer import export_onnx
 
     with pytest.raises(
         ExistingOutputError, match=r"pass overwrite=True to replace it, or choose another path"

@@ -12,9 +12,9 @@ import pytest
 from conftest import fake_distribution, needs, pythonpath_with
 
 from surrogate_nmpc.errors import ConfigError, ModelFileError
+from surrogate_nmpc.networks.activations import NAMES
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant, NonIsothermalPFRPlant
 from surrogate_nmpc.plants.steam_reformer import SteamReformerPlant
-from surrogate_nmpc.surrogates.activations import NAMES
 
 pytestmark = needs("torch", "safetensors")
 
@@ -48,8 +48,8 @@ def samples(plant, n, seed=0):
 def tiny_network(plant, kind, activation="tanh", seed=0):
     import torch
 
+    from surrogate_nmpc.networks.description import Scaling
     from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
-    from surrogate_nmpc.surrogates.description import Scaling
     from surrogate_nmpc.surrogates.network import SurrogateNetwork
 
     architecture = (
@@ -439,8 +439,8 @@ PER_LAYER = [
 def test_per_layer_sizes_build_save_load_and_describe(tmp_path, kind, options, weights):
     import torch
 
+    from surrogate_nmpc.networks.description import Scaling
     from surrogate_nmpc.surrogates.architecture import CNNArchitecture, FNNArchitecture
-    from surrogate_nmpc.surrogates.description import Scaling
     from surrogate_nmpc.surrogates.model_file import read_model, save_model
     from surrogate_nmpc.surrogates.network import SurrogateNetwork
 
@@ -737,7 +737,7 @@ def test_description_and_its_dense_equivalent_compute_the_network(kind, activati
 @needs("onnx", "onnxruntime")
 @pytest.mark.parametrize("plant_name, kind", [(p, k) for p, k, _ in SHIPPED])
 def test_onnx_export_matches_torch(tmp_path, plant_name, kind):
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
+    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference_to_torch
 
     plant = plant_named(plant_name)
     surrogate = bound(kind, plant)
@@ -803,7 +803,7 @@ def torch_outputs(network, x, u):
 def test_omlt_reads_the_export_and_its_formulation_computes_the_network(tmp_path, kind):
     import onnx
 
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+    from surrogate_nmpc.networks.onnx_writer import export_onnx
 
     plant = IsothermalPFRPlant()
     surrogate = bound(kind, plant)
@@ -821,7 +821,7 @@ def test_a_relu_network_exports_as_relu_nodes_omlt_reads(tmp_path):
     import onnx
     from omlt.io import load_onnx_neural_network_with_bounds
 
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
+    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference_to_torch
 
     plant = IsothermalPFRPlant()
     network = tiny_network(plant, "pinn", "relu")
@@ -836,7 +836,7 @@ def test_a_relu_network_exports_as_relu_nodes_omlt_reads(tmp_path):
 @pytest.mark.parametrize("activation", ["leaky_relu", "elu", "silu"])
 def test_export_refuses_what_omlt_cannot_read(tmp_path, activation):
     from surrogate_nmpc.errors import UnsupportedModelError
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+    from surrogate_nmpc.networks.onnx_writer import export_onnx
 
     network = tiny_network(IsothermalPFRPlant(), "pinn", activation)
     with pytest.raises(
@@ -850,7 +850,7 @@ def test_export_refuses_what_omlt_cannot_read(tmp_path, activation):
 def test_softplus_exports_as_softplus_nodes_for_omlt_and_onnx_runtime_checks_them_expanded(tmp_path):
     import onnx
 
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx, max_difference_to_torch
+    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference_to_torch
 
     plant = IsothermalPFRPlant()
     network = tiny_network(plant, "picnn", "softplus")
@@ -873,7 +873,7 @@ def onnx_surrogate(path, plant, **options):
 @pytest.mark.parametrize("plant_name, kind", [(p, k) for p, k, _ in SHIPPED])
 def test_an_export_fed_back_as_an_onnx_surrogate_predicts_what_the_network_does(tmp_path, plant_name, kind):
     """The file is in scaled units; its metadata names the scaling, so it is read in plant units."""
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+    from surrogate_nmpc.networks.onnx_writer import export_onnx
 
     plant = plant_named(plant_name)
     surrogate = bound(kind, plant)
@@ -890,7 +890,7 @@ def test_an_export_fed_back_gives_the_closed_loop_of_the_network_it_was_exported
     from conftest import read_jsonl
 
     from surrogate_nmpc import build
-    from surrogate_nmpc.surrogates.onnx_export import export_onnx
+    from surrogate_nmpc.networks.onnx_writer import export_onnx
     from surrogate_nmpc.testing import SHORT_HORIZON
 
     plant = IsothermalPFRPlant()
@@ -915,7 +915,7 @@ def test_an_export_fed_back_gives_the_closed_loop_of_the_network_it_was_exported
 def test_an_export_whose_sidecars_are_missing_or_altered_is_refused(tmp_path):
     import onnx
 
-    from surrogate_nmpc.surrogates.onnx_export import EXPORT_KEY, export_onnx
+    from surrogate_nmpc.networks.onnx_writer import EXPORT_KEY, export_onnx
 
     plant = IsothermalPFRPlant()
     path = export_onnx(bound("pinn", plant).description(), tmp_path / "model.onnx")

@@ -210,3 +210,15 @@ class PyomoToCasadi:
         self._visitor.where = where
         result = _materialized(self._visitor.walk_expression(expr))
         return self.ca.SX(result) if isinstance(result, float) else result
+
+
+def numeric_function(variables, expressions, where: str):
+    """Pyomo expressions as one numeric function of the variables' values (a flat array in, a flat
+    array out), through the translator, which shares named sub-expressions: Pyomo's own `value()`
+    re-evaluates them and is exponential in the depth of a reduced-space network."""
+    import casadi as ca
+    import numpy as np
+
+    tr = PyomoToCasadi(variables, [])
+    fn = ca.Function("numeric", [tr.w], [ca.vertcat(*(tr.translate(e, where) for e in expressions))])
+    return lambda values: np.asarray(fn(values)).ravel()

@@ -9,7 +9,7 @@ the convolution bias is kept (OMLT's own ConvLayer2D drops it) and the PICNN als
 space form (OMLT's reduced space takes dense layers only). Every activation is written from the
 description's `Activation` (OMLT's smooth formulations know only tanh, sigmoid and softplus): reduced
 space nests `Activation.pyomo`, full space adds, for relu, leaky_relu and elu, a variable
-p = max(ẑ, 0) held by a complementarity (`omlt_activations`).
+p = max(ẑ, 0) held by a complementarity (both in `networks.omlt_writer`).
 
 Two things the reference study lacked:
 - a formulation check: before the first solve the built formulation is evaluated at random points
@@ -27,7 +27,12 @@ from ..errors import FormulationMismatchError, ProblemTooLargeError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
 from ..memory import available_memory_bytes
-from .omlt_activations import has_positive_part
+from ..networks.omlt_writer import (
+    full_space_formulation,
+    has_positive_part,
+    omlt_network,
+    reduced_space_formulation,
+)
 
 #: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
 #: the measured state x_0 can sit slightly outside the state bounds
@@ -46,64 +51,15 @@ class ECEConfig(ComponentConfig):
     check_tolerance: float = Field(1e-8, gt=0)
 
 
-def omlt_network(description):
-    """An OMLT NetworkDefinition of a flat, dense-only NetworkDescription, with its [-1, 1] scaling,
-    and each of its layers' `Activation` (None: linear) by the id of the OMLT layer, which holds only
-    the activation's name: the formulations write every activation, alpha included, from these; and,
-    by the same ids, the input weight W_in (out, n_states + n_inputs) of each layer that also takes the
-    scaled network input (`Layer.input_weight`). That skip connection is no OMLT edge: OMLT and the
-    formulations find a layer's input as its single predecessor, so the chain stays a chain and the
-    formulations add W_in times the input layer's values themselves."""
-    from omlt import OffsetScaling
-    from omlt.neuralnet import NetworkDefinition
-    from omlt.neuralnet.layer import DenseLayer, InputLayer
-
-    s = description.scaling
-    lo = np.concatenate([s.x_lo.ravel(), s.u_lo])
-    hi = np.concatenate([s.x_hi.ravel(), s.u_hi])
-    out_lo, out_hi = s.x_lo.ravel(), s.x_hi.ravel()
-    scaling = OffsetScaling(
-        offset_inputs=dict(enumerate((lo + hi) / 2)),
-        factor_inputs=dict(enumerate((hi - lo) / 2)),
-        offset_outputs=dict(enumerate((out_lo + out_hi) / 2)),
-        factor_outputs=dict(enumerate((out_hi - out_lo) / 2)),
-    )
-    net = NetworkDefinition(
-        scaling_object=scaling,
-        scaled_input_bounds={i: (-SCALED_INPUT_BOUND, SCALED_INPUT_BOUND) for i in range(len(lo))},
-    )
-    previous = InputLayer([len(lo)])
-    net.add_layer(previous)
-    activations, input_weights = {}, {}
-    for layer in description.layers:
-        n_out, n_in = layer.weight.shape
-        dense = DenseLayer(
-            [n_in],
-            [n_out],
-            activation="linear" if layer.activation is None else layer.activation.name,
-            weights=layer.weight.T,
-            biases=layer.bias,
-        )
-        net.add_layer(dense)
-        net.add_edge(previous, dense)
-        activations[id(dense)] = layer.activation
-        if layer.input_weight is not None:
-            input_weights[id(dense)] = np.asarray(layer.input_weight, dtype=float)
-        previous = dense
-    return net, activations, input_weights
-
-
 class ECEFormulation(StepFormulation):
     """What an ECE embedding writes into one NLP: the flat, dense network its OMLT blocks are made of,
     and every block variable's value by a forward pass (in the order of `block_variables`)."""
 
     def __init__(self, description, full_space: bool, initialize: bool):
         self.description, self.full_space, self.initialize = description, full_space, initialize
-        self.net, self.activations, self.input_weights = omlt_network(description)
+        self.net, self.activations, self.input_weights = omlt_network(description, SCALED_INPUT_BOUND)
 
     def omlt_formulation(self):
-        from .omlt_layers import full_space_formulation, reduced_space_formulation
-
         build = full_space_formulation if self.full_space else reduced_space_formulation
         return build(self.net, self.activations, self.input_weights)
 
@@ -150,22 +106,6 @@ class ECEFormulation(StepFormulation):
         return {"ece_aux": self.values(x, u)} if self.initialize else {}
 
 
-def _evaluator(variables, expressions):
-    """Pyomo expressions as one numeric function of the variables' values.
-
-    Goes through the Pyomo -> CasADi translator, which shares named sub-expressions: Pyomo's own
-    `value()` re-evaluates them and is exponential in the depth of a reduced-space network."""
-    import casadi as ca
-
-    from ..backends.pyomo_to_casadi import PyomoToCasadi
-
-    tr = PyomoToCasadi(variables, [])
-    fn = ca.Function(
-        "formulation", [tr.w], [ca.vertcat(*(tr.translate(e, "formulation check") for e in expressions))]
-    )
-    return lambda values: np.asarray(fn(values)).ravel()
-
-
 def _rows(block, descend_into):
     """What must hold in a Pyomo block at the forward pass: its constraints' bodies and its variables,
     each with its bounds (a missing side infinite), as (expressions, lower, upper)."""
@@ -190,7 +130,7 @@ ECE_BACKEND_TAGS = ("pyomo", "matrix-equations")
 
 class OMLTEmbedding(Embedding):
     """Shared by the full- and reduced-space ECE embeddings; `FULL_SPACE` picks the formulation (full space:
-    OMLT's with our sparse dense layer; reduced space: ours, see `omlt_layers`). On a builder that takes
+    OMLT's with our sparse dense layer; reduced space: ours, see `networks.omlt_writer`). On a builder that takes
     matrix equations (casadi-ipopt) the same formulation is written in CasADi MX (`ece_casadi`)."""
 
     Config = ECEConfig
@@ -297,6 +237,8 @@ class OMLTEmbedding(Embedding):
         import pyomo.environ as pyo
         from omlt import OmltBlock
 
+        from ..backends.pyomo_to_casadi import numeric_function
+
         x, u, _ = self.check_points(plant, surrogate, formulation.description)
         n, tol = len(x), self.config.check_tolerance
         m = pyo.ConcreteModel()
@@ -314,7 +256,7 @@ class OMLTEmbedding(Embedding):
             groups.append(
                 _rows(block, descend_into=True) if self.FULL_SPACE else (list(block.z.values()), None, None)
             )
-        evaluate = _evaluator(variables, [e for g, _, _ in groups for e in g])
+        evaluate = numeric_function(variables, [e for g, _, _ in groups for e in g], "formulation check")
         bounds = np.cumsum([0] + [len(g) for g, _, _ in groups])
         for i in range(n):
             values = evaluate(formulation.values(x[i : i + 1], u[i : i + 1])[0])

@@ -1,6 +1,6 @@
 """ECE on casadi-ipopt: the explicit-constraint formulations as CasADi MX matrix equations.
 
-The network is `casadi_network.MXNetwork`, every layer one matrix operation over all steps (columns).
+The network is `networks.casadi_eval.MXNetwork`, every layer one matrix operation over all steps (columns).
 - Full space (`ece-fs`): one variable block per hidden layer, its pre-activations ẑ and activations z
   for every step, bounded as OMLT's full space bounds them (interval arithmetic from scaled inputs
   within ±SCALED_INPUT_BOUND); per layer the equations ẑ = W z_prev + b (+ W_in r0) and z = act(ẑ),
@@ -18,9 +18,9 @@ import numpy as np
 
 from ..errors import UnsupportedNetworkError
 from ..interfaces.embedding import StepFormulation
-from .casadi_network import MXNetwork
-from .omlt_activations import has_positive_part
-from .omlt_layers import interval_affine
+from ..networks.casadi_eval import MXNetwork
+from ..networks.description import interval_affine
+from ..networks.omlt_writer import has_positive_part
 
 #: the variable holding every full-space auxiliary value, (steps, per hidden layer its ẑ then its z)
 AUXILIARY = "ece_aux"

@@ -4,11 +4,11 @@ The horizon's equations w_k = x_{k+1} - F(x_k, u_k) = 0, k = 0..P-1 (paper eq. 1
 y = (x_0..x_P, u_0..u_{M-1}), are handed to the backend as `ExternalEquations`: a PyNumero grey
 box on Pyomo backends, CasADi callbacks on casadi-ipopt. `derivatives = "structured"` evaluates all
 steps in one batched torch call and fills the block-sparse Jacobian and the block-diagonal Hessian
-from per-step blocks, computed layer by layer (`surrogate_derivatives`); `"dense"` differentiates the whole residual vector over all of y, as the
+from per-step blocks, computed layer by layer (`networks.torch_eval`); `"dense"` differentiates the whole residual vector over all of y, as the
 reference study did, and gives the same numbers slower. `device` says where the torch side runs
 (a GPU with `cuda`); Ipopt always receives float64 numpy arrays.
 
-`evaluator = "casadi"` evaluates the network in CasADi instead (`casadi_network`: every layer a
+`evaluator = "casadi"` evaluates the network in CasADi instead (`networks.casadi_eval`: every layer a
 matrix operation over all steps), for networks small enough that torch's per-call overhead
 dominates: on casadi-ipopt the equations are MX expressions of the NLP (derivatives by CasADi's AD,
 matrix products), on the Pyomo backends the grey box calls compiled CasADi Functions of them.
@@ -146,6 +146,43 @@ class HorizonEquations(ExternalEquations):
         return self._hessian[1]
 
 
+class NetworkEquations(ExternalEquations):
+    """x_{k+1} - F(x_k, u_{min(k, M-1)}) for k < P over y = (x_0..x_P flat, u_0..u_{M-1} flat), the
+    layout of EFE's `HorizonEquations`, as compiled CasADi Functions of the MX network: values,
+    the Jacobian and the lower triangle of the Hessian of multipliers . residuals, by CasADi's AD."""
+
+    def __init__(self, network, horizon: int, moves: int):
+        ca = network.ca
+        P, M, nx, nu = horizon, moves, network.n_x, network.n_u
+        self.n_inputs, self.n_equations = (P + 1) * nx + M * nu, P * nx
+        y, lam = ca.MX.sym("y", self.n_inputs), ca.MX.sym("lam", self.n_equations)
+        x = ca.reshape(y[: (P + 1) * nx], nx, P + 1)
+        u = ca.reshape(y[(P + 1) * nx :], nu, M)[:, [min(k, M - 1) for k in range(P)]]
+        r = ca.vec(x[:, 1:] - network.step(x[:, :-1], u))
+        jacobian = ca.jacobian(r, y)
+        hessian = ca.tril(ca.hessian(ca.dot(lam, r), y)[0])
+        self._values = ca.Function("efe_values", [y], [r])
+        self._jacobian = ca.Function("efe_jacobian", [y], [jacobian])
+        self._hessian = ca.Function("efe_hessian", [y, lam], [hessian])
+        self._jac = tuple(np.asarray(i, dtype=int) for i in jacobian.sparsity().get_triplet())
+        self._hess = tuple(np.asarray(i, dtype=int) for i in hessian.sparsity().get_triplet())
+
+    def residuals(self, y):
+        return np.asarray(self._values(y)).ravel()
+
+    def jacobian_structure(self):
+        return self._jac
+
+    def jacobian(self, y):
+        return np.asarray(self._jacobian(y).nonzeros())
+
+    def hessian_structure(self):
+        return self._hess
+
+    def hessian(self, y, multipliers):
+        return np.asarray(self._hessian(y, multipliers).nonzeros())
+
+
 def _unique_rows(rows):
     """The distinct rows of an object array whose repeated rows are the same objects (held inputs)."""
     out = [rows[0]]
@@ -168,15 +205,15 @@ class EFEEmbedding(Embedding):
     config: EFEConfig
 
     def derivatives(self, plant, surrogate):
+        from ..networks.torch_eval import StepDerivatives
         from ..surrogates.device import torch_device
-        from .surrogate_derivatives import StepDerivatives
 
         return StepDerivatives(surrogate.description(), torch_device(self.config.device))
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)
         if self.config.evaluator == "casadi":
-            from .casadi_network import MXNetwork, NetworkEquations
+            from ..networks.casadi_eval import MXNetwork
 
             network = MXNetwork(surrogate.description())
             if hasattr(builder, "add_matrix_equations"):
@@ -201,7 +238,7 @@ class EFEEmbedding(Embedding):
         return surrogate.predict(x, u)
 
     def rollout_model(self, plant, surrogate):
-        from .surrogate_derivatives import DenseNetwork
+        from ..networks.torch_eval import DenseNetwork
         from .surrogate_rollout import SurrogateRollout
 
         return SurrogateRollout(DenseNetwork(surrogate.description().dense_equivalent()), plant.state_shape)

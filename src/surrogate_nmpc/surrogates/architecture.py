@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..errors import ConfigError
+from ..networks.description import MAX_PARAMETERS
 
 #: the names of `activations.NAMES` (a Literal, so that pydantic lists them in its error)
 Activation = Literal["tanh", "sigmoid", "softplus", "relu", "leaky_relu", "elu", "silu"]
@@ -27,8 +28,6 @@ Sizes = int | list[int]
 #: instead of a shape list of that length being built
 MAX_LAYERS = 1_000
 MAX_WIDTH = 100_000
-#: the most parameters a network may have (800 MB of float64 weights)
-MAX_PARAMETERS = 100_000_000
 
 
 def _check_sizes(value: Any) -> Any:

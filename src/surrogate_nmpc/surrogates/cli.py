@@ -9,13 +9,13 @@ from pathlib import Path
 
 from ..errors import ConfigError, ExistingOutputError, UnavailablePluginError
 from ..interfaces.component import modules_available
+from ..networks.activations import NAMES
 from ..output_lock import OutputLock
 from ..paths import check_writable_dir, check_writable_file
 from ..process import component_torch_threads, set_torch_threads
 from ..progress import add_verbosity, logger
 from ..safe_writes import add_overwrite
 from ..status import TrainingEnd
-from .activations import NAMES
 from .neural import NeuralSurrogate
 
 EXIT_INTERRUPTED = 130
@@ -453,7 +453,13 @@ def _validate(args) -> int:
 
 
 def _export(args) -> int:
-    from .onnx_export import BOUNDS_SUFFIX, SCALING_SUFFIX, export_onnx, export_paths, max_difference_to_torch
+    from ..networks.onnx_writer import (
+        BOUNDS_SUFFIX,
+        SCALING_SUFFIX,
+        export_onnx,
+        export_paths,
+        max_difference_to_torch,
+    )
 
     if not modules_available("onnx"):
         raise UnavailablePluginError("export needs onnx: pip install 'surrogate-nmpc[onnx]'")

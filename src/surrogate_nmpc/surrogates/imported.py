@@ -1,19 +1,16 @@
 """Networks trained elsewhere: the built-in `onnx` surrogate, and `from_torch` for a live torch module.
 
-Both read the network into the library's layer description (`onnx_import`), so every embedding
-(explicit constraints, external functions with structured derivatives, single shooting) takes
-it as it takes a network the library trained. A torch module goes through `torch.onnx.export`
-(the TorchScript exporter, which needs only the `onnx` package) and the same reader, and the
-result is compared with the module itself; an ONNX file is compared with ONNX Runtime when it is
+Both read the network into the library's layer description (`networks.onnx_reader`), so every
+embedding (explicit constraints, external functions with structured derivatives, single shooting)
+takes it as it takes a network the library trained. A torch module goes through its ONNX export
+(`networks.torch_reader`) and the same reader, and the result is compared with the module itself; an ONNX file is compared with ONNX Runtime when it is
 installed. Either comparison failing stops the bind: the reading would be wrong.
 """
 
 from __future__ import annotations
 
 import hashlib
-import io
 import warnings
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Literal
 
@@ -104,8 +101,8 @@ class OnnxSurrogate(Surrogate):
             model = onnx.load_from_string(data)
         except Exception as exc:  # protobuf's DecodeError and friends
             raise ModelFileError(f"surrogate 'onnx': {source} is not an ONNX model ({exc})") from None
-        from .onnx_export import in_plant_units
-        from .onnx_import import describe_onnx, load_tensor_data
+        from ..networks.onnx_reader import describe_onnx, load_tensor_data
+        from ..networks.onnx_writer import in_plant_units
 
         c = self.config
         try:  # a file `surrogate-nmpc export` wrote is in scaled units: read through its scaling
@@ -156,7 +153,7 @@ class OnnxSurrogate(Surrogate):
         """(x_{k+1} by running the graph, the tolerance for its float type, what ran it): ONNX Runtime, or
         ONNX's reference evaluator where Runtime has no kernel (float64 Conv); one point per run, so a
         graph exported with a fixed batch size runs too. (None, ...) with a warning if neither runs it."""
-        from .onnx_import import graph_inputs
+        from ..networks.onnx_reader import graph_inputs
 
         inputs = graph_inputs(model)
         float32 = any(i.type.tensor_type.elem_type == 1 for i in inputs)
@@ -232,19 +229,8 @@ class OnnxSurrogate(Surrogate):
         return d.evaluate(x, u).reshape(*batch, *d.state_shape)
 
     def description(self):
-        """The network as plain numpy layers (see `surrogates.description`)."""
+        """The network as plain numpy layers (see `networks.description`)."""
         return self._bound()
-
-
-@contextmanager
-def _evaluation_mode(module):
-    """The module in eval mode (dropout off, batch norm on its running statistics), then as it was."""
-    was_training = module.training
-    module.eval()
-    try:
-        yield
-    finally:
-        module.train(was_training)
 
 
 def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat", "two-input"] = "flat"):
@@ -257,7 +243,7 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
     the precision of float32; its weights are read exactly, in float64). `plant` is a plant instance,
     or a plant class or registered name (`"b1"`) for one with its default options (`build` binds the
     surrogate again to the experiment's own plant)."""
-    import torch
+    from ..networks.torch_reader import torch_graph
 
     if isinstance(plant, str):
         from ..plugins import load_registry
@@ -271,53 +257,17 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
             f"got {type(plant).__name__}"
         )
 
-    if not isinstance(module, torch.nn.Module):
-        raise UnsupportedNetworkError(f"from_torch takes a torch.nn.Module, got {type(module).__name__}")
-    if layout not in ("flat", "two-input"):
-        raise UnsupportedNetworkError(f"from_torch: layout must be 'flat' or 'two-input', got {layout!r}")
-    name = type(module).__name__
-    parameter = next(iter(module.parameters()), None)
-    dtype = torch.float64 if parameter is None else parameter.dtype
-    n_x = int(np.prod(plant.state_shape))
-
-    def arguments(x, u):
-        x, u = torch.as_tensor(x, dtype=dtype), torch.as_tensor(u, dtype=dtype)
-        return (torch.cat([x.reshape(len(x), n_x), u], dim=1),) if layout == "flat" else (x, u)
-
-    def reference(x, u):
-        with torch.no_grad(), _evaluation_mode(module):
-            out = module(*arguments(x, u))
-        out = np.asarray(out.detach().cpu().double().numpy()).reshape(x.shape)
-        return out + x if residual else out
-
-    names = ["v"] if layout == "flat" else ["x", "u"]
-    example = arguments(np.zeros((1, *plant.state_shape)), np.zeros((1, plant.n_inputs)))
-    buffer = io.BytesIO()
-    try:
-        with warnings.catch_warnings(), _evaluation_mode(module):
-            warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-            torch.onnx.export(
-                module, example, buffer, dynamo=False, input_names=names, output_names=["x_next"]
-            )
-    except Exception as exc:
-        hint = (
-            "; a module taking (x, u) needs layout='two-input'"
-            if layout == "flat" and "positional argument" in str(exc)
-            else ""
-        )
-        raise UnsupportedNetworkError(
-            f"from_torch: torch.onnx.export cannot trace {name}: {first_line(exc)}{hint}"
-        ) from None
+    read = torch_graph(module, plant.state_shape, plant.n_inputs, residual=residual, layout=layout)
     config = OnnxSurrogateConfig(
         residual=residual, **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {})
     )
     surrogate = OnnxSurrogate(
         config,
-        graph=buffer.getvalue(),
-        source=f"torch module {name}",
-        reference=reference,
+        graph=read.graph,
+        source=read.source,
+        reference=read.reference,
         # a float32 module (torch's default) computes in float32; the reading is float64
-        reference_rtol=CHECK_RTOL if dtype == torch.float64 else CHECK_RTOL_FLOAT32,
+        reference_rtol=CHECK_RTOL if read.float64 else CHECK_RTOL_FLOAT32,
     )
     surrogate.bind(plant)
     return surrogate

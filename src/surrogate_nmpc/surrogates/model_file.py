@@ -27,11 +27,11 @@ from pydantic import TypeAdapter, ValidationError
 from pydantic_core import to_jsonable_python
 
 from ..errors import ConfigError, ModelFileError
+from ..networks.description import MAX_PARAMETERS, Scaling
 from ..safe_writes import write_files
 from ..user_files import MAX_TEXT_BYTES, checked_path, read_json
 from ..version import __version__
-from .architecture import MAX_PARAMETERS, Architecture, checked_parameter_shapes
-from .description import Scaling
+from .architecture import Architecture, checked_parameter_shapes
 
 FORMAT = "surrogate-nmpc-model"
 FORMAT_VERSION = 1

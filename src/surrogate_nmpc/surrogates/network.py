@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .activations import Activation
+from ..networks.activations import Activation
+from ..networks.description import Layer, NetworkDescription, Scaling, conv1d, from_unit, to_unit
 from .architecture import CNNArchitecture, FNNArchitecture, checked_parameter_shapes
-from .description import Layer, NetworkDescription, Scaling, conv1d, from_unit, to_unit
 
 
 class SurrogateNetwork(torch.nn.Module):

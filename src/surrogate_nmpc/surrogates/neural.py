@@ -145,7 +145,7 @@ class NeuralSurrogate(Surrogate):
         return out.numpy().reshape(*batch, *network.state_shape)
 
     def description(self):
-        """The bound network as plain numpy layers (see `surrogates.description`)."""
+        """The bound network as plain numpy layers (see `networks.description`)."""
         return self._bound().describe()
 
 

@@ -292,8 +292,8 @@ def train(
     and when the run stops, if given)."""
     import torch
 
+    from ..networks.description import Scaling
     from ..progress import progress_bar
-    from .description import Scaling
     from .network import SurrogateNetwork
     from .physics_loss import PhysicsLoss
 

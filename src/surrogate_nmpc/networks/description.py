@@ -26,6 +26,9 @@ import numpy as np
 
 from .activations import Activation
 
+#: the most parameters a network may have (800 MB of float64 weights): trained here or read from a file
+MAX_PARAMETERS = 100_000_000
+
 
 # The conventions as array code that runs on numpy arrays and torch tensors alike, so that every
 # form of the network (numpy reference, torch module, derivatives) computes them the same way.
@@ -53,6 +56,14 @@ def conv1d(r, weight, bias=None):
         @ weight.reshape(out_channels, -1).T
     )
     return (z if bias is None else z + bias).swapaxes(1, 2)
+
+
+def interval_affine(weight: np.ndarray, bias: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """Tight bounds of W v + b over the box lo <= v <= hi (W shaped (out, in); infinite bounds allowed)."""
+    with np.errstate(invalid="ignore"):
+        low = np.where(weight > 0, weight * lo, np.where(weight < 0, weight * hi, 0.0)).sum(axis=1)
+        high = np.where(weight > 0, weight * hi, np.where(weight < 0, weight * lo, 0.0)).sum(axis=1)
+    return low + bias, high + bias
 
 
 @dataclass(frozen=True)

@@ -1,32 +1,135 @@
-"""Dense layers for OMLT that write only their nonzero weights and bound a whole layer at once.
+"""A network description written as OMLT blocks: the network definition, dense layers that write only
+their nonzero weights, and activation constraints written from each layer's `Activation`.
 
-OMLT's own dense layer writes every weight, zeros included, and bounds each neuron with Pyomo's
+The network definition (`omlt_network`) is the description's flat dense layers with its [-1, 1]
+scaling as OMLT's `OffsetScaling`.
+
+Dense layers. OMLT's own dense layer writes every weight, zeros included, and bounds each neuron with Pyomo's
 FBBT one expression at a time. The dense equivalent of a Conv1d is mostly zeros, so for a PICNN
 those zeros and that per-neuron FBBT are most of the build (and on Benchmark 3, tens of millions
 of useless terms). Here each neuron's expression holds its nonzero weights only, and the bounds of
 a layer come from one numpy interval product. The full-space layer is registered with OMLT's
 formulation machinery (`_supported_default_layer_constraints`), as are our activation constraints
-(`omlt_activations`), so OMLT's scaling and assignment constraints are kept as they are; OMLT's
+(below), so OMLT's scaling and assignment constraints are kept as they are; OMLT's
 reduced space has no such hook, so the reduced formulation is ours, with the same block layout
 (`layer[id].zhat`, `layer[id].z`). Both take each layer's `Activation` from a mapping of OMLT
-layers (`ece.omlt_network`): an OMLT layer holds only its activation's name, not its parameter.
+layers (`omlt_network`): an OMLT layer holds only its activation's name, not its parameter.
 A layer may also take the scaled network input (a skip connection, `Layer.input_weight`): its
 input weights come in a second mapping by the same ids, and its rows add W_in times the values the
 first layer reads (the input layer's z in full space, the scaled inputs in reduced space); the
 network stays a chain for OMLT, which finds a layer's input as its single predecessor.
+
+Activations (full space). OMLT's smooth full-space formulation knows linear, tanh, sigmoid and softplus only, and its
+activation hook is keyed by a layer's name string, so it cannot see a parameter such as
+LeakyReLU's slope. The constraints here take each layer's `Activation` (alpha included) from a
+mapping of OMLT layers, and are registered with OMLT's formulation machinery under every name of
+`activations.NAMES` (`full_space_formulation`):
+
+- smooth activations (tanh, sigmoid, softplus, silu): z = act(ẑ), one equality per neuron;
+- relu, leaky_relu, elu: a variable p = max(ẑ, 0) per neuron, written as the complementarity
+  p ≥ 0 (its bound), p − ẑ ≥ 0, p (p − ẑ) ≤ 0 — what OMLT's `ComplementarityReLUActivation` gives
+  after Pyomo's `mpec.simple_nonlinear`, written directly as plain constraints so that every
+  backend reads it — and z a smooth function of ẑ and p (`Activation.pyomo` with `positive=p`):
+  relu z = p, leaky_relu z = αẑ + (1 − α)p, elu z = p + α(exp(ẑ − p) − 1). Every row is then
+  twice differentiable; the kink has moved into the complementarity, which an interior-point
+  solver handles by its bound relaxation.
+
+z and p get their ranges over ẑ's bounds (`Activation.interval`), so the next layer is bounded too.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from .description import interval_affine
 
-def interval_affine(weight: np.ndarray, bias: np.ndarray, lo: np.ndarray, hi: np.ndarray):
-    """Tight bounds of W v + b over the box lo <= v <= hi (W shaped (out, in); infinite bounds allowed)."""
-    with np.errstate(invalid="ignore"):
-        low = np.where(weight > 0, weight * lo, np.where(weight < 0, weight * hi, 0.0)).sum(axis=1)
-        high = np.where(weight > 0, weight * hi, np.where(weight < 0, weight * lo, 0.0)).sum(axis=1)
-    return low + bias, high + bias
+
+def has_positive_part(activation) -> bool:
+    """Whether a layer with this activation gets the variable p = max(ẑ, 0) in full space."""
+    return activation is not None and not activation.smooth
+
+
+def _bound(variables, lo, hi):
+    for v, low, high in zip(variables, lo, hi):
+        v.setlb(float(low) if np.isfinite(low) else None)
+        v.setub(float(high) if np.isfinite(high) else None)
+
+
+def activation_constraint(activations):
+    """OMLT's activation-constraint callback for `activations` (id of an OMLT layer -> `Activation`)."""
+    import pyomo.environ as pyo
+
+    def constrain(net_block, net, layer_block, layer):
+        activation, index = activations[id(layer)], layer.output_indexes
+        lo = np.array([-np.inf if v.lb is None else v.lb for v in layer_block.zhat.values()])
+        hi = np.array([np.inf if v.ub is None else v.ub for v in layer_block.zhat.values()])
+        bounded = np.isfinite(lo) & np.isfinite(hi)
+        z_lo, z_hi = np.full_like(lo, -np.inf), np.full_like(hi, np.inf)
+        z_lo[bounded], z_hi[bounded] = activation.interval(lo[bounded], hi[bounded])
+        _bound(layer_block.z.values(), z_lo, z_hi)
+        if activation.smooth:
+            layer_block.activation = pyo.Constraint(
+                index, rule=lambda b, *j: b.z[j] == activation.pyomo(b.zhat[j])
+            )
+            return
+        layer_block.p = pyo.Var(index, initialize=0)
+        _bound(layer_block.p.values(), np.maximum(lo, 0.0), np.maximum(hi, 0.0))
+        layer_block.p_above_zhat = pyo.Constraint(index, rule=lambda b, *j: b.p[j] - b.zhat[j] >= 0)
+        layer_block.p_complementarity = pyo.Constraint(
+            index, rule=lambda b, *j: b.p[j] * (b.p[j] - b.zhat[j]) <= 0
+        )
+        layer_block.activation = pyo.Constraint(
+            index, rule=lambda b, *j: b.z[j] == activation.pyomo(b.zhat[j], positive=b.p[j])
+        )
+
+    return constrain
+
+
+def omlt_network(description, input_bound: float):
+    """An OMLT NetworkDefinition of a flat, dense-only NetworkDescription, with its [-1, 1] scaling,
+    the scaled inputs bounded by ±`input_bound`, and each of its layers' `Activation` (None: linear) by the id of the OMLT layer, which holds only
+    the activation's name: the formulations write every activation, alpha included, from these; and,
+    by the same ids, the input weight W_in (out, n_states + n_inputs) of each layer that also takes the
+    scaled network input (`Layer.input_weight`). That skip connection is no OMLT edge: OMLT and the
+    formulations find a layer's input as its single predecessor, so the chain stays a chain and the
+    formulations add W_in times the input layer's values themselves."""
+    from omlt import OffsetScaling
+    from omlt.neuralnet import NetworkDefinition
+    from omlt.neuralnet.layer import DenseLayer, InputLayer
+
+    s = description.scaling
+    lo = np.concatenate([s.x_lo.ravel(), s.u_lo])
+    hi = np.concatenate([s.x_hi.ravel(), s.u_hi])
+    out_lo, out_hi = s.x_lo.ravel(), s.x_hi.ravel()
+    scaling = OffsetScaling(
+        offset_inputs=dict(enumerate((lo + hi) / 2)),
+        factor_inputs=dict(enumerate((hi - lo) / 2)),
+        offset_outputs=dict(enumerate((out_lo + out_hi) / 2)),
+        factor_outputs=dict(enumerate((out_hi - out_lo) / 2)),
+    )
+    net = NetworkDefinition(
+        scaling_object=scaling,
+        scaled_input_bounds={i: (-input_bound, input_bound) for i in range(len(lo))},
+    )
+    previous = InputLayer([len(lo)])
+    net.add_layer(previous)
+    activations, input_weights = {}, {}
+    for layer in description.layers:
+        n_out, n_in = layer.weight.shape
+        dense = DenseLayer(
+            [n_in],
+            [n_out],
+            activation="linear" if layer.activation is None else layer.activation.name,
+            weights=layer.weight.T,
+            biases=layer.bias,
+        )
+        net.add_layer(dense)
+        net.add_edge(previous, dense)
+        activations[id(dense)] = layer.activation
+        if layer.input_weight is not None:
+            input_weights[id(dense)] = np.asarray(layer.input_weight, dtype=float)
+        previous = dense
+    return net, activations, input_weights
 
 
 def _predecessor(net, layer):
@@ -86,15 +189,14 @@ def sparse_full_space_dense_layer(net_block, net, layer_block, layer, input_weig
 
 def full_space_formulation(net, activations, input_weights=None):
     """OMLT's full-space formulation with the sparse dense layer and our activation constraints
-    (`omlt_activations`; `activations`: id of an OMLT layer -> its `Activation`) in place of OMLT's;
+    (see Activations above; `activations`: id of an OMLT layer -> its `Activation`) in place of OMLT's;
     `input_weights`: id of an OMLT layer -> its input weight, for the layers that have one."""
     from functools import partial
 
     from omlt.neuralnet import FullSpaceSmoothNNFormulation
     from omlt.neuralnet.layer import DenseLayer
 
-    from ..surrogates.activations import NAMES
-    from .omlt_activations import activation_constraint
+    from .activations import NAMES
 
     class SparseFullSpaceSmoothNNFormulation(FullSpaceSmoothNNFormulation):
         def _supported_default_layer_constraints(self):

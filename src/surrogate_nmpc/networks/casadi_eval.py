@@ -7,17 +7,16 @@ layer also takes the network input. CasADi's AD of such a graph is matrix produc
 Hessian costs a few sweeps over a handful of nodes, not a scalar expression per weight (the SX
 route, whose symbolic Hessian of B3's PICNN would not fit in memory).
 
-Used by the ECE formulations on casadi-ipopt (`ece_casadi`) and by EFE's casadi evaluator (`efe`):
-on casadi-ipopt as matrix equations of the NLP, on the Pyomo backends as compiled CasADi Functions
-behind the grey box (`NetworkEquations`).
+Used by the ECE formulations on casadi-ipopt (`embeddings.ece_casadi`) and by EFE's casadi evaluator
+(`embeddings.efe`): on casadi-ipopt as matrix equations of the NLP, on the Pyomo backends as compiled
+CasADi Functions behind the grey box (`efe.NetworkEquations`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ..interfaces.backend import ExternalEquations
-from ..surrogates.description import from_unit, to_unit
+from .description import from_unit, to_unit
 
 
 def _columns(ca, vector, n_columns):
@@ -82,40 +81,3 @@ class MXNetwork:
     def step(self, x, u):
         """x_{k+1} (n_x x P) in physical units: the network on every column."""
         return self.unscaled_output(self.layer_values(x, u)[-1])
-
-
-class NetworkEquations(ExternalEquations):
-    """x_{k+1} - F(x_k, u_{min(k, M-1)}) for k < P over y = (x_0..x_P flat, u_0..u_{M-1} flat), the
-    layout of EFE's `HorizonEquations`, as compiled CasADi Functions of the MX network: values,
-    the Jacobian and the lower triangle of the Hessian of multipliers . residuals, by CasADi's AD."""
-
-    def __init__(self, network: MXNetwork, horizon: int, moves: int):
-        ca = network.ca
-        P, M, nx, nu = horizon, moves, network.n_x, network.n_u
-        self.n_inputs, self.n_equations = (P + 1) * nx + M * nu, P * nx
-        y, lam = ca.MX.sym("y", self.n_inputs), ca.MX.sym("lam", self.n_equations)
-        x = ca.reshape(y[: (P + 1) * nx], nx, P + 1)
-        u = ca.reshape(y[(P + 1) * nx :], nu, M)[:, [min(k, M - 1) for k in range(P)]]
-        r = ca.vec(x[:, 1:] - network.step(x[:, :-1], u))
-        jacobian = ca.jacobian(r, y)
-        hessian = ca.tril(ca.hessian(ca.dot(lam, r), y)[0])
-        self._values = ca.Function("efe_values", [y], [r])
-        self._jacobian = ca.Function("efe_jacobian", [y], [jacobian])
-        self._hessian = ca.Function("efe_hessian", [y, lam], [hessian])
-        self._jac = tuple(np.asarray(i, dtype=int) for i in jacobian.sparsity().get_triplet())
-        self._hess = tuple(np.asarray(i, dtype=int) for i in hessian.sparsity().get_triplet())
-
-    def residuals(self, y):
-        return np.asarray(self._values(y)).ravel()
-
-    def jacobian_structure(self):
-        return self._jac
-
-    def jacobian(self, y):
-        return np.asarray(self._jacobian(y).nonzeros())
-
-    def hessian_structure(self):
-        return self._hess
-
-    def hessian(self, y, multipliers):
-        return np.asarray(self._hessian(y, multipliers).nonzeros())

@@ -30,7 +30,7 @@ import torch
 from torch.func import grad, jacrev, jvp, vmap
 
 from ..numerics.sparsity import greedy_colouring, shared_rows
-from ..surrogates.description import conv1d, from_unit, to_unit
+from .description import conv1d, from_unit, to_unit
 
 
 def _as_tensor(a, device=None):

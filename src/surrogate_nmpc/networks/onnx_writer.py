@@ -32,7 +32,7 @@ from ..errors import ExistingOutputError, ModelFileError, UnsupportedModelError
 from ..safe_writes import write_files
 from ..user_files import read_json
 from .activations import ONNX_OPS
-from .description import NetworkDescription
+from .description import NetworkDescription, Scaling
 
 OPSET = 17
 BOUNDS_SUFFIX, SCALING_SUFFIX = ".bounds.json", ".scaling.json"
@@ -283,22 +283,23 @@ def _softplus_expanded(model):
 
 
 def max_difference_to_torch(path: str | Path, network, plant, samples: int = 1000, seed: int = 0) -> float:
-    """Largest |ONNX Runtime - torch| in physical units over random points of the state and input
-    boxes, the file used as OMLT uses it: inputs scaled and the output unscaled by the offsets and
-    factors of its `.scaling.json` (Softplus nodes expanded, see `_softplus_expanded`)."""
+    """Largest |ONNX Runtime - torch| in physical units over random points of the plant's state and
+    input boxes, the file used as OMLT uses it: inputs scaled and the output unscaled by the offsets
+    and factors of its `.scaling.json` (Softplus nodes expanded, see `_softplus_expanded`)."""
     import onnx
     import onnxruntime
     import torch
 
-    from .physics_loss import uniform_samples
-
     s = {k: np.asarray(v) for k, v in json.loads(Path(f"{path}{SCALING_SUFFIX}").read_text()).items()}
-    x, u = uniform_samples(plant, samples, torch.Generator().manual_seed(seed))
-    flat = np.concatenate([x.numpy().reshape(len(x), -1), u.numpy()], axis=1)
+    box = Scaling.from_plant(plant)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(box.x_lo, box.x_hi, (samples, *plant.state_shape))
+    u = rng.uniform(box.u_lo, box.u_hi, (samples, plant.n_inputs))
+    flat = np.concatenate([x.reshape(samples, -1), u], axis=1)
     model = _softplus_expanded(onnx.load(str(path)))
     session = onnxruntime.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     (scaled_out,) = session.run(None, {"x": (flat - s["offset_inputs"]) / s["factor_inputs"]})
     onnx_out = s["offset_outputs"] + s["factor_outputs"] * scaled_out
     with torch.no_grad():
-        torch_out = network(x, u).numpy().reshape(len(x), -1)
+        torch_out = network(torch.as_tensor(x), torch.as_tensor(u)).numpy().reshape(samples, -1)
     return float(np.abs(onnx_out - torch_out).max())

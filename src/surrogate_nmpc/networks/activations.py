@@ -124,7 +124,7 @@ class Activation:
         """The activation as one Pyomo expression of z. relu, leaky_relu and elu are smooth functions
         of z and `positive` = max(z, 0), which is by default written with abs() (reduced space; the
         backends differentiate each side of the kink) or is a variable the caller constrains to
-        max(z, 0) (full space: a complementarity, `embeddings.omlt_activations`)."""
+        max(z, 0) (full space: a complementarity, `networks.omlt_writer`)."""
         import pyomo.environ as pyo
 
         return self._symbolic(z, positive, pyo.exp, pyo.tanh, pyo.log)

@@ -34,8 +34,7 @@ import numpy as np
 from ..errors import UnsupportedNetworkError
 from ..user_files import checked_path
 from .activations import ONNX_OPS, Activation
-from .architecture import MAX_PARAMETERS
-from .description import Layer, NetworkDescription, Scaling
+from .description import MAX_PARAMETERS, Layer, NetworkDescription, Scaling
 
 AFFINE_OPS = (
     "Gemm",
