@@ -8,7 +8,9 @@ node (Gemm, MatMul, Conv, Add or Mul by a constant, Reshape, ...) is then its ow
 computation on that stack (the constant row gets the bias, the other rows do not), and an
 activation closes one dense layer of the description. So whatever mix of normalizations,
 reshapes, convolutions and concatenations a module writes between two activations becomes one
-exact affine map, computed in float64.
+exact affine map, computed in float64. Each node is read by the reader of its op type's family
+(`NODE_READERS`: affine maps, layout, constants and shape arithmetic, activations), as OMLT's parser
+dispatches; an op type not in that table is refused.
 
 What this reads: a chain — each activation's input depends on the previous activation's output
 and, if need be, on the network input again (a skip connection from the input, such as the plant
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -35,42 +38,6 @@ from ..errors import UnsupportedNetworkError
 from ..user_files import checked_path
 from .activations import ONNX_OPS, Activation
 from .description import MAX_PARAMETERS, Layer, NetworkDescription, Scaling
-
-AFFINE_OPS = (
-    "Gemm",
-    "MatMul",
-    "Add",
-    "Sub",
-    "Mul",
-    "Div",
-    "Neg",
-    "Conv",
-    "BatchNormalization",
-    "Flatten",
-    "Reshape",
-    "Concat",
-    "Identity",
-    "Unsqueeze",
-    "Squeeze",
-    "Transpose",
-    "Constant",
-    "Expand",
-    "Tile",
-    "Slice",
-    "Cast",
-    "Shape",
-    "Gather",
-)
-#: computed on constants only: the shape arithmetic exporters write for expand() and repeat()
-CONSTANT_OPS = {
-    "ConstantOfShape": lambda shape, value=None: np.full(
-        np.asarray(shape, dtype=int), 0.0 if value is None else value
-    ),
-    "Equal": np.equal,
-    "Where": np.where,
-}
-ACTIVATION_OPS = {op: name for name, op in ONNX_OPS.items()} | {"Silu": "silu", "Swish": "silu"}
-SUPPORTED_OPS = (*AFFINE_OPS, *CONSTANT_OPS, *ACTIVATION_OPS)
 
 
 @dataclass(eq=False)
@@ -93,6 +60,9 @@ class _Activated:
 
 
 class _Reader:
+    """The graph's values, node by node (`run`): constants as arrays, values computed from the input as
+    `_Affine`, and the layers closed so far; each node is read by its op type's reader (`NODE_READERS`)."""
+
     def __init__(self, model, n_states: int, n_inputs: int, inputs: dict[str, tuple[int, tuple]]):
         from onnx import numpy_helper
 
@@ -111,7 +81,7 @@ class _Reader:
             self.values[name] = _Affine(0, rows.reshape(1 + self.n, *shape))
 
     # ---- layers ------------------------------------------------------------------------------
-    def _layer(self, pre: _Affine, activation, where: str) -> _Affine:
+    def close_layer(self, pre: _Affine, activation, where: str) -> _Affine:
         """Close a layer act(W h + W_in v + b) on the previous layer's output h (and the network input v);
         its output is the new base."""
         pre = self._lift(pre, len(self.layers), where)
@@ -139,16 +109,16 @@ class _Reader:
         zeros = np.zeros((self.widths[base], *value.values.shape[1:]))
         return _Affine(base, np.concatenate([value.values[:1], zeros, value.values[1:]]))
 
-    def _common_base(self, values, where):
+    def common_base(self, values, where):
         """The affine `values` written over one base: the latest layer among theirs."""
         base = max(v.base for v in values)
         return [self._lift(v, base, where) for v in values]
 
-    def _affine(self, value) -> _Affine | np.ndarray:
+    def affine(self, value) -> _Affine | np.ndarray:
         """The value itself, or the output of the layer a pending activation closes (made once)."""
         if isinstance(value, _Activated):
             if value.output is None:
-                value.output = self._layer(value.pre, value.activation, f"node {value.node!r}")
+                value.output = self.close_layer(value.pre, value.activation, f"node {value.node!r}")
             return value.output
         return value
 
@@ -156,309 +126,399 @@ class _Reader:
     def run(self, output_name: str):
         for index, node in enumerate(self.graph.node):
             where = f"node {node.name or '#' + str(index)!r} ({node.op_type})"
-            if node.op_type not in SUPPORTED_OPS:
+            read = NODE_READERS.get(node.op_type)
+            if read is None:
                 raise UnsupportedNetworkError(
                     f"{where} is not supported; supported operators: {', '.join(SUPPORTED_OPS)}"
                 )
             try:
-                out = self._node(node, where)
+                inputs = [self.values[name] if name else None for name in node.input]
+                out = read(_Node(self, node.op_type, node.name or where, where, _attributes(node), inputs))
             except UnsupportedNetworkError:
                 raise
             except (ValueError, IndexError, KeyError) as exc:
                 raise UnsupportedNetworkError(f"{where} cannot be read: {exc}") from None
             self.values[node.output[0]] = out
-        return self._affine(self.values[output_name])
+        return self.affine(self.values[output_name])
 
-    @staticmethod
-    def _attributes(node) -> dict:
-        """The node's attributes; ONNX stores float ones in float32, so each is read back as the shortest
-        decimal that gives the same float32 (LeakyReLU(0.1) gets 0.1, not 0.10000000149)."""
-        from onnx import helper
 
-        values = {a.name: helper.get_attribute_value(a) for a in node.attribute}
-        return {
-            k: float(np.format_float_positional(np.float32(v), unique=True)) if isinstance(v, float) else v
-            for k, v in values.items()
-        }
+def _attributes(node) -> dict:
+    """The node's attributes; ONNX stores float ones in float32, so each is read back as the shortest
+    decimal that gives the same float32 (LeakyReLU(0.1) gets 0.1, not 0.10000000149)."""
+    from onnx import helper
 
-    def _node(self, node, where):
-        from onnx import numpy_helper
+    values = {a.name: helper.get_attribute_value(a) for a in node.attribute}
+    return {
+        k: float(np.format_float_positional(np.float32(v), unique=True)) if isinstance(v, float) else v
+        for k, v in values.items()
+    }
 
-        attrs = self._attributes(node)
-        op = node.op_type
-        if op == "Constant":
-            if "value" not in attrs:
-                raise UnsupportedNetworkError(f"{where}: only a tensor `value` is read")
-            return numpy_helper.to_array(attrs["value"]).astype(np.float64)
-        args = [self.values[name] if name else None for name in node.input]
-        if op in CONSTANT_OPS:
-            if any(isinstance(a, (_Affine, _Activated)) for a in args):
-                raise UnsupportedNetworkError(
-                    f"{where} is read on constants only, not on values computed from the input"
-                )
-            if op == "ConstantOfShape" and "value" in attrs:
-                return CONSTANT_OPS[op](*args, float(numpy_helper.to_array(attrs["value"]).ravel()[0]))
-            return np.asarray(CONSTANT_OPS[op](*args), dtype=np.float64)
-        if op == "Swish" and attrs.get("alpha", 1.0) != 1.0:
-            raise UnsupportedNetworkError(
-                f"{where}: Swish with alpha = {attrs['alpha']:g} (only x * sigmoid(x))"
-            )
-        if op in ACTIVATION_OPS:
-            name = ACTIVATION_OPS[op]
-            activation = Activation(name, attrs.get("alpha") if name in ("leaky_relu", "elu") else None)
-            pre = self._affine(args[0])
-            if not isinstance(pre, _Affine):  # of a constant: a constant
-                return activation.numpy(pre)
-            return _Activated(pre, activation, node.name or where)
-        if op == "Mul" and (silu := self._silu(args)) is not None:
-            return silu
-        if op == "Shape":  # of a value: the batch read as 1, as every other node reads it
-            shape = getattr(args[0], "pre", args[0])
-            shape = (1, *shape.values.shape[1:]) if isinstance(shape, _Affine) else np.shape(shape)
-            return np.asarray(shape[attrs.get("start", 0) : attrs.get("end")], dtype=np.float64)
-        args = [a if a is None else self._affine(a) for a in args]
-        if op == "Cast":
-            if attrs.get("to") not in (1, 10, 11, 16):  # float, float16, double, bfloat16
-                raise UnsupportedNetworkError(
-                    f"{where}: a cast to a non-float type is read on constants only"
-                )
-            return args[0] if isinstance(args[0], _Affine) else np.asarray(args[0], dtype=np.float64)
-        if op == "Gather":
-            data, indices = (self._constant(a, where, "its data and indices") for a in args[:2])
-            return np.take(data, indices.astype(int), axis=attrs.get("axis", 0))
-        if op == "Slice":
-            return self._slice(where, *args)
-        if op == "Gemm":
-            a, b = args[0], args[1]
-            c = args[2] if len(args) > 2 else None
-            if attrs.get("transA", 0):
-                raise UnsupportedNetworkError(f"{where}: transA = 1 (a transposed batch) is not read")
-            alpha, beta = attrs.get("alpha", 1.0), attrs.get("beta", 1.0)
-            b = b.T if attrs.get("transB", 0) else b
-            bias = 0.0 if c is None else beta * c
-            return self._apply(where, lambda v: alpha * (v @ b) + bias, a, constants=(b, c))
-        if op == "MatMul":
-            return self._binary(where, np.matmul, *args, linear_in=("left", "right"))
-        if op in ("Add", "Sub"):
-            fn = np.add if op == "Add" else np.subtract
-            return self._binary(where, fn, *args, linear_in=("left", "right"), additive=True)
-        if op == "Mul":
-            return self._binary(where, np.multiply, *args, linear_in=("left", "right"))
-        if op == "Div":
-            return self._binary(where, np.divide, *args, linear_in=("left",))
-        if op == "Neg":
-            return self._apply(where, np.negative, args[0])
-        if op == "Identity":
-            return args[0]
-        if op == "Conv":
-            return self._conv(where, attrs, *args)
-        if op == "BatchNormalization":
-            return self._batch_norm(where, attrs, *args)
-        if op == "Flatten":
-            if attrs.get("axis", 1) not in (1, 1 - np.ndim(getattr(args[0], "values", args[0]))):
-                raise UnsupportedNetworkError(f"{where}: only axis 1 (keeping the batch) is read")
-            return self._reshape(where, args[0], [0, -1])
-        if op == "Reshape":
-            return self._reshape(
-                where, args[0], [int(s) for s in self._constant(args[1], where, "the shape")]
-            )
-        if op == "Concat":
-            return self._concat(where, args, attrs["axis"])
-        if op in ("Unsqueeze", "Squeeze"):
-            axes = attrs.get("axes")
-            if axes is None and len(args) > 1 and args[1] is not None:
-                axes = self._constant(args[1], where, "the axes").astype(int).tolist()
-            return self._squeeze(where, op, args[0], axes)
-        if op in ("Expand", "Tile"):
-            return self._broadcast(
-                where, op, args[0], self._constant(args[1], where, "the shape").astype(int)
-            )
-        if op == "Transpose":
-            perm = attrs.get("perm")
-            if perm is None or perm[0] != 0:
-                raise UnsupportedNetworkError(f"{where} moves the batch dimension (axis 0)")
-            return self._apply(where, lambda v: np.transpose(v, perm), args[0])
-        raise UnsupportedNetworkError(f"{where} is not supported")  # pragma: no cover - SUPPORTED_OPS
 
-    def _silu(self, args):
-        """x * Sigmoid(x), in either order, as one silu activation."""
-        for a, b in (args, args[::-1]):
-            if (
-                isinstance(b, _Activated)
-                and b.activation.name == "sigmoid"
-                and b.output is None
-                and (a.output if isinstance(a, _Activated) else a) is b.pre
-            ):
-                return _Activated(b.pre, Activation("silu"), b.node)
-        return None
+@dataclass(eq=False)
+class _Node:
+    """One node as its reader sees it: its op type, its name (or position), where it is (for messages),
+    its attributes, and its inputs' values as they are (`inputs`: an activation may still be pending)
+    or with pending activations closed into layers (`args`, made on first use)."""
 
-    @staticmethod
-    def _constant(value, where, what):
-        if isinstance(value, _Affine):
-            raise UnsupportedNetworkError(f"{where}: {what} must be a constant, not computed from the input")
-        return value
+    reader: _Reader
+    op: str
+    name: str
+    where: str
+    attrs: dict
+    inputs: list
 
-    @staticmethod
-    def _apply(where, fn, value, constants=()):
-        """fn (affine in its argument) of an affine value, or of a constant."""
-        for c in constants:
-            if isinstance(c, _Affine):
-                raise UnsupportedNetworkError(f"{where}: its weights must be constants")
-        if not isinstance(value, _Affine):
-            return fn(value)
-        full = fn(value.values)
-        offset = fn(np.zeros((1, *value.values.shape[1:])))
-        full[1:] -= offset
-        return _Affine(value.base, full)
+    @cached_property
+    def args(self) -> list:
+        return [a if a is None else self.reader.affine(a) for a in self.inputs]
 
-    def _binary(self, where, fn, left, right, linear_in, additive=False):
-        """fn(left, right) where at most one side is affine, or (Add, Sub) both are, on one base."""
-        if isinstance(left, _Affine) and isinstance(right, _Affine):
-            if not additive:
-                raise UnsupportedNetworkError(
-                    f"{where} multiplies two values computed from the input (not an affine map)"
-                )
-            left, right = self._common_base([left, right], where)
-            if left.values.ndim != right.values.ndim:
-                raise UnsupportedNetworkError(f"{where} adds tensors of different ranks")
-            return _Affine(left.base, fn(left.values, right.values))
-        if isinstance(left, _Affine):
-            return self._apply(where, lambda v: fn(v, right), left)
-        if isinstance(right, _Affine):
-            if "right" not in linear_in:
-                raise UnsupportedNetworkError(f"{where} divides by a value computed from the input")
-            return self._apply(where, lambda v: fn(left, v), right)
-        return fn(left, right)
 
-    @staticmethod
-    def _reshape(where, value, target: list[int]):
-        """Reshape with ONNX's rules (0 copies a dimension, one -1 is inferred); axis 0 is the batch, so
-        a fixed size there (the batch size the graph was exported with) is read as the batch."""
-        if not isinstance(value, _Affine):
-            return value.reshape([value.shape[i] if t == 0 else t for i, t in enumerate(target)])
-        shape = value.values.shape
-        rest = [shape[i] if t == 0 and i < len(shape) else t for i, t in enumerate(target)][1:]
-        try:
-            return _Affine(value.base, value.values.reshape(len(value.values), *rest))
-        except ValueError:
-            raise UnsupportedNetworkError(
-                f"{where} reshapes {list(shape[1:])} values per batch row to {rest}"
-            ) from None
+# ---- helpers of the node readers ---------------------------------------------------------------
+def _constant(value, where, what):
+    if isinstance(value, _Affine):
+        raise UnsupportedNetworkError(f"{where}: {what} must be a constant, not computed from the input")
+    return value
 
-    def _concat(self, where, args, axis):
-        affine = [a for a in args if isinstance(a, _Affine)]
-        if not affine:
-            return np.concatenate(args, axis=axis)
-        ndim = affine[0].values.ndim
-        if axis % ndim == 0:
-            raise UnsupportedNetworkError(f"{where} concatenates along the batch dimension (axis 0)")
-        lifted = self._common_base(affine, where)
-        rows, values = len(lifted[0].values), iter(lifted)
-        parts = []
-        for a in args:
-            if isinstance(a, _Affine):
-                parts.append(next(values).values)
-            elif len(a) == 1:  # a constant block: in the constant row only
-                parts.append(np.concatenate([a, np.zeros((rows - 1, *a.shape[1:]))]))
-            else:
-                raise UnsupportedNetworkError(f"{where} joins a constant with a batch size of its own")
-        return _Affine(max(a.base for a in affine), np.concatenate(parts, axis=axis))
 
-    def _squeeze(self, where, op, value, axes):
-        if not isinstance(value, _Affine):
-            return np.expand_dims(value, axes) if op == "Unsqueeze" else np.squeeze(value, tuple(axes or ()))
-        if axes is None or 0 in axes:
-            raise UnsupportedNetworkError(f"{where} must name its axes, and not the batch axis 0")
-        fn = np.expand_dims if op == "Unsqueeze" else np.squeeze
-        return _Affine(value.base, fn(value.values, tuple(axes)))
+def _apply(where, fn, value, constants=()):
+    """fn (affine in its argument) of an affine value, or of a constant."""
+    for c in constants:
+        if isinstance(c, _Affine):
+            raise UnsupportedNetworkError(f"{where}: its weights must be constants")
+    if not isinstance(value, _Affine):
+        return fn(value)
+    full = fn(value.values)
+    offset = fn(np.zeros((1, *value.values.shape[1:])))
+    full[1:] -= offset
+    return _Affine(value.base, full)
 
-    def _slice(self, where, value, starts, ends, axes=None, steps=None):
-        """Slice with constant bounds (ONNX's rules, negative and out-of-range bounds clipped by Python's),
-        never along the batch of a value computed from the input."""
-        starts, ends = (self._constant(a, where, "its bounds").astype(np.int64) for a in (starts, ends))
-        rank = np.ndim(value.values if isinstance(value, _Affine) else value)
-        axes = range(len(starts)) if axes is None else self._constant(axes, where, "its axes").astype(int)
-        steps = [1] * len(starts) if steps is None else self._constant(steps, where, "its steps").astype(int)
-        index = [slice(None)] * rank
-        for axis, start, end, step in zip(axes, starts, ends, steps):
-            axis %= rank
-            if axis == 0 and isinstance(value, _Affine):
-                raise UnsupportedNetworkError(f"{where} slices the batch dimension (axis 0)")
-            index[axis] = slice(int(start), int(min(end, np.iinfo(np.int64).max)), int(step))
-        if isinstance(value, _Affine):
-            return _Affine(value.base, value.values[tuple(index)])
-        return value[tuple(index)]
 
-    @staticmethod
-    def _broadcast(where, op, value, shape):
-        """Expand (broadcast to `shape`) or Tile (repeat `shape` times), never along the batch."""
-        if not isinstance(value, _Affine):
-            return np.tile(value, shape) if op == "Tile" else value * np.ones(shape)
-        rank = value.values.ndim
-        if len(shape) > rank or (op == "Tile" and shape[0] != 1):
-            raise UnsupportedNetworkError(f"{where} adds or repeats along the batch dimension (axis 0)")
-        if op == "Tile":
-            return _Affine(value.base, np.tile(value.values, (1, *shape[1:])))
-        shape = (1,) * (rank - len(shape)) + tuple(shape)
-        out = np.broadcast_shapes((1, *value.values.shape[1:]), shape)
-        if out[0] != 1:
-            raise UnsupportedNetworkError(f"{where} expands the batch dimension (axis 0)")
-        return _Affine(value.base, np.broadcast_to(value.values, (len(value.values), *out[1:])).copy())
+def _silu(inputs):
+    """x * Sigmoid(x), in either order, as one silu activation (None if the product is not one)."""
+    for a, b in (inputs, inputs[::-1]):
+        if (
+            isinstance(b, _Activated)
+            and b.activation.name == "sigmoid"
+            and b.output is None
+            and (a.output if isinstance(a, _Activated) else a) is b.pre
+        ):
+            return _Activated(b.pre, Activation("silu"), b.node)
+    return None
 
-    def _batch_norm(self, where, attrs, x, scale, bias, mean, var):
-        """Inference-mode batch normalization over axis 1: affine, with the running statistics."""
-        if attrs.get("training_mode", 0):
-            raise UnsupportedNetworkError(f"{where}: training mode (batch statistics) is not an affine map")
-        scale, bias, mean, var = (
-            self._constant(a, where, "its statistics") for a in (scale, bias, mean, var)
+
+# ---- constants and shape arithmetic --------------------------------------------------------------
+def _read_constant(n: _Node):
+    from onnx import numpy_helper
+
+    if "value" not in n.attrs:
+        raise UnsupportedNetworkError(f"{n.where}: only a tensor `value` is read")
+    return numpy_helper.to_array(n.attrs["value"]).astype(np.float64)
+
+
+#: computed on constants only: the shape arithmetic exporters write for expand() and repeat()
+CONSTANT_OPS = {
+    "ConstantOfShape": lambda shape, value=None: np.full(
+        np.asarray(shape, dtype=int), 0.0 if value is None else value
+    ),
+    "Equal": np.equal,
+    "Where": np.where,
+}
+
+
+def _read_on_constants(n: _Node):
+    from onnx import numpy_helper
+
+    if any(isinstance(a, (_Affine, _Activated)) for a in n.inputs):
+        raise UnsupportedNetworkError(
+            f"{n.where} is read on constants only, not on values computed from the input"
         )
-        eps = attrs.get("epsilon", 1e-5)
+    compute = CONSTANT_OPS[n.op]
+    if n.op == "ConstantOfShape" and "value" in n.attrs:
+        return compute(*n.inputs, float(numpy_helper.to_array(n.attrs["value"]).ravel()[0]))
+    return np.asarray(compute(*n.inputs), dtype=np.float64)
 
-        def normalize(v):
-            shape = (1, -1) + (1,) * (v.ndim - 2)
-            return (v - mean.reshape(shape)) / np.sqrt(var.reshape(shape) + eps) * scale.reshape(
-                shape
-            ) + bias.reshape(shape)
 
-        return self._apply(where, normalize, x)
+def _read_shape(n: _Node):
+    """Shape of a value: the batch read as 1, as every other node reads it."""
+    shape = getattr(n.inputs[0], "pre", n.inputs[0])
+    shape = (1, *shape.values.shape[1:]) if isinstance(shape, _Affine) else np.shape(shape)
+    return np.asarray(shape[n.attrs.get("start", 0) : n.attrs.get("end")], dtype=np.float64)
 
-    def _conv(self, where, attrs, x, weight, bias=None):
-        """Conv over one spatial axis (1-D, or 2-D with height 1), any padding, stride and dilation."""
-        weight = self._constant(weight, where, "the kernel")
-        if attrs.get("group", 1) != 1:
-            raise UnsupportedNetworkError(f"{where}: grouped convolutions are not read")
-        two_d = weight.ndim == 4
-        if weight.ndim not in (3, 4) or (two_d and weight.shape[2] != 1):
+
+def _read_gather(n: _Node):
+    data, indices = (_constant(a, n.where, "its data and indices") for a in n.args[:2])
+    return np.take(data, indices.astype(int), axis=n.attrs.get("axis", 0))
+
+
+# ---- affine maps ---------------------------------------------------------------------------------
+def _read_gemm(n: _Node):
+    a, b = n.args[0], n.args[1]
+    c = n.args[2] if len(n.args) > 2 else None
+    attrs = n.attrs
+    if attrs.get("transA", 0):
+        raise UnsupportedNetworkError(f"{n.where}: transA = 1 (a transposed batch) is not read")
+    alpha, beta = attrs.get("alpha", 1.0), attrs.get("beta", 1.0)
+    b = b.T if attrs.get("transB", 0) else b
+    bias = 0.0 if c is None else beta * c
+    return _apply(n.where, lambda v: alpha * (v @ b) + bias, a, constants=(b, c))
+
+
+#: op type -> (the operation, whether it is affine in its right operand, whether two values may enter)
+ARITHMETIC = {
+    "MatMul": (np.matmul, True, False),
+    "Add": (np.add, True, True),
+    "Sub": (np.subtract, True, True),
+    "Mul": (np.multiply, True, False),
+    "Div": (np.divide, False, False),
+}
+
+
+def _read_arithmetic(n: _Node):
+    """fn(left, right) where at most one side is computed from the input, or (Add, Sub) both are, on
+    one base; a Mul may instead be x * Sigmoid(x), one silu activation."""
+    if n.op == "Mul" and (silu := _silu(n.inputs)) is not None:
+        return silu
+    fn, right_linear, additive = ARITHMETIC[n.op]
+    left, right = n.args
+    where = n.where
+    if isinstance(left, _Affine) and isinstance(right, _Affine):
+        if not additive:
             raise UnsupportedNetworkError(
-                f"{where}: only 1-D convolutions, or 2-D ones with height 1, are read"
+                f"{where} multiplies two values computed from the input (not an affine map)"
             )
-        pads = list(attrs.get("pads", [0] * (2 * (weight.ndim - 2))))
-        if two_d and (pads[0] or pads[2]):
-            raise UnsupportedNetworkError(f"{where}: a 2-D convolution must not pad its height")
-        if attrs.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
-            raise UnsupportedNetworkError(f"{where}: auto_pad is not read; export with explicit pads")
-        stride = attrs.get("strides", [1] * (weight.ndim - 2))[-1]
-        dilation = attrs.get("dilations", [1] * (weight.ndim - 2))[-1]
-        left, right = (pads[1], pads[3]) if two_d else (pads[0], pads[1])
-        kernel = weight[:, :, 0] if two_d else weight
+        left, right = n.reader.common_base([left, right], where)
+        if left.values.ndim != right.values.ndim:
+            raise UnsupportedNetworkError(f"{where} adds tensors of different ranks")
+        return _Affine(left.base, fn(left.values, right.values))
+    if isinstance(left, _Affine):
+        return _apply(where, lambda v: fn(v, right), left)
+    if isinstance(right, _Affine):
+        if not right_linear:
+            raise UnsupportedNetworkError(f"{where} divides by a value computed from the input")
+        return _apply(where, lambda v: fn(left, v), right)
+    return fn(left, right)
 
-        height = np.shape(x.values if isinstance(x, _Affine) else x)[2] if two_d else 1
-        if height != 1:
-            raise UnsupportedNetworkError(
-                f"{where}: a 2-D convolution is read on inputs of height 1, not {height}"
-            )
 
-        def conv(v):
-            v = v[:, :, 0] if two_d else v
-            v = np.pad(v, ((0, 0), (0, 0), (left, right)))
-            span = dilation * (kernel.shape[2] - 1) + 1
-            windows = np.lib.stride_tricks.sliding_window_view(v, span, axis=2)[:, :, ::stride, ::dilation]
-            out = np.einsum("bclk,ock->bol", windows, kernel)
-            if bias is not None:
-                out = out + bias[None, :, None]
-            return out[:, :, None] if two_d else out
+def _read_neg(n: _Node):
+    return _apply(n.where, np.negative, n.args[0])
 
-        return self._apply(where, conv, x, constants=(bias,))
+
+def _read_batch_norm(n: _Node):
+    """Inference-mode batch normalization over axis 1: affine, with the running statistics."""
+    where = n.where
+    if n.attrs.get("training_mode", 0):
+        raise UnsupportedNetworkError(f"{where}: training mode (batch statistics) is not an affine map")
+    x, *statistics = n.args
+    scale, bias, mean, var = (_constant(a, where, "its statistics") for a in statistics)
+    eps = n.attrs.get("epsilon", 1e-5)
+
+    def normalize(v):
+        shape = (1, -1) + (1,) * (v.ndim - 2)
+        return (v - mean.reshape(shape)) / np.sqrt(var.reshape(shape) + eps) * scale.reshape(
+            shape
+        ) + bias.reshape(shape)
+
+    return _apply(where, normalize, x)
+
+
+def _read_conv(n: _Node):
+    """Conv over one spatial axis (1-D, or 2-D with height 1), any padding, stride and dilation."""
+    where, attrs = n.where, n.attrs
+    x, weight, bias = (*n.args, None)[:3]
+    weight = _constant(weight, where, "the kernel")
+    if attrs.get("group", 1) != 1:
+        raise UnsupportedNetworkError(f"{where}: grouped convolutions are not read")
+    two_d = weight.ndim == 4
+    if weight.ndim not in (3, 4) or (two_d and weight.shape[2] != 1):
+        raise UnsupportedNetworkError(f"{where}: only 1-D convolutions, or 2-D ones with height 1, are read")
+    pads = list(attrs.get("pads", [0] * (2 * (weight.ndim - 2))))
+    if two_d and (pads[0] or pads[2]):
+        raise UnsupportedNetworkError(f"{where}: a 2-D convolution must not pad its height")
+    if attrs.get("auto_pad", b"NOTSET") not in (b"NOTSET", "NOTSET"):
+        raise UnsupportedNetworkError(f"{where}: auto_pad is not read; export with explicit pads")
+    stride = attrs.get("strides", [1] * (weight.ndim - 2))[-1]
+    dilation = attrs.get("dilations", [1] * (weight.ndim - 2))[-1]
+    left, right = (pads[1], pads[3]) if two_d else (pads[0], pads[1])
+    kernel = weight[:, :, 0] if two_d else weight
+
+    height = np.shape(x.values if isinstance(x, _Affine) else x)[2] if two_d else 1
+    if height != 1:
+        raise UnsupportedNetworkError(
+            f"{where}: a 2-D convolution is read on inputs of height 1, not {height}"
+        )
+
+    def conv(v):
+        v = v[:, :, 0] if two_d else v
+        v = np.pad(v, ((0, 0), (0, 0), (left, right)))
+        span = dilation * (kernel.shape[2] - 1) + 1
+        windows = np.lib.stride_tricks.sliding_window_view(v, span, axis=2)[:, :, ::stride, ::dilation]
+        out = np.einsum("bclk,ock->bol", windows, kernel)
+        if bias is not None:
+            out = out + bias[None, :, None]
+        return out[:, :, None] if two_d else out
+
+    return _apply(where, conv, x, constants=(bias,))
+
+
+# ---- layout: moving values about without computing -----------------------------------------------
+def _read_identity(n: _Node):
+    return n.args[0]
+
+
+def _read_cast(n: _Node):
+    if n.attrs.get("to") not in (1, 10, 11, 16):  # float, float16, double, bfloat16
+        raise UnsupportedNetworkError(f"{n.where}: a cast to a non-float type is read on constants only")
+    value = n.args[0]
+    return value if isinstance(value, _Affine) else np.asarray(value, dtype=np.float64)
+
+
+def _reshape(where, value, target: list[int]):
+    """Reshape with ONNX's rules (0 copies a dimension, one -1 is inferred); axis 0 is the batch, so
+    a fixed size there (the batch size the graph was exported with) is read as the batch."""
+    if not isinstance(value, _Affine):
+        return value.reshape([value.shape[i] if t == 0 else t for i, t in enumerate(target)])
+    shape = value.values.shape
+    rest = [shape[i] if t == 0 and i < len(shape) else t for i, t in enumerate(target)][1:]
+    try:
+        return _Affine(value.base, value.values.reshape(len(value.values), *rest))
+    except ValueError:
+        raise UnsupportedNetworkError(
+            f"{where} reshapes {list(shape[1:])} values per batch row to {rest}"
+        ) from None
+
+
+def _read_reshape(n: _Node):
+    return _reshape(n.where, n.args[0], [int(s) for s in _constant(n.args[1], n.where, "the shape")])
+
+
+def _read_flatten(n: _Node):
+    value = n.args[0]
+    if n.attrs.get("axis", 1) not in (1, 1 - np.ndim(getattr(value, "values", value))):
+        raise UnsupportedNetworkError(f"{n.where}: only axis 1 (keeping the batch) is read")
+    return _reshape(n.where, value, [0, -1])
+
+
+def _read_concat(n: _Node):
+    where, args, axis = n.where, n.args, n.attrs["axis"]
+    affine = [a for a in args if isinstance(a, _Affine)]
+    if not affine:
+        return np.concatenate(args, axis=axis)
+    ndim = affine[0].values.ndim
+    if axis % ndim == 0:
+        raise UnsupportedNetworkError(f"{where} concatenates along the batch dimension (axis 0)")
+    lifted = n.reader.common_base(affine, where)
+    rows, values = len(lifted[0].values), iter(lifted)
+    parts = []
+    for a in args:
+        if isinstance(a, _Affine):
+            parts.append(next(values).values)
+        elif len(a) == 1:  # a constant block: in the constant row only
+            parts.append(np.concatenate([a, np.zeros((rows - 1, *a.shape[1:]))]))
+        else:
+            raise UnsupportedNetworkError(f"{where} joins a constant with a batch size of its own")
+    return _Affine(max(a.base for a in affine), np.concatenate(parts, axis=axis))
+
+
+def _read_squeeze(n: _Node):
+    """Unsqueeze or Squeeze, the axes an attribute (older opsets) or the second input."""
+    value, axes = n.args[0], n.attrs.get("axes")
+    if axes is None and len(n.args) > 1 and n.args[1] is not None:
+        axes = _constant(n.args[1], n.where, "the axes").astype(int).tolist()
+    if not isinstance(value, _Affine):
+        return np.expand_dims(value, axes) if n.op == "Unsqueeze" else np.squeeze(value, tuple(axes or ()))
+    if axes is None or 0 in axes:
+        raise UnsupportedNetworkError(f"{n.where} must name its axes, and not the batch axis 0")
+    fn = np.expand_dims if n.op == "Unsqueeze" else np.squeeze
+    return _Affine(value.base, fn(value.values, tuple(axes)))
+
+
+def _read_transpose(n: _Node):
+    perm = n.attrs.get("perm")
+    if perm is None or perm[0] != 0:
+        raise UnsupportedNetworkError(f"{n.where} moves the batch dimension (axis 0)")
+    return _apply(n.where, lambda v: np.transpose(v, perm), n.args[0])
+
+
+def _read_broadcast(n: _Node):
+    """Expand (broadcast to `shape`) or Tile (repeat `shape` times), never along the batch."""
+    where, value = n.where, n.args[0]
+    shape = _constant(n.args[1], where, "the shape").astype(int)
+    if not isinstance(value, _Affine):
+        return np.tile(value, shape) if n.op == "Tile" else value * np.ones(shape)
+    rank = value.values.ndim
+    if len(shape) > rank or (n.op == "Tile" and shape[0] != 1):
+        raise UnsupportedNetworkError(f"{where} adds or repeats along the batch dimension (axis 0)")
+    if n.op == "Tile":
+        return _Affine(value.base, np.tile(value.values, (1, *shape[1:])))
+    shape = (1,) * (rank - len(shape)) + tuple(shape)
+    out = np.broadcast_shapes((1, *value.values.shape[1:]), shape)
+    if out[0] != 1:
+        raise UnsupportedNetworkError(f"{where} expands the batch dimension (axis 0)")
+    return _Affine(value.base, np.broadcast_to(value.values, (len(value.values), *out[1:])).copy())
+
+
+def _read_slice(n: _Node):
+    """Slice with constant bounds (ONNX's rules, negative and out-of-range bounds clipped by Python's),
+    never along the batch of a value computed from the input."""
+    where = n.where
+    value, starts, ends, axes, steps = (*n.args, None, None)[:5]
+    starts, ends = (_constant(a, where, "its bounds").astype(np.int64) for a in (starts, ends))
+    rank = np.ndim(value.values if isinstance(value, _Affine) else value)
+    axes = range(len(starts)) if axes is None else _constant(axes, where, "its axes").astype(int)
+    steps = [1] * len(starts) if steps is None else _constant(steps, where, "its steps").astype(int)
+    index = [slice(None)] * rank
+    for axis, start, end, step in zip(axes, starts, ends, steps):
+        axis %= rank
+        if axis == 0 and isinstance(value, _Affine):
+            raise UnsupportedNetworkError(f"{where} slices the batch dimension (axis 0)")
+        index[axis] = slice(int(start), int(min(end, np.iinfo(np.int64).max)), int(step))
+    if isinstance(value, _Affine):
+        return _Affine(value.base, value.values[tuple(index)])
+    return value[tuple(index)]
+
+
+# ---- activations: each closes a layer once its output is used --------------------------------------
+ACTIVATION_OPS = {op: name for name, op in ONNX_OPS.items()} | {"Silu": "silu", "Swish": "silu"}
+
+
+def _read_activation(n: _Node):
+    if n.op == "Swish" and n.attrs.get("alpha", 1.0) != 1.0:
+        raise UnsupportedNetworkError(
+            f"{n.where}: Swish with alpha = {n.attrs['alpha']:g} (only x * sigmoid(x))"
+        )
+    name = ACTIVATION_OPS[n.op]
+    activation = Activation(name, n.attrs.get("alpha") if name in ("leaky_relu", "elu") else None)
+    pre = n.args[0]
+    if not isinstance(pre, _Affine):  # of a constant: a constant
+        return activation.numpy(pre)
+    return _Activated(pre, activation, n.name)
+
+
+#: op type -> its reader, one per family (affine maps, layout, constants, activations), as OMLT's parser
+#: dispatches; a reader takes a `_Node` and gives the node's value
+NODE_READERS = {
+    "Gemm": _read_gemm,
+    **dict.fromkeys(ARITHMETIC, _read_arithmetic),
+    "Neg": _read_neg,
+    "Conv": _read_conv,
+    "BatchNormalization": _read_batch_norm,
+    "Flatten": _read_flatten,
+    "Reshape": _read_reshape,
+    "Concat": _read_concat,
+    "Identity": _read_identity,
+    "Unsqueeze": _read_squeeze,
+    "Squeeze": _read_squeeze,
+    "Transpose": _read_transpose,
+    "Constant": _read_constant,
+    "Expand": _read_broadcast,
+    "Tile": _read_broadcast,
+    "Slice": _read_slice,
+    "Cast": _read_cast,
+    "Shape": _read_shape,
+    "Gather": _read_gather,
+    **dict.fromkeys(CONSTANT_OPS, _read_on_constants),
+    **dict.fromkeys(ACTIVATION_OPS, _read_activation),
+}
+SUPPORTED_OPS = tuple(NODE_READERS)
 
 
 #: the most values the stored tensors (initializers and Constants) of a graph may claim together: the
@@ -575,7 +635,7 @@ def describe_onnx(
     out = reader.run(model.graph.output[0].name)
     if not isinstance(out, _Affine):
         raise UnsupportedNetworkError("the graph's output does not depend on its inputs")
-    out = reader._layer(out, None, "the output")
+    out = reader.close_layer(out, None, "the output")
     if int(np.prod(out.values.shape[1:])) != n_x:
         raise UnsupportedNetworkError(
             f"the output has {int(np.prod(out.values.shape[1:]))} values per batch row; plant {plant.NAME!r} "
