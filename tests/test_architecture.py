@@ -27,6 +27,8 @@ LAYERS = (
         "safe_writes",
     ),
     ("interfaces", "hookspecs", "records"),
+    # the networks apart from training and embedding: description, readers, writers, evaluators
+    ("networks",),
     ("plants", "surrogates"),
     ("backends",),
     ("embeddings", "transcribers"),
@@ -116,7 +118,16 @@ def test_no_module_imports_a_higher_layer():
 
 @pytest.mark.parametrize("low", ["interfaces", "physics", "numerics"])
 def test_the_interfaces_physics_and_numerics_import_no_implementation(low):
-    implementations = ("plants", "surrogates", "embeddings", "backends", "transcribers", "bench", "cli")
+    implementations = (
+        "plants",
+        "networks",
+        "surrogates",
+        "embeddings",
+        "backends",
+        "transcribers",
+        "bench",
+        "cli",
+    )
     graph = imports(module_level=False)
     found = [
         f"{m} imports {t}"

@@ -31,7 +31,7 @@ def add_parser(sub) -> None:
 
 
 def export(args) -> int:
-    from ..surrogates.onnx_export import (
+    from ..networks.onnx_writer import (
         BOUNDS_SUFFIX,
         SCALING_SUFFIX,
         export_onnx,

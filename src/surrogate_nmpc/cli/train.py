@@ -9,13 +9,13 @@ from pathlib import Path
 
 from ..errors import ConfigError, ExistingOutputError, UnavailablePluginError
 from ..interfaces.component import modules_available
+from ..networks.activations import NAMES
 from ..output_lock import OutputLock
 from ..paths import check_writable_dir
 from ..process import set_torch_threads
 from ..progress import add_verbosity, logger
 from ..safe_writes import add_overwrite
 from ..status import TrainingEnd
-from ..surrogates.activations import NAMES
 from ..surrogates.neural import NeuralSurrogate
 from .exit_status import EXIT_INTERRUPTED
 from .surrogate_options import (
