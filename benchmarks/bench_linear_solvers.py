@@ -150,7 +150,7 @@ def main(argv=None):
             candidate = default.model_copy(update=SETTINGS[label])
             try:
                 # the backend's option check, as a user's build does it
-                type(loop.experiment.backend)(candidate)
+                type(loop.experiment.backend)(candidate).preflight()
             except ConfigError as exc:
                 print(f"{case:34} {label:12} refused: {exc}", flush=True)
                 continue

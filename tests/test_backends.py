@@ -1,5 +1,7 @@
 """Every algebraic backend solves the same mechanistic NMPC to the same closed loop."""
 
+import sys
+
 import numpy as np
 import pytest
 from conftest import read_jsonl
@@ -126,3 +128,44 @@ def test_mumps_ordering_reaches_ipopt_and_gives_the_same_solution(registry, back
         build(
             {"plant": "b1", "backend": {"name": backend, "options": {"mumps_ordering": "fastest"}}}, registry
         )
+
+
+@pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt", "pyomo-casadi"])
+def test_a_backend_is_made_without_a_solve_and_its_preflight_asks_ipopt_once_per_options(
+    registry, monkeypatch, backend
+):
+    entry = registry.get("backend", backend)
+    if not entry.availability():
+        pytest.skip(entry.availability().reason)
+    asked = []
+
+    def probe(options):
+        asked.append(options)
+        return None
+
+    name = "probe_cyipopt" if backend == "pyomo-cyipopt" else "probe_casadi_ipopt"
+    monkeypatch.setattr(sys.modules[entry.cls.__module__], name, probe)
+    first, second = entry.cls(), entry.cls()
+    assert asked == []  # constructing one runs no solve
+    first.preflight(), second.preflight()
+    assert len(asked) == 1  # cached per options
+    entry.cls(entry.cls.Config(tol=1e-5)).preflight()
+    assert len(asked) == 2 and asked[1]["tol"] == 1e-5
+
+
+def test_a_builder_provides_no_capability_its_backend_lacks_and_refuses_the_others_in_one_line(registry):
+    for name in ("casadi-ipopt", "pyomo-cyipopt", "pyomo-nl"):
+        entry = registry.get("backend", name)
+        if not entry.availability():
+            continue
+        builder = entry.cls().new_builder()
+        assert builder.PROVIDES <= entry.cls.PROVIDES, name
+        refusals = {
+            "matrix-equations": lambda: builder.add_matrix_equations("m", lambda a: a, np.zeros(1)),
+            "pyomo": lambda: builder.model,
+        }
+        for tag, use in refusals.items():
+            if tag in builder.PROVIDES:
+                continue
+            with pytest.raises(NotImplementedError, match=rf"^\w+ .*\(no '{tag}'\)$"):
+                use()

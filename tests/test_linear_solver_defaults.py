@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from surrogate_nmpc import build
-from surrogate_nmpc.backends import ipopt_options
+from surrogate_nmpc.assembly import assemble
+from surrogate_nmpc.config import experiment_config
+from surrogate_nmpc.embeddings.mechanistic import MechanisticEmbedding
 from surrogate_nmpc.errors import ConfigError
 
 #: Benchmark 1 over a short horizon: the linear solver's choice, not the problem's size, is under test
@@ -27,7 +29,7 @@ def _banner_solver(loop, capfd) -> tuple[str, np.ndarray]:
 def test_a_formulation_default_reaches_ipopt_and_a_user_linear_solver_overrides_it(
     registry, monkeypatch, tmp_path, capfd
 ):
-    monkeypatch.setitem(ipopt_options.FORMULATION_DEFAULTS, "mechanistic", {"linear_solver": "spral"})
+    monkeypatch.setattr(MechanisticEmbedding, "SOLVER_HINTS", {"linear_solver": "spral"})
     monkeypatch.setenv("OMP_CANCELLATION", "TRUE")
     monkeypatch.setenv("OMP_PROC_BIND", "TRUE")
     loud = {"print_level": 5}
@@ -69,7 +71,7 @@ def test_the_summary_names_the_ordering_a_formulation_default_or_the_user_chose(
 ):
     if backend == "pyomo-cyipopt":
         pytest.importorskip("cyipopt")
-    monkeypatch.setitem(ipopt_options.FORMULATION_DEFAULTS, "mechanistic", {"mumps_ordering": "amd"})
+    monkeypatch.setattr(MechanisticEmbedding, "SOLVER_HINTS", {"mumps_ordering": "amd"})
     infos = {
         ordering: build(
             {"plant": B1, "backend": {"name": backend, "options": options}, "steps": 1}, registry
@@ -87,11 +89,33 @@ def test_the_summary_names_the_ordering_a_formulation_default_or_the_user_chose(
 
 
 def test_every_formulation_default_is_a_valid_setting_of_every_ipopt_backend(registry):
-    for embedding, defaults in ipopt_options.FORMULATION_DEFAULTS.items():
-        assert embedding in registry.names("embedding")
+    hinted = {name: registry.get("embedding", name).cls.SOLVER_HINTS for name in registry.names("embedding")}
+    assert hinted["efe"] == {"linear_solver": "mumps", "mumps_ordering": "qamd"}
+    for embedding, hints in hinted.items():
         for backend in ("casadi-ipopt", "pyomo-cyipopt"):
-            if registry.get("backend", backend).availability():
-                registry.get("backend", backend).cls(registry.get("backend", backend).cls.Config(**defaults))
+            entry = registry.get("backend", backend)
+            if entry.availability():
+                defaults = entry.cls.Config.defaults_for(hints)
+                assert defaults == dict(hints), (embedding, backend)  # Ipopt's configs take every hint
+                entry.cls(entry.cls.Config(**defaults)).preflight()
+
+
+def test_an_embeddings_solver_hints_reach_the_backend_under_the_users_options(registry):
+    """The backend layer knows no embedding: what an embedding asks for reaches Ipopt's options."""
+    efe = {"name": "efe", "options": {"evaluator": "casadi"}}
+    for options, ordering in (({}, 6), ({"mumps_ordering": "amd"}, 0)):
+        experiment = assemble(
+            experiment_config(
+                {
+                    "plant": "b1",
+                    "surrogate": "pinn",
+                    "embedding": efe,
+                    "backend": {"name": "casadi-ipopt", "options": options},
+                }
+            ),
+            registry,
+        )
+        assert experiment.backend.config.ipopt_options()["mumps_pivot_order"] == ordering
 
 
 def test_a_bad_linear_solver_name_is_one_line_and_spral_without_its_environment_says_what_is_missing(

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from .config import ComponentChoice, ExperimentConfig, validate_options
 from .errors import ConfigError, IncompatibleCombinationError, UnavailablePluginError
-from .interfaces import KINDS
+from .interfaces import KINDS, Embedding, NLPBackend, Plant, Surrogate, Transcriber
 from .process import component_torch_threads, set_torch_threads
 from .registry import Registry
 
@@ -114,11 +114,11 @@ def compatible_combinations(registry: Registry, plant: str | None = None):
 class Experiment:
     """Instantiated, mutually compatible components and the fully resolved configuration."""
 
-    plant: Any
-    embedding: Any
-    backend: Any
-    transcriber: Any
-    surrogate: Any
+    plant: Plant
+    embedding: Embedding
+    backend: NLPBackend
+    transcriber: Transcriber
+    surrogate: Surrogate | None
     config: ExperimentConfig
     resolved: dict[str, Any]
     #: "<kind>.options.<name>" -> the option's default, as the resolved configuration writes it: a run
@@ -168,12 +168,12 @@ def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, 
         entries["backend"] = registry.get("backend", choices["backend"].name)
     check_compatible(registry, {kind: e.cls for kind, e in entries.items()})
     checked = {}
-    names = {kind: choice.name for kind, choice in choices.items()}
+    hints = cast(type[Embedding], entries["embedding"].cls).SOLVER_HINTS
     for kind in KINDS:
         if kind not in choices:
             continue
         entry = entries[kind]
-        given = {**entry.cls.Config.defaults_for(names), **choices[kind].options}  # the user's options win
+        given = {**entry.cls.Config.defaults_for(hints), **choices[kind].options}  # the user's options win
         options = validate_options(entry.cls.Config, given, f"{kind}.options")
         availability = entry.availability()
         if not availability:
@@ -224,6 +224,7 @@ def assemble(
             "origin": entry.origin,
             "options": options.model_dump(mode="json"),
         }
+    components["backend"].preflight()  # what its solver refuses of the options, before anything is built
     resolved["steps"] = config.steps or components["plant"].config.n_steps
     components["plant"].check_setpoint_schedule(resolved["steps"])
     resolved["fail_on_solve_error"] = config.fail_on_solve_error

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import re
 import time
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -67,6 +68,8 @@ def probe_casadi_ipopt(options: dict) -> str | None:
 
 
 class CasadiBuilder(ProblemBuilder):
+    PROVIDES = frozenset({"matrix-equations"})
+
     def __init__(self):
         import casadi
 
@@ -120,8 +123,7 @@ class CasadiBuilder(ProblemBuilder):
         self.externals.append((name, equations, np.asarray(inputs, dtype=object).ravel()))
 
     def add_matrix_equations(self, name, residual, *inputs):
-        """residual(*matrices) = 0, written in CasADi MX: each input, a 1-D or 2-D array of variable
-        entries, is handed over as one MX matrix of its shape (a 1-D one as a column), and every
+        """In CasADi MX: each input is one MX matrix of its shape (a 1-D one as a column), and every
         entry of the MX residual returned is an equality. Derivatives come from CasADi's AD on the
         matrix graph (matrix products), not from a scalar expansion."""
         arrays = [np.atleast_1d(np.asarray(a, dtype=object)) for a in inputs]
@@ -142,7 +144,35 @@ def _matrix_part(ca, residual, indices):
     return part
 
 
-class CasadiNLP(IpoptLog, CompiledNLP):
+class NlpsolIpopt(IpoptLog):
+    """An NLP solved by the Ipopt inside the casadi wheel through `nlpsol`: what casadi-ipopt and
+    pyomo-casadi share once each has made its `_nlp` and the `_derivative_options` that go with it."""
+
+    SOLVER: ClassVar[str]  # the solver in words, for the run summary
+    casadi: Any
+    _nlp: dict
+    _derivative_options: dict
+
+    def set_ipopt_config(self, config: IpoptConfig) -> None:
+        """Solve with these Ipopt options from now on, the problem kept (a benchmark compares
+        linear solvers on one build): CasADi fixes the options when it makes the solver."""
+        self.config = config
+        options = {"ipopt": self.ipopt_options(), "print_time": False, **self._derivative_options}
+        self.solver = self.casadi.nlpsol("solver", "ipopt", self._nlp, options)
+
+    def solver_info(self) -> dict[str, Any]:
+        return {
+            "solver": self.SOLVER,
+            "casadi_version": self.casadi.__version__,
+            "ipopt_version": bundled_ipopt_version(),
+            "ipopt_options": self.ipopt_options(),
+            "linear_solver": self.config.linear_solver_used(),
+        }
+
+
+class CasadiNLP(NlpsolIpopt, CompiledNLP):
+    SOLVER = "ipopt (casadi nlpsol)"
+
     def __init__(self, builder: CasadiBuilder, config: IpoptConfig):
         ca = builder.casadi
         self.casadi, self.config = ca, config
@@ -179,17 +209,6 @@ class CasadiNLP(IpoptLog, CompiledNLP):
         self._nlp = nlp
         self.set_ipopt_config(config)
 
-    def set_ipopt_config(self, config: IpoptConfig) -> None:
-        """Solve with these Ipopt options from now on, the problem kept (a benchmark compares
-        linear solvers on one build): CasADi fixes the options when it makes the solver."""
-        self.config = config
-        opts = {
-            "ipopt": config.ipopt_options(self.log_folder),
-            "print_time": False,
-            **self._derivative_options,
-        }
-        self.solver = self.casadi.nlpsol("solver", "ipopt", self._nlp, opts)
-
     def solve(self, parameters, initial):
         x0 = np.clip(self.variables.pack(initial), self.lbx, self.ubx)
         p = self.parameters.pack(parameters)
@@ -209,15 +228,6 @@ class CasadiNLP(IpoptLog, CompiledNLP):
             message=status_name,
         )
 
-    def solver_info(self):
-        return {
-            "solver": "ipopt (casadi nlpsol)",
-            "casadi_version": self.casadi.__version__,
-            "ipopt_version": bundled_ipopt_version(),
-            "ipopt_options": self.config.ipopt_options(self.log_folder),
-            "linear_solver": self.config.linear_solver_used(),
-        }
-
 
 class CasadiIpoptBackend(AlgebraicNLPBackend):
     NAME = "casadi-ipopt"
@@ -229,9 +239,8 @@ class CasadiIpoptBackend(AlgebraicNLPBackend):
     def available(cls):
         return modules_available("casadi", hint="pip install casadi")
 
-    def __init__(self, config=None):
-        super().__init__(config)
-        check_ipopt_options(self.config.ipopt_options(), f"{__name__}:probe_casadi_ipopt", self.NAME)
+    def preflight(self):
+        check_ipopt_options(self.config.ipopt_options(), probe_casadi_ipopt, self.NAME)
 
     def new_builder(self):
         return CasadiBuilder()

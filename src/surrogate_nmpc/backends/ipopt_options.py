@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import functools
-import importlib
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import warnings
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
-from typing import ClassVar, Literal, get_args
+from typing import Any, ClassVar, Literal, get_args
 
 from pydantic import Field, field_validator
 from pydantic_core import PydanticCustomError
@@ -27,16 +27,6 @@ MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd
 
 
 LinearSolver = Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso", "spral"]
-
-#: embedding -> the linear-solver settings that solved its problems fastest, measured with
-#: benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers"); the user's options win
-FORMULATION_DEFAULTS: dict[str, dict[str, str]] = {
-    "mechanistic": {"linear_solver": "mumps", "mumps_ordering": "auto"},
-    "ece-fs": {"linear_solver": "mumps", "mumps_ordering": "auto"},
-    "ece-rs": {"linear_solver": "mumps", "mumps_ordering": "auto"},
-    # Benchmark 3: QAMD (or AMD) halves the first solve against auto, which picks AMF there
-    "efe": {"linear_solver": "mumps", "mumps_ordering": "qamd"},
-}
 
 
 class IpoptConfig(ComponentConfig):
@@ -67,9 +57,12 @@ class IpoptConfig(ComponentConfig):
             raise PydanticCustomError("solver_option", problem)
         return options
 
+    #: the options an embedding's `SOLVER_HINTS` may set (the user's options win)
+    HINTED_OPTIONS: ClassVar[frozenset[str]] = frozenset({"linear_solver", "mumps_ordering"})
+
     @classmethod
-    def defaults_for(cls, choices):
-        return FORMULATION_DEFAULTS.get(choices.get("embedding", ""), {})
+    def defaults_for(cls, hints):
+        return {name: value for name, value in hints.items() if name in cls.HINTED_OPTIONS}
 
     def linear_solver_used(self) -> str:
         """The linear solver (and MUMPS ordering) Ipopt is given, in words, for the run summary:
@@ -109,7 +102,13 @@ class IpoptLog:
     """What an Ipopt NLP does with its run folder (`CompiledNLP.log_into`): keeps it for the log
     file, and makes its solver anew (`set_ipopt_config`) where the options ask for one."""
 
+    config: IpoptConfig
     log_folder: Path | None = None
+    set_ipopt_config: Callable[[Any], None]  # each Ipopt NLP's own (`CompiledNLP.set_ipopt_config`)
+
+    def ipopt_options(self) -> dict[str, int | float | str]:
+        """The options this NLP hands its Ipopt, its log file in the run folder."""
+        return self.config.ipopt_options(self.log_folder)
 
     def log_into(self, folder) -> None:
         self.log_folder = Path(folder)
@@ -168,14 +167,19 @@ for options in json.loads(sys.argv[2]):
 """
 
 
-def _probe_apart(probe: str, trials: list[dict]) -> list[str | None]:
-    """`probe` ("module:function") of each option set, in child processes: one that crashes counts as
-    refused, and the rest are tried in a new child."""
+#: a probe: what an Ipopt says of a set of options on a one-variable problem (None: it takes them)
+Probe = Callable[[dict], str | None]
+
+
+def _probe_apart(probe: Probe, trials: list[dict]) -> list[str | None]:
+    """`probe` of each option set, in child processes (which import it by its module and name): one
+    that crashes counts as refused, and the rest are tried in a new child."""
     results: list[str | None] = []
+    where = f"{probe.__module__}:{probe.__qualname__}"
     while len(results) < len(trials):
         rest = trials[len(results) :]
         proc = subprocess.run(
-            [sys.executable, "-c", _PROBE_SCRIPT, probe, json.dumps(rest)],
+            [sys.executable, "-c", _PROBE_SCRIPT, where, json.dumps(rest)],
             capture_output=True,
             text=True,
             stdin=subprocess.DEVNULL,
@@ -189,18 +193,17 @@ def _probe_apart(probe: str, trials: list[dict]) -> list[str | None]:
 
 
 @functools.cache
-def _probe(probe: str, items: tuple) -> str | None:
+def _probe(probe: Probe, items: tuple) -> str | None:
     """`probe` of the options `items` (sorted pairs), once per process: every controller of a bench
     or a test session builds its backend with the same options."""
     options = dict(items)
     if options.get("linear_solver", "mumps") in BUILT_IN_LINEAR_SOLVERS:
-        module, function = probe.split(":")
         with captured_stdout():  # Ipopt prints its complaints; the error says them in one line
-            return getattr(importlib.import_module(module), function)(options)
+            return probe(options)
     return _probe_apart(probe, [options])[0]
 
 
-def available_linear_solvers(probe: str) -> list[str]:
+def available_linear_solvers(probe: Probe) -> list[str]:
     """The linear solvers this Ipopt can load, by trying each on a one-variable problem."""
     names = get_args(LinearSolver)
     return [
@@ -221,10 +224,11 @@ def spral_environment_missing() -> str:
     )
 
 
-def check_ipopt_options(options: dict, probe: str, backend: str) -> None:
-    """Refuse, before anything is built, options that this Ipopt will not take.
+def check_ipopt_options(options: dict, probe: Probe, backend: str) -> None:
+    """Refuse, before anything is built, options that this Ipopt will not take (an Ipopt backend's
+    `preflight`).
 
-    `probe` ("module:function") solves a one-variable problem with the options and returns Ipopt's
+    `probe` (a module-level function) solves a one-variable problem with the options and returns Ipopt's
     complaint (an error message, or Invalid_Option) or None. A linear solver this Ipopt cannot load
     (HSL's MA27/57/77/86/97 without the licensed library, say) is named with those it can.
     """

@@ -41,7 +41,7 @@ class PyNumeroNLP(IpoptLog, CompiledNLP):
         """Solve with these Ipopt options from now on: a new Pyomo solver holds them."""
         self.config = config
         self.solver = self.pyo.SolverFactory("cyipopt")
-        for key, value in config.ipopt_options(self.log_folder).items():
+        for key, value in self.ipopt_options().items():
             self.solver.config.options[key] = value
 
     def solve(self, parameters, initial):
@@ -66,7 +66,7 @@ class PyNumeroNLP(IpoptLog, CompiledNLP):
     def solver_info(self):
         return {
             "solver": "ipopt (Pyomo cyipopt solver, PyNumero ASL)",
-            "ipopt_options": self.config.ipopt_options(self.log_folder),
+            "ipopt_options": self.ipopt_options(),
             "linear_solver": self.config.linear_solver_used(),
         }
 

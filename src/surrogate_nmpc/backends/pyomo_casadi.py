@@ -14,13 +14,15 @@ import numpy as np
 
 from ..interfaces.backend import AlgebraicNLPBackend
 from ..interfaces.component import Availability, modules_available
-from .casadi_ipopt import bundled_ipopt_version
+from .casadi_ipopt import NlpsolIpopt, probe_casadi_ipopt
 from .ipopt_options import IpoptConfig, check_ipopt_options
 from .pyomo_compile import CompiledPyomoNLP
 from .pyomo_model import PyomoBuilder
 
 
-class PyomoCasadiNLP(CompiledPyomoNLP):
+class PyomoCasadiNLP(NlpsolIpopt, CompiledPyomoNLP):
+    SOLVER = "ipopt (casadi nlpsol, Pyomo compiled to CasADi, no ASL)"
+
     def __init__(self, builder: PyomoBuilder, config: IpoptConfig):
         import casadi as ca
 
@@ -47,13 +49,6 @@ class PyomoCasadiNLP(CompiledPyomoNLP):
         )
         self.set_ipopt_config(config)
 
-    def set_ipopt_config(self, config: IpoptConfig) -> None:
-        """Solve with these Ipopt options from now on, the compilation kept (a benchmark compares
-        linear solvers on one build): CasADi fixes the options when it makes the solver."""
-        self.config = config
-        options = {"ipopt": self.ipopt_options(), "print_time": False, **self._derivative_options}
-        self.solver = self.casadi.nlpsol("pyomo", "ipopt", self._nlp, options)
-
     def solve(self, parameters, initial):
         w0, p = self.start(parameters, initial)
         c = self.compiled
@@ -67,14 +62,7 @@ class PyomoCasadiNLP(CompiledPyomoNLP):
         )
 
     def solver_info(self):
-        return {
-            "solver": "ipopt (casadi nlpsol, Pyomo compiled to CasADi, no ASL)",
-            "casadi_version": self.casadi.__version__,
-            "ipopt_version": bundled_ipopt_version(),
-            "ipopt_options": self.ipopt_options(),
-            "linear_solver": self.config.linear_solver_used(),
-            "exact_hessian": self.compiled.exact_hessian,
-        }
+        return {**super().solver_info(), "exact_hessian": self.compiled.exact_hessian}
 
 
 class PyomoCasadiBackend(AlgebraicNLPBackend):
@@ -90,11 +78,8 @@ class PyomoCasadiBackend(AlgebraicNLPBackend):
     def available(cls) -> Availability:
         return modules_available("pyomo", "casadi", hint="pip install pyomo casadi")
 
-    def __init__(self, config=None):
-        super().__init__(config)
-        check_ipopt_options(
-            self.config.ipopt_options(), "surrogate_nmpc.backends.casadi_ipopt:probe_casadi_ipopt", self.NAME
-        )
+    def preflight(self):
+        check_ipopt_options(self.config.ipopt_options(), probe_casadi_ipopt, self.NAME)
 
     def new_builder(self):
         return PyomoBuilder()

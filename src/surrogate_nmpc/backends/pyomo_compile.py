@@ -508,8 +508,8 @@ class CompiledPyomoNLP(IpoptLog, CompiledNLP):
             [0.0 if v.value is None else v.value for v in self.compiled.variables], dtype=float
         )
 
-    def ipopt_options(self) -> dict:
-        opts = dict(self.config.ipopt_options(self.log_folder))
+    def ipopt_options(self) -> dict[str, int | float | str]:
+        opts = super().ipopt_options()
         if not self.compiled.exact_hessian:
             opts.setdefault("hessian_approximation", "limited-memory")
         return opts

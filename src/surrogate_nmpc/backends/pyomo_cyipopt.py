@@ -151,9 +151,8 @@ class PyomoCyipoptBackend(AlgebraicNLPBackend):
     def available(cls) -> Availability:
         return modules_available("pyomo", "casadi", "cyipopt", hint="pip install pyomo casadi cyipopt-wheels")
 
-    def __init__(self, config=None):
-        super().__init__(config)
-        check_ipopt_options(self.config.ipopt_options(), f"{__name__}:probe_cyipopt", self.NAME)
+    def preflight(self):
+        check_ipopt_options(self.config.ipopt_options(), probe_cyipopt, self.NAME)
 
     def new_builder(self):
         return PyomoBuilder()

@@ -20,12 +20,14 @@ def _bound(value):
 
 
 class PyomoBuilder(ProblemBuilder):
+    PROVIDES = frozenset({"pyomo"})
+
     def __init__(self):
         import pyomo.environ as pyo
 
         self.pyo = pyo
         self.ops = ops_named("pyomo")
-        self.model = pyo.ConcreteModel(name="nmpc")
+        self._model = pyo.ConcreteModel(name="nmpc")
         self.variables: dict[str, np.ndarray] = {}  # name -> object array of VarData
         self.parameters: dict[str, np.ndarray] = {}  # name -> object array of ParamData
 
@@ -38,8 +40,11 @@ class PyomoBuilder(ProblemBuilder):
         self.model.add_component(name, var)
         return self.register_variable(name, self._entries(var, n, shape))
 
+    @property
+    def model(self):
+        return self._model
+
     def register_variable(self, name, entries: np.ndarray) -> np.ndarray:
-        """Make variables created elsewhere on the model (e.g. pyomo.dae states) a named block."""
         self.variables[name] = entries
         return entries
 

@@ -46,7 +46,7 @@ class PyomoNLConfig(IpoptConfig):
     PASSED_OPTIONS: ClassVar[frozenset[str]] = IPOPT_PASSED | RIPOPT_PASSED
 
     @classmethod
-    def defaults_for(cls, choices):
+    def defaults_for(cls, hints):
         """None: ripopt takes no linear solver, and an ipopt executable's build was not measured."""
         return {}
 
@@ -96,7 +96,7 @@ class PyomoNLNLP(IpoptLog, CompiledNLP):
         self.solver = self.pyo.SolverFactory(self.solver_name)
         self.options = {
             k: v
-            for k, v in config.ipopt_options(self.log_folder).items()
+            for k, v in self.ipopt_options().items()
             if not (self.solver_name == "ripopt" and k in _RIPOPT_UNKNOWN)
         }
         if self.solver_name == "ipopt":

@@ -196,6 +196,8 @@ class OMLTEmbedding(Embedding):
     Config = ECEConfig
     PROVIDES = frozenset({"step-constraints"})
     REQUIRES = frozenset({"surrogate", "direct-transcription"})
+    #: measured with benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers")
+    SOLVER_HINTS = {"linear_solver": "mumps", "mumps_ordering": "auto"}
     FULL_SPACE: bool
 
     config: ECEConfig
@@ -216,7 +218,7 @@ class OMLTEmbedding(Embedding):
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         description = surrogate.description().dense_equivalent()
-        if hasattr(builder, "add_matrix_equations"):
+        if "matrix-equations" in builder.PROVIDES:
             return self.add_matrix_step_model(builder, plant, surrogate, description, x_next, x, u)
         import pyomo.environ as pyo
         from omlt import OmltBlock

@@ -162,6 +162,9 @@ class EFEEmbedding(Embedding):
     )
     Config = EFEConfig
     PROVIDES = frozenset({"step-constraints", "rollout-model"})
+    #: measured with benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers")
+    #: (Benchmark 3: QAMD, or AMD, halves the first solve against auto, which picks AMF there)
+    SOLVER_HINTS = {"linear_solver": "mumps", "mumps_ordering": "qamd"}
     REQUIRES = frozenset({"surrogate"})
     REQUIRES_WITH = {"direct-transcription": frozenset({"external-functions"})}
 
@@ -179,7 +182,7 @@ class EFEEmbedding(Embedding):
             from .casadi_network import MXNetwork, NetworkEquations
 
             network = MXNetwork(surrogate.description())
-            if hasattr(builder, "add_matrix_equations"):
+            if "matrix-equations" in builder.PROVIDES:
                 steps = len(x)
                 builder.add_matrix_equations(
                     "efe",

@@ -13,6 +13,8 @@ class MechanisticEmbedding(Embedding):
     NAME = "mechanistic"
     DESCRIPTION = "the plant's discretized PDE as algebraic constraints (no surrogate)"
     PROVIDES = frozenset({"step-constraints", "pde-model", "rollout-model"})
+    #: measured with benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers")
+    SOLVER_HINTS = {"linear_solver": "mumps", "mumps_ordering": "auto"}
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         ops = builder.ops

@@ -10,7 +10,8 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -57,12 +58,20 @@ class ExternalEquations(ABC):
 
 
 class ProblemBuilder(ABC):
-    """Collects variables, parameters, constraints and the objective of one NLP."""
+    """Collects variables, parameters, constraints and the objective of one NLP.
+
+    Beyond the abstract methods a builder may take more, and says so in `PROVIDES`, capability tags
+    of the backends' vocabulary (each also among its backend's `PROVIDES`, so that checking a
+    combination already knows them): `matrix-equations` (`add_matrix_equations`), `pyomo` (`model`, `register_variable`).
+    Embeddings ask `PROVIDES`; the methods of a capability not provided refuse in one line."""
+
+    #: the optional capabilities this builder has (see the class docstring)
+    PROVIDES: ClassVar[frozenset[str]] = frozenset()
 
     ops: ArrayOps
 
     @abstractmethod
-    def variable(self, name: str, shape: tuple[int, ...], lb=None, ub=None) -> np.ndarray:
+    def variable(self, name: str, shape: tuple[int, ...], lb: Any = None, ub: Any = None) -> np.ndarray:
         """A block of decision variables as an object array; bounds broadcast to `shape` (None = free)."""
 
     @abstractmethod
@@ -88,6 +97,21 @@ class ProblemBuilder(ABC):
         """Constrain equations(inputs) = 0, where `inputs` are entries of this builder's variables."""
         raise NotImplementedError(f"{type(self).__name__} takes no external equations")
 
+    def add_matrix_equations(self, name: str, residual: Callable[..., Any], *inputs: np.ndarray) -> None:
+        """residual(*matrices) = 0 written in the layer's matrix algebra, each input (a 1-D or 2-D array
+        of variable entries) handed over as one matrix (`matrix-equations`)."""
+        raise NotImplementedError(f"{type(self).__name__} takes no matrix equations (no 'matrix-equations')")
+
+    @property
+    def model(self) -> Any:
+        """The Pyomo model the problem is written on, for components that add Pyomo blocks (`pyomo`)."""
+        raise NotImplementedError(f"{type(self).__name__} holds no Pyomo model (no 'pyomo')")
+
+    def register_variable(self, name: str, entries: np.ndarray) -> np.ndarray:
+        """Make variables created on `model` by other means (OMLT blocks, pyomo.dae states) a named
+        block of the solution, and return them (`pyomo`)."""
+        raise NotImplementedError(f"{type(self).__name__} registers no outside variables (no 'pyomo')")
+
 
 class CompiledNLP(ABC):
     """A problem compiled once; `solve` only sets parameters and the initial point."""
@@ -102,13 +126,25 @@ class CompiledNLP(ABC):
         """Solver name, version and options, recorded in the run summary."""
         return {}
 
-    def log_into(self, folder) -> None:  # noqa: B027  (a hook: most solvers write no log file)
+    def set_ipopt_config(self, config: Any) -> None:
+        """Solve with these options (the backend's `Config`) from now on, the compiled problem kept: a
+        benchmark compares linear solvers on one build. Ipopt NLPs take it; others refuse."""
+        raise NotImplementedError(f"{type(self).__name__} takes no other solver options after its build")
+
+    def log_into(self, folder: Path) -> None:  # noqa: B027  (a hook: most solvers write no log file)
         """The run's folder, where the solver writes its own log file if its options ask for one
         (under a name the backend chooses, never one from the options); by default it writes none."""
 
 
 class NLPBackend(Component):
-    """Base of every backend; subclass `AlgebraicNLPBackend` or `ShootingBackend`."""
+    """Base of every backend; subclass `AlgebraicNLPBackend` or `ShootingBackend`.
+
+    A backend's constructor only keeps its options: what its solver refuses of them is found by
+    `preflight`, which the assembly calls once the components exist, before anything is built."""
+
+    def preflight(self) -> None:  # noqa: B027  (a hook: most backends have nothing to ask their solver)
+        """Refuse in one line (`ConfigError`) options the solver will not take, before a build; by
+        default there is nothing to check. Runs at most one solve per set of options and process."""
 
     def solver_info(self) -> dict[str, Any]:
         """Solver name, version and options, recorded in the run summary where the transcribed

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -44,9 +45,10 @@ class ComponentConfig(BaseModel):
     _no_booleans = field_validator("*", mode="before")(classmethod(refuse_booleans_as_numbers))
 
     @classmethod
-    def defaults_for(cls, choices: dict[str, str]) -> dict[str, Any]:
-        """Option values that suit the other components chosen (kind -> name), used for the options
-        the user leaves unset: an Ipopt backend's linear solver for the formulation, say."""
+    def defaults_for(cls, hints: Mapping[str, Any]) -> dict[str, Any]:
+        """Option values for the options the user leaves unset, taken from the solver hints of the
+        embedding chosen (`Embedding.SOLVER_HINTS`): an Ipopt backend's linear solver for the
+        formulation, say. A config takes only the hints it knows; by default none."""
         return {}
 
 

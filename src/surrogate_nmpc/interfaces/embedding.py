@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import numpy as np
 
+from .backend import ProblemBuilder
 from .component import Component
+from .plant import Plant
+from .surrogate import Surrogate
 
 
 class RolloutModel(ABC):
@@ -26,7 +31,7 @@ class RolloutModel(ABC):
         point), which a model may use rather than roll out again."""
 
 
-def chained_sensitivities(a: np.ndarray, b: np.ndarray, state_shape) -> np.ndarray:
+def chained_sensitivities(a: np.ndarray, b: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
     """A rollout's d x_k / d u_j, shaped (P+1, *state_shape, P, n_inputs), from every step's derivatives
     a[k] = d x_{k+1}/d x_k (P, n_states, n_states) and b[k] = d x_{k+1}/d u_k (P, n_states, n_inputs):
     d x_{k+1}/d u_j = a[k] d x_k/d u_j for j < k, and b[k] for j = k."""
@@ -51,8 +56,21 @@ class Embedding(Component):
     """Embeddings for direct transcription provide `step-constraints` (`add_step_model`); those that can
     drive single shooting provide `rollout-model` (`rollout_model`)."""
 
+    #: solver options its problems solve fastest with, named as the backends' configs name them
+    #: (Ipopt's `linear_solver`, `mumps_ordering`): the assembly hands them to the backend's
+    #: `Config.defaults_for`, which takes those it knows, under the user's own options
+    SOLVER_HINTS: ClassVar[Mapping[str, Any]] = {}
+
     @abstractmethod
-    def add_step_model(self, builder, plant, surrogate, x_next, x, u) -> StepFormulation | None:
+    def add_step_model(
+        self,
+        builder: ProblemBuilder,
+        plant: Plant,
+        surrogate: Surrogate | None,
+        x_next: np.ndarray,
+        x: np.ndarray,
+        u: np.ndarray,
+    ) -> StepFormulation | None:
         """Constrain x_next[k] to follow (x[k], u[k]) for every step k; return what was built when it has
         variables of its own to initialize (None: nothing beyond the constraints).
 
@@ -61,10 +79,12 @@ class Embedding(Component):
         """
 
     @abstractmethod
-    def predict_step(self, plant, surrogate, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def predict_step(
+        self, plant: Plant, surrogate: Surrogate | None, x: np.ndarray, u: np.ndarray
+    ) -> np.ndarray:
         """The same step model evaluated numerically, for initial guesses and warm starts."""
 
-    def rollout_model(self, plant, surrogate) -> RolloutModel:
+    def rollout_model(self, plant: Plant, surrogate: Surrogate | None) -> RolloutModel:
         """The step model rolled out over a horizon with its input sensitivities, for single shooting
         (embeddings that provide `rollout-model`)."""
         raise NotImplementedError(f"embedding {self.NAME!r} cannot drive single shooting")

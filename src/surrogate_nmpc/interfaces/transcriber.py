@@ -4,12 +4,16 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .backend import SolveResult
+from .backend import NLPBackend, SolveResult
 from .component import Component
+from .embedding import Embedding
+from .plant import Plant
+from .surrogate import Surrogate
 
 
 @dataclass
@@ -43,7 +47,7 @@ class TranscribedProblem(ABC):
     def solver_info(self) -> dict[str, Any]:
         return {}
 
-    def log_into(self, folder) -> None:  # noqa: B027  (a hook: most solvers write no log file)
+    def log_into(self, folder: Path) -> None:  # noqa: B027  (a hook: most solvers write no log file)
         """The run's folder, for the solver's own log file (`CompiledNLP.log_into`)."""
 
 
@@ -51,6 +55,8 @@ class Transcriber(Component):
     """Writes a plant's optimal control problem, with an embedding's step model, for a backend."""
 
     @abstractmethod
-    def build(self, plant, embedding, backend, surrogate=None) -> TranscribedProblem:
+    def build(
+        self, plant: Plant, embedding: Embedding, backend: NLPBackend, surrogate: Surrogate | None = None
+    ) -> TranscribedProblem:
         """The plant's optimal control problem over its horizon, its step model written by `embedding`
         (from `surrogate` where it uses one), compiled by `backend`: built once, solved every step."""
