@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.install-stamp
 
-.PHONY: install run test test-fast lint format bench clean
+.PHONY: install run test test-fast lint typecheck format bench clean
 
 $(STAMP): pyproject.toml constraints.txt plugins/cstr-cascade/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,13 +18,17 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/surrogate-nmpc run b1 --out runs/b1 --overwrite
 
-## The whole test suite, after the style checks (ruff lint and format, settings in pyproject.toml).
-test: lint
+## The whole test suite, after the style checks (ruff lint and format, settings in pyproject.toml) and mypy.
+test: lint typecheck
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+## mypy on src/ (settings in pyproject.toml): no error beyond those of tools/mypy-baseline.txt, which only shrinks.
+typecheck: $(STAMP)
+	$(BIN)/python tools/mypy_baseline.py
 
 ## Rewrite the code in the project's style (what `make lint` checks).
 format: $(STAMP)
@@ -41,4 +45,4 @@ bench: $(STAMP)
 	$(BIN)/surrogate-nmpc bench b2 --out bench/b2 --resume
 
 clean:
-	rm -rf $(VENV) runs bench .pytest_cache
+	rm -rf $(VENV) runs bench .pytest_cache .mypy_cache
