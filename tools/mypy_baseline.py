@@ -48,9 +48,9 @@ def main(argv: list[str]) -> int:
     baseline = errors_in(BASELINE)
     new, fixed = compare(found, baseline)
     if fixed and "--shrink" in argv:
-        kept = baseline - fixed
-        BASELINE.write_text("".join(f"{entry}\n" for entry in sorted(kept.elements())))
-        print(f"mypy baseline: {sum(fixed.values())} fixed error(s) removed, {sum(kept.values())} left")
+        baseline -= fixed
+        BASELINE.write_text("".join(f"{entry}\n" for entry in sorted(baseline.elements())))
+        print(f"mypy baseline: {sum(fixed.values())} fixed error(s) removed")
         fixed = Counter()
     for line in proc.stdout.splitlines():
         if (m := ERROR.match(line.strip())) and f"{m['path']}: {m['rest']}" in new:

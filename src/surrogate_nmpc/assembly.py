@@ -8,7 +8,7 @@ from typing import Any, cast
 
 from .config import ComponentChoice, ExperimentConfig, validate_options
 from .errors import ConfigError, IncompatibleCombinationError, UnavailablePluginError
-from .interfaces import KINDS, Embedding, NLPBackend, Plant, Surrogate, Transcriber
+from .interfaces import KINDS, Component, Embedding, NLPBackend, Plant, Surrogate, Transcriber
 from .process import component_torch_threads, set_torch_threads
 from .registry import Registry
 
@@ -16,34 +16,34 @@ from .registry import Registry
 PREFERRED_BACKENDS = ("casadi-ipopt", "pyomo-cyipopt", "pyomo-casadi", "scipy-slsqp")
 
 
-def missing_capabilities(classes: dict[str, type]) -> dict[str, set[str]]:
+def missing_capabilities(classes: dict[str, type[Component]]) -> dict[str, set[str]]:
     """For each component, the capability tags it requires that no component of the combination provides."""
     provided = set().union(*(c.PROVIDES for c in classes.values()))
     missing = {kind: c.requirements(provided) - provided for kind, c in classes.items()}
     return {kind: tags for kind, tags in missing.items() if tags}
 
 
-def _unused_surrogate(classes: dict[str, type]) -> bool:
+def _unused_surrogate(classes: dict[str, type[Component]]) -> bool:
     provided = set().union(*(c.PROVIDES for c in classes.values()))
     return "surrogate" in classes and not any(
         "surrogate" in c.requirements(provided) for c in classes.values()
     )
 
 
-def refusals(classes: dict[str, type]) -> list[str]:
+def refusals(classes: dict[str, type[Component]]) -> list[str]:
     """What components say against the combination beyond capability tags (`Component.refusal`)."""
     return [reason for c in classes.values() if (reason := c.refusal(classes))]
 
 
-def is_compatible(classes: dict[str, type]) -> bool:
+def is_compatible(classes: dict[str, type[Component]]) -> bool:
     return not missing_capabilities(classes) and not _unused_surrogate(classes) and not refusals(classes)
 
 
-def _describe(classes: dict[str, type]) -> str:
+def _describe(classes: dict[str, type[Component]]) -> str:
     return ", ".join(f"{kind} {classes[kind].NAME!r}" for kind in KINDS if kind in classes)
 
 
-def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
+def check_compatible(registry: Registry, classes: dict[str, type[Component]]) -> None:
     """Raise IncompatibleCombinationError naming what is missing and what would work instead."""
     if is_compatible(classes):
         return

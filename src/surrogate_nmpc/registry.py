@@ -5,12 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from .errors import PluginRegistrationError, UnknownPluginError
-from .interfaces import KINDS, Availability
+from .interfaces import KINDS, Availability, Component
 
 
 @dataclass(frozen=True)
 class Entry:
-    cls: type
+    cls: type[Component]
     origin: str  # "builtin" or "<distribution> <version>"
 
     @property
@@ -39,7 +39,7 @@ class Registry:
     failures: list[PluginFailure] = field(default_factory=list)
     warnings: list[PluginFailure] = field(default_factory=list)
 
-    def add(self, kind: str, cls: type, origin: str) -> None:
+    def add(self, kind: str, cls: type[Component], origin: str) -> None:
         base = KINDS[kind]
         if not (isinstance(cls, type) and issubclass(cls, base)):
             raise PluginRegistrationError(

@@ -62,8 +62,9 @@ class ProblemBuilder(ABC):
 
     Beyond the abstract methods a builder may take more, and says so in `PROVIDES`, capability tags
     of the backends' vocabulary (each also among its backend's `PROVIDES`, so that checking a
-    combination already knows them): `matrix-equations` (`add_matrix_equations`), `pyomo` (`model`, `register_variable`).
-    Embeddings ask `PROVIDES`; the methods of a capability not provided refuse in one line."""
+    combination already knows them): `matrix-equations` (`add_matrix_equations`) and `pyomo`
+    (`model`, `register_variable`). Embeddings ask `PROVIDES`; the methods of a capability the
+    builder does not provide refuse in one line."""
 
     #: the optional capabilities this builder has (see the class docstring)
     PROVIDES: ClassVar[frozenset[str]] = frozenset()

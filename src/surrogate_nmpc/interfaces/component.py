@@ -95,7 +95,7 @@ class Component:
         return set(cls.REQUIRES).union(*extra)
 
     @classmethod
-    def refusal(cls, classes: dict[str, type]) -> str | None:
+    def refusal(cls, classes: dict[str, type[Component]]) -> str | None:
         """Why this component refuses the combination `classes` (kind -> class) beyond capability tags,
         decided from the classes alone (nothing built), or None. The assembler and `list-plugins
         --combinations` both use it, so a combination refused here is neither listed nor built."""
