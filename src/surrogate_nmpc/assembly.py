@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from .config import ComponentChoice, ExperimentConfig, validate_options
 from .errors import ConfigError, IncompatibleCombinationError, UnavailablePluginError
-from .interfaces import KINDS
+from .interfaces import KINDS, Component, Embedding, NLPBackend, Plant, Surrogate, Transcriber
 from .process import component_torch_threads, set_torch_threads
 from .registry import Registry
 
@@ -16,34 +16,34 @@ from .registry import Registry
 PREFERRED_BACKENDS = ("casadi-ipopt", "pyomo-cyipopt", "pyomo-casadi", "scipy-slsqp")
 
 
-def missing_capabilities(classes: dict[str, type]) -> dict[str, set[str]]:
+def missing_capabilities(classes: dict[str, type[Component]]) -> dict[str, set[str]]:
     """For each component, the capability tags it requires that no component of the combination provides."""
     provided = set().union(*(c.PROVIDES for c in classes.values()))
     missing = {kind: c.requirements(provided) - provided for kind, c in classes.items()}
     return {kind: tags for kind, tags in missing.items() if tags}
 
 
-def _unused_surrogate(classes: dict[str, type]) -> bool:
+def _unused_surrogate(classes: dict[str, type[Component]]) -> bool:
     provided = set().union(*(c.PROVIDES for c in classes.values()))
     return "surrogate" in classes and not any(
         "surrogate" in c.requirements(provided) for c in classes.values()
     )
 
 
-def refusals(classes: dict[str, type]) -> list[str]:
+def refusals(classes: dict[str, type[Component]]) -> list[str]:
     """What components say against the combination beyond capability tags (`Component.refusal`)."""
     return [reason for c in classes.values() if (reason := c.refusal(classes))]
 
 
-def is_compatible(classes: dict[str, type]) -> bool:
+def is_compatible(classes: dict[str, type[Component]]) -> bool:
     return not missing_capabilities(classes) and not _unused_surrogate(classes) and not refusals(classes)
 
 
-def _describe(classes: dict[str, type]) -> str:
+def _describe(classes: dict[str, type[Component]]) -> str:
     return ", ".join(f"{kind} {classes[kind].NAME!r}" for kind in KINDS if kind in classes)
 
 
-def check_compatible(registry: Registry, classes: dict[str, type]) -> None:
+def check_compatible(registry: Registry, classes: dict[str, type[Component]]) -> None:
     """Raise IncompatibleCombinationError naming what is missing and what would work instead."""
     if is_compatible(classes):
         return
@@ -114,11 +114,11 @@ def compatible_combinations(registry: Registry, plant: str | None = None):
 class Experiment:
     """Instantiated, mutually compatible components and the fully resolved configuration."""
 
-    plant: Any
-    embedding: Any
-    backend: Any
-    transcriber: Any
-    surrogate: Any
+    plant: Plant
+    embedding: Embedding
+    backend: NLPBackend
+    transcriber: Transcriber
+    surrogate: Surrogate | None
     config: ExperimentConfig
     resolved: dict[str, Any]
     #: "<kind>.options.<name>" -> the option's default, as the resolved configuration writes it: a run
@@ -168,12 +168,12 @@ def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, 
         entries["backend"] = registry.get("backend", choices["backend"].name)
     check_compatible(registry, {kind: e.cls for kind, e in entries.items()})
     checked = {}
-    names = {kind: choice.name for kind, choice in choices.items()}
+    hints = cast(type[Embedding], entries["embedding"].cls).SOLVER_HINTS
     for kind in KINDS:
         if kind not in choices:
             continue
         entry = entries[kind]
-        given = {**entry.cls.Config.defaults_for(names), **choices[kind].options}  # the user's options win
+        given = {**entry.cls.Config.defaults_for(hints), **choices[kind].options}  # the user's options win
         options = validate_options(entry.cls.Config, given, f"{kind}.options")
         availability = entry.availability()
         if not availability:
@@ -224,6 +224,7 @@ def assemble(
             "origin": entry.origin,
             "options": options.model_dump(mode="json"),
         }
+    components["backend"].preflight()  # what its solver refuses of the options, before anything is built
     resolved["steps"] = config.steps or components["plant"].config.n_steps
     components["plant"].check_setpoint_schedule(resolved["steps"])
     resolved["fail_on_solve_error"] = config.fail_on_solve_error
