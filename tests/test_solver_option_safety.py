@@ -2,6 +2,7 @@
 or a file named there is refused in one line before anything is probed or built, no options file is
 read from the working folder, and the log that file_print_level asks for goes into the run folder."""
 
+import importlib.util
 import re
 import shutil
 import subprocess
@@ -194,6 +195,28 @@ def test_an_ipopt_opt_in_the_working_folder_is_not_read(backend, tmp_path, monke
     assert _first_solve_iterations(loop) == without
     assert not (tmp_path / "written.log").exists()
     assert loop.problem.solver_info()["ipopt_options"]["option_file_name"] == ""
+
+
+def test_the_probes_read_no_ipopt_opt_of_the_working_folder_either(tmp_path, monkeypatch):
+    """The Ipopts the library makes beside the run's read no options file: the version probe (every
+    casadi summary) and the linear-solver probes (a linear_solver this Ipopt lacks is refused naming
+    those it has); an ipopt.opt's output_file would truncate a file of the user's."""
+    pytest.importorskip("casadi")
+    from surrogate_nmpc.backends.casadi_ipopt import bundled_ipopt_version
+    from surrogate_nmpc.backends.ipopt_options import available_linear_solvers
+
+    monkeypatch.chdir(tmp_path)
+    precious = tmp_path / "precious.txt"
+    precious.write_text("keep me\n")
+    (tmp_path / "ipopt.opt").write_text(f"output_file {precious}\n")
+    bundled_ipopt_version.__wrapped__()  # uncached: this process may have asked already
+    probes = ["surrogate_nmpc.backends.casadi_ipopt:probe_casadi_ipopt"]
+    if importlib.util.find_spec("cyipopt") is not None:
+        probes.append("surrogate_nmpc.backends.pyomo_cyipopt:probe_cyipopt")
+    for probe in probes:
+        assert "mumps" in available_linear_solvers(probe)
+    assert precious.read_text() == "keep me\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ipopt.opt", "precious.txt"]
 
 
 @pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])

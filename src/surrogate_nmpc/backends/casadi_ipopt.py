@@ -25,6 +25,7 @@ from ..numerics.blocks import BlockLayout
 from ..physics.ops import ops_named
 from ..status import ipopt_status
 from .ipopt_options import IpoptConfig, IpoptLog, captured_stdout, check_ipopt_options, reported_iterations
+from .option_passthrough import NO_OPTIONS_FILE
 
 
 def _bounds(value, shape, default):
@@ -41,7 +42,10 @@ def bundled_ipopt_version() -> str:
 
     x = ca.SX.sym("x")
     solver = ca.nlpsol(
-        "probe", "ipopt", {"x": x, "f": x**2}, {"ipopt": {"print_level": 5}, "print_time": False}
+        "probe",
+        "ipopt",
+        {"x": x, "f": x**2},
+        {"ipopt": {"print_level": 5, **NO_OPTIONS_FILE}, "print_time": False},
     )
     with captured_stdout() as capture:
         solver(x0=1.0)
@@ -54,7 +58,7 @@ def probe_casadi_ipopt(options: dict) -> str | None:
     import casadi as ca
 
     x = ca.SX.sym("x")
-    options = {**options, "print_level": 0, "sb": "yes"}
+    options = {**options, "print_level": 0, "sb": "yes", **NO_OPTIONS_FILE}
     try:
         solver = ca.nlpsol(
             "options_probe", "ipopt", {"x": x, "f": (x - 1) ** 2}, {"ipopt": options, "print_time": False}

@@ -20,7 +20,7 @@ from pydantic_core import PydanticCustomError
 
 from ..errors import ConfigError
 from ..interfaces.component import ComponentConfig
-from .option_passthrough import IPOPT_LOG, IPOPT_PASSED, refused_option
+from .option_passthrough import IPOPT_LOG, IPOPT_PASSED, NO_OPTIONS_FILE, refused_option
 
 #: MUMPS ICNTL(7) codes by name
 MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6, "auto": 7}
@@ -99,7 +99,7 @@ class IpoptConfig(ComponentConfig):
         if self.max_wall_time is not None:
             opts["max_wall_time"] = self.max_wall_time
         opts.update(self.options)
-        opts["option_file_name"] = ""  # Ipopt's word for "read none", not even ./ipopt.opt
+        opts.update(NO_OPTIONS_FILE)
         if "file_print_level" in self.options and log_folder is not None:
             opts["output_file"] = str(Path(log_folder) / IPOPT_LOG)
         return opts

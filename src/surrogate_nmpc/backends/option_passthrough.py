@@ -29,6 +29,10 @@ IPOPT_REFUSED = {
 #: the log file that `file_print_level` asks for, in the run folder
 IPOPT_LOG = "ipopt.log"
 
+#: Ipopt's word for "read no options file" (not even ./ipopt.opt), given to every Ipopt the library
+#: makes: a run's, an option probe's and the version probe's
+NO_OPTIONS_FILE = {"option_file_name": ""}
+
 
 def _names(*groups: str) -> frozenset[str]:
     return frozenset(" ".join(groups).split())

@@ -15,6 +15,7 @@ from ..interfaces.backend import AlgebraicNLPBackend
 from ..interfaces.component import Availability, modules_available
 from ..status import ipopt_status_name
 from .ipopt_options import IpoptConfig, check_ipopt_options
+from .option_passthrough import NO_OPTIONS_FILE
 from .pyomo_compile import CompiledPyomoNLP
 from .pyomo_model import PyomoBuilder
 
@@ -46,7 +47,7 @@ def probe_cyipopt(options: dict) -> str | None:
     import cyipopt
 
     problem = cyipopt.Problem(n=1, m=0, problem_obj=_ProbeProblem(), lb=[-10.0], ub=[10.0])
-    for key, value in (*options.items(), ("print_level", 0), ("sb", "yes")):
+    for key, value in (*options.items(), ("print_level", 0), ("sb", "yes"), *NO_OPTIONS_FILE.items()):
         try:
             problem.add_option(key, value)
         except TypeError:  # cyipopt's word for an unknown option or a value of the wrong type
