@@ -5,6 +5,7 @@ library's one write path (`safe_writes.write_all`)."""
 from __future__ import annotations
 
 import errno
+import json
 import os
 
 import pytest
@@ -133,6 +134,20 @@ def test_a_full_disk_stops_a_run_in_one_line_with_the_steps_kept_and_an_honest_s
         ExistingOutputError, match=r"pass overwrite=True to replace it, resume=True to continue it"
     ):
         build({"plant": "b1", "steps": 1}).run(out)  # from Python, the keywords are named
+
+
+def test_a_nearly_full_disk_still_holds_room_for_the_final_summary(tmp_path, monkeypatch, capsys):
+    """A run started with less room than its full reserve holds a smaller one, so a full disk still
+    leaves a summary that says how the run ended, not "running, 0 steps" beside the steps kept."""
+    disk = FullDisk(monkeypatch)
+    disk.free = 40_000  # the running summary and a small reserve fit, the full one (over 64 KiB) not
+    disk.fill_when = lambda data: data.startswith(b'{"k": 2,')
+    out = tmp_path / "run"
+    assert main(["run", "b1", "--steps", "3", "--out", str(out), "--quiet"]) == 2
+    assert one_line(capsys).endswith("2 steps kept in steps.jsonl; the summary says interrupted: disk full\n")
+    summary = json.loads(snapshot(out)["summary.json"])
+    assert (summary["completed"], summary["failure"], summary["n_steps"]) == ("interrupted", "disk full", 2)
+    assert_no_temporaries(out)
 
 
 def test_report_and_plot_replace_their_outputs_only_with_overwrite(tmp_path, monkeypatch, capsys):

@@ -124,7 +124,8 @@ class RunRecorder:
             flags = os.O_APPEND | os.O_CREAT | os.O_TRUNC
         self._fd = os.open(steps_path, os.O_WRONLY | flags | getattr(os, "O_BINARY", 0), 0o666)
         # room for the final summary, given up for it when the disk fills: the run still says how it ended
-        hold_room(self.out_dir / RESERVE_FILE, 4 * len(strict_json(summary)) + 2**16)
+        size = len(strict_json(summary))
+        hold_room(self.out_dir / RESERVE_FILE, 4 * size + 2**16, least=2 * size + 2**13)
 
     def _write_summary(self, ended: RunEnd, failure: str | None = None, before_rename=None) -> dict:
         summary = self.summary_of(self.steps, ended, failure)

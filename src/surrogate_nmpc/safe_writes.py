@@ -124,17 +124,20 @@ def append_line(fd: int, path: Path, line: bytes) -> None:
         raise
 
 
-def hold_room(path: Path, size: int) -> None:
+def hold_room(path: Path, size: int, least: int) -> None:
     """Hold `size` bytes of disk in a file of zeros, for a writer to give up (remove) when the disk
-    fills and a last file must still be written; where even this does not fit, nothing is held."""
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+    fills and a last file must still be written; on a disk with less room than that, `least` bytes
+    (a nearly full disk is where it is needed); where even this does not fit, nothing is held."""
+    for wanted in (size, least):
         try:
-            write_all(fd, bytes(size))  # written, not a sparse file: the blocks are taken
-        finally:
-            os.close(fd)
-    except OSError:
-        path.unlink(missing_ok=True)
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+            try:
+                write_all(fd, bytes(wanted))  # written, not a sparse file: the blocks are taken
+            finally:
+                os.close(fd)
+            return
+        except OSError:
+            path.unlink(missing_ok=True)
 
 
 #: the help epilog of every command that writes: the one rule for what it may replace, and how
