@@ -150,6 +150,28 @@ def test_a_nearly_full_disk_still_holds_room_for_the_final_summary(tmp_path, mon
     assert_no_temporaries(out)
 
 
+def test_run_replaces_a_file_of_its_names_in_a_folder_without_a_run_only_with_overwrite(tmp_path, capsys):
+    """A folder with no run recorded that holds a steps.csv (or, for run --plot, a figure) is not the
+    run's to write over: refused in one line, the file kept, replaced only with --overwrite."""
+    for name, plot in (("steps.csv", []), ("inputs.png", ["--plot"])):
+        out = tmp_path / name
+        out.mkdir()
+        (out / name).write_bytes(b"precious")
+        assert main(["run", "b1", "--steps", "1", "--out", str(out), "--quiet", *plot]) == 2
+        assert one_line(capsys) == (
+            f"surrogate-nmpc: error: {out} already holds {name} (no run recorded): "
+            "pass --overwrite to replace it, or choose another --out\n"
+        )
+        assert snapshot(out) == {name: b"precious"}
+    with pytest.raises(
+        ExistingOutputError, match=r"holds steps\.csv \(no run recorded\): pass overwrite=True"
+    ):
+        build({"plant": "b1", "steps": 1}).run(tmp_path / "steps.csv")
+    out = tmp_path / "inputs.png"
+    assert main(["run", "b1", "--steps", "1", "--out", str(out), "--quiet", "--plot", "--overwrite"]) == 0
+    assert snapshot(out)["inputs.png"].startswith(b"\x89PNG")
+
+
 def test_report_and_plot_replace_their_outputs_only_with_overwrite(tmp_path, monkeypatch, capsys):
     from surrogate_nmpc.bench.matrix import expand, matrix_from_dict
     from surrogate_nmpc.plugins import load_registry

@@ -273,6 +273,7 @@ def _run(args) -> int:
     from .errors import ProblemTooLargeError
     from .output_lock import OutputLock
     from .paths import check_writable_dir
+    from .plots import PLOT_FILES
     from .plugins import load_registry
     from .results import prepare_run_folder, record_build_failure
 
@@ -288,6 +289,7 @@ def _run(args) -> int:
                 resume=args.resume,
                 overwrite=args.overwrite,
                 defaults=experiment.option_defaults,
+                also_writes=PLOT_FILES if getattr(args, "plot", False) else (),
             )
         )
         say(

@@ -237,16 +237,24 @@ def prepare_run_folder(
     resume: bool = False,
     overwrite: bool = False,
     defaults: dict | None = None,
+    also_writes: tuple[str, ...] = (),
 ) -> list[StepRecord]:
     """The steps a run into `out_dir` continues from; refuses to write over a recorded run unless
-    told how (`resume`: continue it, only with the same configuration; `overwrite`: replace it)."""
+    told how (`resume`: continue it, only with the same configuration; `overwrite`: replace it).
+    A folder with no run recorded but with a file the run would write there (`steps.csv`, or one of
+    `also_writes`: the figures of `run --plot`) is refused too unless `overwrite`: that file is not
+    the run's to replace."""
     if resume and overwrite:
         raise ConfigError(
             "--resume continues the run in the folder and --overwrite replaces it: give one of them"
         )
     out_dir = Path(out_dir)
     existing = describe_run(out_dir)
-    if existing is None or overwrite:
+    if overwrite:
+        return []
+    if existing is None:
+        if held := [name for name in (STEPS_CSV, *also_writes) if (out_dir / name).exists()]:
+            raise ExistingOutputError(f"{out_dir} already holds {', '.join(held)} (no run recorded)")
         return []
     if not resume:
         raise ExistingOutputError(f"{out_dir} already holds a run ({existing})", resume="continue it")
