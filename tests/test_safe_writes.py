@@ -218,9 +218,21 @@ def test_bench_replaces_a_folder_of_results_only_with_overwrite(tmp_path, capsys
     from surrogate_nmpc.bench.runner import run_bench
     from surrogate_nmpc.plugins import load_registry
 
+    mine = tmp_path / "mine"  # a folder of the user's, no bench's: not written into, never emptied
+    (mine / "thesis").mkdir(parents=True)
+    (mine / "thesis" / "ch1.tex").write_text("precious")
+    for how in ([], ["--overwrite"], ["--resume"]):
+        flags = ["bench", "b1", "--out", str(mine), "--only", "b1-mechanistic-casadi-ipopt", "--steps", "1"]
+        assert main([*flags, *how]) == 2
+        assert one_line(capsys) == (
+            f"surrogate-nmpc: error: --out {mine} holds files that are not a bench's (thesis; no cases.json): "
+            "a bench writes into a new or empty folder or one it wrote; choose another --out\n"
+        )
+        assert snapshot(mine) == {"thesis/ch1.tex": b"precious"}
     out = tmp_path / "bench"
     (out / "old-case").mkdir(parents=True)
     (out / "old-case" / "summary.json").write_text("{}")
+    (out / "cases.json").write_text("[]")
     flags = ["bench", "b1", "--out", str(out), "--only", "b1-mechanistic-casadi-ipopt", "--steps", "1"]
     assert main(flags) == 2
     assert one_line(capsys) == (

@@ -114,6 +114,18 @@ def _holds_results(out_dir: Path) -> bool:
     return any(path.name != LOCK_FILE for path in out_dir.iterdir())
 
 
+def _refuse_other_files(out_dir: Path) -> None:
+    """A folder that holds files but no bench's records (its `cases.json`) is someone else's: a
+    bench neither writes beside them nor, with --overwrite, removes them."""
+    if _holds_results(out_dir) and not (out_dir / CASES_FILE).exists():
+        names = sorted(path.name for path in out_dir.iterdir() if path.name != LOCK_FILE)
+        shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+        raise ConfigError(
+            f"--out {out_dir} holds files that are not a bench's ({shown}; no {CASES_FILE}): "
+            "a bench writes into a new or empty folder or one it wrote; choose another --out"
+        )
+
+
 def _clear(out_dir: Path) -> None:
     """Remove a bench folder's results (its lock stays: this process holds it)."""
     for path in out_dir.iterdir():
@@ -177,6 +189,7 @@ def run_bench(
         memory_limit_mb = default_memory_limit_mb()
     planned = [(case, preflight(case, registry)) for case in cases]
     with OutputLock(out_dir, "bench folder"), interrupt_on_signals():
+        _refuse_other_files(out_dir)
         if not resume and _holds_results(out_dir):
             if not overwrite:
                 raise ExistingOutputError(f"{out_dir} already holds bench results", resume="continue them")
