@@ -143,6 +143,16 @@ def test_unknown_names_and_text_values_that_are_not_one_word_are_refused():
         )
 
 
+def test_a_number_passed_through_must_be_finite():
+    """NaN or inf reached Ipopt as written: tol = nan failed every solve, max_iter = inf ended each
+    at max_iterations, bound_push = nan was ignored, and the summary recorded them as null."""
+    for name, value in (("tol", "nan"), ("max_iter", "inf"), ("bound_push", "-inf")):
+        _one_line_refusal(
+            {"plant": B1, "backend": {"name": "casadi-ipopt", "options": {"options": {name: float(value)}}}},
+            rf"^backend\.options\.options: {name} = {value}: a number passed through must be finite",
+        )
+
+
 def _first_solve_iterations(loop) -> int:
     x0, u0 = loop.plant.initial_state(), loop.plant.initial_input()
     result, _ = loop.problem.solve(x0, loop.plant.setpoint(60), u0, loop.problem.initial_guess(x0, u0))

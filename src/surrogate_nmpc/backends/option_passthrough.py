@@ -13,6 +13,7 @@ installed Ipopts' own.
 
 from __future__ import annotations
 
+import math
 import re
 
 #: Ipopt's options that name a file or a library, and why each is refused
@@ -147,4 +148,8 @@ def refused_option(options: dict, passed: frozenset[str]) -> str | None:
             )
         if isinstance(value, str) and not _WORD.fullmatch(value):
             return f"{name} = {value!r}: a text value is one word (letters, digits, '_', '.', '+', '-')"
+        if isinstance(value, float) and not math.isfinite(value):  # Ipopt fails every solve, or ignores it
+            return (
+                f"{name} = {value}: a number passed through must be finite (for no limit, Ipopt takes 1e20)"
+            )
     return None
