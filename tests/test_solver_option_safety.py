@@ -143,14 +143,23 @@ def test_unknown_names_and_text_values_that_are_not_one_word_are_refused():
         )
 
 
-def test_a_number_passed_through_must_be_finite():
+def test_a_solver_number_must_be_finite():
     """NaN or inf reached Ipopt as written: tol = nan failed every solve, max_iter = inf ended each
-    at max_iterations, bound_push = nan was ignored, and the summary recorded them as null."""
+    at max_iterations, bound_push = nan was ignored, a tol of inf called rough solves optimal, and
+    the summary recorded each as null."""
     for name, value in (("tol", "nan"), ("max_iter", "inf"), ("bound_push", "-inf")):
         _one_line_refusal(
             {"plant": B1, "backend": {"name": "casadi-ipopt", "options": {"options": {name: float(value)}}}},
             rf"^backend\.options\.options: {name} = {value}: a number passed through must be finite",
         )
+    for backend, name in (("casadi-ipopt", "tol"), ("pyomo-nl", "max_wall_time"), ("scipy-slsqp", "ftol")):
+        transcriber = "shooting" if backend == "scipy-slsqp" else "direct"
+        experiment = {
+            "plant": B1,
+            "transcriber": transcriber,
+            "backend": {"name": backend, "options": {name: float("inf")}},
+        }
+        _one_line_refusal(experiment, rf"^backend\.options\.{name}: Input should be a finite number")
 
 
 def _first_solve_iterations(loop) -> int:

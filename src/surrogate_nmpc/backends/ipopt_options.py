@@ -40,8 +40,9 @@ FORMULATION_DEFAULTS: dict[str, dict[str, str]] = {
 
 
 class IpoptConfig(ComponentConfig):
-    tol: float = Field(1e-8, gt=0, description="Ipopt `tol`")
-    acceptable_tol: float = Field(1e-6, gt=0)
+    # an infinite tolerance or time limit passes Ipopt's checks and the summary would record null
+    tol: float = Field(1e-8, gt=0, allow_inf_nan=False, description="Ipopt `tol`")
+    acceptable_tol: float = Field(1e-6, gt=0, allow_inf_nan=False)
     max_iter: int = Field(3000, gt=0)
     linear_solver: LinearSolver = Field("mumps", description="checked at build against those this Ipopt has")
     mumps_ordering: Literal["auto", "amd", "amf", "scotch", "pord", "metis", "qamd"] = Field(
@@ -50,7 +51,7 @@ class IpoptConfig(ComponentConfig):
         "per-step blocks of EFE, auto the sparse mechanistic problems",
     )
     print_level: int = Field(0, ge=0, le=12)
-    max_wall_time: float | None = Field(None, gt=0, description="s; None = no limit")
+    max_wall_time: float | None = Field(None, gt=0, allow_inf_nan=False, description="s; None = no limit")
     options: dict[str, int | float | str] = Field(
         default_factory=dict,
         description="further Ipopt options, passed through unchanged: those of "

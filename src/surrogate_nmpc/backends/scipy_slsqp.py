@@ -14,10 +14,15 @@ from ..status import slsqp_status
 
 
 class SLSQPConfig(ComponentConfig):
-    ftol: float = Field(1e-6, gt=0, description="SLSQP `ftol` (fmin_slsqp's `acc`; 1e-6 is its default)")
+    ftol: float = Field(
+        1e-6, gt=0, allow_inf_nan=False, description="SLSQP `ftol` (fmin_slsqp's `acc`; 1e-6 is its default)"
+    )
     maxiter: int = Field(100, gt=0)
     finite_difference_step: float = Field(
-        1.4901161193847656e-08, gt=0, description="step of the solver's own finite differences"
+        1.4901161193847656e-08,
+        gt=0,
+        allow_inf_nan=False,
+        description="step of the solver's own finite differences",
     )
 
 
