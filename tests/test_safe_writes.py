@@ -334,3 +334,23 @@ def test_export_replaces_a_file_only_with_overwrite_and_a_full_disk_keeps_it(tmp
         ExistingOutputError, match=r"pass overwrite=True to replace it, or choose another path"
     ):
         export_onnx(None, path)  # refused before the network is looked at
+
+
+def test_a_name_as_long_as_the_filesystem_allows_is_written_and_an_export_whose_sidecar_is_longer_is_refused(
+    tmp_path, capsys
+):
+    """The temporary beside a file keeps only the start of its name, so a name at the limit is
+    written; an export whose sidecar's name (the graph's plus .bounds.json) passes the limit is
+    refused in one line before anything is loaded, not a traceback."""
+    limit = os.pathconf(tmp_path, "PC_NAME_MAX")
+    longest = tmp_path / ("a" * (limit - 5) + ".json")
+    safe_writes.write_text(longest, "{}")
+    assert longest.read_text() == "{}" and [p.name for p in tmp_path.iterdir()] == [longest.name]
+    longest.unlink()
+    onnx = tmp_path / ("b" * (limit - 10) + ".onnx")  # fits, its sidecars do not
+    assert main(["export", "b1", "--surrogate", "pinn", "--onnx", str(onnx)]) == 2
+    sidecar = f"{onnx}.bounds.json"
+    assert one_line(capsys).startswith(
+        f"surrogate-nmpc: error: --onnx {sidecar}: the name bbbbbbbbbbbbbbbb... is"
+    )
+    assert list(tmp_path.iterdir()) == []

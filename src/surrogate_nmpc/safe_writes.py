@@ -25,6 +25,7 @@ from .paths import refuse_shipped
 
 DISK_FULL = frozenset(code for code in (errno.ENOSPC, getattr(errno, "EDQUOT", None)) if code is not None)
 _counter = itertools.count()
+TEMPORARY_STEM = 128  # characters of a file's name kept in its temporary's
 
 
 def is_disk_full(exc: BaseException) -> bool:
@@ -40,7 +41,9 @@ def write_all(fd: int, data: bytes) -> None:
 
 
 def _temporary(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}-{next(_counter)}.tmp")
+    """A temporary name beside `path`, short enough for any folder where `path` itself fits (a
+    name of 255 bytes is allowed, a temporary of it with its suffix would not be)."""
+    return path.with_name(f".{path.name[:TEMPORARY_STEM]}.{os.getpid()}-{next(_counter)}.tmp")
 
 
 def _write_synced(path: Path, data: bytes) -> None:

@@ -458,6 +458,8 @@ def _export(args) -> int:
     if not modules_available("onnx"):
         raise UnavailablePluginError("export needs onnx: pip install 'surrogate-nmpc[onnx]'")
     onnx_path = check_writable_file(args.onnx, "--onnx")
+    for sidecar in (f"{onnx_path}{BOUNDS_SUFFIX}", f"{onnx_path}{SCALING_SUFFIX}"):
+        check_writable_file(sidecar, "--onnx")  # its name is longer than the graph's
     export_paths(onnx_path, args.overwrite)  # refused before the surrogate is loaded
     plant, surrogate = _bound_surrogate(args)
     if not isinstance(surrogate, NeuralSurrogate):
