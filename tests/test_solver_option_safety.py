@@ -328,6 +328,19 @@ def test_the_ipopt_executable_reads_an_empty_options_file_of_its_own(tmp_path, m
         nlp.log_into(tmp_path / "my run")
 
 
+def test_the_nl_file_solvers_temporary_folder_goes_with_its_problem():
+    """pyomo-nl's folder for the solver's log and empty options file was left in /tmp by every build."""
+    pytest.importorskip("pyomo")
+    import gc
+
+    loop = build({"plant": B1, "backend": "pyomo-nl"})
+    folder = loop.problem.nlp._log_dir
+    assert folder.is_dir()
+    del loop
+    gc.collect()
+    assert not folder.exists()
+
+
 def test_the_ripopt_allowlist_is_ripopts_own_option_list():
     pytest.importorskip("pyomo_ripopt")
     from pyomo_ripopt.ripopt_solver import _bundled_binary

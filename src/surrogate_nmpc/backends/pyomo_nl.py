@@ -10,6 +10,7 @@ import re
 import shutil
 import tempfile
 import time
+import weakref
 from pathlib import Path
 from typing import ClassVar, Literal
 
@@ -84,6 +85,8 @@ class PyomoNLNLP(IpoptLog, CompiledNLP):
         if self.solver_name == "ripopt":
             import pyomo_ripopt  # noqa: F401  (registers 'ripopt' with SolverFactory)
         self._log_dir = Path(tempfile.mkdtemp(prefix="surrogate-nmpc-nl-"))
+        # the solver's log and empty options file go with the problem (or at exit), not left in /tmp
+        weakref.finalize(self, shutil.rmtree, self._log_dir, ignore_errors=True)
         self.set_ipopt_config(config)
         contents = ModelContents(builder.model, builder.builder_variable_data())
         self.n_variables, self.n_constraints = len(contents.variables), contents.n_rows
