@@ -5,6 +5,7 @@ library's one write path (`safe_writes.write_all`)."""
 from __future__ import annotations
 
 import errno
+import json
 import os
 
 import pytest
@@ -135,6 +136,42 @@ def test_a_full_disk_stops_a_run_in_one_line_with_the_steps_kept_and_an_honest_s
         build({"plant": "b1", "steps": 1}).run(out)  # from Python, the keywords are named
 
 
+def test_a_nearly_full_disk_still_holds_room_for_the_final_summary(tmp_path, monkeypatch, capsys):
+    """A run started with less room than its full reserve holds a smaller one, so a full disk still
+    leaves a summary that says how the run ended, not "running, 0 steps" beside the steps kept."""
+    disk = FullDisk(monkeypatch)
+    disk.free = 40_000  # the running summary and a small reserve fit, the full one (over 64 KiB) not
+    disk.fill_when = lambda data: data.startswith(b'{"k": 2,')
+    out = tmp_path / "run"
+    assert main(["run", "b1", "--steps", "3", "--out", str(out), "--quiet"]) == 2
+    assert one_line(capsys).endswith("2 steps kept in steps.jsonl; the summary says interrupted: disk full\n")
+    summary = json.loads(snapshot(out)["summary.json"])
+    assert (summary["completed"], summary["failure"], summary["n_steps"]) == ("interrupted", "disk full", 2)
+    assert_no_temporaries(out)
+
+
+def test_run_replaces_a_file_of_its_names_in_a_folder_without_a_run_only_with_overwrite(tmp_path, capsys):
+    """A folder with no run recorded that holds a steps.csv (or, for run --plot, a figure) is not the
+    run's to write over: refused in one line, the file kept, replaced only with --overwrite."""
+    for name, plot in (("steps.csv", []), ("inputs.png", ["--plot"])):
+        out = tmp_path / name
+        out.mkdir()
+        (out / name).write_bytes(b"precious")
+        assert main(["run", "b1", "--steps", "1", "--out", str(out), "--quiet", *plot]) == 2
+        assert one_line(capsys) == (
+            f"surrogate-nmpc: error: {out} already holds {name} (no run recorded): "
+            "pass --overwrite to replace it, or choose another --out\n"
+        )
+        assert snapshot(out) == {name: b"precious"}
+    with pytest.raises(
+        ExistingOutputError, match=r"holds steps\.csv \(no run recorded\): pass overwrite=True"
+    ):
+        build({"plant": "b1", "steps": 1}).run(tmp_path / "steps.csv")
+    out = tmp_path / "inputs.png"
+    assert main(["run", "b1", "--steps", "1", "--out", str(out), "--quiet", "--plot", "--overwrite"]) == 0
+    assert snapshot(out)["inputs.png"].startswith(b"\x89PNG")
+
+
 def test_report_and_plot_replace_their_outputs_only_with_overwrite(tmp_path, monkeypatch, capsys):
     from surrogate_nmpc.bench.matrix import expand, matrix_from_dict
     from surrogate_nmpc.plugins import load_registry
@@ -181,9 +218,21 @@ def test_bench_replaces_a_folder_of_results_only_with_overwrite(tmp_path, capsys
     from surrogate_nmpc.bench.runner import run_bench
     from surrogate_nmpc.plugins import load_registry
 
+    mine = tmp_path / "mine"  # a folder of the user's, no bench's: not written into, never emptied
+    (mine / "thesis").mkdir(parents=True)
+    (mine / "thesis" / "ch1.tex").write_text("precious")
+    for how in ([], ["--overwrite"], ["--resume"]):
+        flags = ["bench", "b1", "--out", str(mine), "--only", "b1-mechanistic-casadi-ipopt", "--steps", "1"]
+        assert main([*flags, *how]) == 2
+        assert one_line(capsys) == (
+            f"surrogate-nmpc: error: --out {mine} holds files that are not a bench's (thesis; no cases.json): "
+            "a bench writes into a new or empty folder or one it wrote; choose another --out\n"
+        )
+        assert snapshot(mine) == {"thesis/ch1.tex": b"precious"}
     out = tmp_path / "bench"
     (out / "old-case").mkdir(parents=True)
     (out / "old-case" / "summary.json").write_text("{}")
+    (out / "cases.json").write_text("[]")
     flags = ["bench", "b1", "--out", str(out), "--only", "b1-mechanistic-casadi-ipopt", "--steps", "1"]
     assert main(flags) == 2
     assert one_line(capsys) == (
@@ -285,3 +334,23 @@ def test_export_replaces_a_file_only_with_overwrite_and_a_full_disk_keeps_it(tmp
         ExistingOutputError, match=r"pass overwrite=True to replace it, or choose another path"
     ):
         export_onnx(None, path)  # refused before the network is looked at
+
+
+def test_a_name_as_long_as_the_filesystem_allows_is_written_and_an_export_whose_sidecar_is_longer_is_refused(
+    tmp_path, capsys
+):
+    """The temporary beside a file keeps only the start of its name, so a name at the limit is
+    written; an export whose sidecar's name (the graph's plus .bounds.json) passes the limit is
+    refused in one line before anything is loaded, not a traceback."""
+    limit = os.pathconf(tmp_path, "PC_NAME_MAX")
+    longest = tmp_path / ("a" * (limit - 5) + ".json")
+    safe_writes.write_text(longest, "{}")
+    assert longest.read_text() == "{}" and [p.name for p in tmp_path.iterdir()] == [longest.name]
+    longest.unlink()
+    onnx = tmp_path / ("b" * (limit - 10) + ".onnx")  # fits, its sidecars do not
+    assert main(["export", "b1", "--surrogate", "pinn", "--onnx", str(onnx)]) == 2
+    sidecar = f"{onnx}.bounds.json"
+    assert one_line(capsys).startswith(
+        f"surrogate-nmpc: error: --onnx {sidecar}: the name bbbbbbbbbbbbbbbb... is"
+    )
+    assert list(tmp_path.iterdir()) == []

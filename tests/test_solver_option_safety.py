@@ -2,6 +2,7 @@
 or a file named there is refused in one line before anything is probed or built, no options file is
 read from the working folder, and the log that file_print_level asks for goes into the run folder."""
 
+import importlib.util
 import re
 import shutil
 import subprocess
@@ -142,6 +143,25 @@ def test_unknown_names_and_text_values_that_are_not_one_word_are_refused():
         )
 
 
+def test_a_solver_number_must_be_finite():
+    """NaN or inf reached Ipopt as written: tol = nan failed every solve, max_iter = inf ended each
+    at max_iterations, bound_push = nan was ignored, a tol of inf called rough solves optimal, and
+    the summary recorded each as null."""
+    for name, value in (("tol", "nan"), ("max_iter", "inf"), ("bound_push", "-inf")):
+        _one_line_refusal(
+            {"plant": B1, "backend": {"name": "casadi-ipopt", "options": {"options": {name: float(value)}}}},
+            rf"^backend\.options\.options: {name} = {value}: a number passed through must be finite",
+        )
+    for backend, name in (("casadi-ipopt", "tol"), ("pyomo-nl", "max_wall_time"), ("scipy-slsqp", "ftol")):
+        transcriber = "shooting" if backend == "scipy-slsqp" else "direct"
+        experiment = {
+            "plant": B1,
+            "transcriber": transcriber,
+            "backend": {"name": backend, "options": {name: float("inf")}},
+        }
+        _one_line_refusal(experiment, rf"^backend\.options\.{name}: Input should be a finite number")
+
+
 def _first_solve_iterations(loop) -> int:
     x0, u0 = loop.plant.initial_state(), loop.plant.initial_input()
     result, _ = loop.problem.solve(x0, loop.plant.setpoint(60), u0, loop.problem.initial_guess(x0, u0))
@@ -194,6 +214,28 @@ def test_an_ipopt_opt_in_the_working_folder_is_not_read(backend, tmp_path, monke
     assert _first_solve_iterations(loop) == without
     assert not (tmp_path / "written.log").exists()
     assert loop.problem.solver_info()["ipopt_options"]["option_file_name"] == ""
+
+
+def test_the_probes_read_no_ipopt_opt_of_the_working_folder_either(tmp_path, monkeypatch):
+    """The Ipopts the library makes beside the run's read no options file: the version probe (every
+    casadi summary) and the linear-solver probes (a linear_solver this Ipopt lacks is refused naming
+    those it has); an ipopt.opt's output_file would truncate a file of the user's."""
+    pytest.importorskip("casadi")
+    from surrogate_nmpc.backends.casadi_ipopt import bundled_ipopt_version
+    from surrogate_nmpc.backends.ipopt_options import available_linear_solvers
+
+    monkeypatch.chdir(tmp_path)
+    precious = tmp_path / "precious.txt"
+    precious.write_text("keep me\n")
+    (tmp_path / "ipopt.opt").write_text(f"output_file {precious}\n")
+    bundled_ipopt_version.__wrapped__()  # uncached: this process may have asked already
+    probes = ["surrogate_nmpc.backends.casadi_ipopt:probe_casadi_ipopt"]
+    if importlib.util.find_spec("cyipopt") is not None:
+        probes.append("surrogate_nmpc.backends.pyomo_cyipopt:probe_cyipopt")
+    for probe in probes:
+        assert "mumps" in available_linear_solvers(probe)
+    assert precious.read_text() == "keep me\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ipopt.opt", "precious.txt"]
 
 
 @pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])
@@ -284,6 +326,19 @@ def test_the_ipopt_executable_reads_an_empty_options_file_of_its_own(tmp_path, m
     assert nlp.solver.options["output_file"] == str(tmp_path / "run" / IPOPT_LOG)
     with pytest.raises(ConfigError, match=r"cannot take output_file = .*a path with a space"):
         nlp.log_into(tmp_path / "my run")
+
+
+def test_the_nl_file_solvers_temporary_folder_goes_with_its_problem():
+    """pyomo-nl's folder for the solver's log and empty options file was left in /tmp by every build."""
+    pytest.importorskip("pyomo")
+    import gc
+
+    loop = build({"plant": B1, "backend": "pyomo-nl"})
+    folder = loop.problem.nlp._log_dir
+    assert folder.is_dir()
+    del loop
+    gc.collect()
+    assert not folder.exists()
 
 
 def test_the_ripopt_allowlist_is_ripopts_own_option_list():

@@ -25,6 +25,7 @@ from .paths import refuse_shipped
 
 DISK_FULL = frozenset(code for code in (errno.ENOSPC, getattr(errno, "EDQUOT", None)) if code is not None)
 _counter = itertools.count()
+TEMPORARY_STEM = 128  # characters of a file's name kept in its temporary's
 
 
 def is_disk_full(exc: BaseException) -> bool:
@@ -40,7 +41,9 @@ def write_all(fd: int, data: bytes) -> None:
 
 
 def _temporary(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}-{next(_counter)}.tmp")
+    """A temporary name beside `path`, short enough for any folder where `path` itself fits (a
+    name of 255 bytes is allowed, a temporary of it with its suffix would not be)."""
+    return path.with_name(f".{path.name[:TEMPORARY_STEM]}.{os.getpid()}-{next(_counter)}.tmp")
 
 
 def _write_synced(path: Path, data: bytes) -> None:
@@ -124,17 +127,20 @@ def append_line(fd: int, path: Path, line: bytes) -> None:
         raise
 
 
-def hold_room(path: Path, size: int) -> None:
+def hold_room(path: Path, size: int, least: int) -> None:
     """Hold `size` bytes of disk in a file of zeros, for a writer to give up (remove) when the disk
-    fills and a last file must still be written; where even this does not fit, nothing is held."""
-    try:
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+    fills and a last file must still be written; on a disk with less room than that, `least` bytes
+    (a nearly full disk is where it is needed); where even this does not fit, nothing is held."""
+    for wanted in (size, least):
         try:
-            write_all(fd, bytes(size))  # written, not a sparse file: the blocks are taken
-        finally:
-            os.close(fd)
-    except OSError:
-        path.unlink(missing_ok=True)
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
+            try:
+                write_all(fd, bytes(wanted))  # written, not a sparse file: the blocks are taken
+            finally:
+                os.close(fd)
+            return
+        except OSError:
+            path.unlink(missing_ok=True)
 
 
 #: the help epilog of every command that writes: the one rule for what it may replace, and how

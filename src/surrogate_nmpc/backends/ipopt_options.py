@@ -20,7 +20,7 @@ from pydantic_core import PydanticCustomError
 
 from ..errors import ConfigError
 from ..interfaces.component import ComponentConfig
-from .option_passthrough import IPOPT_LOG, IPOPT_PASSED, refused_option
+from .option_passthrough import IPOPT_LOG, IPOPT_PASSED, NO_OPTIONS_FILE, refused_option
 
 #: MUMPS ICNTL(7) codes by name
 MUMPS_ORDERINGS = {"amd": 0, "amf": 2, "scotch": 3, "pord": 4, "metis": 5, "qamd": 6, "auto": 7}
@@ -30,8 +30,9 @@ LinearSolver = Literal["mumps", "ma27", "ma57", "ma77", "ma86", "ma97", "pardiso
 
 
 class IpoptConfig(ComponentConfig):
-    tol: float = Field(1e-8, gt=0, description="Ipopt `tol`")
-    acceptable_tol: float = Field(1e-6, gt=0)
+    # an infinite tolerance or time limit passes Ipopt's checks and the summary would record null
+    tol: float = Field(1e-8, gt=0, allow_inf_nan=False, description="Ipopt `tol`")
+    acceptable_tol: float = Field(1e-6, gt=0, allow_inf_nan=False)
     max_iter: int = Field(3000, gt=0)
     linear_solver: LinearSolver = Field("mumps", description="checked at build against those this Ipopt has")
     mumps_ordering: Literal["auto", "amd", "amf", "scotch", "pord", "metis", "qamd"] = Field(
@@ -40,7 +41,7 @@ class IpoptConfig(ComponentConfig):
         "per-step blocks of EFE, auto the sparse mechanistic problems",
     )
     print_level: int = Field(0, ge=0, le=12)
-    max_wall_time: float | None = Field(None, gt=0, description="s; None = no limit")
+    max_wall_time: float | None = Field(None, gt=0, allow_inf_nan=False, description="s; None = no limit")
     options: dict[str, int | float | str] = Field(
         default_factory=dict,
         description="further Ipopt options, passed through unchanged: those of "
@@ -92,7 +93,7 @@ class IpoptConfig(ComponentConfig):
         if self.max_wall_time is not None:
             opts["max_wall_time"] = self.max_wall_time
         opts.update(self.options)
-        opts["option_file_name"] = ""  # Ipopt's word for "read none", not even ./ipopt.opt
+        opts.update(NO_OPTIONS_FILE)
         if "file_print_level" in self.options and log_folder is not None:
             opts["output_file"] = str(Path(log_folder) / IPOPT_LOG)
         return opts

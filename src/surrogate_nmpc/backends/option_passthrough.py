@@ -13,6 +13,7 @@ installed Ipopts' own.
 
 from __future__ import annotations
 
+import math
 import re
 
 #: Ipopt's options that name a file or a library, and why each is refused
@@ -28,6 +29,10 @@ IPOPT_REFUSED = {
 
 #: the log file that `file_print_level` asks for, in the run folder
 IPOPT_LOG = "ipopt.log"
+
+#: Ipopt's word for "read no options file" (not even ./ipopt.opt), given to every Ipopt the library
+#: makes: a run's, an option probe's and the version probe's
+NO_OPTIONS_FILE = {"option_file_name": ""}
 
 
 def _names(*groups: str) -> frozenset[str]:
@@ -143,4 +148,8 @@ def refused_option(options: dict, passed: frozenset[str]) -> str | None:
             )
         if isinstance(value, str) and not _WORD.fullmatch(value):
             return f"{name} = {value!r}: a text value is one word (letters, digits, '_', '.', '+', '-')"
+        if isinstance(value, float) and not math.isfinite(value):  # Ipopt fails every solve, or ignores it
+            return (
+                f"{name} = {value}: a number passed through must be finite (for no limit, Ipopt takes 1e20)"
+            )
     return None

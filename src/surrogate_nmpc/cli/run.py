@@ -148,6 +148,7 @@ def run(args) -> int:
     from ..controller import build_into
     from ..output_lock import OutputLock
     from ..paths import check_writable_dir
+    from ..plots import PLOT_FILES
     from ..plugins import load_registry
     from ..records.run_folder import prepare_run_folder
 
@@ -163,6 +164,7 @@ def run(args) -> int:
                 resume=args.resume,
                 overwrite=args.overwrite,
                 defaults=experiment.option_defaults,
+                also_writes=PLOT_FILES if getattr(args, "plot", False) else (),
             )
         )
         say(
