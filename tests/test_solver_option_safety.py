@@ -229,9 +229,13 @@ def test_the_probes_read_no_ipopt_opt_of_the_working_folder_either(tmp_path, mon
     precious.write_text("keep me\n")
     (tmp_path / "ipopt.opt").write_text(f"output_file {precious}\n")
     bundled_ipopt_version.__wrapped__()  # uncached: this process may have asked already
-    probes = ["surrogate_nmpc.backends.casadi_ipopt:probe_casadi_ipopt"]
+    from surrogate_nmpc.backends.casadi_ipopt import probe_casadi_ipopt
+
+    probes = [probe_casadi_ipopt]
     if importlib.util.find_spec("cyipopt") is not None:
-        probes.append("surrogate_nmpc.backends.pyomo_cyipopt:probe_cyipopt")
+        from surrogate_nmpc.backends.pyomo_cyipopt import probe_cyipopt
+
+        probes.append(probe_cyipopt)
     for probe in probes:
         assert "mumps" in available_linear_solvers(probe)
     assert precious.read_text() == "keep me\n"
