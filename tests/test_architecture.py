@@ -9,7 +9,8 @@ import pytest
 PACKAGE = "surrogate_nmpc"
 SOURCE = Path(__file__).resolve().parents[1] / "src" / PACKAGE
 
-#: lowest first; a module belongs to the longest prefix named here (`surrogates.cli` is command-line code)
+#: lowest first; a module belongs to the longest prefix named here (`surrogates.cli` is command-line code);
+#: "" is the package's `__init__` alone, so a module named nowhere here belongs to no layer
 LAYERS = (
     (
         "errors",
@@ -24,6 +25,7 @@ LAYERS = (
         "progress",
         "memory",
         "user_files",
+        "safe_writes",
     ),
     ("interfaces", "hookspecs", "results"),
     ("plants", "surrogates"),
@@ -31,7 +33,7 @@ LAYERS = (
     ("embeddings", "transcribers"),
     ("config", "registry", "plugins", "assembly", "sizes", "controller"),
     # "": the package itself (its public API); plant_api re-exports what a plant plugin imports
-    ("", "plant_api", "cli", "surrogates.cli", "bench", "testing"),
+    ("", "__main__", "plant_api", "cli", "surrogates.cli", "bench", "plots", "testing"),
 )
 RANK = {prefix: rank for rank, prefixes in enumerate(LAYERS) for prefix in prefixes}
 
@@ -46,27 +48,28 @@ MODULES = {_module_name(p): p for p in sorted(SOURCE.rglob("*.py"))}
 
 def rank(module: str) -> int:
     inner = module.split(".")[1:]
-    for n in range(len(inner), -1, -1):
+    # the empty prefix is the package itself, not a layer every unlisted module falls into
+    for n in range(len(inner), 0 if inner else -1, -1):
         prefix = ".".join(inner[:n])
         if prefix in RANK:
             return RANK[prefix]
     raise AssertionError(f"{module} belongs to no layer of LAYERS")
 
 
-def _imported(module: str, node) -> list[str]:
+def _imported(module: str, node, modules: dict[str, Path]) -> list[str]:
     """The library modules an import statement names (a `from package import name` names the submodule
     where there is one)."""
     if isinstance(node, ast.Import):
         return [a.name for a in node.names if a.name.split(".")[0] == PACKAGE]
     if node.level:
-        base = module.split(".") if MODULES[module].name == "__init__.py" else module.split(".")[:-1]
+        base = module.split(".") if modules[module].name == "__init__.py" else module.split(".")[:-1]
         base = base[: len(base) - node.level + 1]
         target = ".".join(base + ([node.module] if node.module else []))
     else:
         target = node.module or ""
     if target.split(".")[0] != PACKAGE:
         return []
-    return [f"{target}.{a.name}" if f"{target}.{a.name}" in MODULES else target for a in node.names]
+    return [f"{target}.{a.name}" if f"{target}.{a.name}" in modules else target for a in node.names]
 
 
 def _top_level(body):
@@ -83,18 +86,27 @@ def _top_level(body):
                 yield from _top_level(block)
 
 
-def imports(module_level: bool) -> dict[str, set[str]]:
+def imports(module_level: bool, modules: dict[str, Path] = MODULES) -> dict[str, set[str]]:
     graph = {}
-    for module, path in MODULES.items():
+    for module, path in modules.items():
         tree = ast.parse(path.read_text(encoding="utf-8"))
         nodes = _top_level(tree.body) if module_level else ast.walk(tree)
         graph[module] = {
             t
             for node in nodes
             if isinstance(node, (ast.Import, ast.ImportFrom))
-            for t in _imported(module, node)
+            for t in _imported(module, node, modules)
         }
     return graph
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    return [
+        f"{m} ({rank(m)}) imports {t} ({rank(t)})"
+        for m, targets in graph.items()
+        for t in sorted(targets)
+        if rank(t) > rank(m)
+    ]
 
 
 def test_every_module_has_a_layer():
@@ -103,14 +115,34 @@ def test_every_module_has_a_layer():
         rank(module)
 
 
+def test_a_module_named_in_no_layer_fails():
+    with pytest.raises(AssertionError, match="belongs to no layer"):
+        rank(f"{PACKAGE}.unlisted_module")
+    assert rank(PACKAGE) == RANK[""]
+
+
 def test_no_module_imports_a_higher_layer():
-    upward = [
-        f"{m} ({rank(m)}) imports {t} ({rank(t)})"
-        for m, targets in imports(module_level=False).items()
-        for t in sorted(targets)
-        if rank(t) > rank(m)
+    assert upward_imports(imports(module_level=False)) == []
+
+
+def test_a_planted_upward_import_is_found(tmp_path):
+    """The check itself can fail: a copy of two modules where the lowest one imports the controller
+    inside a function."""
+    package = tmp_path / PACKAGE
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "controller.py").write_text("class ClosedLoop: ...\n")
+    (package / "errors.py").write_text(
+        "def f():\n    from .controller import ClosedLoop\n    return ClosedLoop\n"
+    )
+    modules = {
+        ".".join([PACKAGE, *p.relative_to(package).with_suffix("").parts]).removesuffix(".__init__"): p
+        for p in package.glob("*.py")
+    }
+    found = upward_imports(imports(module_level=False, modules=modules))
+    assert found == [
+        f"{PACKAGE}.errors ({RANK['errors']}) imports {PACKAGE}.controller ({RANK['controller']})"
     ]
-    assert upward == []
 
 
 @pytest.mark.parametrize("low", ["interfaces", "physics", "numerics"])
