@@ -9,7 +9,7 @@ STAMP := $(VENV)/.install-stamp
 $(STAMP): pyproject.toml constraints.txt plugins/cstr-cascade/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[all,test]" -e plugins/cstr-cascade
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[all,test,dev]" -e plugins/cstr-cascade
 	touch $(STAMP)
 
 install: $(STAMP)
