@@ -35,10 +35,10 @@ format: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow"
 
-## Benchmarks 1 and 2 in full (tables and figures in bench/b1, bench/b2; interrupted runs resume).
+## Benchmarks 1 and 2 in full (tables and figures in bench-results/b1, bench-results/b2; interrupted runs resume).
 bench: $(STAMP)
-	$(BIN)/surrogate-nmpc bench b1 --out bench/b1 --resume
-	$(BIN)/surrogate-nmpc bench b2 --out bench/b2 --resume
+	$(BIN)/surrogate-nmpc bench b1 --out bench-results/b1 --resume
+	$(BIN)/surrogate-nmpc bench b2 --out bench-results/b2 --resume
 
 clean:
-	rm -rf $(VENV) runs bench .pytest_cache
+	rm -rf $(VENV) runs bench-results .pytest_cache

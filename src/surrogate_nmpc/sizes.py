@@ -31,7 +31,7 @@ from .memory import available_memory_bytes
 # Fitting the two mechanistic pairs gives about 1,470 bytes per variable or constraint (Pyomo's
 # component objects and their CasADi translation) and 270 per Jacobian or Hessian nonzero on a base of
 # about 60 MB; at the rates below (rounded up, base 100 MB) the ece-fs builds come out at 220 and 411 MB
-# for the measured 186 and 404. The whole B3 ECE-FS closed loop on pyomo-cyipopt (docs/bench/b3) peaked
+# for the measured 186 and 404. The whole B3 ECE-FS closed loop on pyomo-cyipopt (docs/bench-records/b3) peaked
 # at 13.4 GB with its solves, where the rates give 7.7 GB: SAFETY_FACTOR covers the solver's
 # factorization and the rates' spread. Every backend is charged Pyomo's rates (casadi-ipopt is
 # over-estimated, by up to 10 times, never under).
