@@ -249,11 +249,9 @@ def test_grid_ids_are_short_readable_folder_names_and_cases_keep_the_full_option
     # a generated id that is made twice gets a number, an explicit one is still refused
     again = matrix_from_dict({"name": "x", "case": [{"plant": "b1"}, {"plant": "b1"}]}, "x.toml")
     assert [c.id for c in expand(again, registry)] == ["b1-mechanistic-direct", "b1-mechanistic-direct-2"]
-    # records written before cases named their transcriber still load, with the experiment's
-    for case, transcriber in ((cases[0], "direct"), (cases[4], "shooting")):
-        old = case.model_dump(mode="json")
-        del old["transcriber"]
-        assert BenchCase.model_validate(old).transcriber == transcriber
+    # a case reads back from its record (cases.json), transcriber included
+    for case in (cases[0], cases[4]):
+        assert BenchCase.model_validate(case.model_dump(mode="json")) == case
 
 
 def test_rows_alike_but_for_a_model_file_are_told_apart_by_their_ids(tmp_path, registry):

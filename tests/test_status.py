@@ -46,21 +46,18 @@ def test_members_are_the_strings_records_hold_and_print_as_them():
     assert [e.value for e in TrainingEnd] == ["completed", "interrupted", "non-finite loss", "time limit"]
 
 
-def test_a_run_end_is_read_from_new_and_from_earlier_summaries():
-    assert run_end({"completed": "failed", "failure": "step 2: boom"}) == (RunEnd.FAILED, "step 2: boom")
-    assert run_end({"completed": "failed: step 2: boom"}) == (
-        RunEnd.FAILED,
-        "step 2: boom",
-    )  # before the failure field
-    assert run_end({"completed": "time limit"}) == (RunEnd.TIME_LIMIT, "")
-    assert run_end({}) == (None, "") and run_end({"completed": "exploded"}) == (None, "")
-
-
-def test_an_earlier_failed_summary_is_described_with_its_reason(tmp_path):
+def test_a_failed_summary_is_described_with_its_reason(tmp_path):
     (tmp_path / "summary.json").write_text(
-        json.dumps({"completed": "failed: step 0: no", "config": {"plant": {"name": "b1"}}})
+        json.dumps({"completed": "failed", "failure": "step 0: no", "config": {"plant": {"name": "b1"}}})
     )
     assert describe_run(tmp_path) == "b1, 0 steps, failed: step 0: no"
+
+
+def test_a_run_end_is_read_from_its_summary():
+    assert run_end({"completed": "failed", "failure": "step 2: boom"}) == (RunEnd.FAILED, "step 2: boom")
+    assert run_end({"completed": "time limit"}) == (RunEnd.TIME_LIMIT, "")
+    assert run_end({}) == (None, "") and run_end({"completed": "exploded"}) == (None, "")
+    assert run_end({"completed": "failed: step 2: boom"}) == (None, "")  # no version wrote the reason there
 
 
 @pytest.mark.parametrize(

@@ -55,13 +55,10 @@ class RunEnd(_Vocabulary):
 
 
 def run_end(summary: dict) -> tuple[RunEnd | None, str]:
-    """(how a run ended, why it failed) from its summary; None for a summary that does not say.
-    Reads the summaries of earlier versions too, which wrote `"completed": "failed: <reason>"`."""
+    """(how a run ended, why it failed) from its summary; None for a summary that does not say."""
     value = summary.get("completed")
     if not isinstance(value, str):
         return None, ""
-    if value.startswith(f"{RunEnd.FAILED.value}: "):
-        return RunEnd.FAILED, value[len(RunEnd.FAILED.value) + 2 :]
     try:
         end = RunEnd(value)
     except ValueError:

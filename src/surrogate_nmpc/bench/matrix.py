@@ -58,7 +58,6 @@ from pydantic import (
     PrivateAttr,
     ValidationError,
     field_validator,
-    model_validator,
 )
 from pydantic_core import PydanticCustomError
 
@@ -196,16 +195,6 @@ class BenchCase(BaseModel):
     baseline: bool
     time_limit_s: float | None
     sweep: SweepPoint | None = None
-
-    @model_validator(mode="before")
-    @classmethod
-    def _transcriber_of_older_records(cls, data):
-        """cases.json written before cases named their transcriber: it is in the experiment."""
-        if isinstance(data, dict) and "transcriber" not in data:
-            choice = (data.get("experiment") or {}).get("transcriber")
-            if isinstance(choice, dict) and isinstance(choice.get("name"), str):
-                data = {**data, "transcriber": choice["name"]}
-        return data
 
 
 def approach_label(embedding: str, transcriber: str) -> str:
