@@ -182,6 +182,15 @@ def test_broken_plugin_is_listed_and_does_not_break_the_others(tmp_path, monkeyp
     assert "b1" in registry.names("plant") and "cstr-cascade" in registry.names("plant")
 
 
+def test_the_installed_plugins_are_loaded_once_until_the_path_changes_or_a_refresh(tmp_path, monkeypatch):
+    first = load_registry()
+    assert load_registry() is first  # one CLI command asks several times
+    assert load_registry(refresh=True) is not first
+    fake_distribution(tmp_path, "late_plugin", "module_that_does_not_exist_anywhere")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert "late_plugin" in [f.name for f in load_registry().failures]  # a new path is searched again
+
+
 def test_installed_distribution_shows_up_with_its_origin(registry):
     entry = registry.get("plant", "cstr-cascade")
     assert entry.origin == "surrogate-nmpc-cstr-cascade 0.1.0"

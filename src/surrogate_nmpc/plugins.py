@@ -5,6 +5,7 @@ from __future__ import annotations
 import difflib
 import importlib
 import os
+import sys
 from importlib.metadata import entry_points
 
 import pluggy
@@ -90,13 +91,32 @@ def _unknown_hooks(pm: pluggy.PluginManager, origins: dict[str, str]) -> list[Pl
     return warnings
 
 
-def load_registry(extra_plugins=(), autoload: bool | None = None) -> Registry:
+#: the registries of the installed plugins built so far, by (autoload, the import path they were found on)
+_LOADED: dict[tuple[bool, tuple[str, ...]], Registry] = {}
+
+
+def load_registry(extra_plugins=(), autoload: bool | None = None, *, refresh: bool = False) -> Registry:
     """Collect every component class that the registered plugins provide.
 
     A hook that fails, or a class that `Registry.add` refuses (name taken, no NAME or Config, not a
     component), becomes a failure of its plugin and loading carries on: a broken plugin must not
     stop the commands that do not need it, and of two classes with one name the first one stays.
+
+    Without `extra_plugins` the registry is built once per process, the first time it is asked for,
+    and again only where the import path or the autoload setting changed since, or with `refresh`
+    (after installing a plugin into the running process, say).
     """
+    if autoload is None:
+        autoload = not _autoload_disabled()
+    if extra_plugins:
+        return _build_registry(extra_plugins, autoload)
+    key = (autoload, tuple(sys.path))
+    if refresh or key not in _LOADED:
+        _LOADED[key] = _build_registry((), autoload)
+    return _LOADED[key]
+
+
+def _build_registry(extra_plugins, autoload: bool) -> Registry:
     pm, origins, failures = plugin_manager(extra_plugins, autoload)
     registry = Registry(failures=failures, warnings=_unknown_hooks(pm, origins))
     for kind, hook_name in HOOKS.items():
