@@ -289,7 +289,7 @@ def _plant_checks(registry, entry) -> list[Check]:
                     f"{what}: a lower bound is above its upper bound at {np.argwhere(lo > hi)[0].tolist()}"
                 )
         if len(p.OUTPUT_NODES) != p.n_outputs or any(
-            not (0 <= f < len(p.FIELDS) and 0 <= v < p.n_nodes) for f, v in p.OUTPUT_NODES
+            not (0 <= f < len(p.FIELDS) and -p.n_nodes <= v < p.n_nodes) for f, v in p.OUTPUT_NODES
         ):
             raise CheckFailed(
                 f"OUTPUT_NODES {p.OUTPUT_NODES} do not name one (field, node) of {p.state_shape} per output {p.OUTPUTS}"

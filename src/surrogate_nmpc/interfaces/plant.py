@@ -131,7 +131,8 @@ class Plant(Component):
     OUTPUTS: ClassVar[tuple[str, ...]] = ()
     #: units of fields, inputs and outputs, by name
     UNITS: ClassVar[dict[str, str]] = {}
-    #: each output is the state at (field index, node index)
+    #: each output is the state at (field index, node index); a negative node counts from the last
+    #: node, as Python's indices do, so that the outlet stays the outlet whatever `n_nodes` is
     OUTPUT_NODES: ClassVar[tuple[tuple[int, int], ...]] = ()
     #: the folder of the plant's shipped surrogate models, relative to the folder of the module that
     #: defines the class: `<MODELS>/<NAME>-<surrogate>.json` (and its `.safetensors`) is what

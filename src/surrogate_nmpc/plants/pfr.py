@@ -57,6 +57,7 @@ class IsothermalPFRPlant(GridPhysicsPlant, MethodOfLinesPlant):
     FIELDS = ("C",)
     INPUTS = ("C_in", "F")
     OUTPUTS = ("C_out",)
+    OUTPUT_NODES = ((0, -1),)  # the outlet
     UNITS = {"C": "mol/L", "C_in": "mol/L", "F": "1/time", "C_out": "mol/L", "t": "-"}
 
     config: B1Config
@@ -65,7 +66,6 @@ class IsothermalPFRPlant(GridPhysicsPlant, MethodOfLinesPlant):
         super().__init__(config)
         c = self.config
         self.physics = IsothermalPFR(dz=c.length / c.n_nodes, k=c.k)
-        self.OUTPUT_NODES = ((0, c.n_nodes - 1),)
 
     def state_bounds(self):
         lo, hi = self.config.c_bounds
@@ -137,6 +137,7 @@ class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
     FIELDS = ("C", "T")
     INPUTS = ("C_in", "F", "T_a", "T_in")
     OUTPUTS = ("C_out", "T_out")
+    OUTPUT_NODES = ((0, -1), (1, -1))  # the outlet
     UNITS = {
         "C": "mol/L",
         "T": "K",
@@ -163,7 +164,6 @@ class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
             activation_energy=c.activation_energy,
             gas_constant=c.gas_constant,
         )
-        self.OUTPUT_NODES = ((0, c.n_nodes - 1), (1, c.n_nodes - 1))
 
     def state_bounds(self):
         c = self.config

@@ -96,6 +96,7 @@ class SteamReformerPlant(SteadyStartPlant, BackwardEulerPlant):
     FIELDS = tuple(f"F_{s}" for s in SPECIES)
     INPUTS = ("F_CH4_in", "F_H2O_in", "T_in")
     OUTPUTS = ("F_CH4_out", "F_H2_out", "F_CO_out")
+    OUTPUT_NODES = ((CH4, -1), (H2, -1), (CO, -1))  # the outlet
     UNITS = {
         **{f: "mmol/s" for f in FIELDS},
         "F_CH4_in": "mmol/s",
@@ -119,8 +120,6 @@ class SteamReformerPlant(SteadyStartPlant, BackwardEulerPlant):
             kinetics=tuple(getattr(c.kinetics, name) for name in XU_FROMENT_KINETICS),
             equilibrium=c.equilibrium,
         )
-        last = c.n_nodes - 1
-        self.OUTPUT_NODES = ((CH4, last), (H2, last), (CO, last))
         self._state_bounds = None
 
     def accumulation(self, x, u, ops):

@@ -50,13 +50,10 @@ class CSTRCascade(MethodOfLinesPlant):
     FIELDS = ("C",)
     INPUTS = ("C_in", "F")
     OUTPUTS = ("C_out",)
+    OUTPUT_NODES = ((0, -1),)  # the last tank
     UNITS = {"C": "mol/L", "C_in": "mol/L", "F": "L/min", "C_out": "mol/L", "t": "min"}
 
     config: CascadeConfig
-
-    def __init__(self, config=None):
-        super().__init__(config)
-        self.OUTPUT_NODES = ((0, self.config.n_tanks - 1),)
 
     @property
     def n_nodes(self):
