@@ -4,7 +4,7 @@ Run on demand: `python benchmarks/bench_linear_solvers.py [--cases ID ...] [--re
 Each case is built once; the same compiled problem then runs `--steps` closed-loop steps under every
 linear-solver setting this Ipopt takes, the settings interleaved over `--repeats` repetitions (each
 starting one setting later) so machine noise hits all alike; medians. Ratios are to MUMPS with its
-automatic ordering (the library's default before issue 19); `*` marks the case's default now. Each
+automatic ordering (the library's default before the tuned defaults); `*` marks the case's default now. Each
 setting first solves once untimed with MUMPS's report on, which gives the ordering MUMPS really used
 (an ordering not compiled into this MUMPS falls back to another). Cases whose backend, embedding or
 surrogate this installation lacks are skipped, so new backends (`pyomo-casadi`) and formulations join

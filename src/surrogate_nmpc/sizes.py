@@ -21,20 +21,11 @@ from dataclasses import dataclass
 from .errors import ProblemTooLargeError
 from .memory import available_memory_bytes
 
-# Bytes of a build, calibrated on real builds (2026-12-22, this machine: the peak RSS of
-# `Transcriber.build` less the RSS before it, one process per case, estimates from this module):
-#   pyomo-cyipopt, mechanistic, direct:  b1 P = 40 -> 59 MB,  P = 400 -> 90 MB;  b2 P = 40 -> 65 MB, P = 400 -> 155 MB
-#   pyomo-cyipopt, efe (pinn), direct:   b1 P = 40 -> 66 MB,  P = 400 -> 73 MB
-#   pyomo-cyipopt, ece-fs (pinn), direct: b1 P = 40 -> 186 MB (14,990 variables, estimated 21,150);
-#                                        b2 P = 40 -> 404 MB (29,980 variables, estimated 42,300)
-#   casadi-ipopt: mechanistic and efe 3 to 64 MB; ece-fs (pinn) b1 P = 400 -> 241 MB (119,230 variables)
-# Fitting the two mechanistic pairs gives about 1,470 bytes per variable or constraint (Pyomo's
-# component objects and their CasADi translation) and 270 per Jacobian or Hessian nonzero on a base of
-# about 60 MB; at the rates below (rounded up, base 100 MB) the ece-fs builds come out at 220 and 411 MB
-# for the measured 186 and 404. The whole B3 ECE-FS closed loop on pyomo-cyipopt (docs/bench-records/b3) peaked
-# at 13.4 GB with its solves, where the rates give 7.7 GB: SAFETY_FACTOR covers the solver's
-# factorization and the rates' spread. Every backend is charged Pyomo's rates (casadi-ipopt is
-# over-estimated, by up to 10 times, never under).
+# Bytes of a build per variable or constraint (Pyomo's component objects and their CasADi translation)
+# and per Jacobian or Hessian nonzero, on a base: fitted to the peak memory of real builds
+# (docs/benchmarks.md, "Build memory", has the measurements), rounded up. SAFETY_FACTOR covers the
+# solver's factorization and the rates' spread. Every backend is charged Pyomo's rates (CasADi's own
+# builds take less, never more).
 BYTES_PER_ROW = 1500
 BYTES_PER_NONZERO = 300
 BASE_BYTES = 100 * 2**20

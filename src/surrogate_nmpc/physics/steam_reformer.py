@@ -3,7 +3,7 @@
 Species s = (CH4, H2O, H2, CO, CO2); reactions (1) CH4 + H2O ⇌ CO + 3 H2, (2) CO + H2O ⇌ CO2 + H2,
 (3) CH4 + 2 H2O ⇌ CO2 + 4 H2. States are the molar flows F_s on the nodes; the balance acts on the
 concentrations C_s = y_s P/(R T):  dC_s/dt = -(1/A) dF_s/dz + rho_c sum_j nu_js r_j.
-Units (shared/benchmarks.md): F mmol/s, z cm, A cm², C mmol/cm³, p bar, T K, rho_c g/cm³; the rate
+Units (the reference study's): F mmol/s, z cm, A cm², C mmol/cm³, p bar, T K, rho_c g/cm³; the rate
 formulas give kmol/(kg h), divided by 3.6 to mmol/(g s). T is an input, so everything that
 depends on it (rate and equilibrium constants) is array code too.
 """

@@ -1,6 +1,7 @@
 """Benchmarks 1 and 2 of the reference study: plug-flow reactors simulated by the method of lines.
 
-All numbers are those of `shared/benchmarks.md`; each one is a config field so users can vary them.
+The numbers are the reference study's, except where docs/benchmarks.md ("Modelling choices") says
+otherwise; each one is a config field so users can vary them.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class B1Config(PlantConfig):
 
 class IsothermalPFRPlant(GridPhysicsPlant, MethodOfLinesPlant):
     NAME = "b1"
-    DESCRIPTION = "Benchmark 1: isothermal PFR, second-order reaction (10 nodes, inputs C_in and F)"
+    DESCRIPTION = "Benchmark 1: isothermal PFR, second-order reaction (C on n_nodes nodes, inputs C_in and F)"
     Config = B1Config
     FIELDS = ("C",)
     INPUTS = ("C_in", "F")
@@ -131,7 +132,7 @@ class B2Config(PlantConfig):
 class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
     NAME = "b2"
     DESCRIPTION = (
-        "Benchmark 2: non-isothermal PFR with heat exchange (butane isomerization; C and T on 10 nodes)"
+        "Benchmark 2: non-isothermal PFR with heat exchange (butane isomerization; C and T on n_nodes nodes)"
     )
     Config = B2Config
     FIELDS = ("C", "T")

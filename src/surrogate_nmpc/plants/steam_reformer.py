@@ -1,6 +1,6 @@
 """Benchmark 3 of the reference study: methane steam reforming PFR, simulated by its own backward-Euler step.
 
-All numbers are those of `shared/benchmarks.md`; each one is a config field so users can vary them.
+The numbers are the reference study's (its Appendix A); each one is a config field so users can vary them.
 """
 
 from __future__ import annotations
