@@ -11,6 +11,8 @@ What is only *parsed*:
 - the other `surrogate-nmpc` lines (`train`, `bench`, `report`, `check-plugin`, `validate-surrogate`,
   `export`, and `run --config FILE` of a file the docs leave to the reader): their argument list through
   the command's own argparse parser, which refuses an unknown flag or a bad value;
+- a TOML file a command names by its path in the repository (`examples/experiment.toml`) must be
+  there: `run --config` then runs it, and a `bench` matrix must expand to cases;
 - `python SCRIPT …`: the script exists and compiles; `make TARGET`: the Makefile has the target;
   `pip install -e PATH`: PATH exists; `. .venv/bin/activate`: accepted as the set-up's step;
 - Python fragments (methods, decorated functions, class bodies quoted from a plugin, or a block naming
@@ -73,12 +75,31 @@ def small_run(argv: list[str], tmp_path: Path) -> list[str]:
     return argv
 
 
+def repository_files(argv: list[str]) -> list[str]:
+    """The command with each TOML file it names by a path in the repository (`examples/…`, run from the
+    repository root) made absolute, after checking that it is there: a reader pastes the line as it is.
+    A bare name (`my-run.toml`) is a file the docs show for the reader to write."""
+    checked = []
+    for word in argv:
+        if word.endswith(".toml") and "/" in word and not Path(word).is_absolute():
+            assert (ROOT / word).is_file(), f"the docs name {word}, which is not in the repository"
+            word = str(ROOT / word)
+        checked.append(word)
+    return checked
+
+
 def check_shell(words: list[str], tmp_path: Path, capsys) -> None:
     from surrogate_nmpc.cli import build_parser, main
 
     program, *argv = words
     if program == "surrogate-nmpc":
+        argv = repository_files(argv)
         missing_file = "--config" in argv and not Path(argv[argv.index("--config") + 1]).exists()
+        if argv[0] == "bench" and argv[1].endswith(".toml") and Path(argv[1]).is_absolute():
+            from surrogate_nmpc.bench.matrix import expand, load_matrix
+            from surrogate_nmpc.plugins import load_registry
+
+            assert expand(load_matrix(argv[1]), load_registry()), words  # a matrix with cases
         if argv[0] in RUN and not missing_file:
             if argv[0] == "run":
                 argv = small_run(argv, tmp_path)
@@ -151,3 +172,36 @@ def test_the_configuration_example_is_a_valid_experiment_file():
     data = tomllib.loads(example)
     checked = check_experiment(experiment_config(data), load_registry())
     assert data["transcriber"] == "direct" and checked["backend"][1].tol == 1e-8
+
+
+@pytest.mark.parametrize(
+    ("doc", "heading", "example"),
+    [
+        ("configuration.md", "## The experiment file (TOML)", "experiment.toml"),
+        ("benchmarks.md", "### Your own matrix", "cascade-matrix.toml"),
+    ],
+)
+def test_the_example_files_are_the_examples_the_docs_show(doc, heading, example):
+    """The README's `run --config` and `bench` lines run these files; the docs explain them: one text."""
+    text = (ROOT / "docs" / doc).read_text(encoding="utf-8").split(heading, 1)[1]
+    shown = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    assert (ROOT / "examples" / example).read_text(encoding="utf-8") == shown
+
+
+def test_the_readme_python_snippet_runs_twice_and_a_refusal_names_the_keywords(tmp_path, monkeypatch):
+    """A newcomer pastes it again: the second run replaces the first; without `overwrite` the refusal
+    names the Python keywords, not the command-line flags."""
+    import surrogate_nmpc as snmpc
+    from surrogate_nmpc.errors import ExistingOutputError
+
+    ((_, body),) = [p.values[:2] for p in blocks("python") if p.values[0].name == "README.md"]
+    monkeypatch.chdir(tmp_path)
+    code = compile(small_steps(body), "README.md snippet", "exec")
+    for _ in range(2):
+        exec(code, {"__name__": "__snippet__"})
+    assert len((tmp_path / "runs" / "b1" / "steps.jsonl").read_text().splitlines()) == 2
+    loop = snmpc.build({"plant": "b1"})
+    with pytest.raises(ExistingOutputError) as refused:
+        loop.run("runs/b1", n_steps=2)
+    assert "overwrite=True" in str(refused.value) and "resume=True" in str(refused.value)
+    assert "--" not in str(refused.value)
