@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-#: /work/…, /root/…, /home/NAME/…, /Users/NAME/… not inside a longer word or a relative path
+#: a checkout or home folder (work, root, home/NAME, Users/NAME at the top of the file system), not
+#: inside a longer word or a relative path; the samples below are split so that this file holds none
 MACHINE_PATH = re.compile(r"(?<![\w.~/-])/(?:work|root|hom[e]/[^/\s\"'`]+|User[s]/[^/\s\"'`]+)/")
 
 
@@ -26,7 +27,11 @@ def machine_paths(text: str) -> list[str]:
 
 @pytest.mark.parametrize(
     "line",
-    ['sys.path.insert(0, "/work/main/examples")', "--init-from /root/models/b3.json", "cd /home/alice/src"],
+    [
+        'sys.path.insert(0, "/' + 'work/main/examples")',
+        "--init-from /" + "root/models/b3.json",
+        "cd /" + "home/alice/src",
+    ],
 )
 def test_a_machine_path_is_found(line):
     assert machine_paths(line) == [line]
