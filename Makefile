@@ -9,7 +9,7 @@ STAMP := $(VENV)/.install-stamp
 $(STAMP): pyproject.toml constraints.txt plugins/cstr-cascade/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[all,test]" -e plugins/cstr-cascade
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[all,test,dev]" -e plugins/cstr-cascade
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -39,10 +39,10 @@ format: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow"
 
-## Benchmarks 1 and 2 in full (tables and figures in bench/b1, bench/b2; interrupted runs resume).
+## Benchmarks 1 and 2 in full (tables and figures in bench-results/b1, bench-results/b2; interrupted runs resume).
 bench: $(STAMP)
-	$(BIN)/surrogate-nmpc bench b1 --out bench/b1 --resume
-	$(BIN)/surrogate-nmpc bench b2 --out bench/b2 --resume
+	$(BIN)/surrogate-nmpc bench b1 --out bench-results/b1 --resume
+	$(BIN)/surrogate-nmpc bench b2 --out bench-results/b2 --resume
 
 clean:
-	rm -rf $(VENV) runs bench .pytest_cache .mypy_cache
+	rm -rf $(VENV) runs bench-results .pytest_cache .mypy_cache

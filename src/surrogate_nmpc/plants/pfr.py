@@ -1,6 +1,7 @@
 """Benchmarks 1 and 2 of the reference study: plug-flow reactors simulated by the method of lines.
 
-All numbers are those of `shared/benchmarks.md`; each one is a config field so users can vary them.
+The numbers are the reference study's, except where docs/benchmarks.md ("Modelling choices") says
+otherwise; each one is a config field so users can vary them.
 """
 
 from __future__ import annotations
@@ -52,11 +53,12 @@ class B1Config(PlantConfig):
 
 class IsothermalPFRPlant(GridPhysicsPlant, MethodOfLinesPlant):
     NAME = "b1"
-    DESCRIPTION = "Benchmark 1: isothermal PFR, second-order reaction (10 nodes, inputs C_in and F)"
+    DESCRIPTION = "Benchmark 1: isothermal PFR, second-order reaction (C on n_nodes nodes, inputs C_in and F)"
     Config = B1Config
     FIELDS = ("C",)
     INPUTS = ("C_in", "F")
     OUTPUTS = ("C_out",)
+    OUTPUT_NODES = ((0, -1),)  # the outlet
     UNITS = {"C": "mol/L", "C_in": "mol/L", "F": "1/time", "C_out": "mol/L", "t": "-"}
 
     config: B1Config
@@ -65,7 +67,6 @@ class IsothermalPFRPlant(GridPhysicsPlant, MethodOfLinesPlant):
         super().__init__(config)
         c = self.config
         self.physics = IsothermalPFR(dz=c.length / c.n_nodes, k=c.k)
-        self.OUTPUT_NODES = ((0, c.n_nodes - 1),)
 
     def state_bounds(self):
         lo, hi = self.config.c_bounds
@@ -131,12 +132,13 @@ class B2Config(PlantConfig):
 class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
     NAME = "b2"
     DESCRIPTION = (
-        "Benchmark 2: non-isothermal PFR with heat exchange (butane isomerization; C and T on 10 nodes)"
+        "Benchmark 2: non-isothermal PFR with heat exchange (butane isomerization; C and T on n_nodes nodes)"
     )
     Config = B2Config
     FIELDS = ("C", "T")
     INPUTS = ("C_in", "F", "T_a", "T_in")
     OUTPUTS = ("C_out", "T_out")
+    OUTPUT_NODES = ((0, -1), (1, -1))  # the outlet
     UNITS = {
         "C": "mol/L",
         "T": "K",
@@ -163,7 +165,6 @@ class NonIsothermalPFRPlant(SteadyStartPlant, MethodOfLinesPlant):
             activation_energy=c.activation_energy,
             gas_constant=c.gas_constant,
         )
-        self.OUTPUT_NODES = ((0, c.n_nodes - 1), (1, c.n_nodes - 1))
 
     def state_bounds(self):
         c = self.config
