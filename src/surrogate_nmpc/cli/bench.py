@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
     bp = sub.add_parser(
         "bench",
         help="run a benchmark matrix, each combination in its own process, and report it",
-        epilog="example:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench/b1-short",
+        epilog="example:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench-results/b1-short",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bp.add_argument(
@@ -36,7 +36,7 @@ def add_parser(sub) -> None:
         metavar="PATTERN",
         help="leave out combinations whose id matches (repeatable)",
     )
-    bp.add_argument("--out", help="output folder (default: bench/<matrix name>)")
+    bp.add_argument("--out", help="output folder (default: bench-results/<matrix name>)")
     bp.add_argument(
         "--resume", action="store_true", help="skip finished combinations, continue interrupted ones"
     )
@@ -83,7 +83,7 @@ def bench(args) -> int:
     if args.steps is not None:
         matrix.steps = args.steps
     cases = select(expand(matrix, registry), args.only, args.skip)
-    out_dir = Path(args.out or Path("bench") / matrix.name)
+    out_dir = Path(args.out or Path("bench-results") / matrix.name)
     try:
         outcomes = run_bench(
             cases,

@@ -12,7 +12,7 @@ def add_parser(sub) -> None:
     rep = sub.add_parser(
         "report",
         help="rebuild a bench's tables and figures from its records",
-        epilog="example:\n  surrogate-nmpc report bench/b1 --no-figures",
+        epilog="example:\n  surrogate-nmpc report bench-results/b1 --no-figures",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     rep.add_argument("dir", help="a folder written by `surrogate-nmpc bench`")

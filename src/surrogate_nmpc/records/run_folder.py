@@ -84,7 +84,7 @@ def prepare_run_folder(
     the run's to replace."""
     if resume and overwrite:
         raise ConfigError(
-            "--resume continues the run in the folder and --overwrite replaces it: give one of them"
+            "resume (--resume) continues the run in the folder and overwrite (--overwrite) replaces it: give one of them"
         )
     out_dir = Path(out_dir)
     existing = describe_run(out_dir)
@@ -102,13 +102,13 @@ def prepare_run_folder(
     if not isinstance(summary, dict) or not isinstance(summary.get("config"), dict):
         raise RecordError(
             f"cannot resume {out_dir}: its {SUMMARY_FILE} is missing or unreadable, so the configuration "
-            "of its steps is unknown; --overwrite replaces the run"
+            "of its steps is unknown; overwrite=True (--overwrite) replaces the run"
         )
     differences = config_differences(summary["config"], resolved, defaults)
     if differences:
         raise ConfigError(
             f"cannot resume {out_dir}: it was recorded with another configuration ({'; '.join(differences)}); "
-            "resume with the same settings, or --overwrite to replace it"
+            "resume with the same settings, or overwrite=True (--overwrite) to replace it"
         )
     steps = []
     for line_no, data in read_step_lines(out_dir):
