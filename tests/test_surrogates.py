@@ -1098,10 +1098,6 @@ class _Payload:
 @pytest.mark.parametrize(
     "where, message",
     [
-        (
-            "checkpoint.pt",
-            "checkpoints are now safetensors + JSON (checkpoint.json), and the old pickled format is not loaded",
-        ),
         ("checkpoint.json", "checkpoint.json' is not UTF-8 text"),
         ("checkpoint.safetensors", "checkpoint.safetensors is not a readable safetensors file"),
     ],
@@ -1114,7 +1110,7 @@ def test_a_pickle_in_place_of_a_checkpoint_is_refused_without_running(tmp_path, 
 
     marker = tmp_path / "payload-ran"
     buffer = io.BytesIO()
-    torch.save(_Payload(marker), buffer)  # as a crafted checkpoint.pt of earlier versions would be
+    torch.save(_Payload(marker), buffer)  # a crafted pickle, as torch.save writes checkpoints
     payload = buffer.getvalue()
     torch.load(io.BytesIO(payload), weights_only=False)
     assert marker.exists()  # the payload does run when unpickled, as `train --resume` used to
@@ -1248,26 +1244,6 @@ def test_cli_refuses_an_output_it_cannot_write_before_any_work(
     file.write_text("not a folder")
     status, _, err = run_cli(capsys, command, "b1", "--surrogate", "pinn", flag, str(where(file)))
     assert status == 2 and err == f"surrogate-nmpc: error: {flag} {message.format(f=file, d=tmp_path)}\n"
-
-
-def test_train_into_a_folder_with_an_old_pickled_checkpoint_needs_resume_or_overwrite(tmp_path, capsys):
-    (tmp_path / "checkpoint.pt").write_bytes(b"not opened")
-    status, _, err = run_cli(
-        capsys,
-        "train",
-        "b1",
-        "--surrogate",
-        "pinn",
-        "--out",
-        str(tmp_path),
-        "--samples",
-        "20",
-        "--epochs",
-        "1",
-        "--quiet",
-    )
-    assert status == 2 and "already holds a training run (checkpoint.pt)" in err
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".lock", "checkpoint.pt"]
 
 
 def tiny_train(out, *flags) -> list[str]:

@@ -274,7 +274,7 @@ class _PlantFigures:
         self.info = _plant_info(group)
         self.units = self.info.get("units", {})
         self.t_unit = self.units.get("t", "time")
-        self.monitored = set(self.info.get("monitored_outputs", []))  # absent from older records
+        self.monitored = set(self.info.get("monitored_outputs", []))
         self.base = next((r for r in group if r.case.baseline), None)
         self.direct = [r for r in group if r.case.approach != "shooting"]
         self.shooting = [r for r in group if r.case.approach == "shooting"]

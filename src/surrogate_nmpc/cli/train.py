@@ -181,7 +181,6 @@ def _flag_value(value) -> str:
 def train(args) -> int:
     from ..config import validate_options
     from ..interrupts import interrupt_on_signals
-    from ..surrogates.checkpoint import PICKLED_SUFFIX
     from ..surrogates.training import CHECKPOINT_FILE, TrainingConfig, save_training, train, training_outputs
 
     if not modules_available("matplotlib"):
@@ -226,8 +225,7 @@ def train(args) -> int:
         )
     # one trainer per folder: two would write over each other's checkpoint
     with OutputLock(out, "training folder"):
-        outputs = (checkpoint, checkpoint.with_suffix(PICKLED_SUFFIX))
-        outputs += tuple(training_outputs(out, plant.NAME, cls.NAME).values())
+        outputs = (checkpoint, *training_outputs(out, plant.NAME, cls.NAME).values())
         held = [p.name for p in outputs if p.exists()]
         if held and not (args.resume or args.overwrite):
             raise ExistingOutputError(

@@ -6,7 +6,7 @@ moments, the random generator's state) are raw arrays behind a JSON header, and 
 is JSON. The JSON names its tensor file and that file's SHA-256, and the tensor file's name
 carries the hash: a save writes the new tensor file beside the old one, then replaces the JSON
 (each whole or not at all), then removes the old tensors, so a kill at any moment leaves a JSON
-that describes a complete tensor file, and a full disk leaves the earlier checkpoint as it was. An old `checkpoint.pt` is refused without being opened.
+that describes a complete tensor file, and a full disk leaves the earlier checkpoint as it was.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ from ..user_files import read_bytes, read_json
 
 FORMAT = "surrogate-nmpc-checkpoint"
 FORMAT_VERSION = 1
-PICKLED_SUFFIX = ".pt"  # the pickled checkpoints of earlier versions, `checkpoint.pt`
 
 
 def _tensor_files(path: Path):
@@ -65,14 +64,7 @@ def load_checkpoint(path: Path) -> tuple[dict, dict]:
     """(info, tensors) of the checkpoint `path`, or a one-line `ConfigError` saying why it cannot be used."""
     from safetensors.torch import load
 
-    pickled = path.with_suffix(PICKLED_SUFFIX)
     if not path.is_file():
-        if pickled.is_file():
-            raise ConfigError(
-                f"cannot resume from {pickled}: checkpoints are now safetensors + JSON ({path.name}), and the "
-                "old pickled format is not loaded, for safety (unpickling can run code); train again without --resume, "
-                "or from the run's model with --init-from"
-            )
         raise ConfigError(f"nothing to resume: {path} does not exist (train without --resume first)")
     try:
         info = read_json(path, "checkpoint")
