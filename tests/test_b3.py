@@ -151,19 +151,24 @@ def test_config_names_the_bad_field():
 
 
 # ---- mechanistic closed loop ----------------------------------------------------------------------
+#: Benchmark 3 with its H2 setpoint step brought forward to k = 3 (from 15): 10 steps see the step and
+#: the rise after it
+EARLY_STEP = {"name": "b3", "options": {"f_h2_out_setpoint_changes": [[3, 6.69]]}}
+
+
 @pytest.fixture(scope="module")
 def casadi_loop(tmp_path_factory, registry):
     if not registry.get("backend", "casadi-ipopt").availability():
         pytest.skip("casadi-ipopt unavailable")
     out = tmp_path_factory.mktemp("b3-casadi")
-    summary = build({"plant": "b3", "steps": 22}, registry).run(out)
+    summary = build({"plant": EARLY_STEP, "steps": 10}, registry).run(out)
     return summary, read_jsonl(out / "steps.jsonl")
 
 
 @pytest.mark.slow
 def test_mechanistic_closed_loop_tracks_the_hydrogen_setpoint_within_bounds(casadi_loop, plant):
     summary, steps = casadi_loop
-    assert len(steps) == 22 and summary["n_failed"] == 0
+    assert len(steps) == 10 and summary["n_failed"] == 0
     assert all(s["status"] == "optimal" for s in steps)
     assert summary["n_variables"] == 31 * 250 + 10 * 3
     x = np.array([s["x"] for s in steps])
@@ -173,14 +178,14 @@ def test_mechanistic_closed_loop_tracks_the_hydrogen_setpoint_within_bounds(casa
     u_lo, u_hi = plant.input_bounds()
     assert np.all(u >= u_lo - 1e-9) and np.all(u <= u_hi + 1e-9)
     h2 = steps_array(steps, "y")[:, 1]
-    assert np.all(np.diff(h2[15:21]) > 0), h2[14:22]  # rises at every step k = 16..20
+    assert np.all(np.diff(h2[3:9]) > 0), h2  # rises at every step k = 4..8
 
 
 @pytest.mark.slow
 def test_pyomo_cyipopt_gives_the_casadi_closed_loop(casadi_loop, registry, plant, tmp_path):
     if not registry.get("backend", "pyomo-cyipopt").availability():
         pytest.skip("pyomo-cyipopt unavailable")
-    build({"plant": "b3", "backend": "pyomo-cyipopt", "steps": 3}, registry).run(tmp_path)
+    build({"plant": EARLY_STEP, "backend": "pyomo-cyipopt", "steps": 3}, registry).run(tmp_path)
     steps, reference = read_jsonl(tmp_path / "steps.jsonl"), casadi_loop[1][:3]
     assert all(s["status"] == "optimal" for s in steps)
     for key in ("u", "y"):

@@ -36,12 +36,22 @@ def test_every_registered_algebraic_backend_and_transcriber_is_in_the_matrix(reg
     assert transcribers == {t for _, t in MATRIX}
 
 
+#: each plant's closed loop: its setpoint change brought forward to step 8 (from 50) and 20 steps, so
+#: the loops agree through the change and the settling after it, in a fraction of the paper's run
+LOOPS = {
+    "b1": {"name": "b1", "options": {"setpoint_changes": [[8, 0.3]]}},
+    "b2": {"name": "b2", "options": {"t_out_setpoint_changes": [[8, 312.0]]}},
+}
+STEPS = 20
+
+
 def _run(registry, plant, backend, transcriber, steps, out):
     entry = registry.get("backend", backend)
     availability = entry.availability()
     if not availability:
         pytest.skip(f"{backend}: {availability.reason}")
-    build({"plant": plant, "backend": backend, "transcriber": transcriber, "steps": steps}, registry).run(out)
+    experiment = {"plant": LOOPS[plant], "backend": backend, "transcriber": transcriber, "steps": steps}
+    build(experiment, registry).run(out)
     return read_jsonl(out / "steps.jsonl")
 
 
@@ -70,15 +80,15 @@ def references(tmp_path_factory, registry):
 @pytest.mark.slow
 @pytest.mark.parametrize("backend, transcriber", [m for m in MATRIX if m != REFERENCE])
 def test_benchmark_1_closed_loops_agree(backend, transcriber, registry, references, tmp_path):
-    steps = _run(registry, "b1", backend, transcriber, 100, tmp_path)
-    _assert_same_closed_loop("b1", steps, references("b1", 100), registry)
+    steps = _run(registry, "b1", backend, transcriber, STEPS, tmp_path)
+    _assert_same_closed_loop("b1", steps, references("b1", STEPS), registry)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("backend, transcriber", [m for m in MATRIX if m != REFERENCE])
 def test_benchmark_2_closed_loops_agree(backend, transcriber, registry, references, tmp_path):
-    steps = _run(registry, "b2", backend, transcriber, 60, tmp_path)
-    _assert_same_closed_loop("b2", steps, references("b2", 60), registry)
+    steps = _run(registry, "b2", backend, transcriber, STEPS, tmp_path)
+    _assert_same_closed_loop("b2", steps, references("b2", STEPS), registry)
 
 
 def test_pynumero_reports_why_it_is_unavailable(registry):

@@ -314,9 +314,9 @@ def _closed_loop(plant, surrogate, embedding, backend, steps, out, plant_options
 @pytest.mark.parametrize(
     "plant, surrogate, steps, plant_options",
     [
-        ("b1", "pinn", 10, {}),
-        ("b1", "picnn", 10, {"prediction_horizon": 10}),
-        ("b2", "picnn", 10, {"prediction_horizon": 10}),
+        ("b1", "pinn", 6, {}),
+        ("b1", "picnn", 6, {"prediction_horizon": 10}),
+        ("b2", "picnn", 6, {"prediction_horizon": 10}),
     ],
 )
 def test_embeddings_give_the_same_closed_loop(plant, surrogate, steps, plant_options, tmp_path):
