@@ -133,11 +133,7 @@ def hold_room(path: Path, size: int, least: int) -> None:
     (a nearly full disk is where it is needed); where even this does not fit, nothing is held."""
     for wanted in (size, least):
         try:
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)
-            try:
-                write_all(fd, bytes(wanted))  # written, not a sparse file: the blocks are taken
-            finally:
-                os.close(fd)
+            _write_synced(path, bytes(wanted))  # written, not a sparse file: the blocks are taken
             return
         except OSError:
             path.unlink(missing_ok=True)
