@@ -28,7 +28,7 @@ def machine_paths(text: str) -> list[str]:
 @pytest.mark.parametrize(
     "line",
     [
-        'sys.path.insert(0, "/' + 'work/main/examples")',
+        'sys.path.insert(0, "/' + 'work/checkout/examples")',
         "--init-from /" + "root/models/b3.json",
         "cd /" + "home/alice/src",
     ],

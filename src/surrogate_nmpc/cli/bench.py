@@ -8,8 +8,8 @@ from pathlib import Path
 
 from ..errors import ConfigError
 from ..progress import add_verbosity, logger
-from ..safe_writes import add_overwrite
 from .exit_status import EXIT_INTERRUPTED
+from .write_rule import add_overwrite
 
 
 def add_parser(sub) -> None:

@@ -8,9 +8,9 @@ import argparse
 from ..errors import ConfigError, UnavailablePluginError
 from ..interfaces.component import modules_available
 from ..paths import check_writable_file
-from ..safe_writes import add_overwrite
 from ..surrogates.neural import NeuralSurrogate
 from .surrogate_options import add_plant_options, bound_surrogate
+from .write_rule import add_overwrite
 
 
 def add_parser(sub) -> None:

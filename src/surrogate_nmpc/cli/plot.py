@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..safe_writes import add_overwrite
+from .write_rule import add_overwrite
 
 
 def add_parser(sub) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..progress import logger
-from ..safe_writes import add_overwrite
+from .write_rule import add_overwrite
 
 
 def add_parser(sub) -> None:

@@ -10,8 +10,8 @@ from pathlib import Path
 from ..errors import ConfigError
 from ..interfaces import KINDS
 from ..progress import add_verbosity, logger
-from ..safe_writes import add_overwrite
 from .exit_status import EXIT_INTERRUPTED
+from .write_rule import add_overwrite
 
 
 def add_parser(sub) -> None:

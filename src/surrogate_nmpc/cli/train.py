@@ -14,7 +14,6 @@ from ..output_lock import OutputLock
 from ..paths import check_writable_dir
 from ..process import set_torch_threads
 from ..progress import add_verbosity, logger
-from ..safe_writes import add_overwrite
 from ..status import TrainingEnd
 from ..surrogates.neural import NeuralSurrogate
 from .exit_status import EXIT_INTERRUPTED
@@ -26,6 +25,7 @@ from .surrogate_options import (
     plant_options,
     sampling_ranges,
 )
+from .write_rule import add_overwrite
 
 #: hyperparameter flags -> architecture fields (each surrogate accepts those its ARCHITECTURE has)
 ARCHITECTURE_FLAGS = ("hidden_layers", "width", "conv_layers", "channels", "kernel_size", "activation")
