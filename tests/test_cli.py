@@ -33,6 +33,20 @@ def test_run_writes_records_and_prints_a_summary(tmp_path):
     assert summary["n_steps"] == 4 and summary["config"]["embedding"]["name"] == "mechanistic"
 
 
+def test_a_run_whose_solves_failed_says_so_in_its_last_line_and_summary(tmp_path):
+    """Every step runs on the controller's fallback when every solve fails; `completed` alone would hide
+    it, so the summary's `failure` and the last line count the failures, and the exit status is 1."""
+    proc = run_cli("run", "b1", "--steps", "2", "--set", "backend.options.max_iter=1", "--out", str(tmp_path))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["completed"] == "completed" and summary["n_failed"] == 2
+    assert summary["failure"].startswith("2 of 2 solves failed (max_iterations x2)")
+    assert proc.stderr.strip().splitlines()[-1] == f"completed, but {summary['failure']}"
+    assert proc.returncode == 1
+    ok = run_cli("run", "b1", "--steps", "1", "--out", str(tmp_path / "ok"), "--quiet")
+    assert ok.returncode == 0 and ok.stderr == "", ok.stderr
+    assert json.loads((tmp_path / "ok" / "summary.json").read_text())["failure"] is None
+
+
 def test_run_from_a_toml_file_with_cli_overrides(tmp_path):
     cfg = tmp_path / "exp.toml"
     cfg.write_text('steps = 10\n[plant]\nname = "b2"\n[plant.options]\ncontrol_horizon = 4\n')

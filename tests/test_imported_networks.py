@@ -650,3 +650,22 @@ def test_a_swish_with_another_alpha_is_refused():
     )
     with pytest.raises(UnsupportedNetworkError, match="Swish with alpha = 2"):
         describe_onnx(helper.make_model(graph), PLANT)
+
+
+def test_a_user_network_runs_on_one_torch_thread_unless_told_otherwise(user_mlp, tmp_path):
+    """The `onnx` surrogate and `from_torch` share the built-in surrogates' default: one thread, set when
+    the closed loop is assembled; `torch_threads` changes it."""
+    import torch
+
+    from surrogate_nmpc import from_torch
+
+    _, module = user_mlp
+    config = {"plant": {"name": "b1", "options": SHORT_HORIZON}, "embedding": "efe", "steps": 1}
+    torch.set_num_threads(2)
+    build(config, surrogate=from_torch(module, PLANT))
+    assert torch.get_num_threads() == 1
+    path = export(module, tmp_path / "user.onnx")
+    build({**config, "surrogate": {"name": "onnx", "options": {"model": str(path), "torch_threads": 2}}})
+    assert torch.get_num_threads() == 2
+    build({**config, "surrogate": {"name": "onnx", "options": {"model": str(path)}}})
+    assert torch.get_num_threads() == 1

@@ -116,8 +116,8 @@ class _Running:
             )
         elif code == 0 and ended is RunEnd.TIME_LIMIT:
             state, message = CaseState.TIME_LIMIT, f"reached its {self.time_limit_s:g} s limit between steps"
-        elif code == 0 and steps >= self.n_steps:
-            state, message = CaseState.COMPLETED, ""
+        elif code == 0 and steps >= self.n_steps:  # its failed solves, if any, in the message
+            state, message = CaseState.COMPLETED, failure
         elif code == 2 or ended is RunEnd.FAILED:
             state, message = CaseState.FAILED, failure or _log_tail(self.case_dir)
         else:

@@ -213,7 +213,9 @@ def run(args) -> int:
         from ..plots import plot_runs
 
         say(f"figures: {', '.join(str(p) for p in plot_runs([out_dir], overwrite=True))}")
-    return 0
+    if summary["n_failed"]:  # the last line, quiet or not: the loop ran, its solves did not all succeed
+        print(f"{summary['completed']}, but {summary['failure']}", file=sys.stderr)
+    return 1 if summary["n_steps"] and summary["n_failed"] == summary["n_steps"] else 0
 
 
 def _print_summary(summary: dict, out_dir: Path) -> None:

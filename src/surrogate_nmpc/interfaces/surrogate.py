@@ -5,8 +5,21 @@ from __future__ import annotations
 from abc import abstractmethod
 
 import numpy as np
+from pydantic import Field
 
-from .component import Availability, Component
+from .component import Availability, Component, ComponentConfig
+
+
+class NetworkSurrogateConfig(ComponentConfig):
+    """What every network surrogate takes, built-in or read from a file: one default for the thread count,
+    set where the process sets its threads (`assembly.assemble`, the surrogate commands)."""
+
+    torch_threads: int | None = Field(
+        1,
+        ge=1,
+        description="torch intra-op threads while the controller runs; these networks are small, so one "
+        "thread is fastest, and more threads collapse when another process shares the cores (None: torch's default)",
+    )
 
 
 class Surrogate(Component):

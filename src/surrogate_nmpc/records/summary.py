@@ -82,6 +82,20 @@ class RunSummary:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+def failed_solves(steps: list[StepRecord]) -> str | None:
+    """What a run that went through its steps says of its failed solves: how many of how many, and
+    their statuses; None when every solve succeeded. A run whose solves failed still ran every step
+    (the controller held its input), so its summary and last line say this beside `completed`."""
+    failed = [s.status for s in steps if not s.status.success]
+    if not failed:
+        return None
+    counts = ", ".join(f"{status} x{failed.count(status)}" for status in dict.fromkeys(failed))
+    held = "every step's" if len(failed) == len(steps) else "those steps'"
+    return (
+        f"{len(failed)} of {len(steps)} solves failed ({counts}); {held} input was the controller's fallback"
+    )
+
+
 def monitored_outputs(plant: Plant) -> list[str]:
     """Outputs with tracking weight 0: recorded, not tracked."""
     weights = np.asarray(plant.output_weights(), dtype=float)
@@ -108,7 +122,7 @@ def run_summary(
     return RunSummary(
         config=config,
         completed=ended,
-        failure=failure,
+        failure=failure if failure is not None or ended is not RunEnd.COMPLETED else failed_solves(steps),
         n_variables=n_variables,
         n_constraints=n_constraints,
         build_time_s=build_time_s,

@@ -18,9 +18,9 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import ConfigError, ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
-from ..interfaces.component import Availability, ComponentConfig, modules_available
+from ..interfaces.component import Availability, modules_available
 from ..interfaces.plant import Plant
-from ..interfaces.surrogate import Surrogate, batched
+from ..interfaces.surrogate import NetworkSurrogateConfig, Surrogate, batched
 from ..user_files import read_bytes
 
 #: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
@@ -28,7 +28,7 @@ from ..user_files import read_bytes
 CHECK_POINTS, CHECK_RTOL, CHECK_RTOL_FLOAT32 = 8, 1e-9, 1e-4
 
 
-class OnnxSurrogateConfig(ComponentConfig):
+class OnnxSurrogateConfig(NetworkSurrogateConfig):
     model: str | None = Field(
         None, description="the .onnx file (required, unless the surrogate comes from from_torch)"
     )

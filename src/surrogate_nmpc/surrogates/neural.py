@@ -20,8 +20,8 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import ModelFileError, NotBoundError
-from ..interfaces.component import Availability, ComponentConfig, modules_available
-from ..interfaces.surrogate import Surrogate, batched
+from ..interfaces.component import Availability, modules_available
+from ..interfaces.surrogate import NetworkSurrogateConfig, Surrogate, batched
 from ..paths import shipped_models_folder
 from .architecture import CNNArchitecture, FNNArchitecture
 
@@ -49,7 +49,7 @@ def shipped_model(plant, surrogate: str) -> Path:
     return next((path for path in candidates if path.is_file()), candidates[-1])
 
 
-class NeuralSurrogateConfig(ComponentConfig):
+class NeuralSurrogateConfig(NetworkSurrogateConfig):
     model: str | None = Field(
         None,
         description="model file (.json or .safetensors, or their common stem); default: the shipped model for the plant",
@@ -58,12 +58,6 @@ class NeuralSurrogateConfig(ComponentConfig):
         False,
         description="bind a model trained with other physics options of the plant (constants, dt); "
         "the differences are recorded with the bound model",
-    )
-    torch_threads: int | None = Field(
-        1,
-        ge=1,
-        description="torch intra-op threads while the controller runs; these networks are small, so one "
-        "thread is fastest, and more threads collapse when another process shares the cores (None: torch's default)",
     )
 
 
