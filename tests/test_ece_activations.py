@@ -9,7 +9,7 @@ from conftest import needs, read_jsonl, steps_array
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import FormulationMismatchError
-from surrogate_nmpc.networks.activations import NAMES
+from surrogate_nmpc.networks.activations import NAMES, Activation
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
 
 pytestmark = needs("torch", "safetensors", "pyomo", "casadi", "cyipopt", "omlt")
@@ -60,9 +60,23 @@ def check(embedding_name, model):
 
 
 @pytest.mark.parametrize("embedding", EMBEDDINGS)
-@pytest.mark.parametrize("activation", NAMES)
+@pytest.mark.parametrize("activation", [name for name in NAMES if Activation(name).in_pyomo])
 def test_formulation_check_passes_for_every_activation(tmp_path, activation, embedding):
     check(embedding, model_file(tmp_path, activation))  # raises FormulationMismatchError otherwise
+
+
+@pytest.mark.parametrize("embedding", EMBEDDINGS)
+def test_gelu_is_refused_on_pyomo_in_one_line_for_want_of_erf(tmp_path, embedding):
+    from surrogate_nmpc.errors import UnsupportedNetworkError
+
+    config = {
+        "plant": {"name": "b1", "options": SHORT},
+        "surrogate": {"name": "pinn", "options": {"model": str(model_file(tmp_path, "gelu"))}},
+        "embedding": embedding,
+        "backend": "pyomo-cyipopt",
+    }
+    with pytest.raises(UnsupportedNetworkError, match=r"layer 1 uses gelu, which has no Pyomo expression"):
+        build(config)
 
 
 @pytest.mark.parametrize("embedding", EMBEDDINGS)

@@ -279,7 +279,8 @@ def test_every_embedding_runs_a_closed_loop_on_a_user_network(user_mlp, tmp_path
 
 @pytest.mark.parametrize("activation", NAMES)
 def test_the_structured_derivatives_are_exact_for_every_activation(activation):
-    """An untrained module of each activation (leaky_relu and elu with alpha other than the defaults)."""
+    """An untrained module of each activation (leaky_relu, elu and hardtanh with parameters other than
+    the defaults), read from torch's export of it."""
     import torch
 
     from surrogate_nmpc import from_torch
@@ -292,6 +293,11 @@ def test_the_structured_derivatives_are_exact_for_every_activation(activation):
         "leaky_relu": torch.nn.LeakyReLU(0.2),
         "elu": torch.nn.ELU(0.7),
         "silu": torch.nn.SiLU(),
+        "selu": torch.nn.SELU(),
+        "gelu": torch.nn.GELU(),
+        "gelu_tanh": torch.nn.GELU(approximate="tanh"),
+        "mish": torch.nn.Mish(),
+        "hardtanh": torch.nn.Hardtanh(-0.5, 2.0),
     }[activation]
     torch.manual_seed(0)
     module = torch.nn.Sequential(torch.nn.Linear(N_X + N_U, 12), act, torch.nn.Linear(12, N_X)).double()
@@ -350,10 +356,13 @@ def test_batch_normalization_in_eval_mode_is_read_as_the_affine_map_it_is():
     norm.weight.normal_()
     norm.bias.normal_()
     x, u, _ = plant_data(10, seed=5)
-    surrogate = from_torch(module, PLANT)
-    np.testing.assert_allclose(
-        surrogate.predict(x, u), module_output(module.eval(), x, u), rtol=0, atol=1e-12
-    )
+    with pytest.raises(
+        UnsupportedNetworkError, match=r"in training mode, where its batch normalization '1'.*module.eval\(\)"
+    ):
+        from_torch(module, PLANT)  # a fresh module is in training mode: batch statistics, another function
+    assert module.training
+    surrogate = from_torch(module.eval(), PLANT)
+    np.testing.assert_allclose(surrogate.predict(x, u), module_output(module, x, u), rtol=0, atol=1e-12)
     assert len(surrogate.description().layers) == 2  # folded into the first layer
 
 
@@ -368,15 +377,15 @@ def test_an_unsupported_operator_is_named_with_the_supported_list():
     import torch
 
     module = torch.nn.Sequential(
-        torch.nn.Linear(N_X + N_U, 8), torch.nn.GELU(), torch.nn.Linear(8, N_X)
+        torch.nn.Linear(N_X + N_U, 8), torch.nn.Softsign(), torch.nn.Linear(8, N_X)
     ).double()
     from surrogate_nmpc import from_torch
 
     with pytest.raises(UnsupportedNetworkError) as exc_info:
         from_torch(module, PLANT)
     message = one_line(exc_info)
-    assert "node '/1/Gelu' (Gelu) is not supported" in message
-    assert "supported operators: Gemm, MatMul" in message and "Tanh" in message
+    assert "node '/1/Abs' (Abs) is not supported" in message  # Softsign: x / (1 + abs(x))
+    assert "supported operators: Gemm, MatMul" in message and "Tanh, " in message and "Gelu" in message
 
 
 def test_a_skip_connection_from_the_network_input_is_read():
@@ -669,3 +678,70 @@ def test_a_user_network_runs_on_one_torch_thread_unless_told_otherwise(user_mlp,
     assert torch.get_num_threads() == 2
     build({**config, "surrogate": {"name": "onnx", "options": {"model": str(path)}}})
     assert torch.get_num_threads() == 1
+
+
+class SlicingNet:
+    """A user's network that takes x and u apart with every kind of slice torch writes (an open end,
+    a negative start, a step) and chains the activations people use between its layers."""
+
+    @staticmethod
+    def make(beta_softplus: bool):
+        import torch
+
+        class Net(torch.nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.inp = torch.nn.Linear(N_X + N_U, 16)
+                self.hidden = torch.nn.ModuleList(torch.nn.Linear(16, 16) for _ in range(4))
+                self.acts = torch.nn.ModuleList(
+                    [
+                        torch.nn.GELU(),
+                        torch.nn.Mish(),
+                        torch.nn.SELU(),
+                        torch.nn.GELU(approximate="tanh"),
+                        torch.nn.Softplus(beta=2.0) if beta_softplus else torch.nn.Hardtanh(-0.5, 2.0),
+                    ]
+                )
+                self.out = torch.nn.Linear(16, N_X)
+                self.u_gain = torch.nn.Linear(N_U, N_X)
+
+            def forward(self, v):
+                x, u, last = v[:, :N_X], v[:, N_X:], v[:, -N_U:]  # u: an open end (INT64_MAX)
+                h = self.acts[0](self.inp(torch.cat([x, u], dim=1)))
+                for layer, act in zip(self.hidden, self.acts[1:]):
+                    h = act(layer(h))
+                every_other = x[:, ::2].repeat_interleave(2, dim=1)  # a slice with a step
+                return x + 0.1 * self.out(h) + 0.01 * self.u_gain(last) + 0 * every_other
+
+        torch.manual_seed(3)
+        return Net().double().eval()
+
+
+@pytest.mark.filterwarnings("ignore:surrogate 'onnx' from .*nothing here runs the graph")
+@pytest.mark.parametrize("dynamo", [False, True], ids=["torchscript", "default-exporter"])
+def test_both_exporters_files_with_open_slices_and_every_smooth_activation_are_read(dynamo, tmp_path):
+    """torch.onnx.export as users call it: the default (dynamo) exporter writes its weights to a
+    `.onnx.data` file beside the model, both write open slice ends as INT64_MAX; what is read predicts
+    what the module computes (and agrees with ONNX Runtime at bind)."""
+    import contextlib
+    import io
+
+    import torch
+
+    # the default exporter's Softplus(beta) adds a threshold switch (Where), which is not read; ONNX
+    # Runtime has no float64 Selu, so that file's agreement check is skipped with a warning (filtered)
+    module = SlicingNet.make(beta_softplus=not dynamo)
+    path = tmp_path / "user.onnx"
+    with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, (torch.zeros(2, N_X + N_U, dtype=torch.float64),), str(path), dynamo=dynamo)
+    assert (tmp_path / "user.onnx.data").exists() == dynamo
+    surrogate = onnx_surrogate(path)
+    names = [str(layer.activation) for layer in surrogate.description().layers]
+    last = "softplus" if not dynamo else "hardtanh(min=-0.5, max=2)"
+    assert names == ["gelu", "mish", "selu", "gelu_tanh", last, "None"]
+    x, u, _ = plant_data(20, seed=4)
+    # the default exporter stores the module's Python scalars (0.1, 0.01) as float32 constants
+    atol = 1e-8 if dynamo else 1e-12
+    np.testing.assert_allclose(surrogate.predict(x, u), module_output(module, x, u), rtol=0, atol=atol)
+    assert_derivatives_match(PLANT, surrogate)

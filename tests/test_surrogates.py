@@ -535,7 +535,7 @@ def _edit_metadata(meta, change):
             "missing ['layers.3.bias'",
         ),
         (
-            lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(activation="gelu")),
+            lambda w, m: _edit_metadata(m, lambda d: d["architecture"].update(activation="softsign")),
             "invalid architecture",
         ),
         (lambda w, m: _edit_metadata(m, lambda d: d.pop("scaling")), "missing entries scaling"),

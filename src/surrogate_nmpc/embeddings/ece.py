@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from ..errors import FormulationMismatchError, ProblemTooLargeError
+from ..errors import FormulationMismatchError, ProblemTooLargeError, UnsupportedNetworkError
 from ..interfaces.component import ComponentConfig, modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
 from ..memory import available_memory_bytes
@@ -163,6 +163,12 @@ class OMLTEmbedding(Embedding):
         import pyomo.environ as pyo
         from omlt import OmltBlock
 
+        for index, layer in enumerate(description.layers):
+            if layer.activation is not None and not layer.activation.in_pyomo:
+                raise UnsupportedNetworkError(
+                    f"{self.NAME} on a Pyomo backend: layer {index + 1} uses {layer.activation}, which has no Pyomo "
+                    "expression (Pyomo has no erf); use casadi-ipopt, efe, or GELU(approximate='tanh')"
+                )
         self.refuse_if_too_large(description, surrogate, len(x))
         formulation = ECEFormulation(description, self.FULL_SPACE, self.config.initialize)
         if self.config.check_formulation:

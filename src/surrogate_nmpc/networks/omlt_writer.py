@@ -45,8 +45,9 @@ from .description import interval_affine
 
 
 def has_positive_part(activation) -> bool:
-    """Whether a layer with this activation gets the variable p = max(ẑ, 0) in full space."""
-    return activation is not None and not activation.smooth
+    """Whether a layer with this activation gets the variable p = max(ẑ, 0) in full space: an exact
+    (unsmoothed) activation with one kink at 0 (hardtanh, with two, is written with abs() instead)."""
+    return activation is not None and not activation.smooth and activation.single_kink
 
 
 def _bound(variables, lo, hi):
@@ -67,7 +68,7 @@ def activation_constraint(activations):
         z_lo, z_hi = np.full_like(lo, -np.inf), np.full_like(hi, np.inf)
         z_lo[bounded], z_hi[bounded] = activation.interval(lo[bounded], hi[bounded])
         _bound(layer_block.z.values(), z_lo, z_hi)
-        if activation.smooth:
+        if not has_positive_part(activation):
             layer_block.activation = pyo.Constraint(
                 index, rule=lambda b, *j: b.z[j] == activation.pyomo(b.zhat[j])
             )

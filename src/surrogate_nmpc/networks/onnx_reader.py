@@ -28,15 +28,17 @@ residual network), n_states values per batch row in the same order, any shape.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..errors import UnsupportedNetworkError
 from ..user_files import checked_path
-from .activations import ONNX_OPS, Activation
+from .activations import ONNX_OPS, SELU_ALPHA, SELU_SCALE, Activation
 from .description import MAX_PARAMETERS, Layer, NetworkDescription, Scaling
 
 
@@ -58,6 +60,10 @@ class _Activated:
     node: str
     output: _Affine | None = field(default=None)
 
+    @property
+    def name(self) -> str:
+        return self.activation.name
+
 
 class _Reader:
     """The graph's values, node by node (`run`): constants as arrays, values computed from the input as
@@ -72,7 +78,7 @@ class _Reader:
         self.layers: list[tuple[np.ndarray, np.ndarray | None, np.ndarray, Activation | None]] = []
         self.widths = [self.n]  # of each base's values: the network input, then each layer's output
         self.values: dict[str, object] = {
-            t.name: numpy_helper.to_array(t).astype(np.float64) for t in self.graph.initializer
+            t.name: _numeric(numpy_helper.to_array(t)) for t in self.graph.initializer
         }
         eye = np.eye(self.n)
         for name, (start, shape) in inputs.items():
@@ -116,6 +122,10 @@ class _Reader:
 
     def affine(self, value) -> _Affine | np.ndarray:
         """The value itself, or the output of the layer a pending activation closes (made once)."""
+        if isinstance(value, _Composed):
+            raise UnsupportedNetworkError(
+                f"node {value.node!r}: Tanh of a Softplus is read only as half of a Mish, x * Tanh(Softplus(x))"
+            )
         if isinstance(value, _Activated):
             if value.output is None:
                 value.output = self.close_layer(value.pre, value.activation, f"node {value.node!r}")
@@ -173,6 +183,13 @@ class _Node:
 
 
 # ---- helpers of the node readers ---------------------------------------------------------------
+def _numeric(array: np.ndarray) -> np.ndarray:
+    """A stored tensor as float64, or as int64 where it holds integers: slice bounds, shapes and axes
+    keep their exact values (INT64_MAX, an open slice end, has no float64 twin)."""
+    kind = np.asarray(array).dtype.kind
+    return np.asarray(array, dtype=np.int64 if kind in "iub" else np.float64)
+
+
 def _constant(value, where, what):
     if isinstance(value, _Affine):
         raise UnsupportedNetworkError(f"{where}: {what} must be a constant, not computed from the input")
@@ -192,16 +209,39 @@ def _apply(where, fn, value, constants=()):
     return _Affine(value.base, full)
 
 
+#: x * f(x) as one activation: f's name (a pending activation of x) -> the product's
+_PRODUCTS = {"sigmoid": "silu", "tanh(softplus)": "mish"}
+
+
 def _silu(inputs):
-    """x * Sigmoid(x), in either order, as one silu activation (None if the product is not one)."""
+    """x * Sigmoid(x) (silu) or x * Tanh(Softplus(x)) (mish, as the TorchScript exporter writes it), in
+    either order, as one activation (None if the product is not one)."""
     for a, b in (inputs, inputs[::-1]):
         if (
-            isinstance(b, _Activated)
-            and b.activation.name == "sigmoid"
+            isinstance(b, (_Activated, _Composed))
+            and b.name in _PRODUCTS
             and b.output is None
             and (a.output if isinstance(a, _Activated) else a) is b.pre
         ):
-            return _Activated(b.pre, Activation("silu"), b.node)
+            return _Activated(b.pre, Activation(_PRODUCTS[b.name]), b.node)
+    return None
+
+
+@dataclass(eq=False)
+class _Composed:
+    """Tanh(Softplus(x)), not yet known to be half of a Mish (x * Tanh(Softplus(x))); used any other
+    way it is refused, as the two layers it would be have no affine map between them."""
+
+    pre: _Affine
+    name: str
+    node: str
+    output: None = None
+
+
+def _mish(n: _Node, inner: _Activated, outer: Activation):
+    """Tanh of a pending Softplus: the half of a Mish that waits for its product with x."""
+    if outer.name == "tanh" and inner.activation.name == "softplus":
+        return _Composed(inner.pre, "tanh(softplus)", n.name)
     return None
 
 
@@ -211,7 +251,7 @@ def _read_constant(n: _Node):
 
     if "value" not in n.attrs:
         raise UnsupportedNetworkError(f"{n.where}: only a tensor `value` is read")
-    return numpy_helper.to_array(n.attrs["value"]).astype(np.float64)
+    return _numeric(numpy_helper.to_array(n.attrs["value"]))
 
 
 #: computed on constants only: the shape arithmetic exporters write for expand() and repeat()
@@ -233,15 +273,15 @@ def _read_on_constants(n: _Node):
         )
     compute = CONSTANT_OPS[n.op]
     if n.op == "ConstantOfShape" and "value" in n.attrs:
-        return compute(*n.inputs, float(numpy_helper.to_array(n.attrs["value"]).ravel()[0]))
-    return np.asarray(compute(*n.inputs), dtype=np.float64)
+        return _numeric(compute(*n.inputs, numpy_helper.to_array(n.attrs["value"]).ravel()[0]))
+    return _numeric(compute(*n.inputs))
 
 
 def _read_shape(n: _Node):
     """Shape of a value: the batch read as 1, as every other node reads it."""
     shape = getattr(n.inputs[0], "pre", n.inputs[0])
     shape = (1, *shape.values.shape[1:]) if isinstance(shape, _Affine) else np.shape(shape)
-    return np.asarray(shape[n.attrs.get("start", 0) : n.attrs.get("end")], dtype=np.float64)
+    return np.asarray(shape[n.attrs.get("start", 0) : n.attrs.get("end")], dtype=np.int64)
 
 
 def _read_gather(n: _Node):
@@ -263,13 +303,22 @@ def _read_gemm(n: _Node):
 
 
 #: op type -> (the operation, whether it is affine in its right operand, whether two values may enter)
-ARITHMETIC = {
+ARITHMETIC: dict[str, tuple[Callable[..., Any], bool, bool]] = {
     "MatMul": (np.matmul, True, False),
     "Add": (np.add, True, True),
     "Sub": (np.subtract, True, True),
     "Mul": (np.multiply, True, False),
-    "Div": (np.divide, False, False),
+    "Div": (
+        lambda a, b: np.trunc(np.divide(a, b)).astype(np.int64) if _integers(a, b) else np.divide(a, b),
+        False,
+        False,
+    ),
 }
+
+
+def _integers(*values) -> bool:
+    """Whether every value is an integer constant (ONNX's integer arithmetic: a Div truncates)."""
+    return all(isinstance(v, np.ndarray) and v.dtype.kind == "i" for v in values)
 
 
 def _read_arithmetic(n: _Node):
@@ -365,10 +414,12 @@ def _read_identity(n: _Node):
 
 
 def _read_cast(n: _Node):
-    if n.attrs.get("to") not in (1, 10, 11, 16):  # float, float16, double, bfloat16
-        raise UnsupportedNetworkError(f"{n.where}: a cast to a non-float type is read on constants only")
-    value = n.args[0]
-    return value if isinstance(value, _Affine) else np.asarray(value, dtype=np.float64)
+    value, to_float = n.args[0], n.attrs.get("to") in (1, 10, 11, 16)  # float, float16, double, bfloat16
+    if isinstance(value, _Affine):
+        if not to_float:
+            raise UnsupportedNetworkError(f"{n.where}: a cast to a non-float type is read on constants only")
+        return value
+    return np.asarray(value, dtype=np.float64) if to_float else np.asarray(value).astype(np.int64)
 
 
 def _reshape(where, value, target: list[int]):
@@ -461,7 +512,7 @@ def _read_slice(n: _Node):
     never along the batch of a value computed from the input."""
     where = n.where
     value, starts, ends, axes, steps = (*n.args, None, None)[:5]
-    starts, ends = (_constant(a, where, "its bounds").astype(np.int64) for a in (starts, ends))
+    starts, ends = (np.asarray(_constant(a, where, "its bounds"), dtype=np.int64) for a in (starts, ends))
     rank = np.ndim(value.values if isinstance(value, _Affine) else value)
     axes = range(len(starts)) if axes is None else _constant(axes, where, "its axes").astype(int)
     steps = [1] * len(starts) if steps is None else _constant(steps, where, "its steps").astype(int)
@@ -470,7 +521,7 @@ def _read_slice(n: _Node):
         axis %= rank
         if axis == 0 and isinstance(value, _Affine):
             raise UnsupportedNetworkError(f"{where} slices the batch dimension (axis 0)")
-        index[axis] = slice(int(start), int(min(end, np.iinfo(np.int64).max)), int(step))
+        index[axis] = slice(int(start), int(end), int(step))  # Python clips them as ONNX does
     if isinstance(value, _Affine):
         return _Affine(value.base, value.values[tuple(index)])
     return value[tuple(index)]
@@ -480,13 +531,45 @@ def _read_slice(n: _Node):
 ACTIVATION_OPS = {op: name for name, op in ONNX_OPS.items()} | {"Silu": "silu", "Swish": "silu"}
 
 
-def _read_activation(n: _Node):
-    if n.op == "Swish" and n.attrs.get("alpha", 1.0) != 1.0:
+def _activation_of(n: _Node) -> Activation:
+    """The activation a node applies, its parameters read from its attributes (Clip's from its inputs)."""
+    attrs = n.attrs
+    if n.op == "Swish" and attrs.get("alpha", 1.0) != 1.0:
         raise UnsupportedNetworkError(
-            f"{n.where}: Swish with alpha = {n.attrs['alpha']:g} (only x * sigmoid(x))"
+            f"{n.where}: Swish with alpha = {attrs['alpha']:g} (only x * sigmoid(x))"
         )
+    if n.op == "Selu" and (
+        not math.isclose(attrs.get("alpha", SELU_ALPHA), SELU_ALPHA, rel_tol=1e-6)
+        or not math.isclose(attrs.get("gamma", SELU_SCALE), SELU_SCALE, rel_tol=1e-6)
+    ):
+        raise UnsupportedNetworkError(f"{n.where}: Selu with other constants than torch's SELU is not read")
+    if n.op == "Gelu":
+        approximate = attrs.get("approximate", b"none")
+        approximate = approximate.decode() if isinstance(approximate, bytes) else approximate
+        return Activation("gelu_tanh" if approximate == "tanh" else "gelu")
+    if n.op == "Clip":  # min and max as inputs (opset 11 on) or attributes (before), absent ends open
+        ends = [
+            None if a is None else float(np.ravel(_constant(a, n.where, "its min and max"))[0])
+            for a in n.inputs[1:3]
+        ]
+        low, high = (*ends, None, None)[:2]
+        low, high = attrs.get("min", low), attrs.get("max", high)
+        if low is None and high is None:
+            raise UnsupportedNetworkError(f"{n.where}: a Clip without min or max does nothing to read")
+        if high is None:  # max(z, low) = low + relu(z - low): a bias on each side of a relu
+            if low != 0.0:
+                raise UnsupportedNetworkError(f"{n.where}: a Clip with only a min other than 0 is not read")
+            return Activation("relu")
+        return Activation("hardtanh", -math.inf if low is None else low, high)
     name = ACTIVATION_OPS[n.op]
-    activation = Activation(name, n.attrs.get("alpha") if name in ("leaky_relu", "elu") else None)
+    return Activation(name, attrs.get("alpha") if name in ("leaky_relu", "elu") else None)
+
+
+def _read_activation(n: _Node):
+    activation = _activation_of(n)
+    pre = n.inputs[0]
+    if isinstance(pre, _Activated) and pre.output is None and (mish := _mish(n, pre, activation)) is not None:
+        return mish
     pre = n.args[0]
     if not isinstance(pre, _Affine):  # of a constant: a constant
         return activation.numpy(pre)

@@ -41,7 +41,8 @@ class TorchGraph:
 
 @contextmanager
 def _evaluation_mode(module):
-    """The module in eval mode (dropout off, batch norm on its running statistics), then as it was."""
+    """The module in eval mode (dropout off), then as it was; a module in training mode with batch
+    normalization is refused before (`torch_graph`)."""
     was_training = module.training
     module.eval()
     try:
@@ -66,6 +67,19 @@ def torch_graph(
     if layout not in INPUT_NAMES:
         raise UnsupportedNetworkError(f"from_torch: layout must be 'flat' or 'two-input', got {layout!r}")
     name = type(module).__name__
+    if (
+        module.training
+    ):  # eval mode is read (dropout off); a batch norm in train mode computes another function
+        norms = [
+            n or name
+            for n, m in module.named_modules()
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+        ]
+        if norms:
+            raise UnsupportedNetworkError(
+                f"from_torch: {name} is in training mode, where its batch normalization {norms[0]!r} normalizes by "
+                "each batch's own statistics; call module.eval() to read it with its running statistics"
+            )
     parameter = next(iter(module.parameters()), None)
     dtype = torch.float64 if parameter is None else parameter.dtype
     n_x = int(np.prod(state_shape))

@@ -12,10 +12,11 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..errors import ConfigError
+from ..networks.activations import NAMES
 from ..networks.description import MAX_PARAMETERS
 
 #: the names of `activations.NAMES` (a Literal, so that pydantic lists them in its error)
-Activation = Literal["tanh", "sigmoid", "softplus", "relu", "leaky_relu", "elu", "silu"]
+Activation = Literal[NAMES]  # type: ignore[valid-type]
 
 #: per affine layer: (name, weight shape, bias shape)
 ParameterShapes = list[tuple[str, tuple[int, ...], tuple[int, ...]]]

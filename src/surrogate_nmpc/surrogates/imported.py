@@ -26,6 +26,10 @@ from ..user_files import read_bytes
 #: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
 #: a float32 graph is compared to the precision of float32)
 CHECK_POINTS, CHECK_RTOL, CHECK_RTOL_FLOAT32 = 8, 1e-9, 1e-4
+#: the tolerance against a run of a float64 graph whose activations carry float attributes (ONNX stores
+#: them in float32: ELU's 0.7 runs as 0.699999988, which the reader reads as the module's 0.7) or
+#: that ran on ONNX's reference evaluator (float32 constants inside some of its kernels, e.g. Gelu)
+CHECK_RTOL_ATTRIBUTES = 1e-7
 
 
 class OnnxSurrogateConfig(NetworkSurrogateConfig):
@@ -178,7 +182,13 @@ class OnnxSurrogate(Surrogate):
                 reasons.append(f"{against}: {first_line(exc) or type(exc).__name__}")
                 continue
             out = out.reshape(x.shape)
-            return (out + x if c.residual else out), (CHECK_RTOL_FLOAT32 if float32 else CHECK_RTOL), against
+            if float32:
+                rtol = CHECK_RTOL_FLOAT32
+            elif against != "ONNX Runtime" or _float_activation_attributes(model):
+                rtol = CHECK_RTOL_ATTRIBUTES
+            else:
+                rtol = CHECK_RTOL
+            return (out + x if c.residual else out), rtol, against
         warnings.warn(
             f"surrogate 'onnx' from {source}: nothing here runs the graph, so the agreement check is skipped "
             f"({'; '.join(reasons)})",
@@ -233,6 +243,16 @@ class OnnxSurrogate(Surrogate):
         return self._bound()
 
 
+def _float_activation_attributes(model) -> bool:
+    """Whether an activation node of the graph has a float attribute (stored in float32)."""
+    from ..networks.onnx_reader import ACTIVATION_OPS
+
+    return any(
+        node.op_type in ACTIVATION_OPS and any(a.type == a.FLOAT for a in node.attribute)
+        for node in model.graph.node
+    )
+
+
 def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat", "two-input"] = "flat"):
     """A bound `onnx` surrogate of a feed-forward torch module for `plant`, for `build(config, surrogate=...)`.
 
@@ -254,8 +274,11 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
         )
 
     read = torch_graph(module, plant.state_shape, plant.n_inputs, residual=residual, layout=layout)
-    config = OnnxSurrogateConfig(
-        residual=residual, **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {})
+    config = OnnxSurrogateConfig.model_validate(
+        {
+            "residual": residual,
+            **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {}),
+        }
     )
     surrogate = OnnxSurrogate(
         config,
