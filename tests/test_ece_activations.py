@@ -9,7 +9,8 @@ from conftest import needs, read_jsonl, steps_array
 
 from surrogate_nmpc import build
 from surrogate_nmpc.errors import FormulationMismatchError
-from surrogate_nmpc.networks.activations import NAMES, Activation
+from surrogate_nmpc.networks import smoothing
+from surrogate_nmpc.networks.activations import KINKED, NAMES, Activation
 from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
 
 pytestmark = needs("torch", "safetensors", "pyomo", "casadi", "cyipopt", "omlt")
@@ -42,8 +43,9 @@ def model_file(folder, activation, trained=False):
     return meta
 
 
-def check(embedding_name, model):
-    """Run an embedding's formulation check on the pinn surrogate of `model`."""
+def check(embedding_name, model, sharpness=None):
+    """Run an embedding's formulation check on the pinn surrogate of `model` (its kinks smoothed at
+    `sharpness`, where given)."""
     from surrogate_nmpc.embeddings import ece
     from surrogate_nmpc.plugins import load_registry
 
@@ -53,9 +55,10 @@ def check(embedding_name, model):
     surrogate = cls(cls.Config(model=str(model)))
     surrogate.bind(plant)
     embedding = registry.get("embedding", embedding_name).cls()
-    formulation = ece.ECEFormulation(
-        surrogate.description().dense_equivalent(), embedding.FULL_SPACE, embedding.config.initialize
-    )
+    description = surrogate.description().dense_equivalent()
+    if sharpness is not None:
+        description = smoothing.smoothed(description, sharpness)
+    formulation = ece.ECEFormulation(description, embedding.FULL_SPACE, embedding.config.initialize)
     embedding.check(plant, surrogate, formulation)
 
 
@@ -63,6 +66,13 @@ def check(embedding_name, model):
 @pytest.mark.parametrize("activation", [name for name in NAMES if Activation(name).in_pyomo])
 def test_formulation_check_passes_for_every_activation(tmp_path, activation, embedding):
     check(embedding, model_file(tmp_path, activation))  # raises FormulationMismatchError otherwise
+
+
+@pytest.mark.parametrize("embedding", EMBEDDINGS)
+@pytest.mark.parametrize("activation", sorted(KINKED))
+def test_formulation_check_passes_for_every_smoothed_kink(tmp_path, activation, embedding):
+    """The smoothed forms are what Pyomo is given by default: each written as the numpy forward pass."""
+    check(embedding, model_file(tmp_path, activation), sharpness=20.0)
 
 
 @pytest.mark.parametrize("embedding", EMBEDDINGS)
@@ -139,9 +149,9 @@ def test_formulation_check_catches_a_bound_the_forward_pass_leaves(tmp_path, mon
 
 
 def test_relu_closed_loops_of_full_and_reduced_space_agree(tmp_path):
-    """Both embeddings of a briefly trained ReLU network solve every step and apply the same inputs.
-    Full space adds a variable p = max(ẑ, 0) per hidden neuron, held by two inequalities (the
-    complementarity) instead of an equality."""
+    """Both embeddings of a briefly trained ReLU network with its kinks kept exact (`kinks = "exact"`)
+    solve every step and apply the same inputs. Full space adds a variable p = max(ẑ, 0) per hidden
+    neuron, held by two inequalities (the complementarity) instead of an equality."""
     model = model_file(tmp_path, "relu", trained=True)
     u_lo, u_hi = IsothermalPFRPlant().input_bounds()
     inputs = {}
@@ -150,7 +160,7 @@ def test_relu_closed_loops_of_full_and_reduced_space_agree(tmp_path):
             {
                 "plant": {"name": "b1", "options": SHORT},
                 "surrogate": {"name": "pinn", "options": {"model": str(model)}},
-                "embedding": embedding,
+                "embedding": {"name": embedding, "options": {"kinks": "exact"}},
                 "backend": {"name": "pyomo-cyipopt", "options": {"tol": 1e-10}},
                 "steps": 3,
             }

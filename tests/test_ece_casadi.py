@@ -179,13 +179,17 @@ def test_mx_formulation_check_passes_for_every_activation(activation):
 
     _, plant, surrogate = bound("b1", "pinn")
     description = surrogate.description()
-    layers = tuple(
-        replace(layer, activation=layer.activation and Activation(activation)) for layer in description.layers
-    )
-    changed = replace(description, layers=layers)
-    network = type("Network", (), {"predict": staticmethod(changed.evaluate)})
-    for embedding in (ECEReducedSpace(), ECEFullSpace()):
-        if embedding.FULL_SPACE and not Activation(activation).smooth:
-            continue  # refused (test_full_space_on_casadi_refuses_the_relu_family_in_one_line)
-        formulation = CasadiECEFormulation(changed, embedding.FULL_SPACE, True, embedding.NAME, 1.5)
-        embedding.check_matrix(plant, network, formulation)
+    exact = Activation(activation)
+    for act in {exact, exact.smoothed(20.0)}:  # a kinked one also smoothed
+        layers = tuple(replace(layer, activation=layer.activation and act) for layer in description.layers)
+        changed = replace(description, layers=layers)
+        network = type(
+            "Network",
+            (),
+            {"predict": staticmethod(changed.evaluate), "description": staticmethod(lambda: changed)},
+        )
+        for embedding in (ECEReducedSpace(), ECEFullSpace()):
+            if embedding.FULL_SPACE and not act.smooth and act.single_kink:
+                continue  # refused (test_full_space_on_casadi_refuses_the_relu_family_in_one_line)
+            formulation = CasadiECEFormulation(changed, embedding.FULL_SPACE, True, embedding.NAME, 1.5)
+            embedding.check_matrix(plant, network, formulation)

@@ -17,6 +17,20 @@ from surrogate_nmpc.testing import SHORT_HORIZON
 
 pytestmark = needs("torch", "onnx")
 
+
+@pytest.fixture(autouse=True)
+def untrained_networks_bind(monkeypatch):
+    """Most networks here are untrained (what is tested is their reading): the bind's check against the
+    plant (`plant_tolerance`) is raised out of the way, except where a test sets it itself."""
+    from surrogate_nmpc.surrogates.imported import OnnxSurrogateConfig
+
+    monkeypatch.setattr(OnnxSurrogateConfig.model_fields["plant_tolerance"], "default", 1e9)
+    OnnxSurrogateConfig.model_rebuild(force=True)
+    yield
+    monkeypatch.undo()
+    OnnxSurrogateConfig.model_rebuild(force=True)
+
+
 PLANT = IsothermalPFRPlant()
 N_FIELDS, N_NODES = PLANT.state_shape
 N_X, N_U = N_FIELDS * N_NODES, PLANT.n_inputs
@@ -314,11 +328,16 @@ def test_the_structured_derivatives_of_a_user_network_are_exact(user_mlp):
 
 
 def test_a_residual_network_adds_the_state(user_mlp):
-    """residual=True: x_{k+1} = x_k + module(x_k, u_k), in predict and in the derivatives."""
+    """residual=True: x_{k+1} = x_k + module(x_k, u_k), in predict and in the derivatives; on a module
+    that gives x_{k+1} itself, the plant check at bind catches the state counted twice and says so."""
     from surrogate_nmpc import from_torch
 
     _, module = user_mlp
-    surrogate = from_torch(module, PLANT, residual=True)
+    with pytest.raises(
+        UnsupportedNetworkError, match=r"with residual = false it is C 0\.0\d+: set that option"
+    ):
+        from_torch(module, PLANT, residual=True, plant_tolerance=0.1)  # trained on x_{k+1}: x_k added twice
+    surrogate = from_torch(module, PLANT, residual=True, plant_tolerance=100.0)
     x, u, _ = plant_data(10, seed=2)
     np.testing.assert_allclose(surrogate.predict(x, u), x + module_output(module, x, u), rtol=0, atol=1e-12)
     assert_derivatives_match(PLANT, surrogate)
@@ -570,7 +589,7 @@ def test_export_refuses_a_network_with_a_skip_connection(user_mlp, tmp_path):
     from surrogate_nmpc.errors import UnsupportedModelError
     from surrogate_nmpc.networks.onnx_writer import export_onnx
 
-    surrogate = from_torch(user_mlp[1], PLANT, residual=True)
+    surrogate = from_torch(user_mlp[1], PLANT, residual=True, plant_tolerance=100.0)
     with pytest.raises(UnsupportedModelError, match="skip connection from its input"):
         export_onnx(surrogate.description(), tmp_path / "out.onnx")
     assert not (tmp_path / "out.onnx").exists()

@@ -469,7 +469,15 @@ class ClosedLoop:
             n_constraints=self.problem.n_constraints,
             final_state=self.final_state,
             solver=solver,
+            network=network_record(exp),
         )
+
+
+def network_record(experiment: Experiment) -> dict[str, Any] | None:
+    """`summary.json["network"]`: the surrogate's bind check and what the embedding did to it."""
+    if experiment.surrogate is None:
+        return None
+    return {"bind": experiment.surrogate.bind_record(), "embedding": experiment.embedding.build_record()}
 
 
 def build_into(experiment: Experiment, out_dir: str | Path) -> ClosedLoop:

@@ -24,7 +24,7 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import FormulationMismatchError, ProblemTooLargeError, UnsupportedNetworkError
-from ..interfaces.component import ComponentConfig, modules_available
+from ..interfaces.component import modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
 from ..memory import available_memory_bytes
 from ..networks.omlt_writer import (
@@ -33,13 +33,14 @@ from ..networks.omlt_writer import (
     omlt_network,
     reduced_space_formulation,
 )
+from .kinks import NetworkEmbedding, NetworkOptions
 
 #: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
 #: the measured state x_0 can sit slightly outside the state bounds
 SCALED_INPUT_BOUND = 1.5
 
 
-class ECEConfig(ComponentConfig):
+class ECEConfig(NetworkOptions):
     initialize: bool = Field(
         True,
         description="initialize auxiliary variables by a forward pass (false: OMLT's defaults, as in the paper)",
@@ -128,7 +129,7 @@ def _violation(values, lower, upper):
 ECE_BACKEND_TAGS = ("pyomo", "matrix-equations")
 
 
-class OMLTEmbedding(Embedding):
+class OMLTEmbedding(NetworkEmbedding, Embedding):
     """Shared by the full- and reduced-space ECE embeddings; `FULL_SPACE` picks the formulation (full space:
     OMLT's with our sparse dense layer; reduced space: ours, see `networks.omlt_writer`). On a builder that takes
     matrix equations (casadi-ipopt) the same formulation is written in CasADi MX (`ece_casadi`)."""
@@ -157,7 +158,7 @@ class OMLTEmbedding(Embedding):
         )
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
-        description = surrogate.description().dense_equivalent()
+        description = self.network(surrogate).dense_equivalent()
         if "matrix-equations" in builder.PROVIDES:
             return self.add_matrix_step_model(builder, plant, surrogate, description, x_next, x, u)
         import pyomo.environ as pyo
@@ -217,13 +218,12 @@ class OMLTEmbedding(Embedding):
         n = self.config.check_points
         x = rng.uniform(s.x_lo, s.x_hi, (n, *plant.state_shape))
         u = rng.uniform(s.u_lo, s.u_hi, (n, plant.n_inputs))
-        reference = surrogate.predict(x, u)
         self._raise_if(
-            np.abs(description.evaluate(x, u) - reference).max(),
+            np.abs(self.exact_network(surrogate).evaluate(x, u) - surrogate.predict(x, u)).max(),
             self.config.check_tolerance,
             "the network description (numpy layers) against the torch network",
         )
-        return x, u, reference
+        return x, u, description.evaluate(x, u)  # the network written: smoothed where it was
 
     def check_matrix(self, plant, surrogate, formulation):
         """The check of the CasADi MX formulation (`ece_casadi`): its residuals (full space) or values

@@ -22,11 +22,11 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..interfaces.backend import ExternalEquations
-from ..interfaces.component import ComponentConfig
 from ..interfaces.embedding import Embedding
+from .kinks import NetworkEmbedding, NetworkOptions
 
 
-class EFEConfig(ComponentConfig):
+class EFEConfig(NetworkOptions):
     derivatives: Literal["structured", "dense"] = Field(
         "structured",
         description="structured: batched per-step blocks; dense: the paper's full jacrev/hessian",
@@ -192,7 +192,7 @@ def _unique_rows(rows):
     return np.stack(out)
 
 
-class EFEEmbedding(Embedding):
+class EFEEmbedding(NetworkEmbedding, Embedding):
     NAME = "efe"
     DESCRIPTION = (
         "the surrogate as external equations: values, Jacobian and Hessian from batched torch derivatives"
@@ -211,14 +211,14 @@ class EFEEmbedding(Embedding):
         from ..networks.torch_eval import StepDerivatives
         from ..surrogates.device import torch_device
 
-        return StepDerivatives(surrogate.description(), torch_device(self.config.device))
+        return StepDerivatives(self.network(surrogate), torch_device(self.config.device))
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)
         if self.config.evaluator == "casadi":
             from ..networks.casadi_eval import MXNetwork
 
-            network = MXNetwork(surrogate.description())
+            network = MXNetwork(self.network(surrogate))
             if "matrix-equations" in builder.PROVIDES:
                 steps = len(x)
                 builder.add_matrix_equations(
@@ -244,4 +244,4 @@ class EFEEmbedding(Embedding):
         from ..networks.torch_eval import DenseNetwork
         from .surrogate_rollout import SurrogateRollout
 
-        return SurrogateRollout(DenseNetwork(surrogate.description().dense_equivalent()), plant.state_shape)
+        return SurrogateRollout(DenseNetwork(self.network(surrogate).dense_equivalent()), plant.state_shape)

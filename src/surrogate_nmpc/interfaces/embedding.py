@@ -84,6 +84,11 @@ class Embedding(Component):
     ) -> np.ndarray:
         """The same step model evaluated numerically, for initial guesses and warm starts."""
 
+    def build_record(self) -> dict[str, Any]:
+        """What the last build made of the step model that `summary.json["network"]["embedding"]`
+        records (a network embedding: how it smoothed a ReLU network); {} when there is nothing to say."""
+        return {}
+
     def rollout_model(self, plant: Plant, surrogate: Surrogate | None) -> RolloutModel:
         """The step model rolled out over a horizon with its input sensitivities, for single shooting
         (embeddings that provide `rollout-model`)."""

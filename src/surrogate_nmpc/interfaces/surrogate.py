@@ -47,6 +47,11 @@ class Surrogate(Component):
         another reason (it says why). A bench records a misfit case as not applicable, unrun."""
         return ""
 
+    def bind_record(self) -> dict:
+        """What `bind` measured of the model that `summary.json["network"]["bind"]` records (the one-step
+        check against the plant); {} when it measures nothing."""
+        return {}
+
     def bound_model(self) -> dict:
         """What identifies the trained model `bind` loaded (e.g. its file and the SHA-256 of its weights),
         recorded in the run's resolved configuration so that a run is never resumed on other weights."""

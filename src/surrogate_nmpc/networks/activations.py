@@ -92,14 +92,14 @@ def _numpy_algebra():
 def _torch_algebra():
     import torch
 
-    return _Algebra(
-        torch.exp,
-        torch.tanh,
-        lambda z: torch.logaddexp(z, torch.zeros_like(z)),
-        torch.sigmoid,
-        torch.erf,
-        torch.relu,
-    )
+    def softplus(z):
+        """log(1 + e^z) on either side of 0 with nothing that overflows, exact derivatives up to the
+        second at 0 too (logaddexp's second derivative is 0/0 where exp underflows)."""
+        return torch.where(
+            z > 0, z + torch.log1p(torch.exp(-z.clamp(min=0))), torch.log1p(torch.exp(z.clamp(max=0)))
+        )
+
+    return _Algebra(torch.exp, torch.tanh, softplus, torch.sigmoid, torch.erf, torch.relu)
 
 
 def _symbolic_algebra(exp, tanh, log, erf_function=None):

@@ -69,7 +69,7 @@ class _Reader:
     """The graph's values, node by node (`run`): constants as arrays, values computed from the input as
     `_Affine`, and the layers closed so far; each node is read by its op type's reader (`NODE_READERS`)."""
 
-    def __init__(self, model, n_states: int, n_inputs: int, inputs: dict[str, tuple[int, tuple]]):
+    def __init__(self, model, n_states: int, n_inputs: int, inputs: dict[str, tuple[np.ndarray, tuple]]):
         from onnx import numpy_helper
 
         self.graph = model.graph
@@ -81,9 +81,8 @@ class _Reader:
             t.name: _numeric(numpy_helper.to_array(t)) for t in self.graph.initializer
         }
         eye = np.eye(self.n)
-        for name, (start, shape) in inputs.items():
-            width = int(np.prod(shape))
-            rows = np.concatenate([np.zeros((1, width)), eye[:, start : start + width]])
+        for name, (columns, shape) in inputs.items():  # columns: which of [x flat, u] each entry holds
+            rows = np.concatenate([np.zeros((1, len(columns))), eye[:, columns]])
             self.values[name] = _Affine(0, rows.reshape(1 + self.n, *shape))
 
     # ---- layers ------------------------------------------------------------------------------
@@ -679,13 +678,37 @@ def graph_inputs(model) -> list:
     return [i for i in model.graph.input if i.name not in initializers]
 
 
+def flat_input_columns(input_order, n_x: int, n_u: int) -> np.ndarray:
+    """Which value of [x flat, u] each entry of a flat graph input holds: `input_order` ["x", "u"] (the
+    default), ["u", "x"], or a permutation of 0 .. n_x + n_u - 1 (entry j holds value input_order[j])."""
+    blocks = {"x": np.arange(n_x), "u": np.arange(n_x, n_x + n_u)}
+    order = ["x", "u"] if input_order is None else list(input_order)
+    if sorted(map(str, order)) == ["u", "x"]:
+        return np.concatenate([blocks[b] for b in order])
+    if any(isinstance(i, bool) or not isinstance(i, (int, np.integer)) for i in order) or sorted(
+        order
+    ) != list(range(n_x + n_u)):
+        raise UnsupportedNetworkError(
+            f"input_order must be ['x', 'u'], ['u', 'x'] or a permutation of 0 .. {n_x + n_u - 1} (the "
+            f"{n_x} states flattened, then the {n_u} inputs), got {order!r}"
+        )
+    return np.asarray(order, dtype=int)
+
+
 def describe_onnx(
-    model, plant, *, residual: bool = False, state_input: str | None = None, control_input: str | None = None
+    model,
+    plant,
+    *,
+    residual: bool = False,
+    state_input: str | None = None,
+    control_input: str | None = None,
+    input_order=None,
 ) -> NetworkDescription:
     """The layer description of an ONNX model (an `onnx.ModelProto`) for `plant`.
 
-    Default layout: one graph input of n_states + n_inputs values per batch row; with `state_input`
-    and `control_input`, the two named inputs (batch, fields, nodes) and (batch, n_inputs)."""
+    Default layout: one graph input of n_states + n_inputs values per batch row, in `input_order`
+    (`flat_input_columns`); with `state_input` and `control_input`, the two named inputs (batch,
+    fields, nodes) and (batch, n_inputs)."""
     n_fields, n_nodes = plant.state_shape
     n_x, n_u = n_fields * n_nodes, plant.n_inputs
     inputs = graph_inputs(model)
@@ -700,14 +723,21 @@ def describe_onnx(
                 f"the graph has inputs {names}: the flat layout takes one input of {n_x + n_u} values "
                 "(states then inputs); name the state and control inputs for the two-input layout"
             )
-        layout = {names[0]: (0, (n_x + n_u,))}
+        layout = {names[0]: (flat_input_columns(input_order, n_x, n_u), (n_x + n_u,))}
     else:
         missing = [n for n in (state_input, control_input) if n not in names]
         if missing or len(names) != 2:
             raise UnsupportedNetworkError(
                 f"the graph has inputs {names}; the two-input layout needs exactly {state_input!r} and {control_input!r}"
             )
-        layout = {state_input: (0, (n_fields, n_nodes)), control_input: (n_x, (n_u,))}
+        if input_order is not None:
+            raise UnsupportedNetworkError(
+                "input_order is for the flat layout; the two-input layout names its inputs"
+            )
+        layout = {
+            state_input: (np.arange(n_x), (n_fields, n_nodes)),
+            control_input: (np.arange(n_x, n_x + n_u), (n_u,)),
+        }
     for graph_input in inputs:
         _check_declared_shape(graph_input, layout[graph_input.name][1])
     if len(model.graph.output) != 1:

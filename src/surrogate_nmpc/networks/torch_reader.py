@@ -58,9 +58,13 @@ def torch_graph(
     *,
     residual: bool,
     layout: Literal["flat", "two-input"],
+    input_order=None,
 ) -> TorchGraph:
-    """The ONNX graph of a feed-forward torch module for a plant of `state_shape` and `n_inputs`."""
+    """The ONNX graph of a feed-forward torch module for a plant of `state_shape` and `n_inputs`; a flat
+    module takes its input in `input_order` (`onnx_reader.flat_input_columns`)."""
     import torch
+
+    from .onnx_reader import flat_input_columns
 
     if not isinstance(module, torch.nn.Module):
         raise UnsupportedNetworkError(f"from_torch takes a torch.nn.Module, got {type(module).__name__}")
@@ -83,10 +87,11 @@ def torch_graph(
     parameter = next(iter(module.parameters()), None)
     dtype = torch.float64 if parameter is None else parameter.dtype
     n_x = int(np.prod(state_shape))
+    columns = torch.as_tensor(flat_input_columns(input_order, n_x, n_inputs)) if layout == "flat" else None
 
     def arguments(x, u):
         x, u = torch.as_tensor(x, dtype=dtype), torch.as_tensor(u, dtype=dtype)
-        return (torch.cat([x.reshape(len(x), n_x), u], dim=1),) if layout == "flat" else (x, u)
+        return (torch.cat([x.reshape(len(x), n_x), u], dim=1)[:, columns],) if layout == "flat" else (x, u)
 
     def reference(x, u):
         with torch.no_grad(), _evaluation_mode(module):

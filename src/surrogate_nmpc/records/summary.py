@@ -74,6 +74,10 @@ class RunSummary:
     state at its start); None while running, or where the last step's plant simulation failed."""
     final_t: float | None
     solver: dict[str, Any]
+    network: dict[str, Any] | None
+    """What was checked and done to a surrogate network: `bind`, its one-step check against the plant;
+    `embedding`, how the embedding wrote it (a smoothed ReLU network's sharpness and its measured and
+    bounded difference); None for a run without a surrogate."""
     provenance: dict[str, Any]
     plant: dict[str, Any]
 
@@ -114,6 +118,7 @@ def run_summary(
     n_constraints: int | None = None,
     final_state: list | None = None,
     solver: dict[str, Any] | None = None,
+    network: dict[str, Any] | None = None,
 ) -> RunSummary:
     """The summary of a run of `plant` with the resolved `config`: these steps and this ending. A run
     whose problem could not be built has no steps, no sizes and no solver."""
@@ -131,6 +136,7 @@ def run_summary(
         final_state=final_state,
         final_t=len(steps) * plant.config.dt if final_state is not None else None,
         solver=solver,
+        network=network,
         provenance=provenance(solver),
         plant={
             "fields": list(plant.FIELDS),

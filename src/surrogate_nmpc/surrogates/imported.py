@@ -10,17 +10,19 @@ installed. Either comparison failing stops the bind: the reading would be wrong.
 from __future__ import annotations
 
 import hashlib
+import json
 import warnings
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationError, model_validator
 
 from ..errors import ConfigError, ModelFileError, NotBoundError, UnsupportedNetworkError, first_line
 from ..interfaces.component import Availability, modules_available
 from ..interfaces.plant import Plant
 from ..interfaces.surrogate import NetworkSurrogateConfig, Surrogate, batched
+from ..networks.description import NetworkDescription
 from ..user_files import read_bytes
 
 #: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
@@ -46,11 +48,25 @@ class OnnxSurrogateConfig(NetworkSurrogateConfig):
     check_runtime: bool = Field(
         True, description="compare the reading with ONNX Runtime at random points when binding (if installed)"
     )
+    input_order: list[Literal["x", "u"]] | list[int] | None = Field(
+        None,
+        description='flat layout: what the graph input holds, ["x", "u"] (the default), ["u", "x"], or a '
+        "permutation of 0 .. n_states + n_inputs - 1 (entry j holds value j of [x flattened, u])",
+    )
+    plant_tolerance: float = Field(
+        0.1,
+        gt=0,
+        allow_inf_nan=False,
+        description="refuse a network whose one-step prediction is further from the plant's own step than "
+        "this, per field (RMS at random points of the training box, as a share of the field's range)",
+    )
 
     @model_validator(mode="after")
     def _both_or_neither(self):
         if (self.state_input is None) != (self.control_input is None):
             raise ValueError("give both state_input and control_input (the two-input layout), or neither")
+        if self.input_order is not None and self.state_input is not None:
+            raise ValueError("input_order is for the flat layout; the two-input layout names its inputs")
         return self
 
 
@@ -80,8 +96,9 @@ class OnnxSurrogate(Surrogate):
         super().__init__(config)
         self._graph, self._source, self._reference = graph, source, reference
         self._reference_rtol = reference_rtol
-        self._description = None
+        self._description: NetworkDescription | None = None
         self._sha256 = None
+        self._record: dict = {}
 
     @classmethod
     def available(cls):
@@ -119,15 +136,69 @@ class OnnxSurrogate(Surrogate):
                 "input); options residual, state_input and control_input do not apply to it"
             )
         model = exported
+
+        def describe(**changes):
+            options = {
+                "residual": c.residual,
+                "state_input": c.state_input,
+                "control_input": c.control_input,
+                "input_order": c.input_order,
+                **changes,
+            }
+            return describe_onnx(model, plant, **options)
+
         try:
             load_tensor_data(model, folder)
-            description = describe_onnx(
-                model, plant, residual=c.residual, state_input=c.state_input, control_input=c.control_input
-            )
+            description = describe()
         except UnsupportedNetworkError as exc:
             raise UnsupportedNetworkError(f"surrogate 'onnx' from {source}: {exc}") from None
         self._description, self._sha256 = description, hashlib.sha256(data).hexdigest()
-        self._check(model, plant, source)
+        self._record = {"reading": self._check(model, plant, source)}
+        self._record["plant"] = self._check_against_plant(plant, source, describe, exported is not model)
+
+    def _check_against_plant(self, plant, source, describe, exported: bool) -> dict:
+        """The one-step prediction against the plant's own step (`plant_check`), refused above
+        `plant_tolerance` with the reading that would fit, where one does (input order, residual)."""
+        from .plant_check import PLANT_CHECK_POINTS, describe_errors, field_errors, plant_points
+
+        c = self.config
+        x, u, expected = plant_points(plant)
+        errors = field_errors(self._bound().evaluate(x, u), expected, plant)
+        record = {"rms_of_range": errors, "points": PLANT_CHECK_POINTS, "tolerance": c.plant_tolerance}
+        if max(errors.values()) <= c.plant_tolerance:
+            return record
+        alternatives: dict[str, dict] = {} if exported else {"residual": {"residual": not c.residual}}
+        if c.state_input is None and not exported:
+            alternatives["input_order"] = {
+                "input_order": ["x", "u"] if c.input_order == ["u", "x"] else ["u", "x"]
+            }
+        fits = []
+        for changes in alternatives.values():
+            try:
+                other = field_errors(describe(**changes).evaluate(x, u), expected, plant)
+            except UnsupportedNetworkError:
+                continue
+            if max(other.values()) <= c.plant_tolerance:
+                ((key, value),) = changes.items()
+                fits.append(
+                    f"with {key} = {json.dumps(value)} it is {describe_errors(other)}: set that option"
+                )
+        units = ", ".join(f"{field} in {plant.UNITS.get(field, '?')}" for field in plant.FIELDS)
+        why = (
+            "; ".join(fits)
+            if fits
+            else f"likely causes: the graph input's order (input_order), units other than the plant's ({units}), "
+            "or x_k added twice (residual)"
+        )
+        raise UnsupportedNetworkError(
+            f"surrogate 'onnx' from {source}: its one-step prediction is off the plant's own step by "
+            f"{describe_errors(errors)} of each field's range (RMS at {PLANT_CHECK_POINTS} random points of the "
+            f"training box; plant_tolerance {c.plant_tolerance:g}); {why}. Raise plant_tolerance to bind it anyway"
+        )
+
+    def bind_record(self) -> dict:
+        """The reading's agreement with the module or ONNX Runtime, and the one-step error against the plant."""
+        return dict(self._record)
 
     def _check(self, model, plant, source):
         """The reading against the module itself (from_torch) or the graph run by ONNX Runtime (a file),
@@ -141,10 +212,11 @@ class OnnxSurrogate(Surrogate):
         elif self.config.check_runtime:
             expected, rtol, against = self._graph_output(model, x, u, source)
             if expected is None:
-                return
+                return {"against": None}
         else:
-            return
+            return {"against": None}
         gap = np.abs(self._description.evaluate(x, u) - expected).max(axis=0) / (s.x_hi - s.x_lo)
+        record = {"against": against, "largest_gap_of_range": float(gap.max()), "tolerance": rtol}
         if not gap.max() <= rtol:
             field, node = np.unravel_index(np.argmax(gap), gap.shape)
             raise UnsupportedNetworkError(
@@ -152,6 +224,7 @@ class OnnxSurrogate(Surrogate):
                 f"of the state's range (field {plant.FIELDS[field]!r}, node {node}; tolerance {rtol:g}) at random "
                 "points in the training box; the graph does something the reader does not capture"
             )
+        return record
 
     def _graph_output(self, model, x, u, source):
         """(x_{k+1} by running the graph, the tolerance for its float type, what ran it): ONNX Runtime, or
@@ -164,8 +237,15 @@ class OnnxSurrogate(Surrogate):
         dtype = np.float32 if float32 else np.float64
         c = self.config
         if c.state_input is None:
+            from ..networks.onnx_reader import flat_input_columns
+
+            columns = flat_input_columns(c.input_order, x[0].size, u.shape[1])
             feeds = [
-                {inputs[0].name: np.concatenate([xi.reshape(1, -1), ui[None]], axis=1).astype(dtype)}
+                {
+                    inputs[0].name: np.concatenate([xi.reshape(1, -1), ui[None]], axis=1)[:, columns].astype(
+                        dtype
+                    )
+                }
                 for xi, ui in zip(x, u)
             ]
         else:
@@ -253,16 +333,26 @@ def _float_activation_attributes(model) -> bool:
     )
 
 
-def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat", "two-input"] = "flat"):
+def from_torch(
+    module,
+    plant,
+    *,
+    residual: bool = False,
+    layout: Literal["flat", "two-input"] = "flat",
+    input_order=None,
+    **options,
+):
     """A bound `onnx` surrogate of a feed-forward torch module for `plant`, for `build(config, surrogate=...)`.
 
-    layout "flat": module(v) with v (batch, n_states + n_inputs) = [x flattened fields x nodes, u];
+    layout "flat": module(v) with v (batch, n_states + n_inputs) = [x flattened fields x nodes, u]
+    (or in `input_order`: ["u", "x"], or a permutation, as the `onnx` surrogate's option);
     "two-input": module(x, u) with x (batch, fields, nodes), u (batch, n_inputs). Either returns
     x_{k+1} (or x_{k+1} - x_k with `residual`), n_states values per row, plant units. The module is
     read through its ONNX export, then compared with itself at random points (a float32 module to
     the precision of float32; its weights are read exactly, in float64). `plant` is a plant instance,
     or a plant class for one with its default options (`build` binds the surrogate again to the
-    experiment's own plant); the package's `from_torch` also takes a registered name (`"b1"`)."""
+    experiment's own plant); the package's `from_torch` also takes a registered name (`"b1"`).
+    `options`: the `onnx` surrogate's other options (`plant_tolerance`, `torch_threads`)."""
     from ..networks.torch_reader import torch_graph
 
     if isinstance(plant, type) and issubclass(plant, Plant):
@@ -273,13 +363,24 @@ def from_torch(module, plant, *, residual: bool = False, layout: Literal["flat",
             f"got {type(plant).__name__}"
         )
 
-    read = torch_graph(module, plant.state_shape, plant.n_inputs, residual=residual, layout=layout)
-    config = OnnxSurrogateConfig.model_validate(
-        {
-            "residual": residual,
-            **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {}),
-        }
+    if input_order is not None and layout != "flat":
+        raise ConfigError("from_torch: input_order is for the flat layout; the two-input layout takes (x, u)")
+    read = torch_graph(
+        module, plant.state_shape, plant.n_inputs, residual=residual, layout=layout, input_order=input_order
     )
+    try:
+        config = OnnxSurrogateConfig.model_validate(
+            {
+                "residual": residual,
+                "input_order": input_order,
+                **({"state_input": "x", "control_input": "u"} if layout == "two-input" else {}),
+                **options,
+            }
+        )
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        where = ".".join(map(str, error["loc"]))
+        raise ConfigError(f"from_torch: {where}: {error['msg']}") from None
     surrogate = OnnxSurrogate(
         config,
         graph=read.graph,
