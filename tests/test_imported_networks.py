@@ -2,6 +2,7 @@
 what the module computes, runs in every embedding, has exact structured derivatives, and what cannot be
 read is refused in one line naming the part."""
 
+import re
 import warnings
 
 import numpy as np
@@ -516,9 +517,13 @@ def test_check_plugin_passes_on_an_onnx_file(user_mlp, tmp_path, capsys):
     from surrogate_nmpc.cli import main
 
     path = export(user_mlp[1], tmp_path / "user.onnx")
-    assert main(["check-plugin", "onnx", "--plant", "b1", "--option", f"model={path}"]) == 0
+    options = ["--option", f"model={path}", "--option", "plant_tolerance=0.1"]
+    assert main(["check-plugin", "onnx", "--plant", "b1", *options]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines and all(line.startswith("PASS ") for line in lines), lines
+    binds = next(line for line in lines if line.startswith("PASS binds to b1"))
+    assert re.search(r"one-step error against the plant \(RMS of each field's range\) C 0\.0\d", binds), binds
+    assert "reading against ONNX Runtime" in binds
 
 
 def test_the_reader_agrees_with_onnx_runtime_on_a_hand_written_graph(tmp_path):
@@ -764,3 +769,86 @@ def test_both_exporters_files_with_open_slices_and_every_smooth_activation_are_r
     atol = 1e-8 if dynamo else 1e-12
     np.testing.assert_allclose(surrogate.predict(x, u), module_output(module, x, u), rtol=0, atol=atol)
     assert_derivatives_match(PLANT, surrogate)
+
+
+def test_a_network_trained_on_u_then_x_is_refused_with_the_order_that_fits_and_binds_with_it(tmp_path):
+    """A flat network whose input is [u | x] reads cleanly as [x | u] and would drive the loop to the
+    wrong place: the plant check at bind refuses it and names `input_order`; with it the network binds,
+    from the module and from its file, and predicts what the module computes."""
+    import torch
+
+    from surrogate_nmpc import from_torch
+
+    x, u, x_next = plant_data()
+    v = torch.tensor(np.concatenate([u, x.reshape(len(x), -1)], axis=1))  # u first
+    torch.manual_seed(0)
+    body = torch.nn.Sequential(
+        torch.nn.Linear(N_X + N_U, 24), torch.nn.Tanh(), torch.nn.Linear(24, N_X)
+    ).double()
+    module = fit(body, (v,), torch.tensor(x_next.reshape(len(x), -1)), steps=300)
+    with pytest.raises(UnsupportedNetworkError) as refused:
+        from_torch(module, PLANT, plant_tolerance=0.1)
+    assert re.search(r"off the plant's own step by C 0\.[1-9]\d* of each field's range", one_line(refused))
+    assert re.search(r'with input_order = \["u", "x"\] it is C 0\.0\d+: set that option', one_line(refused))
+    from_module = from_torch(module, PLANT, input_order=["u", "x"], plant_tolerance=0.1)
+    path = export(module, tmp_path / "u-first.onnx")
+    from_file = onnx_surrogate(path, input_order=["u", "x"], plant_tolerance=0.1)
+    xs, us, _ = plant_data(10, seed=3)
+    with torch.no_grad():
+        expected = module(torch.tensor(np.concatenate([us, xs.reshape(10, -1)], axis=1))).numpy()
+    for surrogate in (from_module, from_file):
+        np.testing.assert_allclose(surrogate.predict(xs, us).reshape(10, -1), expected, rtol=0, atol=1e-12)
+        record = surrogate.bind_record()
+        assert record["plant"]["rms_of_range"]["C"] < 0.1 and record["plant"]["points"] == 32
+        assert record["reading"]["largest_gap_of_range"] < 1e-9
+    u_first = [
+        *range(N_X, N_X + N_U),
+        *range(N_X),
+    ]  # the same as a permutation: entry j holds value u_first[j]
+    np.testing.assert_allclose(
+        onnx_surrogate(path, input_order=u_first).predict(xs, us),
+        from_file.predict(xs, us),
+        rtol=0,
+        atol=1e-12,
+    )
+    with pytest.raises(
+        UnsupportedNetworkError, match=r"input_order must be \['x', 'u'\], \['u', 'x'\] or a permutation"
+    ):
+        onnx_surrogate(path, input_order=[0, 0, *range(2, N_X + N_U)])
+
+
+def test_a_users_network_exports_in_both_forms_and_the_plant_units_file_gives_the_same_closed_loop(
+    user_mlp, tmp_path, capsys
+):
+    """`export --surrogate onnx`: a user's network to the Gemm/activation chain OMLT reads, and to one
+    graph in plant units that the `onnx` surrogate reads back as the same network and that runs the same
+    closed loop; read as a residual network (a skip connection from its input), only the second form
+    holds it, and the first is refused saying so."""
+    from omlt.io import load_onnx_neural_network_with_bounds
+
+    from surrogate_nmpc.cli import main
+
+    _, module = user_mlp
+    source = export(module, tmp_path / "user.onnx")
+    omlt_file, units_file = tmp_path / "omlt.onnx", tmp_path / "units.onnx"
+    common = ["export", "b1", "--surrogate", "onnx", "--model", str(source)]
+    assert main([*common, "--onnx", str(omlt_file)]) == 0
+    layers = list(load_onnx_neural_network_with_bounds(str(omlt_file)).layers)[1:]
+    assert [layer.activation for layer in layers][-1] == "linear" and len(layers) == 3
+    assert main([*common, "--form", "plant-units", "--onnx", str(units_file)]) == 0
+    original, back = onnx_surrogate(source), onnx_surrogate(units_file)
+    x, u, _ = plant_data(20, seed=6)
+    np.testing.assert_allclose(back.predict(x, u), original.predict(x, u), rtol=0, atol=1e-12)
+    run_everywhere({"original": original, "exported": back}, tmp_path, combinations=COMBINATIONS[:1], steps=2)
+    # a residual network has a skip connection from its input: no Gemm chain holds it, the plant-units graph does
+    residual = ["export", "b1", "--surrogate", "onnx", "--model", str(source), "--option", "residual=true"]
+    capsys.readouterr()
+    assert main([*residual, "--onnx", str(tmp_path / "r-omlt.onnx")]) == 2
+    assert "skip connection from its input" in capsys.readouterr().err
+    assert main([*residual, "--form", "plant-units", "--onnx", str(tmp_path / "r.onnx")]) == 0
+    np.testing.assert_allclose(
+        onnx_surrogate(tmp_path / "r.onnx").predict(x, u),
+        onnx_surrogate(source, residual=True).predict(x, u),
+        rtol=0,
+        atol=1e-12,
+    )

@@ -737,12 +737,12 @@ def test_description_and_its_dense_equivalent_compute_the_network(kind, activati
 @needs("onnx", "onnxruntime")
 @pytest.mark.parametrize("plant_name, kind", [(p, k) for p, k, _ in SHIPPED])
 def test_onnx_export_matches_torch(tmp_path, plant_name, kind):
-    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference_to_torch
+    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference
 
     plant = plant_named(plant_name)
     surrogate = bound(kind, plant)
     path = export_onnx(surrogate.description(), tmp_path / "model.onnx")
-    assert max_difference_to_torch(path, surrogate.network, plant) < 1e-9
+    assert max_difference(path, surrogate.predict, plant) < 1e-9
 
 
 def omlt_outputs(path, x, u):
@@ -821,7 +821,7 @@ def test_a_relu_network_exports_as_relu_nodes_omlt_reads(tmp_path):
     import onnx
     from omlt.io import load_onnx_neural_network_with_bounds
 
-    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference_to_torch
+    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference
 
     plant = IsothermalPFRPlant()
     network = tiny_network(plant, "pinn", "relu")
@@ -829,7 +829,7 @@ def test_a_relu_network_exports_as_relu_nodes_omlt_reads(tmp_path):
     assert {n.op_type for n in onnx.load(str(path)).graph.node} == {"Gemm", "Relu"}
     layers = list(load_onnx_neural_network_with_bounds(str(path)).layers)[1:]
     assert [layer.activation for layer in layers] == ["relu", "relu", "linear"]
-    assert max_difference_to_torch(path, network, plant) < 1e-9
+    assert max_difference(path, network.describe().evaluate, plant) < 1e-9
 
 
 @needs("onnx")
@@ -850,13 +850,13 @@ def test_export_refuses_what_omlt_cannot_read(tmp_path, activation):
 def test_softplus_exports_as_softplus_nodes_for_omlt_and_onnx_runtime_checks_them_expanded(tmp_path):
     import onnx
 
-    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference_to_torch
+    from surrogate_nmpc.networks.onnx_writer import export_onnx, max_difference
 
     plant = IsothermalPFRPlant()
     network = tiny_network(plant, "picnn", "softplus")
     path = export_onnx(network.describe(), tmp_path / "m.onnx")
     assert {n.op_type for n in onnx.load(str(path)).graph.node} == {"Gemm", "Softplus"}
-    assert max_difference_to_torch(path, network, plant) < 1e-9
+    assert max_difference(path, network.describe().evaluate, plant) < 1e-9
     x, u = random_states_and_inputs(plant)
     np.testing.assert_allclose(omlt_outputs(path, x, u), torch_outputs(network, x, u), rtol=0, atol=1e-8)
 
@@ -1082,7 +1082,7 @@ def test_cli_train_then_validate_and_export(tmp_path, capsys):
             "--onnx",
             str(tmp_path / "m.onnx"),
         )
-        assert status == 0 and "ONNX Runtime matches torch" in stdout, err
+        assert status == 0 and "ONNX Runtime matches the surrogate" in stdout, err
 
 
 class _Payload:

@@ -453,6 +453,20 @@ def _pyomo_residuals(plant, x_next, x, u):
 
 
 # ---- surrogates --------------------------------------------------------------------------------
+def _bind_detail(record: dict) -> str:
+    """What a surrogate's bind measured, for its check line: the one-step error against the plant per
+    field and the reading's agreement with what it was read from."""
+    parts = []
+    if plant := record.get("plant"):
+        errors = ", ".join(f"{field} {value:.2g}" for field, value in plant["rms_of_range"].items())
+        parts.append(f"one-step error against the plant (RMS of each field's range) {errors}")
+    if (reading := record.get("reading")) and reading.get("against"):
+        parts.append(
+            f"reading against {reading['against']} {reading['largest_gap_of_range']:.2g} of the range"
+        )
+    return "; ".join(parts)
+
+
 def _surrogate_checks(registry, entry, config, plant: str | None = None) -> list[Check]:
     plants = [plant] if plant else registry.names("plant")
 
@@ -477,6 +491,7 @@ def _surrogate_checks(registry, entry, config, plant: str | None = None) -> list
         result = bound(plant_name)
         if isinstance(result, str):
             raise CheckSkipped(result)
+        return _bind_detail(result[0].bind_record())
 
     def batched(plant_name: str):
         surrogate, plant = bound_or_skip(plant_name)

@@ -112,14 +112,14 @@ def components(args):
 
 
 def bound_surrogate(args):
-    from ..config import validate_options
+    """The plant and the surrogate the command names, bound: its options from --model (and
+    --allow-config-mismatch, --option KEY=VALUE where the command has them)."""
+    from ..config import key_value, validate_options
 
     plant, cls = components(args)
-    surrogate = cls(
-        validate_options(
-            cls.Config, given_options(args, ("model", "allow_config_mismatch")), "surrogate.options"
-        )
-    )
+    options = dict(key_value(item, "--option") for item in getattr(args, "option", None) or [])
+    options |= given_options(args, ("model", "allow_config_mismatch"))
+    surrogate = cls(validate_options(cls.Config, options, "surrogate.options"))
     surrogate.bind(plant)
     set_torch_threads(component_torch_threads(surrogate))
     return plant, surrogate

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -46,7 +47,7 @@ OMLT_ACTIVATIONS = ("tanh", "sigmoid", "softplus", "relu")
 
 def onnx_model(description: NetworkDescription):
     """The dense equivalent of the network as a Gemm/activation chain over scaled units."""
-    from onnx import TensorProto, helper, numpy_helper
+    from onnx import helper, numpy_helper
 
     unreadable = sorted(
         {str(a) for layer in description.layers if (a := layer.activation) and a.name not in OMLT_ACTIVATIONS}
@@ -54,12 +55,14 @@ def onnx_model(description: NetworkDescription):
     if unreadable:
         raise UnsupportedModelError(
             f"export: the network uses {', '.join(unreadable)}; OMLT's ONNX reader takes only "
-            f"{', '.join(OMLT_ACTIVATIONS)} activations"
+            f"{', '.join(OMLT_ACTIVATIONS)} activations; `export --form plant-units` writes it as one graph "
+            "the onnx surrogate reads"
         )
     if any(layer.input_weight is not None for layer in description.layers):
         raise UnsupportedModelError(
             "export: the network has a skip connection from its input (a residual output or a layer that "
-            "takes the input again), which a Gemm/activation chain (what OMLT reads) cannot hold"
+            "takes the input again), which a Gemm/activation chain (what OMLT reads) cannot hold; "
+            "`export --form plant-units` writes it as one graph the onnx surrogate reads"
         )
     net = description.dense_equivalent()
     initializers, nodes, r = [], [], "x"
@@ -78,18 +81,28 @@ def onnx_model(description: NetworkDescription):
         if layer.activation is not None:
             r = f"r{i + 1}"
             nodes.append(helper.make_node(ONNX_OPS[layer.activation.name], [z], [r], name=f"act{i}"))
+    # IR version 8: readable by every ONNX Runtime since 1.10
+    return _step_model(net, nodes, initializers, "surrogate_step", "x", OPSET, ir_version=8)
+
+
+def _step_model(
+    net: NetworkDescription, nodes, initializers, name: str, input_name: str, opset: int, ir_version: int
+):
+    """One step's graph: input `input_name` (batch, n_states + n_inputs), output `x_next` (batch, n_states)."""
+    from onnx import TensorProto, helper
+
     n_states = int(np.prod(net.state_shape))
     graph = helper.make_graph(
         nodes,
-        "surrogate_step",
-        [helper.make_tensor_value_info("x", TensorProto.DOUBLE, ["batch", n_states + net.n_inputs])],
+        name,
+        [helper.make_tensor_value_info(input_name, TensorProto.DOUBLE, ["batch", n_states + net.n_inputs])],
         [helper.make_tensor_value_info("x_next", TensorProto.DOUBLE, ["batch", n_states])],
         initializers,
     )
     model = helper.make_model(
-        graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="surrogate-nmpc"
+        graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="surrogate-nmpc"
     )
-    model.ir_version = 8  # readable by every ONNX Runtime since 1.10
+    model.ir_version = ir_version
     return model
 
 
@@ -282,13 +295,13 @@ def _softplus_expanded(model):
     return model
 
 
-def max_difference_to_torch(path: str | Path, network, plant, samples: int = 1000, seed: int = 0) -> float:
-    """Largest |ONNX Runtime - torch| in physical units over random points of the plant's state and
-    input boxes, the file used as OMLT uses it: inputs scaled and the output unscaled by the offsets
-    and factors of its `.scaling.json` (Softplus nodes expanded, see `_softplus_expanded`)."""
+def max_difference(path: str | Path, predict, plant, samples: int = 1000, seed: int = 0) -> float:
+    """Largest |ONNX Runtime - predict(x, u)| in physical units over random points of the plant's state
+    and input boxes, the file used as OMLT uses it: inputs scaled and the output unscaled by the offsets
+    and factors of its `.scaling.json` (Softplus nodes expanded, see `_softplus_expanded`); `predict`
+    is the surrogate's own (the torch network of a trained one)."""
     import onnx
     import onnxruntime
-    import torch
 
     s = {k: np.asarray(v) for k, v in json.loads(Path(f"{path}{SCALING_SUFFIX}").read_text()).items()}
     box = Scaling.from_plant(plant)
@@ -300,6 +313,103 @@ def max_difference_to_torch(path: str | Path, network, plant, samples: int = 100
     session = onnxruntime.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
     (scaled_out,) = session.run(None, {"x": (flat - s["offset_inputs"]) / s["factor_inputs"]})
     onnx_out = s["offset_outputs"] + s["factor_outputs"] * scaled_out
-    with torch.no_grad():
-        torch_out = network(torch.as_tensor(x), torch.as_tensor(u)).numpy().reshape(samples, -1)
-    return float(np.abs(onnx_out - torch_out).max())
+    return float(np.abs(onnx_out - np.asarray(predict(x, u)).reshape(samples, -1)).max())
+
+
+#: the opset of a graph in plant units: Gelu (20), Mish (18) and Clip with inputs (11) are in it
+PLANT_UNITS_OPSET = 20
+
+
+def _activation_nodes(activation, z: str, out: str, name: str, initializers: list) -> list:
+    """The ONNX nodes of one activation from z to out, its parameters spelled out."""
+    from onnx import helper, numpy_helper
+
+    a = activation
+    if a.name == "silu":
+        return [
+            helper.make_node("Sigmoid", [z], [f"{name}_sigmoid"], name=f"{name}_sigmoid"),
+            helper.make_node("Mul", [z, f"{name}_sigmoid"], [out], name=name),
+        ]
+    if a.name == "hardtanh":
+        ends = [f"{name}_min", f"{name}_max"]
+        initializers += [
+            numpy_helper.from_array(np.array(v, dtype=np.float64), e) for v, e in zip((a.alpha, a.beta), ends)
+        ]
+        return [helper.make_node("Clip", [z, *ends], [out], name=name)]
+    attributes: dict[str, Any] = {"alpha": float(a.a)} if a.name in ("leaky_relu", "elu") else {}
+    if a.name in ("gelu", "gelu_tanh"):
+        attributes = {"approximate": "tanh" if a.name == "gelu_tanh" else "none"}
+    return [helper.make_node(ONNX_OPS[a.name], [z], [out], name=name, **attributes)]
+
+
+def plant_units_model(description: NetworkDescription):
+    """The network as one graph in plant units, for the `onnx` surrogate to read back: input `v` (batch,
+    n_states + n_inputs) = [x flattened, u], output `x_next` (batch, n_states); the scaling folded into
+    the first and last layers' weights, a skip connection from the input as a second Gemm added, every
+    activation the library reads (the exact network: a smoothing is the embedding's, not the model's)."""
+    from onnx import helper, numpy_helper
+
+    net = description.dense_equivalent()
+    s = net.scaling
+    lo, hi = np.concatenate([s.x_lo.ravel(), s.u_lo]), np.concatenate([s.x_hi.ravel(), s.u_hi])
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    out_mid, out_half = (s.x_lo.ravel() + s.x_hi.ravel()) / 2, (s.x_hi.ravel() - s.x_lo.ravel()) / 2
+    initializers, nodes, r = [], [], "v"
+    last = len(net.layers) - 1
+    for i, layer in enumerate(net.layers):
+        weight, bias, skip = layer.weight, layer.bias, layer.input_weight
+        if i == 0:  # r0 = (v - mid) / half
+            weight, bias = weight / half, bias - weight @ (mid / half)
+        if skip is not None:
+            skip, bias = skip / half, bias - skip @ (mid / half)
+        if i == last:  # x = out_mid + out_half * z
+            weight, bias = weight * out_half[:, None], out_mid + out_half * bias
+            skip = None if skip is None else skip * out_half[:, None]
+        z = "x_next" if i == last else f"z{i}"
+        gemm = f"{z}_main" if skip is not None else z
+        for name, value in ((f"W{i}", weight), (f"b{i}", bias)):
+            initializers.append(numpy_helper.from_array(np.asarray(value, dtype=np.float64), name))
+        nodes.append(helper.make_node("Gemm", [r, f"W{i}", f"b{i}"], [gemm], name=f"gemm{i}", transB=1))
+        if skip is not None:
+            initializers.append(numpy_helper.from_array(np.asarray(skip, dtype=np.float64), f"W_in{i}"))
+            nodes.append(
+                helper.make_node("Gemm", ["v", f"W_in{i}"], [f"{z}_skip"], name=f"skip{i}", transB=1)
+            )
+            nodes.append(helper.make_node("Add", [gemm, f"{z}_skip"], [z], name=f"add{i}"))
+        r = z
+        if layer.activation is not None:
+            r = f"h{i + 1}"
+            nodes += _activation_nodes(layer.activation, z, r, f"act{i}", initializers)
+    return _step_model(
+        net, nodes, initializers, "surrogate_step_plant_units", "v", PLANT_UNITS_OPSET, ir_version=9
+    )
+
+
+def export_plant_units(
+    description: NetworkDescription, path: str | Path, plant, overwrite: bool = False
+) -> Path:
+    """Write the network in plant units to `path` (one file), once the `onnx` surrogate's reader reads it
+    back as the same network (float64, every layer) at random points of the training box."""
+    import onnx
+
+    from ..errors import UnsupportedNetworkError
+    from .onnx_reader import describe_onnx
+
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise ExistingOutputError(f"{path} already exists", out_flag="--onnx")
+    model = plant_units_model(description)
+    onnx.checker.check_model(model, full_check=True)
+    rng = np.random.default_rng(0)
+    s = description.scaling
+    x = rng.uniform(s.x_lo, s.x_hi, (64, *description.state_shape))
+    u = rng.uniform(s.u_lo, s.u_hi, (64, description.n_inputs))
+    back = describe_onnx(model, plant).evaluate(x, u)
+    gap = (np.abs(back - description.evaluate(x, u)).max(axis=0) / (s.x_hi - s.x_lo)).max()
+    if not gap <= 1e-9:
+        raise UnsupportedNetworkError(
+            f"export: the graph written reads back {gap:.3g} of the range away from the network"
+        )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_files({path: model.SerializeToString()})
+    return path
