@@ -6,8 +6,10 @@ backward-Euler step at random points of its box, Adam on the mean squared error;
 ReLU 12-24-24-10, LeakyReLU(0.2) 12-32-16-10 and tanh 12-24-24-10. Each runs a closed loop of
 `--steps` steps on the full Benchmark 1 horizon in efe (casadi-ipopt, pyomo-cyipopt), ece-rs
 (casadi-ipopt, pyomo-cyipopt), ece-fs (casadi-ipopt, pyomo-cyipopt) and single shooting, with the
-kinks smoothed at each `--tolerance` (the embeddings' `kink_tolerance`; the first is the default's)
-and, with `--exact`, kept exact (3 steps: such solves take tens of seconds). Printed per row: failed
+kinks smoothed at each `--tolerances` value (the embeddings' `kink_tolerance`; default: the
+library's default) and, with `--exact`, kept exact (3 steps: such solves take tens of seconds).
+torch's training is not bit-reproducible from run to run here, so the networks differ slightly
+between runs; compare the rows of one run. Printed per row: failed
 solves, median solve time (after the first), mean iterations, the smoothing's sharpness and
 measured difference, ISE, and the ratio of the median time to the tanh network's on the same row.
 """
@@ -107,11 +109,12 @@ def main():
     import torch
 
     from surrogate_nmpc import from_torch
+    from surrogate_nmpc.embeddings.kinks import DEFAULT_KINK_TOLERANCE
     from surrogate_nmpc.plants.pfr import IsothermalPFRPlant
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20)
-    parser.add_argument("--tolerances", type=float, nargs="+", default=[1e-3])
+    parser.add_argument("--tolerances", type=float, nargs="+", default=[DEFAULT_KINK_TOLERANCE])
     parser.add_argument("--exact", action="store_true", help="also the exact kinks (3 steps)")
     parser.add_argument("--rows", nargs="+", help="embedding:backend:transcriber rows (default: all)")
     parser.add_argument(

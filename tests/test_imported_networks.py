@@ -852,3 +852,44 @@ def test_a_users_network_exports_in_both_forms_and_the_plant_units_file_gives_th
         rtol=0,
         atol=1e-12,
     )
+
+
+@pytest.mark.parametrize("user_mlp", ["tanh"], indirect=True)
+def test_bench_on_a_users_network_runs_every_embedding_in_one_command(user_mlp, tmp_path, registry):
+    """`surrogate-nmpc bench NETWORK.onnx --plant b1`: the mechanistic baseline, every network embedding
+    on casadi-ipopt and pyomo-cyipopt and single shooting on that file; two of them run here."""
+    import subprocess
+    import sys
+
+    from surrogate_nmpc.bench.matrix import expand, network_matrix
+
+    path = export(user_mlp[1], tmp_path / "user.onnx")
+    cases = expand(network_matrix(str(path), "b1", {"plant_tolerance": 0.1}), registry)
+    assert {(c.approach, c.backend) for c in cases} == {
+        ("direct transcription", "casadi-ipopt"),
+        *((a, b) for a in ("EFE", "ECE-FS", "ECE-RS") for b in ("casadi-ipopt", "pyomo-cyipopt")),
+        ("shooting", "scipy-slsqp"),
+    }
+    assert [c.id for c in cases if c.baseline] == ["b1-mechanistic-casadi-ipopt"]
+    assert all(
+        c.experiment["surrogate"]["options"] == {"plant_tolerance": 0.1, "model": str(path)}
+        for c in cases[1:]
+    )
+    out = tmp_path / "bench"
+    command = [
+        sys.executable,
+        "-m",
+        "surrogate_nmpc.cli",
+        "bench",
+        str(path),
+        "--plant",
+        "b1",
+        "--steps",
+        "1",
+    ]
+    only = ["--only", "b1-mechanistic-*", "--only", "*-efe-casadi-ipopt-*", "--out", str(out), "--no-figures"]
+    proc = subprocess.run([*command, *only], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "b1-onnx-efe-casadi-ipopt-direct" in (out / "table3.md").read_text()
+    refused = subprocess.run(command[:-4], capture_output=True, text=True)
+    assert refused.returncode == 2 and "name the plant the network steps with --plant" in refused.stderr

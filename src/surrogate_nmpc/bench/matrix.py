@@ -461,6 +461,54 @@ def load_matrix(name_or_path: str) -> BenchMatrix:
     return matrix
 
 
+#: what `bench NETWORK.onnx` runs a user's network in: every network embedding on each backend that
+#: takes it, and single shooting, beside the plant's mechanistic baseline
+NETWORK_EMBEDDINGS = ("efe", "ece-fs", "ece-rs")
+NETWORK_BACKENDS = ("casadi-ipopt", "pyomo-cyipopt")
+
+
+def network_matrix(model: str, plant: str, options: dict[str, Any] | None = None) -> BenchMatrix:
+    """Every embedding on a user's ONNX network (surrogate `onnx`, `model` and its other `options`) for
+    `plant`: the matrix of `surrogate-nmpc bench NETWORK.onnx --plant NAME`, named after the file. The
+    model path is made absolute here, relative to the current folder as `run --config`'s is."""
+    path = Path(model).expanduser()
+    if not path.is_file():
+        raise ConfigError(f"bench {model}: no such ONNX file")
+    surrogate = {"name": "onnx", "options": {**(options or {}), "model": str(path.resolve())}}
+    name = _safe(f"{plant}-{path.stem}") or plant
+    return matrix_from_dict(
+        {
+            "name": name,
+            "description": f"{path.name} in every embedding on plant {plant}, beside its mechanistic baseline",
+            "case": [
+                {
+                    "id": f"{plant}-mechanistic-casadi-ipopt",
+                    "baseline": True,
+                    "plant": plant,
+                    "backend": "casadi-ipopt",
+                },
+                {
+                    "id": f"{plant}-onnx-efe-shooting",
+                    "plant": plant,
+                    "surrogate": surrogate,
+                    "embedding": "efe",
+                    "transcriber": {"name": "shooting", "options": {"derivatives": "exact"}},
+                    "backend": "scipy-slsqp",
+                },
+            ],
+            "grid": [
+                {
+                    "plants": [plant],
+                    "surrogates": [surrogate],
+                    "embeddings": list(NETWORK_EMBEDDINGS),
+                    "backends": list(NETWORK_BACKENDS),
+                }
+            ],
+        },
+        f"for {model}",
+    )
+
+
 def select(cases: list[BenchCase], only: list[str] | None, skip: list[str] | None) -> list[BenchCase]:
     """Cases whose id matches any `only` pattern (shell-style, e.g. '*picnn*') and no `skip` pattern."""
     from fnmatch import fnmatchcase

@@ -16,12 +16,22 @@ def add_parser(sub) -> None:
     bp = sub.add_parser(
         "bench",
         help="run a benchmark matrix, each combination in its own process, and report it",
-        epilog="example:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench-results/b1-short",
+        epilog="examples:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench-results/b1-short\n"
+        '  surrogate-nmpc bench my-net.onnx --plant b1 --option \'input_order=["u", "x"]\'   # every embedding',
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bp.add_argument(
         "matrix",
-        help="built-in benchmark (b1, b2, b3), scaling sweep (scaling-b1, scaling-b2) or a TOML matrix file (see docs/benchmarks.md)",
+        help="built-in benchmark (b1, b2, b3), scaling sweep (scaling-b1, scaling-b2), a TOML matrix file "
+        "(see docs/benchmarks.md), or a user's network (.onnx: every embedding on it, with --plant)",
+    )
+    bp.add_argument("--plant", help="with a .onnx network: the plant it steps (e.g. b1)")
+    bp.add_argument(
+        "--option",
+        action="append",
+        metavar="KEY=VALUE",
+        help="with a .onnx network: an option of the onnx surrogate (repeatable; VALUE read as TOML or JSON), "
+        "e.g. --option residual=true",
     )
     bp.add_argument("--steps", type=int, help="closed-loop steps per combination (default: the benchmark's)")
     bp.add_argument(
@@ -79,7 +89,9 @@ def bench(args) -> int:
     if args.steps is not None and args.steps < 1:
         raise ConfigError(f"--steps must be at least 1 (got {args.steps})")
     registry = load_registry()
-    matrix = load_matrix(args.matrix)
+    matrix = _network_matrix(args) if args.matrix.endswith(".onnx") else load_matrix(args.matrix)
+    if not args.matrix.endswith(".onnx") and (args.plant or args.option):
+        raise ConfigError("--plant and --option go with a .onnx network (bench NETWORK.onnx --plant NAME)")
     if args.steps is not None:
         matrix.steps = args.steps
     cases = select(expand(matrix, registry), args.only, args.skip)
@@ -112,3 +124,16 @@ def bench(args) -> int:
     logger.info(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
     bad = [o for o in outcomes.values() if CaseState(o["state"]).is_problem]
     return 1 if bad else 0
+
+
+def _network_matrix(args):
+    """The matrix of every embedding on the user's network `args.matrix` for `--plant`."""
+    from ..bench.matrix import network_matrix
+    from ..config import key_value
+
+    if not args.plant:
+        raise ConfigError(
+            f"bench {args.matrix}: name the plant the network steps with --plant (e.g. --plant b1)"
+        )
+    options = dict(key_value(item, "--option") for item in args.option or [])
+    return network_matrix(args.matrix, args.plant, options)
