@@ -2,7 +2,7 @@
 exported to ONNX and read by surrogate_nmpc. Walk-through: docs/bring-your-own-network.md.
 
     python examples/bring_your_own_network.py [OUT.onnx]      # default examples/user-b1.onnx
-    surrogate-nmpc bench examples/user-b1.toml                # then every embedding on that file
+    surrogate-nmpc bench examples/user-b1.onnx --plant b1     # then every embedding on that file
 """
 
 import sys

@@ -184,7 +184,8 @@ def with_external_data(source, folder):
 def onnx_bound(path):
     from surrogate_nmpc.surrogates.imported import OnnxSurrogate
 
-    surrogate = OnnxSurrogate(OnnxSurrogate.Config(model=str(path)))
+    # an untrained network (its reading is what is tested): the check against the plant out of the way
+    surrogate = OnnxSurrogate(OnnxSurrogate.Config(model=str(path), plant_tolerance=1e9))
     surrogate.bind(PLANT)
     return surrogate
 

@@ -16,8 +16,7 @@ def add_parser(sub) -> None:
     bp = sub.add_parser(
         "bench",
         help="run a benchmark matrix, each combination in its own process, and report it",
-        epilog="examples:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench-results/b1-short\n"
-        '  surrogate-nmpc bench my-net.onnx --plant b1 --option \'input_order=["u", "x"]\'   # every embedding',
+        epilog="example:\n  surrogate-nmpc bench b1 --steps 10 --only 'b1-mechanistic-*' --out bench-results/b1-short",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     bp.add_argument(

@@ -21,9 +21,7 @@ def add_parser(sub) -> None:
         help="write a surrogate's network as an ONNX file: --form omlt (default; float64, scaled units, a "
         "Gemm/activation chain OMLT reads, with its input bounds and scaling in OUT.onnx.bounds.json and "
         "OUT.onnx.scaling.json, checked with ONNX Runtime) or --form plant-units (one graph the onnx surrogate reads)",
-        epilog="examples:\n  surrogate-nmpc export b1 --surrogate pinn --onnx b1-pinn.onnx\n"
-        '  surrogate-nmpc export b1 --surrogate onnx --model user.onnx --option \'input_order=["u", "x"]\' '
-        "--form plant-units --onnx user-b1.onnx",
+        epilog="example:\n  surrogate-nmpc export b1 --surrogate onnx --model user.onnx --form plant-units --onnx plain.onnx",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     ep.add_argument("plant", help="plant name, e.g. b1 or b2")
