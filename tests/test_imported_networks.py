@@ -7,7 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import needs
+from conftest import needs, random_horizon_point
 from test_embeddings import assert_derivatives_match
 
 from surrogate_nmpc import build
@@ -893,3 +893,67 @@ def test_bench_on_a_users_network_runs_every_embedding_in_one_command(user_mlp, 
     assert "b1-onnx-efe-casadi-ipopt-direct" in (out / "table3.md").read_text()
     refused = subprocess.run(command[:-4], capture_output=True, text=True)
     assert refused.returncode == 2 and "name the plant the network steps with --plant" in refused.stderr
+
+
+def layer_norm_mlp():
+    """A user's MLP with LayerNorm before each activation (Linear -> LayerNorm -> GELU, its tanh form,
+    which Pyomo can write too), trained briefly."""
+    import torch
+
+    x, u, x_next = plant_data()
+    v = torch.tensor(np.concatenate([x.reshape(len(x), -1), u], axis=1))
+    torch.manual_seed(0)
+    module = torch.nn.Sequential(
+        torch.nn.Linear(N_X + N_U, 16),
+        torch.nn.LayerNorm(16),
+        torch.nn.GELU(approximate="tanh"),
+        torch.nn.Linear(16, 12),
+        torch.nn.LayerNorm(12),
+        torch.nn.GELU(approximate="tanh"),
+        torch.nn.Linear(12, N_X),
+    ).double()
+    return fit(module, (v,), torch.tensor(x_next.reshape(len(x), -1)), steps=300).eval()
+
+
+def test_a_layer_norm_network_is_read_differentiated_and_runs_in_every_embedding(tmp_path):
+    """LayerNorm (ONNX LayerNormalization) normalizes a layer's values before its activation: read as the
+    layer's normalization, evaluated alike in numpy, torch, CasADi and Pyomo; efe differentiates it with
+    torch.func (the structured blocks take elementwise layers only); every embedding's closed loop agrees."""
+    from surrogate_nmpc import from_torch
+    from surrogate_nmpc.embeddings.efe import EFEEmbedding, HorizonEquations
+
+    module = layer_norm_mlp()
+    surrogate = from_torch(module, PLANT, plant_tolerance=0.1)
+    layers = surrogate.description().layers
+    assert [layer.norm is not None for layer in layers] == [True, True, False]
+    assert [str(layer.activation) for layer in layers] == ["gelu_tanh", "gelu_tanh", "None"]
+    x, u, _ = plant_data(20, seed=7)
+    np.testing.assert_allclose(surrogate.predict(x, u), module_output(module, x, u), rtol=0, atol=1e-12)
+    from_file = onnx_surrogate(export(module, tmp_path / "ln.onnx"), plant_tolerance=0.1)
+    np.testing.assert_allclose(from_file.predict(x, u), surrogate.predict(x, u), rtol=0, atol=1e-12)
+
+    d = EFEEmbedding().derivatives(PLANT, surrogate)
+    assert not d.structured
+    dense = HorizonEquations(d, 3, 2, dense=True)
+    y = random_horizon_point(PLANT, 3, 2)
+    rows, cols = dense.jacobian_structure()
+    jac = np.zeros((dense.n_equations, dense.n_inputs))
+    np.add.at(jac, (rows, cols), dense.jacobian(y))
+    fd = np.stack(
+        [(dense.residuals(y + 1e-6 * e) - dense.residuals(y - 1e-6 * e)) / 2e-6 for e in np.eye(len(y))],
+        axis=1,
+    )
+    np.testing.assert_allclose(jac, fd, atol=1e-6)
+
+    combinations = [*COMBINATIONS, ("ece-rs", "casadi-ipopt", "direct"), ("ece-fs", "casadi-ipopt", "direct")]
+    run_everywhere({"layer-norm": surrogate}, tmp_path, combinations=combinations, steps=2)
+
+    from surrogate_nmpc.errors import UnsupportedModelError
+    from surrogate_nmpc.networks.onnx_writer import export_onnx, export_plant_units
+
+    plain = export_plant_units(surrogate.description(), tmp_path / "plain.onnx", PLANT)
+    np.testing.assert_allclose(
+        onnx_surrogate(plain).predict(x, u), surrogate.predict(x, u), rtol=0, atol=1e-12
+    )
+    with pytest.raises(UnsupportedModelError, match="uses a layer normalization.*--form plant-units"):
+        export_onnx(surrogate.description(), tmp_path / "omlt.onnx")

@@ -58,11 +58,11 @@ class ECEFormulation(StepFormulation):
 
     def __init__(self, description, full_space: bool, initialize: bool):
         self.description, self.full_space, self.initialize = description, full_space, initialize
-        self.net, self.activations, self.input_weights = omlt_network(description, SCALED_INPUT_BOUND)
+        self.net, self.layers, self.input_weights = omlt_network(description, SCALED_INPUT_BOUND)
 
     def omlt_formulation(self):
         build = full_space_formulation if self.full_space else reduced_space_formulation
-        return build(self.net, self.activations, self.input_weights)
+        return build(self.net, self.layers, self.input_weights)
 
     def block_variables(self, block):
         """The block's variables in the order of `values` (inputs, scaled inputs, layers, outputs;
@@ -93,7 +93,10 @@ class ECEFormulation(StepFormulation):
             parts.append(scaled)  # the input layer's z
             for layer, (pre, post) in zip(list(self.net.layers)[1:], layers):
                 parts += [pre, post]
-                if has_positive_part(self.activations[id(layer)]):
+                if (
+                    has_positive_part(self.layers[id(layer)].activation)
+                    and self.layers[id(layer)].norm is None
+                ):
                     parts.append(np.maximum(pre, 0.0))
         out = layers[-1][1]
         state_shape = self.description.state_shape
@@ -272,7 +275,7 @@ class OMLTEmbedding(NetworkEmbedding, Embedding):
             for index, (layer, (_, post)) in enumerate(zip(layers, forward)):
                 _, lower, upper = groups[index + 1]
                 got = values[bounds[index + 1] : bounds[index + 2]]
-                activation = formulation.activations[id(layer)] or "linear"
+                activation = formulation.layers[id(layer)].activation or "linear"
                 skip = formulation.input_weights.get(id(layer))
                 sizes = f"{layer.input_size[0]}" + (
                     "" if skip is None else f" + {skip.shape[1]} from the input"

@@ -60,7 +60,7 @@ class CasadiECEFormulation(StepFormulation):
                 weight = np.concatenate([weight, layer.input_weight], axis=1)
                 in_lo, in_hi = np.concatenate([lo, r0[0]]), np.concatenate([hi, r0[1]])
             z_lo, z_hi = interval_affine(weight, layer.bias, in_lo, in_hi)
-            lo, hi = (z_lo, z_hi) if layer.activation is None else layer.activation.interval(z_lo, z_hi)
+            lo, hi = layer.output_interval(z_lo, z_hi)
             parts.append((np.concatenate([z_lo, lo]), np.concatenate([z_hi, hi])))
         return tuple(np.concatenate([p[i] for p in parts]) for i in (0, 1))
 

@@ -115,6 +115,9 @@ class HorizonEquations(ExternalEquations):
         return (x[1:] - self.d.network(x[:-1], u)).reshape(-1)
 
     def residuals(self, y):
+        if not self.d.structured:  # no layer-by-layer forward pass: the horizon's torch function
+            with self.torch.no_grad():
+                return self._residual_torch(self.d.tensor(y)).cpu().numpy()
         return self._evaluate(y)[0]
 
     def jacobian_structure(self):
@@ -231,8 +234,11 @@ class EFEEmbedding(NetworkEmbedding, Embedding):
                 return
             equations = NetworkEquations(network, len(x), len(moves))
         else:
+            d = self.derivatives(plant, surrogate)
+            if not d.structured:  # a layer normalization: torch.func over the horizon, the same numbers
+                self._record["derivatives"] = "dense (the network has a layer normalization)"
             equations = HorizonEquations(
-                self.derivatives(plant, surrogate), len(x), len(moves), self.config.derivatives == "dense"
+                d, len(x), len(moves), self.config.derivatives == "dense" or not d.structured
             )
         inputs = np.concatenate([x[:1].ravel(), x_next.ravel(), moves.ravel()])
         builder.add_external_equations("efe", equations, inputs)

@@ -60,8 +60,11 @@ class MXNetwork:
         return z
 
     def activate(self, index, z):
-        activation = self.layers[index].activation
-        return z if activation is None else activation.casadi(z)
+        """Layer `index`'s output from its pre-activations z (n x P): normalized (a layer norm), activated."""
+        layer = self.layers[index]
+        if layer.norm is not None:
+            z = layer.norm.casadi(self.ca, z)
+        return z if layer.activation is None else layer.activation.casadi(z)
 
     def unscaled_output(self, out):
         """The last layer's values (n_x x P) in physical units."""

@@ -104,14 +104,66 @@ class Scaling:
 
 
 @dataclass(frozen=True)
+class LayerNorm:
+    """Layer normalization of a dense layer's pre-activations ẑ (n values) before its activation:
+    gamma (ẑ - mean(ẑ)) / sqrt(var(ẑ) + eps) + beta, the mean and variance over the layer's n values
+    (torch's `LayerNorm` over the last axis, ONNX's `LayerNormalization`)."""
+
+    gamma: np.ndarray
+    beta: np.ndarray
+    eps: float
+
+    def apply(self, z):
+        """On a batch (B, n) of numpy arrays or torch tensors (gamma and beta of the same kind)."""
+        n = z.shape[-1]
+        centred = z - z.sum(-1)[:, None] / n
+        return centred / ((centred * centred).sum(-1)[:, None] / n + self.eps) ** 0.5 * self.gamma + self.beta
+
+    def casadi(self, ca, z):
+        """On a CasADi matrix (n x P): each column one step's layer."""
+        n = z.shape[0]
+        centred = z - ca.repmat(ca.sum1(z) / n, n, 1)
+        scale = 1 / ca.sqrt(ca.sum1(centred * centred) / n + self.eps)
+        gamma = ca.repmat(ca.DM(self.gamma), 1, z.shape[1])
+        return centred * ca.repmat(scale, n, 1) * gamma + ca.repmat(ca.DM(self.beta), 1, z.shape[1])
+
+    def pyomo(self, zhat: list, sqrt) -> list:
+        """On a list of one step's Pyomo expressions, one per neuron."""
+        n = len(zhat)
+        mean = sum(zhat) / n
+        scale = 1 / sqrt(sum((z - mean) ** 2 for z in zhat) / n + self.eps)
+        return [float(g) * (z - mean) * scale + float(b) for z, g, b in zip(zhat, self.gamma, self.beta)]
+
+    def interval(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the normalized values whatever ẑ: |normalized| <= sqrt(n - 1) for n values."""
+        reach = np.abs(self.gamma) * np.sqrt(max(len(self.gamma) - 1, 1))
+        return self.beta - reach, self.beta + reach
+
+
+@dataclass(frozen=True)
 class Layer:
     kind: Literal["dense", "conv1d"]
     weight: np.ndarray
     bias: np.ndarray
-    activation: Activation | None  # None: linear (the output layer)
+    activation: Activation | None  # None: linear (the output layer, or a normalized layer without one)
     #: (out, n_states + n_inputs), flat layout only: the layer also takes the scaled network input r0,
     #: W r + W_in r0 + b (a skip connection from the input, e.g. the inputs joined after the convolutions)
     input_weight: np.ndarray | None = None
+    #: a dense layer's pre-activations normalized before its activation (`LayerNorm`), or None
+    norm: LayerNorm | None = None
+
+    def output(self, pre):
+        """act(norm(pre)) on a batch of numpy arrays or torch tensors (torch: `Activation.torch`)."""
+        z = pre if self.norm is None else self.norm.apply(pre)
+        if self.activation is None:
+            return z
+        return self.activation.numpy(z) if isinstance(z, np.ndarray) else self.activation.torch(z)
+
+    def output_interval(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds of the layer's outputs for pre-activations within [lo, hi] (a normalization's whatever ẑ)."""
+        if self.norm is not None:
+            lo, hi = self.norm.interval()
+        return (lo, hi) if self.activation is None else self.activation.interval(lo, hi)
 
 
 @dataclass(frozen=True)
@@ -142,7 +194,7 @@ class NetworkDescription:
                 pre = r.reshape(len(r), -1) @ layer.weight.T + layer.bias
             if layer.input_weight is not None:
                 pre = pre + r0 @ layer.input_weight.T
-            r = pre if layer.activation is None else layer.activation.numpy(pre)
+            r = layer.output(pre)
             layers.append((pre, r))
         return r0, layers
 

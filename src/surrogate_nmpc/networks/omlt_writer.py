@@ -56,22 +56,34 @@ def _bound(variables, lo, hi):
         v.setub(float(high) if np.isfinite(high) else None)
 
 
-def activation_constraint(activations):
-    """OMLT's activation-constraint callback for `activations` (id of an OMLT layer -> `Activation`)."""
+def _outputs(layer, zhat: list) -> list:
+    """A layer's outputs as Pyomo expressions of its pre-activations (one step's, one per neuron):
+    normalized where it has a layer norm, then activated."""
+    import pyomo.environ as pyo
+
+    z = zhat if layer.norm is None else layer.norm.pyomo(zhat, pyo.sqrt)
+    return z if layer.activation is None else [layer.activation.pyomo(v) for v in z]
+
+
+def activation_constraint(described):
+    """OMLT's activation-constraint callback for `described` (id of an OMLT layer -> the description's `Layer`)."""
     import pyomo.environ as pyo
 
     def constrain(net_block, net, layer_block, layer):
-        activation, index = activations[id(layer)], layer.output_indexes
+        ours, index = described[id(layer)], list(layer.output_indexes)
+        activation = ours.activation
         lo = np.array([-np.inf if v.lb is None else v.lb for v in layer_block.zhat.values()])
         hi = np.array([np.inf if v.ub is None else v.ub for v in layer_block.zhat.values()])
         bounded = np.isfinite(lo) & np.isfinite(hi)
         z_lo, z_hi = np.full_like(lo, -np.inf), np.full_like(hi, np.inf)
-        z_lo[bounded], z_hi[bounded] = activation.interval(lo[bounded], hi[bounded])
+        if ours.norm is not None:  # a normalization's outputs are bounded whatever ẑ
+            z_lo, z_hi = ours.output_interval(lo, hi)
+        else:
+            z_lo[bounded], z_hi[bounded] = ours.output_interval(lo[bounded], hi[bounded])
         _bound(layer_block.z.values(), z_lo, z_hi)
-        if not has_positive_part(activation):
-            layer_block.activation = pyo.Constraint(
-                index, rule=lambda b, *j: b.z[j] == activation.pyomo(b.zhat[j])
-            )
+        if not has_positive_part(activation) or ours.norm is not None:
+            outputs = dict(zip(index, _outputs(ours, [layer_block.zhat[j] for j in index])))
+            layer_block.activation = pyo.Constraint(index, rule=lambda b, *j: b.z[j] == outputs[j])
             return
         layer_block.p = pyo.Var(index, initialize=0)
         _bound(layer_block.p.values(), np.maximum(lo, 0.0), np.maximum(hi, 0.0))
@@ -84,6 +96,10 @@ def activation_constraint(activations):
         )
 
     return constrain
+
+
+#: the OMLT activation name of a normalized layer without an activation (our constraint, not OMLT's linear)
+NORMALIZED = "normalized"
 
 
 def omlt_network(description, input_bound: float):
@@ -114,23 +130,24 @@ def omlt_network(description, input_bound: float):
     )
     previous = InputLayer([len(lo)])
     net.add_layer(previous)
-    activations, input_weights = {}, {}
+    described, input_weights = {}, {}
     for layer in description.layers:
         n_out, n_in = layer.weight.shape
-        dense = DenseLayer(
-            [n_in],
-            [n_out],
-            activation="linear" if layer.activation is None else layer.activation.name,
-            weights=layer.weight.T,
-            biases=layer.bias,
+        name = (
+            layer.activation.name
+            if layer.activation is not None
+            else "linear"
+            if layer.norm is None
+            else NORMALIZED
         )
+        dense = DenseLayer([n_in], [n_out], activation=name, weights=layer.weight.T, biases=layer.bias)
         net.add_layer(dense)
         net.add_edge(previous, dense)
-        activations[id(dense)] = layer.activation
+        described[id(dense)] = layer
         if layer.input_weight is not None:
             input_weights[id(dense)] = np.asarray(layer.input_weight, dtype=float)
         previous = dense
-    return net, activations, input_weights
+    return net, described, input_weights
 
 
 def _predecessor(net, layer):
@@ -188,7 +205,7 @@ def sparse_full_space_dense_layer(net_block, net, layer_block, layer, input_weig
     layer_block.dense_layer = pyo.Constraint(layer.output_indexes, rule=rule)
 
 
-def full_space_formulation(net, activations, input_weights=None):
+def full_space_formulation(net, described, input_weights=None):
     """OMLT's full-space formulation with the sparse dense layer and our activation constraints
     (see Activations above; `activations`: id of an OMLT layer -> its `Activation`) in place of OMLT's;
     `input_weights`: id of an OMLT layer -> its input weight, for the layers that have one."""
@@ -207,16 +224,16 @@ def full_space_formulation(net, activations, input_weights=None):
             }
 
         def _supported_default_activation_constraints(self):
-            constrain = activation_constraint(activations)
+            constrain = activation_constraint(described)
             return {
                 **super()._supported_default_activation_constraints(),
-                **dict.fromkeys(NAMES, constrain),
+                **dict.fromkeys((*NAMES, NORMALIZED), constrain),
             }
 
     return SparseFullSpaceSmoothNNFormulation(net)
 
 
-def reduced_space_formulation(net, activations, input_weights=None):
+def reduced_space_formulation(net, described, input_weights=None):
     """The network as nested expressions over the scaled inputs, nonzero weights only, each
     activation written by `Activation.pyomo` (`activations`: id of an OMLT layer -> `Activation`;
     `input_weights`: id of an OMLT layer -> its input weight, for the layers that have one)."""
@@ -255,7 +272,6 @@ def reduced_space_formulation(net, activations, input_weights=None):
                         block.layer[id(previous)].z[i] for i in range(len(previous.output_indexes))
                     ],
                 )
-                activation = activations[id(layer)]
                 layer_block = block.layer[id(layer)]
                 layer_block.zhat = pyo.Expression(
                     range(len(rows)),
@@ -263,10 +279,8 @@ def reduced_space_formulation(net, activations, input_weights=None):
                         [*(float(weight[j, i]) * z_in[i] for i in rows[j]), float(bias[j])]
                     ),
                 )
-                layer_block.z = pyo.Expression(
-                    range(len(rows)),
-                    rule=lambda b, j: b.zhat[j] if activation is None else activation.pyomo(b.zhat[j]),
-                )
+                outputs = _outputs(described[id(layer)], [layer_block.zhat[j] for j in range(len(rows))])
+                layer_block.z = pyo.Expression(range(len(rows)), rule=lambda b, j: outputs[j])
             last = block.layer[id(layers[-1])]
             block.output_assignment = pyo.Constraint(
                 range(len(self.output_indexes)), rule=lambda b, j: b.scaled_outputs[j] == last.z[j]

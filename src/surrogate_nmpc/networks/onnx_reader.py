@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import UnsupportedNetworkError
 from ..user_files import checked_path
 from .activations import ONNX_OPS, SELU_ALPHA, SELU_SCALE, Activation
-from .description import MAX_PARAMETERS, Layer, NetworkDescription, Scaling
+from .description import MAX_PARAMETERS, Layer, LayerNorm, NetworkDescription, Scaling
 
 
 @dataclass(eq=False)
@@ -56,13 +56,14 @@ class _Activated:
     """act(pre), not yet a layer: a Sigmoid may turn out to be half of a SiLU (x * Sigmoid(x))."""
 
     pre: _Affine
-    activation: Activation
+    activation: Activation | None  # None: a layer normalization not (yet) followed by an activation
     node: str
     output: _Affine | None = field(default=None)
+    norm: LayerNorm | None = None
 
     @property
     def name(self) -> str:
-        return self.activation.name
+        return "" if self.activation is None else self.activation.name
 
 
 class _Reader:
@@ -74,8 +75,11 @@ class _Reader:
 
         self.graph = model.graph
         self.n = n_states + n_inputs
-        #: per layer: (W on the previous layer's output, W_in on the network input or None, bias, activation)
-        self.layers: list[tuple[np.ndarray, np.ndarray | None, np.ndarray, Activation | None]] = []
+        #: per layer: (W on the previous layer's output, W_in on the network input or None, bias, activation,
+        #: layer norm or None)
+        self.layers: list[
+            tuple[np.ndarray, np.ndarray | None, np.ndarray, Activation | None, LayerNorm | None]
+        ] = []
         self.widths = [self.n]  # of each base's values: the network input, then each layer's output
         self.values: dict[str, object] = {
             t.name: _numeric(numpy_helper.to_array(t)) for t in self.graph.initializer
@@ -86,16 +90,18 @@ class _Reader:
             self.values[name] = _Affine(0, rows.reshape(1 + self.n, *shape))
 
     # ---- layers ------------------------------------------------------------------------------
-    def close_layer(self, pre: _Affine, activation, where: str) -> _Affine:
-        """Close a layer act(W h + W_in v + b) on the previous layer's output h (and the network input v);
-        its output is the new base."""
+    def close_layer(self, pre: _Affine, activation, where: str, norm: LayerNorm | None = None) -> _Affine:
+        """Close a layer act(norm(W h + W_in v + b)) on the previous layer's output h (and the network input
+        v); its output is the new base."""
         pre = self._lift(pre, len(self.layers), where)
         shape = pre.values.shape[1:]
         width = int(np.prod(shape))
         rows = pre.values.reshape(len(pre.values), width)
         n_h = self.widths[pre.base]
         weight, input_weight = rows[1 : 1 + n_h].T.copy(), rows[1 + n_h :].T.copy()
-        self.layers.append((weight, input_weight if input_weight.any() else None, rows[0].copy(), activation))
+        self.layers.append(
+            (weight, input_weight if input_weight.any() else None, rows[0].copy(), activation, norm)
+        )
         self.widths.append(width)
         identity = np.concatenate([np.zeros((1, width)), np.eye(width), np.zeros((self.n, width))])
         return _Affine(len(self.layers), identity.reshape(len(identity), *shape))
@@ -127,7 +133,9 @@ class _Reader:
             )
         if isinstance(value, _Activated):
             if value.output is None:
-                value.output = self.close_layer(value.pre, value.activation, f"node {value.node!r}")
+                value.output = self.close_layer(
+                    value.pre, value.activation, f"node {value.node!r}", value.norm
+                )
             return value.output
         return value
 
@@ -239,7 +247,7 @@ class _Composed:
 
 def _mish(n: _Node, inner: _Activated, outer: Activation):
     """Tanh of a pending Softplus: the half of a Mish that waits for its product with x."""
-    if outer.name == "tanh" and inner.activation.name == "softplus":
+    if outer.name == "tanh" and inner.name == "softplus" and inner.norm is None:
         return _Composed(inner.pre, "tanh(softplus)", n.name)
     return None
 
@@ -567,12 +575,38 @@ def _activation_of(n: _Node) -> Activation:
 def _read_activation(n: _Node):
     activation = _activation_of(n)
     pre = n.inputs[0]
+    if isinstance(pre, _Activated) and pre.output is None and pre.activation is None:  # after a layer norm
+        return _Activated(pre.pre, activation, n.name, norm=pre.norm)
     if isinstance(pre, _Activated) and pre.output is None and (mish := _mish(n, pre, activation)) is not None:
         return mish
     pre = n.args[0]
     if not isinstance(pre, _Affine):  # of a constant: a constant
         return activation.numpy(pre)
     return _Activated(pre, activation, n.name)
+
+
+def _read_layer_norm(n: _Node):
+    """LayerNormalization over the last axis of a layer's values (torch's LayerNorm(width)): the layer's
+    normalization, its activation (if one follows) applied after it."""
+    where, attrs = n.where, n.attrs
+    value, scale, bias = (*n.args, None)[:3]
+    if not isinstance(value, _Affine):
+        raise UnsupportedNetworkError(f"{where}: only a value computed from the input is normalized")
+    width = value.values.shape[-1]
+    axis = attrs.get("axis", -1)
+    if value.values.ndim != 2 or axis not in (-1, 1):
+        raise UnsupportedNetworkError(
+            f"{where}: only a normalization over a flat layer's values (the last axis) is read"
+        )
+    gamma = np.broadcast_to(_constant(scale, where, "its scale"), (width,)).astype(float)
+    beta = (
+        np.zeros(width)
+        if bias is None
+        else np.broadcast_to(_constant(bias, where, "its bias"), (width,)).astype(float)
+    )
+    return _Activated(
+        value, None, n.name, norm=LayerNorm(gamma.copy(), beta.copy(), float(attrs.get("epsilon", 1e-5)))
+    )
 
 
 #: op type -> its reader, one per family (affine maps, layout, constants, activations), as OMLT's parser
@@ -583,6 +617,7 @@ NODE_READERS = {
     "Neg": _read_neg,
     "Conv": _read_conv,
     "BatchNormalization": _read_batch_norm,
+    "LayerNormalization": _read_layer_norm,
     "Flatten": _read_flatten,
     "Reshape": _read_reshape,
     "Concat": _read_concat,
@@ -755,13 +790,14 @@ def describe_onnx(
             f"has {n_x} states ({n_fields} fields x {n_nodes} nodes)"
         )
     if residual:  # x_{k+1} = x_k + the graph's output: the output layer also takes x_k from the input
-        weight, input_weight, bias, activation = reader.layers[-1]
+        weight, input_weight, bias, activation, norm = reader.layers[-1]
         identity = np.eye(n_x, n_x + n_u)
         reader.layers[-1] = (
             weight,
             identity if input_weight is None else input_weight + identity,
             bias,
             activation,
+            norm,
         )
     return _scaled_description(reader.layers, plant)
 
@@ -790,7 +826,7 @@ def _scaled_description(layers, plant) -> NetworkDescription:
     out_mid = (scaling.x_lo.ravel() + scaling.x_hi.ravel()) / 2
     out_half = (scaling.x_hi.ravel() - scaling.x_lo.ravel()) / 2
     folded = []
-    for index, (weight, input_weight, bias, activation) in enumerate(layers):
+    for index, (weight, input_weight, bias, activation, norm) in enumerate(layers):
         if index == 0:
             weight, bias = weight * half, bias + weight @ mid
         if input_weight is not None:
@@ -799,5 +835,5 @@ def _scaled_description(layers, plant) -> NetworkDescription:
             bias = (bias - out_mid) / out_half
             weight = weight / out_half[:, None]
             input_weight = None if input_weight is None else input_weight / out_half[:, None]
-        folded.append(Layer("dense", weight, bias, activation, input_weight))
+        folded.append(Layer("dense", weight, bias, activation, input_weight, norm))
     return NetworkDescription("flat", tuple(plant.state_shape), plant.n_inputs, tuple(folded), scaling)

@@ -51,6 +51,7 @@ def onnx_model(description: NetworkDescription):
 
     unreadable = sorted(
         {str(a) for layer in description.layers if (a := layer.activation) and a.name not in OMLT_ACTIVATIONS}
+        | {"a layer normalization" for layer in description.layers if layer.norm is not None}
     )
     if unreadable:
         raise UnsupportedModelError(
@@ -377,8 +378,22 @@ def plant_units_model(description: NetworkDescription):
             )
             nodes.append(helper.make_node("Add", [gemm, f"{z}_skip"], [z], name=f"add{i}"))
         r = z
+        if layer.norm is not None:
+            r = f"n{i}"
+            for name, value in ((f"gamma{i}", layer.norm.gamma), (f"beta{i}", layer.norm.beta)):
+                initializers.append(numpy_helper.from_array(np.asarray(value, dtype=np.float64), name))
+            nodes.append(
+                helper.make_node(
+                    "LayerNormalization",
+                    [z, f"gamma{i}", f"beta{i}"],
+                    [r],
+                    name=f"norm{i}",
+                    axis=-1,
+                    epsilon=layer.norm.eps,
+                )
+            )
         if layer.activation is not None:
-            r = f"h{i + 1}"
+            z, r = r, f"h{i + 1}"
             nodes += _activation_nodes(layer.activation, z, r, f"act{i}", initializers)
     return _step_model(
         net, nodes, initializers, "surrogate_step_plant_units", "v", PLANT_UNITS_OPSET, ir_version=9

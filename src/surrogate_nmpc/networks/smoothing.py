@@ -45,6 +45,8 @@ def smoothing_bound(description: NetworkDescription, sharpness: float) -> np.nda
     the state's range. Layer by layer, e <- slope(act) |W| e + change(act) on the scaled values; the
     output's scaled units are half the state's range."""
     net = description.dense_equivalent()
+    if any(layer.norm is not None for layer in net.layers):  # no useful Lipschitz bound through one
+        return np.full(description.state_shape, np.inf)
     error = np.zeros(net.layers[0].weight.shape[1])
     for layer in net.layers:
         spread = np.abs(layer.weight) @ error

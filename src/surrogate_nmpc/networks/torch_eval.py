@@ -25,10 +25,13 @@ Imports torch at module level: import this module only inside methods.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 from torch.func import grad, jacrev, jvp, vmap
 
+from ..errors import UnsupportedNetworkError
 from ..numerics.sparsity import greedy_colouring, shared_rows
 from .description import conv1d, from_unit, to_unit
 
@@ -64,16 +67,27 @@ class DenseNetwork(torch.nn.Module):
         self.weights = [_as_tensor(layer.weight, device) for layer in description.layers]
         self.biases = [_as_tensor(layer.bias, device) for layer in description.layers]
         self.input_weights = [_input_weight(layer, device) for layer in description.layers]
-        self.activations = [layer.activation for layer in description.layers]
+        self.layers = [
+            layer
+            if layer.norm is None
+            else replace(
+                layer,
+                norm=replace(
+                    layer.norm,
+                    gamma=_as_tensor(layer.norm.gamma, device),
+                    beta=_as_tensor(layer.norm.beta, device),
+                ),
+            )
+            for layer in description.layers
+        ]
 
     def forward(self, x, u):
         r = r0 = to_unit(torch.cat([x.flatten(1), u], dim=1), self.lo, self.hi)
-        for w, b, w_in, act in zip(self.weights, self.biases, self.input_weights, self.activations):
+        for w, b, w_in, layer in zip(self.weights, self.biases, self.input_weights, self.layers):
             r = r @ w.T + b
             if w_in is not None:
                 r = r + r0 @ w_in.T
-            if act is not None:
-                r = act.torch(r)
+            r = layer.output(r)
         return from_unit(r, self.out_lo, self.out_hi).reshape(-1, *self.state_shape)
 
 
@@ -164,6 +178,9 @@ class StepDerivatives:
 
     def __init__(self, description, device="cpu"):
         self.description, self.device = description, torch.device(device)
+        #: whether the blocks can be computed layer by layer: elementwise activations only (a layer
+        #: normalization mixes a layer's values; `dense_*` differentiate such a network)
+        self.structured = all(layer.norm is None for layer in description.layers)
         device = self.device
         self.network = DenseNetwork(description.dense_equivalent(), device)  # for the dense reference
         self.state_shape = tuple(description.state_shape)
@@ -236,6 +253,10 @@ class StepDerivatives:
     @torch.no_grad()
     def forward(self, z) -> StepForward:
         """The forward pass at z (P, n_z) on this device, with everything the Jacobians and the Hessian need."""
+        if not self.structured:
+            raise UnsupportedNetworkError(
+                "the structured derivatives take elementwise activations only, not a layer normalization"
+            )
         P, compression = len(z), self.compression
         x, u = z[:, : self.n_x].reshape(P, *self.state_shape), z[:, self.n_x :]
         r = r0 = self._input(x, u)

@@ -28,10 +28,11 @@ from ..user_files import read_bytes
 #: random points per agreement check, and its tolerance relative to the output's size (float64 graphs;
 #: a float32 graph is compared to the precision of float32)
 CHECK_POINTS, CHECK_RTOL, CHECK_RTOL_FLOAT32 = 8, 1e-9, 1e-4
-#: the tolerance against a run of a float64 graph whose activations carry float attributes (ONNX stores
-#: them in float32: ELU's 0.7 runs as 0.699999988, which the reader reads as the module's 0.7) or
-#: that ran on ONNX's reference evaluator (float32 constants inside some of its kernels, e.g. Gelu)
-CHECK_RTOL_ATTRIBUTES = 1e-7
+#: the tolerance against a run of a float64 graph whose activations or layer norms carry float attributes
+#: (ONNX stores them in float32: ELU's 0.7 runs as 0.699999988, which the reader reads as the module's
+#: 0.7) or that ran on ONNX's reference evaluator (float32 constants inside some of its kernels, e.g.
+#: Gelu's, which two layer norms amplify to 1e-7); a misreading is off by far more
+CHECK_RTOL_ATTRIBUTES = 1e-6
 
 
 class OnnxSurrogateConfig(NetworkSurrogateConfig):
@@ -324,11 +325,12 @@ class OnnxSurrogate(Surrogate):
 
 
 def _float_activation_attributes(model) -> bool:
-    """Whether an activation node of the graph has a float attribute (stored in float32)."""
+    """Whether an activation or layer norm node of the graph has a float attribute (stored in float32)."""
     from ..networks.onnx_reader import ACTIVATION_OPS
 
     return any(
-        node.op_type in ACTIVATION_OPS and any(a.type == a.FLOAT for a in node.attribute)
+        (node.op_type in ACTIVATION_OPS or node.op_type == "LayerNormalization")
+        and any(a.type == a.FLOAT for a in node.attribute)
         for node in model.graph.node
     )
 
