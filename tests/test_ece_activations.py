@@ -150,30 +150,31 @@ def test_formulation_check_catches_a_bound_the_forward_pass_leaves(tmp_path, mon
 
 def test_relu_closed_loops_of_full_and_reduced_space_agree(tmp_path):
     """Both embeddings of a briefly trained ReLU network with its kinks kept exact (`kinks = "exact"`)
-    solve every step and apply the same inputs. Full space adds a variable p = max(ẑ, 0) per hidden
-    neuron, held by two inequalities (the complementarity) instead of an equality."""
+    solve every step and apply the same inputs, and so does the full space on casadi-ipopt. Full space
+    adds a variable p = max(ẑ, 0) per hidden neuron, held by two inequalities (the complementarity)
+    instead of an equality; on casadi-ipopt by equalities and bounds of p and two slacks."""
     model = model_file(tmp_path, "relu", trained=True)
     u_lo, u_hi = IsothermalPFRPlant().input_bounds()
     inputs = {}
-    for embedding in EMBEDDINGS:
+    for embedding, backend in [*((e, "pyomo-cyipopt") for e in EMBEDDINGS), ("ece-fs", "casadi-ipopt")]:
         loop = build(
             {
                 "plant": {"name": "b1", "options": SHORT},
                 "surrogate": {"name": "pinn", "options": {"model": str(model)}},
                 "embedding": {"name": embedding, "options": {"kinks": "exact"}},
-                "backend": {"name": "pyomo-cyipopt", "options": {"tol": 1e-10}},
+                "backend": {"name": backend, "options": {"tol": 1e-10}},
                 "steps": 3,
             }
         )
-        summary = loop.run(tmp_path / embedding)
-        records = read_jsonl(tmp_path / embedding / "steps.jsonl")
+        summary = loop.run(tmp_path / f"{embedding}-{backend}")
+        records = read_jsonl(tmp_path / f"{embedding}-{backend}" / "steps.jsonl")
         assert summary["n_failed"] == 0 and {r["status"] for r in records} == {"optimal"}, embedding
-        inputs[embedding] = steps_array(records, "u")
-        if embedding == "ece-fs":
+        inputs[embedding if backend == "pyomo-cyipopt" else "casadi"] = steps_array(records, "u")
+        if embedding == "ece-fs" and backend == "pyomo-cyipopt":
             P, M, n_in, n_out, hidden = 4, 2, 12, 10, 16
             per_step = 3 * n_in + 2 * (hidden + n_out) + 2 * n_out + hidden
             assert summary["n_variables"] == (P + 1) * n_out + M * 2 + P * per_step
             # every variable but the moves and the p has its equality; each p has two inequalities
             assert summary["n_constraints"] == summary["n_variables"] - M * 2 - P * hidden + P * 2 * hidden
-    gap = np.abs(inputs["ece-fs"] - inputs["ece-rs"]).max() / (u_hi - u_lo).min()
-    assert gap < 1e-6
+    for other in ("ece-rs", "casadi"):  # the casadi full space holds the kinks in equalities and bounds
+        assert np.abs(inputs["ece-fs"] - inputs[other]).max() / (u_hi - u_lo).min() < 1e-6, other

@@ -6,7 +6,7 @@ import pytest
 from conftest import needs, random_horizon_point, read_jsonl, steps_array
 
 from surrogate_nmpc import build
-from surrogate_nmpc.errors import ConfigError, FormulationMismatchError, UnsupportedNetworkError
+from surrogate_nmpc.errors import ConfigError, FormulationMismatchError
 from surrogate_nmpc.networks.activations import NAMES
 
 pytestmark = needs("torch", "safetensors", "casadi", "omlt")
@@ -55,7 +55,9 @@ def test_mx_formulation_check_names_the_layer_of_a_patched_weight(embedding):
         check_matrix("b1", "pinn", embedding, patch_layer_3)
 
 
-def test_full_space_on_casadi_refuses_the_relu_family_in_one_line():
+def test_an_exact_relu_in_full_space_on_casadi_is_a_complementarity_of_equalities_and_bounds():
+    """kinks = "exact": each hidden neuron gets p, s, t beside ẑ and z (p - ẑ - s = 0, p s + t = 0,
+    all three nonnegative), whose forward-pass values satisfy every row and bound."""
     from dataclasses import replace
 
     from surrogate_nmpc.embeddings.ece_casadi import CasadiECEFormulation
@@ -67,10 +69,15 @@ def test_full_space_on_casadi_refuses_the_relu_family_in_one_line():
         replace(layer, activation=layer.activation and Activation("relu")) for layer in description.layers
     )
     relu = replace(description, layers=layers)
-    with pytest.raises(UnsupportedNetworkError, match="ece-fs on casadi-ipopt: layer 1 uses relu") as error:
-        CasadiECEFormulation(relu, True, True, "ece-fs", 1.5)
-    assert "\n" not in str(error.value)
-    CasadiECEFormulation(relu, False, True, "ece-rs", 1.5)  # reduced space writes relu with abs()
+    full = CasadiECEFormulation(relu, True, True, "ece-fs", 1.5)
+    hidden = [layer.weight.shape[0] for layer in relu.layers[:-1]]
+    assert full.complementary == [True] * len(hidden) and full.n_auxiliary == 5 * sum(hidden)
+    x, u = np.full((2, 1, 10), 0.5), np.full((2, 2), 0.5)
+    lower, upper = full.bounds()
+    values = full.values(x, u)
+    assert (values >= lower - 1e-12).all() and (values <= upper + 1e-12).all()
+    assert max(full.layer_gaps(x, u, relu.evaluate(x, u))) < 1e-12
+    assert CasadiECEFormulation(relu, False, True, "ece-rs", 1.5).n_auxiliary == 0  # reduced space: abs()
 
 
 @pytest.mark.parametrize("surrogate", ["pinn", "picnn"])
@@ -189,7 +196,5 @@ def test_mx_formulation_check_passes_for_every_activation(activation):
             {"predict": staticmethod(changed.evaluate), "description": staticmethod(lambda: changed)},
         )
         for embedding in (ECEReducedSpace(), ECEFullSpace()):
-            if embedding.FULL_SPACE and not act.smooth and act.single_kink:
-                continue  # refused (test_full_space_on_casadi_refuses_the_relu_family_in_one_line)
             formulation = CasadiECEFormulation(changed, embedding.FULL_SPACE, True, embedding.NAME, 1.5)
             embedding.check_matrix(plant, network, formulation)

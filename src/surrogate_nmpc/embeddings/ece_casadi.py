@@ -4,8 +4,9 @@ The network is `networks.casadi_eval.MXNetwork`, every layer one matrix operatio
 - Full space (`ece-fs`): one variable block per hidden layer, its pre-activations ẑ and activations z
   for every step, bounded as OMLT's full space bounds them (interval arithmetic from scaled inputs
   within ±SCALED_INPUT_BOUND); per layer the equations ẑ = W z_prev + b (+ W_in r0) and z = act(ẑ),
-  and the output layer as x_{k+1} = unscale(W z + b). The relu family is refused: its full-space form
-  is a complementarity of inequalities, and this builder holds equalities only.
+  and the output layer as x_{k+1} = unscale(W z + b). An exact kink of the relu family (`kinks =
+  "exact"`) is held as the Pyomo full space holds it, a complementarity, written here in equalities and
+  bounds (`COMPLEMENTARITY`); smoothed (the default) it is one more smooth activation.
 - Reduced space (`ece-rs`): x_{k+1} = F(x_k, u_k) as one nested MX expression, all steps as columns.
   Its derivatives are matrix products (no symbolic scalar Hessian), so the Hessian-size guard of the
   Pyomo form does not apply.
@@ -16,14 +17,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import UnsupportedNetworkError
 from ..interfaces.embedding import StepFormulation
 from ..networks.casadi_eval import MXNetwork
 from ..networks.description import interval_affine
 from ..networks.omlt_writer import has_positive_part
 
-#: the variable holding every full-space auxiliary value, (steps, per hidden layer its ẑ then its z)
+#: the variable holding every full-space auxiliary value, (steps, per hidden layer its ẑ then its z,
+#: and for an exact kink p, s, t below)
 AUXILIARY = "ece_aux"
+#: an exact kink max(ẑ, 0) in full space, in equalities and bounds only (what Ipopt makes of the Pyomo
+#: form's inequalities p − ẑ ≥ 0 and p (p − ẑ) ≤ 0 with its own slacks): p − ẑ − s = 0 and
+#: p s + t = 0 with p, s, t ≥ 0, so p = max(ẑ, 0) exactly
+COMPLEMENTARITY = "p >= 0, s >= 0, t >= 0: p - zhat - s = 0, p s + t = 0"
 
 
 class CasadiECEFormulation(StepFormulation):
@@ -34,15 +39,14 @@ class CasadiECEFormulation(StepFormulation):
         self.description = self.network.description
         self.full_space, self.initialize = full_space, initialize
         self.hidden = self.network.layers[:-1]
-        if full_space:
-            for index, layer in enumerate(self.hidden):
-                if has_positive_part(layer.activation):
-                    raise UnsupportedNetworkError(
-                        f"{name} on casadi-ipopt: layer {index + 1} uses {layer.activation}, whose full-space form "
-                        "is a complementarity of inequalities; use ece-rs or efe, or ece-fs on a Pyomo backend"
-                    )
+        #: the hidden layers whose exact kink is held by a complementarity (full space)
+        self.complementary = [
+            full_space and has_positive_part(layer.activation) and layer.norm is None for layer in self.hidden
+        ]
         self.sizes = [layer.weight.shape[0] for layer in self.hidden]
-        self.offsets = np.cumsum([0] + [2 * n for n in self.sizes])
+        #: per hidden layer its columns: ẑ, z, and for a complementarity p, s, t (`COMPLEMENTARITY`)
+        self.widths = [n * (5 if c else 2) for n, c in zip(self.sizes, self.complementary)]
+        self.offsets = np.cumsum([0, *self.widths])
         self.scaled_input_bound = scaled_input_bound
 
     @property
@@ -54,20 +58,31 @@ class CasadiECEFormulation(StepFormulation):
         n_in = len(self.network.input_box[0])
         r0 = (np.full(n_in, -self.scaled_input_bound), np.full(n_in, self.scaled_input_bound))
         lo, hi, parts = *r0, []
-        for layer in self.hidden:
+        for layer, complementary in zip(self.hidden, self.complementary):
             weight, in_lo, in_hi = layer.weight, lo, hi
             if layer.input_weight is not None:
                 weight = np.concatenate([weight, layer.input_weight], axis=1)
                 in_lo, in_hi = np.concatenate([lo, r0[0]]), np.concatenate([hi, r0[1]])
             z_lo, z_hi = interval_affine(weight, layer.bias, in_lo, in_hi)
             lo, hi = layer.output_interval(z_lo, z_hi)
-            parts.append((np.concatenate([z_lo, lo]), np.concatenate([z_hi, hi])))
+            lower, upper = [z_lo, lo], [z_hi, hi]
+            if complementary:  # p over max(ẑ, 0)'s range, s = p - ẑ and t = -p s from 0
+                n = len(z_lo)
+                lower += [np.maximum(z_lo, 0.0), np.zeros(n), np.zeros(n)]
+                upper += [np.maximum(z_hi, 0.0), np.maximum(-z_lo, 0.0), np.full(n, np.inf)]
+            parts.append((np.concatenate(lower), np.concatenate(upper)))
         return tuple(np.concatenate([p[i] for p in parts]) for i in (0, 1))
 
     def values(self, x, u):
-        """Every auxiliary value per step (rows) for batches x, u: per hidden layer ẑ then z."""
+        """Every auxiliary value per step (rows) for batches x, u: per hidden layer ẑ then z (and p, s, t)."""
         _, layers = self.description.layer_values(np.asarray(x, dtype=float), np.asarray(u, dtype=float))
-        return np.concatenate([part for pre, post in layers[:-1] for part in (pre, post)], axis=1)
+        parts = []
+        for (pre, post), complementary in zip(layers[:-1], self.complementary):
+            parts += [pre, post]
+            if complementary:
+                positive = np.maximum(pre, 0.0)
+                parts += [positive, positive - pre, np.zeros_like(pre)]
+        return np.concatenate(parts, axis=1)
 
     def auxiliary_values(self, x, u):
         return {AUXILIARY: self.values(x, u)} if self.initialize and self.full_space else {}
@@ -84,9 +99,21 @@ class CasadiECEFormulation(StepFormulation):
         for index, n in enumerate(self.sizes):
             start = int(self.offsets[index])
             zhat, z = aux[start : start + n, :], aux[start + n : start + 2 * n, :]
-            residuals.append(
-                net.ca.vertcat(zhat - net.pre_activation(index, r, r0), z - net.activate(index, zhat))
-            )
+            if self.complementary[index]:
+                p, slack, t = (aux[start + k * n : start + (k + 1) * n, :] for k in (2, 3, 4))
+                activation = self.hidden[index].activation
+                residuals.append(
+                    net.ca.vertcat(
+                        zhat - net.pre_activation(index, r, r0),
+                        z - activation.casadi(zhat, positive=p),
+                        p - zhat - slack,
+                        p * slack + t,
+                    )
+                )
+            else:
+                residuals.append(
+                    net.ca.vertcat(zhat - net.pre_activation(index, r, r0), z - net.activate(index, zhat))
+                )
             r = z
         last = len(self.hidden)
         out = net.activate(last, net.pre_activation(last, r, r0))
@@ -132,7 +159,7 @@ class CasadiECEFormulation(StepFormulation):
         lower, upper = self.bounds()
         outside = np.maximum(np.maximum(lower - values, values - upper), 0.0)
         gaps = [np.abs(g).max() for g in got]
-        for index, n_layer in enumerate(self.sizes):
+        for index, width in enumerate(self.widths):
             start = int(self.offsets[index])
-            gaps[index] = max(gaps[index], outside[:, start : start + 2 * n_layer].max())
+            gaps[index] = max(gaps[index], outside[:, start : start + width].max())
         return gaps
