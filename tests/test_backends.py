@@ -12,6 +12,7 @@ from surrogate_nmpc.testing import closed_loop_differences
 #: (backend, transcriber) pairs of the agreement matrix; the meta-test below keeps it complete
 MATRIX = [
     ("casadi-ipopt", "direct"),
+    ("casadi-fatrop", "direct"),
     ("pyomo-cyipopt", "direct"),
     ("pyomo-casadi", "direct"),
     ("pyomo-nl", "direct"),

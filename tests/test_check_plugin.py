@@ -144,7 +144,7 @@ def test_check_plugin_names_the_kinds_of_an_ambiguous_name_and_refuses_an_unknow
     assert capsys.readouterr().err.startswith("surrogate-nmpc: error: no component is named 'nowhere'")
     assert main(["check-plugin", "nowhere", "--kind", "backend"]) == 2
     assert capsys.readouterr().err.startswith(
-        "surrogate-nmpc: error: unknown backend 'nowhere'; known backends: casadi-ipopt"
+        "surrogate-nmpc: error: unknown backend 'nowhere'; known backends: casadi-fatrop, casadi-ipopt"
     )
 
 
@@ -174,7 +174,7 @@ def test_an_embedding_with_another_step_model_fails_the_agreement_with_the_numbe
     )
     (result,) = check_component("embedding", "mechanistic", registry, plant="b2")
     assert result.line.startswith(
-        "PASS closed loop agrees with the mechanistic reference: b2-mechanistic-pyomo-casadi-direct against"
+        "PASS closed loop agrees with the mechanistic reference: b2-mechanistic-pyomo-cyipopt-direct against"
     )
 
 

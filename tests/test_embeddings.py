@@ -243,6 +243,8 @@ COMBINATIONS = {
         ("ece-fs", "pyomo-cyipopt"),
         ("ece-rs", "casadi-ipopt"),
         ("ece-fs", "casadi-ipopt"),
+        ("efe", "casadi-fatrop"),
+        ("ece-rs", "casadi-fatrop"),
     ],
     "picnn": [
         ("efe", "pyomo-cyipopt"),
@@ -251,6 +253,8 @@ COMBINATIONS = {
         ("ece-fs", "pyomo-cyipopt"),
         ("ece-rs", "casadi-ipopt"),
         ("ece-fs", "casadi-ipopt"),
+        ("efe", "casadi-fatrop"),
+        ("ece-rs", "casadi-fatrop"),
     ],
 }
 #: (embedding, backend) pairs that the registry allows under direct transcription but the closed loops above leave
@@ -273,6 +277,8 @@ LEFT_OUT = {
         "compares its b1-pinn closed loop with pyomo-cyipopt's to 1e-6"
         for embedding in ("efe", "ece-fs", "ece-rs")
     },
+    ("ece-fs", "casadi-fatrop"): "a dense stage block of ~500 controls per step: 30 s per solve of b1-pinn "
+    "at P = 40 on 2 cores; test_fatrop.py compares its closed loop with casadi-ipopt's at P = 4",
     (
         "ece-fs",
         "pyomo-nl",

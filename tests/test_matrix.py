@@ -62,6 +62,11 @@ SLOW = {
     "b3-picnn-efe-pyomo-cyipopt-direct": "6 s; b3-picnn-efe-casadi-ipopt-direct runs the same network here",
     "b2-*-ece-rs-pyomo-cyipopt-direct": "8-13 s for the reduced space's nested symbolic Hessian; test_embeddings.py runs "
     "b2-picnn's closed loop (slow) and b1-pinn's runs in test_pyomo_casadi.py",
+    "b1-picnn-ece-fs-casadi-fatrop-direct": "20 s at P = 2: every neuron's two variables are controls of a dense "
+    "stage block for fatrop; test_fatrop.py runs b1-pinn's full space against casadi-ipopt",
+    "b2-*-ece-fs-casadi-fatrop-direct": "7-18 s at P = 2 (dense stage blocks of the neurons, as above)",
+    "b3-*-casadi-fatrop-direct": "Benchmark 3's 253 states and their lifted next states are one dense stage block "
+    "of about 500 x 500 for fatrop: minutes per solve; docs/benchmarks.md has the measured rows",
     "b1-picnn-ece-*-pyomo-cyipopt-direct": "4 s to build; test_embeddings.py builds it at P = 4 (test_nlp_sizes) and runs "
     "its 20-step closed loop (slow)",
 }

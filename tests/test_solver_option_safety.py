@@ -357,3 +357,18 @@ def test_the_ripopt_allowlist_is_ripopts_own_option_list():
     assert (
         documented - IPOPT_PASSED == RIPOPT_PASSED
     )  # every ripopt option beyond Ipopt's names, each a number or word
+
+
+def test_every_fatrop_option_passed_through_is_one_the_installed_fatrop_takes():
+    """FATROP_PASSED names only options of fatrop's (each a number: none names a file); a name it
+    does not know is refused by the allowlist before fatrop sees it."""
+    pytest.importorskip("casadi")
+    from surrogate_nmpc.backends.casadi_fatrop import probe_fatrop
+    from surrogate_nmpc.backends.option_passthrough import FATROP_PASSED
+
+    integers = {"max_iter", "acceptable_iter", "print_level", "max_soc", "max_filter_resets"}
+    integers |= {"mu_allow_fast_monotone_decrease"}  # a flag: 0 or 1
+    for name in sorted(FATROP_PASSED):
+        value = 1 if name in integers or name.startswith("linsol_") or "iter" in name else 0.5
+        assert probe_fatrop({name: value}) is None, name
+    assert "not supported" in probe_fatrop({"warm_start_init_point": 1})

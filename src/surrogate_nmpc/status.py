@@ -157,6 +157,12 @@ def ipopt_status(code_or_name: int | str) -> SolveStatus:
     return _IPOPT_STATUS.get(ipopt_status_name(code_or_name), SolveStatus.ERROR)
 
 
+def fatrop_status(flag: int) -> SolveStatus:
+    """The library's status for fatrop's return flag: 0 converged, 1 the iteration limit; any other
+    flag (a failed restoration, an exception in the solver: -1) is an error."""
+    return {0: SolveStatus.OPTIMAL, 1: SolveStatus.MAX_ITERATIONS}.get(int(flag), SolveStatus.ERROR)
+
+
 #: SciPy SLSQP exit modes (`OptimizeResult.status`) that are not errors
 _SLSQP_STATUS = {0: SolveStatus.OPTIMAL, 4: SolveStatus.INFEASIBLE, 9: SolveStatus.MAX_ITERATIONS}
 

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .assembly import compatible_combinations
+from .assembly import PREFERRED_BACKENDS, compatible_combinations
 from .config import validate_options
 from .errors import ConfigError, PhysicsMismatchError, SurrogateNMPCError, first_line
 from .interfaces import KINDS
@@ -622,8 +622,14 @@ def _combination_checks(
 
 def _available_choices(registry, kind: str, name: str, plant, surrogate, passed_over: list):
     """kind -> name of each compatible combination with the component (and `plant`, `surrogate` where given)
-    whose parts are all available; the reasons of those passed over are appended to `passed_over`."""
-    for combination in compatible_combinations(registry, plant):
+    whose parts are all available, the default backends first (`PREFERRED_BACKENDS`, as a configuration
+    without a backend gets); the reasons of those passed over are appended to `passed_over`."""
+
+    def preference(combination):
+        backend = combination[list(KINDS).index("backend")]
+        return PREFERRED_BACKENDS.index(backend) if backend in PREFERRED_BACKENDS else len(PREFERRED_BACKENDS)
+
+    for combination in sorted(compatible_combinations(registry, plant), key=preference):
         choice = dict(zip(KINDS, combination))
         if choice[kind] != name or (surrogate is not None and choice["surrogate"] != surrogate):
             continue

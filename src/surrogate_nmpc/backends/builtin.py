@@ -1,6 +1,7 @@
 """Registers the built-in NLP backends."""
 
 from ..hookspecs import hookimpl
+from .casadi_fatrop import CasadiFatropBackend
 from .casadi_ipopt import CasadiIpoptBackend
 from .pynumero import PyNumeroBackend
 from .pyomo_casadi import PyomoCasadiBackend
@@ -17,5 +18,6 @@ def surrogate_nmpc_register_backends():
         PyomoCasadiBackend,
         PyomoNLBackend,
         PyNumeroBackend,
+        CasadiFatropBackend,
         SLSQPBackend,
     ]

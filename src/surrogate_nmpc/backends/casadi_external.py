@@ -10,6 +10,9 @@ Only first-order reverse mode of the residual is exposed (CasADi uses it for mul
 
 from __future__ import annotations
 
+import functools
+from typing import Any
+
 import numpy as np
 
 
@@ -21,28 +24,9 @@ def _triplet(casadi, n_rows, n_cols, rows, cols):
     return sparsity, np.asarray(mapping, dtype=int)
 
 
-def make_callbacks(equations, name: str, index, n_variables: int):
-    """(residual, jacobian, hessian) CasADi callbacks of one set of external equations whose inputs are
-    the entries `index` of the NLP's variable vector (length `n_variables`).
-
-    The callbacks take the whole vector and give the Jacobian (n_equations x n_variables) and the upper
-    triangle of the Hessian (n_variables x n_variables) in the NLP's own columns, so the NLP adds them
-    as they are (no selection products per call); they write into CasADi's buffers directly."""
-    import casadi as ca
-
-    index = np.asarray(index, dtype=int)
-    n_r = equations.n_equations
-    j_rows, j_cols = equations.jacobian_structure()
-    jac_sp, jac_map = _triplet(ca, n_r, n_variables, j_rows, index[j_cols])
-    y_rows, y_cols = equations.hessian_structure()
-    h_rows, h_cols = index[y_rows], index[y_cols]
-    # upper triangle (CasADi's hess_lag is triu): a lower entry (r >= c) of y is (min, max) in the NLP;
-    # an input given twice folds an off-diagonal pair of y onto the NLP's diagonal, where it counts twice
-    hess_sp, hess_map = _triplet(
-        ca, n_variables, n_variables, np.minimum(h_rows, h_cols), np.maximum(h_rows, h_cols)
-    )
-    folded = np.where((y_rows != y_cols) & (h_rows == h_cols), 2.0, 1.0)
-    hess_weight = None if (folded == 1.0).all() else folded
+@functools.cache
+def _evaluator_class(ca):
+    """The Callback class behind every external callback (made once: CasADi is imported lazily)."""
 
     class Evaluator(ca.Callback):
         """A callback with dense vector inputs of the given sizes and one output of the given sparsity,
@@ -85,6 +69,33 @@ def make_callbacks(equations, name: str, index, n_variables: int):
                 out[self.mapping] = values
             return 0
 
+    return Evaluator
+
+
+def make_callbacks(equations, name: str, index, n_variables: int):
+    """(residual, jacobian, hessian) CasADi callbacks of one set of external equations whose inputs are
+    the entries `index` of the NLP's variable vector (length `n_variables`).
+
+    The callbacks take the whole vector and give the Jacobian (n_equations x n_variables) and the upper
+    triangle of the Hessian (n_variables x n_variables) in the NLP's own columns, so the NLP adds them
+    as they are (no selection products per call); they write into CasADi's buffers directly."""
+    import casadi as ca
+
+    index = np.asarray(index, dtype=int)
+    n_r = equations.n_equations
+    j_rows, j_cols = equations.jacobian_structure()
+    jac_sp, jac_map = _triplet(ca, n_r, n_variables, j_rows, index[j_cols])
+    y_rows, y_cols = equations.hessian_structure()
+    h_rows, h_cols = index[y_rows], index[y_cols]
+    # upper triangle (CasADi's hess_lag is triu): a lower entry (r >= c) of y is (min, max) in the NLP;
+    # an input given twice folds an off-diagonal pair of y onto the NLP's diagonal, where it counts twice
+    hess_sp, hess_map = _triplet(
+        ca, n_variables, n_variables, np.minimum(h_rows, h_cols), np.maximum(h_rows, h_cols)
+    )
+    folded = np.where((y_rows != y_cols) & (h_rows == h_cols), 2.0, 1.0)
+    hess_weight = None if (folded == 1.0).all() else folded
+
+    Evaluator: Any = _evaluator_class(ca)
     n = n_variables
     jacobian = Evaluator(f"{name}_jac", (n,), jac_sp, jac_map, lambda w: equations.jacobian(w[index]))
     hessian = Evaluator(
@@ -110,6 +121,85 @@ def make_callbacks(equations, name: str, index, n_variables: int):
 
     residual = Residual(name, (n,), ca.Sparsity.dense(n_r, 1), None, lambda w: equations.residuals(w[index]))
     return residual, jacobian, hessian
+
+
+def differentiable_residual(equations, name: str, index, n_variables: int):
+    """The residual of one set of external equations as a callback CasADi can differentiate twice
+    itself, for a solver that takes no derivative Functions (fatrop): its Jacobian is the Jacobian
+    callback, its reverse mode J^T adj a callback whose own Jacobian is the full Hessian of adj . r
+    (w.r.t. the variables) and J^T (w.r.t. adj). Returns the residual and every callback made, which
+    the caller keeps alive (CasADi holds no Python references to them)."""
+    import casadi as ca
+
+    Evaluator: Any = _evaluator_class(ca)
+    residual_values, jacobian, _ = make_callbacks(equations, name, index, n_variables)
+    index = np.asarray(index, dtype=int)
+    n, n_r = n_variables, equations.n_equations
+    j_rows, j_cols = equations.jacobian_structure()
+    j_cols = index[j_cols]
+    y_rows, y_cols = equations.hessian_structure()
+    off = y_rows != y_cols  # the lower triangle of y mirrored: every entry of the symmetric Hessian
+    full_rows = np.concatenate([index[y_rows], index[y_cols][off]])
+    full_cols = np.concatenate([index[y_cols], index[y_rows][off]])
+    full_sp, full_map = _triplet(ca, n, n, full_rows, full_cols)
+
+    def full_hessian_values(w, adj):
+        lower = equations.hessian(w[index], adj)
+        return np.concatenate([lower, lower[off]])
+
+    full_hessian = Evaluator(f"{name}_hess_full", (n, n_r), full_sp, full_map, full_hessian_values)
+    jac_sp = jacobian.get_sparsity_out(0)
+
+    class Sparse(Evaluator):
+        """An evaluator that states its Jacobian's sparsity (else CasADi takes it as dense)."""
+
+        def __init__(self, fname, input_sizes, output_sparsity, evaluate, patterns, derivative):
+            self.patterns, self.derivative = patterns, derivative
+            super().__init__(fname, input_sizes, output_sparsity, None, evaluate)
+
+        def has_jac_sparsity(self, oind, iind):
+            return True
+
+        def get_jac_sparsity(self, oind, iind, symmetric):
+            return self.patterns[iind]
+
+        def has_jacobian(self):
+            return True
+
+        def get_jacobian(self, fname, inames, onames, opts):
+            inputs = [ca.MX.sym(f"in{i}", size) for i, size in enumerate(self.input_sizes)]
+            out = ca.MX.sym("out", self.output_sparsity)
+            return ca.Function(fname, [*inputs, out], self.derivative(*inputs), inames, onames, opts)
+
+    def transposed_product(w, adj):
+        return np.bincount(j_cols, weights=equations.jacobian(w[index]) * adj[j_rows], minlength=n)
+
+    adjoint = Sparse(
+        f"{name}_adjoint",
+        (n, n_r),
+        ca.Sparsity.dense(n, 1),
+        transposed_product,
+        [full_sp, jac_sp.T],
+        lambda w, adj: [full_hessian(w, adj), jacobian(w).T],
+    )
+
+    class Residual(Sparse):
+        def has_reverse(self, nadj):
+            return nadj == 1
+
+        def get_reverse(self, nadj, fname, inames, onames, opts):
+            w, out, adj = ca.MX.sym("w", n), ca.MX.sym("out", n_r), ca.MX.sym("adj", n_r)
+            return ca.Function(fname, [w, out, adj], [adjoint(w, adj)], inames, onames, opts)
+
+    residual = Residual(
+        name,
+        (n,),
+        ca.Sparsity.dense(n_r, 1),
+        lambda w: equations.residuals(w[index]),
+        [jac_sp],
+        lambda w: [jacobian(w)],
+    )
+    return residual, [residual, residual_values, jacobian, full_hessian, adjoint]
 
 
 def external_nlp_functions(

@@ -174,43 +174,91 @@ class NlpsolIpopt(IpoptLog):
         }
 
 
+class CasadiProblem:
+    """A builder's problem as `nlpsol` takes it (`nlp_and_derivatives`), the bounds, and where each
+    named block lies in x and p."""
+
+    def __init__(self, builder: CasadiBuilder):
+        ca = self.casadi = builder.casadi
+        self.variables = BlockLayout({name: v["shape"] for name, v in builder.variables.items()})
+        self.parameters = BlockLayout({name: v["shape"] for name, v in builder.parameters.items()})
+        self.w = ca.vertcat(*(v["sym"] for v in builder.variables.values()))
+        self.p = ca.vertcat(*(v["sym"] for v in builder.parameters.values()))
+        self.f, self.g = builder.objective, ca.vertcat(*builder.constraints)
+        self.lbx = np.concatenate([v["lb"].ravel() for v in builder.variables.values()])
+        self.ubx = np.concatenate([v["ub"].ravel() for v in builder.variables.values()])
+        self.position = {e.element_hash(): i for i, e in enumerate(ca.vertsplit(self.w))}
+        self.n_variables = int(self.w.numel())
+        self.matrices = [
+            _matrix_part(ca, residual, [self.columns(a) for a in arrays])
+            for _, residual, arrays in builder.matrix_equations
+        ]
+        self.externals = builder.externals
+        self.n_constraints = 0  # known once the NLP is made
+        self.callbacks: list = []  # CasADi holds no Python references to them
+
+    def nlp_and_derivatives(self) -> tuple[dict, dict]:
+        """The NLP dict and the nlpsol options that hand over its derivative Functions (none for a
+        purely algebraic NLP): CasADi's exact derivatives of the SX part and of the matrix equations
+        joined with the external equations' own (`casadi_external`)."""
+        ca = self.casadi
+        nlp = {"x": self.w, "p": self.p, "f": self.f, "g": self.g}
+        self.n_constraints = int(self.g.numel())
+        if not (self.externals or self.matrices):
+            return nlp, {}
+        from .casadi_external import external_nlp_functions, make_callbacks
+
+        externals = [
+            (eq, make_callbacks(eq, name, self.columns(entries), self.n_variables))
+            for name, eq, entries in self.externals
+        ]
+        self.callbacks = [cb for _, cbs in externals for cb in cbs]
+        nlp, options = external_nlp_functions(ca, self.w, self.p, self.f, self.g, externals, self.matrices)
+        self.n_constraints = int(nlp["g"].numel())
+        return nlp, options
+
+    def differentiated_nlp(self) -> dict:
+        """The NLP as one dict that CasADi differentiates itself, for a solver that takes no derivative
+        Functions (fatrop): SX where it is all SX, else MX with the SX part one Function called on it
+        and external equations as callbacks that say their own derivatives."""
+        ca = self.casadi
+        if not (self.matrices or self.externals):
+            nlp = {"x": self.w, "p": self.p, "f": self.f, "g": self.g}
+        else:
+            from .casadi_external import differentiable_residual
+
+            w, p = ca.MX.sym("x", self.n_variables), ca.MX.sym("p", self.p.numel())
+            f, g = ca.Function("algebraic", [self.w, self.p], [self.f, self.g])(w, p)
+            rows = [g, *(part(w) for part in self.matrices)]
+            for name, equations, entries in self.externals:
+                residual, callbacks = differentiable_residual(
+                    equations, name, self.columns(entries), self.n_variables
+                )
+                self.callbacks.extend(callbacks)
+                rows.append(residual(w))
+            nlp = {"x": w, "p": p, "f": f, "g": ca.vertcat(*rows)}
+        self.n_constraints = int(nlp["g"].numel())
+        return nlp
+
+    def columns(self, entries) -> np.ndarray:
+        """The positions in x of variable entries (an object array of the builder's symbols)."""
+        entries = np.asarray(entries, dtype=object)
+        if entries.size == 0:
+            return np.zeros(entries.shape, dtype=int)
+        return np.vectorize(lambda e: self.position[e.element_hash()], otypes=[int])(entries)
+
+
 class CasadiNLP(NlpsolIpopt, CompiledNLP):
     SOLVER = "ipopt (casadi nlpsol)"
 
     def __init__(self, builder: CasadiBuilder, config: IpoptConfig):
-        ca = builder.casadi
-        self.casadi, self.config = ca, config
-        self.variables = BlockLayout({name: v["shape"] for name, v in builder.variables.items()})
-        self.parameters = BlockLayout({name: v["shape"] for name, v in builder.parameters.items()})
-        w = ca.vertcat(*(v["sym"] for v in builder.variables.values()))
-        p = ca.vertcat(*(v["sym"] for v in builder.parameters.values()))
-        g = ca.vertcat(*builder.constraints)
-        self.lbx = np.concatenate([v["lb"].ravel() for v in builder.variables.values()])
-        self.ubx = np.concatenate([v["ub"].ravel() for v in builder.variables.values()])
-        self.n_variables, self.n_constraints = int(w.numel()), int(g.numel())
-        nlp, self._derivative_options = {"x": w, "p": p, "f": builder.objective, "g": g}, {}
-        if builder.externals or builder.matrix_equations:
-            from .casadi_external import external_nlp_functions, make_callbacks
-
-            position = {e.element_hash(): i for i, e in enumerate(ca.vertsplit(w))}
-
-            def indices(entries):
-                return np.vectorize(lambda e: position[e.element_hash()], otypes=[int])(entries)
-
-            externals = [
-                (eq, make_callbacks(eq, name, indices(entries), self.n_variables))
-                for name, eq, entries in builder.externals
-            ]
-            self._callbacks = [cb for _, cbs in externals for cb in cbs]  # CasADi holds no Python references
-            matrices = [
-                _matrix_part(ca, residual, [indices(a) for a in arrays])
-                for _, residual, arrays in builder.matrix_equations
-            ]
-            nlp, self._derivative_options = external_nlp_functions(
-                ca, w, p, builder.objective, g, externals, matrices
-            )
-            self.n_constraints = int(nlp["g"].numel())
-        self._nlp = nlp
+        self.casadi, self.config = builder.casadi, config
+        problem = CasadiProblem(builder)
+        self.variables, self.parameters = problem.variables, problem.parameters
+        self.lbx, self.ubx = problem.lbx, problem.ubx
+        self._nlp, self._derivative_options = problem.nlp_and_derivatives()
+        self.n_variables, self.n_constraints = problem.n_variables, problem.n_constraints
+        self._callbacks = problem.callbacks
         self.set_ipopt_config(config)
 
     def solve(self, parameters, initial):

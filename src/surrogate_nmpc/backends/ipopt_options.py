@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import json
 import os
@@ -10,7 +11,7 @@ import sys
 import tempfile
 import warnings
 from collections.abc import Callable
-from contextlib import contextmanager
+from contextlib import contextmanager, redirect_stdout
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any, ClassVar, Literal, get_args
@@ -139,16 +140,21 @@ def reported_iterations(status_name: str, count: int | None) -> int | None:
 
 @contextmanager
 def captured_stdout():
-    """Ipopt writes to the process's file descriptor 1, past Python's sys.stdout: catch it there.
-    Yields a namespace whose `text` is what was written, once the block has ended."""
+    """Ipopt writes to the process's file descriptor 1, and CasADi's plugins through Python's
+    sys.stdout, whatever that is at the time: catch both. Yields a namespace whose `text` is what was
+    written, once the block has ended; every buffer is flushed before the outputs go back (into a
+    pipe, C's and Python's hold the text until they fill)."""
     captured = SimpleNamespace(text="")
     with tempfile.TemporaryFile(mode="w+") as capture:
         sys.stdout.flush()
         saved = os.dup(1)
         try:
             os.dup2(capture.fileno(), 1)
-            yield captured
+            with redirect_stdout(capture):
+                yield captured
         finally:
+            ctypes.CDLL(None).fflush(None)
+            capture.flush()
             os.dup2(saved, 1)
             os.close(saved)
             capture.seek(0)

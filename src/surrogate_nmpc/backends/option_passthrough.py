@@ -131,6 +131,26 @@ RIPOPT_PASSED = _names(
     "enable_aggressive_preprocessing mu_oracle_quality_function",
 )
 
+#: fatrop's options (fatrop 1.1 in the casadi wheel, those its casadi interface takes): numbers and
+#: flags, none names a file or loads code
+FATROP_PASSED = _names(
+    # termination and output
+    "tol tol_acceptable acceptable_iter max_iter constr_viol_tol compl_inf_tol print_level",
+    # barrier parameter and initialization
+    "mu_init mu_linear_decrease_factor mu_superlinear_decrease_power mu_allow_fast_monotone_decrease",
+    "barrier_tol_factor bound_push bound_frac tau_min lam_max bound_mult_reset_treshold",
+    "constr_mult_reset_treshold",
+    # line search and filter
+    "alpha_min_frac alpha_red_factor eta_phi gamma_phi gamma_theta s_phi s_theta theta_max theta_min",
+    "theta_max_fact theta_min_fact tiny_step_tol tiny_step_y_tol obj_max_incr max_soc kappa_soc",
+    "max_filter_resets filter_reset_trigger watchdog_shortened_iter_trigger watchdog_trial_iter_max",
+    "max_soft_resto_iters resto_failure_feasibility_treshold",
+    # regularization and the Riccati solver's own settings
+    "delta_w0 delta_wmin delta_c_stripe kappa_c kappa_wmin kappa_wplus kappa_wplusem",
+    "linsol_diagnostic linsol_increased_accuracy linsol_it_ref linsol_lu_fact_tol linsol_perturbed_mode",
+    "linsol_perturbed_mode_param",
+)
+
 #: a word value: no space, quote or `=` with which an nl-file solver's command line could be given
 #: another option, and no path separator
 _WORD = re.compile(r"[A-Za-z0-9_.+-]*")

@@ -146,6 +146,7 @@ def run(args) -> int:
     from ..assembly import assemble
     from ..config import experiment_config
     from ..controller import build_into
+    from ..interrupts import interrupt_on_signals
     from ..output_lock import OutputLock
     from ..paths import check_writable_dir
     from ..plots import PLOT_FILES
@@ -171,7 +172,8 @@ def run(args) -> int:
             f"building {experiment.resolved['transcriber']['name']} / {experiment.resolved['embedding']['name']} "
             f"on {experiment.resolved['backend']['name']} for plant {experiment.plant.NAME} ..."
         )
-        loop = build_into(experiment, out_dir)  # refused or out of memory: the folder says so too
+        with interrupt_on_signals():  # a Ctrl-C or SIGTERM while building, where SIGINT was ignored too
+            loop = build_into(experiment, out_dir)  # refused or out of memory: the folder says so too
         n_steps = experiment.resolved["steps"]
         say(
             f"built in {loop.build_time_s:.3f} s: {loop.problem.n_variables} variables, "

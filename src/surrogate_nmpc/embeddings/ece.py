@@ -138,7 +138,7 @@ class OMLTEmbedding(NetworkEmbedding, Embedding):
     matrix equations (casadi-ipopt) the same formulation is written in CasADi MX (`ece_casadi`)."""
 
     Config = ECEConfig
-    PROVIDES = frozenset({"step-constraints"})
+    PROVIDES = frozenset({"step-constraints", "explicit-step"})
     REQUIRES = frozenset({"surrogate", "direct-transcription"})
     #: measured with benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers")
     SOLVER_HINTS = {"linear_solver": "mumps", "mumps_ordering": "auto"}

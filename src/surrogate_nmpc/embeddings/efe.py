@@ -201,7 +201,7 @@ class EFEEmbedding(NetworkEmbedding, Embedding):
         "the surrogate as external equations: values, Jacobian and Hessian from batched torch derivatives"
     )
     Config = EFEConfig
-    PROVIDES = frozenset({"step-constraints", "rollout-model"})
+    PROVIDES = frozenset({"step-constraints", "rollout-model", "explicit-step"})
     #: measured with benchmarks/bench_linear_solvers.py (docs/benchmarks.md, "Linear solvers")
     #: (Benchmark 3: QAMD, or AMD, halves the first solve against auto, which picks AMF there)
     SOLVER_HINTS = {"linear_solver": "mumps", "mumps_ordering": "qamd"}

@@ -10,6 +10,7 @@ from .backend import (
     ShootingNLP,
     SolveResult,
     SolveStatus,
+    Stages,
 )
 from .component import Availability, Component, ComponentConfig, modules_available
 from .embedding import Embedding, RolloutModel, StepFormulation
@@ -45,6 +46,7 @@ __all__ = [
     "ProblemBuilder",
     "SolveResult",
     "SolveStatus",
+    "Stages",
     "StepFormulation",
     "Surrogate",
     "TranscribedProblem",

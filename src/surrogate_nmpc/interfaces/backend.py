@@ -57,13 +57,24 @@ class ExternalEquations(ABC):
         """Values of the lower triangle of d^2 (multipliers . r) / dy^2, in the order of `hessian_structure`."""
 
 
+@dataclass
+class Stages:
+    """An optimal control problem's stages k = 0..N as its transcriber wrote them: the entries (of the
+    builder's variables) of each stage's states and of its controls, the last stage's controls empty.
+    A stage-structured solver orders the variables by stage from it and reads each constraint's stage
+    from the variables it touches: one that reaches stage k+1's states is stage k's dynamics."""
+
+    states: list[np.ndarray]
+    controls: list[np.ndarray]
+
+
 class ProblemBuilder(ABC):
     """Collects variables, parameters, constraints and the objective of one NLP.
 
     Beyond the abstract methods a builder may take more, and says so in `PROVIDES`, capability tags
     of the backends' vocabulary (each also among its backend's `PROVIDES`, so that checking a
-    combination already knows them): `matrix-equations` (`add_matrix_equations`) and `pyomo`
-    (`model`, `register_variable`). Embeddings ask `PROVIDES`; the methods of a capability the
+    combination already knows them): `matrix-equations` (`add_matrix_equations`), `pyomo`
+    (`model`, `register_variable`) and `stage-structure` (`declare_stages`). Embeddings ask `PROVIDES`; the methods of a capability the
     builder does not provide refuse in one line."""
 
     #: the optional capabilities this builder has (see the class docstring)
@@ -102,6 +113,10 @@ class ProblemBuilder(ABC):
         """residual(*matrices) = 0 written in the layer's matrix algebra, each input (a 1-D or 2-D array
         of variable entries) handed over as one matrix (`matrix-equations`)."""
         raise NotImplementedError(f"{type(self).__name__} takes no matrix equations (no 'matrix-equations')")
+
+    def declare_stages(self, stages: Stages) -> None:
+        """The problem's stages, for a solver that exploits them (`stage-structure`)."""
+        raise NotImplementedError(f"{type(self).__name__} takes no stages (no 'stage-structure')")
 
     @property
     def model(self) -> Any:
