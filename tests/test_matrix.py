@@ -67,6 +67,13 @@ SLOW = {
     "b2-*-ece-fs-casadi-fatrop-direct": "7-18 s at P = 2 (dense stage blocks of the neurons, as above)",
     "b3-*-casadi-fatrop-direct": "Benchmark 3's 253 states and their lifted next states are one dense stage block "
     "of about 500 x 500 for fatrop: minutes per solve; docs/benchmarks.md has the measured rows",
+    "b3-mechanistic-casadi-ipopt-condensed": "6 s: the plant's own rollout with sensitivities, as "
+    "b3's shooting; test_condensed.py runs the mechanistic condensed loop on b1",
+    **{
+        f"b3-{surrogate}-efe-casadi-ipopt-condensed": "2-3 s; b3-picnn-efe-casadi-ipopt-condensed runs the "
+        "same transcription here"
+        for surrogate in ("pinn", "onnx")
+    },
     "b1-picnn-ece-*-pyomo-cyipopt-direct": "4 s to build; test_embeddings.py builds it at P = 4 (test_nlp_sizes) and runs "
     "its 20-step closed loop (slow)",
 }

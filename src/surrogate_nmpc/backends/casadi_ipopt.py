@@ -25,6 +25,7 @@ from ..interfaces.component import modules_available
 from ..numerics.blocks import BlockLayout
 from ..physics.ops import ops_named
 from ..status import ipopt_status
+from .casadi_condensed import CondensedSolving
 from .ipopt_options import IpoptConfig, IpoptLog, captured_stdout, check_ipopt_options, reported_iterations
 from .option_passthrough import NO_OPTIONS_FILE
 
@@ -281,11 +282,13 @@ class CasadiNLP(NlpsolIpopt, CompiledNLP):
         )
 
 
-class CasadiIpoptBackend(AlgebraicNLPBackend):
+class CasadiIpoptBackend(CondensedSolving, AlgebraicNLPBackend):
     NAME = "casadi-ipopt"
     DESCRIPTION = "CasADi SX model, exact sparse derivatives, Ipopt from the casadi wheel"
     Config = IpoptConfig
-    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset({"casadi", "external-functions", "matrix-equations"})
+    PROVIDES = AlgebraicNLPBackend.PROVIDES | frozenset(
+        {"casadi", "external-functions", "matrix-equations", "condensed-solver"}
+    )
 
     @classmethod
     def available(cls):

@@ -250,4 +250,9 @@ class EFEEmbedding(NetworkEmbedding, Embedding):
         from ..networks.torch_eval import DenseNetwork
         from .surrogate_rollout import SurrogateRollout
 
-        return SurrogateRollout(DenseNetwork(self.network(surrogate).dense_equivalent()), plant.state_shape)
+        description = self.network(surrogate)
+        return SurrogateRollout(
+            DenseNetwork(description.dense_equivalent()),
+            plant.state_shape,
+            self.derivatives(plant, surrogate),
+        )

@@ -184,7 +184,11 @@ class AlgebraicNLPBackend(NLPBackend):
 class ShootingNLP:
     """A problem in the free inputs only: objective and inequality constraints c(v) >= 0 of a flat vector v.
 
-    `gradient` and `constraints_jacobian` are None when the solver should estimate them itself.
+    `gradient` and `constraints_jacobian` are None when the solver should estimate them itself;
+    `hessian(v, objective_factor, multipliers)`, where given, is the Lagrangian's Hessian or an
+    approximation of it (n, n) for solvers that take one (Ipopt), else None. With
+    `constraints_lower` and `constraints_upper` the rows are ranges, lower <= c(v) <= upper (for
+    solvers that take them), instead of c(v) >= 0.
     """
 
     objective: Callable[[np.ndarray], float]
@@ -193,6 +197,9 @@ class ShootingNLP:
     upper: np.ndarray
     gradient: Callable[[np.ndarray], np.ndarray] | None = None
     constraints_jacobian: Callable[[np.ndarray], np.ndarray] | None = None
+    hessian: Callable[[np.ndarray, float, np.ndarray], np.ndarray] | None = None
+    constraints_lower: np.ndarray | None = None
+    constraints_upper: np.ndarray | None = None
 
 
 class ShootingBackend(NLPBackend):

@@ -30,6 +30,22 @@ class RolloutModel(ABC):
         `states`: `rollout(x0, u_steps)` when the caller has it already (a line search evaluated the
         point), which a model may use rather than roll out again."""
 
+    def move_jacobian(
+        self, x0: np.ndarray, u_steps: np.ndarray, moves: int, states: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """As `rollout_jacobian`, but by the `moves` free moves, u_steps[k] being move min(k, moves-1):
+        (P+1, fields, nodes, moves, n_inputs). By default the applied inputs' derivatives, summed over
+        the steps that hold the last move; a model may compute them in these fewer directions."""
+        states, jac = self.rollout_jacobian(x0, u_steps, states)
+        return states, to_moves(jac, moves)
+
+
+def to_moves(d_steps: np.ndarray, n_moves: int) -> np.ndarray:
+    """Derivatives w.r.t. the P applied inputs (last two axes) -> w.r.t. the M free moves (held after M)."""
+    d_moves = d_steps[..., :n_moves, :].copy()
+    d_moves[..., n_moves - 1, :] += d_steps[..., n_moves:, :].sum(axis=-2)
+    return d_moves
+
 
 def chained_sensitivities(a: np.ndarray, b: np.ndarray, state_shape: tuple[int, ...]) -> np.ndarray:
     """A rollout's d x_k / d u_j, shaped (P+1, *state_shape, P, n_inputs), from every step's derivatives

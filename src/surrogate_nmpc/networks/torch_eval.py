@@ -284,6 +284,37 @@ class StepDerivatives:
         values = from_unit(r.reshape(P, -1), self.out_lo, self.out_hi)
         return StepForward(values, tangents, layers)
 
+    @torch.no_grad()
+    def directional(self, z, directions=None):
+        """x_{k+1} at one point z (n_z,) and its derivatives along `directions` (n_dirs, n_z), forward
+        mode layer by layer as in `forward` but in the caller's directions (a rollout's sensitivities
+        to its inputs, a few directions per step rather than all n_z): ((n_x,), (n_dirs, n_x)), the
+        second None without directions (the value alone, cheaper than the dense equivalent's)."""
+        x, u = z[None, : self.n_x].reshape(1, *self.state_shape), z[None, self.n_x :]
+        r = r0 = self._input(x, u)
+        tangents = r0_tangents = None
+        if directions is not None:
+            tangents = r0_tangents = (directions @ self.input_tangents.reshape(self.n_z, -1)).reshape(
+                len(directions), *r0.shape[1:]
+            )
+        for (kind, weight, bias, activation), w_in in zip(self.layers, self.input_weights):
+            zhat = self._linear(kind, weight, r, bias)
+            t_hat = None if tangents is None else self._linear(kind, weight, tangents)
+            if w_in is not None:
+                zhat = zhat + r0 @ w_in.T
+                t_hat = None if t_hat is None else t_hat + r0_tangents @ w_in.T
+            if activation is None:
+                r, tangents = zhat, t_hat
+            elif t_hat is None:
+                r = activation.torch(zhat)
+            else:
+                r, slope, _ = activation.with_derivatives(zhat)
+                tangents = t_hat * slope
+        values = from_unit(r.reshape(1, -1), self.out_lo, self.out_hi)[0]
+        if tangents is None:
+            return values, None
+        return values, tangents.reshape(len(directions), -1) * self.out_scale
+
     def jacobians(self, forward: StepForward):
         """d x_{k+1} / d (x_k, u_k) for every step, a (P, n_x, n_x + n_u) tensor."""
         P = len(forward.values)

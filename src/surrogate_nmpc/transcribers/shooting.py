@@ -28,16 +28,16 @@ class ShootingConfig(ComponentConfig):
     )
 
 
-def to_moves(d_steps: np.ndarray, n_moves: int) -> np.ndarray:
-    """Derivatives w.r.t. the P applied inputs (last two axes) -> w.r.t. the M free moves (held after M)."""
-    d_moves = d_steps[..., :n_moves, :].copy()
-    d_moves[..., n_moves - 1, :] += d_steps[..., n_moves:, :].sum(axis=-2)
-    return d_moves
-
-
 class ShootingProblem(TranscribedProblem):
-    def __init__(self, plant, embedding, backend, surrogate, config: ShootingConfig):
+    """`gauss_newton`: the NLP carries the objective's Gauss–Newton Hessian; `ranged`: a state with
+    bounds is one constraint row x_lo <= x <= x_hi (solvers that take ranges, Ipopt), not one row per
+    bound as c(v) >= 0 (SLSQP)."""
+
+    def __init__(
+        self, plant, embedding, backend, surrogate, config: ShootingConfig, gauss_newton=False, ranged=False
+    ):
         self.plant, self.embedding, self.surrogate, self.backend = plant, embedding, surrogate, backend
+        self.gauss_newton, self.ranged = gauss_newton, ranged
         self.exact = config.derivatives == "exact"
         cfg = plant.config
         self.P, self.M = cfg.prediction_horizon, cfg.control_horizon  # M <= P: PlantConfig checks it
@@ -47,8 +47,15 @@ class ShootingProblem(TranscribedProblem):
         self.x_lo = np.broadcast_to(x_lo, (self.P, *plant.state_shape)).ravel()
         self.x_hi = np.broadcast_to(x_hi, (self.P, *plant.state_shape)).ravel()
         self.lower_rows, self.upper_rows = np.isfinite(self.x_lo), np.isfinite(self.x_hi)
+        self.bounded_rows = self.lower_rows | self.upper_rows
         self.n_variables = self.M * plant.n_inputs
-        self.n_constraints = int(self.lower_rows.sum() + self.upper_rows.sum())
+        if ranged:
+            self.n_constraints = int(self.bounded_rows.sum())
+        else:
+            self.n_constraints = int(self.lower_rows.sum() + self.upper_rows.sum())
+        # the move penalty's Hessian: sum_k W (u_k - u_{k-1})^2 over v = (u_0, ..., u_{M-1}) flat
+        moves = np.eye(self.M) - np.eye(self.M, k=-1)  # row k: u_k - u_{k-1} (u_{-1} fixed)
+        self.moves_hessian = 2 * np.kron(moves.T @ moves, np.diag(plant.input_move_weights()))
 
     def _moves(self, v):
         return v.reshape(self.M, self.plant.n_inputs)
@@ -78,9 +85,9 @@ class ShootingProblem(TranscribedProblem):
                     cache.popitem(last=False)
             cache.move_to_end(key)
             if derivatives and "jac" not in entry:
-                x, jac = self.rollout.rollout_jacobian(x0, entry["steps"], entry.get("x"))
+                x, jac = self.rollout.move_jacobian(x0, entry["steps"], self.M, entry.get("x"))
                 entry.setdefault("x", x)  # a value already given at v stays the one given
-                entry["jac"] = to_moves(jac, self.M)
+                entry["jac"] = jac
             if "x" not in entry:
                 entry["x"] = self.rollout.rollout(x0, entry["steps"])
             return entry["x"], entry.get("jac")
@@ -91,6 +98,8 @@ class ShootingProblem(TranscribedProblem):
 
         def constraints(v):
             x = evaluate(v)[0][1:].ravel()
+            if self.ranged:
+                return x[self.bounded_rows]
             return np.concatenate([(x - self.x_lo)[self.lower_rows], (self.x_hi - x)[self.upper_rows]])
 
         def gradient(v):
@@ -106,7 +115,16 @@ class ShootingProblem(TranscribedProblem):
 
         def constraints_jacobian(v):
             jac = evaluate(v, derivatives=True)[1][1:].reshape(self.P * plant.n_states, -1)
+            if self.ranged:
+                return jac[self.bounded_rows]
             return np.vstack([jac[self.lower_rows], -jac[self.upper_rows]])
+
+        def gauss_newton(v, factor, multipliers):
+            """The objective's Gauss–Newton Hessian: its outputs' first derivatives only (exact for the
+            moves); the state bounds' curvature and the model's second derivatives are left out."""
+            d_outputs = evaluate(v, derivatives=True)[1][:, out_f, out_v].reshape(-1, self.n_variables)
+            weights = np.tile(weights_y, len(d_outputs) // len(weights_y))
+            return factor * (2 * d_outputs.T @ (weights[:, None] * d_outputs) + self.moves_hessian)
 
         return ShootingNLP(
             objective=objective,
@@ -115,6 +133,9 @@ class ShootingProblem(TranscribedProblem):
             upper=np.tile(self.u_hi, self.M),
             gradient=gradient if self.exact else None,
             constraints_jacobian=constraints_jacobian if self.exact else None,
+            hessian=gauss_newton if self.gauss_newton else None,
+            constraints_lower=self.x_lo[self.bounded_rows] if self.ranged else None,
+            constraints_upper=self.x_hi[self.bounded_rows] if self.ranged else None,
         )
 
     def solve(self, x0, setpoint, u_previous, guess):
