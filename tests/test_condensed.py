@@ -143,3 +143,41 @@ def test_forward_sensitivities_by_move_equal_the_chained_autograd_jacobians(surr
     expected = to_moves(by_step, problem.M)
     assert np.allclose(states, reference_states, rtol=0, atol=1e-12)
     assert np.allclose(by_move, expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())
+
+
+@pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])
+def test_efe_with_a_gauss_newton_hessian_reaches_the_exact_hessians_closed_loop(tmp_path, backend):
+    """Without the network's curvature Ipopt takes other steps to the same optimum; its NLP has no
+    Hessian entries from the network."""
+    loops = {}
+    for hessian in ("exact", "gauss-newton"):
+        experiment = {
+            "plant": {"name": "b1", "options": B1_SHORT},
+            "embedding": {"name": "efe", "options": {"hessian": hessian}},
+            "surrogate": "pinn",
+            "backend": {"name": backend, "options": {"tol": 1e-10}},
+            "steps": 4,
+        }
+        loops[hessian] = build(experiment)
+        loops[hessian].run(tmp_path / hessian)
+    records = {h: read_jsonl(tmp_path / h / "steps.jsonl") for h in loops}
+    assert all(r["status"] in ("optimal", "acceptable") for r in records["gauss-newton"])
+    du, dy = closed_loop_differences(loops["exact"].plant, records["gauss-newton"], records["exact"])
+    assert du < 1e-6 and dy < 1e-6, (du, dy)
+    iterations = {h: [r["iterations"] for r in records[h]] for h in records}
+    assert iterations["gauss-newton"] != iterations["exact"]  # other steps: the Hessian did change
+
+
+def test_a_gauss_newton_efe_on_fatrop_is_refused_in_one_line():
+    from surrogate_nmpc.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="gauss-newton' on a stage-structured solver"):
+        build(
+            {
+                "plant": "b1",
+                "embedding": {"name": "efe", "options": {"hessian": "gauss-newton"}},
+                "surrogate": "pinn",
+                "backend": "casadi-fatrop",
+                "steps": 1,
+            }
+        )

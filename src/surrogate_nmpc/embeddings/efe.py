@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
+from ..errors import ConfigError
 from ..interfaces.backend import ExternalEquations
 from ..interfaces.embedding import Embedding
 from .kinks import NetworkEmbedding, NetworkOptions
@@ -39,6 +40,12 @@ class EFEConfig(NetworkOptions):
         "torch",
         description="torch: the network and its derivatives in torch; casadi: as CasADi MX matrix "
         "expressions (on casadi-ipopt part of the NLP, elsewhere compiled Functions behind the grey box)",
+    )
+
+    hessian: Literal["exact", "gauss-newton"] = Field(
+        "exact",
+        description="gauss-newton: the Lagrangian's Hessian without the network's second derivatives "
+        "(the objective's only); the optimum is the same, the iterations may differ",
     )
 
     @model_validator(mode="after")
@@ -149,6 +156,30 @@ class HorizonEquations(ExternalEquations):
         return self._hessian[1]
 
 
+class FirstOrderEquations(ExternalEquations):
+    """Equations whose second derivatives the NLP leaves out (a Gauss–Newton Hessian): the values and
+    the Jacobian of `equations`, an empty Hessian."""
+
+    def __init__(self, equations: ExternalEquations):
+        self.equations = equations
+        self.n_inputs, self.n_equations = equations.n_inputs, equations.n_equations
+
+    def residuals(self, y):
+        return self.equations.residuals(y)
+
+    def jacobian_structure(self):
+        return self.equations.jacobian_structure()
+
+    def jacobian(self, y):
+        return self.equations.jacobian(y)
+
+    def hessian_structure(self):
+        return np.zeros(0, dtype=int), np.zeros(0, dtype=int)
+
+    def hessian(self, y, multipliers):
+        return np.zeros(0)
+
+
 class NetworkEquations(ExternalEquations):
     """x_{k+1} - F(x_k, u_{min(k, M-1)}) for k < P over y = (x_0..x_P flat, u_0..u_{M-1} flat), the
     layout of EFE's `HorizonEquations`, as compiled CasADi Functions of the MX network: values,
@@ -218,11 +249,18 @@ class EFEEmbedding(NetworkEmbedding, Embedding):
 
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)
+        gauss_newton = self.config.hessian == "gauss-newton"
+        if gauss_newton and "stage-structure" in builder.PROVIDES:
+            raise ConfigError(
+                "efe's hessian = 'gauss-newton' on a stage-structured solver: fatrop stopped with its "
+                "return flag 2 after 37-75 iterations on every Benchmark 1 solve; use hessian = 'exact' there"
+            )
         if self.config.evaluator == "casadi":
             from ..networks.casadi_eval import MXNetwork
 
             network = MXNetwork(self.network(surrogate))
-            if "matrix-equations" in builder.PROVIDES:
+            # CasADi differentiates MX equations twice itself: without their curvature they go behind callbacks
+            if "matrix-equations" in builder.PROVIDES and not gauss_newton:
                 steps = len(x)
                 builder.add_matrix_equations(
                     "efe",
@@ -240,6 +278,8 @@ class EFEEmbedding(NetworkEmbedding, Embedding):
             equations = HorizonEquations(
                 d, len(x), len(moves), self.config.derivatives == "dense" or not d.structured
             )
+        if gauss_newton:
+            equations = FirstOrderEquations(equations)
         inputs = np.concatenate([x[:1].ravel(), x_next.ravel(), moves.ravel()])
         builder.add_external_equations("efe", equations, inputs)
 
