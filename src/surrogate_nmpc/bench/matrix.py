@@ -198,9 +198,10 @@ class BenchCase(BaseModel):
 
 
 def approach_label(embedding: str, transcriber: str) -> str:
-    """The paper's name of a solution approach: direct transcription, shooting, ECE-FS, ECE-RS, EFE."""
-    if transcriber == "shooting":
-        return "shooting"
+    """The paper's name of a solution approach: direct transcription, shooting, ECE-FS, ECE-RS, EFE;
+    and this library's condensed transcription."""
+    if transcriber in ("shooting", "condensed"):
+        return transcriber
     if embedding == "mechanistic":
         return "direct transcription"
     return embedding.upper() if embedding in ("ece-fs", "ece-rs", "efe") else embedding

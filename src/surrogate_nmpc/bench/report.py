@@ -47,6 +47,9 @@ TABLE_COLUMNS = (
     ("avg_vs_paper", "avg ours / paper"),
     ("first_vs_paper", "first ours / paper"),
     ("vs_baseline", "avg / mechanistic"),
+    ("median_s", "median s/solve"),
+    ("vs_baseline_median", "median / mechanistic"),
+    ("real_time_factor", "real-time factor"),
     ("state", "state"),
 )
 
@@ -97,6 +100,9 @@ class BenchRecords:
             "avg_vs_paper": _ratio(stats["solve_time_avg_s"], paper.avg_s) if paper else None,
             "first_vs_paper": _ratio(stats["solve_time_first_s"], paper.first_s) if paper else None,
             "vs_baseline": None,
+            "vs_baseline_median": None,
+            # the median solve over the sampling time: above 1, the solve does not fit into a step
+            "real_time_factor": _ratio(stats["solve_time_median_s"], _sampling_time(summary)),
             "state": self.outcome["state"],
             "message": self.outcome.get("message", ""),
         }
@@ -140,7 +146,15 @@ def table_rows(records: list[BenchRecords]) -> list[dict]:
         )
         if base:
             row["vs_baseline"] = _ratio(row["avg_s"], base["avg_s"])
+            row["vs_baseline_median"] = _ratio(row["median_s"], base["median_s"])
     return rows
+
+
+def _sampling_time(summary: dict) -> float:
+    """The plant's sampling time dt from a run's resolved configuration (NaN where it has none)."""
+    options = ((summary.get("config") or {}).get("plant") or {}).get("options") or {}
+    dt = options.get("dt")
+    return float(dt) if isinstance(dt, int | float) else math.nan
 
 
 def _ratio(value: float, reference: float) -> float:
@@ -151,13 +165,13 @@ def _ratio(value: float, reference: float) -> float:
 def format_cell(key: str, value) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return ""
-    if key in ("avg_s", "first_s", "paper_avg_s", "paper_first_s"):
+    if key in ("avg_s", "first_s", "median_s", "paper_avg_s", "paper_first_s", "real_time_factor"):
         return f"{value:.4g}"
     if key in ("build_s", "iterations"):
         return f"{value:.1f}" if key == "iterations" else f"{value:.2f}"
     if key == "peak_rss_mb":
         return f"{value:.0f}"
-    if key in ("vs_baseline", "avg_vs_paper", "first_vs_paper"):
+    if key in ("vs_baseline", "vs_baseline_median", "avg_vs_paper", "first_vs_paper"):
         return f"{value:.2f}x"
     return str(value)
 
