@@ -22,12 +22,17 @@ MATRIX = [
     ("pyomo-nl", "direct-dae"),
 ]
 REFERENCE = ("casadi-ipopt", "direct")
+#: algebraic backends whose solves are one iterate by design, and where their closed loops are checked
+ITERATES = {"casadi-rti": "tests/test_rti.py bounds its closed-loop cost against casadi-ipopt's"}
 
 
 def test_every_registered_algebraic_backend_and_transcriber_is_in_the_matrix(registry):
     algebraic = {
-        n for n in registry.names("backend") if "algebraic-nlp" in registry.get("backend", n).cls.PROVIDES
+        n
+        for n in registry.names("backend")
+        if "algebraic-nlp" in registry.get("backend", n).cls.PROVIDES and n not in ITERATES
     }
+    assert all(registry.get("backend", n).cls.REAL_TIME_ITERATES for n in ITERATES)
     transcribers = {
         n
         for n in registry.names("transcriber")

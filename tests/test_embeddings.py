@@ -277,6 +277,11 @@ LEFT_OUT = {
         "compares its b1-pinn closed loop with pyomo-cyipopt's to 1e-6"
         for embedding in ("efe", "ece-fs", "ece-rs")
     },
+    **{
+        (embedding, "casadi-rti"): "one real-time iterate a step, not the optimum these loops compare; "
+        "test_rti.py bounds efe's closed-loop cost on it"
+        for embedding in ("efe", "ece-fs", "ece-rs")
+    },
     ("ece-fs", "casadi-fatrop"): "a dense stage block of ~500 controls per step: 30 s per solve of b1-pinn "
     "at P = 40 on 2 cores; test_fatrop.py compares its closed loop with casadi-ipopt's at P = 4",
     (

@@ -67,6 +67,8 @@ SLOW = {
     "b2-*-ece-fs-casadi-fatrop-direct": "7-18 s at P = 2 (dense stage blocks of the neurons, as above)",
     "b3-*-casadi-fatrop-direct": "Benchmark 3's 253 states and their lifted next states are one dense stage block "
     "of about 500 x 500 for fatrop: minutes per solve; docs/benchmarks.md has the measured rows",
+    "b3-*-casadi-rti-direct": "CasADi's Hessian of the objective and Jacobian over Benchmark 3's 75,000 variables "
+    "and OSQP's first, cold solve: test_rti.py runs Benchmark 1's real-time iterations",
     "b3-mechanistic-casadi-ipopt-condensed": "6 s: the plant's own rollout with sensitivities, as "
     "b3's shooting; test_condensed.py runs the mechanistic condensed loop on b1",
     **{

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .assembly import PREFERRED_BACKENDS, compatible_combinations
-from .config import validate_options
+from .config import ExperimentConfig, validate_options
 from .errors import ConfigError, PhysicsMismatchError, SurrogateNMPCError, first_line
 from .interfaces import KINDS
 from .physics.ops import NUMPY_OPS, ops_named
@@ -58,7 +58,8 @@ STEP_RESIDUAL_TOL = 1e-8
 SIMULATOR_TOL = 0.5
 #: closed-loop inputs and outputs against the reference, relative to their ranges: the same NLP (mechanistic
 #: embedding, the reference's transcription) on another backend, and another step model, whose own error the
-#: loops then differ by (on Benchmark 1: the shipped networks 0.006-0.009, single shooting's simulator 0.018)
+#: loops then differ by (on Benchmark 1: the shipped networks 0.006-0.009, single shooting's simulator 0.018);
+#: a backend of real-time iterations (one iterate a step by design) is held to the second
 SAME_NLP_TOL = 1e-4
 OTHER_MODEL_TOL = 5e-2
 
@@ -602,7 +603,8 @@ def _combination_checks(
                 for t in (choice["transcriber"], ref_names["transcriber"])
             ]
             same_nlp = choice["embedding"] == ref_names["embedding"] and methods[0] == methods[1]
-            tolerance = SAME_NLP_TOL if same_nlp else OTHER_MODEL_TOL
+            iterates = registry.get("backend", choice["backend"]).cls.REAL_TIME_ITERATES
+            tolerance = SAME_NLP_TOL if same_nlp and not iterates else OTHER_MODEL_TOL
             du, dy = closed_loop_differences(plant_component, records, expected)
             against = f"{label} against {_combination_id(ref_loop)} over {AGREEMENT_STEPS} steps"
             if not max(du, dy) <= tolerance:
@@ -622,12 +624,15 @@ def _combination_checks(
 
 def _available_choices(registry, kind: str, name: str, plant, surrogate, passed_over: list):
     """kind -> name of each compatible combination with the component (and `plant`, `surrogate` where given)
-    whose parts are all available, the default backends first (`PREFERRED_BACKENDS`, as a configuration
-    without a backend gets); the reasons of those passed over are appended to `passed_over`."""
+    whose parts are all available, those with the default transcriber first, and among them the
+    default backends first (`PREFERRED_BACKENDS`, as a configuration without a backend gets); the reasons of those passed over are appended to `passed_over`."""
+
+    default_transcriber = ExperimentConfig.model_fields["transcriber"].default.name
 
     def preference(combination):
-        backend = combination[list(KINDS).index("backend")]
-        return PREFERRED_BACKENDS.index(backend) if backend in PREFERRED_BACKENDS else len(PREFERRED_BACKENDS)
+        backend, transcriber = (combination[list(KINDS).index(kind)] for kind in ("backend", "transcriber"))
+        rank = PREFERRED_BACKENDS.index(backend) if backend in PREFERRED_BACKENDS else len(PREFERRED_BACKENDS)
+        return transcriber != default_transcriber, rank
 
     for combination in sorted(compatible_combinations(registry, plant), key=preference):
         choice = dict(zip(KINDS, combination))
@@ -644,6 +649,19 @@ def _available_choices(registry, kind: str, name: str, plant, surrogate, passed_
             passed_over.append("; ".join(missing))
         else:
             yield choice
+
+
+def closed_loop_cost(plant, steps) -> float:
+    """A closed loop's summed stage cost: the weighted squared setpoint errors of its outputs and its
+    input moves (eq. 34 along the loop, not a horizon), from step records or `steps.jsonl` dicts."""
+    weights_y, weights_u = plant.output_weights(), plant.input_move_weights()
+    total, previous = 0.0, np.asarray(plant.initial_input(), dtype=float)
+    for record in steps:
+        get = record.get if isinstance(record, dict) else lambda key, r=record: getattr(r, key)
+        total += float(np.sum(weights_y * (np.asarray(get("setpoint")) - np.asarray(get("y"))) ** 2))
+        total += float(np.sum(weights_u * (np.asarray(get("u")) - previous) ** 2))
+        previous = np.asarray(get("u"), dtype=float)
+    return total
 
 
 def closed_loop_differences(plant, steps, reference) -> tuple[float, float]:

@@ -3,6 +3,7 @@
 from ..hookspecs import hookimpl
 from .casadi_fatrop import CasadiFatropBackend
 from .casadi_ipopt import CasadiIpoptBackend
+from .casadi_rti import CasadiRTIBackend
 from .pynumero import PyNumeroBackend
 from .pyomo_casadi import PyomoCasadiBackend
 from .pyomo_cyipopt import PyomoCyipoptBackend
@@ -19,5 +20,6 @@ def surrogate_nmpc_register_backends():
         PyomoNLBackend,
         PyNumeroBackend,
         CasadiFatropBackend,
+        CasadiRTIBackend,
         SLSQPBackend,
     ]

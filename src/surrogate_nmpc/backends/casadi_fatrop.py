@@ -18,10 +18,10 @@ from pydantic import Field, field_validator
 from pydantic_core import PydanticCustomError
 
 from ..errors import ConfigError
-from ..interfaces.backend import AlgebraicNLPBackend, CompiledNLP, SolveResult, Stages
+from ..interfaces.backend import AlgebraicNLPBackend, SolveResult, Stages
 from ..interfaces.component import ComponentConfig, modules_available
 from ..status import fatrop_status
-from .casadi_ipopt import CasadiBuilder, CasadiProblem
+from .casadi_ipopt import CasadiBuilder, DifferentiatedCasadiNLP
 from .option_passthrough import FATROP_PASSED, refused_option
 from .stage_structure import StageLayout, stage_layout
 
@@ -100,21 +100,15 @@ def _inverse(order: np.ndarray) -> np.ndarray:
     return inverse
 
 
-class FatropNLP(CompiledNLP):
+class FatropNLP(DifferentiatedCasadiNLP):
     """The builder's problem in stage order, solved by fatrop through `nlpsol`."""
 
     def __init__(self, builder: FatropBuilder, config: FatropConfig):
-        import casadi as ca
-
         if builder.stages is None:
             raise ConfigError("casadi-fatrop needs a problem written stage by stage (transcriber 'direct')")
-        self.casadi: Any = ca
+        super().__init__(builder)
         self.config = config
-        problem = CasadiProblem(builder)
-        nlp = problem.differentiated_nlp()
-        self._callbacks = problem.callbacks  # CasADi holds no Python references to them
-        self.variables, self.parameters = problem.variables, problem.parameters
-        self.n_variables, self.n_constraints = problem.n_variables, problem.n_constraints
+        ca, problem, nlp = self.casadi, self.problem, self.differentiated
         stages = Stages(
             states=[problem.columns(s) for s in builder.stages.states],
             controls=[problem.columns(c) for c in builder.stages.controls],

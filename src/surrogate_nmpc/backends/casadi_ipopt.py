@@ -249,6 +249,21 @@ class CasadiProblem:
         return np.vectorize(lambda e: self.position[e.element_hash()], otypes=[int])(entries)
 
 
+class DifferentiatedCasadiNLP(CompiledNLP):
+    """Base of the CasADi NLPs that CasADi differentiates itself (`CasadiProblem.differentiated_nlp`:
+    fatrop, real-time iterations): the builder's problem, its NLP dict, blocks and sizes."""
+
+    def __init__(self, builder: CasadiBuilder):
+        import casadi as ca
+
+        self.casadi: Any = ca
+        self.problem = CasadiProblem(builder)
+        self.differentiated = self.problem.differentiated_nlp()
+        self._callbacks = self.problem.callbacks  # CasADi holds no Python references to them
+        self.variables, self.parameters = self.problem.variables, self.problem.parameters
+        self.n_variables, self.n_constraints = self.problem.n_variables, self.problem.n_constraints
+
+
 class CasadiNLP(NlpsolIpopt, CompiledNLP):
     SOLVER = "ipopt (casadi nlpsol)"
 

@@ -158,6 +158,10 @@ class NLPBackend(Component):
     A backend's constructor only keeps its options: what its solver refuses of them is found by
     `preflight`, which the assembly calls once the components exist, before anything is built."""
 
+    #: True where a solve is by design one iterate, not a converged optimum (real-time iterations):
+    #: agreement checks then hold its closed loop to another step model's tolerance
+    REAL_TIME_ITERATES: ClassVar[bool] = False
+
     def preflight(self) -> None:  # noqa: B027  (a hook: most backends have nothing to ask their solver)
         """Refuse in one line (`ConfigError`) options the solver will not take, before a build; by
         default there is nothing to check. Runs at most one solve per set of options and process."""
