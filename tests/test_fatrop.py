@@ -58,7 +58,7 @@ def _two_stages(extra_rows=(), extra_hessian=()):
 
 def test_the_layout_orders_variables_and_rows_by_stage_and_finds_the_auxiliary_variables_stage():
     stages, jacobian, hessian = _two_stages()
-    layout = stage_layout(stages, 4, jacobian, hessian)
+    layout = stage_layout(stages, 4, 3, jacobian, hessian)
     assert layout.variable_order.tolist() == [0, 1, 3, 2]  # x0, u0, then the auxiliary, then x1
     assert layout.row_order.tolist() == [0, 1, 2]  # stage 0: dynamics, path; stage 1: path
     assert (layout.nx, layout.nu, layout.ng, layout.N) == ([1, 1], [2, 0], [1, 1], 1)
@@ -70,13 +70,17 @@ def test_the_layout_refuses_what_is_not_an_optimal_control_problem():
     with pytest.raises(
         ConfigError, match="dynamics rows set 2 of the 1 states of stage 1, each exactly once"
     ):
-        stage_layout(stages, 4, jacobian, hessian)
+        stage_layout(stages, 4, 3, jacobian, hessian)
     stages, jacobian, hessian = _two_stages(extra_hessian=[(2, 1)])  # a cost coupling u0 and x1
-    with pytest.raises(ConfigError, match="couples stages 1 and 0 in its second derivatives"):
-        stage_layout(stages, 4, jacobian, hessian)
+    with pytest.raises(
+        ConfigError, match="couples stages 1 and 0 in its second derivatives .variables 2 and 1."
+    ):
+        stage_layout(stages, 4, 3, jacobian, hessian)
     stages, jacobian, hessian = _two_stages()
     with pytest.raises(ConfigError, match="1 variables belong to no stage"):
-        stage_layout(stages, 5, jacobian, hessian)
+        stage_layout(stages, 5, 3, jacobian, hessian)
+    with pytest.raises(ConfigError, match="constraint row 3 depends on no variable"):
+        stage_layout(stages, 4, 4, jacobian, hessian)
 
 
 def test_an_implicit_step_written_as_dynamics_is_refused_in_one_line(tmp_path):

@@ -113,7 +113,9 @@ class FatropNLP(DifferentiatedCasadiNLP):
             states=[problem.columns(s) for s in builder.stages.states],
             controls=[problem.columns(c) for c in builder.stages.controls],
         )
-        self.layout = stage_layout(stages, problem.n_variables, *self._sparsities(ca, nlp))
+        self.layout = stage_layout(
+            stages, problem.n_variables, int(nlp["g"].numel()), *self._sparsities(ca, nlp)
+        )
         self._nlp = self._in_stage_order(ca, nlp, self.layout)
         order = self.layout.variable_order
         self.lbx, self.ubx = problem.lbx[order], problem.ubx[order]

@@ -47,11 +47,13 @@ def _assign(n: int, stages) -> tuple[np.ndarray, np.ndarray]:
     return stage, is_state
 
 
-def stage_layout(stages, n: int, jacobian: tuple[np.ndarray, np.ndarray], hessian) -> StageLayout:
-    """The layout of an NLP of `n` variables whose stages `stages` name by column (`Stages` of column
-    indices), from the (rows, cols) of its constraint Jacobian and of its Hessian's nonzeros."""
+def stage_layout(stages, n: int, m: int, jacobian: tuple[np.ndarray, np.ndarray], hessian) -> StageLayout:
+    """The layout of an NLP of `n` variables and `m` constraints whose stages `stages` name by column
+    (`Stages` of column indices), from the (rows, cols) of its constraint Jacobian and of its
+    Hessian's nonzeros."""
     rows, cols = (np.asarray(a, dtype=np.int64) for a in jacobian)
-    m = int(rows.max()) + 1 if rows.size else 0
+    if (empty := np.setdiff1d(np.arange(m), rows)).size:
+        raise ConfigError(f"constraint row {empty[0]} depends on no variable: it belongs to no stage")
     stage, is_state = _assign(n, stages)
 
     # a variable of the step model's own joins the first stage its rows touch, through other such
@@ -99,7 +101,7 @@ def stage_layout(stages, n: int, jacobian: tuple[np.ndarray, np.ndarray], hessia
         i, j = h_rows[across][0], h_cols[across][0]
         raise ConfigError(
             f"the objective or a constraint couples stages {stage[i]} and {stage[j]} in its second "
-            "derivatives (variables {i} and {j}): a stage's cost may touch only its own variables"
+            f"derivatives (variables {i} and {j}): a stage's cost may touch only its own variables"
         )
 
     order, row_order, dynamics, next_states = [], [], [], []
