@@ -115,12 +115,6 @@ class CondensedSolving:
         return solver.minimize(problem, initial)
 
     def solver_info(self) -> dict[str, Any]:
-        from .casadi_ipopt import bundled_ipopt_version
-
         solver = self._condensed
         options = solver.ipopt_options if solver is not None else self.config.ipopt_options()
-        return {
-            "solver": "ipopt (casadi nlpsol, condensed)",
-            "ipopt_version": bundled_ipopt_version(),
-            "ipopt_options": options,
-        }
+        return {"solver": "ipopt (casadi nlpsol, condensed)", "ipopt_options": options}

@@ -312,6 +312,10 @@ class CasadiIpoptBackend(CondensedSolving, AlgebraicNLPBackend):
     def preflight(self):
         check_ipopt_options(self.config.ipopt_options(), probe_casadi_ipopt, self.NAME)
 
+    def solver_info(self):
+        """A condensed problem's solver (the direct transcription's NLP gives its own)."""
+        return {**super().solver_info(), "ipopt_version": bundled_ipopt_version()}
+
     def new_builder(self):
         return CasadiBuilder()
 
