@@ -243,8 +243,6 @@ COMBINATIONS = {
         ("ece-fs", "pyomo-cyipopt"),
         ("ece-rs", "casadi-ipopt"),
         ("ece-fs", "casadi-ipopt"),
-        ("efe", "casadi-fatrop"),
-        ("ece-rs", "casadi-fatrop"),
     ],
     "picnn": [
         ("efe", "pyomo-cyipopt"),
@@ -253,8 +251,6 @@ COMBINATIONS = {
         ("ece-fs", "pyomo-cyipopt"),
         ("ece-rs", "casadi-ipopt"),
         ("ece-fs", "casadi-ipopt"),
-        ("efe", "casadi-fatrop"),
-        ("ece-rs", "casadi-fatrop"),
     ],
 }
 #: (embedding, backend) pairs that the registry allows under direct transcription but the closed loops above leave
@@ -284,6 +280,11 @@ LEFT_OUT = {
     },
     ("ece-fs", "casadi-fatrop"): "a dense stage block of ~500 controls per step: 30 s per solve of b1-pinn "
     "at P = 40 on 2 cores; test_fatrop.py compares its closed loop with casadi-ipopt's at P = 4",
+    **{
+        (embedding, "casadi-fatrop"): "casadi-ipopt's problem stage by stage: test_fatrop.py compares its "
+        "b1-pinn closed loops with casadi-ipopt's to 1e-6 (these loops took 1.5 min more with it)"
+        for embedding in ("efe", "ece-rs")
+    },
     (
         "ece-fs",
         "pyomo-nl",

@@ -143,8 +143,9 @@ def estimate(plant, embedding: str, transcriber: str, description=None, options=
         step = surrogate_step(embedding, plant, description)
     else:
         return None
-    if transcriber == "shooting":  # the M moves; state bounds as rows; dense d x / d u over the horizon
-        variables, rows = M * n_u, 2 * P * n_x
+    if transcriber in ("shooting", "condensed"):
+        # the M moves; state bounds as rows (condensed: one ranged row a state); dense d x / d u
+        variables, rows = M * n_u, (2 if transcriber == "shooting" else 1) * P * n_x
         return ProblemSize(
             variables,
             rows,

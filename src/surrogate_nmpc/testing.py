@@ -624,17 +624,22 @@ def _combination_checks(
 
 def _available_choices(registry, kind: str, name: str, plant, surrogate, passed_over: list):
     """kind -> name of each compatible combination with the component (and `plant`, `surrogate` where given)
-    whose parts are all available, those with the default transcriber first, and among them the
-    default backends first (`PREFERRED_BACKENDS`, as a configuration without a backend gets); the reasons of those passed over are appended to `passed_over`."""
+    whose parts are all available, in the registry's order of plants, surrogates and embeddings, and
+    for each of those the default transcriber first and the default backends first
+    (`PREFERRED_BACKENDS`, as a configuration without a backend gets); the reasons of those passed over are appended to `passed_over`."""
 
     default_transcriber = ExperimentConfig.model_fields["transcriber"].default.name
+    combinations = list(compatible_combinations(registry, plant))
+    models: dict[tuple, int] = {}  # (plant, surrogate, embedding) -> its place in the registry's order
+    for combination in combinations:
+        models.setdefault(combination[:3], len(models))
 
     def preference(combination):
         backend, transcriber = (combination[list(KINDS).index(kind)] for kind in ("backend", "transcriber"))
         rank = PREFERRED_BACKENDS.index(backend) if backend in PREFERRED_BACKENDS else len(PREFERRED_BACKENDS)
-        return transcriber != default_transcriber, rank
+        return models[combination[:3]], transcriber != default_transcriber, rank
 
-    for combination in sorted(compatible_combinations(registry, plant), key=preference):
+    for combination in sorted(combinations, key=preference):
         choice = dict(zip(KINDS, combination))
         if choice[kind] != name or (surrogate is not None and choice["surrogate"] != surrogate):
             continue
