@@ -1,5 +1,6 @@
-"""The condensed transcription: the inputs as the only variables, solved by Ipopt with a Gauss–Newton
-Hessian from the rollout's sensitivities; its optimum is the direct transcription's."""
+"""Gauss–Newton Hessians: the condensed transcription (the inputs as the only variables, solved by
+Ipopt with the Gauss–Newton Hessian from the rollout's sensitivities; its optimum is the direct
+transcription's), and efe's `hessian = "gauss-newton"` in the direct transcription."""
 
 import numpy as np
 import pytest

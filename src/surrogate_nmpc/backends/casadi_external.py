@@ -72,6 +72,15 @@ def _evaluator_class(ca):
     return Evaluator
 
 
+def _jacobian_callback(ca, equations, name: str, index: np.ndarray, n_variables: int):
+    """The Jacobian (n_equations x n_variables) of external equations on the entries `index` of the
+    NLP's variables, in the NLP's own columns, as a callback."""
+    j_rows, j_cols = equations.jacobian_structure()
+    jac_sp, jac_map = _triplet(ca, equations.n_equations, n_variables, j_rows, index[j_cols])
+    Evaluator: Any = _evaluator_class(ca)
+    return Evaluator(f"{name}_jac", (n_variables,), jac_sp, jac_map, lambda w: equations.jacobian(w[index]))
+
+
 def make_callbacks(equations, name: str, index, n_variables: int):
     """(residual, jacobian, hessian) CasADi callbacks of one set of external equations whose inputs are
     the entries `index` of the NLP's variable vector (length `n_variables`).
@@ -83,8 +92,6 @@ def make_callbacks(equations, name: str, index, n_variables: int):
 
     index = np.asarray(index, dtype=int)
     n_r = equations.n_equations
-    j_rows, j_cols = equations.jacobian_structure()
-    jac_sp, jac_map = _triplet(ca, n_r, n_variables, j_rows, index[j_cols])
     y_rows, y_cols = equations.hessian_structure()
     h_rows, h_cols = index[y_rows], index[y_cols]
     # upper triangle (CasADi's hess_lag is triu): a lower entry (r >= c) of y is (min, max) in the NLP;
@@ -97,7 +104,7 @@ def make_callbacks(equations, name: str, index, n_variables: int):
 
     Evaluator: Any = _evaluator_class(ca)
     n = n_variables
-    jacobian = Evaluator(f"{name}_jac", (n,), jac_sp, jac_map, lambda w: equations.jacobian(w[index]))
+    jacobian = _jacobian_callback(ca, equations, name, index, n)
     hessian = Evaluator(
         f"{name}_hess",
         (n, n_r),
@@ -132,9 +139,9 @@ def differentiable_residual(equations, name: str, index, n_variables: int):
     import casadi as ca
 
     Evaluator: Any = _evaluator_class(ca)
-    residual_values, jacobian, _ = make_callbacks(equations, name, index, n_variables)
     index = np.asarray(index, dtype=int)
     n, n_r = n_variables, equations.n_equations
+    jacobian = _jacobian_callback(ca, equations, name, index, n)
     j_rows, j_cols = equations.jacobian_structure()
     j_cols = index[j_cols]
     y_rows, y_cols = equations.hessian_structure()
@@ -199,7 +206,7 @@ def differentiable_residual(equations, name: str, index, n_variables: int):
         [jac_sp],
         lambda w: [jacobian(w)],
     )
-    return residual, [residual, residual_values, jacobian, full_hessian, adjoint]
+    return residual, [residual, jacobian, full_hessian, adjoint]
 
 
 def external_nlp_functions(

@@ -9,6 +9,7 @@ from pathlib import Path
 from ..errors import ConfigError
 from ..progress import add_verbosity, logger
 from .exit_status import EXIT_INTERRUPTED
+from .surrogate_options import add_surrogate_option, surrogate_option_values
 from .write_rule import add_overwrite
 
 
@@ -25,13 +26,7 @@ def add_parser(sub) -> None:
         "(see docs/benchmarks.md), or a user's network (.onnx: every embedding on it, with --plant)",
     )
     bp.add_argument("--plant", help="with a .onnx network: the plant it steps (e.g. b1)")
-    bp.add_argument(
-        "--option",
-        action="append",
-        metavar="KEY=VALUE",
-        help="with a .onnx network: an option of the onnx surrogate (repeatable; VALUE read as TOML or JSON), "
-        "e.g. --option residual=true",
-    )
+    add_surrogate_option(bp, "with a .onnx network: an option of the onnx surrogate", "residual=true")
     bp.add_argument("--steps", type=int, help="closed-loop steps per combination (default: the benchmark's)")
     bp.add_argument(
         "--only",
@@ -128,11 +123,9 @@ def bench(args) -> int:
 def _network_matrix(args):
     """The matrix of every embedding on the user's network `args.matrix` for `--plant`."""
     from ..bench.matrix import network_matrix
-    from ..config import key_value
 
     if not args.plant:
         raise ConfigError(
             f"bench {args.matrix}: name the plant the network steps with --plant (e.g. --plant b1)"
         )
-    options = dict(key_value(item, "--option") for item in args.option or [])
-    return network_matrix(args.matrix, args.plant, options)
+    return network_matrix(args.matrix, args.plant, surrogate_option_values(args))

@@ -8,6 +8,7 @@ import sys
 
 from ..errors import ConfigError
 from ..interfaces import KINDS
+from .surrogate_options import add_surrogate_option, surrogate_option_values
 
 
 def add_parser(sub) -> None:
@@ -26,20 +27,13 @@ def add_parser(sub) -> None:
     cp.add_argument(
         "--surrogate", help="check an embedding, backend or transcriber in a combination with this surrogate"
     )
-    cp.add_argument(
-        "--option",
-        action="append",
-        metavar="KEY=VALUE",
-        help="an option of the surrogate checked (repeatable; VALUE read as TOML or JSON where it parses), "
-        "e.g. --option model=net.onnx",
-    )
+    add_surrogate_option(cp, "an option of the surrogate checked", "model=net.onnx")
     cp.set_defaults(func=check_plugin)
 
 
 def check_plugin(args) -> int:
     """Run `surrogate_nmpc.testing`'s checks on one installed component, a line per check as it ends;
     exit status 1 when one failed."""
-    from ..config import key_value
     from ..errors import UnknownPluginError
     from ..plugins import load_registry
     from ..testing import component_checks
@@ -60,7 +54,7 @@ def check_plugin(args) -> int:
             f"{args.name!r} is the name of components of several kinds ({', '.join(kinds)}): choose one with --kind"
         )
     failed = False
-    options = dict(key_value(item, "--option") for item in args.option or [])
+    options = surrogate_option_values(args)
     checks = component_checks(
         kinds[0], args.name, registry, plant=args.plant, surrogate=args.surrogate, options=options
     )

@@ -9,7 +9,7 @@ import argparse
 from ..errors import ConfigError, UnavailablePluginError
 from ..interfaces.component import modules_available
 from ..paths import check_writable_file
-from .surrogate_options import add_plant_options, bound_surrogate
+from .surrogate_options import add_plant_options, add_surrogate_option, bound_surrogate
 from .write_rule import add_overwrite
 
 FORMS = ("omlt", "plant-units")
@@ -28,13 +28,7 @@ def add_parser(sub) -> None:
     ep.add_argument("--surrogate", required=True, help="pinn, picnn, or onnx (a user's network)")
     add_plant_options(ep)
     ep.add_argument("--model", help="model file (pinn, picnn: default the shipped one; onnx: its .onnx file)")
-    ep.add_argument(
-        "--option",
-        action="append",
-        metavar="KEY=VALUE",
-        help="another option of the surrogate (repeatable; VALUE read as TOML or JSON where it parses), e.g. "
-        "--option residual=true",
-    )
+    add_surrogate_option(ep, "another option of the surrogate", "residual=true")
     ep.add_argument("--form", choices=FORMS, default="omlt", help="what the file is for (default omlt)")
     ep.add_argument("--onnx", required=True, help="output .onnx file")
     add_overwrite(ep, "replace the .onnx file and its sidecars if they exist")

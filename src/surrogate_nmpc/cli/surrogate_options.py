@@ -1,5 +1,6 @@
-"""What the surrogate commands (`train`, `validate-surrogate`, `export`) share: the plant and sampling
-flags, and the plant and surrogate they name, checked available."""
+"""What the surrogate commands (`train`, `validate-surrogate`, `export`, and `bench`, `check-plugin`
+for a surrogate's options) share: the plant, sampling and surrogate-option flags, and the plant and
+surrogate they name, checked available."""
 
 from __future__ import annotations
 
@@ -15,6 +16,23 @@ def add_plant_options(parser) -> None:
         help="a plant option, as `run --set` takes it, e.g. --set plant.options.k=2 (repeatable; "
         "VALUE read as JSON where it parses, else a string)",
     )
+
+
+def add_surrogate_option(parser, what: str, example: str) -> None:
+    """`--option KEY=VALUE`, repeatable: an option of the surrogate `what` says, e.g. `example`."""
+    parser.add_argument(
+        "--option",
+        action="append",
+        metavar="KEY=VALUE",
+        help=f"{what} (repeatable; VALUE read as TOML or JSON where it parses), e.g. --option {example}",
+    )
+
+
+def surrogate_option_values(args) -> dict:
+    """The `--option KEY=VALUE` items of the command line as a dict."""
+    from ..config import key_value
+
+    return dict(key_value(item, "--option") for item in getattr(args, "option", None) or [])
 
 
 def add_sampling_ranges(parser, samples: str) -> None:
@@ -114,11 +132,10 @@ def components(args):
 def bound_surrogate(args):
     """The plant and the surrogate the command names, bound: its options from --model (and
     --allow-config-mismatch, --option KEY=VALUE where the command has them)."""
-    from ..config import key_value, validate_options
+    from ..config import validate_options
 
     plant, cls = components(args)
-    options = dict(key_value(item, "--option") for item in getattr(args, "option", None) or [])
-    options |= given_options(args, ("model", "allow_config_mismatch"))
+    options = surrogate_option_values(args) | given_options(args, ("model", "allow_config_mismatch"))
     surrogate = cls(validate_options(cls.Config, options, "surrogate.options"))
     surrogate.bind(plant)
     set_torch_threads(component_torch_threads(surrogate))

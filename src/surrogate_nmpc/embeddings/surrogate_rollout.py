@@ -1,7 +1,8 @@
-"""A torch surrogate rolled out over the horizon for single shooting and the condensed transcription;
-every step's derivatives at once, chained over the horizon: from one batched layer-by-layer pass
-(`StepDerivatives`, what EFE uses) where the network allows it, else by reverse-mode autograd
-(torch.func.jacrev). Import only inside methods (torch)."""
+"""A torch surrogate rolled out over the horizon for single shooting and the condensed transcription.
+Where the network allows it (elementwise activations) the rollout and its sensitivities run layer by
+layer (`StepDerivatives`, what EFE uses), the sensitivities in forward mode along the inputs applied
+so far; otherwise every step's derivatives come from reverse-mode autograd (torch.func.jacrev) at
+once, chained over the horizon. Import only inside methods (torch)."""
 
 from __future__ import annotations
 
@@ -71,7 +72,8 @@ class SurrogateRollout(RolloutModel):
         return self._forward_sensitivities(self._states(x0, u, states), u, moves)
 
     def rollout_jacobian(self, x0, u_steps, states=None):
-        """The rollout (unless given), then every step's d x_{k+1}/d x_k and d x_{k+1}/d u_k in one reverse
+        """The rollout (unless given), then its sensitivities: forward along the inputs where the
+        network is structured, else every step's d x_{k+1}/d x_k and d x_{k+1}/d u_k in one reverse
         pass per state over all P steps at once (rows are independent, so the Jacobian of the rows' sum
         is each row's), chained: n_states backward passes, against one per entry of the rollout before."""
         u = torch.as_tensor(np.asarray(u_steps, dtype=float))
