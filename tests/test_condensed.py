@@ -146,15 +146,16 @@ def test_forward_sensitivities_by_move_equal_the_chained_autograd_jacobians(surr
     assert np.allclose(by_move, expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())
 
 
-@pytest.mark.parametrize("backend", ["casadi-ipopt", "pyomo-cyipopt"])
-def test_efe_with_a_gauss_newton_hessian_reaches_the_exact_hessians_closed_loop(tmp_path, backend):
-    """Without the network's curvature Ipopt takes other steps to the same optimum; its NLP has no
-    Hessian entries from the network."""
+@pytest.mark.parametrize(
+    "embedding, backend", [("efe", "casadi-ipopt"), ("efe", "pyomo-cyipopt"), ("ece-rs", "casadi-ipopt")]
+)
+def test_a_gauss_newton_hessian_reaches_the_exact_hessians_closed_loop(tmp_path, embedding, backend):
+    """Without the network's curvature Ipopt takes other steps to the same optimum."""
     loops = {}
     for hessian in ("exact", "gauss-newton"):
         experiment = {
             "plant": {"name": "b1", "options": B1_SHORT},
-            "embedding": {"name": "efe", "options": {"hessian": hessian}},
+            "embedding": {"name": embedding, "options": {"hessian": hessian}},
             "surrogate": "pinn",
             "backend": {"name": backend, "options": {"tol": 1e-10}},
             "steps": 4,
@@ -169,16 +170,24 @@ def test_efe_with_a_gauss_newton_hessian_reaches_the_exact_hessians_closed_loop(
     assert iterations["gauss-newton"] != iterations["exact"]  # other steps: the Hessian did change
 
 
-def test_a_gauss_newton_efe_on_fatrop_is_refused_in_one_line():
+@pytest.mark.parametrize(
+    "embedding, backend, message",
+    [
+        ("efe", "casadi-fatrop", "efe's hessian = 'gauss-newton' on a stage-structured solver"),
+        ("ece-rs", "casadi-fatrop", "ece-rs's hessian = 'gauss-newton' on a stage-structured solver"),
+        ("ece-rs", "pyomo-cyipopt", "ece-rs's hessian = 'gauss-newton' on a Pyomo backend"),
+    ],
+)
+def test_a_gauss_newton_hessian_where_it_cannot_work_is_refused_in_one_line(embedding, backend, message):
     from surrogate_nmpc.errors import ConfigError
 
-    with pytest.raises(ConfigError, match="gauss-newton' on a stage-structured solver"):
+    with pytest.raises(ConfigError, match=message):
         build(
             {
                 "plant": "b1",
-                "embedding": {"name": "efe", "options": {"hessian": "gauss-newton"}},
+                "embedding": {"name": embedding, "options": {"hessian": "gauss-newton"}},
                 "surrogate": "pinn",
-                "backend": "casadi-fatrop",
+                "backend": backend,
                 "steps": 1,
             }
         )

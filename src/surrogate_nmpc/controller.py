@@ -62,6 +62,11 @@ class SolveRecord:
     fallback: str | None
     """How the input was chosen when the solve failed: "previous plan shifted" or "held last input";
     None when the solve's own input was applied."""
+    qp_time_s: float | None = None
+    """Time in the solve's QPs, where the solver is a sequence of them (casadi-rti); else None."""
+    full_solve_gap: float | None = None
+    """Where asked (casadi-rti `full_solve_gap`): the largest difference between the applied input
+    and a converged solve's, as a fraction of each input's range; else None."""
 
 
 @dataclass(frozen=True)
@@ -290,6 +295,8 @@ class Controller:
             objective=float(result.objective) if np.isfinite(result.objective) else None,
             message=None if result.status.success else (result.message or result.status.value),
             fallback=fallback,
+            qp_time_s=result.qp_time_s,
+            full_solve_gap=result.full_solve_gap,
         )
 
     def _control_plan(self, plan) -> ControlPlan:
@@ -411,6 +418,7 @@ class ClosedLoop:
                     setpoint = plant.setpoint(k)
                     u = controller.step(x, setpoint)
                     solved = controller.last
+                    assert solved is not None  # every step records how it went
                     step = StepRecord(
                         k=k,
                         t=k * plant.config.dt,
@@ -424,6 +432,8 @@ class ClosedLoop:
                         objective=solved.objective,
                         fallback=solved.fallback,
                         message=solved.message,
+                        qp_time_s=solved.qp_time_s,
+                        full_solve_gap=solved.full_solve_gap,
                     )
                     recorder.record(step)
                     final = None

@@ -2,9 +2,8 @@
 factorises the KKT system stage by stage (a Riccati recursion over dense per-stage blocks) where
 Ipopt's MUMPS sees one general sparse matrix.
 
-The transcriber writes the problem stage by stage on this backend (`stage-structure`,
-`StagedDirectProblem`); `stage_structure.stage_layout` orders the variables and rows as fatrop
-wants them and the NLP is handed over in that order, its derivative Functions permuted with it.
+The transcriber writes the problem stage by stage on this backend and `casadi_staged` hands it to
+fatrop in stage order, with fatrop's stage sizes (`structure_detection = "manual"`).
 """
 
 from __future__ import annotations
@@ -13,17 +12,16 @@ import functools
 import time
 from typing import Any
 
-import numpy as np
 from pydantic import Field, field_validator
 from pydantic_core import PydanticCustomError
 
 from ..errors import ConfigError
-from ..interfaces.backend import AlgebraicNLPBackend, SolveResult, Stages
+from ..interfaces.backend import AlgebraicNLPBackend, SolveResult
 from ..interfaces.component import ComponentConfig, modules_available
 from ..status import fatrop_status
-from .casadi_ipopt import CasadiBuilder, DifferentiatedCasadiNLP
+from .casadi_ipopt import DifferentiatedCasadiNLP
+from .casadi_staged import StagedCasadiBuilder, StageOrder
 from .option_passthrough import FATROP_PASSED, refused_option
-from .stage_structure import StageLayout, stage_layout
 
 
 class FatropConfig(ComponentConfig):
@@ -78,88 +76,17 @@ def probe_fatrop(options: dict) -> str | None:
     return _probe(tuple(sorted({**options, "print_level": 0}.items())))
 
 
-class FatropBuilder(CasadiBuilder):
-    PROVIDES = CasadiBuilder.PROVIDES | frozenset({"stage-structure"})
-
-    def __init__(self):
-        super().__init__()
-        self.stages: Stages | None = None
-
-    def declare_stages(self, stages):
-        self.stages = stages
-
-
-def _sparsity_triplet(sparsity) -> tuple[np.ndarray, np.ndarray]:
-    rows, cols = sparsity.get_triplet()
-    return np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
-
-
-def _inverse(order: np.ndarray) -> np.ndarray:
-    inverse = np.empty_like(order)
-    inverse[order] = np.arange(order.size)
-    return inverse
-
-
 class FatropNLP(DifferentiatedCasadiNLP):
     """The builder's problem in stage order, solved by fatrop through `nlpsol`."""
 
-    def __init__(self, builder: FatropBuilder, config: FatropConfig):
-        if builder.stages is None:
-            raise ConfigError("casadi-fatrop needs a problem written stage by stage (transcriber 'direct')")
+    def __init__(self, builder: StagedCasadiBuilder, config: FatropConfig):
         super().__init__(builder)
         self.config = config
-        ca, problem, nlp = self.casadi, self.problem, self.differentiated
-        stages = Stages(
-            states=[problem.columns(s) for s in builder.stages.states],
-            controls=[problem.columns(c) for c in builder.stages.controls],
-        )
-        self.layout = stage_layout(
-            stages, problem.n_variables, int(nlp["g"].numel()), *self._sparsities(ca, nlp)
-        )
-        self._nlp = self._in_stage_order(ca, nlp, self.layout)
-        order = self.layout.variable_order
-        self.lbx, self.ubx = problem.lbx[order], problem.ubx[order]
-        self._check_dynamics(ca)
+        self.order = StageOrder(self, builder, "casadi-fatrop")
         self._make_solver()
 
-    @staticmethod
-    def _sparsities(ca, nlp):
-        """(Jacobian, Hessian) nonzeros of the NLP in the builder's order."""
-        w, g = nlp["x"], nlp["g"]
-        lam = type(w).sym("lam", g.numel())
-        hessian = ca.jacobian_sparsity(ca.gradient(nlp["f"] + ca.dot(lam, g), w), w)
-        return _sparsity_triplet(ca.jacobian_sparsity(g, w)), _sparsity_triplet(hessian)
-
-    @staticmethod
-    def _in_stage_order(ca, nlp, layout: StageLayout) -> dict:
-        """The NLP with its variables and rows in the layout's order."""
-        order, rows = layout.variable_order.tolist(), layout.row_order.tolist()
-        if isinstance(nlp["x"], ca.SX):  # reorder the symbols and rows themselves
-            return {"x": nlp["x"][order], "p": nlp["p"], "f": nlp["f"], "g": nlp["g"][rows]}
-        v = ca.MX.sym("x", nlp["x"].numel())
-        in_builder_order = ca.Function("in_builder_order", [nlp["x"], nlp["p"]], [nlp["f"], nlp["g"]])
-        f, g = in_builder_order(v[_inverse(layout.variable_order).tolist()], nlp["p"])
-        return {"x": v, "p": nlp["p"], "f": f, "g": g[rows]}
-
-    def _check_dynamics(self, ca):
-        """Refuse dynamics rows whose coefficient on x_{k+1} is not 1 (fatrop reads them as x_{k+1} - F)."""
-        layout = self.layout
-        if not layout.dynamics.size:
-            return
-        x, p = self._nlp["x"], self._nlp["p"]
-        rows = ca.Function(
-            "dynamics_jacobian", [x, p], [ca.jacobian(self._nlp["g"][layout.dynamics.tolist()], x)]
-        )
-        coefficients = np.asarray(rows(np.clip(0.0, self.lbx, self.ubx), np.zeros(p.numel())).full())
-        found = coefficients[np.arange(layout.dynamics.size), layout.next_states]
-        if not np.allclose(found, 1.0, rtol=0, atol=1e-12):
-            raise ConfigError(
-                "the step model's rows are not x_{k+1} - F(x_k, u_k) (their coefficient on x_{k+1} "
-                f"is {found[~np.isclose(found, 1.0)][0]:g}, not 1): transcriber option stages = 'lifted'"
-            )
-
     def _make_solver(self):
-        layout = self.layout
+        layout = self.order.layout
         options = {
             "structure_detection": "manual",
             "nx": layout.nx,
@@ -169,15 +96,15 @@ class FatropNLP(DifferentiatedCasadiNLP):
             "fatrop": self.config.fatrop_options(),
             "print_time": False,
         }
-        self.solver = self.casadi.nlpsol("solver", "fatrop", self._nlp, options)
+        self.solver = self.casadi.nlpsol("solver", "fatrop", self.order.nlp, options)
 
     def solve(self, parameters, initial):
-        order = self.layout.variable_order
-        x0 = np.clip(self.variables.pack(initial)[order], self.lbx, self.ubx)
+        order = self.order
+        x0 = order.solver_iterate(initial)
         p = self.parameters.pack(parameters)
         start = time.perf_counter()
         try:
-            sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=0.0, ubg=0.0)
+            sol = self.solver(x0=x0, p=p, lbx=order.lbx, ubx=order.ubx, lbg=0.0, ubg=0.0)
         except RuntimeError as exc:  # fatrop raises where Ipopt would return an error status
             elapsed = time.perf_counter() - start
             message = str(exc).strip().splitlines()[-1]
@@ -186,11 +113,9 @@ class FatropNLP(DifferentiatedCasadiNLP):
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         flag = int(stats.get("fatrop", {}).get("return_flag", stats.get("return_status", -1)))
-        solution = np.empty(self.n_variables)
-        solution[order] = np.asarray(sol["x"]).ravel()
         return SolveResult(
             status=fatrop_status(flag),
-            values=self.variables.unpack(solution),
+            values=order.builder_values(sol["x"]),
             objective=float(sol["f"]),
             iterations=stats.get("iter_count"),
             solve_time_s=elapsed,
@@ -198,7 +123,7 @@ class FatropNLP(DifferentiatedCasadiNLP):
         )
 
     def solver_info(self) -> dict[str, Any]:
-        layout = self.layout
+        layout = self.order.layout
         return {
             "solver": "fatrop (casadi nlpsol)",
             "casadi_version": self.casadi.__version__,
@@ -228,7 +153,7 @@ class CasadiFatropBackend(AlgebraicNLPBackend):
             raise ConfigError(f"backend {self.NAME!r}: fatrop refused the options: {problem}")
 
     def new_builder(self):
-        return FatropBuilder()
+        return StagedCasadiBuilder()
 
     def compile(self, builder):
         return FatropNLP(builder, self.config)

@@ -4,14 +4,16 @@ derivatives left out), the scheme practitioners use when a full solve does not f
 sampling time. The first solve of a loop iterates until its step is small (`initial_iterations`).
 
 The problem is casadi-ipopt's (`CasadiProblem`); CasADi differentiates it once for the Jacobian and
-the objective's Hessian, and a CasADi QP solver (`qpsol`: osqp, or qrqp, an active-set method)
-solves each QP. The solution applied is the iterate itself, so a step's status is `acceptable` (a
+the objective's Hessian, and a CasADi QP solver (`qpsol`) solves each QP: osqp, qrqp (an active-set
+method), or hpipm (a structure-exploiting interior point, acados's: the transcriber then writes the
+problem stage by stage and the QP is handed over in stage order, as to fatrop). The solution applied is the iterate itself, so a step's status is `acceptable` (a
 real-time iterate, by design), `optimal` where its step fell below `tol`, `error` where the QP failed.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
@@ -21,6 +23,7 @@ from ..interfaces.backend import AlgebraicNLPBackend, SolveResult
 from ..interfaces.component import ComponentConfig, modules_available
 from ..status import SolveStatus
 from .casadi_ipopt import CasadiBuilder, DifferentiatedCasadiNLP
+from .casadi_staged import BuilderOrder, StagedCasadiBuilder, StageOrder
 
 
 class RTIConfig(ComponentConfig):
@@ -29,14 +32,43 @@ class RTIConfig(ComponentConfig):
     tol: float = Field(
         1e-8, gt=0, allow_inf_nan=False, description="a step's largest entry that counts as converged"
     )
-    qpsol: Literal["osqp", "qrqp"] = Field(
+    qpsol: Literal["osqp", "qrqp", "hpipm"] = Field(
         "osqp",
         description="CasADi's QP solver for each iteration: osqp (ADMM, to its default 1e-3 tolerances; "
-        "1-3 ms a QP on Benchmark 1) or qrqp (an active-set method, exact, about 120 ms there)",
+        "1-3 ms a QP on Benchmark 1), qrqp (an active-set method, exact, about 120 ms there) or hpipm "
+        "(an interior point over the stages, exact; the problem is then written stage by stage)",
     )
     regularization: float = Field(
         1e-8, ge=0, allow_inf_nan=False, description="added to the Hessian's diagonal (states without a cost)"
     )
+    full_solve_gap: bool = Field(
+        False,
+        description="also iterate each step's SQP on to convergence (at most initial_iterations, from the "
+        "real-time iterate) and record how far the applied input is from that full solve's, as a "
+        "fraction of each input's range (`full_solve_gap` of the step record); costs the full solve's time",
+    )
+
+
+#: HPIPM's interior point takes every variable as bounded and, given an infinite bound, runs to its
+#: iteration limit without meeting its stopping test (Benchmark 2's unbounded states): such a step
+#: is bounded at this many times the variable's magnitude (plus one) instead. Measured on Benchmark
+#: 2's 150 steps: 1e6 stalls it again from the setpoint change on; 1e3 and 1e2 solve every QP
+UNBOUNDED_STEP = 1e3
+
+
+def _finite_step_bounds(lower, upper, w):
+    far = UNBOUNDED_STEP * (1.0 + np.abs(w))
+    return np.maximum(lower, -far), np.minimum(upper, far)
+
+
+@dataclass
+class _SQP:
+    """How a run of SQP iterations went."""
+
+    done: int = 0
+    qp_time: float = 0.0
+    step: float = np.inf
+    status: SolveStatus = SolveStatus.ACCEPTABLE
 
 
 class RTINLP(DifferentiatedCasadiNLP):
@@ -44,9 +76,14 @@ class RTINLP(DifferentiatedCasadiNLP):
 
     def __init__(self, builder: CasadiBuilder, config: RTIConfig):
         super().__init__(builder)
-        ca, nlp = self.casadi, self.differentiated
+        ca = self.casadi
         self.config = config
-        self.lbx, self.ubx = self.problem.lbx, self.problem.ubx
+        self.order: BuilderOrder = BuilderOrder(self)
+        if config.qpsol == "hpipm":
+            assert isinstance(builder, StagedCasadiBuilder)
+            self.order = StageOrder(self, builder, "casadi-rti with qpsol = 'hpipm'")
+        nlp = self.order.nlp
+        self.lbx, self.ubx = self.order.lbx, self.order.ubx
         x, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
         jacobian = ca.jacobian(g, x)
         hessian = ca.hessian(f, x)[0] + config.regularization * ca.DM.eye(self.n_variables)
@@ -55,53 +92,63 @@ class RTINLP(DifferentiatedCasadiNLP):
         options: dict[str, Any] = {"error_on_fail": False}
         if config.qpsol == "qrqp":
             options.update(print_iter=False, print_header=False, print_info=False)
-        else:
+        elif config.qpsol == "osqp":
             options["osqp"] = {"verbose": False}
+        else:
+            assert isinstance(self.order, StageOrder)
+            layout = self.order.layout
+            options.update(N=layout.N, nx=layout.nx, nu=layout.nu, ng=layout.ng)
         self.qp = ca.conic(
             "rti_qp", config.qpsol, {"h": hessian.sparsity(), "a": jacobian.sparsity()}, options
         )
         self.solves = 0
 
     def solve(self, parameters, initial):
-        w = np.clip(self.variables.pack(initial), self.lbx, self.ubx)
+        w = self.order.solver_iterate(initial)
         p = self.parameters.pack(parameters)
         iterations = self.config.initial_iterations if self.solves == 0 else self.config.iterations_per_step
         self.solves += 1
         start = time.perf_counter()
-        qp_time, step, done, status = 0.0, np.inf, 0, SolveStatus.ACCEPTABLE
-        while done < iterations:
-            done += 1
+        w, sqp = self._iterate(w, p, iterations)
+        elapsed = time.perf_counter() - start
+        full_solve = None
+        if self.config.full_solve_gap:
+            converged, _ = self._iterate(w, p, self.config.initial_iterations - sqp.done)
+            full_solve = self.order.builder_values(converged)
+        return SolveResult(
+            status=sqp.status,
+            values=self.order.builder_values(w),
+            objective=float(self.objective(w, p)),
+            iterations=sqp.done,
+            solve_time_s=elapsed,
+            message=f"{sqp.done} QP(s) in {sqp.qp_time:.4g} s, last step {sqp.step:.2e}",
+            qp_time_s=sqp.qp_time,
+            full_solve=full_solve,
+        )
+
+    def _iterate(self, w, p, iterations: int) -> tuple[np.ndarray, _SQP]:
+        """At most `iterations` SQP steps from `w`, fewer where a step falls below `tol`."""
+        sqp = _SQP()
+        while sqp.done < iterations:
+            sqp.done += 1
             gradient, g, jac, hess = self.linearization(w, p)
             residual = np.asarray(g).ravel()
+            lower, upper = self.lbx - w, self.ubx - w
+            if self.config.qpsol == "hpipm":
+                lower, upper = _finite_step_bounds(lower, upper, w)
             qp_start = time.perf_counter()
-            sol = self.qp(
-                h=hess,
-                g=gradient,
-                a=jac,
-                lba=-residual,
-                uba=-residual,
-                lbx=self.lbx - w,
-                ubx=self.ubx - w,
-            )
-            qp_time += time.perf_counter() - qp_start
+            sol = self.qp(h=hess, g=gradient, a=jac, lba=-residual, uba=-residual, lbx=lower, ubx=upper)
+            sqp.qp_time += time.perf_counter() - qp_start
             if not self.qp.stats().get("success", False):
-                status = SolveStatus.ERROR
+                sqp.status = SolveStatus.ERROR
                 break
             d = np.asarray(sol["x"]).ravel()
             w = np.clip(w + d, self.lbx, self.ubx)
-            step = float(np.abs(d).max(initial=0.0))
-            if step <= self.config.tol:
-                status = SolveStatus.OPTIMAL
+            sqp.step = float(np.abs(d).max(initial=0.0))
+            if sqp.step <= self.config.tol:
+                sqp.status = SolveStatus.OPTIMAL
                 break
-        elapsed = time.perf_counter() - start
-        return SolveResult(
-            status=status,
-            values=self.variables.unpack(w),
-            objective=float(self.objective(w, p)),
-            iterations=done,
-            solve_time_s=elapsed,
-            message=f"{done} QP(s) in {qp_time:.4g} s, last step {step:.2e}",
-        )
+        return w, sqp
 
     def solver_info(self) -> dict[str, Any]:
         c = self.config
@@ -126,8 +173,11 @@ class CasadiRTIBackend(AlgebraicNLPBackend):
     def available(cls):
         return modules_available("casadi", hint="pip install casadi")
 
+    def takes_stages(self):
+        return self.config.qpsol == "hpipm"
+
     def new_builder(self):
-        return CasadiBuilder()
+        return StagedCasadiBuilder() if self.takes_stages() else CasadiBuilder()
 
     def compile(self, builder):
         return RTINLP(builder, self.config)

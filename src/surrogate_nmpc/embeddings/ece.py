@@ -20,10 +20,12 @@ Two things the reference study lacked:
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
-from ..errors import FormulationMismatchError, ProblemTooLargeError, UnsupportedNetworkError
+from ..errors import ConfigError, FormulationMismatchError, ProblemTooLargeError, UnsupportedNetworkError
 from ..interfaces.component import modules_available
 from ..interfaces.embedding import Embedding, StepFormulation
 from ..memory import available_memory_bytes
@@ -33,7 +35,7 @@ from ..networks.omlt_writer import (
     omlt_network,
     reduced_space_formulation,
 )
-from .kinks import NetworkEmbedding, NetworkOptions
+from .kinks import NetworkEmbedding, NetworkOptions, hessian_option, refuse_gauss_newton_on_stages
 
 #: how far beyond the training box (in scaled units, the box is [-1, 1]) a network input may go:
 #: the measured state x_0 can sit slightly outside the state bounds
@@ -160,10 +162,19 @@ class OMLTEmbedding(NetworkEmbedding, Embedding):
             f"(OMLT blocks or CasADi MX), which backend {backend.NAME!r} does not"
         )
 
+    def gauss_newton(self) -> bool:
+        """Whether the network's second derivatives are left out of the Lagrangian's Hessian."""
+        return False
+
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         description = self.network(surrogate).dense_equivalent()
         if "matrix-equations" in builder.PROVIDES:
             return self.add_matrix_step_model(builder, plant, surrogate, description, x_next, x, u)
+        if self.gauss_newton():
+            raise ConfigError(
+                f"{self.NAME}'s hessian = 'gauss-newton' on a Pyomo backend: Pyomo hands Ipopt the exact "
+                "Hessian of every expression; use casadi-ipopt, or efe with hessian = 'gauss-newton'"
+            )
         import pyomo.environ as pyo
         from omlt import OmltBlock
 
@@ -198,12 +209,15 @@ class OMLTEmbedding(NetworkEmbedding, Embedding):
         """The formulation as CasADi MX matrix equations (`ece_casadi`), checked before it is added."""
         from .ece_casadi import CasadiECEFormulation
 
+        if self.gauss_newton():
+            refuse_gauss_newton_on_stages(self.NAME, builder)
+
         formulation = CasadiECEFormulation(
             description, self.FULL_SPACE, self.config.initialize, self.NAME, SCALED_INPUT_BOUND
         )
         if self.config.check_formulation:
             self.check_matrix(plant, surrogate, formulation)
-        formulation.add(builder, x_next, x, u)
+        formulation.add(builder, x_next, x, u, gauss_newton=self.gauss_newton())
         return formulation
 
     def predict_step(self, plant, surrogate, x, u):
@@ -326,6 +340,7 @@ class ECEReducedSpaceConfig(ECEConfig):
         f"default: what fits in {HESSIAN_MEMORY_SHARE:.0%} of the memory available at build time at "
         f"{BYTES_PER_HESSIAN_TERM} bytes per term (docs/benchmarks.md, 'ECE-RS build size')",
     )
+    hessian: Literal["exact", "gauss-newton"] = hessian_option()
 
 
 class ECEReducedSpace(OMLTEmbedding):
@@ -337,6 +352,9 @@ class ECEReducedSpace(OMLTEmbedding):
     Config = ECEReducedSpaceConfig
 
     config: ECEReducedSpaceConfig
+
+    def gauss_newton(self):
+        return self.config.hessian == "gauss-newton"
 
     def refuse_if_too_large(self, description, surrogate, steps):
         """Stop before building what cannot fit in memory.

@@ -119,7 +119,9 @@ class CasadiECEFormulation(StepFormulation):
         out = net.activate(last, net.pre_activation(last, r, r0))
         return [*residuals, x_next - net.unscaled_output(out)]
 
-    def add(self, builder, x_next, x, u):
+    def add(self, builder, x_next, x, u, gauss_newton: bool = False):
+        """The formulation's equations in the builder; with `gauss_newton` (reduced space) behind
+        CasADi's `no_hess`, so that the Lagrangian's Hessian leaves out the network's curvature."""
         steps = len(x)
         inputs = [x.reshape(steps, -1).T, u.T, x_next.reshape(steps, -1).T]
         if self.full_space:
@@ -138,8 +140,9 @@ class CasadiECEFormulation(StepFormulation):
                 *inputs,
             )
         else:
+            cut = self.network.ca.no_hess if gauss_newton else (lambda r: r)
             builder.add_matrix_equations(
-                "ece", lambda xs, us, xn: self.layer_residuals(None, xs, us, xn)[-1], *inputs
+                "ece", lambda xs, us, xn: cut(self.layer_residuals(None, xs, us, xn)[-1]), *inputs
             )
 
     def layer_gaps(self, x, u, reference):

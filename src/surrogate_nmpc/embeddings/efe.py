@@ -21,10 +21,9 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..errors import ConfigError
 from ..interfaces.backend import ExternalEquations
 from ..interfaces.embedding import Embedding
-from .kinks import NetworkEmbedding, NetworkOptions
+from .kinks import NetworkEmbedding, NetworkOptions, hessian_option, refuse_gauss_newton_on_stages
 
 
 class EFEConfig(NetworkOptions):
@@ -42,11 +41,7 @@ class EFEConfig(NetworkOptions):
         "expressions (on casadi-ipopt part of the NLP, elsewhere compiled Functions behind the grey box)",
     )
 
-    hessian: Literal["exact", "gauss-newton"] = Field(
-        "exact",
-        description="gauss-newton: the Lagrangian's Hessian without the network's second derivatives "
-        "(the objective's only); the optimum is the same, the iterations may differ",
-    )
+    hessian: Literal["exact", "gauss-newton"] = hessian_option()
 
     @model_validator(mode="after")
     def _derivatives_are_torch(self):
@@ -250,11 +245,8 @@ class EFEEmbedding(NetworkEmbedding, Embedding):
     def add_step_model(self, builder, plant, surrogate, x_next, x, u):
         moves = _unique_rows(u)
         gauss_newton = self.config.hessian == "gauss-newton"
-        if gauss_newton and "stage-structure" in builder.PROVIDES:
-            raise ConfigError(
-                "efe's hessian = 'gauss-newton' on a stage-structured solver: fatrop stopped with its "
-                "return flag 2 after 37-75 iterations on every Benchmark 1 solve; use hessian = 'exact' there"
-            )
+        if gauss_newton:
+            refuse_gauss_newton_on_stages(self.NAME, builder)
         if self.config.evaluator == "casadi":
             from ..networks.casadi_eval import MXNetwork
 

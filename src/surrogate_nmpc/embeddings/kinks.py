@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from ..errors import ConfigError
 from ..interfaces.component import ComponentConfig
 from ..networks import smoothing
 
@@ -24,6 +25,26 @@ from ..networks import smoothing
 #: own error against the plant, took a ReLU 24-24 network to 0.9-1.6x a tanh one's time per solve in
 #: every embedding; 1e-3 asks for a sharpness 4x higher and took it to 5-8x
 DEFAULT_KINK_TOLERANCE = 5e-3
+
+
+def refuse_gauss_newton_on_stages(embedding: str, builder) -> None:
+    """A Gauss–Newton Hessian is refused on a stage-structured builder: fatrop stopped with its return
+    flag 2 after 37-75 iterations on every Benchmark 1 solve (efe and ece-rs alike); casadi-rti uses
+    the objective's Hessian whatever the embedding's option."""
+    if "stage-structure" in builder.PROVIDES:
+        raise ConfigError(
+            f"{embedding}'s hessian = 'gauss-newton' on a stage-structured solver: fatrop stops with its "
+            "return flag 2 there; use hessian = 'exact' (casadi-rti is Gauss-Newton without the option)"
+        )
+
+
+def hessian_option():
+    """The `hessian` option of the reduced-space network embeddings (efe, ece-rs)."""
+    return Field(
+        "exact",
+        description="gauss-newton: the Lagrangian's Hessian without the network's second derivatives "
+        "(the objective's only); the optimum is the same, the iterations may differ",
+    )
 
 
 class NetworkOptions(ComponentConfig):

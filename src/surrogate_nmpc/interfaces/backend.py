@@ -28,6 +28,9 @@ class SolveResult:
     iterations: int | None  # None where the solver reported no count
     solve_time_s: float
     message: str = ""
+    qp_time_s: float | None = None  # of the solve's QPs, where the solver is a sequence of them (RTI)
+    full_solve: dict[str, np.ndarray] | None = None  # the converged solve's values, where asked (RTI)
+    full_solve_gap: float | None = None  # the transcriber's measure of the difference to `full_solve`
 
 
 class ExternalEquations(ABC):
@@ -182,6 +185,12 @@ class AlgebraicNLPBackend(NLPBackend):
 
     @abstractmethod
     def compile(self, builder: ProblemBuilder) -> CompiledNLP: ...
+
+    def takes_stages(self) -> bool:
+        """Whether the transcriber should write the problem stage by stage for this backend's builder
+        (`declare_stages`): by default where the backend provides `stage-structure`; a backend whose
+        options choose its solver (casadi-rti's `qpsol`) says so per instance."""
+        return "stage-structure" in self.PROVIDES
 
 
 @dataclass

@@ -30,6 +30,8 @@ class StepRecord:
     objective: float | None
     fallback: str | None = None  # how the applied input was chosen when the solve failed
     message: str | None = None  # the solver's own word on a failed solve
+    qp_time_s: float | None = None  # time in the solve's QPs (casadi-rti), else None
+    full_solve_gap: float | None = None  # applied input's distance to a converged solve's, where asked
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> StepRecord:

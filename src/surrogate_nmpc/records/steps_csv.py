@@ -20,6 +20,7 @@ def step_columns(plant: dict, n_outputs: int, n_inputs: int) -> list[str]:
         + [f"setpoint:{name}" for name in outputs]
         + [f"u:{name}" for name in inputs]
         + ["solve_time_s", "iterations", "status", "objective", "fallback", "message"]
+        + ["qp_time_s", "full_solve_gap"]
     )
 
 
@@ -36,6 +37,8 @@ def flat_steps(steps: list[dict], plant: dict) -> tuple[list[str], list[list]]:
             s["objective"],
             s.get("fallback"),
             s.get("message"),
+            s.get("qp_time_s"),
+            s.get("full_solve_gap"),
         ]
         for s in steps
     ]

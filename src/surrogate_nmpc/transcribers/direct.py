@@ -54,6 +54,12 @@ def tracking_objective(plant, x, u, y_sp, u_previous, u_before=None):
     return total
 
 
+def applied_input_gap(u, reference, bounds) -> float:
+    """The largest difference between two first moves, as a fraction of each input's range."""
+    lo, hi = (np.asarray(b, dtype=float) for b in bounds)
+    return float(np.max(np.abs(np.asarray(u) - np.clip(reference, lo, hi)) / (hi - lo)))
+
+
 class DirectProblem(TranscribedProblem):
     def __init__(self, plant, embedding, backend, surrogate):
         self.plant, self.embedding, self.surrogate = plant, embedding, surrogate
@@ -119,6 +125,8 @@ class DirectProblem(TranscribedProblem):
             {**guess.extra, **self.initial(guess, x0, u_previous)},
         )
         u = np.clip(result.values["u"][: self.M], *self.u_bounds)
+        if result.full_solve is not None:
+            result.full_solve_gap = applied_input_gap(u[0], result.full_solve["u"][0], self.u_bounds)
         extra = {k: v for k, v in result.values.items() if k not in ("x", "u", *self.DERIVED)}
         return result, Plan(u=u, x=result.values["x"], extra=extra)
 
@@ -199,7 +207,7 @@ class DirectTranscriber(Transcriber):
     config: DirectConfig
 
     def build(self, plant, embedding, backend, surrogate=None):
-        if "stage-structure" not in backend.PROVIDES:
+        if not backend.takes_stages():
             return DirectProblem(plant, embedding, backend, surrogate)
         form = self.config.stages
         if form == "auto":
