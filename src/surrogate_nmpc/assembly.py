@@ -157,12 +157,31 @@ def default_backend(registry: Registry, entries: dict) -> str:
     return names[0] if names else "casadi-ipopt"  # nothing fits: let check_compatible explain why
 
 
+#: transcribers tried, in this order, when a configuration names none
+PREFERRED_TRANSCRIBERS = ("direct", "condensed", "shooting")
+
+
+def default_transcriber(registry: Registry, entries: dict) -> str:
+    """The first preferred transcriber that the surrogate needs (a horizon model: one whose inputs are
+    the only variables); `direct` where none is needed or nothing fits (check_compatible says why)."""
+    needed = entries["surrogate"].cls.REQUIRES
+    provided = set().union(*(e.cls.PROVIDES for kind, e in entries.items() if kind != "transcriber"))
+    for name in PREFERRED_TRANSCRIBERS:
+        if name in registry.components["transcriber"]:
+            if needed <= provided | registry.get("transcriber", name).cls.PROVIDES:
+                return name
+    return "direct"
+
+
 def check_experiment(config: ExperimentConfig, registry: Registry) -> dict[str, tuple[Any, Any]]:
     """Everything `assemble` refuses, found without instantiating anything (no model loaded, no solver
     started): unknown names, bad options, an incompatible combination, an unavailable part.
     Returns kind -> (registry entry, validated options)."""
     choices = {kind: getattr(config, kind) for kind in KINDS if getattr(config, kind) is not None}
     entries = {kind: registry.get(kind, choice.name) for kind, choice in choices.items()}
+    if "transcriber" not in config.model_fields_set and "surrogate" in entries:
+        choices["transcriber"] = ComponentChoice(name=default_transcriber(registry, entries))
+        entries["transcriber"] = registry.get("transcriber", choices["transcriber"].name)
     if "backend" not in choices:
         choices["backend"] = ComponentChoice(name=default_backend(registry, entries))
         entries["backend"] = registry.get("backend", choices["backend"].name)

@@ -137,13 +137,7 @@ def estimate(plant, embedding: str, transcriber: str, description=None, options=
     cfg = plant.config
     P, M = cfg.prediction_horizon, cfg.control_horizon
     n_x, n_u = plant.n_states, plant.n_inputs
-    if embedding == "mechanistic":
-        step = mechanistic_step(plant)
-    elif embedding in ("efe", "ece-fs", "ece-rs") and description is not None:
-        step = surrogate_step(embedding, plant, description)
-    else:
-        return None
-    if transcriber in ("shooting", "condensed"):
+    if transcriber in ("shooting", "condensed") and embedding in ("mechanistic", "efe"):
         # the M moves; state bounds as rows (condensed: one ranged row a state); dense d x / d u
         variables, rows = M * n_u, (2 if transcriber == "shooting" else 1) * P * n_x
         return ProblemSize(
@@ -152,6 +146,12 @@ def estimate(plant, embedding: str, transcriber: str, description=None, options=
             rows * variables + P * n_x * P * n_u,
             variables * (variables + 1) // 2,
         )
+    if embedding == "mechanistic":
+        step = mechanistic_step(plant)
+    elif embedding in ("efe", "ece-fs", "ece-rs") and description is not None:
+        step = surrogate_step(embedding, plant, description)
+    else:
+        return None
     if transcriber not in ("direct", "direct-dae"):
         return None
     variables = (P + 1) * n_x + M * n_u + P * step.auxiliary
@@ -168,9 +168,13 @@ def estimate(plant, embedding: str, transcriber: str, description=None, options=
 
 def experiment_estimate(experiment) -> ProblemSize | None:
     """`estimate` for an assembled experiment (`assembly.Experiment`); None also for a surrogate that
-    gives no layer description (`description()`, which the built-in network surrogates have)."""
+    gives no layer description (`description()`, which the built-in one-step network surrogates
+    have) where the transcription needs one."""
     describe = getattr(experiment.surrogate, "description", None)  # a plugin's surrogate may have none
-    description = describe() if describe is not None and experiment.embedding.NAME != "mechanistic" else None
+    rollout = experiment.transcriber.NAME in ("shooting", "condensed")  # its size needs no step model
+    description = None
+    if describe is not None and experiment.embedding.NAME != "mechanistic" and not rollout:
+        description = describe()
     return estimate(
         experiment.plant,
         experiment.embedding.NAME,

@@ -190,7 +190,11 @@ def train(args) -> int:
     plant, cls = components(args)
     if not issubclass(cls, NeuralSurrogate):
         raise ConfigError(f"surrogate {cls.NAME!r} is not a network this command can train")
-    architecture = validate_options(cls.ARCHITECTURE, _architecture_options(args), f"{cls.NAME} architecture")
+    architecture = validate_options(
+        cls.ARCHITECTURE,
+        {**cls.plant_architecture(plant), **_architecture_options(args)},
+        f"{cls.NAME} architecture",
+    )
     given = given_options(args, TRAINING_FLAGS)
     preset = {k: v for k, v in QUICK.items() if k not in given} if args.quick else {}
     config = validate_options(
@@ -242,7 +246,10 @@ def train(args) -> int:
                 checkpoint_every=args.checkpoint_every,
                 initial=initial,
             )
-        command = _command(plant, cls.NAME, plant_options(args.set), architecture, config, run.init_from)
+        implied = set(cls.plant_architecture(plant))  # given by the plant's options on the command line
+        command = _command(
+            plant, cls.NAME, plant_options(args.set), architecture, config, run.init_from, implied
+        )
         paths = save_training(run, cls.NAME, plant, config, out, command=command, overwrite=True)
     best = run.best
     say(
@@ -253,11 +260,14 @@ def train(args) -> int:
     return EXIT_INTERRUPTED if run.stop_reason is TrainingEnd.INTERRUPTED else 0
 
 
-def _command(plant, surrogate: str, plant_options: dict, architecture, config, init_from) -> str:
-    """The `train` command line that gives this run again, every setting spelled out."""
+def _command(
+    plant, surrogate: str, plant_options: dict, architecture, config, init_from, implied=frozenset()
+) -> str:
+    """The `train` command line that gives this run again, every setting spelled out (the architecture's
+    `implied` fields come from the plant's options)."""
     words = [f"surrogate-nmpc train {plant.NAME} --surrogate {surrogate}"]
     words += [f"--set plant.options.{k}={json.dumps(v)}" for k, v in plant_options.items()]
-    settings = {**architecture.model_dump(exclude={"kind"}), **config.model_dump()}
+    settings = {**architecture.model_dump(exclude={"kind", *implied}), **config.model_dump()}
     for flag, key in (("--state-range", "state_ranges"), ("--input-range", "input_ranges")):
         words += [f"{flag} {name}={lo!r},{hi!r}" for name, (lo, hi) in settings.pop(key).items()]
     limit = settings.pop("time_limit_s")

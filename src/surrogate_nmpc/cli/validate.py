@@ -53,10 +53,16 @@ def validate(args) -> int:
     def step(x, u):  # through the public interface, so any registered surrogate can be validated
         return torch.from_numpy(surrogate.predict(x.numpy(), u.numpy()))
 
+    horizon_model = None
+    if "horizon-model" in surrogate.PROVIDES:  # its rollouts: one call for the whole horizon
+        horizon_model = (
+            lambda x0, moves: torch.from_numpy(surrogate.predict_horizon(x0.numpy(), moves.numpy())),
+            plant.config.control_horizon,
+        )
     report = {
         "surrogate": surrogate.NAME,
         "model": str(surrogate.model_path(plant)),
-        **validate(plant, step, config),
+        **validate(plant, step, config, horizon_model),
     }
     if args.json:
         print(json.dumps(report))
@@ -66,8 +72,18 @@ def validate(args) -> int:
     print("metric".ljust(22) + "".join(f.rjust(12) for f in plant.FIELDS))
     for row in rows:
         print(row.ljust(22) + "".join(f"{report[row][f]:12.3e}" for f in plant.FIELDS))
+    steps = report["settings"]["horizon"]
     print(
         f"rollouts: {config.rollouts} of the {report['rollouts_inside_bounds']} (of {report['rollouts_drawn']}) random input "
-        f"sequences that kept the mechanistic model inside the state bounds; {config.horizon} steps after {config.warmup} warm-up steps"
+        f"sequences that kept the mechanistic model inside the state bounds; {steps} steps after {config.warmup} warm-up steps"
+        + (f", the inputs held after the {plant.config.control_horizon} moves" if horizon_model else "")
+    )
+    per_step = report["rollout_rms_per_step"]
+    shown = sorted({1, max(1, steps // 2), steps})
+    print(
+        "rollout_rms by step: "
+        + "; ".join(
+            f"step {k}: " + ", ".join(f"{f} {per_step[f][k - 1]:.3e}" for f in plant.FIELDS) for k in shown
+        )
     )
     return 0

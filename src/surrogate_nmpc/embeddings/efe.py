@@ -282,6 +282,11 @@ class EFEEmbedding(NetworkEmbedding, Embedding):
         from ..networks.torch_eval import DenseNetwork
         from .surrogate_rollout import SurrogateRollout
 
+        if "horizon-model" in surrogate.PROVIDES:  # the whole horizon from one call of its own network
+            from .horizon_rollout import HorizonRollout
+
+            return HorizonRollout(surrogate.network)
+
         description = self.network(surrogate)
         return SurrogateRollout(
             DenseNetwork(description.dense_equivalent()),

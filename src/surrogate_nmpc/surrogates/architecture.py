@@ -66,6 +66,11 @@ def _per_layer(sizes: Sizes, layers: int) -> list[int]:
     return list(sizes) if isinstance(sizes, list) else [sizes] * layers
 
 
+def _dense_shapes(sizes: list[int]) -> ParameterShapes:
+    """The dense layers between consecutive sizes."""
+    return [(f"layers.{i}", (n_out, n_in), (n_out,)) for i, (n_in, n_out) in enumerate(zip(sizes, sizes[1:]))]
+
+
 class FNNArchitecture(BaseModel):
     """Flattened states and inputs -> `hidden_layers` dense layers of `width` -> linear output.
 
@@ -92,9 +97,7 @@ class FNNArchitecture(BaseModel):
 
     def parameter_shapes(self, n_fields: int, n_nodes: int, n_inputs: int) -> ParameterShapes:
         sizes = [n_fields * n_nodes + n_inputs, *self.widths, n_fields * n_nodes]
-        return [
-            (f"layers.{i}", (n_out, n_in), (n_out,)) for i, (n_in, n_out) in enumerate(zip(sizes, sizes[1:]))
-        ]
+        return _dense_shapes(sizes)
 
 
 class CNNArchitecture(BaseModel):
@@ -144,6 +147,36 @@ class CNNArchitecture(BaseModel):
         return shapes
 
 
+#: the longest horizon a horizon network may be made for (the plants' own cap on their horizons)
+MAX_HORIZON = 10_000
+
+
+class HorizonArchitecture(FNNArchitecture):
+    """The whole horizon at once: the flattened initial state x_0 and the control moves u_0 .. u_{M-1}
+    -> `hidden_layers` dense layers of `width` -> the states x_1 .. x_P, each as its scaled change
+    from x_0. The horizons are the plant's at training time and part of the model: a plant with other
+    horizons cannot use it."""
+
+    kind: Literal["horizon-fnn"] = "horizon-fnn"  # type: ignore[assignment]
+    prediction_horizon: int = Field(ge=1, le=MAX_HORIZON)
+    control_horizon: int = Field(ge=1, le=MAX_HORIZON)
+    hidden_layers: int = Field(3, ge=1, le=MAX_LAYERS)
+    width: Sizes = 128
+
+    @model_validator(mode="after")
+    def _moves_within_the_horizon(self):
+        if self.control_horizon > self.prediction_horizon:
+            raise ValueError(
+                f"control_horizon = {self.control_horizon} exceeds prediction_horizon = {self.prediction_horizon}"
+            )
+        return self
+
+    def parameter_shapes(self, n_fields: int, n_nodes: int, n_inputs: int) -> ParameterShapes:
+        n_states = n_fields * n_nodes
+        sizes = [n_states + self.control_horizon * n_inputs, *self.widths, self.prediction_horizon * n_states]
+        return _dense_shapes(sizes)
+
+
 def parameter_count(shapes: ParameterShapes) -> int:
     """How many numbers the weights and biases of `shapes` hold."""
     return sum(math.prod(w) + math.prod(b) for _, w, b in shapes)
@@ -161,4 +194,4 @@ def checked_parameter_shapes(architecture, n_fields: int, n_nodes: int, n_inputs
     return shapes
 
 
-Architecture = Annotated[FNNArchitecture | CNNArchitecture, Field(discriminator="kind")]
+Architecture = Annotated[FNNArchitecture | CNNArchitecture | HorizonArchitecture, Field(discriminator="kind")]

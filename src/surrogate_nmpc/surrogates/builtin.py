@@ -2,9 +2,9 @@
 
 from ..hookspecs import hookimpl
 from .imported import OnnxSurrogate
-from .neural import PICNNSurrogate, PINNSurrogate
+from .neural import HorizonSurrogate, PICNNSurrogate, PINNSurrogate
 
 
 @hookimpl
 def surrogate_nmpc_register_surrogates():
-    return [PINNSurrogate, PICNNSurrogate, OnnxSurrogate]
+    return [PINNSurrogate, PICNNSurrogate, OnnxSurrogate, HorizonSurrogate]

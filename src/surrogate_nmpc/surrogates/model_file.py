@@ -120,7 +120,7 @@ class ModelFile:
 
     path: Path
     metadata: dict
-    architecture: object  # FNNArchitecture | CNNArchitecture
+    architecture: object  # FNNArchitecture | CNNArchitecture | HorizonArchitecture
     scaling: Scaling
     tensors: dict[str, np.ndarray]
 
@@ -188,9 +188,9 @@ class ModelFile:
         """The float64 torch module with the stored weights."""
         import torch
 
-        from .network import SurrogateNetwork
+        from .network import new_network
 
-        network = SurrogateNetwork(self.architecture, self.state_shape, self.n_inputs, self.scaling)
+        network = new_network(self.architecture, self.state_shape, self.n_inputs, self.scaling)
         network.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in self.tensors.items()})
         return network.eval()
 

@@ -19,11 +19,11 @@ from typing import ClassVar
 import numpy as np
 from pydantic import Field
 
-from ..errors import ModelFileError, NotBoundError
+from ..errors import ModelFileError, NotBoundError, UnsupportedNetworkError
 from ..interfaces.component import Availability, modules_available
 from ..interfaces.surrogate import NetworkSurrogateConfig, Surrogate, batched
 from ..paths import shipped_models_folder
-from .architecture import CNNArchitecture, FNNArchitecture
+from .architecture import CNNArchitecture, FNNArchitecture, HorizonArchitecture
 
 
 def model_folders(plant) -> list[Path]:
@@ -79,6 +79,11 @@ class NeuralSurrogate(Surrogate):
     @classmethod
     def available(cls):
         return modules_available("torch", "safetensors", hint="pip install 'surrogate-nmpc[torch]'")
+
+    @classmethod
+    def plant_architecture(cls, plant) -> dict:
+        """Architecture fields that come from the plant's configuration, not from the user (none here)."""
+        return {}
 
     @classmethod
     def model_for(cls, plant_cls):
@@ -155,3 +160,76 @@ class PICNNSurrogate(NeuralSurrogate):
         "physics-informed CNN: fields and broadcast inputs as channels, Conv1d layers, linear output"
     )
     ARCHITECTURE = CNNArchitecture
+
+
+class HorizonSurrogate(NeuralSurrogate):
+    """The whole prediction horizon from one network call (the reference paper's open question):
+    x_0 and the M control moves -> x_1 .. x_P. It enters the NLP through its rollout, with the inputs
+    as the only variables (transcriber `condensed` or `shooting`, embedding `efe`); there are no step
+    equations to write, so the direct transcription refuses it."""
+
+    NAME = "horizon"
+    DESCRIPTION = (
+        "physics-informed FNN predicting the whole horizon from x_0 and the moves (beyond the paper)"
+    )
+    ARCHITECTURE = HorizonArchitecture
+    PROVIDES = NeuralSurrogate.PROVIDES | frozenset({"horizon-model"})
+    #: the transcriptions whose inputs are the only variables (their states the rollout's)
+    REQUIRES = frozenset({"rollout-transcription"})
+
+    @classmethod
+    def plant_architecture(cls, plant):
+        """The horizons are the plant's: the network is made for them."""
+        config = plant.config
+        return {"prediction_horizon": config.prediction_horizon, "control_horizon": config.control_horizon}
+
+    def bind(self, plant) -> None:
+        super().bind(plant)
+        if problem := self._horizon_misfit(self.network.architecture, plant):
+            self.network = None
+            raise ModelFileError(f"model {self._model_path}: {problem}")
+
+    def misfit(self, plant) -> str:
+        from .model_file import read_model
+
+        if problem := super().misfit(plant):
+            return problem
+        try:
+            model = read_model(self.model_path(plant))
+        except ModelFileError:
+            return ""
+        return self._horizon_misfit(model.architecture, plant)
+
+    @staticmethod
+    def _horizon_misfit(architecture, plant) -> str:
+        config = plant.config
+        trained = (architecture.prediction_horizon, architecture.control_horizon)
+        if trained == (config.prediction_horizon, config.control_horizon):
+            return ""
+        return (
+            f"the horizon model was trained for prediction_horizon = {trained[0]}, control_horizon = "
+            f"{trained[1]}, not {config.prediction_horizon}, {config.control_horizon}"
+        )
+
+    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_1 under u held over the moves: the network's one-step prediction."""
+        network = self._bound()
+        x, u, batch = batched(self.NAME, x, u, network.state_shape, network.n_inputs)
+        moves = np.repeat(u[:, None], network.control_horizon, axis=1)
+        return self.predict_horizon(x, moves)[:, 0].reshape(*batch, *network.state_shape)
+
+    def predict_horizon(self, x0: np.ndarray, moves: np.ndarray) -> np.ndarray:
+        """x_1 .. x_P, (B, P, fields, nodes), from states (B, fields, nodes) and moves (B, M, n_inputs)."""
+        import torch
+
+        network = self._bound()
+        with torch.no_grad():
+            return network(
+                torch.tensor(np.asarray(x0, dtype=float)), torch.tensor(np.asarray(moves, dtype=float))
+            ).numpy()
+
+    def description(self):
+        raise UnsupportedNetworkError(
+            "surrogate 'horizon' predicts the whole horizon: it has no one-step network to write as "
+            "layers (use embedding efe with transcriber condensed or shooting)"
+        )

@@ -59,12 +59,43 @@ class PhysicsLoss:
         return self.plant.step_residual(x_next, x, u) * self.scale
 
     def __call__(self, step, x, u):
+        return self.of_prediction(step(x, u), x, u)
+
+    def of_prediction(self, predicted, x, u):
+        """The loss of predicted next states of (x, u), a batch of steps."""
         import torch
 
-        predicted = step(x, u)
         inside = torch.minimum(torch.maximum(predicted, self.domain[0]), self.domain[1])
         outside = (predicted - inside) / self.box
         return (self.normalized_residual(inside, x, u).square() + outside.square()).mean()
+
+
+class HorizonLoss:
+    """The physics loss of every step of a predicted horizon: the network's states x_1 .. x_P from x_0
+    and the moves (held after M) must satisfy the plant's backward-Euler residual step by step, each
+    step between two predicted states (the first from x_0), so the whole trajectory is trained."""
+
+    def __init__(self, plant, prediction_horizon: int, dtype=None, device="cpu"):
+        self.physics = PhysicsLoss(plant, dtype, device)
+        self.prediction_horizon = prediction_horizon
+
+    def __call__(self, network, x0, moves):
+        import torch
+
+        predicted = network(x0, moves)  # (B, P, fields, nodes)
+        previous = torch.cat([x0[:, None], predicted[:, :-1]], dim=1)
+        held = moves[:, -1:].expand(-1, self.prediction_horizon - moves.shape[1], -1)
+        inputs = torch.cat([moves, held], dim=1)
+        return self.physics.of_prediction(
+            predicted.flatten(0, 1), previous.flatten(0, 1), inputs.flatten(0, 1)
+        )
+
+
+def loss_for(architecture, plant, dtype=None, device="cpu"):
+    """The training loss of an architecture: one step's (`PhysicsLoss`) or the horizon's (`HorizonLoss`)."""
+    if architecture.kind == "horizon-fnn":
+        return HorizonLoss(plant, architecture.prediction_horizon, dtype, device)
+    return PhysicsLoss(plant, dtype, device)
 
 
 def plant_box(plant) -> tuple:
@@ -118,10 +149,20 @@ def uniform_samples(plant, n: int, generator, dtype=None, device="cpu", box=None
 
     dtype = dtype or torch.float64
     bounds = plant_box(plant) if box is None else box
-    x_lo, x_hi, u_lo, u_hi = (torch.as_tensor(b, dtype=dtype) for b in bounds)
+    x_lo, x_hi = (torch.as_tensor(b, dtype=dtype) for b in bounds[:2])
     x = x_lo + (x_hi - x_lo) * torch.rand((n, *plant.state_shape), generator=generator, dtype=dtype)
-    u = u_lo + (u_hi - u_lo) * torch.rand((n, plant.n_inputs), generator=generator, dtype=dtype)
-    return x.to(device), u.to(device)
+    return x.to(device), uniform_inputs(plant, (n,), generator, dtype, device, bounds)
+
+
+def uniform_inputs(plant, shape: tuple[int, ...], generator, dtype=None, device="cpu", box=None):
+    """Inputs (*shape, n_inputs) uniform over the input box (of `box` where given)."""
+    import torch
+
+    dtype = dtype or torch.float64
+    bounds = plant_box(plant) if box is None else box
+    u_lo, u_hi = (torch.as_tensor(b, dtype=dtype) for b in bounds[2:])
+    u = u_lo + (u_hi - u_lo) * torch.rand((*shape, plant.n_inputs), generator=generator, dtype=dtype)
+    return u.to(device)
 
 
 def level_mix_samples(plant, n: int, generator, dtype=None, device="cpu", box=None):

@@ -138,15 +138,19 @@ def _check_settings(config: TrainingConfig, checkpoint, resume: bool, initial) -
     return n_train
 
 
-def _samples(plant, config: TrainingConfig, generator, dtype, progress: bool):
+def _samples(plant, architecture, config: TrainingConfig, generator, dtype, progress: bool):
     """The run's states and inputs (train and test together): drawn by `config.sampling`, a share of the
-    states replaced by ones the mechanistic model reaches."""
+    states replaced by ones the mechanistic model reaches. For a horizon network each state comes with
+    a sequence of control moves (samples, M, n_inputs), each move uniform over the input box."""
     import torch
 
-    from .physics_loss import SAMPLERS
+    from .physics_loss import SAMPLERS, uniform_inputs
     from .validation import reachable_states
 
-    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype, box=config.box(plant))
+    box = config.box(plant)
+    x, u = SAMPLERS[config.sampling](plant, config.samples, generator, dtype, box=box)
+    if architecture.kind == "horizon-fnn":
+        u = uniform_inputs(plant, (config.samples, architecture.control_horizon), generator, dtype, box=box)
     n_reached = round(config.samples * config.trajectory_fraction)
     if n_reached:
         x[torch.randperm(config.samples, generator=generator)[:n_reached]] = reachable_states(
@@ -294,8 +298,8 @@ def train(
 
     from ..networks.description import Scaling
     from ..progress import progress_bar
-    from .network import SurrogateNetwork
-    from .physics_loss import PhysicsLoss
+    from .network import new_network
+    from .physics_loss import loss_for
 
     started = time.perf_counter()  # the time limit counts from here: sampling takes part of it
     n_train = _check_settings(config, checkpoint, resume, initial)
@@ -307,13 +311,11 @@ def train(
 
     torch.manual_seed(config.seed)  # weight initialisation
     generator = torch.Generator().manual_seed(config.seed)  # samples and mini-batch order
-    x, u = _samples(plant, config, generator, dtype, progress)
+    x, u = _samples(plant, architecture, config, generator, dtype, progress)
     x_train, u_train = x[:n_train].to(device), u[:n_train].to(device)
     x_test, u_test = x[n_train:].to(device), u[n_train:].to(device)
     scaling = Scaling.from_plant(plant)
-    network = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling, dtype=dtype).to(
-        device
-    )
+    network = new_network(architecture, plant.state_shape, plant.n_inputs, scaling, dtype=dtype).to(device)
     if initial is not None:
         if initial.architecture != architecture:
             raise ConfigError(
@@ -329,7 +331,7 @@ def train(
         config,
         network,
         generator,
-        PhysicsLoss(plant, dtype, device),
+        loss_for(architecture, plant, dtype, device),
         str(initial.path) if initial is not None else None,
     )
     if resume:
@@ -384,7 +386,7 @@ def train(
         raise TrainingError(
             f"training {plant.NAME} {architecture.kind} stopped ({stop_reason}) before one epoch gave a finite loss"
         )
-    final = SurrogateNetwork(architecture, plant.state_shape, plant.n_inputs, scaling)
+    final = new_network(architecture, plant.state_shape, plant.n_inputs, scaling)
     final.load_state_dict({k: v.cpu() for k, v in run.best_state.items()})
     return TrainingRun(
         final.eval(), run.history, run.best_epoch, stop_reason, time.perf_counter() - run.start, run.init_from

@@ -187,9 +187,12 @@ def reachable_states(plant, n: int, generator, steps: int = 80, hold: int = 10, 
     return torch.cat(kept)[:n]
 
 
-def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int = 100):
+def feasible_rollouts(
+    plant, config: ValidationConfig, generator, max_tries: int = 100, moves: int | None = None
+):
     """Start states (n, fields, nodes), inputs (n, horizon, n_inputs), mechanistic states (n, horizon + 1, ...),
-    and how many sequences were drawn and how many of them stayed inside the state bounds."""
+    and how many sequences were drawn and how many of them stayed inside the state bounds. With
+    `moves`, each window's inputs are held after its first `moves` steps (as an NMPC's control horizon)."""
     import torch
 
     dtype = torch.float64
@@ -205,6 +208,9 @@ def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int
             )
         batch = 2 * config.rollouts
         u = _piecewise_constant_inputs(plant, batch, steps, config.hold, generator, dtype)
+        if moves is not None:
+            last = config.warmup + moves - 1
+            u[:, last + 1 :] = u[:, last : last + 1]
         x = mechanistic_trajectories(plant, x0.expand(batch, *plant.state_shape), u)
         inside = _within_bounds(x, lo, hi)
         kept_u.append(u[inside])
@@ -214,14 +220,21 @@ def feasible_rollouts(plant, config: ValidationConfig, generator, max_tries: int
     return x[:, config.warmup], u[:, config.warmup :], x[:, config.warmup :], tried, accepted
 
 
-def validate(plant, network, config: ValidationConfig | None = None) -> dict:
-    """Normalized errors of `network` (a float64 torch module x, u -> x_next) per state field."""
+def validate(plant, network, config: ValidationConfig | None = None, horizon_model=None) -> dict:
+    """Normalized errors of `network` (a float64 torch module x, u -> x_next) per state field, and of
+    its rollouts per step. `horizon_model`, (predict, M) of a horizon surrogate (predict: x_0 (n, ...)
+    and moves (n, M, n_inputs) -> x_1 .. x_P): its rollouts are one call each, over its own P steps,
+    under M moves held after the last."""
     import torch
 
     from .physics_loss import PhysicsLoss, uniform_samples
 
     config = config or ValidationConfig()
     config.box(plant)  # a range naming no field or input is refused before any work
+    moves = None
+    if horizon_model is not None:
+        moves = horizon_model[1]
+        config = config.model_copy(update={"horizon": plant.config.prediction_horizon})
     generator = torch.Generator().manual_seed(config.seed)
     lo, hi = (torch.as_tensor(b, dtype=torch.float64) for b in plant.state_bounds())
     span = hi - lo
@@ -234,11 +247,15 @@ def validate(plant, network, config: ValidationConfig | None = None) -> dict:
         predicted = network(x, u)
         residual = PhysicsLoss(plant).normalized_residual(predicted, x, u)
         error = (predicted - mechanistic_step(plant, x, u)) / span
-        start, inputs, reference, tried, accepted = feasible_rollouts(plant, config, generator)
-        states = [start]
-        for k in range(config.horizon):
-            states.append(network(states[-1], inputs[:, k]))
-        rollout_error = (torch.stack(states[1:], dim=1) - reference[:, 1:]) / span
+        start, inputs, reference, tried, accepted = feasible_rollouts(plant, config, generator, moves=moves)
+        if horizon_model is not None:
+            predicted_states = horizon_model[0](start, inputs[:, :moves])
+        else:
+            states = [start]
+            for k in range(config.horizon):
+                states.append(network(states[-1], inputs[:, k]))
+            predicted_states = torch.stack(states[1:], dim=1)
+        rollout_error = (predicted_states - reference[:, 1:]) / span
     fields = (0, 1, 3)  # all but the field axis of (rollout, step, field, node)
     return {
         "plant": plant.NAME,
@@ -247,6 +264,10 @@ def validate(plant, network, config: ValidationConfig | None = None) -> dict:
         "one_step_residual_rms": _per_field(plant, rms(residual, (0, 2))),
         "rollout_rms": _per_field(plant, rms(rollout_error, fields)),
         "rollout_max": _per_field(plant, rollout_error.abs().amax(dim=fields)),
+        "rollout_rms_per_step": {
+            name: [float(v) for v in values]
+            for name, values in zip(plant.FIELDS, rms(rollout_error, (0, 3)).T)
+        },
         "rollouts_drawn": tried,
         "rollouts_inside_bounds": accepted,
         "settings": config.model_dump(),

@@ -32,7 +32,7 @@ class CondensedTranscriber(Transcriber):
         "sensitivities, solved by Ipopt with a Gauss–Newton Hessian"
     )
     Config = CondensedConfig
-    PROVIDES = frozenset({"condensed"})
+    PROVIDES = frozenset({"condensed", "rollout-transcription"})
     REQUIRES = frozenset({"condensed-solver", "rollout-model"})
 
     config: CondensedConfig

@@ -162,7 +162,7 @@ class ShootingTranscriber(Transcriber):
         "single shooting: the free input moves are the only variables; the model is rolled out per evaluation"
     )
     Config = ShootingConfig
-    PROVIDES = frozenset({"shooting"})
+    PROVIDES = frozenset({"shooting", "rollout-transcription"})
     REQUIRES = frozenset({"shooting-solver", "rollout-model"})
 
     def build(self, plant, embedding, backend, surrogate=None):
