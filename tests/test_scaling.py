@@ -61,15 +61,25 @@ def test_the_builtin_scaling_matrices_sweep_horizon_and_nodes_for_every_strategy
     for plant in ("b1", "b2"):
         cases = expand(load_matrix(f"scaling-{plant}"), registry)
         assert len({c.id for c in cases}) == len(cases)
-        for option, values in (("prediction_horizon", [10, 20, 40, 80]), ("n_nodes", [20, 40])):
+        # the horizon network (beyond the paper) is made for one horizon and grid: its other
+        # horizons are cases too, "not applicable" when run; it has no sweep over the nodes
+        horizon_network = ("condensed", "HORIZON")
+        for option, values, swept_strategies in (
+            ("prediction_horizon", [10, 20, 40, 80], strategies | {horizon_network}),
+            ("n_nodes", [20, 40], strategies),
+        ):
             swept = [c for c in cases if c.sweep.parameter == f"plant.options.{option}"]
-            assert {(c.approach, c.model) for c in swept} == strategies
-            for strategy in strategies:
+            assert {(c.approach, c.model) for c in swept} == swept_strategies
+            for strategy in swept_strategies:
                 own = [c for c in swept if (c.approach, c.model) == strategy]
                 assert [c.sweep.value for c in own] == values, (plant, option, strategy)
         # 10 nodes is the horizon sweep's case at the default P = 40, a point of both curves
         for case in cases:
-            shared = case.sweep.value == 40 and case.sweep.parameter.endswith("prediction_horizon")
+            shared = (
+                case.sweep.value == 40
+                and case.sweep.parameter.endswith("prediction_horizon")
+                and (case.approach, case.model) != horizon_network
+            )
             also = [(p.combination, p.parameter, p.value) for p in case.sweep.also]
             assert also == ([(case.sweep.combination, "plant.options.n_nodes", 10)] if shared else []), (
                 case.id
