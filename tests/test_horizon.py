@@ -212,3 +212,26 @@ def test_train_and_validate_from_the_command_line(tmp_path):
     )
     report = json.loads(done.stdout)
     assert len(report["rollout_rms_per_step"]["C"]) == 4 and report["settings"]["horizon"] == 4
+
+
+@pytest.mark.parametrize("plant", ["b1", "b2"])
+def test_the_shipped_horizon_model_tracks_the_setpoint_change_as_the_mechanistic_loop(tmp_path, plant):
+    """The shipped model on its plant's own horizons, condensed: the closed loop follows the setpoint
+    change, close to the mechanistic loop's outputs and within 10 % of its summed stage cost."""
+    from surrogate_nmpc.testing import closed_loop_cost
+
+    options = {"b1": {"setpoint_changes": [[8, 0.3]]}, "b2": {"t_out_setpoint_changes": [[8, 312.0]]}}[plant]
+    loops = {}
+    for name, choices in (
+        ("mechanistic", {}),
+        ("horizon", {"surrogate": "horizon", "embedding": "efe"}),
+    ):
+        loop = build({"plant": {"name": plant, "options": options}, "steps": 25, **choices})
+        loop.run(tmp_path / name)
+        loops[name] = (loop, read_jsonl(tmp_path / name / "steps.jsonl"))
+    (reference_loop, reference), (_, horizon) = loops["mechanistic"], loops["horizon"]
+    assert all(r["status"] in ("optimal", "acceptable") for r in horizon)
+    cost, reference_cost = (closed_loop_cost(reference_loop.plant, r) for r in (horizon, reference))
+    assert abs(cost - reference_cost) <= 0.1 * reference_cost, (cost, reference_cost)
+    _, dy = closed_loop_differences(reference_loop.plant, horizon, reference)
+    assert dy < 0.05, dy

@@ -30,6 +30,9 @@ COMBINATIONS = list(compatible_combinations(REGISTRY))
 #: combinations refused by design, by id pattern: the error and what its message says
 REFUSED = {
     "b3-picnn-ece-rs-pyomo-*": (ProblemTooLargeError, "symbolic Hessian of about .* Use ece-fs"),
+    # a shipped horizon model is made for its plant's default horizons, not the short one here
+    # (test_horizon.py runs it in closed loop)
+    "*-horizon-efe-*": (ModelFileError, "trained for prediction_horizon = 40, control_horizon = 10"),
 }
 #: combinations a component refuses from the classes alone (`Component.refusal`): not listed, and `build`
 #: refuses them up front with this message

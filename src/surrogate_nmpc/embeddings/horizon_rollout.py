@@ -1,6 +1,7 @@
 """A horizon surrogate as the rollout of single shooting and the condensed transcription: one network
-call gives x_1 .. x_P, and forward-mode AD along the M n_u moves gives their sensitivities (the
-network's inputs are only x_0 and the moves). Import only inside methods (torch)."""
+call gives x_1 .. x_P, and the same pass carrying the M n_u move directions gives their
+sensitivities (the network's inputs are only x_0 and the moves; `HorizonNetwork.move_jacobian`).
+Import only inside methods (torch)."""
 
 from __future__ import annotations
 
@@ -38,14 +39,10 @@ class HorizonRollout(RolloutModel):
     def move_jacobian(self, x0, u_steps, moves, states=None):
         if moves != self.moves:
             raise ConfigError(f"this horizon model takes {self.moves} moves, not {moves}")
-        v = self._moves(u_steps)
-
-        def states_twice(m):
-            states = self._states(x0, m)
-            return states, states
-
-        jac, states = torch.func.jacfwd(states_twice, has_aux=True)(v)
-        return states.numpy(), jac.numpy()  # (P+1, fields, nodes, moves, n_inputs)
+        x0 = torch.as_tensor(np.asarray(x0, dtype=float))
+        states, jac = self.network.move_jacobian(x0, self._moves(u_steps))
+        start = torch.zeros((1, *jac.shape[1:]), dtype=jac.dtype)  # x_0 depends on no move
+        return torch.cat([x0[None], states]).numpy(), torch.cat([start, jac]).numpy()
 
     def rollout_jacobian(self, x0, u_steps, states=None):
         raise ConfigError(
