@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.install-stamp
 
-.PHONY: install run test test-fast lint typecheck format bench clean
+.PHONY: install run test test-fast lint typecheck format bench clean browser
 
 $(STAMP): pyproject.toml constraints.txt plugins/cstr-cascade/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,8 +19,17 @@ run: $(STAMP)
 	$(BIN)/surrogate-nmpc run b1 --out runs/b1 --overwrite
 
 ## The whole test suite, after the style checks (ruff lint and format, settings in pyproject.toml) and mypy.
-test: lint typecheck
+test: lint typecheck browser
 	$(BIN)/python -m pytest
+
+## A headless Chromium for the report page's browser test (tests/test_report_page.py skips without one),
+## from the system's packages where none is installed and apt-get may be run; never fails the build.
+browser:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
+	    { apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	      { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq chromium >/dev/null 2>&1; }; }; } || \
+	  echo "no Chromium installed here (tests/test_report_page.py will skip): apt-get install chromium"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

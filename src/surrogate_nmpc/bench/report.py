@@ -176,15 +176,26 @@ def format_cell(key: str, value) -> str:
     return str(value)
 
 
-def markdown_table(rows: list[dict], columns=TABLE_COLUMNS) -> str:
-    """`columns` ((key, title), ..., ("state", ...)) of each row; a case that did not complete says why in its last cell."""
-    lines = ["| " + " | ".join(title for _, title in columns) + " |", "|" + "---|" * len(columns)]
+def table_cells(rows: list[dict], columns=TABLE_COLUMNS) -> tuple[list[str], list[list[str]]]:
+    """(titles, cells) of `columns` ((key, title), ..., ("state", ...)) of each row; a case that did not
+    complete says why in its last cell. The Markdown and the HTML tables are both made from them."""
+    lines = []
     for row in rows:
         cells = [format_cell(key, row[key]) for key, _ in columns]
         if CaseState(row["state"]) is not CaseState.COMPLETED and row["message"]:
-            cells[-1] = f"{row['state']}: {row['message']}".replace("|", "/")
-        lines.append("| " + " | ".join(cells) + " |")
+            cells[-1] = f"{row['state']}: {row['message']}"
+        lines.append(cells)
+    return [title for _, title in columns], lines
+
+
+def markdown_grid(titles: list[str], cells: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(titles) + " |", "|" + "---|" * len(titles)]
+    lines += ["| " + " | ".join(c.replace("|", "/") for c in row) + " |" for row in cells]
     return "\n".join(lines) + "\n"
+
+
+def markdown_table(rows: list[dict], columns=TABLE_COLUMNS) -> str:
+    return markdown_grid(*table_cells(rows, columns))
 
 
 def variant_ratios(rows: list[dict]) -> list[dict]:
@@ -253,19 +264,32 @@ def _backend_ratio(other: dict, reference: dict) -> dict:
     }
 
 
-def markdown_ratios(ratios: list[dict]) -> str:
-    lines = [
-        "| benchmark | approach | model | backend | variant | against | avg ratio | first-solve ratio | median ratio |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+RATIO_TITLES = [
+    "benchmark",
+    "approach",
+    "model",
+    "backend",
+    "variant",
+    "against",
+    "avg ratio",
+    "first-solve ratio",
+    "median ratio",
+]
+
+
+def ratio_cells(ratios: list[dict]) -> tuple[list[str], list[list[str]]]:
+    cells = []
     for r in ratios:
-        cells = [format_cell("vs_baseline", r[key]) for key in ("avg_ratio", "first_ratio")]
-        cells.append(format_cell("vs_baseline", r.get("median_ratio")))
-        lines.append(
-            f"| {r['benchmark']} | {r['approach']} | {r['model']} | {r['backend']} | {r['variant']} | "
-            f"{r['reference'] or '-'} | " + " | ".join(cells) + " |"
-        )
-    return "\n".join(lines) + "\n"
+        named = [r["benchmark"], r["approach"], r["model"], r["backend"], r["variant"], r["reference"] or "-"]
+        measured = [
+            format_cell("vs_baseline", r.get(key)) for key in ("avg_ratio", "first_ratio", "median_ratio")
+        ]
+        cells.append([str(c) for c in named] + measured)
+    return RATIO_TITLES, cells
+
+
+def markdown_ratios(ratios: list[dict]) -> str:
+    return markdown_grid(*ratio_cells(ratios))
 
 
 def csv_table(rows: list[dict], columns=TABLE_COLUMNS) -> str:
@@ -291,34 +315,41 @@ def case_label(case) -> str:
 
 
 #: the tables of a report: a folder holding one of them holds a report
-REPORT_TABLES = ("table3.md", "table3.csv", "scaling.md", "scaling.csv")
+REPORT_TABLES = ("table3.md", "table3.csv", "scaling.md", "scaling.csv", "report.html")
 
 
-def write_report(out_dir: str | Path, figures: bool = True, overwrite: bool = False) -> dict[str, list[Path]]:
+#: the intros of a report's ratio tables, in the Markdown and on the page
+VARIANT_RATIOS = "Same approach, model and backend, measured in this run (ratio = this variant / the other):"
+BACKEND_RATIOS = (
+    "Same approach, model and variant on another backend, measured in this run "
+    "(ratio = this backend / the one it is against):"
+)
+
+
+def write_report(
+    out_dir: str | Path, figures: bool = True, overwrite: bool = False, html: bool = False
+) -> dict[str, list[Path]]:
     """Write table3.md, table3.csv and the figures into `out_dir` from the records there, and for a
-    bench with sweeps scaling.md, scaling.csv and the scaling figures; a report already there is
-    replaced only with `overwrite`."""
+    bench with sweeps scaling.md, scaling.csv and the scaling figures; with `html` also report.html,
+    one self-contained page of all of it (`html_report`). A report already there is replaced only
+    with `overwrite`."""
     out_dir = Path(out_dir)
     held = [name for name in REPORT_TABLES if (out_dir / name).exists()]
     if held and not overwrite:
         raise ExistingOutputError(f"{out_dir} already holds a report ({', '.join(held)})", out_flag=None)
     records = load_records(out_dir)
     rows = table_rows(records)
-    text = markdown_table(rows)
+    sections = [("Combinations", "", *table_cells(rows))]
     # a sweep's cases differ in its option alone: scaling.md compares them
     ratios = variant_ratios([row for rec, row in zip(records, rows) if rec.case.sweep is None])
     if ratios:
-        text += (
-            "\nSame approach, model and backend, measured in this run (ratio = this variant / the other):\n\n"
-        )
-        text += markdown_ratios(ratios)
+        sections.append(("Variants", VARIANT_RATIOS, *ratio_cells(ratios)))
     ratios = backend_ratios(rows)
     if ratios:
-        text += (
-            "\nSame approach, model and variant on another backend, measured in this run "
-            "(ratio = this backend / the one it is against):\n\n"
-        )
-        text += markdown_ratios(ratios)
+        sections.append(("Backends", BACKEND_RATIOS, *ratio_cells(ratios)))
+    text = markdown_grid(*sections[0][2:])
+    for _, intro, titles, cells in sections[1:]:
+        text += f"\n{intro}\n\n" + markdown_grid(titles, cells)
     write_text(out_dir / "table3.md", text)
     write_text(out_dir / "table3.csv", csv_table(rows))
     written = {"tables": [out_dir / "table3.md", out_dir / "table3.csv"], "figures": []}
@@ -330,6 +361,7 @@ def write_report(out_dir: str | Path, figures: bool = True, overwrite: bool = Fa
         write_text(out_dir / "scaling.md", scaling_text)
         write_text(out_dir / "scaling.csv", csv_table(swept, SCALING_COLUMNS))
         written["tables"] += [out_dir / "scaling.md", out_dir / "scaling.csv"]
+        sections.append(("Scaling", "", *table_cells(swept, SCALING_COLUMNS)))
     if figures:
         try:
             import matplotlib  # noqa: F401
@@ -339,4 +371,8 @@ def write_report(out_dir: str | Path, figures: bool = True, overwrite: bool = Fa
             from ..plots import write_figures, write_scaling_figures
 
             written["figures"] = write_figures(records, out_dir) + write_scaling_figures(records, out_dir)
+    if html:
+        from .html_report import write_html_report
+
+        written["tables"].append(write_html_report(out_dir, records, rows, sections, written["figures"]))
     return written

@@ -69,6 +69,11 @@ def add_parser(sub) -> None:
         "the dask ones need surrogate-nmpc[dask]",
     )
     bp.add_argument("--no-figures", action="store_true", help="tables only")
+    bp.add_argument(
+        "--html",
+        action="store_true",
+        help="also report.html: every table and figure on one self-contained page",
+    )
     add_verbosity(bp, "no progress or table output; only warnings and errors on stderr")
     bp.set_defaults(func=bench)
 
@@ -110,7 +115,7 @@ def bench(args) -> int:
             pass
         print(f"interrupted: records so far are kept in {out_dir}/; continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
-    written = write_report(out_dir, figures=not args.no_figures, overwrite=True)
+    written = write_report(out_dir, figures=not args.no_figures, overwrite=True, html=args.html)
     if not args.quiet:
         print((out_dir / "table3.md").read_text(encoding="utf-8"))
     for note in written.get("missing", []):

@@ -17,6 +17,11 @@ def add_parser(sub) -> None:
     )
     rep.add_argument("dir", help="a folder written by `surrogate-nmpc bench`")
     rep.add_argument("--no-figures", action="store_true", help="tables only")
+    rep.add_argument(
+        "--html",
+        action="store_true",
+        help="also report.html: every table and figure on one self-contained page",
+    )
     add_overwrite(rep, "replace the tables and figures already in the folder")
     rep.set_defaults(func=report)
 
@@ -24,7 +29,7 @@ def add_parser(sub) -> None:
 def report(args) -> int:
     from ..bench.report import write_report
 
-    written = write_report(args.dir, figures=not args.no_figures, overwrite=args.overwrite)
+    written = write_report(args.dir, figures=not args.no_figures, overwrite=args.overwrite, html=args.html)
     for note in written.get("missing", []):
         logger.warning(note)
     print(f"written: {', '.join(str(p) for p in written['tables'] + written['figures'])}")
