@@ -516,6 +516,10 @@ def _surrogate_checks(registry, entry, config, plant: str | None = None) -> list
         surrogate, plant = bound_or_skip(plant_name)
         if not callable(getattr(surrogate, "description", None)):
             raise CheckSkipped("it has no description() (the efe and ece embeddings need one)")
+        if "horizon-model" in surrogate.PROVIDES:
+            raise CheckSkipped(
+                "it predicts the whole horizon: no one-step layers to describe (its rollout is used)"
+            )
         _, x, u = _random_points(plant, N_POINTS)
         predicted = surrogate.predict(x, u)
         description = surrogate.description()
