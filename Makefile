@@ -26,9 +26,10 @@ test: lint typecheck browser
 ## from the system's packages where none is installed and apt-get may be run; never fails the build.
 browser:
 	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
-	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && \
-	    { apt-get install -y -qq chromium >/dev/null 2>&1 || \
-	      { apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq chromium >/dev/null 2>&1; }; }; } || \
+	  { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 && export DEBIAN_FRONTEND=noninteractive && \
+	    { timeout 600 apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	      { timeout 300 apt-get update -qq >/dev/null 2>&1 && \
+	        timeout 600 apt-get install -y -qq chromium >/dev/null 2>&1; }; }; } || \
 	  echo "no Chromium installed here (tests/test_report_page.py will skip): apt-get install chromium"
 
 lint: $(STAMP)
