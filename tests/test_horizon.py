@@ -235,3 +235,15 @@ def test_the_shipped_horizon_model_tracks_the_setpoint_change_as_the_mechanistic
     assert abs(cost - reference_cost) <= 0.1 * reference_cost, (cost, reference_cost)
     _, dy = closed_loop_differences(reference_loop.plant, horizon, reference)
     assert dy < 0.05, dy
+
+
+def test_a_model_of_another_surrogate_given_to_the_horizon_surrogate_is_refused_not_a_traceback():
+    """A one-step model file named as the horizon surrogate's model: `misfit` leaves it to `bind`
+    (it is the wrong file, not a configuration it was not trained for), which refuses it in one line."""
+    from surrogate_nmpc.surrogates.neural import HorizonSurrogate, shipped_model
+
+    plant = build({"plant": "b1", "steps": 1}).plant
+    surrogate = HorizonSurrogate(HorizonSurrogate.Config(model=str(shipped_model(plant, "pinn"))))
+    assert surrogate.misfit(plant) == ""
+    with pytest.raises(ModelFileError, match="is a 'pinn' model, not 'horizon'"):
+        surrogate.bind(plant)

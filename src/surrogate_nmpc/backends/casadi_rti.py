@@ -78,12 +78,13 @@ class RTINLP(DifferentiatedCasadiNLP):
         super().__init__(builder)
         ca = self.casadi
         self.config = config
-        self.order: BuilderOrder = BuilderOrder(self)
+        self.order: BuilderOrder
         if config.qpsol == "hpipm":
             assert isinstance(builder, StagedCasadiBuilder)
             self.order = StageOrder(self, builder, "casadi-rti with qpsol = 'hpipm'")
+        else:
+            self.order = BuilderOrder(self)
         nlp = self.order.nlp
-        self.lbx, self.ubx = self.order.lbx, self.order.ubx
         x, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
         jacobian = ca.jacobian(g, x)
         hessian = ca.hessian(f, x)[0] + config.regularization * ca.DM.eye(self.n_variables)
@@ -128,12 +129,12 @@ class RTINLP(DifferentiatedCasadiNLP):
 
     def _iterate(self, w, p, iterations: int) -> tuple[np.ndarray, _SQP]:
         """At most `iterations` SQP steps from `w`, fewer where a step falls below `tol`."""
-        sqp = _SQP()
+        sqp, lbx, ubx = _SQP(), self.order.lbx, self.order.ubx
         while sqp.done < iterations:
             sqp.done += 1
             gradient, g, jac, hess = self.linearization(w, p)
             residual = np.asarray(g).ravel()
-            lower, upper = self.lbx - w, self.ubx - w
+            lower, upper = lbx - w, ubx - w
             if self.config.qpsol == "hpipm":
                 lower, upper = _finite_step_bounds(lower, upper, w)
             qp_start = time.perf_counter()
@@ -143,7 +144,7 @@ class RTINLP(DifferentiatedCasadiNLP):
                 sqp.status = SolveStatus.ERROR
                 break
             d = np.asarray(sol["x"]).ravel()
-            w = np.clip(w + d, self.lbx, self.ubx)
+            w = np.clip(w + d, lbx, ubx)
             sqp.step = float(np.abs(d).max(initial=0.0))
             if sqp.step <= self.config.tol:
                 sqp.status = SolveStatus.OPTIMAL

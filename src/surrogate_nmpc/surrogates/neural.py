@@ -85,6 +85,12 @@ class NeuralSurrogate(Surrogate):
         """Architecture fields that come from the plant's configuration, not from the user (none here)."""
         return {}
 
+    @staticmethod
+    def architecture_misfit(architecture, plant) -> str:
+        """Why a model of this surrogate, of `architecture`, cannot serve this configuration of `plant`
+        beyond what the model file's signature checks, in one line; '' (none here) when it can."""
+        return ""
+
     @classmethod
     def model_for(cls, plant_cls):
         if shipped_model(plant_cls, cls.NAME).is_file():
@@ -110,6 +116,8 @@ class NeuralSurrogate(Surrogate):
             )
         model = read_model(path)
         self._config_mismatch = model.check_matches(self.NAME, plant, self.config.allow_config_mismatch)
+        if problem := self.architecture_misfit(model.architecture, plant):
+            raise ModelFileError(f"model {path}: {problem}")
         self.network, self.metadata, self.plant = model.build_network(), model.metadata, plant
         self._model_path = path
 
@@ -120,7 +128,11 @@ class NeuralSurrogate(Surrogate):
             model = read_model(self.model_path(plant))
         except ModelFileError:  # missing or unreadable: `bind` says so
             return ""
-        return model.misfit(self.NAME, plant, self.config.allow_config_mismatch)
+        if problem := model.misfit(self.NAME, plant, self.config.allow_config_mismatch):
+            return problem
+        if model.metadata["surrogate"] != self.NAME:  # the wrong file, not a misfit: `bind` says so
+            return ""
+        return self.architecture_misfit(model.architecture, plant)
 
     def bound_model(self) -> dict:
         self._bound()
@@ -183,25 +195,9 @@ class HorizonSurrogate(NeuralSurrogate):
         config = plant.config
         return {"prediction_horizon": config.prediction_horizon, "control_horizon": config.control_horizon}
 
-    def bind(self, plant) -> None:
-        super().bind(plant)
-        if problem := self._horizon_misfit(self.network.architecture, plant):
-            self.network = None
-            raise ModelFileError(f"model {self._model_path}: {problem}")
-
-    def misfit(self, plant) -> str:
-        from .model_file import read_model
-
-        if problem := super().misfit(plant):
-            return problem
-        try:
-            model = read_model(self.model_path(plant))
-        except ModelFileError:
-            return ""
-        return self._horizon_misfit(model.architecture, plant)
-
     @staticmethod
-    def _horizon_misfit(architecture, plant) -> str:
+    def architecture_misfit(architecture, plant):
+        """A horizon model serves only the horizons it was trained for."""
         config = plant.config
         trained = (architecture.prediction_horizon, architecture.control_horizon)
         if trained == (config.prediction_horizon, config.control_horizon):
